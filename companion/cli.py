@@ -1,0 +1,70 @@
+"""`companion <command>`: the command-line entry point.
+
+Every command takes `--config FILE` and repeatable `--set dotted.key=value` overrides. Each
+command lives in its own module under `companion.commands`, which exposes `register(sub,
+common)`; this module only gathers them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from companion import __version__
+from companion.commands import config_cmd, demo_cmd, localize_cmd
+from companion.config import Config, ConfigError, load_config
+
+COMMANDS = (config_cmd, localize_cmd, demo_cmd)
+
+
+def common_options() -> argparse.ArgumentParser:
+    """The options every command takes: `--config` and `--set`."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--config", type=Path, metavar="FILE", help="TOML configuration (default: built-in)"
+    )
+    common.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one setting, e.g. --set pad.diameter_m=0.5 (repeatable)",
+    )
+    return common
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The configuration named by `--config` with the `--set` overrides applied."""
+    return load_config(args.config, args.overrides)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="companion", description="Lands a multirotor on a helipad by vision."
+    )
+    parser.add_argument("--version", action="version", version=f"companion {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    common = common_options()
+    for module in COMMANDS:
+        module.register(sub, common)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs one command; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        status: int = args.run(args)
+    except ConfigError as exc:
+        print(f"companion: bad configuration:\n{exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return status

@@ -1,0 +1,1 @@
+"""One module per `companion` command; each exposes `register(subparsers, common)`."""

@@ -1,0 +1,30 @@
+"""`companion config check [FILE]`: validate a configuration and print the effective one."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from companion.config import config_as_dict, load_config
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds `config` and its `check` subcommand."""
+    parser = sub.add_parser("config", help="work with configuration files")
+    inner = parser.add_subparsers(dest="config_command", required=True, metavar="SUBCOMMAND")
+    check = inner.add_parser(
+        "check",
+        parents=[common],
+        help="validate a configuration file and print the effective configuration as JSON",
+    )
+    check.add_argument("file", nargs="?", help="TOML file (default: --config, else built-in)")
+    check.set_defaults(run=run_check)
+
+
+def run_check(args: argparse.Namespace) -> int:
+    """Validates; prints the effective configuration (JSON) or raises `ConfigError`."""
+    path = args.file if args.file is not None else args.config
+    config = load_config(path, args.overrides)
+    print(json.dumps(config_as_dict(config), indent=2))
+    return 0

@@ -1,0 +1,130 @@
+"""`companion demo`: a simulated descent onto the pad, localized by every solver.
+
+Until the end-to-end service exists this is the most complete thing that runs with no drone:
+the vehicle descends over the pad with a wobbling attitude; each frame, the configured camera
+sees the pad (its exact outline through the lens model, plus pixel noise on the box edges and
+outline points); each solver turns that into metres, and the errors against the truth are
+summarised.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import numpy as np
+
+from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
+from companion.estimation.localize import LocalizationError, localize, localize_outline
+from companion.sim.pad_geometry import NotInView, view_of_pad
+
+DEMO_METHODS = ("paper", "corners", "tangent", "outline")
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds the `demo` command."""
+    parser = sub.add_parser(
+        "demo",
+        parents=[common],
+        help="simulated descent onto the pad, localized by every solver (no drone needed)",
+        description=__doc__,
+    )
+    parser.add_argument("--frames", type=int, default=120, help="frames in the descent")
+    parser.add_argument("--start-height-m", type=float, default=12.0)
+    parser.add_argument("--end-height-m", type=float, default=1.5)
+    parser.add_argument("--noise-px", type=float, default=0.5, help="pixel noise (sigma)")
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs the descent and prints per-solver error statistics."""
+    from companion.cli import config_from_args
+
+    config = config_from_args(args)
+    camera = config.camera.camera_model()
+    m = config.camera.mounting
+    mounting = CameraMounting.from_euler_deg(m.roll_deg, m.pitch_deg, m.yaw_deg, m.offset_m)
+    diameter = config.pad.diameter_m
+    rng = np.random.default_rng(args.seed)
+    errors: dict[str, list[float]] = {name: [] for name in DEMO_METHODS}
+    failures: dict[str, int] = dict.fromkeys(DEMO_METHODS, 0)
+    seen = 0
+    for k in range(args.frames):
+        s = k / max(args.frames - 1, 1)
+        height = args.start_height_m + (args.end_height_m - args.start_height_m) * s
+        # Drift toward the pad while rocking a few degrees, as a multirotor does.
+        roll, pitch = (
+            np.radians(8.0 * np.sin(0.9 * k) * (1 - 0.5 * s)),
+            np.radians(6.0 * np.cos(0.7 * k) * (1 - 0.5 * s)),
+        )
+        yaw = np.radians(30.0 + 20.0 * s)
+        body_to_ned = rotation_from_euler_zyx(yaw, pitch, roll)
+        offset = (1.0 - s) * 0.25 * height
+        p_vehicle_to_pad = np.array([offset, -0.5 * offset, height])
+        p_cam = p_vehicle_to_pad - body_to_ned.apply(np.asarray(m.offset_m))
+        try:
+            view = view_of_pad(camera, body_to_ned, p_cam, diameter, mounting, n_points=2048)
+        except NotInView:
+            continue
+        seen += 1
+        box = np.asarray(view.bbox) + rng.normal(0.0, args.noise_px, 4)
+        outline = view.outline_px[::32] + rng.normal(0.0, args.noise_px, (64, 2))
+        for name in DEMO_METHODS:
+            try:
+                if name == "outline":
+                    fix = localize_outline(
+                        outline, camera=camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=diameter
+                    )
+                else:
+                    fix = localize(
+                        box,
+                        camera=camera,
+                        cam_to_ned=view.cam_to_ned,
+                        pad_diameter_m=diameter,
+                        method=name,
+                    )
+            except LocalizationError:
+                failures[name] += 1
+                continue
+            errors[name].append(float(np.linalg.norm(fix.p_ned - view.p_ned) / view.range_m))
+    summary: dict[str, Any] = {
+        "frames": args.frames,
+        "frames_with_pad_in_view": seen,
+        "pad_diameter_m": diameter,
+        "noise_px": args.noise_px,
+        "methods": {
+            name: {
+                "solved": len(errs),
+                "failed": failures[name],
+                "median_error_pct_of_range": _pct(errs, 50),
+                "p90_error_pct_of_range": _pct(errs, 90),
+                "max_error_pct_of_range": _pct(errs, 100),
+            }
+            for name, errs in errors.items()
+        },
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(
+        f"simulated descent {args.start_height_m:g} m -> {args.end_height_m:g} m, "
+        f"{seen}/{args.frames} frames with the {diameter:g} m pad in view, "
+        f"{args.noise_px:g} px noise"
+    )
+    header = f"{'method':<9} {'solved':>6} {'median %':>9} {'p90 %':>7} {'max %':>7}"
+    print(f"{header}  (error, % of range)")
+    for name, stats in summary["methods"].items():
+        print(
+            f"{name:<9} {stats['solved']:>6} {stats['median_error_pct_of_range']:>9.3f} "
+            f"{stats['p90_error_pct_of_range']:>7.3f} {stats['max_error_pct_of_range']:>7.3f}"
+        )
+    print("paper/corners assume the box corners lie a pad diameter apart (the paper's choice);")
+    print("tangent and outline use the pad's round outline and the attitude.")
+    return 0
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float("nan") if not values else round(100.0 * float(np.percentile(values, q)), 4)

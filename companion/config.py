@@ -1,0 +1,328 @@
+"""Every setting of the service, as pydantic models, loaded from TOML.
+
+`load_config(path, overrides)` reads one TOML file (or none: the defaults below, which
+`config/default.toml` documents key by key), applies `--set dotted.key=value` overrides, and
+validates. Unknown keys and bad values raise `ConfigError`, which names the file (or `--set`),
+the dotted key and the reason. Relative paths in a file are taken relative to that file.
+
+Units and frames are in the names: `_m` metres, `_deg` degrees, `_s` seconds, `_hz` hertz,
+`_px` pixels.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from companion.vision.camera import CalibrationError, CameraModel, load_calibration
+
+Vector3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class ConfigProblem:
+    """One bad setting: where it came from, its dotted key, and why it is wrong."""
+
+    source: str
+    key: str
+    reason: str
+
+    def __str__(self) -> str:
+        where = f"{self.source}: {self.key}" if self.key else self.source
+        return f"{where}: {self.reason}"
+
+
+class ConfigError(ValueError):
+    """The configuration could not be loaded; `problems` lists every bad setting."""
+
+    def __init__(self, problems: Sequence[ConfigProblem]) -> None:
+        self.problems = tuple(problems)
+        super().__init__("\n".join(str(p) for p in self.problems))
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _resolve_path(value: Path | None, info: ValidationInfo) -> Path | None:
+    if value is None:
+        return None
+    base = (info.context or {}).get("base_dir")
+    path = Path(value).expanduser()
+    if not path.is_absolute() and base is not None:
+        path = Path(base) / path
+    return path
+
+
+class MountingConfig(_Section):
+    """How the camera sits on the vehicle.
+
+    The reference orientation is the common one: camera looking straight down, top of the
+    image toward the nose (so image right is the vehicle's right). `roll_deg`, `pitch_deg` and
+    `yaw_deg` turn the camera away from it, as intrinsic Z-Y-X (yaw, then pitch, then roll)
+    Euler angles about the body FRD axes.
+    """
+
+    roll_deg: float = Field(0.0, ge=-180, le=180)
+    pitch_deg: float = Field(0.0, ge=-90, le=90)
+    yaw_deg: float = Field(0.0, ge=-180, le=180)
+    offset_m: Vector3 = (0.0, 0.0, 0.0)
+    """Camera optical centre in body FRD axes, from the vehicle's reference point, metres."""
+
+
+class CameraConfig(_Section):
+    """The downward camera: intrinsics, distortion and mounting.
+
+    The defaults are a Raspberry Pi Camera V2 at 640x480 as calibrated on the paper's rig.
+    When `calibration_file` is set (OpenCV YAML as written by `cv2.FileStorage`, or a folder
+    holding `cam_mat.npy` and `dist.npy`), its values replace fx, fy, cx, cy and dist, and
+    its image size replaces width and height where the file has one.
+    """
+
+    width: int = Field(640, gt=0)
+    height: int = Field(480, gt=0)
+    fx: float = Field(597.0, gt=0)
+    fy: float = Field(596.6, gt=0)
+    cx: float = 306.0
+    cy: float = 222.0
+    dist: tuple[float, float, float, float, float] = (0.107, 0.0548, -0.00735, 0.00446, 1.309)
+    """Distortion (k1, k2, p1, p2, k3), OpenCV's order."""
+    calibration_file: Path | None = None
+    mounting: MountingConfig = MountingConfig()
+
+    _resolve = field_validator("calibration_file")(_resolve_path)
+
+    @model_validator(mode="after")
+    def _check(self) -> CameraConfig:
+        # Load now, so that a bad file is reported against camera.calibration_file.
+        self.camera_model()
+        return self
+
+    def camera_model(self) -> CameraModel:
+        """The `CameraModel` these settings describe (reads `calibration_file` if set)."""
+        if self.calibration_file is None:
+            return CameraModel(
+                fx=self.fx,
+                fy=self.fy,
+                cx=self.cx,
+                cy=self.cy,
+                width=self.width,
+                height=self.height,
+                dist=self.dist,
+            )
+        try:
+            return load_calibration(self.calibration_file, width=self.width, height=self.height)
+        except CalibrationError as exc:
+            raise ValueError(str(exc)) from exc
+
+
+class ArucoConfig(_Section):
+    """An ArUco tag printed beside the pad (the paper's reference estimator)."""
+
+    dictionary: str = "DICT_6X6_250"
+    side_m: float = Field(0.18, gt=0)
+    pad_offset_in_tag_m: Vector3 = (0.245, 0.0, 0.0)
+    """The pad centre in the tag's own axes (x right, y up on the printed tag), metres."""
+
+
+class PadConfig(_Section):
+    """The landing pad. Measure yours: the metric scale of every fix comes from this size."""
+
+    diameter_m: float = Field(1.0, gt=0, le=50)
+    """Outer diameter of the pad's round outline (the circle the detector boxes), metres."""
+    aruco: ArucoConfig | None = None
+
+
+class DetectorConfig(_Section):
+    """The helipad detector (ONNX, onnxruntime)."""
+
+    model_path: Path | None = None
+    """ONNX model; unset means the model shipped in the package."""
+    score_threshold: float = Field(0.5, gt=0, lt=1)
+    nms_iou: float = Field(0.45, gt=0, lt=1)
+    threads: int = Field(1, ge=1, le=64)
+
+    _resolve = field_validator("model_path")(_resolve_path)
+
+
+class LocalizationConfig(_Section):
+    """Turning a box (or the pad's outline) and the attitude into metres."""
+
+    method: Literal["paper", "corners", "tangent", "outline"] = "tangent"
+    pixel_sigma_px: float = Field(1.0, gt=0, le=50)
+    """Pixel noise on box edges and outline points; drives the fix's covariance."""
+    paper_corner_distance_m: float | None = Field(None, gt=0)
+    """Distance the `paper`/`corners` methods assume between the box's two corners on the
+    ground; unset means the paper's literal choice, the pad diameter."""
+    border_margin_px: float = Field(1.0, ge=0, le=100)
+    """A box edge this close to the image border is taken as cut off and not used."""
+    max_range_m: float = Field(100.0, gt=0)
+    """A fix farther than this is rejected as implausible."""
+
+
+class Mpu9250Config(_Section):
+    """A local MPU9250 (or MPU9255) IMU on I2C."""
+
+    bus: int = Field(1, ge=0)
+    address: int = Field(0x68, ge=0x03, le=0x77)
+    gyro_range_dps: Literal[250, 500, 1000, 2000] = 500
+    accel_range_g: Literal[2, 4, 8, 16] = 4
+    sample_rate_hz: int = Field(100, ge=100, le=1000)
+    calibration_file: Path | None = None
+
+    _resolve = field_validator("calibration_file")(_resolve_path)
+
+
+class AttitudeConfig(_Section):
+    """Where the vehicle attitude comes from, and how it is buffered."""
+
+    source: Literal["autopilot", "mpu9250"] = "autopilot"
+    buffer_capacity: int = Field(2048, ge=2, le=1_000_000)
+    """Samples kept for interpolation at frame capture times."""
+    max_gap_s: float = Field(0.1, gt=0)
+    """Two samples farther apart than this are not interpolated across."""
+    mpu9250: Mpu9250Config = Mpu9250Config()
+
+
+class AutopilotConfig(_Section):
+    """The MAVLink link to the autopilot."""
+
+    url: str = "udpin:127.0.0.1:14550"
+    """pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a
+    serial device such as /dev/ttyAMA0."""
+    baud: int = Field(921600, gt=0)
+    flavour: Literal["auto", "ardupilot", "px4"] = "auto"
+    backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    component_id: int = Field(191, ge=1, le=255)
+    """Our MAVLink component id; 191 is MAV_COMP_ID_ONBOARD_COMPUTER."""
+    heartbeat_timeout_s: float = Field(3.0, gt=0)
+    attitude_rate_hz: float = Field(50.0, gt=0, le=1000)
+    signing_key_file: Path | None = None
+    landing_target_frame: Literal["body_frd", "local_frd"] = "body_frd"
+    """ArduPilot only: the frame LANDING_TARGET is sent in. PX4 always gets local NED."""
+    target_num: int = Field(0, ge=0, le=255)
+
+    _resolve = field_validator("signing_key_file")(_resolve_path)
+
+
+class TelemetryConfig(_Section):
+    """MQTT telemetry for ground stations."""
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = Field(1883, ge=1, le=65535)
+    topic_prefix: str = Field("companion", min_length=1)
+    client_id: str = "companion"
+    qos: Literal[0, 1, 2] = 0
+
+
+class LoggingConfig(_Section):
+    """Log output."""
+
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    format: Literal["text", "json"] = "text"
+
+
+class Config(_Section):
+    """The whole configuration."""
+
+    camera: CameraConfig = CameraConfig()
+    pad: PadConfig = PadConfig()
+    detector: DetectorConfig = DetectorConfig()
+    localization: LocalizationConfig = LocalizationConfig()
+    attitude: AttitudeConfig = AttitudeConfig()
+    autopilot: AutopilotConfig = AutopilotConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Splits `dotted.key=value`; the value is read as a TOML value, else kept as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(
+            [ConfigProblem("--set", text, "expected dotted.key=value, e.g. pad.diameter_m=0.5")]
+        )
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def _apply_override(data: dict[str, Any], key: str, value: Any) -> None:
+    node = data
+    parts = key.split(".")
+    for i, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            where = ".".join(parts[: i + 1])
+            raise ConfigError([ConfigProblem("--set", key, f"{where} is a value, not a table")])
+        node = child
+    node[parts[-1]] = value
+
+
+def _dotted(loc: Iterable[int | str]) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -> Config:
+    """Loads and validates the configuration.
+
+    `path` is a TOML file (unset: the built-in defaults); `overrides` are `dotted.key=value`
+    strings applied on top. Raises `ConfigError` naming the file or `--set`, the key and why.
+    """
+    source = str(path) if path is not None else "(defaults)"
+    data: dict[str, Any] = {}
+    base_dir: Path | None = None
+    if path is not None:
+        file = Path(path)
+        try:
+            with file.open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError([ConfigProblem(source, "", "no such file")]) from None
+        except OSError as exc:
+            raise ConfigError([ConfigProblem(source, "", f"cannot read: {exc}")]) from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError([ConfigProblem(source, "", f"not valid TOML: {exc}")]) from exc
+        base_dir = file.resolve().parent
+    override_keys: set[str] = set()
+    for text in overrides:
+        key, value = parse_override(text)
+        _apply_override(data, key, value)
+        override_keys.add(key)
+    try:
+        return Config.model_validate(data, context={"base_dir": base_dir})
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            key = _dotted(err["loc"])
+            from_override = any(
+                key == k or key.startswith(k + ".") or k.startswith(key + ".")
+                for k in override_keys
+            )
+            reason = err["msg"]
+            if err["type"] == "extra_forbidden":
+                reason = "unknown setting"
+            problems.append(ConfigProblem("--set" if from_override else source, key, reason))
+        raise ConfigError(problems) from None
+
+
+def config_as_dict(config: Config) -> Mapping[str, Any]:
+    """The effective configuration as plain JSON-ready data."""
+    return config.model_dump(mode="json")

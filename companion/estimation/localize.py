@@ -1,0 +1,524 @@
+"""From a box (or the pad's outline) in the image, the attitude and the pad's size, to metres.
+
+Every solver takes raw (distorted) pixels, the `CameraModel`, the camera -> NED rotation at the
+frame's capture time, and the pad's diameter, and returns a `TargetFix` whose `p_ned` is the
+vector from the camera to the pad centre in NED axes, metres.
+
+Methods (`localize(..., method=...)` and `localize_outline`):
+
+- `paper`: the published model. The box's top-left and bottom-right corners are taken as two
+  ground points (z = 0); their projection constraints (four equations) plus a scale
+  constraint (the two points are `corner_distance_m` apart, by default the pad diameter, as
+  the paper chose) give five equations in five unknowns (x1, y1, x2, y2, h), solved with
+  `scipy.optimize.least_squares(method="trf")` from a fixed initial guess.
+- `corners`: the same model in closed form: each corner ray meets the ground at h / d_z times
+  the ray, so h = D / |d1/d1z - d2/d2z|. Agrees with `paper` to solver precision.
+- `tangent`: each box edge back-projects to a plane through the camera tangent to the pad's
+  round outline. For a circle of radius r, centre C and plane normal n (known from the
+  attitude), the plane with unit normal m (pad on its positive side) is tangent iff
+  m . C = r sqrt(1 - (m . n)^2): linear in C, so three or four edges give C by linear least
+  squares. With lens distortion a straight box edge is not a straight line in the ideal
+  image; the plane is taken through the edge's tangent point and the local direction of the
+  undistorted edge there, and the tangent points are refined from the solution (exact at
+  convergence). Edges on the image border carry no information and are dropped.
+- `outline`: points of the pad's outline are undistorted and fitted with a conic; the cone
+  through it cut by a plane of the known normal is a circle whose centre and radius, scaled
+  to the pad's radius, give the pad centre.
+
+The covariance is the configured pixel noise (`pixel_sigma_px`, independent on each box edge
+or outline point) propagated through each solver's Jacobian.
+
+Exceptions::
+
+    LocalizationError (ValueError)          every failure; `reason` says why
+     ├─ InvalidInputError                   NaN, empty or inverted box, too few edges/points
+     ├─ HorizonError                        a ray at or above the horizon
+     └─ ImplausibleFixError                 pad behind the camera, above it, or too far
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from companion.messages import TargetFix
+from companion.vision.camera import CameraModel
+
+FloatArray = npt.NDArray[np.float64]
+Method = Literal["paper", "corners", "tangent"]
+METHODS: tuple[str, ...] = ("paper", "corners", "tangent", "outline")
+
+_DOWN = np.array([0.0, 0.0, 1.0])
+# Rays whose NED z component is below this point at (or above) the horizon.
+_HORIZON_EPS = 1e-9
+# Finite-difference step for the covariance, pixels.
+_FD_STEP_PX = 1e-2
+# The tangent points are re-found from the solved circle until they move less than this.
+_TANGENT_TOL_PX = 1e-4
+_TANGENT_MAX_ITER = 6
+_CIRCLE_SAMPLES = 256
+# Outline points used for the covariance's Jacobian (it scales to the whole outline).
+_OUTLINE_COV_POINTS = 24
+
+
+class LocalizationError(ValueError):
+    """The pad could not be localized; `reason` says why."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class InvalidInputError(LocalizationError):
+    """The box or outline itself is unusable (NaN, empty, inverted, too few edges or points)."""
+
+
+class HorizonError(LocalizationError):
+    """A ray of the box or outline points at or above the horizon: it never meets the ground."""
+
+
+class ImplausibleFixError(LocalizationError):
+    """The solution puts the pad behind the camera, above it, or implausibly far."""
+
+
+Edge = Literal["left", "right", "top", "bottom"]
+
+
+def localize(
+    bbox: Sequence[float] | FloatArray,
+    *,
+    camera: CameraModel,
+    cam_to_ned: Rotation,
+    pad_diameter_m: float,
+    method: str = "tangent",
+    pixel_sigma_px: float = 1.0,
+    corner_distance_m: float | None = None,
+    border_margin_px: float = 1.0,
+    max_range_m: float = 100.0,
+) -> TargetFix:
+    """Localizes the pad from its bounding box `(x1, y1, x2, y2)` in raw pixels.
+
+    `method` is `"paper"`, `"corners"` or `"tangent"` (see the module docstring).
+    `corner_distance_m` (paper/corners only) is the ground distance assumed between the box's
+    top-left and bottom-right corners; unset, the pad diameter (the paper's choice).
+    `border_margin_px` (tangent only): an edge this close to the image border is dropped.
+    Raises a `LocalizationError` subclass, with its reason, for degenerate input.
+    """
+    box = _check_box(bbox)
+    _check_common(pad_diameter_m, pixel_sigma_px, max_range_m)
+    if method in ("paper", "corners"):
+        distance = pad_diameter_m if corner_distance_m is None else corner_distance_m
+        if not (np.isfinite(distance) and distance > 0):
+            raise InvalidInputError(f"corner distance must be positive, got {distance}")
+        # Both methods solve the same model, so they share its covariance.
+        p_ned, jac = _corners_with_jacobian(box, camera, cam_to_ned, distance)
+        residual = 0.0
+        if method == "paper":
+            p_ned, residual = _solve_paper(box, camera, cam_to_ned, distance)
+        fix = TargetFix(
+            p_ned=p_ned,
+            cov_ned=pixel_sigma_px**2 * jac @ jac.T,
+            residual=residual,
+            method=method,
+            edges_used=("top_left", "bottom_right"),
+        )
+    elif method == "tangent":
+        fix = _solve_tangent(
+            box, camera, cam_to_ned, pad_diameter_m / 2.0, pixel_sigma_px, border_margin_px
+        )
+    elif method == "outline":
+        raise InvalidInputError("method 'outline' takes outline points: use localize_outline")
+    else:
+        raise InvalidInputError(f"unknown method {method!r}; expected one of {METHODS}")
+    _check_plausible(fix.p_ned, cam_to_ned, max_range_m)
+    return fix
+
+
+def localize_outline(
+    points_px: npt.ArrayLike,
+    *,
+    camera: CameraModel,
+    cam_to_ned: Rotation,
+    pad_diameter_m: float,
+    pixel_sigma_px: float = 1.0,
+    max_range_m: float = 100.0,
+) -> TargetFix:
+    """Localizes the pad from points of its round outer outline, shape (N, 2), raw pixels.
+
+    Needs at least 6 points spread around the outline. The fix's `residual` is the relative
+    difference of the two radii of the fitted outline in the pad plane (0 for a perfect
+    circle under the given attitude).
+    """
+    pts = np.asarray(points_px, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise InvalidInputError(f"outline points must have shape (N, 2), got {pts.shape}")
+    if len(pts) < 6:
+        raise InvalidInputError(f"need at least 6 outline points, got {len(pts)}")
+    if not np.all(np.isfinite(pts)):
+        raise InvalidInputError("outline points contain NaN or infinity")
+    _check_common(pad_diameter_m, pixel_sigma_px, max_range_m)
+    radius = pad_diameter_m / 2.0
+    n_cam = cam_to_ned.inv().apply(_DOWN)
+    xy = camera.undistort_points(pts)
+    rays_ned = cam_to_ned.apply(np.column_stack((xy, np.ones(len(xy)))))
+    if np.any(rays_ned[:, 2] <= _HORIZON_EPS):
+        raise HorizonError("an outline point's ray is at or above the horizon")
+    centres, mismatch = _outline_centres(xy[None], n_cam, radius)
+    c_cam = centres[0]
+
+    # Jacobian on an even subsample, scaled to the whole outline: the fit averages the noise
+    # of all N points, so its variance shrinks as M/N.
+    m = min(_OUTLINE_COV_POINTS, len(pts))
+    idx = np.linspace(0, len(pts), m, endpoint=False).astype(int)
+    sub_px = pts[idx]
+    sub_xy = xy[idx]
+    step = _FD_STEP_PX
+    shifted_px = np.concatenate((sub_px + np.array([step, 0.0]), sub_px + np.array([0.0, step])))
+    shifted_xy = camera.undistort_points(shifted_px)
+    batch = np.repeat(sub_xy[None], 2 * m + 1, axis=0)
+    for k in range(2 * m):
+        batch[k + 1, k % m] = shifted_xy[k]
+    sub_centres, _ = _outline_centres(batch, n_cam, radius)
+    jac_cam = (sub_centres[1:] - sub_centres[0]).T / step
+    cov_cam = pixel_sigma_px**2 * (jac_cam @ jac_cam.T) * (m / len(pts))
+    rot = cam_to_ned.as_matrix()
+    p_ned = np.asarray(cam_to_ned.apply(c_cam), dtype=np.float64)
+    fix = TargetFix(
+        p_ned=p_ned,
+        cov_ned=rot @ cov_cam @ rot.T,
+        residual=float(mismatch[0]),
+        method="outline",
+        edges_used=(),
+    )
+    if c_cam[2] <= 0:
+        raise ImplausibleFixError("the fitted pad lies behind the camera")
+    _check_plausible(fix.p_ned, cam_to_ned, max_range_m)
+    return fix
+
+
+def _check_box(bbox: Sequence[float] | FloatArray) -> FloatArray:
+    box = np.asarray(bbox, dtype=np.float64).reshape(-1)
+    if box.shape != (4,):
+        raise InvalidInputError(f"box must be (x1, y1, x2, y2), got {len(box)} numbers")
+    if not np.all(np.isfinite(box)):
+        raise InvalidInputError("box contains NaN or infinity")
+    if box[2] <= box[0] or box[3] <= box[1]:
+        raise InvalidInputError(f"box has zero or negative size: {box.tolist()}")
+    return box
+
+
+def _check_common(pad_diameter_m: float, pixel_sigma_px: float, max_range_m: float) -> None:
+    if not (np.isfinite(pad_diameter_m) and pad_diameter_m > 0):
+        raise InvalidInputError(f"pad diameter must be positive, got {pad_diameter_m}")
+    if not (np.isfinite(pixel_sigma_px) and pixel_sigma_px >= 0):
+        raise InvalidInputError(f"pixel sigma must be >= 0, got {pixel_sigma_px}")
+    if not (max_range_m > 0):
+        raise InvalidInputError(f"max range must be positive, got {max_range_m}")
+
+
+def _check_plausible(p_ned: FloatArray, cam_to_ned: Rotation, max_range_m: float) -> None:
+    if not np.all(np.isfinite(p_ned)):
+        raise ImplausibleFixError("the solution is not finite")
+    if cam_to_ned.inv().apply(p_ned)[2] <= 0:
+        raise ImplausibleFixError("the solution puts the pad behind the camera")
+    if p_ned[2] <= 0:
+        raise ImplausibleFixError("the solution puts the pad above the camera")
+    rng = float(np.linalg.norm(p_ned))
+    if rng > max_range_m:
+        raise ImplausibleFixError(f"the pad would be {rng:.1f} m away (max {max_range_m} m)")
+
+
+def _corner_rays_ned(boxes: FloatArray, camera: CameraModel, cam_to_ned: Rotation) -> FloatArray:
+    """Rays (NED) of the top-left and bottom-right corners of boxes (B, 4): shape (B, 2, 3)."""
+    xy = camera.undistort_points(boxes.reshape(-1, 2))
+    rays = np.column_stack((xy, np.ones(len(xy)))) @ cam_to_ned.as_matrix().T
+    if np.any(rays[:, 2] <= _HORIZON_EPS * np.linalg.norm(rays, axis=1)):
+        raise HorizonError("a box corner's ray is at or above the horizon")
+    return np.asarray(rays.reshape(-1, 2, 3), dtype=np.float64)
+
+
+def _solve_corners(
+    boxes: FloatArray, camera: CameraModel, cam_to_ned: Rotation, distance_m: float
+) -> FloatArray:
+    """Closed-form `corners` solutions for boxes (B, 4): pad centres in NED, shape (B, 3)."""
+    rays = _corner_rays_ned(boxes, camera, cam_to_ned)
+    ground = rays / rays[:, :, 2:3]  # where each ray meets a plane 1 m below the camera
+    separation = np.linalg.norm(ground[:, 0] - ground[:, 1], axis=1)
+    if np.any(separation <= 0):
+        raise InvalidInputError("the box corners back-project to one point")
+    height = distance_m / separation
+    return np.asarray(height[:, None] * ground.mean(axis=1), dtype=np.float64)
+
+
+def _corners_with_jacobian(
+    box: FloatArray, camera: CameraModel, cam_to_ned: Rotation, distance_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """The `corners` solution for one box and its Jacobian (3x4) with respect to the box."""
+    boxes = np.repeat(box[None], 5, axis=0)
+    boxes[1:] += _FD_STEP_PX * np.eye(4)
+    solved = _solve_corners(boxes, camera, cam_to_ned, distance_m)
+    return solved[0], (solved[1:] - solved[0]).T / _FD_STEP_PX
+
+
+def _solve_paper(
+    box: FloatArray, camera: CameraModel, cam_to_ned: Rotation, distance_m: float
+) -> tuple[FloatArray, float]:
+    xy = camera.undistort_points([(box[0], box[1]), (box[2], box[3])])
+    ned_to_cam = cam_to_ned.inv().as_matrix()
+
+    def residuals(z: FloatArray) -> FloatArray:
+        x1, y1, x2, y2, h = z
+        p1 = ned_to_cam @ np.array([x1, y1, h])
+        p2 = ned_to_cam @ np.array([x2, y2, h])
+        # Projection constraints in ideal normalised image coordinates, and the scale
+        # constraint relative to the distance, so that all five are dimensionless.
+        return np.array(
+            [
+                p1[0] / p1[2] - xy[0, 0],
+                p1[1] / p1[2] - xy[0, 1],
+                p2[0] / p2[2] - xy[1, 0],
+                p2[1] / p2[2] - xy[1, 1],
+                np.hypot(x1 - x2, y1 - y2) / distance_m - 1.0,
+            ]
+        )
+
+    # The paper's fixed initial guess: the corners a pad-size apart, 1 m below the camera.
+    half = distance_m / 2.0
+    z0 = np.array([-half, -half, half, half, 1.0])
+    result = least_squares(
+        residuals,
+        z0,
+        method="trf",
+        bounds=([-np.inf] * 4 + [1e-9], [np.inf] * 5),
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+        max_nfev=2000,
+    )
+    x1, y1, x2, y2, h = result.x
+    p_ned = np.array([(x1 + x2) / 2.0, (y1 + y2) / 2.0, h])
+    return p_ned, float(np.linalg.norm(result.fun))
+
+
+_EDGE_DIR = {
+    "left": (0.0, 1.0),
+    "right": (0.0, 1.0),
+    "top": (1.0, 0.0),
+    "bottom": (1.0, 0.0),
+}
+
+
+def _usable_edges(box: FloatArray, camera: CameraModel, margin_px: float) -> list[Edge]:
+    edges: list[Edge] = []
+    if box[0] > margin_px:
+        edges.append("left")
+    if box[2] < camera.width - margin_px:
+        edges.append("right")
+    if box[1] > margin_px:
+        edges.append("top")
+    if box[3] < camera.height - margin_px:
+        edges.append("bottom")
+    return edges
+
+
+def _edge_planes(
+    points_px: FloatArray,
+    edges: Sequence[Edge],
+    camera: CameraModel,
+    inside_cam: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Unit normals (camera axes) of the planes through each edge's tangent point and the
+    local direction of the undistorted edge there, oriented toward `inside_cam`; and the
+    tangent points' rays."""
+    half = 0.5
+    dirs = np.array([_EDGE_DIR[e] for e in edges])
+    stacked = np.concatenate((points_px, points_px - half * dirs, points_px + half * dirs))
+    xy = camera.undistort_points(stacked)
+    k = len(edges)
+    rays = np.column_stack((xy[:k], np.ones(k)))
+    along = np.column_stack((xy[2 * k :] - xy[k : 2 * k], np.zeros(k)))
+    normals = np.cross(rays, along)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals *= np.sign(normals @ inside_cam)[:, None]
+    return normals, rays
+
+
+def _tangent_lstsq(
+    normals: FloatArray, n_cam: FloatArray, radius: float
+) -> tuple[FloatArray, float]:
+    cos_mn = normals @ n_cam
+    rhs = radius * np.sqrt(np.clip(1.0 - cos_mn**2, 0.0, None))
+    centre, *_ = np.linalg.lstsq(normals, rhs, rcond=None)
+    residual = float(np.linalg.norm(normals @ centre - rhs))
+    return np.asarray(centre, dtype=np.float64), residual
+
+
+def _circle_basis(n_cam: FloatArray) -> tuple[FloatArray, FloatArray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n_cam[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n_cam, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n_cam, e1)
+
+
+def _tangent_points(
+    centre: FloatArray,
+    n_cam: FloatArray,
+    radius: float,
+    edges: Sequence[Edge],
+    box: FloatArray,
+    camera: CameraModel,
+) -> FloatArray | None:
+    """Where the distorted image of the circle touches each edge's line, refined in angle."""
+    e1, e2 = _circle_basis(n_cam)
+    theta = np.linspace(0.0, 2.0 * np.pi, _CIRCLE_SAMPLES, endpoint=False)
+    ring = centre + radius * (np.cos(theta)[:, None] * e1 + np.sin(theta)[:, None] * e2)
+    if np.any(ring[:, 2] <= 0):
+        return None
+    px = camera.ray_to_pixel(ring)
+    step = theta[1] - theta[0]
+    best_theta = []
+    for edge in edges:
+        coord = px[:, 0] if edge in ("left", "right") else px[:, 1]
+        signed = coord if edge in ("left", "top") else -coord
+        i = int(np.argmin(signed))
+        a, b, c = signed[i - 1], signed[i], signed[(i + 1) % len(signed)]
+        denom = a - 2 * b + c
+        offset = 0.5 * (a - c) / denom if denom > 0 else 0.0
+        best_theta.append(theta[i] + float(np.clip(offset, -1.0, 1.0)) * step)
+    bt = np.array(best_theta)
+    touch = centre + radius * (np.cos(bt)[:, None] * e1 + np.sin(bt)[:, None] * e2)
+    touch_px = camera.ray_to_pixel(touch)
+    # Keep each point on its edge's line: only the coordinate along the edge is refined.
+    for k, edge in enumerate(edges):
+        if edge == "left":
+            touch_px[k, 0] = box[0]
+        elif edge == "right":
+            touch_px[k, 0] = box[2]
+        elif edge == "top":
+            touch_px[k, 1] = box[1]
+        else:
+            touch_px[k, 1] = box[3]
+    return touch_px
+
+
+def _initial_tangent_points(box: FloatArray, edges: Sequence[Edge]) -> FloatArray:
+    mid_x, mid_y = (box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0
+    where = {
+        "left": (box[0], mid_y),
+        "right": (box[2], mid_y),
+        "top": (mid_x, box[1]),
+        "bottom": (mid_x, box[3]),
+    }
+    return np.array([where[e] for e in edges], dtype=np.float64)
+
+
+def _solve_tangent(
+    box: FloatArray,
+    camera: CameraModel,
+    cam_to_ned: Rotation,
+    radius: float,
+    pixel_sigma_px: float,
+    margin_px: float,
+) -> TargetFix:
+    edges = _usable_edges(box, camera, margin_px)
+    if len(edges) < 3:
+        raise InvalidInputError(
+            f"only {len(edges)} box edge(s) clear of the image border; the tangent method needs 3"
+        )
+    n_cam = np.asarray(cam_to_ned.inv().apply(_DOWN), dtype=np.float64)
+    centre_xy = camera.undistort_points([((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)])[0]
+    inside = np.array([centre_xy[0], centre_xy[1], 1.0])
+    points = _initial_tangent_points(box, edges)
+    iterations = _TANGENT_MAX_ITER if camera.has_distortion else 1
+    for _ in range(iterations):
+        normals, rays = _edge_planes(points, edges, camera, inside)
+        if np.any(cam_to_ned.apply(rays)[:, 2] <= _HORIZON_EPS):
+            raise HorizonError("a box edge's ray is at or above the horizon")
+        centre, residual = _tangent_lstsq(normals, n_cam, radius)
+        if iterations == 1 or centre[2] <= 0:
+            break
+        new_points = _tangent_points(centre, n_cam, radius, edges, box, camera)
+        if new_points is None:
+            break
+        moved = float(np.max(np.abs(new_points - points)))
+        points = new_points
+        if moved < _TANGENT_TOL_PX:
+            normals, _ = _edge_planes(points, edges, camera, inside)
+            centre, residual = _tangent_lstsq(normals, n_cam, radius)
+            break
+
+    # Covariance: move each used edge by a small step with its tangent point, re-solve.
+    cols = []
+    for k, edge in enumerate(edges):
+        shifted = points.copy()
+        axis = 0 if edge in ("left", "right") else 1
+        shifted[k, axis] += _FD_STEP_PX
+        moved_normals, _ = _edge_planes(shifted, edges, camera, inside)
+        c_shift, _ = _tangent_lstsq(moved_normals, n_cam, radius)
+        cols.append((c_shift - centre) / _FD_STEP_PX)
+    jac_cam = np.column_stack(cols)
+    rot = cam_to_ned.as_matrix()
+    cov_ned = pixel_sigma_px**2 * rot @ (jac_cam @ jac_cam.T) @ rot.T
+    return TargetFix(
+        p_ned=np.asarray(rot @ centre, dtype=np.float64),
+        cov_ned=cov_ned,
+        residual=residual,
+        method="tangent",
+        edges_used=tuple(edges),
+    )
+
+
+def _outline_centres(
+    xy: FloatArray, n_cam: FloatArray, radius: float
+) -> tuple[FloatArray, FloatArray]:
+    """Pad centres (camera axes) from batches of undistorted outline points, shape (B, N, 2);
+    also the relative radius mismatch of each fitted outline in the pad plane."""
+    mean = xy.mean(axis=1, keepdims=True)
+    scale = np.sqrt(2.0) / np.sqrt(((xy - mean) ** 2).sum(axis=2)).mean(axis=1)
+    u = (xy - mean) * scale[:, None, None]
+    x, y = u[..., 0], u[..., 1]
+    design = np.stack((x * x, x * y, y * y, x, y, np.ones_like(x)), axis=2)
+    _, _, vt = np.linalg.svd(design, full_matrices=False)
+    a, b, c, d, e, f = np.moveaxis(vt[:, -1, :], 1, 0)
+    conic_u = np.stack(
+        (
+            np.stack((a, b / 2, d / 2), axis=1),
+            np.stack((b / 2, c, e / 2), axis=1),
+            np.stack((d / 2, e / 2, f), axis=1),
+        ),
+        axis=1,
+    )
+    # u = T [x, y, 1]: back to ideal normalised image coordinates.
+    batch = len(xy)
+    t = np.zeros((batch, 3, 3))
+    t[:, 0, 0] = scale
+    t[:, 1, 1] = scale
+    t[:, 0, 2] = -scale * mean[:, 0, 0]
+    t[:, 1, 2] = -scale * mean[:, 0, 1]
+    t[:, 2, 2] = 1.0
+    conic = np.transpose(t, (0, 2, 1)) @ conic_u @ t
+    # The cone X^T conic X = 0, cut by the plane n . X = 1 with X = M [a, b, 1].
+    e1, e2 = _circle_basis(n_cam)
+    basis = np.column_stack((e1, e2, n_cam))
+    plane = basis.T @ conic @ basis
+    k2 = plane[:, :2, :2]
+    det = np.linalg.det(k2)
+    if np.any(det <= 0):
+        raise InvalidInputError("the outline is not an ellipse under this attitude")
+    centre_2d = -np.linalg.solve(k2, plane[:, :2, 2:3])[..., 0]
+    k0 = plane[:, 2, 2] + np.einsum("bi,bi->b", plane[:, :2, 2], centre_2d)
+    eig = np.linalg.eigvalsh(k2)
+    radii_sq = -k0[:, None] / eig
+    if np.any(radii_sq <= 0):
+        raise InvalidInputError("the outline's conic has no real points")
+    radii = np.sqrt(radii_sq)
+    r_fit = np.sqrt(radii[:, 0] * radii[:, 1])
+    distance = radius / r_fit
+    centres = distance[:, None] * (n_cam + centre_2d[:, 0:1] * e1 + centre_2d[:, 1:2] * e2)
+    mismatch = np.abs(radii[:, 0] - radii[:, 1]) / (radii[:, 0] + radii[:, 1])
+    return centres, mismatch

@@ -1,0 +1,1 @@
+"""Everything that talks to another device or process (MAVLink, MQTT, I2C, logs)."""

@@ -1,0 +1,1 @@
+"""Pixels -> detections: camera model, frame sources, detector, outline refinement."""

@@ -1,0 +1,229 @@
+"""The pinhole camera with OpenCV's distortion model.
+
+Pixel coordinates are continuous, OpenCV's convention: the centre of the top-left pixel is
+(0, 0), x grows to the right and y downwards. Camera axes are OpenCV's: x right in the image,
+y down in the image, z along the optical axis.
+
+Exceptions::
+
+    CalibrationError (ValueError)   a calibration file is missing, unreadable or malformed
+    ProjectionError (ValueError)    a ray that does not reach the image plane (z <= 0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+# Fixed-point undistortion converges slowly with the strong k3 of small lenses (OpenCV's
+# default stops after 5 steps, off by tenths of a pixel in the corners); iterate to a
+# reprojection error of 1e-9 px instead.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 300, 1e-9)
+
+
+class CalibrationError(ValueError):
+    """A calibration file is missing, unreadable or malformed."""
+
+
+class ProjectionError(ValueError):
+    """A ray points away from the image plane and has no pixel."""
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModel:
+    """Intrinsics (pixels) and distortion (k1, k2, p1, p2, k3) of one camera at one image size."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        values = (self.fx, self.fy, self.cx, self.cy, *self.dist)
+        if not all(np.isfinite(v) for v in values):
+            raise ValueError(f"camera parameters must be finite: {self}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"focal lengths must be positive (fx={self.fx}, fy={self.fy})")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"image size must be positive ({self.width}x{self.height})")
+        if len(self.dist) != 5:
+            raise ValueError(f"dist must be (k1, k2, p1, p2, k3), got {self.dist}")
+
+    @property
+    def matrix(self) -> FloatArray:
+        """The 3x3 camera matrix K."""
+        return np.array(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
+        )
+
+    @property
+    def dist_coeffs(self) -> FloatArray:
+        """Distortion as OpenCV wants it: (k1, k2, p1, p2, k3)."""
+        return np.asarray(self.dist, dtype=np.float64)
+
+    @property
+    def has_distortion(self) -> bool:
+        """False for an ideal pinhole (all distortion coefficients zero)."""
+        return any(self.dist)
+
+    def undistort_points(self, points_px: npt.ArrayLike) -> FloatArray:
+        """Raw (distorted) pixels, shape (N, 2), to ideal normalised coordinates (x/z, y/z)."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        if not self.has_distortion:
+            return np.column_stack(
+                ((pts[:, 0] - self.cx) / self.fx, (pts[:, 1] - self.cy) / self.fy)
+            )
+        out = cv2.undistortPoints(
+            pts.reshape(-1, 1, 2),
+            self.matrix,
+            self.dist_coeffs,
+            criteria=_UNDISTORT_CRITERIA,
+        )
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+    def pixel_to_ray(self, points_px: npt.ArrayLike) -> FloatArray:
+        """Raw pixels, shape (N, 2), to unit rays in camera axes, shape (N, 3)."""
+        xy = self.undistort_points(points_px)
+        rays = np.column_stack((xy, np.ones(len(xy))))
+        return np.asarray(rays / np.linalg.norm(rays, axis=1, keepdims=True), dtype=np.float64)
+
+    def ray_to_pixel(self, rays: npt.ArrayLike) -> FloatArray:
+        """Rays (or points) in camera axes, shape (N, 3), to raw pixels, shape (N, 2).
+
+        Raises `ProjectionError` for a ray with z <= 0 (behind or beside the camera).
+        """
+        pts = np.asarray(rays, dtype=np.float64).reshape(-1, 3)
+        if np.any(pts[:, 2] <= 0):
+            raise ProjectionError("ray has z <= 0: it does not reach the image plane")
+        if not self.has_distortion:
+            x = pts[:, 0] / pts[:, 2]
+            y = pts[:, 1] / pts[:, 2]
+            return np.column_stack((self.fx * x + self.cx, self.fy * y + self.cy))
+        out, _ = cv2.projectPoints(
+            pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.matrix, self.dist_coeffs
+        )
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+    def contains(self, points_px: npt.ArrayLike, margin_px: float = 0.0) -> npt.NDArray[np.bool_]:
+        """Which pixels lie inside the image, `margin_px` from its border."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        return np.asarray(
+            (pts[:, 0] >= margin_px)
+            & (pts[:, 0] <= self.width - margin_px)
+            & (pts[:, 1] >= margin_px)
+            & (pts[:, 1] <= self.height - margin_px)
+        )
+
+    @classmethod
+    def from_matrix(
+        cls, matrix: npt.ArrayLike, dist: npt.ArrayLike, *, width: int, height: int
+    ) -> CameraModel:
+        """From a 3x3 camera matrix and OpenCV distortion (4, 5 or more coefficients)."""
+        k = np.asarray(matrix, dtype=np.float64)
+        if k.shape != (3, 3):
+            raise CalibrationError(f"camera matrix must be 3x3, got shape {k.shape}")
+        d = np.asarray(dist, dtype=np.float64).ravel()
+        if d.size < 4:
+            raise CalibrationError(f"need at least 4 distortion coefficients, got {d.size}")
+        if d.size > 5 and np.any(d[5:] != 0):
+            raise CalibrationError(
+                "only (k1, k2, p1, p2, k3) are supported; the rational/prism terms are not zero"
+            )
+        d5 = np.zeros(5)
+        d5[: min(5, d.size)] = d[:5]
+        try:
+            return cls(
+                fx=float(k[0, 0]),
+                fy=float(k[1, 1]),
+                cx=float(k[0, 2]),
+                cy=float(k[1, 2]),
+                width=int(width),
+                height=int(height),
+                dist=(float(d5[0]), float(d5[1]), float(d5[2]), float(d5[3]), float(d5[4])),
+            )
+        except ValueError as exc:
+            raise CalibrationError(str(exc)) from exc
+
+    @classmethod
+    def from_opencv_yaml(cls, path: Path | str) -> CameraModel:
+        """Reads a calibration written by `cv2.FileStorage` (as OpenCV's calibration sample does).
+
+        Keys: `camera_matrix` (or `K`), `distortion_coefficients` (or `dist_coeffs`, `D`),
+        `image_width` and `image_height`.
+        """
+        file = Path(path)
+        if not file.is_file():
+            raise CalibrationError(f"{file}: no such calibration file")
+        fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+        try:
+            if not fs.isOpened():
+                raise CalibrationError(f"{file}: not a readable OpenCV YAML/XML file")
+
+            def first_mat(*names: str) -> FloatArray | None:
+                for name in names:
+                    node = fs.getNode(name)
+                    if not node.empty():
+                        return np.asarray(node.mat(), dtype=np.float64)
+                return None
+
+            matrix = first_mat("camera_matrix", "K", "cameraMatrix")
+            dist = first_mat("distortion_coefficients", "dist_coeffs", "D", "distCoeffs")
+            if matrix is None or dist is None:
+                raise CalibrationError(
+                    f"{file}: needs camera_matrix and distortion_coefficients nodes"
+                )
+            w_node, h_node = fs.getNode("image_width"), fs.getNode("image_height")
+            if w_node.empty() or h_node.empty():
+                raise CalibrationError(f"{file}: needs image_width and image_height")
+            width, height = int(w_node.real()), int(h_node.real())
+        finally:
+            fs.release()
+        try:
+            return cls.from_matrix(matrix, dist, width=width, height=height)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{file}: {exc}") from exc
+
+    @classmethod
+    def from_npy(
+        cls, matrix_path: Path | str, dist_path: Path | str, *, width: int, height: int
+    ) -> CameraModel:
+        """Reads a 3x3 camera matrix and a distortion vector saved with `numpy.save`."""
+        try:
+            matrix = np.load(Path(matrix_path), allow_pickle=False)
+            dist = np.load(Path(dist_path), allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise CalibrationError(
+                f"cannot read calibration {matrix_path}, {dist_path}: {exc}"
+            ) from exc
+        return cls.from_matrix(matrix, dist, width=width, height=height)
+
+    def to_opencv_yaml(self, path: Path | str) -> None:
+        """Writes this calibration in the layout `from_opencv_yaml` reads."""
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("image_width", self.width)
+            fs.write("image_height", self.height)
+            fs.write("camera_matrix", self.matrix)
+            fs.write("distortion_coefficients", self.dist_coeffs.reshape(1, 5))
+        finally:
+            fs.release()
+
+
+def load_calibration(path: Path | str, *, width: int, height: int) -> CameraModel:
+    """Loads an OpenCV YAML/XML file, or a folder holding `cam_mat.npy` and `dist.npy`.
+
+    `width` and `height` are used where the source has no image size (the `.npy` pair).
+    """
+    p = Path(path)
+    if p.is_dir():
+        return CameraModel.from_npy(p / "cam_mat.npy", p / "dist.npy", width=width, height=height)
+    return CameraModel.from_opencv_yaml(p)
