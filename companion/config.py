@@ -73,7 +73,8 @@ class MountingConfig(_Section):
     The reference orientation is the common one: camera looking straight down, top of the
     image toward the nose (so image right is the vehicle's right). `roll_deg`, `pitch_deg` and
     `yaw_deg` turn the camera away from it, as intrinsic Z-Y-X (yaw, then pitch, then roll)
-    Euler angles about the body FRD axes.
+    Euler angles about the body FRD axes. Positive `pitch_deg` tilts the view toward the nose;
+    positive `yaw_deg` turns the top of the image toward the right.
     """
 
     roll_deg: float = Field(0.0, ge=-180, le=180)
@@ -147,13 +148,20 @@ class PadConfig(_Section):
 
 
 class DetectorConfig(_Section):
-    """The helipad detector (ONNX, onnxruntime)."""
+    """The helipad detector (ONNX, onnxruntime); see `companion.vision.detector`."""
 
     model_path: Path | None = None
-    """ONNX model; unset means the model shipped in the package."""
-    score_threshold: float = Field(0.5, gt=0, lt=1)
-    nms_iou: float = Field(0.45, gt=0, lt=1)
+    """ONNX model; its model card is the file beside it with the suffix `.json`. Unset means
+    the model shipped in the package."""
+    score_threshold: float | None = Field(None, gt=0, lt=1)
+    """Minimum score of a detection; unset means the model card's `operating_threshold`."""
+    nms_iou: float | None = Field(None, gt=0, lt=1)
+    """Non-maximum suppression: a box overlapping a better one by more than this IoU is
+    dropped; unset means the model card's `nms_iou`."""
+    max_detections: int = Field(10, ge=1, le=1000)
+    """At most this many detections per frame, best first."""
     threads: int = Field(1, ge=1, le=64)
+    """onnxruntime intra-op threads (the graph runs sequentially, one inter-op thread)."""
 
     _resolve = field_validator("model_path")(_resolve_path)
 

@@ -50,3 +50,34 @@ class TargetFix:
     def range_m(self) -> float:
         """Distance from the camera to the pad centre, metres."""
         return float(np.linalg.norm(self.p_ned))
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One helipad found by the detector in one frame.
+
+    `bbox` is `(x1, y1, x2, y2)` in the input image's pixels (clipped to the image), `score`
+    the detector's confidence in [0, 1] (objectness times class probability), `class_id` and
+    `label` the class. A detection is part of its frame's result and carries no time itself:
+    the frame's capture time travels with the list it belongs to.
+    """
+
+    bbox: tuple[float, float, float, float]
+    score: float
+    class_id: int = 0
+    label: str = "helipad"
+
+    @property
+    def width_px(self) -> float:
+        """Box width, pixels."""
+        return self.bbox[2] - self.bbox[0]
+
+    @property
+    def height_px(self) -> float:
+        """Box height, pixels."""
+        return self.bbox[3] - self.bbox[1]
+
+    @property
+    def centre_px(self) -> tuple[float, float]:
+        """Box centre, pixels."""
+        return ((self.bbox[0] + self.bbox[2]) / 2.0, (self.bbox[1] + self.bbox[3]) / 2.0)

@@ -1,0 +1,711 @@
+"""The helipad detector: a three-head tiny YOLO in ONNX, run with onnxruntime.
+
+`HelipadDetector` is the one adapter around onnxruntime. It loads an ONNX model and its model
+card (the JSON file beside it with the same stem; by default the pair shipped in
+`companion/vision/models/`), letterboxes any BGR image to the model's input, runs it, decodes
+the raw YOLO heads, applies non-maximum suppression and returns `Detection`s in the input
+image's pixels, best first::
+
+    from companion.vision.detector import HelipadDetector
+    det = HelipadDetector()                  # the shipped model
+    dets = det.detect(image_bgr)             # list of Detection, best first
+    dets[0].bbox                             # (x1, y1, x2, y2) in input pixels
+    dets[0].score
+
+The contract with the exported model (format `companion-yolo/1`), read from the card, never
+assumed:
+
+- input `card.input.name`, float32 `1x3xHxW`, RGB, values scaled by `scale` (1/255), the
+  image letterboxed: resized with its aspect kept (bilinear), centred, padded with
+  `letterbox_pad` (114) on every channel;
+- one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
+  `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does:
+  `bx = (sigmoid(tx) + gx) * stride`, `by = (sigmoid(ty) + gy) * stride`,
+  `bw = exp(tw) * anchor_w`, `bh = exp(th) * anchor_h` (anchors in letterboxed pixels),
+  `score = sigmoid(obj) * sigmoid(cls)`.
+
+Boxes use pixel edges: the image spans `[0, width] x [0, height]` (YOLO labels' convention);
+the centre of the top-left pixel is (0.5, 0.5) in it, (0, 0) in `CameraModel`'s convention.
+
+Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
+thread so that the event loop only routes frames. One session may be used from several
+threads (onnxruntime's `run` is thread-safe).
+
+Exceptions::
+
+    DetectorError (RuntimeError)      every detector failure
+     ├─ ModelNotFoundError            the ONNX file or its model card does not exist
+     ├─ ModelCardError (+ValueError)  the model card is unreadable, malformed or unsupported
+     ├─ ModelLoadError                onnxruntime refused the model, or it does not match its card
+     ├─ InvalidImageError (+ValueError) an image that is not HxW, HxWx1, HxWx3 or HxWx4 uint8
+     └─ InferenceError                onnxruntime failed while running
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.config import DetectorConfig
+from companion.messages import Detection
+
+__all__ = [
+    "CARD_FORMAT",
+    "DEFAULT_MAX_DETECTIONS",
+    "Detection",
+    "DetectorError",
+    "HeadSpec",
+    "HelipadDetector",
+    "InferenceError",
+    "InvalidImageError",
+    "Letterbox",
+    "ModelCard",
+    "ModelCardError",
+    "ModelLoadError",
+    "ModelNotFoundError",
+    "decode_head",
+    "letterbox",
+    "nms",
+    "shipped_model_path",
+]
+
+FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
+IntArray = npt.NDArray[np.int64]
+UInt8Array = npt.NDArray[np.uint8]
+
+CARD_FORMAT = "companion-yolo/1"
+DEFAULT_MAX_DETECTIONS = 10
+_MODEL_PACKAGE = "companion.vision"
+_MODEL_NAME = "models/helipad.onnx"
+# Candidates kept for NMS, highest scores first: bounds the post-processing time when a
+# badly thresholded model lights up every cell.
+_MAX_CANDIDATES = 1000
+
+
+class DetectorError(RuntimeError):
+    """The detector failed; the subclass says where."""
+
+
+class ModelNotFoundError(DetectorError):
+    """The ONNX model or its model card does not exist."""
+
+    def __init__(self, path: Path, what: str) -> None:
+        self.path = path
+        super().__init__(f"{what} not found: {path}")
+
+
+class ModelCardError(DetectorError, ValueError):
+    """The model card is unreadable, malformed, or of an unsupported format."""
+
+    def __init__(self, path: Path | None, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(f"{path}: {reason}" if path is not None else reason)
+
+
+class ModelLoadError(DetectorError):
+    """onnxruntime could not load the model, or the model does not match its card."""
+
+
+class InvalidImageError(DetectorError, ValueError):
+    """The image is not an HxW, HxWx1, HxWx3 (BGR) or HxWx4 (BGRA) uint8 array."""
+
+
+class InferenceError(DetectorError):
+    """onnxruntime failed while running the model."""
+
+
+@dataclass(frozen=True, slots=True)
+class HeadSpec:
+    """One YOLO head: its output name, stride (letterboxed pixels per cell) and anchors."""
+
+    name: str
+    stride: int
+    anchors_px: tuple[tuple[float, float], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ModelCard:
+    """What the detector needs from a model card (`companion-yolo/1`); `raw` keeps it all."""
+
+    input_name: str
+    input_width_px: int
+    input_height_px: int
+    scale: float
+    letterbox_pad: int
+    heads: tuple[HeadSpec, ...]
+    class_names: tuple[str, ...]
+    operating_threshold: float
+    nms_iou: float
+    raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def n_classes(self) -> int:
+        """Number of classes."""
+        return len(self.class_names)
+
+    @classmethod
+    def from_dict(cls, data: Any, path: Path | None = None) -> ModelCard:
+        """Validates a parsed card; raises `ModelCardError` naming the bad key."""
+
+        def fail(reason: str) -> ModelCardError:
+            return ModelCardError(path, reason)
+
+        if not isinstance(data, Mapping):
+            raise fail("a model card must be a JSON object")
+        fmt = data.get("format")
+        if fmt != CARD_FORMAT:
+            raise fail(f"format must be {CARD_FORMAT!r}, got {fmt!r}")
+        inp = data.get("input")
+        if not isinstance(inp, Mapping):
+            raise fail("input: must be an object")
+        try:
+            name = _str(inp.get("name"), "input.name")
+            width = _posint(inp.get("width"), "input.width")
+            height = _posint(inp.get("height"), "input.height")
+            color = inp.get("color", "RGB")
+            if color != "RGB":
+                raise ValueError(f"input.color: only 'RGB' is supported, got {color!r}")
+            scale = _posfloat(inp.get("scale", 1.0 / 255.0), "input.scale")
+            pad = inp.get("letterbox_pad", 114)
+            if not isinstance(pad, int) or isinstance(pad, bool) or not 0 <= pad <= 255:
+                raise ValueError(f"input.letterbox_pad: must be an integer 0..255, got {pad!r}")
+            outputs = data.get("outputs")
+            if not isinstance(outputs, Sequence) or isinstance(outputs, str) or not outputs:
+                raise ValueError("outputs: must be a non-empty list")
+            heads = tuple(_head(o, f"outputs[{i}]") for i, o in enumerate(outputs))
+            if len({h.name for h in heads}) != len(heads):
+                raise ValueError("outputs: names must be unique")
+            names = data.get("class_names")
+            if (
+                not isinstance(names, Sequence)
+                or isinstance(names, str)
+                or not names
+                or not all(isinstance(n, str) for n in names)
+            ):
+                raise ValueError("class_names: must be a non-empty list of strings")
+            threshold = _unit(data.get("operating_threshold"), "operating_threshold")
+            nms_iou = _unit(data.get("nms_iou", 0.45), "nms_iou")
+        except ValueError as exc:
+            raise fail(str(exc)) from exc
+        return cls(
+            input_name=name,
+            input_width_px=width,
+            input_height_px=height,
+            scale=scale,
+            letterbox_pad=pad,
+            heads=heads,
+            class_names=tuple(names),
+            operating_threshold=threshold,
+            nms_iou=nms_iou,
+            raw=dict(data),
+        )
+
+    @classmethod
+    def load(cls, path: Path | str) -> ModelCard:
+        """Reads a card from a JSON file; `ModelNotFoundError` or `ModelCardError` if bad."""
+        p = Path(path)
+        if not p.is_file():
+            raise ModelNotFoundError(p, "model card")
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ModelCardError(p, f"not readable JSON: {exc}") from exc
+        return cls.from_dict(data, p)
+
+
+def _str(value: Any, key: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{key}: must be a non-empty string, got {value!r}")
+    return value
+
+
+def _posint(value: Any, key: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{key}: must be a positive integer, got {value!r}")
+    return value
+
+
+def _posfloat(value: Any, key: str) -> float:
+    if (
+        not isinstance(value, int | float)
+        or isinstance(value, bool)
+        or not math.isfinite(value)
+        or value <= 0
+    ):
+        raise ValueError(f"{key}: must be a positive number, got {value!r}")
+    return float(value)
+
+
+def _unit(value: Any, key: str) -> float:
+    v = _posfloat(value, key)
+    if v >= 1:
+        raise ValueError(f"{key}: must be in (0, 1), got {value!r}")
+    return v
+
+
+def _head(value: Any, key: str) -> HeadSpec:
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{key}: must be an object")
+    name = _str(value.get("name"), f"{key}.name")
+    stride = _posint(value.get("stride"), f"{key}.stride")
+    anchors = value.get("anchors_px")
+    if not isinstance(anchors, Sequence) or isinstance(anchors, str) or not anchors:
+        raise ValueError(f"{key}.anchors_px: must be a non-empty list of [w, h]")
+    pairs = []
+    for j, a in enumerate(anchors):
+        if not isinstance(a, Sequence) or isinstance(a, str) or len(a) != 2:
+            raise ValueError(f"{key}.anchors_px[{j}]: must be [w, h]")
+        pairs.append(
+            (
+                _posfloat(a[0], f"{key}.anchors_px[{j}][0]"),
+                _posfloat(a[1], f"{key}.anchors_px[{j}][1]"),
+            )
+        )
+    return HeadSpec(name=name, stride=stride, anchors_px=tuple(pairs))
+
+
+# --- letterbox --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Letterbox:
+    """How an image of `source_size_px` was fitted into the network input.
+
+    The image was resized by `(scale_x, scale_y)` (equal up to rounding of the resized size)
+    and placed with its top-left corner at `(left_px, top_px)` of the input.
+    """
+
+    source_width_px: int
+    source_height_px: int
+    input_width_px: int
+    input_height_px: int
+    scale_x: float
+    scale_y: float
+    left_px: int
+    top_px: int
+
+    @classmethod
+    def fit(cls, width: int, height: int, input_width: int, input_height: int) -> Letterbox:
+        """The letterbox of a `width` x `height` image into `input_width` x `input_height`."""
+        if min(width, height, input_width, input_height) <= 0:
+            raise InvalidImageError(
+                f"cannot letterbox {width}x{height} into {input_width}x{input_height}"
+            )
+        scale = min(input_width / width, input_height / height)
+        new_w = min(input_width, max(1, round(width * scale)))
+        new_h = min(input_height, max(1, round(height * scale)))
+        return cls(
+            source_width_px=width,
+            source_height_px=height,
+            input_width_px=input_width,
+            input_height_px=input_height,
+            scale_x=new_w / width,
+            scale_y=new_h / height,
+            left_px=(input_width - new_w) // 2,
+            top_px=(input_height - new_h) // 2,
+        )
+
+    @property
+    def resized_size_px(self) -> tuple[int, int]:
+        """(width, height) of the resized image inside the input."""
+        return (
+            round(self.source_width_px * self.scale_x),
+            round(self.source_height_px * self.scale_y),
+        )
+
+    def to_input(self, boxes: npt.ArrayLike) -> FloatArray:
+        """Boxes (N, 4) in source pixels to letterboxed input pixels."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
+        o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
+        return np.asarray(b * s + o, dtype=np.float64)
+
+    def to_source(self, boxes: npt.ArrayLike, *, clip: bool = True) -> FloatArray:
+        """Boxes (N, 4) in letterboxed input pixels back to source pixels, clipped to the
+        source image unless `clip` is false."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
+        o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
+        out = (b - o) / s
+        if clip:
+            w, h = self.source_width_px, self.source_height_px
+            out = np.clip(out, 0.0, np.array([w, h, w, h], dtype=np.float64))
+        return np.asarray(out, dtype=np.float64)
+
+
+def _as_bgr(image: npt.ArrayLike) -> UInt8Array:
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8:
+        raise InvalidImageError(f"image must be uint8, got {arr.dtype}")
+    if arr.ndim == 2 or (arr.ndim == 3 and arr.shape[2] == 1):
+        arr = cv2.cvtColor(arr.reshape(arr.shape[:2]), cv2.COLOR_GRAY2BGR)
+    elif arr.ndim == 3 and arr.shape[2] == 4:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2BGR)
+    elif not (arr.ndim == 3 and arr.shape[2] == 3):
+        raise InvalidImageError(f"image must be HxW, HxWx1, HxWx3 or HxWx4, got {arr.shape}")
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise InvalidImageError(f"image is empty: {arr.shape}")
+    return np.asarray(arr, dtype=np.uint8)
+
+
+def letterbox(
+    image_bgr: npt.ArrayLike,
+    input_width: int,
+    input_height: int,
+    *,
+    pad_value: int = 114,
+    scale: float = 1.0 / 255.0,
+) -> tuple[Float32Array, Letterbox]:
+    """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
+
+    Resized with its aspect kept (bilinear), centred, padded with `pad_value`.
+    """
+    img: npt.NDArray[Any] = _as_bgr(image_bgr)
+    h, w = img.shape[:2]
+    box = Letterbox.fit(w, h, input_width, input_height)
+    new_w, new_h = box.resized_size_px
+    if (new_w, new_h) != (w, h):
+        img = cv2.resize(img, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    right = input_width - new_w - box.left_px
+    bottom = input_height - new_h - box.top_px
+    if box.left_px or box.top_px or right or bottom:
+        img = cv2.copyMakeBorder(
+            img,
+            box.top_px,
+            bottom,
+            box.left_px,
+            right,
+            cv2.BORDER_CONSTANT,
+            value=(pad_value, pad_value, pad_value),
+        )
+    blob = cv2.dnn.blobFromImage(img, scalefactor=scale, swapRB=True, ddepth=cv2.CV_32F)
+    return np.asarray(blob, dtype=np.float32), box
+
+
+# --- decoding and NMS -------------------------------------------------------------------------
+
+
+def _sigmoid(x: npt.NDArray[Any]) -> FloatArray:
+    return np.asarray(1.0 / (1.0 + np.exp(-np.asarray(x, dtype=np.float64))), dtype=np.float64)
+
+
+def _logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+def decode_head(
+    raw: npt.ArrayLike,
+    stride: int,
+    anchors_px: Sequence[tuple[float, float]],
+    n_classes: int,
+    score_threshold: float = 0.0,
+) -> tuple[FloatArray, FloatArray, IntArray]:
+    """Decodes one raw YOLO head `(1, A*(5+C), Hs, Ws)` (see the module docstring).
+
+    Returns boxes (N, 4) as `(x1, y1, x2, y2)` in letterboxed input pixels, their scores (N,)
+    and class ids (N,), for the cells and anchors scoring at least `score_threshold` (the
+    best class of each).
+    """
+    t = np.asarray(raw)
+    n_anchors = len(anchors_px)
+    per = 5 + n_classes
+    if t.ndim != 4 or t.shape[0] != 1 or t.shape[1] != n_anchors * per:
+        raise ModelLoadError(
+            f"head must have shape (1, {n_anchors * per}, H, W) for {n_anchors} anchors and "
+            f"{n_classes} classes, got {t.shape}"
+        )
+    _, _, gh, gw = t.shape
+    v = t.reshape(n_anchors, per, gh, gw)
+    obj = v[:, 4]
+    # score <= sigmoid(obj): skip every cell whose objectness alone is below the threshold.
+    if score_threshold > 0:
+        keep = obj >= _logit(min(score_threshold, 1.0 - 1e-12))
+    else:
+        keep = np.ones(obj.shape, dtype=bool)
+    a_idx, gy, gx = np.nonzero(keep)
+    if len(a_idx) == 0:
+        return np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=np.int64)
+    sel = v[a_idx, :, gy, gx].astype(np.float64)  # (N, 5 + C)
+    cls_prob = _sigmoid(sel[:, 5:])
+    class_id = np.argmax(cls_prob, axis=1).astype(np.int64)
+    score = _sigmoid(sel[:, 4]) * cls_prob[np.arange(len(sel)), class_id]
+    good = score >= score_threshold
+    sel, score, class_id = sel[good], score[good], class_id[good]
+    a_idx, gx, gy = a_idx[good], gx[good], gy[good]
+    anchors = np.asarray(anchors_px, dtype=np.float64)[a_idx]
+    bx = (_sigmoid(sel[:, 0]) + gx) * stride
+    by = (_sigmoid(sel[:, 1]) + gy) * stride
+    # Clamp the exponent: a wild logit must not overflow to inf (and then NaN boxes).
+    bw = np.exp(np.clip(sel[:, 2], -20.0, 20.0)) * anchors[:, 0]
+    bh = np.exp(np.clip(sel[:, 3], -20.0, 20.0)) * anchors[:, 1]
+    boxes = np.column_stack((bx - bw / 2, by - bh / 2, bx + bw / 2, by + bh / 2))
+    return boxes, score, class_id
+
+
+def nms(
+    boxes: npt.ArrayLike,
+    scores: npt.ArrayLike,
+    iou_threshold: float,
+    max_keep: int | None = None,
+) -> IntArray:
+    """Greedy non-maximum suppression: indices of the boxes kept, highest score first.
+
+    A box is dropped when its IoU with a kept, higher-scoring box exceeds `iou_threshold`.
+    Ties in score keep the earlier box.
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if len(b) != len(s):
+        raise ValueError(f"{len(b)} boxes but {len(s)} scores")
+    order = np.argsort(-s, kind="stable")
+    area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    keep: list[int] = []
+    limit = len(b) if max_keep is None else max_keep
+    while len(order) and len(keep) < limit:
+        i = int(order[0])
+        keep.append(i)
+        rest = order[1:]
+        xx1 = np.maximum(b[i, 0], b[rest, 0])
+        yy1 = np.maximum(b[i, 1], b[rest, 1])
+        xx2 = np.minimum(b[i, 2], b[rest, 2])
+        yy2 = np.minimum(b[i, 3], b[rest, 3])
+        inter = np.clip(xx2 - xx1, 0, None) * np.clip(yy2 - yy1, 0, None)
+        union = area[i] + area[rest] - inter
+        iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+        order = rest[iou <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+def postprocess(
+    outputs: Mapping[str, npt.ArrayLike],
+    card: ModelCard,
+    box: Letterbox,
+    *,
+    score_threshold: float,
+    nms_iou: float,
+    max_detections: int,
+) -> list[Detection]:
+    """Raw head outputs (by name) to detections in source pixels: decode every head, keep
+    scores >= `score_threshold`, per-class NMS, map back through the letterbox, clip."""
+    all_boxes, all_scores, all_ids = [], [], []
+    for head in card.heads:
+        if head.name not in outputs:
+            raise ModelLoadError(f"the model has no output {head.name!r}")
+        b, s, c = decode_head(
+            outputs[head.name], head.stride, head.anchors_px, card.n_classes, score_threshold
+        )
+        all_boxes.append(b)
+        all_scores.append(s)
+        all_ids.append(c)
+    boxes = np.concatenate(all_boxes)
+    scores = np.concatenate(all_scores)
+    ids = np.concatenate(all_ids)
+    if len(scores) > _MAX_CANDIDATES:
+        top = np.argsort(-scores, kind="stable")[:_MAX_CANDIDATES]
+        boxes, scores, ids = boxes[top], scores[top], ids[top]
+    src = box.to_source(boxes)
+    valid = (src[:, 2] > src[:, 0]) & (src[:, 3] > src[:, 1])
+    src, scores, ids = src[valid], scores[valid], ids[valid]
+    # Per-class NMS in one pass: shift each class's boxes apart so that classes never overlap.
+    offset = ids[:, None].astype(np.float64) * (
+        2.0 + max(box.source_width_px, box.source_height_px)
+    )
+    kept = nms(src + offset, scores, nms_iou, max_detections)
+    return [
+        Detection(
+            bbox=(float(src[k, 0]), float(src[k, 1]), float(src[k, 2]), float(src[k, 3])),
+            score=float(scores[k]),
+            class_id=int(ids[k]),
+            label=card.class_names[int(ids[k])],
+        )
+        for k in kept
+    ]
+
+
+# --- the onnxruntime adapter ------------------------------------------------------------------
+
+
+def shipped_model_path() -> Path:
+    """Where the model shipped in the package lives (it may not exist in a source checkout)."""
+    return Path(str(resources.files(_MODEL_PACKAGE).joinpath(_MODEL_NAME)))
+
+
+def card_path_for(model_path: Path) -> Path:
+    """The model card of a model: the file beside it with the suffix `.json`."""
+    return model_path.with_suffix(".json")
+
+
+class _State(enum.Enum):
+    OPEN = "open"
+    CLOSED = "closed"
+
+
+class HelipadDetector:
+    """Finds helipads in BGR images with an ONNX YOLO model (see the module docstring).
+
+    `model_path` unset loads the shipped model; the card is `card_path`, else the model's path
+    with the suffix `.json`. `score_threshold` and `nms_iou` unset take the card's
+    `operating_threshold` and `nms_iou`. `threads` sets onnxruntime's intra-op threads; the
+    graph runs sequentially on one inter-op thread. Use it as a context manager or call
+    `close()`; a closed detector refuses to run.
+    """
+
+    def __init__(
+        self,
+        model_path: Path | str | None = None,
+        *,
+        card_path: Path | str | None = None,
+        score_threshold: float | None = None,
+        nms_iou: float | None = None,
+        max_detections: int = DEFAULT_MAX_DETECTIONS,
+        threads: int = 1,
+    ) -> None:
+        path = shipped_model_path() if model_path is None else Path(model_path)
+        if not path.is_file():
+            raise ModelNotFoundError(path, "ONNX model")
+        card_file = card_path_for(path) if card_path is None else Path(card_path)
+        self.card = ModelCard.load(card_file)
+        self.model_path = path
+        self.score_threshold = (
+            self.card.operating_threshold if score_threshold is None else score_threshold
+        )
+        self.nms_iou = self.card.nms_iou if nms_iou is None else nms_iou
+        if not 0.0 < self.score_threshold < 1.0:
+            raise ValueError(f"score_threshold must be in (0, 1), got {self.score_threshold}")
+        if not 0.0 < self.nms_iou < 1.0:
+            raise ValueError(f"nms_iou must be in (0, 1), got {self.nms_iou}")
+        if max_detections < 1:
+            raise ValueError(f"max_detections must be >= 1, got {max_detections}")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.max_detections = max_detections
+        self.threads = threads
+        self._session = self._open_session(path, threads)
+        self._output_names = [h.name for h in self.card.heads]
+        self._state = _State.OPEN
+
+    @classmethod
+    def from_config(cls, config: DetectorConfig) -> HelipadDetector:
+        """A detector with the settings of the `[detector]` configuration section."""
+        return cls(
+            config.model_path,
+            score_threshold=config.score_threshold,
+            nms_iou=config.nms_iou,
+            max_detections=config.max_detections,
+            threads=config.threads,
+        )
+
+    def _open_session(self, path: Path, threads: int) -> Any:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(
+                str(path), sess_options=options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise ModelLoadError(f"{path}: onnxruntime cannot load it: {exc}") from exc
+        card = self.card
+        inputs = {i.name: i for i in session.get_inputs()}
+        if card.input_name not in inputs:
+            raise ModelLoadError(f"{path}: no input {card.input_name!r} (it has {sorted(inputs)})")
+        shape = list(inputs[card.input_name].shape)
+        expected = [1, 3, card.input_height_px, card.input_width_px]
+        if len(shape) != 4 or any(
+            isinstance(d, int) and d != e for d, e in zip(shape, expected, strict=True)
+        ):
+            raise ModelLoadError(
+                f"{path}: input shape {shape} does not match the card's {expected}"
+            )
+        outputs = {o.name for o in session.get_outputs()}
+        missing = [h.name for h in card.heads if h.name not in outputs]
+        if missing:
+            raise ModelLoadError(f"{path}: outputs {missing} named by the card are missing")
+        return session
+
+    @property
+    def input_size_px(self) -> tuple[int, int]:
+        """The network input (width, height)."""
+        return self.card.input_width_px, self.card.input_height_px
+
+    @property
+    def closed(self) -> bool:
+        """Whether `close()` was called."""
+        return self._state is _State.CLOSED
+
+    def preprocess(self, image_bgr: npt.ArrayLike) -> tuple[Float32Array, Letterbox]:
+        """The network input for an image, and the letterbox that maps boxes back."""
+        return letterbox(
+            image_bgr,
+            self.card.input_width_px,
+            self.card.input_height_px,
+            pad_value=self.card.letterbox_pad,
+            scale=self.card.scale,
+        )
+
+    def run_raw(self, blob: Float32Array) -> dict[str, Float32Array]:
+        """Runs the network on a prepared input; the raw head outputs by name."""
+        if self._state is not _State.OPEN:
+            raise RuntimeError("HelipadDetector is closed")
+        try:
+            values = self._session.run(self._output_names, {self.card.input_name: blob})
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise InferenceError(f"onnxruntime failed: {exc}") from exc
+        return {
+            name: np.asarray(v, dtype=np.float32)
+            for name, v in zip(self._output_names, values, strict=True)
+        }
+
+    def detect(self, image_bgr: npt.ArrayLike) -> list[Detection]:
+        """Helipads in a BGR (or grayscale, BGRA) uint8 image, best first, boxes in its
+        pixels, clipped to it. Raises `InvalidImageError` for a bad image."""
+        blob, box = self.preprocess(image_bgr)
+        return postprocess(
+            self.run_raw(blob),
+            self.card,
+            box,
+            score_threshold=self.score_threshold,
+            nms_iou=self.nms_iou,
+            max_detections=self.max_detections,
+        )
+
+    async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
+        """`detect` in a worker thread, so that the event loop is never blocked."""
+        return await asyncio.to_thread(self.detect, image_bgr)
+
+    def close(self) -> None:
+        """Releases the session; later calls to `detect` raise `RuntimeError`."""
+        self._state = _State.CLOSED
+        self._session = None
+
+    def __enter__(self) -> HelipadDetector:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        w, h = self.input_size_px
+        return (
+            f"HelipadDetector({str(self.model_path)!r}, input={w}x{h}, "
+            f"score_threshold={self.score_threshold}, nms_iou={self.nms_iou}, "
+            f"state={self._state.value})"
+        )

@@ -1,0 +1,237 @@
+"""Detection metrics: box IoU, matching detections to labels, average precision.
+
+Pure numpy, no I/O, shared by the detector benchmark and anyone validating a model. Boxes are
+`(x1, y1, x2, y2)` in one pixel frame (any, as long as labels and detections agree); a box of
+zero or negative width or height has zero area.
+
+Conventions, PASCAL VOC 2010+ / COCO style for one class:
+
+- Detections of one image are matched to its labels greedily, highest score first: each takes
+  the unmatched label it overlaps most, if that IoU is at least the threshold (a true
+  positive); otherwise it is a false positive. A label matches at most one detection.
+- Average precision is the area under the precision-recall curve with precision made
+  monotonic (the "all points" interpolation, not the 11-point one), over every detection of
+  every image ranked by score together.
+- `median_top_iou`: per labelled image, the IoU between its label and the image's
+  highest-scoring detection (the one the landing pipeline uses), 0 where there is none.
+
+Exceptions::
+
+    MetricsError (ValueError)   boxes or scores of the wrong shape, or NaN
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.int64]
+
+
+class MetricsError(ValueError):
+    """Boxes or scores of the wrong shape, or not finite."""
+
+
+def as_boxes(boxes: npt.ArrayLike) -> FloatArray:
+    """Boxes as a float array of shape (N, 4); raises `MetricsError` otherwise."""
+    arr = np.asarray(boxes, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros((0, 4), dtype=np.float64)
+    if arr.ndim == 1 and arr.shape[0] == 4:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise MetricsError(f"boxes must have shape (N, 4), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise MetricsError("boxes contain NaN or infinity")
+    return arr
+
+
+def box_area(boxes: npt.ArrayLike) -> FloatArray:
+    """Areas of boxes (N, 4); zero for empty or inverted boxes."""
+    b = as_boxes(boxes)
+    return np.asarray(
+        np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None),
+        dtype=np.float64,
+    )
+
+
+def box_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """Intersection over union of every box in `a` (N, 4) with every box in `b` (M, 4): (N, M).
+
+    Two empty boxes have IoU 0.
+    """
+    ba, bb = as_boxes(a), as_boxes(b)
+    x1 = np.maximum(ba[:, None, 0], bb[None, :, 0])
+    y1 = np.maximum(ba[:, None, 1], bb[None, :, 1])
+    x2 = np.minimum(ba[:, None, 2], bb[None, :, 2])
+    y2 = np.minimum(ba[:, None, 3], bb[None, :, 3])
+    inter = np.clip(x2 - x1, 0.0, None) * np.clip(y2 - y1, 0.0, None)
+    union = box_area(ba)[:, None] + box_area(bb)[None, :] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, inter / union, 0.0)
+    return np.asarray(iou, dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ImageMatch:
+    """Detections of one image matched to its labels.
+
+    `order` sorts the detections by score, highest first; `true_positive[k]` and
+    `matched_label[k]` (-1 when unmatched) belong to detection `order[k]`, and `iou[k]` is its
+    IoU with the matched label (0 when unmatched).
+    """
+
+    order: IntArray
+    scores: FloatArray
+    true_positive: BoolArray
+    matched_label: IntArray
+    iou: FloatArray
+    n_labels: int
+
+
+def match_detections(
+    boxes: npt.ArrayLike,
+    scores: npt.ArrayLike,
+    labels: npt.ArrayLike,
+    iou_threshold: float = 0.5,
+) -> ImageMatch:
+    """Greedy matching of one image's detections to its labels (see the module docstring)."""
+    det = as_boxes(boxes)
+    sc = np.asarray(scores, dtype=np.float64).reshape(-1)
+    gt = as_boxes(labels)
+    if len(sc) != len(det):
+        raise MetricsError(f"{len(det)} boxes but {len(sc)} scores")
+    if not np.all(np.isfinite(sc)):
+        raise MetricsError("scores contain NaN or infinity")
+    if not 0.0 < iou_threshold <= 1.0:
+        raise MetricsError(f"IoU threshold must be in (0, 1], got {iou_threshold}")
+    order = np.argsort(-sc, kind="stable").astype(np.int64)
+    ious = box_iou(det[order], gt)
+    taken = np.zeros(len(gt), dtype=bool)
+    tp = np.zeros(len(det), dtype=bool)
+    matched = np.full(len(det), -1, dtype=np.int64)
+    matched_iou = np.zeros(len(det), dtype=np.float64)
+    for k in range(len(det)):
+        if len(gt) == 0:
+            break
+        candidates = np.where(taken, -1.0, ious[k])
+        j = int(np.argmax(candidates))
+        if candidates[j] >= iou_threshold:
+            taken[j] = True
+            tp[k] = True
+            matched[k] = j
+            matched_iou[k] = candidates[j]
+    return ImageMatch(
+        order=order,
+        scores=sc[order],
+        true_positive=tp,
+        matched_label=matched,
+        iou=matched_iou,
+        n_labels=len(gt),
+    )
+
+
+def average_precision(scores: npt.ArrayLike, true_positive: npt.ArrayLike, n_labels: int) -> float:
+    """Area under the monotonic precision-recall curve ("all points" interpolation).
+
+    `scores` and `true_positive` cover every detection of every image; `n_labels` counts all
+    labels. With no labels the AP is undefined and this returns NaN.
+    """
+    sc = np.asarray(scores, dtype=np.float64).reshape(-1)
+    tp = np.asarray(true_positive, dtype=bool).reshape(-1)
+    if len(sc) != len(tp):
+        raise MetricsError(f"{len(sc)} scores but {len(tp)} true-positive flags")
+    if n_labels <= 0:
+        return float("nan")
+    if len(sc) == 0:
+        return 0.0
+    order = np.argsort(-sc, kind="stable")
+    hits = tp[order].astype(np.float64)
+    cum_tp = np.cumsum(hits)
+    cum_fp = np.cumsum(1.0 - hits)
+    recall = cum_tp / n_labels
+    precision = cum_tp / (cum_tp + cum_fp)
+    r = np.concatenate(([0.0], recall, [recall[-1]]))
+    p = np.concatenate(([1.0], precision, [0.0]))
+    p = np.maximum.accumulate(p[::-1])[::-1]
+    return float(np.sum((r[1:] - r[:-1]) * p[1:]))
+
+
+@dataclass(frozen=True, slots=True)
+class DetectionMetrics:
+    """Summary over a set of images at one IoU threshold.
+
+    `precision` and `recall` count every detection given (apply the operating threshold
+    before evaluating to get them at that threshold); `median_top_iou` is defined in the
+    module docstring.
+    """
+
+    iou_threshold: float
+    ap: float
+    precision: float
+    recall: float
+    n_images: int
+    n_labels: int
+    n_detections: int
+    true_positives: int
+    false_positives: int
+    median_top_iou: float
+
+
+def evaluate(
+    images: Sequence[tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike]],
+    iou_threshold: float = 0.5,
+) -> DetectionMetrics:
+    """Evaluates `(boxes, scores, labels)` per image; see the module docstring."""
+    all_scores: list[FloatArray] = []
+    all_tp: list[BoolArray] = []
+    top_ious: list[float] = []
+    n_labels = 0
+    for boxes, scores, labels in images:
+        m = match_detections(boxes, scores, labels, iou_threshold)
+        all_scores.append(m.scores)
+        all_tp.append(m.true_positive)
+        n_labels += m.n_labels
+        if m.n_labels:
+            if len(m.order):
+                top = as_boxes(boxes)[m.order[0]]
+                top_ious.append(float(box_iou(top, labels).max()))
+            else:
+                top_ious.append(0.0)
+    scores_cat = np.concatenate(all_scores) if all_scores else np.zeros(0)
+    tp_cat = np.concatenate(all_tp) if all_tp else np.zeros(0, dtype=bool)
+    n_tp = int(tp_cat.sum())
+    n_det = len(tp_cat)
+    return DetectionMetrics(
+        iou_threshold=iou_threshold,
+        ap=average_precision(scores_cat, tp_cat, n_labels),
+        precision=n_tp / n_det if n_det else float("nan"),
+        recall=n_tp / n_labels if n_labels else float("nan"),
+        n_images=len(images),
+        n_labels=n_labels,
+        n_detections=n_det,
+        true_positives=n_tp,
+        false_positives=n_det - n_tp,
+        median_top_iou=float(np.median(top_ious)) if top_ious else float("nan"),
+    )
+
+
+def yolo_labels_to_boxes(
+    rows: npt.ArrayLike, width: int, height: int
+) -> tuple[FloatArray, IntArray]:
+    """YOLO label rows `class cx cy w h` (normalised) to pixel boxes (N, 4) and class ids.
+
+    Pixel boxes use the image's edges as 0 and `width`/`height` (the YOLO convention).
+    """
+    arr = np.asarray(rows, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros((0, 4)), np.zeros(0, dtype=np.int64)
+    arr = arr.reshape(-1, 5)
+    cx, cy, w, h = arr[:, 1] * width, arr[:, 2] * height, arr[:, 3] * width, arr[:, 4] * height
+    boxes = np.column_stack((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
+    return as_boxes(boxes), arr[:, 0].astype(np.int64)

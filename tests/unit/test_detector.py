@@ -1,0 +1,309 @@
+"""HelipadDetector: decode, NMS and letterbox on hand-made data, the onnxruntime session end to
+end on a tiny constant model, and the shipped model on real images (where both exist)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from companion.config import DetectorConfig
+from companion.messages import Detection
+from companion.vision import detector as det_mod
+from companion.vision.detector import (
+    HelipadDetector,
+    InvalidImageError,
+    Letterbox,
+    ModelCard,
+    ModelCardError,
+    ModelLoadError,
+    ModelNotFoundError,
+    decode_head,
+    letterbox,
+    nms,
+    postprocess,
+)
+from companion.vision.metrics import box_iou
+from tests.conftest import SHARED_DATA
+from tests.unit.detector_helpers import HEADS, card, empty_heads, place, write_constant_model
+
+DATA = SHARED_DATA
+
+
+def _card() -> ModelCard:
+    return ModelCard.from_dict(card())
+
+
+# --- decode ---------------------------------------------------------------------------------
+
+
+def test_decode_recovers_a_hand_made_box() -> None:
+    heads = empty_heads()
+    place(
+        heads, "head_s16", anchor=1, gx=2, gy=1, box_xywh=(40.0, 24.0, 20.0, 10.0), score_sqrt=0.95
+    )
+    name, stride, anchors = HEADS[1]
+    boxes, scores, ids = decode_head(heads[name], stride, anchors, 1, score_threshold=0.5)
+    assert boxes.shape == (1, 4)
+    np.testing.assert_allclose(boxes[0], [30.0, 19.0, 50.0, 29.0], atol=1e-4)
+    assert scores[0] == pytest.approx(0.95**2, abs=1e-5)
+    assert ids.tolist() == [0]
+
+
+def test_decode_threshold_zero_returns_every_cell_and_anchor() -> None:
+    heads = empty_heads()
+    for name, stride, anchors in HEADS:
+        boxes, scores, _ = decode_head(heads[name], stride, anchors, 1)
+        assert len(boxes) == len(anchors) * (64 // stride) ** 2
+        assert np.all(scores < 1e-9)
+
+
+def test_decode_uses_anchor_major_channel_layout() -> None:
+    # Anchor 0 of head_s32 at cell (1, 0): its channels are 0..5, anchor 1's are 6..11.
+    heads = empty_heads()
+    place(
+        heads, "head_s32", anchor=0, gx=1, gy=0, box_xywh=(48.0, 16.0, 40.0, 30.0), score_sqrt=0.9
+    )
+    name, stride, anchors = HEADS[0]
+    boxes, _, _ = decode_head(heads[name], stride, anchors, 1, score_threshold=0.5)
+    np.testing.assert_allclose(boxes[0], [28.0, 1.0, 68.0, 31.0], atol=1e-4)
+
+
+def test_decode_rejects_a_head_of_the_wrong_shape() -> None:
+    with pytest.raises(ModelLoadError):
+        decode_head(np.zeros((1, 10, 2, 2)), 32, ((1.0, 1.0), (2.0, 2.0)), 1)
+
+
+def test_decode_survives_wild_size_logits() -> None:
+    heads = empty_heads()
+    place(heads, "head_s8", anchor=0, gx=3, gy=3, box_xywh=(28.0, 28.0, 6.0, 5.0), score_sqrt=0.99)
+    heads["head_s8"][0, 2, 3, 3] = 1e4
+    boxes, _, _ = decode_head(heads["head_s8"], 8, HEADS[2][2], 1, score_threshold=0.5)
+    assert np.all(np.isfinite(boxes))
+
+
+# --- NMS ------------------------------------------------------------------------------------
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes_and_separate_ones() -> None:
+    boxes = np.array(
+        [[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60], [0.5, 0, 10.5, 10], [100, 0, 110, 5]],
+        dtype=float,
+    )
+    scores = np.array([0.8, 0.9, 0.7, 0.95, 0.1])
+    kept = nms(boxes, scores, 0.45)
+    assert kept.tolist() == [3, 2, 4]
+
+
+def test_nms_threshold_is_strict_and_respects_max_keep() -> None:
+    boxes = np.array([[0, 0, 10, 10], [5, 0, 15, 10]], dtype=float)  # IoU = 1/3
+    assert nms(boxes, [0.9, 0.8], 1 / 3 + 1e-9).tolist() == [0, 1]
+    assert nms(boxes, [0.9, 0.8], 0.3).tolist() == [0]
+    assert nms(boxes, [0.9, 0.8], 0.9, max_keep=1).tolist() == [0]
+    assert nms(np.zeros((0, 4)), np.zeros(0), 0.5).tolist() == []
+
+
+# --- letterbox ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("size", [(640, 480), (480, 640), (64, 64), (641, 359), (10, 300)])
+def test_letterbox_round_trip(size: tuple[int, int]) -> None:
+    w, h = size
+    lb = Letterbox.fit(w, h, 416, 416)
+    rng = np.random.default_rng(1)
+    x1 = rng.uniform(0, w / 2, 20)
+    y1 = rng.uniform(0, h / 2, 20)
+    boxes = np.column_stack(
+        (x1, y1, x1 + rng.uniform(1, w / 2, 20), y1 + rng.uniform(1, h / 2, 20))
+    )
+    np.testing.assert_allclose(lb.to_source(lb.to_input(boxes)), boxes, atol=1e-9)
+    # The whole image maps onto the resized area, centred.
+    full = lb.to_input([0, 0, w, h])[0]
+    nw, nh = lb.resized_size_px
+    assert full.tolist() == pytest.approx([lb.left_px, lb.top_px, lb.left_px + nw, lb.top_px + nh])
+    assert abs(lb.left_px - (416 - nw - lb.left_px)) <= 1
+    assert abs(lb.top_px - (416 - nh - lb.top_px)) <= 1
+    assert max(nw, nh) == 416
+
+
+def test_letterbox_tensor_layout_and_padding() -> None:
+    img = np.zeros((48, 64, 3), dtype=np.uint8)
+    img[..., 0] = 10  # blue
+    img[..., 2] = 200  # red
+    blob, lb = letterbox(img, 64, 64)
+    assert blob.shape == (1, 3, 64, 64) and blob.dtype == np.float32
+    assert (lb.left_px, lb.top_px) == (0, 8)
+    np.testing.assert_allclose(blob[0, :, 0, 0], [114 / 255] * 3, rtol=1e-6)
+    np.testing.assert_allclose(blob[0, :, 32, 32], [200 / 255, 0.0, 10 / 255], rtol=1e-6)
+
+
+def test_letterbox_accepts_gray_and_bgra_and_rejects_others() -> None:
+    assert letterbox(np.zeros((10, 20), np.uint8), 32, 32)[0].shape == (1, 3, 32, 32)
+    assert letterbox(np.zeros((10, 20, 4), np.uint8), 32, 32)[0].shape == (1, 3, 32, 32)
+    with pytest.raises(InvalidImageError):
+        letterbox(np.zeros((10, 20, 3), np.float32), 32, 32)
+    with pytest.raises(InvalidImageError):
+        letterbox(np.zeros((10, 20, 2), np.uint8), 32, 32)
+    with pytest.raises(InvalidImageError):
+        letterbox(np.zeros((0, 20, 3), np.uint8), 32, 32)
+
+
+# --- post-processing ------------------------------------------------------------------------
+
+
+def test_postprocess_maps_to_source_pixels_suppresses_and_clips() -> None:
+    heads = empty_heads()
+    # Image 128x96 into 64x64: scale 0.5, 8 px of padding above and below.
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    place(heads, "head_s8", 1, 5, 3, (41.0, 25.0, 20.0, 10.0), 0.9)  # a duplicate: suppressed
+    place(heads, "head_s32", 0, 1, 1, (60.0, 40.0, 30.0, 30.0), 0.8)  # runs off the right edge
+    lb = Letterbox.fit(128, 96, 64, 64)
+    dets = postprocess(heads, _card(), lb, score_threshold=0.5, nms_iou=0.45, max_detections=10)
+    assert len(dets) == 2
+    assert isinstance(dets[0], Detection)
+    np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
+    assert dets[0].score == pytest.approx(0.95**2, abs=1e-5)
+    assert dets[0].label == "helipad"
+    np.testing.assert_allclose(dets[1].bbox, (90.0, 34.0, 128.0, 94.0), atol=1e-3)
+    assert dets[0].score > dets[1].score
+    only = postprocess(heads, _card(), lb, score_threshold=0.7, nms_iou=0.45, max_detections=1)
+    assert len(only) == 1
+
+
+# --- model card -----------------------------------------------------------------------------
+
+
+def test_card_reads_heads_from_the_card() -> None:
+    c = _card()
+    assert [h.name for h in c.heads] == ["head_s32", "head_s16", "head_s8"]
+    assert c.heads[1].anchors_px == ((16.0, 12.0), (24.0, 20.0))
+    assert c.operating_threshold == 0.5 and c.nms_iou == 0.45 and c.n_classes == 1
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d.update(format="yolo"), "format"),
+        (lambda d: d["input"].pop("width"), "input.width"),
+        (lambda d: d["input"].update(color="BGR"), "input.color"),
+        (lambda d: d.update(outputs=[]), "outputs"),
+        (lambda d: d["outputs"][1].update(anchors_px=[[1, 2, 3]]), "outputs[1].anchors_px[0]"),
+        (lambda d: d["outputs"][0].update(stride=0), "outputs[0].stride"),
+        (lambda d: d.update(class_names=[]), "class_names"),
+        (lambda d: d.update(operating_threshold=1.5), "operating_threshold"),
+        (lambda d: d.pop("operating_threshold"), "operating_threshold"),
+    ],
+)
+def test_card_errors_name_the_key(edit: Any, message: str) -> None:
+    data = card()
+    edit(data)
+    with pytest.raises(ModelCardError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        ModelCard.from_dict(data)
+
+
+def test_missing_and_malformed_files(tmp_path: Path) -> None:
+    with pytest.raises(ModelNotFoundError, match="ONNX model"):
+        HelipadDetector(tmp_path / "nope.onnx")
+    (tmp_path / "m.onnx").write_bytes(b"not a model")
+    with pytest.raises(ModelNotFoundError, match="model card"):
+        HelipadDetector(tmp_path / "m.onnx")
+    (tmp_path / "m.json").write_text("{not json", encoding="utf-8")
+    with pytest.raises(ModelCardError, match="JSON"):
+        HelipadDetector(tmp_path / "m.onnx")
+    (tmp_path / "m.json").write_text(json.dumps(card()), encoding="utf-8")
+    with pytest.raises(ModelLoadError, match="onnxruntime"):
+        HelipadDetector(tmp_path / "m.onnx")
+
+
+# --- the session end to end -----------------------------------------------------------------
+
+
+@pytest.fixture
+def constant_model(tmp_path: Path) -> Path:
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    heads = empty_heads()
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    place(heads, "head_s8", 0, 1, 1, (12.0, 12.0, 6.0, 5.0), math.sqrt(0.3))  # below threshold
+    return write_constant_model(tmp_path, heads)
+
+
+def test_session_end_to_end(constant_model: Path) -> None:
+    with HelipadDetector(constant_model) as det:
+        assert det.score_threshold == 0.5 and det.input_size_px == (64, 64)
+        dets = det.detect(np.full((96, 128, 3), 90, np.uint8))
+        assert len(dets) == 1
+        np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
+        assert dets[0].score == pytest.approx(0.95**2, abs=1e-4)
+        low = HelipadDetector(constant_model, score_threshold=0.2).detect(
+            np.zeros((96, 128, 3), np.uint8)
+        )
+        assert len(low) == 2
+        assert asyncio.run(det.detect_async(np.zeros((96, 128, 3), np.uint8)))[0] == dets[0]
+    with pytest.raises(RuntimeError, match="closed"):
+        det.detect(np.zeros((96, 128, 3), np.uint8))
+
+
+def test_from_config_threads_and_overrides(constant_model: Path) -> None:
+    cfg = DetectorConfig(
+        model_path=constant_model, score_threshold=0.25, threads=2, max_detections=1
+    )
+    det = HelipadDetector.from_config(cfg)
+    assert (det.score_threshold, det.nms_iou, det.threads, det.max_detections) == (0.25, 0.45, 2, 1)
+    assert len(det.detect(np.zeros((64, 64, 3), np.uint8))) == 1
+
+
+def test_a_model_that_does_not_match_its_card(constant_model: Path) -> None:
+    data = card()
+    data["outputs"][2]["name"] = "head_p3"
+    card_file = constant_model.with_name("other.json")
+    card_file.write_text(json.dumps(data), encoding="utf-8")
+    with pytest.raises(ModelLoadError, match="head_p3"):
+        HelipadDetector(constant_model, card_path=card_file)
+    data = card()
+    data["input"]["width"] = 96
+    card_file.write_text(json.dumps(data), encoding="utf-8")
+    with pytest.raises(ModelLoadError, match="input shape"):
+        HelipadDetector(constant_model, card_path=card_file)
+
+
+# --- the shipped model on real images -------------------------------------------------------
+
+
+def _real_samples() -> list[tuple[Path, Path]]:
+    out = []
+    for folder, names in (
+        ("helipad-yolo/train", ("img_001", "img_050", "img_120")),
+        ("yolo-mark-helipad", ("20190926_125848_00000010", "20190926_125935_00000040")),
+    ):
+        for n in names:
+            img = DATA / folder / "images" / f"{n}.jpg"
+            lab = DATA / folder / "labels" / f"{n}.txt"
+            if img.is_file() and lab.is_file():
+                out.append((img, lab))
+    return out
+
+
+def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
+    if not det_mod.shipped_model_path().is_file():
+        pytest.skip("the shipped model (companion/vision/models/helipad.onnx) is not built yet")
+    samples = _real_samples()
+    if not samples:
+        pytest.skip(f"the paper's real images are not under {DATA}")
+    import cv2
+
+    from companion.vision.metrics import yolo_labels_to_boxes
+
+    det = HelipadDetector()
+    for img_path, lab_path in samples:
+        img = cv2.imread(str(img_path))
+        h, w = img.shape[:2]
+        rows = np.loadtxt(lab_path, ndmin=2)
+        labels, _ = yolo_labels_to_boxes(rows, w, h)
+        dets = det.detect(img)
+        assert dets, f"no detection in {img_path.name}"
+        assert box_iou(dets[0].bbox, labels).max() >= 0.5, img_path.name

@@ -1,0 +1,83 @@
+"""Detection metrics: IoU, greedy matching and average precision on hand-made cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.vision.metrics import (
+    MetricsError,
+    average_precision,
+    box_iou,
+    evaluate,
+    match_detections,
+    yolo_labels_to_boxes,
+)
+
+
+def test_iou_known_values() -> None:
+    a = [[0, 0, 10, 10]]
+    b = [[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30], [0, 0, 5, 5], [3, 3, 3, 9]]
+    np.testing.assert_allclose(box_iou(a, b)[0], [1.0, 1 / 3, 0.0, 0.25, 0.0])
+    assert box_iou(np.zeros((0, 4)), b).shape == (0, 5)
+    assert box_iou([1, 1, 1, 1], [1, 1, 1, 1])[0, 0] == 0.0
+
+
+def test_iou_rejects_bad_shapes_and_nan() -> None:
+    with pytest.raises(MetricsError):
+        box_iou([[0, 0, 1]], [[0, 0, 1, 1]])
+    with pytest.raises(MetricsError):
+        box_iou([[0, 0, np.nan, 1]], [[0, 0, 1, 1]])
+
+
+def test_matching_is_greedy_by_score_and_one_to_one() -> None:
+    labels = [[0, 0, 10, 10], [100, 100, 110, 110]]
+    boxes = [[1, 1, 11, 11], [0, 0, 10, 10], [100, 100, 111, 111], [50, 50, 60, 60]]
+    scores = [0.6, 0.9, 0.8, 0.95]
+    m = match_detections(boxes, scores, labels, 0.5)
+    assert m.order.tolist() == [3, 1, 2, 0]
+    assert m.true_positive.tolist() == [False, True, True, False]  # the 0.6 box is a duplicate
+    assert m.matched_label.tolist() == [-1, 0, 1, -1]
+    assert m.iou[1] == 1.0
+
+
+def test_ap_of_a_perfect_detector_is_one_and_of_none_is_zero() -> None:
+    assert average_precision([0.9, 0.8], [True, True], 2) == pytest.approx(1.0)
+    assert average_precision([], [], 3) == 0.0
+    assert np.isnan(average_precision([0.5], [False], 0))
+
+
+def test_ap_all_points_interpolation() -> None:
+    # Ranked: TP, FP, TP, FP with 3 labels. Precision 1, 1/2, 2/3, 1/2; recall 1/3, 1/3, 2/3,
+    # 2/3. Monotonic precision: 1 up to recall 1/3, 2/3 up to recall 2/3, 0 beyond.
+    ap = average_precision([0.9, 0.8, 0.7, 0.6], [True, False, True, False], 3)
+    assert ap == pytest.approx(1 / 3 * 1 + 1 / 3 * 2 / 3)
+    # A false positive ranked below every true positive costs nothing.
+    assert average_precision([0.9, 0.8, 0.1], [True, True, False], 2) == pytest.approx(1.0)
+    # One ranked above costs.
+    assert average_precision([0.9, 0.8, 0.7], [False, True, True], 2) < 1.0
+
+
+def test_evaluate_over_images() -> None:
+    images = [
+        ([[0, 0, 10, 10]], [0.9], [[0, 0, 10, 10]]),
+        ([[0, 0, 10, 8], [30, 30, 40, 40]], [0.3, 0.8], [[0, 0, 10, 10]]),  # top one is wrong
+        (np.zeros((0, 4)), [], [[5, 5, 15, 15]]),  # a miss
+        ([[1, 1, 2, 2]], [0.2], np.zeros((0, 4))),  # a false positive on a pad-free image
+    ]
+    r = evaluate(images, 0.5)
+    assert (r.n_images, r.n_labels, r.n_detections) == (4, 3, 4)
+    assert (r.true_positives, r.false_positives) == (2, 2)
+    assert r.recall == pytest.approx(2 / 3)
+    assert r.precision == pytest.approx(0.5)
+    # Top-1 IoUs per labelled image: 1.0, 0.0 (the 0.8 box), 0.0 (nothing).
+    assert r.median_top_iou == 0.0
+    # Ranked: 0.9 TP, 0.8 FP, 0.3 TP, 0.2 FP -> precision 1 to recall 1/3, 2/3 to recall 2/3.
+    assert r.ap == pytest.approx(1 / 3 + 1 / 3 * 2 / 3)
+
+
+def test_yolo_labels_to_boxes() -> None:
+    boxes, ids = yolo_labels_to_boxes([[0, 0.5, 0.5, 0.25, 0.5]], 640, 480)
+    np.testing.assert_allclose(boxes, [[240, 120, 400, 360]])
+    assert ids.tolist() == [0]
+    assert yolo_labels_to_boxes([], 10, 10)[0].shape == (0, 4)
