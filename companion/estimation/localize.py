@@ -61,7 +61,7 @@ _FD_STEP_PX = 1e-2
 # The tangent points are re-found from the solved circle until they move less than this.
 _TANGENT_TOL_PX = 1e-4
 _TANGENT_MAX_ITER = 6
-_CIRCLE_SAMPLES = 256
+_CIRCLE_SAMPLES = 64
 # Outline points used for the covariance's Jacobian (it scales to the whole outline).
 _OUTLINE_COV_POINTS = 24
 
@@ -342,18 +342,32 @@ def _edge_planes(
     k = len(edges)
     rays = np.column_stack((xy[:k], np.ones(k)))
     along = np.column_stack((xy[2 * k :] - xy[k : 2 * k], np.zeros(k)))
-    normals = np.cross(rays, along)
+    normals = _cross(rays, along)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     normals *= np.sign(normals @ inside_cam)[:, None]
     return normals, rays
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    # np.cross costs more in argument handling than in arithmetic for a few rows.
+    return np.column_stack(
+        (
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        )
+    )
 
 
 def _tangent_lstsq(
     normals: FloatArray, n_cam: FloatArray, radius: float
 ) -> tuple[FloatArray, float]:
     cos_mn = normals @ n_cam
-    rhs = radius * np.sqrt(np.clip(1.0 - cos_mn**2, 0.0, None))
-    centre, *_ = np.linalg.lstsq(normals, rhs, rcond=None)
+    rhs = radius * np.sqrt(np.maximum(1.0 - cos_mn**2, 0.0))
+    if len(normals) == 3:
+        centre = np.linalg.solve(normals, rhs)
+    else:
+        centre = np.linalg.solve(normals.T @ normals, normals.T @ rhs)
     residual = float(np.linalg.norm(normals @ centre - rhs))
     return np.asarray(centre, dtype=np.float64), residual
 
@@ -434,32 +448,36 @@ def _solve_tangent(
     centre_xy = camera.undistort_points([((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)])[0]
     inside = np.array([centre_xy[0], centre_xy[1], 1.0])
     points = _initial_tangent_points(box, edges)
-    iterations = _TANGENT_MAX_ITER if camera.has_distortion else 1
-    for _ in range(iterations):
-        normals, rays = _edge_planes(points, edges, camera, inside)
-        if np.any(cam_to_ned.apply(rays)[:, 2] <= _HORIZON_EPS):
-            raise HorizonError("a box edge's ray is at or above the horizon")
-        centre, residual = _tangent_lstsq(normals, n_cam, radius)
-        if iterations == 1 or centre[2] <= 0:
+    normals, rays = _edge_planes(points, edges, camera, inside)
+    if np.any(cam_to_ned.apply(rays)[:, 2] <= _HORIZON_EPS):
+        raise HorizonError("a box edge's ray is at or above the horizon")
+    centre, residual = _tangent_lstsq(normals, n_cam, radius)
+    # Without distortion the edge planes are exact at once; with it, re-find where the
+    # solved circle touches each edge and solve again until those points settle.
+    for _ in range(_TANGENT_MAX_ITER if camera.has_distortion else 0):
+        if centre[2] <= 0:
             break
         new_points = _tangent_points(centre, n_cam, radius, edges, box, camera)
         if new_points is None:
             break
         moved = float(np.max(np.abs(new_points - points)))
         points = new_points
+        normals, _ = _edge_planes(points, edges, camera, inside)
+        centre, residual = _tangent_lstsq(normals, n_cam, radius)
         if moved < _TANGENT_TOL_PX:
-            normals, _ = _edge_planes(points, edges, camera, inside)
-            centre, residual = _tangent_lstsq(normals, n_cam, radius)
             break
 
     # Covariance: move each used edge by a small step with its tangent point, re-solve.
-    cols = []
+    # Only the moved edge's plane changes, so all moved planes come from one call.
+    shifted = points.copy()
     for k, edge in enumerate(edges):
-        shifted = points.copy()
-        axis = 0 if edge in ("left", "right") else 1
-        shifted[k, axis] += _FD_STEP_PX
-        moved_normals, _ = _edge_planes(shifted, edges, camera, inside)
-        c_shift, _ = _tangent_lstsq(moved_normals, n_cam, radius)
+        shifted[k, 0 if edge in ("left", "right") else 1] += _FD_STEP_PX
+    moved_normals, _ = _edge_planes(shifted, edges, camera, inside)
+    cols = []
+    for k in range(len(edges)):
+        rows = normals.copy()
+        rows[k] = moved_normals[k]
+        c_shift, _ = _tangent_lstsq(rows, n_cam, radius)
         cols.append((c_shift - centre) / _FD_STEP_PX)
     jac_cam = np.column_stack(cols)
     rot = cam_to_ned.as_matrix()

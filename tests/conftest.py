@@ -1,0 +1,45 @@
+"""Shared fixtures: the paper's camera, the shared data folder, hypothesis profiles."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+from companion.vision.camera import CameraModel
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED_DATA = Path(os.environ.get("COMPANION_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+settings.register_profile(
+    "default",
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True,
+    print_blob=True,
+)
+settings.load_profile("default")
+
+
+@pytest.fixture(scope="session")
+def paper_camera() -> CameraModel:
+    """The 640x480 Pi Camera V2 calibration from the paper's rig."""
+    return CameraModel(
+        fx=597.0,
+        fy=596.6,
+        cx=306.0,
+        cy=222.0,
+        width=640,
+        height=480,
+        dist=(0.107, 0.0548, -0.00735, 0.00446, 1.309),
+    )
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """`../shared/data`, or a skip saying it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"the paper authors' data is not at {SHARED_DATA}")
+    return SHARED_DATA

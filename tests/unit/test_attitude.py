@@ -1,0 +1,98 @@
+"""AttitudeBuffer: slerp at capture time, typed errors, bounded memory."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation, Slerp
+
+from companion.estimation.attitude import (
+    AttitudeBuffer,
+    AttitudeGap,
+    AttitudeOutOfRange,
+    AttitudeUnavailable,
+    OutOfOrderSample,
+)
+from companion.estimation.frames import quaternion_wxyz
+from companion.messages import AttitudeSample
+
+
+def _filled(times: np.ndarray, rotations: Rotation, **kwargs: float) -> AttitudeBuffer:
+    buf = AttitudeBuffer(capacity=len(times) + 1, **kwargs)
+    for t, r in zip(times, rotations, strict=True):
+        buf.push(AttitudeSample(float(t), quaternion_wxyz(r)))
+    return buf
+
+
+@given(seed=st.integers(0, 2**31), fraction=st.floats(0.0, 1.0))
+def test_interpolation_matches_scipy_slerp(seed: int, fraction: float) -> None:
+    rng = np.random.default_rng(seed)
+    times = np.cumsum(rng.uniform(0.001, 0.02, 50))
+    # A smooth motion, as between two IMU samples (< 180 degrees apart).
+    rotvecs = np.cumsum(rng.normal(0.0, 0.05, (50, 3)), axis=0)
+    rotations = Rotation.from_rotvec(rotvecs)
+    buf = _filled(times, rotations, max_gap_s=1.0)
+    t = times[0] + fraction * (times[-1] - times[0])
+    expected = Slerp(times, rotations)([t])[0]
+    assert buf.at(t).approx_equal(expected, atol=1e-9)
+
+
+def test_exact_sample_times_return_the_sample() -> None:
+    rotations = Rotation.random(3, rng=0)
+    buf = _filled(np.array([1.0, 2.0, 3.0]), rotations, max_gap_s=5.0)
+    for t, r in zip((1.0, 2.0, 3.0), rotations, strict=True):
+        assert buf.at(t).approx_equal(r, atol=1e-12)
+
+
+def test_outside_the_buffer_is_an_error_that_says_which_side() -> None:
+    buf = AttitudeBuffer()
+    with pytest.raises(AttitudeOutOfRange, match="empty"):
+        buf.at(0.0)
+    buf = _filled(np.array([1.0, 1.01]), Rotation.random(2, rng=1))
+    with pytest.raises(AttitudeOutOfRange, match="before the oldest"):
+        buf.at(0.5)
+    with pytest.raises(AttitudeOutOfRange, match="after the newest") as info:
+        buf.at(1.5)
+    assert isinstance(info.value, AttitudeUnavailable)
+    assert info.value.last_s == 1.01
+
+
+def test_a_gap_is_not_interpolated_across() -> None:
+    buf = _filled(np.array([0.0, 0.01, 0.5, 0.51]), Rotation.random(4, rng=2), max_gap_s=0.1)
+    buf.at(0.005)
+    with pytest.raises(AttitudeGap) as info:
+        buf.at(0.2)
+    assert info.value.gap_s == pytest.approx(0.49)
+
+
+def test_memory_is_bounded_and_oldest_samples_go() -> None:
+    buf = AttitudeBuffer(capacity=10)
+    for k in range(100):
+        buf.push(AttitudeSample(k * 0.01, (1.0, 0.0, 0.0, 0.0)))
+    assert len(buf) == 10
+    assert buf.first_s == pytest.approx(0.9)
+    with pytest.raises(AttitudeOutOfRange):
+        buf.at(0.5)
+    assert buf.age_s(1.0) == pytest.approx(0.01)
+
+
+def test_out_of_order_and_repeated_samples() -> None:
+    buf = AttitudeBuffer()
+    buf.push(AttitudeSample(1.0, (1.0, 0.0, 0.0, 0.0)))
+    with pytest.raises(OutOfOrderSample):
+        buf.push(AttitudeSample(0.5, (1.0, 0.0, 0.0, 0.0)))
+    turned = quaternion_wxyz(Rotation.from_euler("z", 0.3))
+    buf.push(AttitudeSample(1.0, turned))  # same stamp: replaces
+    assert len(buf) == 1
+    assert buf.at(1.0).approx_equal(Rotation.from_euler("z", 0.3))
+    with pytest.raises(ValueError):
+        buf.push(AttitudeSample(float("nan"), (1.0, 0.0, 0.0, 0.0)))
+
+
+def test_bad_settings() -> None:
+    with pytest.raises(ValueError):
+        AttitudeBuffer(capacity=1)
+    with pytest.raises(ValueError):
+        AttitudeBuffer(max_gap_s=0.0)

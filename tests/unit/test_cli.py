@@ -1,0 +1,112 @@
+"""The command line: config check, localize, demo."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
+from companion.estimation.localize import localize
+from companion.sim.pad_geometry import random_view
+from companion.vision.camera import CameraModel
+from tests.conftest import REPO
+
+
+def _lines(text: str) -> list[dict[str, object]]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def test_version_through_python_m() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "companion", "--version"], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.startswith("companion ")
+
+
+def test_config_check_prints_the_effective_config(capsys: pytest.CaptureFixture[str]) -> None:
+    path = REPO / "config" / "paper-prototype.toml"
+    assert main(["config", "check", str(path), "--set", "logging.level=DEBUG"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["pad"]["diameter_m"] == 0.362
+    assert cfg["logging"]["level"] == "DEBUG"
+
+
+def test_config_check_reports_bad_settings(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[pad]\ndiameter_m = 'big'\n")
+    assert main(["config", "check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: pad.diameter_m: Input should be a valid number" in err
+
+
+def test_localize_one_box_matches_the_library(
+    paper_camera: CameraModel, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["localize", "--box", "280", "200", "340", "260", "--euler-deg", "2", "-3", "45"]
+    assert main([*args, "--set", "pad.diameter_m=0.362"]) == 0
+    (out,) = _lines(capsys.readouterr().out)
+    body_to_ned = rotation_from_euler_zyx(*np.radians([45.0, -3.0, 2.0]))
+    fix = localize(
+        (280, 200, 340, 260),
+        camera=paper_camera,
+        cam_to_ned=CameraMounting().cam_to_ned(body_to_ned),
+        pad_diameter_m=0.362,
+    )
+    assert out["ok"] is True
+    np.testing.assert_allclose(out["p_ned_m"], fix.p_ned, atol=1e-5)
+    np.testing.assert_allclose(out["p_body_frd_m"], body_to_ned.inv().apply(fix.p_ned), atol=1e-5)
+
+
+def test_localize_jsonl_keeps_one_line_per_record(
+    paper_camera: CameraModel, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    view = random_view(np.random.default_rng(0), paper_camera, 0.362)
+    body_q = view.body_to_ned.as_quat(scalar_first=True).tolist()
+    records = [
+        {"id": "box", "bbox": list(view.bbox), "q_body_to_ned": body_q},
+        {"id": "paper", "bbox": list(view.bbox), "q_body_to_ned": body_q, "method": "paper"},
+        {"id": "outline", "outline": view.outline_px[::64].tolist(), "q_body_to_ned": body_q},
+        {"id": "no attitude", "bbox": [1, 2, 3, 4]},
+        {"id": "inverted", "bbox": [10, 10, 5, 5], "roll_deg": 0},
+    ]
+    path = tmp_path / "boxes.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in records) + "\nnot json\n")
+    assert main(["localize", "--input", str(path), "--set", "pad.diameter_m=0.362"]) == 1
+    out = _lines(capsys.readouterr().out)
+    assert [o.get("id") for o in out] == [r["id"] for r in records] + [None]
+    for o in out[:3]:
+        assert o["ok"] is True
+    tangent, paper, outline = (np.array(o["p_ned_m"]) for o in out[:3])
+    assert np.linalg.norm(tangent - view.p_ned) / view.range_m < 0.002
+    assert np.linalg.norm(outline - view.p_ned) / view.range_m < 0.002
+    assert np.linalg.norm(paper - view.p_ned) / view.range_m > 0.1  # the paper's scale error
+    assert out[3]["error"] == "RecordError" and "q_body_to_ned" in str(out[3]["reason"])
+    assert out[4]["error"] == "InvalidInputError"
+    assert out[5]["line"] == 6 and "not JSON" in str(out[5]["reason"])
+
+
+def test_localize_missing_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["localize", "--input", str(tmp_path / "none.jsonl")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_demo_shows_the_papers_scale_error_and_our_fix(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--frames", "30", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    methods = summary["methods"]
+    assert summary["frames_with_pad_in_view"] == 30
+    assert all(m["solved"] == 30 for m in methods.values())
+    assert methods["tangent"]["median_error_pct_of_range"] < 2.0
+    assert methods["outline"]["median_error_pct_of_range"] < 1.0
+    assert methods["paper"]["median_error_pct_of_range"] > 20.0
+    assert methods["paper"]["median_error_pct_of_range"] == pytest.approx(
+        methods["corners"]["median_error_pct_of_range"], abs=1e-3
+    )

@@ -1,0 +1,133 @@
+"""Configuration: defaults documented, errors that name file, key and reason."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import Config, ConfigError, load_config, parse_override
+from companion.estimation.frames import CAM_DOWN_TO_BODY, CameraMounting
+from companion.vision.camera import CameraModel
+from tests.conftest import REPO
+
+CONFIG_DIR = REPO / "config"
+
+
+def _problems(exc: pytest.ExceptionInfo[ConfigError]) -> list[tuple[str, str]]:
+    return [(p.source, p.key) for p in exc.value.problems]
+
+
+def test_default_toml_documents_exactly_the_built_in_defaults() -> None:
+    from_file = load_config(CONFIG_DIR / "default.toml")
+    assert from_file.model_dump() == Config().model_dump()
+    # Every section of the model appears in the file.
+    with (CONFIG_DIR / "default.toml").open("rb") as fh:
+        raw = tomllib.load(fh)
+    assert set(raw) == set(Config.model_fields)
+
+
+def test_every_shipped_profile_loads() -> None:
+    for path in sorted(CONFIG_DIR.glob("*.toml")):
+        load_config(path)
+
+
+def test_paper_prototype_describes_the_papers_rig() -> None:
+    cfg = load_config(CONFIG_DIR / "paper-prototype.toml")
+    assert cfg.pad.diameter_m == 0.362
+    assert cfg.pad.aruco is not None
+    assert cfg.pad.aruco.side_m == 0.18
+    assert cfg.pad.aruco.dictionary == "DICT_6X6_250"
+    assert cfg.attitude.source == "mpu9250"
+    assert cfg.camera.mounting.yaw_deg == -90.0
+    cam = cfg.camera.camera_model()
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (597.0, 596.6, 306.0, 222.0)
+
+
+def test_paper_prototype_calibration_matches_the_authors_files(shared_data: Path) -> None:
+    cam = load_config(CONFIG_DIR / "paper-prototype.toml").camera.camera_model()
+    folder = shared_data / "helipad-yolo" / "camera"
+    matrix = np.load(folder / "cam_mat.npy")
+    dist = np.load(folder / "dist.npy").ravel()
+    np.testing.assert_allclose(cam.matrix, matrix, atol=0.05)
+    np.testing.assert_allclose(cam.dist, dist[:5], atol=5e-4)
+
+
+def test_unknown_keys_name_the_file_and_key(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[pad]\ndiameter_m = 0.5\ncolour = 'red'\n[cammera]\nfx = 1\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert _problems(info) == [(str(path), "pad.colour"), (str(path), "cammera")]
+    assert "unknown setting" in str(info.value)
+
+
+def test_bad_values_give_the_reason(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(
+        "[pad]\ndiameter_m = -1\n[localization]\nmethod = 'magic'\n[telemetry]\nport = 'x'\n"
+    )
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    text = str(info.value)
+    assert f"{path}: pad.diameter_m: Input should be greater than 0" in text
+    assert "localization.method" in text and "'tangent'" in text
+    assert "telemetry.port" in text
+
+
+def test_toml_syntax_and_missing_files(tmp_path: Path) -> None:
+    path = tmp_path / "broken.toml"
+    path.write_text("[pad\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(tmp_path / "absent.toml")
+
+
+def test_overrides_apply_and_are_blamed_on_set() -> None:
+    cfg = load_config(
+        None,
+        ["pad.diameter_m=0.5", "localization.method=paper", "camera.mounting.offset_m=[0, 0, 0.1]"],
+    )
+    assert cfg.pad.diameter_m == 0.5
+    assert cfg.localization.method == "paper"
+    assert cfg.camera.mounting.offset_m == (0.0, 0.0, 0.1)
+    with pytest.raises(ConfigError) as info:
+        load_config(CONFIG_DIR / "default.toml", ["pad.diameter_m=0", "pad.size.x=1"])
+    assert _problems(info) == [("--set", "pad.diameter_m"), ("--set", "pad.size")]
+
+
+@pytest.mark.parametrize("text", ["pad.diameter_m", "=1", "pad..x=1"])
+def test_malformed_overrides(text: str) -> None:
+    with pytest.raises(ConfigError, match="--set"):
+        parse_override(text)
+
+
+def test_override_through_a_value_is_an_error() -> None:
+    with pytest.raises(ConfigError, match="is a value, not a table"):
+        load_config(CONFIG_DIR / "default.toml", ["pad.diameter_m.x=1"])
+    # Without a file the key is simply not a number.
+    with pytest.raises(ConfigError, match=r"--set: pad\.diameter_m"):
+        load_config(None, ["pad.diameter_m.x=1"])
+
+
+def test_calibration_file_relative_to_the_config(tmp_path: Path, paper_camera: CameraModel) -> None:
+    (tmp_path / "cams").mkdir()
+    other = CameraModel(fx=800, fy=800, cx=640, cy=360, width=1280, height=720)
+    other.to_opencv_yaml(tmp_path / "cams" / "wide.yaml")
+    path = tmp_path / "c.toml"
+    path.write_text("[camera]\ncalibration_file = 'cams/wide.yaml'\n")
+    assert load_config(path).camera.camera_model() == other
+    path.write_text("[camera]\ncalibration_file = 'cams/none.yaml'\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert _problems(info) == [(str(path), "camera")]
+    assert "none.yaml: no such calibration file" in str(info.value)
+
+
+def test_default_mounting_is_the_reference() -> None:
+    m = Config().camera.mounting
+    mounting = CameraMounting.from_euler_deg(m.roll_deg, m.pitch_deg, m.yaw_deg, m.offset_m)
+    assert mounting.cam_to_body.approx_equal(CAM_DOWN_TO_BODY)

@@ -1,0 +1,311 @@
+"""The localization solvers against exact synthetic views of a round pad."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
+from companion.estimation.localize import (
+    HorizonError,
+    ImplausibleFixError,
+    InvalidInputError,
+    LocalizationError,
+    localize,
+    localize_outline,
+)
+from companion.sim.pad_geometry import PadView, bounding_box, pad_outline_px, random_view
+from companion.vision.camera import CameraModel
+
+PAD_M = 0.362
+seeds = st.integers(min_value=0, max_value=2**32 - 1)
+
+
+def _view(camera: CameraModel, seed: int, **kwargs: object) -> PadView:
+    return random_view(np.random.default_rng(seed), camera, PAD_M, **kwargs)  # type: ignore[arg-type]
+
+
+def _rel_error(p: np.ndarray, view: PadView) -> float:
+    return float(np.linalg.norm(p - view.p_ned) / view.range_m)
+
+
+@settings(max_examples=150)
+@given(seed=seeds)
+def test_tangent_is_exact_for_a_perfect_box(paper_camera: CameraModel, seed: int) -> None:
+    view = _view(paper_camera, seed)
+    fix = localize(view.bbox, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M)
+    assert fix.method == "tangent"
+    assert fix.edges_used == ("left", "right", "top", "bottom")
+    assert _rel_error(fix.p_ned, view) < 0.002
+
+
+@settings(max_examples=150)
+@given(seed=seeds, n_points=st.sampled_from([12, 64, 360]))
+def test_outline_is_exact_for_a_perfect_outline(
+    paper_camera: CameraModel, seed: int, n_points: int
+) -> None:
+    view = _view(paper_camera, seed)
+    outline = pad_outline_px(paper_camera, view.cam_to_ned, view.p_ned, PAD_M, n_points)
+    fix = localize_outline(
+        outline, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M
+    )
+    assert fix.method == "outline"
+    assert _rel_error(fix.p_ned, view) < 0.002
+    assert fix.residual < 1e-6
+
+
+@settings(max_examples=100)
+@given(seed=seeds)
+def test_corners_equals_paper(paper_camera: CameraModel, seed: int) -> None:
+    view = _view(paper_camera, seed)
+    kwargs = {"camera": paper_camera, "cam_to_ned": view.cam_to_ned, "pad_diameter_m": PAD_M}
+    paper = localize(view.bbox, method="paper", **kwargs)  # type: ignore[arg-type]
+    corners = localize(view.bbox, method="corners", **kwargs)  # type: ignore[arg-type]
+    assert np.linalg.norm(paper.p_ned - corners.p_ned) < 1e-6
+    assert paper.residual < 1e-9
+    np.testing.assert_allclose(paper.cov_ned, corners.cov_ned)
+
+
+def test_tangent_median_error_with_half_pixel_noise_at_5m(paper_camera: CameraModel) -> None:
+    rng = np.random.default_rng(2024)
+    errors = []
+    for _ in range(400):
+        view = random_view(rng, paper_camera, PAD_M, height_m=(5.0, 5.0))
+        noisy = np.asarray(view.bbox) + rng.normal(0.0, 0.5, 4)
+        fix = localize(noisy, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M)
+        errors.append(_rel_error(fix.p_ned, view))
+    assert np.median(errors) < 0.01
+
+
+def test_paper_scale_constraint_underestimates_height_by_sqrt2_from_above(
+    paper_camera: CameraModel,
+) -> None:
+    # Straight above the pad, the box's corners are a diameter times sqrt(2) apart on the
+    # ground, so taking them a diameter apart (the paper) shrinks the whole solution.
+    for yaw_deg in (0.0, 30.0, 45.0, 120.0):
+        body_to_ned = rotation_from_euler_zyx(np.radians(yaw_deg), 0.0, 0.0)
+        cam_to_ned = CameraMounting().cam_to_ned(body_to_ned)
+        p_true = np.array([0.0, 0.0, 5.0])
+        bbox = bounding_box(pad_outline_px(paper_camera, cam_to_ned, p_true, PAD_M))
+        for method in ("paper", "corners"):
+            fix = localize(
+                bbox,
+                camera=paper_camera,
+                cam_to_ned=cam_to_ned,
+                pad_diameter_m=PAD_M,
+                method=method,
+            )
+            assert fix.p_ned[2] / p_true[2] == pytest.approx(1 / np.sqrt(2), rel=1e-3)
+        # With the corner distance set to what it really is there, the model is right.
+        fixed = localize(
+            bbox,
+            camera=paper_camera,
+            cam_to_ned=cam_to_ned,
+            pad_diameter_m=PAD_M,
+            method="corners",
+            corner_distance_m=PAD_M * np.sqrt(2),
+        )
+        assert fixed.p_ned[2] == pytest.approx(p_true[2], rel=1e-3)
+
+
+def test_paper_height_ratio_at_other_attitudes(paper_camera: CameraModel) -> None:
+    """Away from nadir the ratio is no constant: it follows where the box corners really fall
+    on the ground, and ranges widely with tilt and the pad's place in the image."""
+    rng = np.random.default_rng(11)
+    spreads = {}
+    for max_tilt in (0.0, 20.0, 35.0):
+        ratios = []
+        for _ in range(150):
+            view = random_view(
+                rng, paper_camera, PAD_M, height_m=(3.0, 10.0), max_tilt_deg=max_tilt
+            )
+            fix = localize(
+                view.bbox,
+                camera=paper_camera,
+                cam_to_ned=view.cam_to_ned,
+                pad_diameter_m=PAD_M,
+                method="paper",
+            )
+            # Predicted independently: where the true corner rays meet the true ground.
+            corners_px = np.array([view.bbox[:2], view.bbox[2:]])
+            rays = view.cam_to_ned.apply(paper_camera.pixel_to_ray(corners_px))
+            ground = rays * (view.p_ned[2] / rays[:, 2:3])
+            predicted = PAD_M / np.linalg.norm(ground[0] - ground[1])
+            ratio = fix.p_ned[2] / view.p_ned[2]
+            assert ratio == pytest.approx(predicted, rel=1e-6)
+            ratios.append(ratio)
+        spreads[max_tilt] = (min(ratios), float(np.median(ratios)), max(ratios))
+    for lo, median, hi in spreads.values():
+        assert hi < 1.0  # always an underestimate over these cases
+        assert median == pytest.approx(1 / np.sqrt(2), abs=0.02)
+        assert lo < median < hi
+    # The spread widens with tilt: at 35 degrees it is far from a fixed factor.
+    assert spreads[35.0][0] < 0.55 and spreads[35.0][2] > 0.85
+    assert spreads[0.0][2] - spreads[0.0][0] < spreads[35.0][2] - spreads[35.0][0]
+
+
+def test_tangent_drops_edges_on_the_image_border(paper_camera: CameraModel) -> None:
+    rng = np.random.default_rng(5)
+    solved = 0
+    for _ in range(400):
+        view = random_view(rng, paper_camera, PAD_M, height_m=(1.0, 8.0))
+        # Slide the pad left until part of it leaves the image, keeping its top and bottom
+        # extremes inside, as a detector clips a pad cut by the left border.
+        shift_px = view.bbox[0] + 0.3 * (view.bbox[2] - view.bbox[0])
+        depth = view.cam_to_ned.inv().apply(view.p_ned)[2]
+        shift_cam = np.array([-shift_px * depth / paper_camera.fx, 0.0, 0.0])
+        p_ned = view.p_ned + view.cam_to_ned.apply(shift_cam)
+        p_ned = p_ned * (view.p_ned[2] / p_ned[2])
+        try:
+            outline = pad_outline_px(paper_camera, view.cam_to_ned, p_ned, PAD_M)
+        except ValueError:
+            continue
+        inside = paper_camera.contains(outline)
+        top, bottom = np.argmin(outline[:, 1]), np.argmax(outline[:, 1])
+        if inside.all() or not (inside[top] and inside[bottom]) or outline[:, 0].max() > 639:
+            continue
+        _, y1, x2, y2 = bounding_box(outline[inside])
+        box = (0.0, y1, x2, y2)
+        fix = localize(box, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M)
+        assert fix.edges_used == ("right", "top", "bottom")
+        assert np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned) < 0.002
+        solved += 1
+    assert solved >= 10
+
+
+def test_covariance_matches_monte_carlo(paper_camera: CameraModel) -> None:
+    rng = np.random.default_rng(3)
+    view = random_view(rng, paper_camera, PAD_M, height_m=(5.0, 5.0), max_tilt_deg=20.0)
+    sigma = 0.5
+    kwargs = {"camera": paper_camera, "cam_to_ned": view.cam_to_ned, "pad_diameter_m": PAD_M}
+    for method in ("tangent", "corners"):
+        predicted = localize(view.bbox, method=method, pixel_sigma_px=sigma, **kwargs).cov_ned  # type: ignore[arg-type]
+        samples = np.array(
+            [
+                localize(
+                    np.asarray(view.bbox) + rng.normal(0.0, sigma, 4),
+                    method=method,
+                    **kwargs,  # type: ignore[arg-type]
+                ).p_ned
+                for _ in range(400)
+            ]
+        )
+        empirical = np.cov(samples.T)
+        assert np.trace(predicted) == pytest.approx(np.trace(empirical), rel=0.2)
+        # The dominant direction (along the line of sight: range) agrees.
+        _, v_p = np.linalg.eigh(predicted)
+        _, v_e = np.linalg.eigh(empirical)
+        assert abs(v_p[:, -1] @ v_e[:, -1]) > 0.95
+
+    outline = view.outline_px[::32]
+    predicted = localize_outline(outline, pixel_sigma_px=sigma, **kwargs).cov_ned  # type: ignore[arg-type]
+    samples = np.array(
+        [
+            localize_outline(outline + rng.normal(0.0, sigma, outline.shape), **kwargs).p_ned  # type: ignore[arg-type]
+            for _ in range(300)
+        ]
+    )
+    assert np.trace(predicted) == pytest.approx(np.trace(np.cov(samples.T)), rel=0.35)
+
+
+def test_outline_with_noise_beats_tangent_with_the_same_noise(paper_camera: CameraModel) -> None:
+    rng = np.random.default_rng(8)
+    err_t, err_o = [], []
+    for _ in range(150):
+        view = random_view(rng, paper_camera, PAD_M, height_m=(3.0, 10.0))
+        kwargs = {"camera": paper_camera, "cam_to_ned": view.cam_to_ned, "pad_diameter_m": PAD_M}
+        box = np.asarray(view.bbox) + rng.normal(0, 0.5, 4)
+        outline = view.outline_px[::64] + rng.normal(0, 0.5, (64, 2))
+        err_t.append(_rel_error(localize(box, **kwargs).p_ned, view))  # type: ignore[arg-type]
+        err_o.append(_rel_error(localize_outline(outline, **kwargs).p_ned, view))  # type: ignore[arg-type]
+    assert np.median(err_o) < np.median(err_t)
+
+
+def test_ideal_pinhole_camera_solves_in_one_step() -> None:
+    camera = CameraModel(fx=500.0, fy=500.0, cx=320.0, cy=240.0, width=640, height=480)
+    view = random_view(np.random.default_rng(1), camera, 1.0)
+    fix = localize(view.bbox, camera=camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=1.0)
+    assert np.linalg.norm(fix.p_ned - view.p_ned) / view.range_m < 1e-6
+
+
+# --- degenerate input: a typed error with a reason, never a wrong number ------------------
+
+LEVEL = CameraMounting().cam_to_ned(Rotation.identity())
+
+
+@pytest.mark.parametrize(
+    "bbox",
+    [
+        (300.0, 200.0, 300.0, 260.0),  # zero width
+        (300.0, 260.0, 340.0, 200.0),  # inverted
+        (float("nan"), 200.0, 340.0, 260.0),
+        (300.0, 200.0, float("inf"), 260.0),
+        (1.0, 2.0, 3.0),
+    ],
+)
+@pytest.mark.parametrize("method", ["paper", "corners", "tangent"])
+def test_bad_boxes_are_invalid_input(
+    paper_camera: CameraModel, bbox: tuple[float, ...], method: str
+) -> None:
+    with pytest.raises(InvalidInputError) as info:
+        localize(bbox, camera=paper_camera, cam_to_ned=LEVEL, pad_diameter_m=PAD_M, method=method)
+    assert info.value.reason
+
+
+@pytest.mark.parametrize("method", ["paper", "corners", "tangent"])
+def test_rays_above_the_horizon(paper_camera: CameraModel, method: str) -> None:
+    # The camera pitched up to look at the sky: no ray of the box meets the ground.
+    up = CameraMounting().cam_to_ned(rotation_from_euler_zyx(0.0, np.radians(120.0), 0.0))
+    with pytest.raises(HorizonError):
+        localize(
+            (300, 200, 340, 240),
+            camera=paper_camera,
+            cam_to_ned=up,
+            pad_diameter_m=PAD_M,
+            method=method,
+        )
+
+
+def test_pad_implausibly_far(paper_camera: CameraModel) -> None:
+    with pytest.raises(ImplausibleFixError, match="max"):
+        localize(
+            (305.0, 221.0, 306.0, 222.0),
+            camera=paper_camera,
+            cam_to_ned=LEVEL,
+            pad_diameter_m=PAD_M,
+            max_range_m=50.0,
+        )
+
+
+def test_too_few_edges_in_view(paper_camera: CameraModel) -> None:
+    with pytest.raises(InvalidInputError, match="needs 3"):
+        localize(
+            (0.0, 100.0, 640.0, 300.0), camera=paper_camera, cam_to_ned=LEVEL, pad_diameter_m=PAD_M
+        )
+
+
+def test_bad_pad_size_and_method(paper_camera: CameraModel) -> None:
+    box = (300.0, 200.0, 340.0, 240.0)
+    with pytest.raises(InvalidInputError):
+        localize(box, camera=paper_camera, cam_to_ned=LEVEL, pad_diameter_m=0.0)
+    with pytest.raises(InvalidInputError, match="unknown method"):
+        localize(box, camera=paper_camera, cam_to_ned=LEVEL, pad_diameter_m=1.0, method="magic")
+    with pytest.raises(InvalidInputError, match="localize_outline"):
+        localize(box, camera=paper_camera, cam_to_ned=LEVEL, pad_diameter_m=1.0, method="outline")
+
+
+def test_bad_outlines(paper_camera: CameraModel) -> None:
+    kwargs = {"camera": paper_camera, "cam_to_ned": LEVEL, "pad_diameter_m": PAD_M}
+    with pytest.raises(InvalidInputError, match="at least 6"):
+        localize_outline(np.zeros((5, 2)), **kwargs)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="NaN"):
+        localize_outline(np.full((8, 2), np.nan), **kwargs)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="shape"):
+        localize_outline(np.zeros((8, 3)), **kwargs)  # type: ignore[arg-type]
+    # Points on a line are no ellipse.
+    line = np.column_stack((np.linspace(100, 200, 20), np.linspace(100, 150, 20)))
+    with pytest.raises(LocalizationError):
+        localize_outline(line, **kwargs)  # type: ignore[arg-type]
