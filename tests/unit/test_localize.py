@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -17,15 +17,36 @@ from companion.estimation.localize import (
     localize,
     localize_outline,
 )
-from companion.sim.pad_geometry import PadView, bounding_box, pad_outline_px, random_view
+from companion.sim.pad_geometry import (
+    NotInView,
+    PadView,
+    bounding_box,
+    pad_outline_px,
+    random_view,
+    view_of_pad,
+)
 from companion.vision.camera import CameraModel
 
 PAD_M = 0.362
-seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
 
-def _view(camera: CameraModel, seed: int, **kwargs: object) -> PadView:
-    return random_view(np.random.default_rng(seed), camera, PAD_M, **kwargs)  # type: ignore[arg-type]
+@st.composite
+def pad_views(draw: st.DrawFn, camera: CameraModel) -> PadView:
+    """Roll and pitch within 35 degrees, any yaw, camera 0.5-20 m above the pad, the pad's
+    centre anywhere in the image such that the whole pad is in view."""
+    yaw = draw(st.floats(-np.pi, np.pi))
+    pitch, roll = (np.radians(draw(st.floats(-35.0, 35.0))) for _ in range(2))
+    height = draw(st.floats(0.5, 20.0))
+    u, v = draw(st.floats(0.0, 1.0)), draw(st.floats(0.0, 1.0))
+    body_to_ned = rotation_from_euler_zyx(yaw, pitch, roll)
+    cam_to_ned = CameraMounting().cam_to_ned(body_to_ned)
+    ray = cam_to_ned.apply(camera.pixel_to_ray([[u * camera.width, v * camera.height]])[0])
+    assume(ray[2] > 0.05)
+    try:
+        return view_of_pad(camera, body_to_ned, ray * (height / ray[2]), PAD_M)
+    except NotInView:
+        assume(False)
+        raise
 
 
 def _rel_error(p: np.ndarray, view: PadView) -> float:
@@ -33,9 +54,9 @@ def _rel_error(p: np.ndarray, view: PadView) -> float:
 
 
 @settings(max_examples=150)
-@given(seed=seeds)
-def test_tangent_is_exact_for_a_perfect_box(paper_camera: CameraModel, seed: int) -> None:
-    view = _view(paper_camera, seed)
+@given(data=st.data())
+def test_tangent_is_exact_for_a_perfect_box(paper_camera: CameraModel, data: st.DataObject) -> None:
+    view = data.draw(pad_views(paper_camera))
     fix = localize(view.bbox, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M)
     assert fix.method == "tangent"
     assert fix.edges_used == ("left", "right", "top", "bottom")
@@ -43,11 +64,11 @@ def test_tangent_is_exact_for_a_perfect_box(paper_camera: CameraModel, seed: int
 
 
 @settings(max_examples=150)
-@given(seed=seeds, n_points=st.sampled_from([12, 64, 360]))
+@given(data=st.data(), n_points=st.sampled_from([12, 64, 360]))
 def test_outline_is_exact_for_a_perfect_outline(
-    paper_camera: CameraModel, seed: int, n_points: int
+    paper_camera: CameraModel, data: st.DataObject, n_points: int
 ) -> None:
-    view = _view(paper_camera, seed)
+    view = data.draw(pad_views(paper_camera))
     outline = pad_outline_px(paper_camera, view.cam_to_ned, view.p_ned, PAD_M, n_points)
     fix = localize_outline(
         outline, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M
@@ -58,9 +79,9 @@ def test_outline_is_exact_for_a_perfect_outline(
 
 
 @settings(max_examples=100)
-@given(seed=seeds)
-def test_corners_equals_paper(paper_camera: CameraModel, seed: int) -> None:
-    view = _view(paper_camera, seed)
+@given(data=st.data())
+def test_corners_equals_paper(paper_camera: CameraModel, data: st.DataObject) -> None:
+    view = data.draw(pad_views(paper_camera))
     kwargs = {"camera": paper_camera, "cam_to_ned": view.cam_to_ned, "pad_diameter_m": PAD_M}
     paper = localize(view.bbox, method="paper", **kwargs)  # type: ignore[arg-type]
     corners = localize(view.bbox, method="corners", **kwargs)  # type: ignore[arg-type]
