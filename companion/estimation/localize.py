@@ -63,7 +63,7 @@ _TANGENT_TOL_PX = 1e-4
 _TANGENT_MAX_ITER = 6
 _CIRCLE_SAMPLES = 64
 # Outline points used for the covariance's Jacobian (it scales to the whole outline).
-_OUTLINE_COV_POINTS = 24
+_OUTLINE_COV_POINTS = 12
 
 
 class LocalizationError(ValueError):
@@ -501,8 +501,10 @@ def _outline_centres(
     u = (xy - mean) * scale[:, None, None]
     x, y = u[..., 0], u[..., 1]
     design = np.stack((x * x, x * y, y * y, x, y, np.ones_like(x)), axis=2)
-    _, _, vt = np.linalg.svd(design, full_matrices=False)
-    a, b, c, d, e, f = np.moveaxis(vt[:, -1, :], 1, 0)
+    # The conic is the scatter matrix's eigenvector of least eigenvalue (the design's least
+    # singular vector); after the normalisation above its conditioning is benign.
+    _, vecs = np.linalg.eigh(np.einsum("bni,bnj->bij", design, design))
+    a, b, c, d, e, f = np.moveaxis(vecs[:, :, 0], 1, 0)
     conic_u = np.stack(
         (
             np.stack((a, b / 2, d / 2), axis=1),
@@ -530,7 +532,9 @@ def _outline_centres(
         raise InvalidInputError("the outline is not an ellipse under this attitude")
     centre_2d = -np.linalg.solve(k2, plane[:, :2, 2:3])[..., 0]
     k0 = plane[:, 2, 2] + np.einsum("bi,bi->b", plane[:, :2, 2], centre_2d)
-    eig = np.linalg.eigvalsh(k2)
+    half_trace = (k2[:, 0, 0] + k2[:, 1, 1]) / 2.0
+    spread = np.hypot((k2[:, 0, 0] - k2[:, 1, 1]) / 2.0, k2[:, 0, 1])
+    eig = np.column_stack((half_trace - spread, half_trace + spread))
     radii_sq = -k0[:, None] / eig
     if np.any(radii_sq <= 0):
         raise InvalidInputError("the outline's conic has no real points")
