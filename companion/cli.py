@@ -8,6 +8,7 @@ common)`; this module only gathers them.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from companion import __version__
 from companion.commands import config_cmd, demo_cmd, localize_cmd
-from companion.config import Config, ConfigError, load_config
+from companion.config import Config, ConfigError, LoggingConfig, load_config
 
 COMMANDS = (config_cmd, localize_cmd, demo_cmd)
 
@@ -37,9 +38,37 @@ def common_options() -> argparse.ArgumentParser:
     return common
 
 
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {
+            "t": round(record.created, 6),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            entry["exception"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
+def configure_logging(settings: LoggingConfig) -> None:
+    """Applies the `[logging]` settings to the root logger (stderr)."""
+    handler = logging.StreamHandler()
+    if settings.format == "json":
+        handler.setFormatter(_JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(settings.level)
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
-    """The configuration named by `--config` with the `--set` overrides applied."""
-    return load_config(args.config, args.overrides)
+    """The configuration named by `--config` with the `--set` overrides applied; also
+    applies its `[logging]` settings."""
+    config = load_config(args.config, args.overrides)
+    configure_logging(config.logging)
+    return config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Runs one command; returns the process exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    configure_logging(LoggingConfig())
     try:
         status: int = args.run(args)
     except ConfigError as exc:

@@ -24,7 +24,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 
 def run_check(args: argparse.Namespace) -> int:
     """Validates; prints the effective configuration (JSON) or raises `ConfigError`."""
+    from companion.cli import configure_logging
+
     path = args.file if args.file is not None else args.config
     config = load_config(path, args.overrides)
+    configure_logging(config.logging)
     print(json.dumps(config_as_dict(config), indent=2))
     return 0

@@ -110,3 +110,18 @@ def test_demo_shows_the_papers_scale_error_and_our_fix(capsys: pytest.CaptureFix
     assert methods["paper"]["median_error_pct_of_range"] == pytest.approx(
         methods["corners"]["median_error_pct_of_range"], abs=1e-3
     )
+
+
+def test_logging_settings_are_applied(capsys: pytest.CaptureFixture[str]) -> None:
+    import logging
+
+    try:
+        args = ["config", "check", "--set", "logging.format=json", "--set", "logging.level=DEBUG"]
+        assert main(args) == 0
+        logging.getLogger("companion.test").debug("hello %s", "there")
+        err = capsys.readouterr().err.strip().splitlines()
+        entry = json.loads(err[-1])
+        assert entry["level"] == "DEBUG" and entry["message"] == "hello there"
+    finally:
+        main(["config", "check"])
+        capsys.readouterr()
