@@ -1,0 +1,461 @@
+"""The pad's outer outline inside a detection box, to sub-pixel precision.
+
+`refine_outline(image, bbox)` finds edge points of the pad's outer boundary in and a little
+around the box and returns them in raw pixels (OpenCV's convention: the centre of the top-left
+pixel is (0, 0)), ready for `companion.estimation.localize.localize_outline`, with the ellipse
+fitted through them and a quality score.
+
+How:
+
+1. The detector's box is tangent to the outline, so the ellipse inscribed in the box is a first
+   guess. Rays from the box centre are searched from 0.6 to 1.35 times that guess's radius
+   for the strongest radial intensity step (Gaussian-smoothed Sobel gradient projected on the
+   ray, weighted toward the guess), once for each polarity (a dark pad on a light floor steps
+   up outward, a light ring on dark ground steps down).
+2. For each polarity an ellipse is fitted robustly (RANSAC over five-point `cv2.fitEllipse`
+   fits, then a least-squares refit on the inliers), and the candidate that best agrees with
+   the box (IoU of the ellipse's own box with it) and covers the most of its circumference
+   wins. A pad sheet's straight border, the H or a floor tile's edge do not fit one ellipse
+   tangent to the box.
+3. The step is searched again in a narrow band around the fitted ellipse along rays from its
+   centre, located to sub-pixel by a parabola through the peak, and fitted once more; points
+   farther than `inlier_px` from the final ellipse are dropped.
+
+`quality` in [0, 1] is the product of the angular coverage (share of 16 sectors of the ellipse
+holding inlier points), the inlier fraction of the final rays, and the IoU between the fitted
+ellipse's box (clipped to the image) and the detection box. Below `min_quality`, or with too
+few points, refinement fails with `OutlineNotFoundError`.
+
+Only the part of the outline inside the image is searched (a pad cut by the border keeps its
+visible arc). A polygonal pad (the paper's octagon) is fitted by an ellipse too: its outline
+points then lie within about 4 % of the radius of it.
+
+Exceptions::
+
+    RefineError (ValueError)        every refinement failure; `reason` says why
+     ├─ InvalidBoxError             a box that is NaN, empty, inverted or outside the image
+     └─ OutlineNotFoundError        no ellipse of enough quality near the box
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+_SECTORS = 16
+_MIN_POINTS = 10
+_RANSAC_ITERATIONS = 120
+_SAMPLE_STEP_PX = 0.5
+
+
+class RefineError(ValueError):
+    """The outline could not be refined; `reason` says why."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class InvalidBoxError(RefineError):
+    """The box is NaN, empty, inverted, or does not overlap the image."""
+
+
+class OutlineNotFoundError(RefineError):
+    """No ellipse of enough quality was found near the box."""
+
+
+@dataclass(frozen=True, slots=True)
+class Ellipse:
+    """An ellipse in pixels: centre, semi-axes and the angle of the first axis from image x
+    (degrees, toward image y)."""
+
+    centre_px: tuple[float, float]
+    semi_axes_px: tuple[float, float]
+    angle_deg: float
+
+    @property
+    def bbox(self) -> tuple[float, float, float, float]:
+        """The axis-aligned box tangent to the ellipse, (x1, y1, x2, y2)."""
+        a, b = self.semi_axes_px
+        t = math.radians(self.angle_deg)
+        hw = math.sqrt((a * math.cos(t)) ** 2 + (b * math.sin(t)) ** 2)
+        hh = math.sqrt((a * math.sin(t)) ** 2 + (b * math.cos(t)) ** 2)
+        cx, cy = self.centre_px
+        return (cx - hw, cy - hh, cx + hw, cy + hh)
+
+    def distance_px(self, points_px: npt.ArrayLike) -> FloatArray:
+        """Approximate distance of points (N, 2) from the ellipse, pixels (exact on a circle;
+        along the ray from the centre otherwise)."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        t = math.radians(self.angle_deg)
+        c, s = math.cos(t), math.sin(t)
+        d = pts - np.asarray(self.centre_px)
+        u = d[:, 0] * c + d[:, 1] * s
+        v = -d[:, 0] * s + d[:, 1] * c
+        a, b = self.semi_axes_px
+        rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+        norm = np.hypot(u, v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist = np.where(rho > 0, norm * np.abs(1.0 - 1.0 / rho), min(a, b))
+        return np.asarray(dist, dtype=np.float64)
+
+    def radius_along(self, angles_rad: FloatArray) -> FloatArray:
+        """Distance from the centre to the ellipse along image directions `angles_rad`."""
+        t = math.radians(self.angle_deg)
+        phi = angles_rad - t
+        a, b = self.semi_axes_px
+        return np.asarray(
+            1.0 / np.sqrt((np.cos(phi) / a) ** 2 + (np.sin(phi) / b) ** 2), dtype=np.float64
+        )
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Outline:
+    """The refined outline: its edge points (raw pixels, (N, 2)), the ellipse through them,
+    and how much to trust it (see the module docstring)."""
+
+    points_px: FloatArray
+    ellipse: Ellipse
+    quality: float
+    rms_px: float
+    coverage: float
+    inlier_fraction: float
+    box_iou: float
+    polarity: int
+    """+1: the image brightens outward across the outline; -1: it darkens."""
+
+
+def _check_box(bbox: Sequence[float] | FloatArray, width: int, height: int) -> FloatArray:
+    box = np.asarray(bbox, dtype=np.float64).reshape(-1)
+    if box.shape != (4,):
+        raise InvalidBoxError(f"box must be (x1, y1, x2, y2), got {box.size} numbers")
+    if not np.all(np.isfinite(box)):
+        raise InvalidBoxError("box contains NaN or infinity")
+    if box[2] <= box[0] or box[3] <= box[1]:
+        raise InvalidBoxError(f"box has zero or negative size: {box.tolist()}")
+    if box[2] <= 0 or box[3] <= 0 or box[0] >= width or box[1] >= height:
+        raise InvalidBoxError(f"box {box.tolist()} does not overlap the {width}x{height} image")
+    return box
+
+
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _from_cv(fit: tuple[Sequence[float], Sequence[float], float]) -> Ellipse | None:
+    (cx, cy), (w, h), angle = fit
+    if not (math.isfinite(cx) and math.isfinite(cy) and w > 0 and h > 0):
+        return None
+    if not (math.isfinite(w) and math.isfinite(h)):
+        return None
+    return Ellipse((float(cx), float(cy)), (float(w) / 2.0, float(h) / 2.0), float(angle))
+
+
+def _fit(points: FloatArray) -> Ellipse | None:
+    if len(points) < 5:
+        return None
+    try:
+        return _from_cv(cv2.fitEllipseDirect(points.astype(np.float32).reshape(-1, 1, 2)))
+    except cv2.error:
+        return None
+
+
+class _Gradients:
+    """Smoothed image gradients over a window of the image, sampled at sub-pixel points."""
+
+    def __init__(self, gray: npt.NDArray[np.float32], x0: int, y0: int, sigma_px: float):
+        blurred = cv2.GaussianBlur(gray, (0, 0), sigma_px) if sigma_px > 0 else gray
+        self.gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+        self.gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+        self.x0, self.y0 = x0, y0
+        self.h, self.w = gray.shape
+
+    def radial(self, xs: FloatArray, ys: FloatArray, dx: FloatArray, dy: FloatArray) -> FloatArray:
+        """Gradient along (dx, dy) at image points (xs, ys) (same shape); NaN outside."""
+        mx = (xs - self.x0).astype(np.float32)
+        my = (ys - self.y0).astype(np.float32)
+        gx = cv2.remap(
+            self.gx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan
+        )
+        gy = cv2.remap(
+            self.gy, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan
+        )
+        inside = (mx >= 1) & (my >= 1) & (mx <= self.w - 2) & (my <= self.h - 2)
+        out = gx * dx + gy * dy
+        return np.asarray(np.where(inside, out, np.nan), dtype=np.float64)
+
+
+def _search(
+    grads: _Gradients,
+    centre: tuple[float, float],
+    angles: FloatArray,
+    r_lo: FloatArray,
+    r_hi: FloatArray,
+    r_prior: FloatArray | None,
+    prior_sigma: float,
+    polarity: int,
+    *,
+    inner_px: float = 0.0,
+    blur_px: float = 1.0,
+) -> tuple[FloatArray, FloatArray]:
+    """The strongest step of `polarity` along each ray, sub-pixel; returns points (M, 2) and
+    their strengths (M,), for the rays where one was found.
+
+    With `inner_px` > 0 the step is searched from `r_lo + inner_px` only, and the `inner_px`
+    before it are searched for the opposite step of a thin line (a printed ring thinner than
+    the blur): the two peaks then straddle the line's centre, about `blur_px` (the total blur,
+    sigma) beyond each of its edges when it is unresolved, so the outer edge is taken at
+    centre + sqrt((separation / 2)^2 - blur_px^2)."""
+    span = float(np.max(r_hi - r_lo))
+    n = max(3, math.ceil(span / _SAMPLE_STEP_PX) + 1)
+    t = np.linspace(0.0, 1.0, n)
+    radii = r_lo[:, None] + (r_hi - r_lo)[:, None] * t[None, :]
+    dx = np.cos(angles)[:, None] * np.ones_like(radii)
+    dy = np.sin(angles)[:, None] * np.ones_like(radii)
+    xs = centre[0] + radii * dx
+    ys = centre[1] + radii * dy
+    g = polarity * grads.radial(xs, ys, dx, dy)
+    score = np.nan_to_num(g, nan=-np.inf)
+    if r_prior is not None:
+        weight = np.exp(-0.5 * ((radii / r_prior[:, None] - 1.0) / prior_sigma) ** 2)
+        score = np.where(score > 0, score * weight, score)
+    if inner_px > 0:
+        score = np.where(radii >= r_lo[:, None] + inner_px, score, -np.inf)
+    k = np.argmax(score, axis=1)
+    rows = np.arange(len(angles))
+    best = score[rows, k]
+    ok = np.isfinite(best) & (best > 0) & (k > 0) & (k < n - 1)
+    rows, k = rows[ok], k[ok]
+    step = (r_hi - r_lo)[rows] / (n - 1)
+    r = radii[rows, k] + _peak_offset(g, rows, k) * step
+    strength = g[rows, k]
+    if inner_px > 0 and len(rows):
+        # An opposite step just inside the peak, nearly as strong, makes a thin line (a ring
+        # printed thinner than the blur): the peak is its outer edge, moved out by the blur.
+        # (Looking outward too, for a light rim's inner edge, found the sheet's border and
+        # floor tiles as often as the rim on the synthetic set, so it is not done.)
+        col = np.arange(n)[None, :]
+        reach = np.ceil(inner_px / step)[:, None]
+        neg = np.nan_to_num(-g[rows], nan=-np.inf)
+        rr = np.arange(len(rows))
+        window = (col < k[:, None]) & (col >= k[:, None] - reach)
+        opp = np.where(window, neg, -np.inf)
+        j = np.argmax(opp, axis=1)
+        thin = (opp[rr, j] > 0.4 * strength) & (j > 0)
+        if np.any(thin):
+            jt = j[thin]
+            r_in = radii[rows[thin], jt] + _peak_offset(-g, rows[thin], jt) * step[thin]
+            r_out = r[thin]
+            half = np.sqrt(np.clip(((r_out - r_in) / 2) ** 2 - blur_px**2, 0.0, None))
+            r[thin] = (r_out + r_in) / 2 + half
+    pts = np.column_stack(
+        (centre[0] + r * np.cos(angles[rows]), centre[1] + r * np.sin(angles[rows]))
+    )
+    return pts, strength
+
+
+def _peak_offset(
+    g: FloatArray, rows: npt.NDArray[np.int64], k: npt.NDArray[np.int64]
+) -> FloatArray:
+    """Sub-sample offset of the peaks g[rows, k], from a parabola through three samples."""
+    n = g.shape[1]
+    km, kp = np.clip(k - 1, 0, n - 1), np.clip(k + 1, 0, n - 1)
+    a, b, c = g[rows, km], g[rows, k], g[rows, kp]
+    denom = a - 2 * b + c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(denom < 0, 0.5 * (a - c) / denom, 0.0)
+    return np.asarray(np.clip(np.nan_to_num(offset), -0.5, 0.5), dtype=np.float64)
+
+
+def _ransac(
+    points: FloatArray, threshold_px: float, rng: np.random.Generator
+) -> tuple[Ellipse, npt.NDArray[np.bool_]] | None:
+    n = len(points)
+    if n < _MIN_POINTS:
+        return None
+    best_inliers: npt.NDArray[np.bool_] | None = None
+    best_count = 0
+    for _ in range(_RANSAC_ITERATIONS):
+        sample = points[rng.choice(n, 5, replace=False)]
+        e = _fit(sample)
+        if e is None or max(e.semi_axes_px) > 10 * (np.ptp(points, axis=0).max() + 1):
+            continue
+        inliers = e.distance_px(points) < threshold_px
+        count = int(inliers.sum())
+        if count > best_count:
+            best_count, best_inliers = count, inliers
+            if count == n:
+                break
+    if best_inliers is None or best_count < _MIN_POINTS:
+        return None
+    e = _fit(points[best_inliers])
+    if e is None:
+        return None
+    return e, e.distance_px(points) < threshold_px
+
+
+def _coverage(ellipse: Ellipse, points: FloatArray) -> float:
+    if len(points) == 0:
+        return 0.0
+    t = math.radians(ellipse.angle_deg)
+    d = points - np.asarray(ellipse.centre_px)
+    u = d[:, 0] * math.cos(t) + d[:, 1] * math.sin(t)
+    v = -d[:, 0] * math.sin(t) + d[:, 1] * math.cos(t)
+    a, b = ellipse.semi_axes_px
+    phase = np.arctan2(v / b, u / a)
+    sectors = np.floor((phase + np.pi) / (2 * np.pi) * _SECTORS).astype(int) % _SECTORS
+    return len(np.unique(sectors)) / _SECTORS
+
+
+def _clip_box(
+    box: Sequence[float] | FloatArray, width: int, height: int
+) -> tuple[float, float, float, float]:
+    return (
+        min(max(box[0], 0.0), width - 1.0),
+        min(max(box[1], 0.0), height - 1.0),
+        min(max(box[2], 0.0), width - 1.0),
+        min(max(box[3], 0.0), height - 1.0),
+    )
+
+
+def refine_outline(
+    image: npt.ArrayLike,
+    bbox: Sequence[float] | FloatArray,
+    *,
+    n_rays: int = 180,
+    margin: float = 0.35,
+    inlier_px: float | None = None,
+    min_quality: float = 0.3,
+    seed: int = 0,
+) -> Outline:
+    """The pad's outer outline near `bbox` (x1, y1, x2, y2), raw pixels; see the module
+    docstring. `image` is BGR or grayscale uint8. `margin` widens the search beyond the box
+    (a fraction of its size); `inlier_px` is the final fit's tolerance (default: 1 px plus 1 %
+    of the box size); `seed` fixes RANSAC. Raises `InvalidBoxError` or `OutlineNotFoundError`.
+    """
+    arr = np.asarray(image)
+    if arr.ndim == 3:
+        arr = arr[..., 0] if arr.shape[2] == 1 else cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2GRAY)
+    if arr.ndim != 2 or arr.size == 0:
+        raise InvalidBoxError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    height, width = arr.shape
+    box = _check_box(bbox, width, height)
+    bw, bh = box[2] - box[0], box[3] - box[1]
+    size = max(bw, bh)
+    if min(bw, bh) < 6:
+        raise OutlineNotFoundError(f"box too small to refine ({bw:.1f}x{bh:.1f} px)")
+    pad = margin * size + 4
+    x0 = max(0, math.floor(box[0] - pad))
+    y0 = max(0, math.floor(box[1] - pad))
+    x1 = min(width, math.ceil(box[2] + pad) + 1)
+    y1 = min(height, math.ceil(box[3] + pad) + 1)
+    gray = arr[y0:y1, x0:x1].astype(np.float32)
+    # Smooth in proportion to the pad's size: texture inside the pad and sensor noise fade,
+    # the outline's step survives (its location does not move under a symmetric blur).
+    sigma = float(np.clip(size / 150.0, 0.8, 3.0))
+    grads = _Gradients(gray, x0, y0, sigma)
+    # Total blur of an edge: ours, plus about half a pixel from the sensor and the optics.
+    blur = math.hypot(sigma, 0.5)
+    rng = np.random.default_rng(seed)
+    tol = 1.0 + 0.01 * size if inlier_px is None else inlier_px
+    ransac_tol = max(tol, 0.04 * size / 2 + 1.0)
+
+    centre = ((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)
+    guess = Ellipse(centre, (bw / 2.0, bh / 2.0), 0.0)
+    angles = np.linspace(-np.pi, np.pi, n_rays, endpoint=False)
+    r_guess = guess.radius_along(angles)
+    candidates: list[tuple[float, Ellipse, int]] = []
+    for polarity in (1, -1):
+        pts, _ = _search(
+            grads, centre, angles, 0.6 * r_guess, 1.35 * r_guess, r_guess, 0.15, polarity
+        )
+        found = _ransac(pts, ransac_tol, rng)
+        if found is None:
+            continue
+        e, inliers = found
+        agree = _iou(_clip_box(e.bbox, width, height), _clip_box(box, width, height))
+        score = agree * _coverage(e, pts[inliers]) * float(inliers.mean())
+        candidates.append((score, e, polarity))
+    if not candidates:
+        raise OutlineNotFoundError("no elliptical edge near the box")
+    _, ellipse, polarity = max(candidates, key=lambda c: c[0])
+
+    # Narrow search around the fitted ellipse, along rays from its centre; fit again.
+    band = max(2.0, 0.05 * size)
+    for _ in range(2):
+        c = ellipse.centre_px
+        r_fit = ellipse.radius_along(angles)
+        inner = 3.0 * blur + 1.0
+        pts, _ = _search(
+            grads,
+            c,
+            angles,
+            np.maximum(r_fit - band - inner, 1.0),
+            r_fit + band,
+            None,
+            1.0,
+            polarity,
+            inner_px=inner,
+            blur_px=blur,
+        )
+        # Points at the image border are where the pad is cut off, not its outline.
+        keep = (
+            (pts[:, 0] > 1.5)
+            & (pts[:, 1] > 1.5)
+            & (pts[:, 0] < width - 2.5)
+            & (pts[:, 1] < height - 2.5)
+        )
+        pts = pts[keep]
+        if len(pts) < _MIN_POINTS:
+            raise OutlineNotFoundError(f"only {len(pts)} outline points found")
+        inliers = ellipse.distance_px(pts) < max(tol, band / 2)
+        refit = _fit(pts[inliers])
+        if refit is None:
+            raise OutlineNotFoundError("the outline points do not fit an ellipse")
+        ellipse = refit
+        band = max(1.5, 3.0 * tol)
+
+    dist = ellipse.distance_px(pts)
+    inliers = dist < tol
+    points = pts[inliers]
+    if len(points) < _MIN_POINTS:
+        raise OutlineNotFoundError(f"only {len(points)} outline points within {tol:.1f} px")
+    coverage = _coverage(ellipse, points)
+    c = ellipse.centre_px
+    r_fit = ellipse.radius_along(angles)
+    on_ellipse = np.column_stack((c[0] + r_fit * np.cos(angles), c[1] + r_fit * np.sin(angles)))
+    visible = (
+        (on_ellipse[:, 0] > 1.5)
+        & (on_ellipse[:, 1] > 1.5)
+        & (on_ellipse[:, 0] < width - 2.5)
+        & (on_ellipse[:, 1] < height - 2.5)
+    )
+    fraction = len(points) / max(1, int(visible.sum()))
+    agree = _iou(_clip_box(ellipse.bbox, width, height), _clip_box(box, width, height))
+    quality = coverage * min(1.0, fraction) * agree
+    if quality < min_quality:
+        raise OutlineNotFoundError(
+            f"outline quality {quality:.2f} below {min_quality} (coverage {coverage:.2f}, "
+            f"inliers {fraction:.2f}, box IoU {agree:.2f})"
+        )
+    return Outline(
+        points_px=np.asarray(points, dtype=np.float64),
+        ellipse=ellipse,
+        quality=float(quality),
+        rms_px=float(np.sqrt(np.mean(dist[inliers] ** 2))),
+        coverage=float(coverage),
+        inlier_fraction=float(min(1.0, fraction)),
+        box_iou=float(agree),
+        polarity=polarity,
+    )

@@ -1,0 +1,158 @@
+"""Outline refinement on drawn pads with a known outline (anti-aliased by supersampling)."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from scipy.spatial.transform import Rotation
+
+from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
+from companion.estimation.localize import localize_outline
+from companion.sim.pad_geometry import bounding_box, pad_outline_px
+from companion.vision.camera import CameraModel
+from companion.vision.refine import (
+    Ellipse,
+    InvalidBoxError,
+    OutlineNotFoundError,
+    refine_outline,
+)
+
+SUPER = 8
+_SHIFT = 4
+
+
+def _draw(
+    size: tuple[int, int],
+    polygon_px: npt.NDArray[np.float64],
+    *,
+    inside: int,
+    outside: int,
+    ring_px: float = 0.0,
+    ring: int = 0,
+    noise: float = 0.0,
+    seed: int = 0,
+) -> npt.NDArray[np.uint8]:
+    """An image (h, w) with the polygon (raw pixels, centre convention) filled with `inside`
+    on `outside`, optionally with a ring of width `ring_px` just inside its boundary."""
+    w, h = size
+    hi = np.full((h * SUPER, w * SUPER), outside, np.uint8)
+
+    def fixed(p: npt.NDArray[np.float64]) -> npt.NDArray[np.int32]:
+        return np.round(((p + 0.5) * SUPER - 0.5) * (1 << _SHIFT)).astype(np.int32)
+
+    import cv2
+
+    cv2.fillPoly(hi, [fixed(polygon_px)], inside, cv2.LINE_8, _SHIFT)
+    if ring_px > 0:
+        centre = polygon_px.mean(axis=0)
+        inner = centre + (polygon_px - centre) * (
+            1 - ring_px / np.linalg.norm(polygon_px - centre, axis=1, keepdims=True)
+        )
+        cv2.fillPoly(hi, [fixed(polygon_px)], ring, cv2.LINE_8, _SHIFT)
+        cv2.fillPoly(hi, [fixed(inner)], inside, cv2.LINE_8, _SHIFT)
+    img = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+    if noise:
+        img += np.random.default_rng(seed).normal(0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _ellipse_points(e: Ellipse, n: int = 2000) -> npt.NDArray[np.float64]:
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    a, b = e.semi_axes_px
+    phi = np.radians(e.angle_deg)
+    u, v = a * np.cos(t), b * np.sin(t)
+    return np.column_stack(
+        (
+            e.centre_px[0] + u * np.cos(phi) - v * np.sin(phi),
+            e.centre_px[1] + u * np.sin(phi) + v * np.cos(phi),
+        )
+    )
+
+
+TRUE = Ellipse((151.3, 118.7), (61.0, 43.5), 25.0)
+
+
+def _box(e: Ellipse) -> tuple[float, float, float, float]:
+    return e.bbox
+
+
+def test_ellipse_box_and_distance() -> None:
+    pts = _ellipse_points(TRUE)
+    np.testing.assert_allclose(TRUE.distance_px(pts), 0.0, atol=1e-9)
+    np.testing.assert_allclose(bounding_box(pts), TRUE.bbox, atol=1e-3)
+    circle = Ellipse((0.0, 0.0), (10.0, 10.0), 0.0)
+    np.testing.assert_allclose(circle.distance_px([[13.0, 0.0], [0.0, 4.0]]), [3.0, 6.0])
+
+
+@pytest.mark.parametrize(
+    ("inside", "outside"), [(50, 210), (220, 60)], ids=["dark-on-light", "light-on-dark"]
+)
+def test_refine_recovers_a_filled_ellipse_to_sub_pixel(inside: int, outside: int) -> None:
+    img = _draw((320, 240), _ellipse_points(TRUE), inside=inside, outside=outside, noise=2.0)
+    out = refine_outline(img, _box(TRUE))
+    d = TRUE.distance_px(out.points_px)
+    assert len(out.points_px) > 100
+    assert np.median(d) < 0.15 and d.max() < 0.6
+    assert np.hypot(*np.subtract(out.ellipse.centre_px, TRUE.centre_px)) < 0.1
+    assert out.quality > 0.9 and out.polarity == (1 if inside < outside else -1)
+
+
+def test_refine_tolerates_a_loose_box() -> None:
+    img = _draw((320, 240), _ellipse_points(TRUE), inside=40, outside=200, noise=2.0)
+    x1, y1, x2, y2 = TRUE.bbox
+    loose = (x1 + 6, y1 - 4, x2 + 3, y2 - 7)  # a box a detector could give: off by ~5 %
+    out = refine_outline(img, loose)
+    assert np.median(TRUE.distance_px(out.points_px)) < 0.2
+
+
+def test_refine_finds_the_outer_edge_of_a_thin_ring() -> None:
+    # The circle-and-H sheet: a thin dark ring printed on white; its outer edge is the outline.
+    circle = Ellipse((160.0, 120.0), (40.0, 40.0), 0.0)
+    img = _draw((320, 240), _ellipse_points(circle), inside=225, outside=225, ring_px=1.0, ring=40)
+    out = refine_outline(img, circle.bbox)
+    d = np.hypot(*(out.points_px - circle.centre_px).T) - 40.0
+    assert abs(np.median(d)) < 0.4
+
+
+def test_refined_outline_localizes_the_pad(paper_camera: CameraModel) -> None:
+    # The pad seen through the paper's distorted lens, tilted: refine, then localize_outline.
+    body_to_ned = rotation_from_euler_zyx(0.4, np.radians(12.0), np.radians(-8.0))
+    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
+    p_ned = cam_to_ned.apply([0.15, -0.1, 1.6])
+    outline = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 720)
+    img = _draw((640, 480), outline, inside=55, outside=200, noise=2.0)
+    out = refine_outline(img, bounding_box(outline))
+    fix = localize_outline(
+        out.points_px, camera=paper_camera, cam_to_ned=cam_to_ned, pad_diameter_m=0.362
+    )
+    assert np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned) < 0.005
+
+
+def test_refine_keeps_the_visible_arc_of_a_pad_cut_by_the_border() -> None:
+    e = Ellipse((290.0, 120.0), (50.0, 50.0), 0.0)
+    img = _draw((320, 240), _ellipse_points(e), inside=40, outside=200)
+    x1, y1, _, y2 = e.bbox
+    out = refine_outline(img, (x1, y1, 319.0, y2))
+    assert np.all(out.points_px[:, 0] < 318)
+    assert np.median(e.distance_px(out.points_px)) < 0.3
+
+
+def test_refine_fails_cleanly() -> None:
+    blank = np.full((240, 320, 3), 128, np.uint8)
+    with pytest.raises(OutlineNotFoundError) as info:
+        refine_outline(blank, (100, 80, 200, 160))
+    assert info.value.reason
+    with pytest.raises(InvalidBoxError):
+        refine_outline(blank, (100, 80, np.nan, 160))
+    with pytest.raises(InvalidBoxError):
+        refine_outline(blank, (100, 80, 90, 160))
+    with pytest.raises(InvalidBoxError):
+        refine_outline(blank, (400, 300, 500, 400))
+    with pytest.raises(OutlineNotFoundError, match="too small"):
+        refine_outline(blank, (10, 10, 13, 13))
+    # A square is not an ellipse tangent to its box.
+    square = np.array([[100, 60], [220, 60], [220, 180], [100, 180]], dtype=np.float64)
+    img = _draw((320, 240), square, inside=40, outside=200)
+    with pytest.raises(OutlineNotFoundError):
+        refine_outline(img, (100, 60, 220, 180), min_quality=0.6)
