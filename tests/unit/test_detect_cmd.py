@@ -1,0 +1,79 @@
+"""`companion detect`: JSON out, annotated images, refinement and errors, on a constant model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.cli import main
+from tests.unit.detector_helpers import empty_heads, place, write_constant_model
+
+
+@pytest.fixture
+def model(tmp_path: Path) -> Path:
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    heads = empty_heads()
+    # 128x96 images into 64x64: a box (60, 22, 100, 62) in image pixels.
+    place(heads, "head_s16", 1, 2, 1, (40.0, 29.0, 20.0, 20.0), 0.95)
+    return write_constant_model(tmp_path, heads)
+
+
+@pytest.fixture
+def images(tmp_path: Path) -> Path:
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    img = np.full((96, 128, 3), 200, np.uint8)
+    cv2.circle(img, (80, 42), 20, (40, 40, 40), -1, cv2.LINE_AA)
+    cv2.imwrite(str(folder / "a.png"), img)
+    cv2.imwrite(str(folder / "b.jpg"), img)
+    (folder / "notes.txt").write_text("not an image", encoding="utf-8")
+    return folder
+
+
+def test_detect_folder_json_and_annotated_images(
+    model: Path, images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_dir = tmp_path / "annotated"
+    status = main(["detect", str(images), "--model", str(model), "--out", str(out_dir), "--refine"])
+    assert status == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [Path(r["image"]).name for r in lines] == ["a.png", "b.jpg"]
+    first = lines[0]
+    assert first["ok"] and (first["width"], first["height"]) == (128, 96)
+    det = first["detections"][0]
+    np.testing.assert_allclose(det["bbox"], [60, 22, 100, 62], atol=0.01)
+    assert det["score"] == pytest.approx(0.9025, abs=1e-3)
+    assert det["outline"]["quality"] > 0.5
+    np.testing.assert_allclose(det["outline"]["centre_px"], [80, 42], atol=0.3)
+    assert sorted(p.name for p in out_dir.iterdir()) == ["a.jpg", "b.jpg"]
+    assert cv2.imread(str(out_dir / "a.jpg")).shape == (96, 128, 3)
+
+
+def test_detect_threshold_and_unreadable_image(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"not a jpeg")
+    assert main(["detect", str(bad), "--model", str(model)]) == 1
+    rec = json.loads(capsys.readouterr().out)
+    assert rec == {"image": str(bad), "ok": False, "reason": "unreadable"}
+    img = tmp_path / "c.png"
+    cv2.imwrite(str(img), np.zeros((96, 128, 3), np.uint8))
+    assert main(["detect", str(img), "--model", str(model), "--threshold", "0.95"]) == 0
+    assert json.loads(capsys.readouterr().out)["detections"] == []
+
+
+def test_detect_missing_model_or_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["detect", str(tmp_path), "--model", str(tmp_path / "none.onnx")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_detect_missing_input(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["detect", str(tmp_path / "nothing"), "--model", str(model)]) == 2
+    assert "no such file" in capsys.readouterr().err
