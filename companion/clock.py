@@ -2,12 +2,20 @@
 
 Every time in the service is seconds on one monotonic clock (`Clock.now_s`), so that frame
 capture times, attitude samples and autopilot times mapped through TIMESYNC can be compared.
+`TimeSync` does that mapping (offset and drift, fitted to TIMESYNC round trips).
+
+Exceptions::
+
+    TimeSyncUnavailable (LookupError)   no remote time can be mapped yet
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from typing import Protocol
+
+import numpy as np
 
 
 class Clock(Protocol):
@@ -45,3 +53,182 @@ class ManualClock:
         if t_s < self._now_s:
             raise ValueError(f"a monotonic clock cannot go back ({t_s} < {self._now_s})")
         self._now_s = float(t_s)
+
+
+class TimeSyncUnavailable(LookupError):
+    """No remote time can be mapped yet: no TIMESYNC round trip and no stamped message."""
+
+
+class TimeSync:
+    """Maps a remote clock (an autopilot's time since boot) onto the companion clock.
+
+    The model is `t_remote = t_local + offset_s + drift * (t_local - t_ref_s)`: an offset and
+    a linear drift, fitted to TIMESYNC round trips. Each round trip gives the remote time at
+    (about) the midpoint of the local send and receive times; its error is half the
+    asymmetry of the two legs, at most half the round-trip time. So the fit uses the
+    round trips with the shortest round-trip times in its window (`best_fraction` of them),
+    rejects outliers by their residual (median absolute deviation), and fits the drift once
+    the window spans `min_drift_span_s`.
+
+    Until a round trip arrives, `add_one_way` observations (a remote stamp and the local
+    arrival time of the message that carried it) bound the offset from one side: the
+    least-delayed message gives the tightest bound, which is used as the estimate.
+
+    A pure algorithm: it never reads a clock; every time comes from the caller, in seconds.
+    """
+
+    def __init__(
+        self,
+        *,
+        window_s: float = 30.0,
+        max_samples: int = 300,
+        best_fraction: float = 0.5,
+        min_drift_span_s: float = 2.0,
+        max_drift_ppm: float = 1000.0,
+        jump_s: float = 0.5,
+    ) -> None:
+        if not 0 < best_fraction <= 1:
+            raise ValueError(f"best_fraction must be in (0, 1], got {best_fraction}")
+        self.window_s = window_s
+        self.max_samples = max_samples
+        self.best_fraction = best_fraction
+        self.min_drift_span_s = min_drift_span_s
+        self.max_drift = max_drift_ppm * 1e-6
+        self.jump_s = jump_s
+        self.rejected = 0
+        self.resets = 0
+        self.reset()
+        self.resets = 0
+
+    def reset(self) -> None:
+        """Forgets everything (the remote rebooted, or the link changed)."""
+        self._rt: list[tuple[float, float, float]] = []  # (t_mid_local, offset, rtt)
+        self._ow: deque[tuple[float, float]] = deque()  # (t_arrival, remote - arrival)
+        self._fit: tuple[float, float, float] | None = None  # (t_ref, offset, drift)
+        self._residual_s = float("nan")
+        self._jumps = 0
+        self.resets += 1
+
+    @property
+    def synced(self) -> bool:
+        """True once the mapping comes from TIMESYNC round trips (not one-way bounds)."""
+        return self._fit is not None
+
+    @property
+    def round_trips(self) -> int:
+        """Round trips in the current window."""
+        return len(self._rt)
+
+    @property
+    def offset_s(self) -> float | None:
+        """remote - local at the newest round trip (or the one-way estimate), or None."""
+        if self._fit is not None:
+            t_ref, offset, drift = self._fit
+            t_last = self._rt[-1][0]
+            return offset + drift * (t_last - t_ref)
+        if self._ow:
+            return self._ow[0][1]
+        return None
+
+    @property
+    def drift_ppm(self) -> float:
+        """The fitted drift of the remote clock against ours, parts per million."""
+        return 0.0 if self._fit is None else self._fit[2] * 1e6
+
+    @property
+    def residual_s(self) -> float:
+        """Robust spread (MAD-based sigma) of the used round trips about the fit, seconds."""
+        return self._residual_s
+
+    def add_round_trip(
+        self, t_send_local_s: float, t_remote_s: float, t_recv_local_s: float
+    ) -> bool:
+        """One TIMESYNC exchange: sent at `t_send_local_s`, the remote stamped it
+        `t_remote_s`, the answer came back at `t_recv_local_s`. Returns False if rejected."""
+        rtt = t_recv_local_s - t_send_local_s
+        if not (rtt >= 0 and np.isfinite(t_remote_s)):
+            self.rejected += 1
+            return False
+        t_mid = 0.5 * (t_send_local_s + t_recv_local_s)
+        offset = t_remote_s - t_mid
+        if self._fit is not None and abs(offset - self._predict_offset(t_mid)) > self.jump_s:
+            # Far off the fit: an outlier, or the remote clock restarted. Three in a row
+            # (with nothing good between) means it restarted.
+            self._jumps += 1
+            self.rejected += 1
+            if self._jumps < 3:
+                return False
+            self.reset()
+        self._jumps = 0
+        self._rt.append((t_mid, offset, rtt))
+        newest = self._rt[-1][0]
+        while self._rt and (newest - self._rt[0][0] > self.window_s):
+            self._rt.pop(0)
+        del self._rt[: max(0, len(self._rt) - self.max_samples)]
+        self._refit()
+        return True
+
+    def add_one_way(self, t_remote_s: float, t_arrival_local_s: float) -> None:
+        """A remote stamp and the local arrival time of the message carrying it."""
+        offset = t_remote_s - t_arrival_local_s
+        ow = self._ow
+        if ow and offset < ow[0][1] - 10 * self.jump_s:
+            ow.clear()  # the remote clock restarted
+        while ow and t_arrival_local_s - ow[0][0] > min(self.window_s, 10.0):
+            ow.popleft()
+        # A monotone queue: offsets decrease from the front, so the front is the maximum.
+        while ow and ow[-1][1] <= offset:
+            ow.pop()
+        ow.append((t_arrival_local_s, offset))
+
+    def _predict_offset(self, t_local_s: float) -> float:
+        assert self._fit is not None
+        t_ref, offset, drift = self._fit
+        return offset + drift * (t_local_s - t_ref)
+
+    def _refit(self) -> None:
+        data = np.asarray(self._rt, dtype=np.float64)
+        t, off, rtt = data[:, 0], data[:, 1], data[:, 2]
+        keep = max(3, int(np.ceil(self.best_fraction * len(rtt))))
+        idx = np.argsort(rtt, kind="stable")[:keep]
+        t, off = t[idx], off[idx]
+        t_ref = float(t.max())
+        fit = self._line(t, off, t_ref)
+        for _ in range(2):
+            resid = off - (fit[0] + fit[1] * (t - t_ref))
+            mad = float(np.median(np.abs(resid - np.median(resid))))
+            sigma = max(1.4826 * mad, 1e-5)
+            good = np.abs(resid) <= 3.0 * sigma
+            if good.sum() < 2 or good.all():
+                break
+            t, off = t[good], off[good]
+            fit = self._line(t, off, t_ref)
+        resid = off - (fit[0] + fit[1] * (t - t_ref))
+        self._residual_s = float(1.4826 * np.median(np.abs(resid - np.median(resid))))
+        self._fit = (t_ref, fit[0], fit[1])
+
+    def _line(self, t: np.ndarray, off: np.ndarray, t_ref: float) -> tuple[float, float]:
+        if len(t) < 3 or float(t.max() - t.min()) < self.min_drift_span_s:
+            return float(np.median(off)), 0.0
+        x = t - t_ref
+        slope, intercept = np.polyfit(x, off, 1)
+        slope = float(np.clip(slope, -self.max_drift, self.max_drift))
+        intercept = float(np.mean(off - slope * x))
+        return intercept, slope
+
+    def to_local(self, t_remote_s: float) -> float:
+        """The companion-clock time of remote time `t_remote_s`."""
+        if self._fit is not None:
+            t_ref, offset, drift = self._fit
+            return (t_remote_s - offset + drift * t_ref) / (1.0 + drift)
+        if self._ow:
+            return t_remote_s - self._ow[0][1]
+        raise TimeSyncUnavailable("no TIMESYNC round trip and no stamped message yet")
+
+    def to_remote(self, t_local_s: float) -> float:
+        """The remote time at companion-clock time `t_local_s`."""
+        if self._fit is not None:
+            return t_local_s + self._predict_offset(t_local_s)
+        if self._ow:
+            return t_local_s + self._ow[0][1]
+        raise TimeSyncUnavailable("no TIMESYNC round trip and no stamped message yet")

@@ -206,19 +206,30 @@ class AttitudeConfig(_Section):
 
 
 class AutopilotConfig(_Section):
-    """The MAVLink link to the autopilot."""
+    """The MAVLink link to the autopilot (see README, "Autopilot link")."""
 
     url: str = "udpin:127.0.0.1:14550"
-    """pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a
-    serial device such as /dev/ttyAMA0."""
+    """pymavlink-style connection string: udpin:HOST:PORT (listen), udpout:HOST:PORT (send
+    to), tcp:HOST:PORT, or a serial device such as /dev/ttyAMA0 (with `baud`)."""
     baud: int = Field(921600, gt=0)
     flavour: Literal["auto", "ardupilot", "px4"] = "auto"
+    """auto: from the autopilot field of its HEARTBEAT."""
     backend: Literal["pymavlink", "mavsdk"] = "pymavlink"
+    system_id: int = Field(1, ge=1, le=255)
+    """Our MAVLink system id: an onboard computer shares its vehicle's (usually 1)."""
     component_id: int = Field(191, ge=1, le=255)
     """Our MAVLink component id; 191 is MAV_COMP_ID_ONBOARD_COMPUTER."""
+    target_system: int | None = Field(None, ge=1, le=255)
+    """Only accept the autopilot with this system id; unset: the first one heard."""
     heartbeat_timeout_s: float = Field(3.0, gt=0)
+    """No HEARTBEAT for this long: the link is lost and targets stop until it returns."""
     attitude_rate_hz: float = Field(50.0, gt=0, le=1000)
+    """ATTITUDE_QUATERNION (or ATTITUDE) rate asked with SET_MESSAGE_INTERVAL."""
+    position_rate_hz: float = Field(30.0, gt=0, le=1000)
+    """LOCAL_POSITION_NED rate asked with SET_MESSAGE_INTERVAL (PX4 targets need it)."""
     signing_key_file: Path | None = None
+    """MAVLink 2 signing key (32 raw bytes, 64 hex digits, or a passphrase whose SHA-256 is
+    the key); set: outgoing frames are signed, unsigned or badly signed input is dropped."""
     landing_target_frame: Literal["body_frd", "local_frd"] = "body_frd"
     """ArduPilot only: the frame LANDING_TARGET is sent in. PX4 always gets local NED."""
     target_num: int = Field(0, ge=0, le=255)

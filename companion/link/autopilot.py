@@ -1,0 +1,810 @@
+"""ArduPilot and PX4 specifics: attitude and position in, LANDING_TARGET out, parameters.
+
+`Autopilot` is the interface the service uses; `MavlinkAutopilot` implements it over
+`MavlinkConnection` (the MAVSDK backend would be a second implementation). It:
+
+- asks for the streams it needs with MAV_CMD_SET_MESSAGE_INTERVAL (ATTITUDE_QUATERNION, or
+  ATTITUDE where that is refused, at `attitude_rate_hz`; LOCAL_POSITION_NED; DISTANCE_SENSOR
+  where the vehicle has one), retrying and warning plainly when the autopilot refuses;
+- puts each attitude and position sample into an `AttitudeBuffer` / `PositionBuffer` at the
+  time the autopilot measured it, on the companion clock (its `time_boot_ms` mapped through
+  TIMESYNC), never at its arrival time;
+- encodes LANDING_TARGET the way each autopilot reads it (DESIGN.md, "LANDING_TARGET, as the
+  autopilots actually read it"):
+
+  ArduPilot: `MAV_FRAME_BODY_FRD` (or `MAV_FRAME_LOCAL_FRD`), `position_valid=1`, x/y/z the
+  pad in that frame at the frame's capture time, `distance` = |(x, y, z)|, and angle_x /
+  angle_y in ArduPilot's own convention (it rebuilds the line of sight as
+  normalise(-tan(angle_y), tan(angle_x), 1)), so angle_x = atan2(y, z) and
+  angle_y = atan2(-x, z).
+
+  PX4: `MAV_FRAME_LOCAL_NED`, `position_valid=1`, x/y/z the pad's absolute position in the
+  EKF frame (the vehicle's LOCAL_POSITION_NED at capture time plus the relative vector),
+  `time_usec` the capture time in the autopilot's clock (through TIMESYNC).
+
+- reads and checks the precision-landing parameters (`check_precland_params`).
+
+Exceptions::
+
+    LinkError (companion.link.mavlink)
+     └─ AutopilotError
+         ├─ TargetNotSent      no attitude/position at the capture time, or the link is down
+         └─ ParamError         a parameter could not be read or set (name, reason)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import struct
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.transform import Rotation
+
+from companion.clock import TimeSyncUnavailable
+from companion.config import AutopilotConfig
+from companion.estimation.attitude import (
+    AttitudeBuffer,
+    OutOfOrderSample,
+    PositionBuffer,
+    PositionSample,
+    SampleUnavailable,
+)
+from companion.estimation.frames import euler_zyx, ned_to_body_frd, ned_to_local_frd
+from companion.link.mavlink import (
+    CommandDenied,
+    CommandFailed,
+    Flavour,
+    LinkError,
+    LinkNotReady,
+    LinkState,
+    MavlinkConnection,
+    Message,
+    dialect,
+    load_signing_key,
+)
+from companion.messages import AttitudeSample
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class AutopilotError(LinkError):
+    """Base of the autopilot layer's own errors."""
+
+
+class TargetNotSent(AutopilotError):
+    """A landing target could not be sent; `reason` says why."""
+
+    def __init__(self, t_capture_s: float, reason: str) -> None:
+        self.t_capture_s = t_capture_s
+        self.reason = reason
+        super().__init__(f"landing target at t={t_capture_s:.6f} s not sent: {reason}")
+
+
+class ParamError(AutopilotError):
+    """A parameter could not be read or set."""
+
+    def __init__(self, name: str, reason: str) -> None:
+        self.name = name
+        self.reason = reason
+        super().__init__(f"parameter {name}: {reason}")
+
+
+# ---------------------------------------------------------------------- encoding (pure)
+
+
+@dataclass(frozen=True, slots=True)
+class LandingTargetFields:
+    """The LANDING_TARGET fields, before framing."""
+
+    time_usec: int
+    target_num: int
+    frame: int
+    angle_x: float
+    angle_y: float
+    distance: float
+    x: float
+    y: float
+    z: float
+    position_valid: int = 1
+    type: int = dialect.LANDING_TARGET_TYPE_VISION_OTHER
+
+    def message(self) -> Message:
+        return dialect.MAVLink_landing_target_message(
+            self.time_usec,
+            self.target_num,
+            self.frame,
+            self.angle_x,
+            self.angle_y,
+            self.distance,
+            0.0,
+            0.0,
+            self.x,
+            self.y,
+            self.z,
+            [1.0, 0.0, 0.0, 0.0],
+            self.type,
+            self.position_valid,
+        )
+
+
+def ardupilot_angles(p_frd_m: npt.ArrayLike) -> tuple[float, float]:
+    """(angle_x, angle_y) in ArduPilot's convention for a target at `p_frd_m` (x forward,
+    y right, z down): its line of sight normalise(-tan(angle_y), tan(angle_x), 1) points at
+    the target. Needs z > 0 (the target below the vehicle)."""
+    x, y, z = (float(v) for v in np.asarray(p_frd_m, dtype=np.float64))
+    return math.atan2(y, z), math.atan2(-x, z)
+
+
+def encode_ardupilot(
+    p_frame_m: npt.ArrayLike,
+    *,
+    frame: int = dialect.MAV_FRAME_BODY_FRD,
+    time_usec: int = 0,
+    target_num: int = 0,
+) -> LandingTargetFields:
+    """LANDING_TARGET for ArduPilot: the pad at `p_frame_m` in body FRD (or local FRD)."""
+    if frame not in (dialect.MAV_FRAME_BODY_FRD, dialect.MAV_FRAME_LOCAL_FRD):
+        raise ValueError(f"ArduPilot accepts only BODY_FRD or LOCAL_FRD, not frame {frame}")
+    p = np.asarray(p_frame_m, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"target must be 3 finite numbers, got {p_frame_m!r}")
+    distance = float(np.linalg.norm(p))
+    angle_x, angle_y = ardupilot_angles(p)
+    return LandingTargetFields(
+        time_usec=max(0, int(time_usec)),
+        target_num=target_num,
+        frame=frame,
+        angle_x=angle_x,
+        angle_y=angle_y,
+        distance=distance,
+        x=float(p[0]),
+        y=float(p[1]),
+        z=float(p[2]),
+    )
+
+
+def encode_px4(
+    p_target_ned_m: npt.ArrayLike,
+    p_rel_ned_m: npt.ArrayLike,
+    *,
+    time_usec: int,
+    target_num: int = 0,
+) -> LandingTargetFields:
+    """LANDING_TARGET for PX4: the pad's absolute EKF-frame position `p_target_ned_m`
+    (`p_rel_ned_m`, vehicle to pad, fills distance and angles for logs)."""
+    p = np.asarray(p_target_ned_m, dtype=np.float64)
+    rel = np.asarray(p_rel_ned_m, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(rel)):
+        raise ValueError("target must be finite 3-vectors")
+    return LandingTargetFields(
+        time_usec=max(0, int(time_usec)),
+        target_num=target_num,
+        frame=dialect.MAV_FRAME_LOCAL_NED,
+        angle_x=0.0,
+        angle_y=0.0,
+        distance=float(np.linalg.norm(rel)),
+        x=float(p[0]),
+        y=float(p[1]),
+        z=float(p[2]),
+    )
+
+
+# ---------------------------------------------------------------------- parameters (pure)
+
+_INT_PARAM_TYPES = frozenset(
+    {
+        dialect.MAV_PARAM_TYPE_INT8,
+        dialect.MAV_PARAM_TYPE_UINT8,
+        dialect.MAV_PARAM_TYPE_INT16,
+        dialect.MAV_PARAM_TYPE_UINT16,
+        dialect.MAV_PARAM_TYPE_INT32,
+        dialect.MAV_PARAM_TYPE_UINT32,
+    }
+)
+
+ARDUPILOT_PRECLAND_PARAMS = ("PLND_ENABLED", "PLND_TYPE", "PLND_LAG", "PLND_EST_TYPE")
+PX4_PRECLAND_PARAMS = (
+    "PLD_BTOUT",
+    "PLD_HACC_RAD",
+    "PLD_FAPPR_ALT",
+    "PLD_SRCH_ALT",
+    "PLD_SRCH_TOUT",
+    "PLD_MAX_SRCH",
+)
+#: ArduPilot makes its precision-landing backend at boot: changing these needs a reboot.
+REBOOT_PARAMS = frozenset({"PLND_ENABLED", "PLND_TYPE"})
+
+
+@dataclass(frozen=True, slots=True)
+class ParamFinding:
+    """One checked parameter: its value, what we want, and what is wrong (if anything)."""
+
+    name: str
+    value: float | None
+    ok: bool
+    message: str
+    wanted: float | None = None
+    needs_reboot: bool = False
+
+
+def check_precland_params(
+    flavour: Flavour,
+    params: dict[str, float | None],
+    *,
+    measured_latency_s: float | None = None,
+    target_rate_hz: float = 20.0,
+) -> list[ParamFinding]:
+    """What is right and wrong with the precision-landing parameters, in plain words.
+    `params` maps each name to its value (None: the autopilot did not answer)."""
+    out: list[ParamFinding] = []
+
+    def missing(name: str) -> ParamFinding:
+        return ParamFinding(name, None, False, "not answered: this firmware may lack it")
+
+    if flavour is Flavour.ARDUPILOT:
+        v = params.get("PLND_ENABLED")
+        if v is None:
+            out.append(missing("PLND_ENABLED"))
+        elif int(v) != 1:
+            out.append(
+                ParamFinding(
+                    "PLND_ENABLED",
+                    v,
+                    False,
+                    "precision landing is off: set 1, then reboot (the backend is made at boot)",
+                    1.0,
+                    True,
+                )
+            )
+        else:
+            out.append(ParamFinding("PLND_ENABLED", v, True, "precision landing on"))
+        v = params.get("PLND_TYPE")
+        if v is None:
+            out.append(missing("PLND_TYPE"))
+        elif int(v) != 1:
+            out.append(
+                ParamFinding(
+                    "PLND_TYPE",
+                    v,
+                    False,
+                    f"type {int(v)} does not read LANDING_TARGET from a companion: set 1 "
+                    "(MAVLink), then reboot",
+                    1.0,
+                    True,
+                )
+            )
+        else:
+            out.append(ParamFinding("PLND_TYPE", v, True, "MAVLink (companion) targets"))
+        v = params.get("PLND_LAG")
+        if v is None:
+            out.append(missing("PLND_LAG"))
+        elif measured_latency_s is not None:
+            want = round(min(0.25, max(0.02, measured_latency_s)), 3)
+            if abs(v - want) > 0.01:
+                out.append(
+                    ParamFinding(
+                        "PLND_LAG",
+                        v,
+                        False,
+                        f"{v:.3f} s, but the measured capture-to-send latency is "
+                        f"{measured_latency_s:.3f} s: set {want:.3f} (ArduPilot ignores "
+                        "time_usec and uses this fixed lag)",
+                        want,
+                    )
+                )
+            else:
+                out.append(ParamFinding("PLND_LAG", v, True, "matches the measured latency"))
+        else:
+            out.append(
+                ParamFinding("PLND_LAG", v, True, f"{v:.3f} s (no latency measured yet to compare)")
+            )
+        v = params.get("PLND_EST_TYPE")
+        if v is None:
+            out.append(missing("PLND_EST_TYPE"))
+        elif int(v) == 1:
+            out.append(ParamFinding("PLND_EST_TYPE", v, True, "Kalman filter"))
+        else:
+            out.append(
+                ParamFinding(
+                    "PLND_EST_TYPE",
+                    v,
+                    False,
+                    "raw sensor: every noisy fix moves the target; 1 (Kalman filter) is "
+                    "recommended",
+                    1.0,
+                )
+            )
+        return out
+    if flavour is Flavour.PX4:
+        interval_s = 1.0 / target_rate_hz
+        v = params.get("PLD_BTOUT")
+        if v is None:
+            out.append(missing("PLD_BTOUT"))
+        elif v < 5 * interval_s:
+            out.append(
+                ParamFinding(
+                    "PLD_BTOUT",
+                    v,
+                    False,
+                    f"target timeout {v:.2f} s is under five target intervals at "
+                    f"{target_rate_hz:.0f} Hz: one dropped frame would lose the target",
+                    max(1.0, 5 * interval_s),
+                )
+            )
+        else:
+            out.append(ParamFinding("PLD_BTOUT", v, True, f"target lost after {v:.1f} s"))
+        v = params.get("PLD_HACC_RAD")
+        if v is None:
+            out.append(missing("PLD_HACC_RAD"))
+        elif v <= 0:
+            out.append(
+                ParamFinding("PLD_HACC_RAD", v, False, "0: it would never start descending", 0.2)
+            )
+        else:
+            out.append(ParamFinding("PLD_HACC_RAD", v, True, f"descends within {v:.2f} m"))
+        for name, what in (
+            ("PLD_FAPPR_ALT", "final approach below {v:.2f} m"),
+            ("PLD_SRCH_ALT", "searches at {v:.1f} m"),
+            ("PLD_SRCH_TOUT", "searches for {v:.1f} s"),
+            ("PLD_MAX_SRCH", "{v:.0f} search attempts"),
+        ):
+            v = params.get(name)
+            out.append(
+                missing(name) if v is None else ParamFinding(name, v, True, what.format(v=v))
+            )
+        return out
+    return [ParamFinding("(autopilot)", None, False, "neither ArduPilot nor PX4: nothing checked")]
+
+
+def decode_param_value(flavour: Flavour, value: float, param_type: int) -> float:
+    """A PARAM_VALUE's number: PX4 sends integers bytewise in the float field."""
+    if flavour is Flavour.PX4 and param_type in _INT_PARAM_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+def encode_param_value(flavour: Flavour, value: float, param_type: int) -> float:
+    """The float to put in PARAM_SET (the inverse of `decode_param_value`)."""
+    if flavour is Flavour.PX4 and param_type in _INT_PARAM_TYPES:
+        return float(struct.unpack("<f", struct.pack("<i", round(value)))[0])
+    return float(value)
+
+
+# ---------------------------------------------------------------------- interface
+
+
+@dataclass(frozen=True, slots=True)
+class TargetObservation:
+    """Where the pad was at a frame's capture time, seen from the vehicle.
+
+    `p_rel_ned_m`: vehicle reference point to pad centre, NED axes, metres. `p_rel_frd_m`:
+    the same in body FRD axes, if the caller has it (else it is rotated here with the
+    attitude at `t_capture_s`)."""
+
+    t_capture_s: float
+    p_rel_ned_m: FloatArray
+    p_rel_frd_m: FloatArray | None = None
+
+
+@dataclass(slots=True)
+class AutopilotHealth:
+    """What the autopilot layer has done: counters and the streams it got."""
+
+    targets_sent: int = 0
+    targets_not_sent: dict[str, int] = field(default_factory=dict)
+    attitude_samples: int = 0
+    position_samples: int = 0
+    samples_out_of_order: int = 0
+    stream_requests: dict[str, str] = field(default_factory=dict)
+    statustexts: list[str] = field(default_factory=list)
+
+
+class Autopilot(Protocol):
+    """The autopilot as the service sees it (pymavlink and MAVSDK backends)."""
+
+    attitude: AttitudeBuffer
+    position: PositionBuffer
+    health: AutopilotHealth
+
+    @property
+    def flavour(self) -> Flavour | None: ...
+
+    @property
+    def link_state(self) -> LinkState: ...
+
+    async def __aenter__(self) -> Autopilot: ...
+
+    async def __aexit__(self, *exc_info: object) -> None: ...
+
+    async def wait_ready(self, timeout_s: float | None = None) -> Flavour: ...
+
+    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields: ...
+
+    async def read_params(
+        self, names: Sequence[str], timeout_s: float = 1.0
+    ) -> dict[str, float | None]: ...
+
+    async def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> float: ...
+
+    async def reboot(self) -> None: ...
+
+
+# ---------------------------------------------------------------------- pymavlink backend
+
+
+class MavlinkAutopilot:
+    """`Autopilot` over `MavlinkConnection`. An async context manager owning its tasks."""
+
+    def __init__(
+        self,
+        connection: MavlinkConnection,
+        *,
+        flavour: Literal["auto", "ardupilot", "px4"] = "auto",
+        attitude_rate_hz: float = 50.0,
+        position_rate_hz: float = 30.0,
+        landing_target_frame: Literal["body_frd", "local_frd"] = "body_frd",
+        target_num: int = 0,
+        buffer_capacity: int = 2048,
+        max_gap_s: float = 0.1,
+        request_retries: int = 3,
+        request_timeout_s: float = 0.5,
+    ) -> None:
+        self.link = connection
+        self._flavour_setting = flavour
+        self.attitude_rate_hz = attitude_rate_hz
+        self.position_rate_hz = position_rate_hz
+        self.frame = (
+            dialect.MAV_FRAME_BODY_FRD
+            if landing_target_frame == "body_frd"
+            else dialect.MAV_FRAME_LOCAL_FRD
+        )
+        self.target_num = target_num
+        self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
+        self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
+        self.health = AutopilotHealth()
+        self.request_retries = request_retries
+        self.request_timeout_s = request_timeout_s
+        self._have_quaternion = False
+        self._tasks: list[asyncio.Task[None]] = []
+        self._tg: asyncio.TaskGroup | None = None
+        self._streams_requested = asyncio.Event()
+        self._param_types: dict[str, int] = {}
+
+    @classmethod
+    def from_config(
+        cls, config: AutopilotConfig, *, buffer_capacity: int = 2048, max_gap_s: float = 0.1
+    ) -> MavlinkAutopilot:
+        """An autopilot for the `[autopilot]` settings (not yet entered)."""
+        key = load_signing_key(config.signing_key_file) if config.signing_key_file else None
+        conn = MavlinkConnection(
+            config.url,
+            baud=config.baud,
+            system_id=config.system_id,
+            component_id=config.component_id,
+            target_system=config.target_system,
+            heartbeat_timeout_s=config.heartbeat_timeout_s,
+            signing_key=key,
+        )
+        return cls(
+            conn,
+            flavour=config.flavour,
+            attitude_rate_hz=config.attitude_rate_hz,
+            position_rate_hz=config.position_rate_hz,
+            landing_target_frame=config.landing_target_frame,
+            target_num=config.target_num,
+            buffer_capacity=buffer_capacity,
+            max_gap_s=max_gap_s,
+        )
+
+    # ---- lifecycle
+
+    async def __aenter__(self) -> MavlinkAutopilot:
+        await self.link.__aenter__()
+        try:
+            self._samples = self.link.subscribe(
+                ["ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "STATUSTEXT"],
+                maxsize=1024,
+            )
+            self._tg = asyncio.TaskGroup()
+            await self._tg.__aenter__()
+            self._tasks.append(self._tg.create_task(self._consume(), name="autopilot-samples"))
+            self._tasks.append(self._tg.create_task(self._streams(), name="autopilot-streams"))
+        except BaseException:
+            await self.link.__aexit__(None, None, None)
+            raise
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        try:
+            if self._tg is not None:
+                for task in self._tasks:
+                    task.cancel()
+                await self._tg.__aexit__(None, None, None)
+                self._tg = None
+        finally:
+            await self.link.__aexit__(None, None, None)
+
+    @property
+    def flavour(self) -> Flavour | None:
+        if self._flavour_setting == "ardupilot":
+            return Flavour.ARDUPILOT
+        if self._flavour_setting == "px4":
+            return Flavour.PX4
+        return self.link.vehicle.flavour if self.link.vehicle is not None else None
+
+    @property
+    def link_state(self) -> LinkState:
+        return self.link.state
+
+    async def wait_ready(self, timeout_s: float | None = None) -> Flavour:
+        """Waits for the autopilot and for the stream requests to have been answered."""
+        async with asyncio.timeout(timeout_s):
+            await self.link.wait_connected()
+            await self._streams_requested.wait()
+        flavour = self.flavour
+        assert flavour is not None
+        return flavour
+
+    # ---- streams
+
+    async def _streams(self) -> None:
+        while True:
+            await self.link.wait_connected()
+            self._streams_requested.clear()
+            await self._request_streams()
+            self._streams_requested.set()
+            # Ask again after every reconnect (a rebooted autopilot forgets the intervals).
+            lost = asyncio.Event()
+
+            def on_change(state: LinkState, lost: asyncio.Event = lost) -> None:
+                if state is not LinkState.CONNECTED:
+                    lost.set()
+
+            self.link.on_state_change(on_change)
+            await lost.wait()
+            self.link.remove_state_listener(on_change)
+
+    async def _set_interval(self, msg_id: int, rate_hz: float) -> bool:
+        name = dialect.mavlink_map[msg_id].msgname if msg_id in dialect.mavlink_map else msg_id
+        try:
+            await self.link.command_long(
+                dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+                (float(msg_id), 1e6 / rate_hz),
+                tries=self.request_retries,
+                timeout_s=self.request_timeout_s,
+            )
+        except CommandDenied as exc:
+            self.health.stream_requests[str(name)] = f"refused ({exc.result})"
+            return False
+        except CommandFailed as exc:
+            self.health.stream_requests[str(name)] = "no answer"
+            log.warning("%s: %s", name, exc)
+            return False
+        except LinkNotReady:
+            return False
+        self.health.stream_requests[str(name)] = f"{rate_hz:g} Hz"
+        return True
+
+    async def _request_streams(self) -> None:
+        attq = await self._set_interval(
+            dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.attitude_rate_hz
+        )
+        if not attq:
+            att = await self._set_interval(dialect.MAVLINK_MSG_ID_ATTITUDE, self.attitude_rate_hz)
+            if not att:
+                log.warning(
+                    "the autopilot refused both ATTITUDE_QUATERNION and ATTITUDE at %g Hz: "
+                    "attitude will come only at its default rate, if at all; set its stream "
+                    "rates (ArduPilot SRn_EXTRA1, PX4 MAV_n_MODE onboard)",
+                    self.attitude_rate_hz,
+                )
+            else:
+                log.info("ATTITUDE_QUATERNION refused; using ATTITUDE")
+        if not await self._set_interval(
+            dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.position_rate_hz
+        ):
+            log.warning(
+                "the autopilot refused LOCAL_POSITION_NED at %g Hz%s",
+                self.position_rate_hz,
+                ": PX4 targets need it" if self.flavour is Flavour.PX4 else "",
+            )
+        if not await self._set_interval(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10.0):
+            log.info("no DISTANCE_SENSOR stream (no rangefinder, or refused)")
+
+    # ---- samples
+
+    async def _consume(self) -> None:
+        async for rx in self._samples:
+            try:
+                self._on_sample(rx.msg)
+            except (ValueError, TimeSyncUnavailable) as exc:
+                log.debug("sample dropped: %s", exc)
+
+    def _stamp(self, time_boot_ms: int) -> float:
+        return self.link.to_local_time(time_boot_ms * 1e-3)
+
+    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> None:
+        try:
+            buffer.push(sample)
+        except OutOfOrderSample:
+            last = buffer.last_s
+            if last is not None and sample.t_s < last - 1.0:
+                buffer.clear()  # the autopilot rebooted: its old samples mean nothing now
+                buffer.push(sample)
+            else:
+                self.health.samples_out_of_order += 1
+
+    def _on_sample(self, msg: Message) -> None:
+        kind = msg.get_type()
+        if kind == "ATTITUDE_QUATERNION":
+            self._have_quaternion = True
+            q = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
+            self._push(self.attitude, AttitudeSample(self._stamp(msg.time_boot_ms), q))
+            self.health.attitude_samples += 1
+        elif kind == "ATTITUDE" and not self._have_quaternion:
+            rot = Rotation.from_euler("ZYX", [msg.yaw, msg.pitch, msg.roll])
+            w, x, y, z = (float(v) for v in rot.as_quat(canonical=True, scalar_first=True))
+            self._push(self.attitude, AttitudeSample(self._stamp(msg.time_boot_ms), (w, x, y, z)))
+            self.health.attitude_samples += 1
+        elif kind == "LOCAL_POSITION_NED":
+            sample = PositionSample(
+                self._stamp(msg.time_boot_ms),
+                (float(msg.x), float(msg.y), float(msg.z)),
+                (float(msg.vx), float(msg.vy), float(msg.vz)),
+            )
+            self._push(self.position, sample)
+            self.health.position_samples += 1
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            self.health.statustexts.append(text)
+            del self.health.statustexts[:-50]
+            log.info("autopilot says: %s", text)
+
+    # ---- landing targets
+
+    def _not_sent(self, obs: TargetObservation, key: str, reason: str) -> TargetNotSent:
+        self.health.targets_not_sent[key] = self.health.targets_not_sent.get(key, 0) + 1
+        return TargetNotSent(obs.t_capture_s, reason)
+
+    def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """The LANDING_TARGET for this observation in the connected autopilot's convention."""
+        flavour = self.flavour
+        rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
+        t = obs.t_capture_s
+        try:
+            time_usec = int(self.link.timesync.to_remote(t) * 1e6)
+        except TimeSyncUnavailable:
+            time_usec = 0
+        try:
+            if flavour is Flavour.PX4:
+                p_vehicle = self.position.at(t)
+                return encode_px4(
+                    p_vehicle + rel_ned, rel_ned, time_usec=time_usec, target_num=self.target_num
+                )
+            if flavour is Flavour.ARDUPILOT:
+                if self.frame == dialect.MAV_FRAME_BODY_FRD:
+                    p = (
+                        np.asarray(obs.p_rel_frd_m, dtype=np.float64)
+                        if obs.p_rel_frd_m is not None
+                        else ned_to_body_frd(rel_ned, self.attitude.at(t))
+                    )
+                else:
+                    yaw, _, _ = euler_zyx(self.attitude.at(t))
+                    p = ned_to_local_frd(rel_ned, yaw)
+                return encode_ardupilot(
+                    p, frame=self.frame, time_usec=time_usec, target_num=self.target_num
+                )
+        except SampleUnavailable as exc:
+            raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
+        raise self._not_sent(obs, "flavour", f"no LANDING_TARGET convention for {flavour}")
+
+    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """Encodes and sends one LANDING_TARGET; raises `TargetNotSent` (link down, no
+        attitude or position at the capture time)."""
+        if self.link.state is not LinkState.CONNECTED:
+            raise self._not_sent(obs, "link", f"link {self.link.state.value}")
+        fields = self.encode_landing_target(obs)
+        try:
+            self.link.send(fields.message(), require_connected=True)
+        except LinkNotReady as exc:
+            raise self._not_sent(obs, "link", str(exc)) from exc
+        self.health.targets_sent += 1
+        return fields
+
+    # ---- parameters
+
+    async def read_params(
+        self, names: Sequence[str], timeout_s: float = 1.0, tries: int = 3
+    ) -> dict[str, float | None]:
+        """Reads parameters by name (PARAM_REQUEST_READ, retried); None where unanswered."""
+        flavour = self.flavour or Flavour.OTHER
+        out: dict[str, float | None] = {n: None for n in names}
+        sub = self.link.subscribe(["PARAM_VALUE"], maxsize=256)
+        try:
+            pending = set(names)
+            for _ in range(tries):
+                if not pending:
+                    break
+                ts, tc = self.link.target
+                for name in sorted(pending):
+                    self.link.send(
+                        dialect.MAVLink_param_request_read_message(ts, tc, name.encode(), -1)
+                    )
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(timeout_s):
+                        while pending:
+                            msg = (await sub.get()).msg
+                            pid = msg.param_id
+                            pname = pid if isinstance(pid, str) else pid.decode(errors="replace")
+                            if pname in pending:
+                                self._param_types[pname] = int(msg.param_type)
+                                out[pname] = decode_param_value(
+                                    flavour, float(msg.param_value), int(msg.param_type)
+                                )
+                                pending.discard(pname)
+        finally:
+            sub.close()
+        return out
+
+    async def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> float:
+        """Sets one parameter (PARAM_SET) and returns the value the autopilot echoes."""
+        flavour = self.flavour or Flavour.OTHER
+        if name not in self._param_types:
+            await self.read_params([name], timeout_s)
+        ptype = self._param_types.get(name)
+        if ptype is None:
+            raise ParamError(name, "the autopilot does not answer for it")
+        sub = self.link.subscribe(["PARAM_VALUE"], maxsize=64)
+        try:
+            for _ in range(3):
+                ts, tc = self.link.target
+                self.link.send(
+                    dialect.MAVLink_param_set_message(
+                        ts, tc, name.encode(), encode_param_value(flavour, value, ptype), ptype
+                    )
+                )
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(timeout_s):
+                        while True:
+                            msg = (await sub.get()).msg
+                            pid = msg.param_id
+                            pname = pid if isinstance(pid, str) else pid.decode(errors="replace")
+                            if pname == name:
+                                got = decode_param_value(
+                                    flavour, float(msg.param_value), int(msg.param_type)
+                                )
+                                if abs(got - value) > 1e-6 * max(1.0, abs(value)):
+                                    raise ParamError(name, f"set {value}, autopilot kept {got}")
+                                return got
+        finally:
+            sub.close()
+        raise ParamError(name, "no PARAM_VALUE came back")
+
+    @property
+    def armed(self) -> bool | None:
+        """Whether the last HEARTBEAT said armed (None before any)."""
+        hb = self.link.last_heartbeat
+        if hb is None:
+            return None
+        return bool(hb.msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    async def reboot(self) -> None:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, only while disarmed (raises `AutopilotError`
+        when armed, `CommandDenied` if the autopilot refuses)."""
+        if self.armed is not False:
+            raise AutopilotError("refusing to reboot the autopilot: it is armed (or unknown)")
+        await self.link.command_long(dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, (1.0,))
+
+
+def landing_target_messages(messages: Iterable[Message]) -> list[Message]:
+    """The LANDING_TARGET messages among `messages` (a helper for logs and tests)."""
+    return [m for m in messages if m.get_type() == "LANDING_TARGET"]

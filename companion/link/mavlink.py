@@ -1,0 +1,1109 @@
+"""Async MAVLink connection over pymavlink: udp/tcp/serial, heartbeat, signing, reconnect.
+
+pymavlink is used only as a codec here (its generated MAVLink 2 dialect: framing, CRC,
+signing); the bytes move through asyncio transports, so the event loop never blocks. The one
+blocking device, a serial port, is read in a worker thread (`run_in_executor`) and handed to
+the loop with `call_soon_threadsafe`. Every transport feeds one bounded queue that counts what
+it drops.
+
+`MavlinkConnection` is an async context manager that owns its tasks (reader, heartbeat,
+watchdog, time sync) in one TaskGroup. It finds the autopilot from its HEARTBEAT (system and
+component id, ArduPilot or PX4 from the `autopilot` field), ignores other systems, declares
+the link lost after `heartbeat_timeout_s` without a heartbeat (and refuses to send targets
+while lost), and picks the vehicle up again by itself when heartbeats return. Bad input
+(garbage, truncated frames, bad CRC, unknown ids, bad signatures, floods) never escapes:
+it is counted in `LinkStats` and logged at a bounded rate.
+
+This is the only module that imports pymavlink; the rest of `link/` and `sim/` use the
+dialect through `dialect` below. `estimation/` and `vision/` never import `link/`.
+
+Exceptions::
+
+    LinkError (Exception)
+     ├─ ConnectionUrlError (+ValueError)  the connection string cannot be understood
+     ├─ TransportError (+OSError)         the transport could not be opened
+     ├─ LinkNotReady                      no autopilot heard yet, or the link is lost
+     ├─ LinkClosed                        used outside its `async with`
+     └─ CommandFailed
+         ├─ CommandDenied                 the autopilot answered COMMAND_ACK with a refusal
+         └─ CommandTimeout                no COMMAND_ACK after every retry
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import os
+import select
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+from companion.clock import Clock, MonotonicClock, TimeSync
+
+__all__ = [
+    "CommandDenied",
+    "CommandFailed",
+    "CommandTimeout",
+    "ConnectionUrlError",
+    "Flavour",
+    "LinkClosed",
+    "LinkError",
+    "LinkNotReady",
+    "LinkState",
+    "LinkStats",
+    "MavlinkCodec",
+    "MavlinkConnection",
+    "Message",
+    "Received",
+    "TransportError",
+    "VehicleIdentity",
+    "dialect",
+    "load_signing_key",
+    "open_transport",
+]
+
+log = logging.getLogger(__name__)
+
+#: a decoded pymavlink message (the dialect's generated classes are untyped)
+Message = Any
+
+_GCS_OR_COMPANION_TYPES = frozenset(
+    {
+        dialect.MAV_TYPE_GCS,
+        dialect.MAV_TYPE_ONBOARD_CONTROLLER,
+        dialect.MAV_TYPE_GIMBAL,
+        dialect.MAV_TYPE_CAMERA,
+        dialect.MAV_TYPE_ADSB,
+    }
+)
+
+
+# --------------------------------------------------------------------------- exceptions
+
+
+class LinkError(Exception):
+    """Base of every error raised by the MAVLink link."""
+
+
+class ConnectionUrlError(LinkError, ValueError):
+    """The connection string cannot be understood."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        self.url = url
+        self.reason = reason
+        super().__init__(f"bad connection string {url!r}: {reason}")
+
+
+class TransportError(LinkError, OSError):
+    """The transport could not be opened."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        self.url = url
+        self.reason = reason
+        super().__init__(f"cannot open {url!r}: {reason}")
+
+
+class LinkNotReady(LinkError):
+    """No autopilot is connected (none heard yet, or its heartbeat was lost)."""
+
+
+class LinkClosed(LinkError):
+    """The connection is not open (never entered, or already left)."""
+
+
+class CommandFailed(LinkError):
+    """A COMMAND_LONG did not succeed."""
+
+    def __init__(self, command: int, message: str) -> None:
+        self.command = command
+        super().__init__(message)
+
+
+class CommandDenied(CommandFailed):
+    """The autopilot answered with a MAV_RESULT other than ACCEPTED (or IN_PROGRESS)."""
+
+    def __init__(self, command: int, result: int) -> None:
+        self.result = result
+        super().__init__(
+            command,
+            f"command {_enum_name('MAV_CMD', command)} refused: {_enum_name('MAV_RESULT', result)}",
+        )
+
+
+class CommandTimeout(CommandFailed):
+    """No COMMAND_ACK came back after every try."""
+
+    def __init__(self, command: int, tries: int) -> None:
+        self.tries = tries
+        super().__init__(
+            command, f"command {_enum_name('MAV_CMD', command)}: no COMMAND_ACK after {tries} tries"
+        )
+
+
+def _enum_name(enum_name: str, value: int) -> str:
+    entry = dialect.enums.get(enum_name, {}).get(value)
+    return f"{entry.name}" if entry is not None else f"{enum_name}({value})"
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class RateLimitedLog:
+    """Logs each kind of event at most once per `interval_s`, saying how many were skipped."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self._log = logger
+        self._interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._skipped: Counter[str] = Counter()
+
+    def warning(self, key: str, now_s: float, msg: str, *args: object) -> None:
+        last = self._last.get(key)
+        if last is not None and now_s - last < self._interval_s:
+            self._skipped[key] += 1
+            return
+        skipped = self._skipped.pop(key, 0)
+        self._last[key] = now_s
+        suffix = f" ({skipped} more like it not logged)" if skipped else ""
+        self._log.warning(msg + suffix, *args)
+
+
+def load_signing_key(path: Path) -> bytes:
+    """A 32-byte MAVLink 2 signing key from a file: 32 raw bytes, or 64 hex digits, or any
+    other text, whose SHA-256 is the key (as MAVProxy's `signing setup PASSPHRASE`)."""
+    import hashlib
+
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise TransportError(str(path), f"cannot read signing key: {exc}") from exc
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("utf-8", errors="replace").strip()
+    if len(text) == 64:
+        with contextlib.suppress(ValueError):
+            return bytes.fromhex(text)
+    if not text:
+        raise TransportError(str(path), "signing key file is empty")
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+# --------------------------------------------------------------------------- codec
+
+
+@dataclass(slots=True)
+class CodecStats:
+    """What the decoder saw that was not a usable message."""
+
+    bad_data: Counter[str] = field(default_factory=Counter)
+    unknown_ids: int = 0
+    parser_errors: int = 0
+
+
+def _bad_data_kind(reason: str) -> str:
+    lowered = reason.lower()
+    if "signature" in lowered:
+        return "bad_signature"
+    if "crc" in lowered:
+        return "bad_crc"
+    if "prefix" in lowered:
+        return "garbage"
+    if "length" in lowered:
+        return "bad_length"
+    return "malformed"
+
+
+class MavlinkCodec:
+    """MAVLink 2 framing for one endpoint: encode with our ids (signed when a key is set),
+    decode bytes into messages. Never raises on bad input; `stats` counts it."""
+
+    def __init__(
+        self,
+        system_id: int,
+        component_id: int,
+        *,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
+        accept_unsigned: bool = False,
+        signing_timestamp: int | None = None,
+    ) -> None:
+        self._mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._mav.robust_parsing = True
+        self.stats = CodecStats()
+        self.system_id = system_id
+        self.component_id = component_id
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(signing_key)}")
+            signing = self._mav.signing
+            signing.secret_key = signing_key
+            signing.link_id = link_id
+            signing.sign_outgoing = True
+            # MAVLink timestamps: 10 us units since 2015-01-01.
+            signing.timestamp = (
+                signing_timestamp
+                if signing_timestamp is not None
+                else int((time.time() - 1420070400) * 100_000)
+            )
+            signing.allow_unsigned_callback = (
+                (lambda _mav, _msgid: True) if accept_unsigned else None
+            )
+
+    @property
+    def signing(self) -> bool:
+        """Whether outgoing frames are signed and incoming ones checked."""
+        return self._mav.signing.secret_key is not None
+
+    @property
+    def signature_counts(self) -> dict[str, int]:
+        """pymavlink's signing counters (good, bad, unsigned accepted, rejected)."""
+        s = self._mav.signing
+        return {
+            "good": s.goodsig_count,
+            "bad": s.badsig_count,
+            "unsigned_accepted": s.unsigned_count,
+            "rejected": s.reject_count,
+        }
+
+    def encode(self, msg: Message) -> bytes:
+        """The frame of `msg` from our ids, with the next sequence number (signed if set)."""
+        buf = bytes(msg.pack(self._mav))
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return buf
+
+    def reset(self) -> None:
+        """Drops a partly received frame (a datagram ended in the middle of one)."""
+        self._mav.buf = bytearray()
+        self._mav.buf_index = 0
+        self._mav.expected_length = dialect.HEADER_LEN_V1 + 2
+
+    def decode(self, data: bytes) -> list[Message]:
+        """Every complete, valid message in `data` (and any bytes held from before)."""
+        try:
+            parsed = self._mav.parse_buffer(data) or []
+        except Exception:  # the codec is third-party: nothing it raises may escape
+            self.stats.parser_errors += 1
+            log.debug("pymavlink parser error", exc_info=True)
+            self.reset()
+            return []
+        out = []
+        for msg in parsed:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.stats.bad_data[_bad_data_kind(str(msg.reason))] += 1
+            elif kind.startswith("UNKNOWN_"):
+                self.stats.unknown_ids += 1
+            else:
+                out.append(msg)
+        return out
+
+
+# --------------------------------------------------------------------------- transports
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """Bytes as they arrived, with where from (a UDP address, else None) and when."""
+
+    data: bytes
+    peer: tuple[str, int] | None
+    t_rx_s: float
+
+
+class Transport(Protocol):
+    """Moves bytes; owned by the connection."""
+
+    description: str
+
+    async def open(self) -> None: ...
+
+    async def recv(self) -> Datagram:
+        """The next chunk of bytes; raises `ConnectionError` if the transport dropped."""
+        ...
+
+    def send(self, data: bytes) -> None:
+        """Best-effort, non-blocking send."""
+        ...
+
+    def set_peer(self, peer: tuple[str, int] | None) -> None:
+        """Where replies go (UDP server only): the autopilot's address."""
+        ...
+
+    @property
+    def datagram_boundaries(self) -> bool:
+        """True where one recv is one packet (UDP): a partial frame at its end is dropped."""
+        ...
+
+    @property
+    def dropped(self) -> int:
+        """Chunks dropped because the receive queue was full."""
+        ...
+
+    async def close(self) -> None: ...
+
+
+class _Inbox:
+    """A bounded queue between a transport's callbacks and the reader; drops the oldest."""
+
+    def __init__(self, maxsize: int) -> None:
+        self.queue: asyncio.Queue[Datagram | BaseException] = asyncio.Queue(maxsize)
+        self.dropped = 0
+
+    def put(self, item: Datagram | BaseException) -> None:
+        if self.queue.full():
+            with contextlib.suppress(asyncio.QueueEmpty):
+                self.queue.get_nowait()
+            self.dropped += 1
+        self.queue.put_nowait(item)
+
+    async def get(self) -> Datagram:
+        item = await self.queue.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, inbox: _Inbox, clock: Clock) -> None:
+        self.inbox = inbox
+        self.clock = clock
+        self.send_errors = 0
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.inbox.put(Datagram(bytes(data), (addr[0], addr[1]), self.clock.now_s()))
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable while the peer is away: expected, not fatal.
+        self.send_errors += 1
+
+
+class UdpTransport:
+    """UDP: `server` binds host:port and replies to the autopilot's address (udpin);
+    otherwise sends to host:port from an ephemeral port (udpout)."""
+
+    def __init__(
+        self, host: str, port: int, *, server: bool, clock: Clock, queue_size: int = 1024
+    ) -> None:
+        self.host, self.port, self.server = host, port, server
+        self.description = f"{'udpin' if server else 'udpout'}:{host}:{port}"
+        self._clock = clock
+        self._inbox = _Inbox(queue_size)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._protocol: _UdpProtocol | None = None
+        self._peer: tuple[str, int] | None = None if server else (host, port)
+        self._last_sender: tuple[str, int] | None = None
+
+    @property
+    def datagram_boundaries(self) -> bool:
+        return True
+
+    @property
+    def dropped(self) -> int:
+        return self._inbox.dropped
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """The bound address (useful after binding port 0)."""
+        if self._transport is None:
+            raise LinkClosed("transport not open")
+        name = self._transport.get_extra_info("sockname")
+        return (str(name[0]), int(name[1]))
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        protocol = _UdpProtocol(self._inbox, self._clock)
+        self._protocol = protocol
+        local = (self.host, self.port) if self.server else ("127.0.0.1", 0)
+        if not self.server and self.host not in ("127.0.0.1", "localhost"):
+            local = ("0.0.0.0", 0)
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: protocol, local_addr=local, family=socket.AF_INET
+            )
+        except OSError as exc:
+            raise TransportError(self.description, str(exc)) from exc
+        self._transport = transport
+
+    async def recv(self) -> Datagram:
+        d = await self._inbox.get()
+        self._last_sender = d.peer
+        return d
+
+    def set_peer(self, peer: tuple[str, int] | None) -> None:
+        if self.server:
+            self._peer = peer
+
+    def send(self, data: bytes) -> None:
+        target = self._peer or (self._last_sender if self.server else None)
+        if self._transport is None or target is None or self._transport.is_closing():
+            return
+        self._transport.sendto(data, target)
+
+    async def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+
+class TcpTransport:
+    """TCP client; `recv` raises `ConnectionError` when the stream ends."""
+
+    def __init__(self, host: str, port: int, *, clock: Clock) -> None:
+        self.host, self.port = host, port
+        self.description = f"tcp:{host}:{port}"
+        self._clock = clock
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+
+    @property
+    def datagram_boundaries(self) -> bool:
+        return False
+
+    @property
+    def dropped(self) -> int:
+        return 0
+
+    async def open(self) -> None:
+        try:
+            self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        except OSError as exc:
+            raise TransportError(self.description, str(exc)) from exc
+
+    async def recv(self) -> Datagram:
+        if self._reader is None:
+            raise ConnectionError("not connected")
+        data = await self._reader.read(4096)
+        if not data:
+            raise ConnectionError("connection closed by peer")
+        return Datagram(data, None, self._clock.now_s())
+
+    def set_peer(self, peer: tuple[str, int] | None) -> None:
+        return None
+
+    def send(self, data: bytes) -> None:
+        if self._writer is not None and not self._writer.is_closing():
+            self._writer.write(data)
+
+    async def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            with contextlib.suppress(OSError):
+                await self._writer.wait_closed()
+            self._writer = self._reader = None
+
+
+class SerialTransport:
+    """A serial device (raw mode, termios) read in a worker thread."""
+
+    def __init__(self, device: str, baud: int, *, clock: Clock, queue_size: int = 1024) -> None:
+        self.device, self.baud = device, baud
+        self.description = f"{device}@{baud}"
+        self._clock = clock
+        self._inbox = _Inbox(queue_size)
+        self._fd: int | None = None
+        self._stop = threading.Event()
+        self._thread_done: asyncio.Future[None] | None = None
+        self._write_lock = threading.Lock()
+
+    @property
+    def datagram_boundaries(self) -> bool:
+        return False
+
+    @property
+    def dropped(self) -> int:
+        return self._inbox.dropped
+
+    async def open(self) -> None:
+        import termios
+        import tty
+
+        speed = getattr(termios, f"B{self.baud}", None)
+        if speed is None:
+            raise TransportError(self.description, f"unsupported baud rate {self.baud}")
+        try:
+            fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            tty.setraw(fd)
+            attrs = termios.tcgetattr(fd)
+            attrs[4] = attrs[5] = speed
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except (OSError, termios.error) as exc:
+            raise TransportError(self.description, str(exc)) from exc
+        self._fd = fd
+        loop = asyncio.get_running_loop()
+        self._stop.clear()
+        self._thread_done = loop.run_in_executor(None, self._read_loop, loop, fd)
+
+    def _read_loop(self, loop: asyncio.AbstractEventLoop, fd: int) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([fd], [], [], 0.2)
+                if not ready:
+                    continue
+                data = os.read(fd, 4096)
+            except OSError as exc:
+                loop.call_soon_threadsafe(self._inbox.put, ConnectionError(str(exc)))
+                return
+            if data:
+                loop.call_soon_threadsafe(
+                    self._inbox.put, Datagram(data, None, self._clock.now_s())
+                )
+
+    async def recv(self) -> Datagram:
+        return await self._inbox.get()
+
+    def set_peer(self, peer: tuple[str, int] | None) -> None:
+        return None
+
+    def send(self, data: bytes) -> None:
+        if self._fd is None:
+            return
+        with self._write_lock, contextlib.suppress(BlockingIOError, InterruptedError):
+            os.write(self._fd, data)
+
+    async def close(self) -> None:
+        self._stop.set()
+        if self._thread_done is not None:
+            await self._thread_done
+            self._thread_done = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def _host_port(url: str, rest: str) -> tuple[str, int]:
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not host:
+        raise ConnectionUrlError(url, "expected HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ConnectionUrlError(url, f"port {port_text!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise ConnectionUrlError(url, f"port {port} out of range")
+    return host, port
+
+
+def open_transport(url: str, *, baud: int = 921600, clock: Clock | None = None) -> Transport:
+    """The transport a pymavlink-style connection string names (not yet opened):
+    `udpin:HOST:PORT`, `udpout:HOST:PORT` (also `udp:` = udpin), `tcp:HOST:PORT`, or a serial
+    device path (`/dev/ttyAMA0`, optionally `/dev/ttyAMA0,57600`)."""
+    clock = clock or MonotonicClock()
+    scheme, sep, rest = url.partition(":")
+    if sep and scheme in ("udpin", "udp", "udpout", "tcp"):
+        host, port = _host_port(url, rest)
+        if scheme == "tcp":
+            return TcpTransport(host, port, clock=clock)
+        return UdpTransport(host, port, server=scheme != "udpout", clock=clock)
+    if url.startswith("/") or url.upper().startswith("COM"):
+        device, _, baud_text = url.partition(",")
+        if baud_text:
+            try:
+                baud = int(baud_text)
+            except ValueError:
+                raise ConnectionUrlError(url, f"baud {baud_text!r} is not a number") from None
+        return SerialTransport(device, baud, clock=clock)
+    raise ConnectionUrlError(url, "expected udpin:, udpout:, tcp: or a serial device path")
+
+
+# --------------------------------------------------------------------------- connection
+
+
+class LinkState(enum.Enum):
+    """Lifecycle of a `MavlinkConnection`."""
+
+    UNOPENED = "unopened"
+    SEARCHING = "searching"  # open, no autopilot heard yet
+    CONNECTED = "connected"
+    LOST = "lost"  # heard before, no heartbeat for heartbeat_timeout_s
+    CLOSED = "closed"
+
+
+class Flavour(enum.Enum):
+    """Which autopilot firmware is on the other end."""
+
+    ARDUPILOT = "ardupilot"
+    PX4 = "px4"
+    OTHER = "other"
+
+    @classmethod
+    def from_heartbeat(cls, autopilot: int) -> Flavour:
+        if autopilot == dialect.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return cls.ARDUPILOT
+        if autopilot == dialect.MAV_AUTOPILOT_PX4:
+            return cls.PX4
+        return cls.OTHER
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleIdentity:
+    """The autopilot as its HEARTBEAT describes it."""
+
+    system_id: int
+    component_id: int
+    flavour: Flavour
+    mav_type: int
+    peer: tuple[str, int] | None
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A message from the autopilot and the companion-clock time its bytes arrived."""
+
+    msg: Message
+    t_rx_s: float
+
+
+@dataclass(slots=True)
+class LinkStats:
+    """Counters: health is output."""
+
+    messages: int = 0
+    bytes: int = 0
+    from_other_systems: int = 0
+    before_autopilot: int = 0
+    unsigned_rejected: int = 0
+    bad_signature: int = 0
+    queue_dropped: int = 0
+    subscriber_dropped: int = 0
+    link_losses: int = 0
+    reconnects: int = 0
+    transport_errors: int = 0
+    heartbeats_sent: int = 0
+    sent: int = 0
+    send_refused_lost: int = 0
+    bad_data: dict[str, int] = field(default_factory=dict)
+    unknown_ids: int = 0
+    parser_errors: int = 0
+
+
+class Subscription:
+    """Messages of some types from the autopilot, through a bounded queue that counts drops
+    (oldest dropped first). Use as an async iterator, or `get()`."""
+
+    def __init__(self, types: frozenset[str] | None, maxsize: int, on_close: Callable[[], None]):
+        self.types = types
+        self.queue: asyncio.Queue[Received] = asyncio.Queue(maxsize)
+        self.dropped = 0
+        self._on_close = on_close
+
+    def _offer(self, item: Received) -> bool:
+        if self.types is not None and item.msg.get_type() not in self.types:
+            return True
+        dropped = False
+        if self.queue.full():
+            with contextlib.suppress(asyncio.QueueEmpty):
+                self.queue.get_nowait()
+            self.dropped += 1
+            dropped = True
+        self.queue.put_nowait(item)
+        return not dropped
+
+    async def get(self) -> Received:
+        return await self.queue.get()
+
+    def __aiter__(self) -> AsyncIterator[Received]:
+        return self._iterate()
+
+    async def _iterate(self) -> AsyncIterator[Received]:
+        while True:
+            yield await self.queue.get()
+
+    def close(self) -> None:
+        self._on_close()
+
+
+class MavlinkConnection:
+    """One MAVLink link to one autopilot. `async with MavlinkConnection(url) as link: ...`.
+
+    `clock` stamps arrivals (companion monotonic clock). `system_id`/`component_id` are ours
+    (an onboard computer: same system as the vehicle, component 191). `target_system`, when
+    set, is the only autopilot we accept; otherwise the first autopilot heartbeat wins.
+    `signing_key` enables MAVLink 2 signing: outgoing frames are signed; incoming unsigned or
+    wrongly signed frames are dropped and counted. `recorder`, when set, is called with every
+    frame received and sent (`recorder(frame_bytes, t_s)`), for telemetry logs.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baud: int = 921600,
+        system_id: int = 1,
+        component_id: int = 191,
+        target_system: int | None = None,
+        heartbeat_timeout_s: float = 3.0,
+        heartbeat_interval_s: float = 1.0,
+        timesync_interval_s: float = 0.2,
+        clock: Clock | None = None,
+        signing_key: bytes | None = None,
+        transport: Transport | None = None,
+        recorder: Callable[[bytes, float], None] | None = None,
+        send_heartbeat: bool = True,
+    ) -> None:
+        self.url = url
+        self.clock: Clock = clock or MonotonicClock()
+        self.transport: Transport = transport or open_transport(url, baud=baud, clock=self.clock)
+        self.codec = MavlinkCodec(system_id, component_id, signing_key=signing_key)
+        self.system_id = system_id
+        self.component_id = component_id
+        self.target_system = target_system
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.heartbeat_interval_s = heartbeat_interval_s
+        self.timesync_interval_s = timesync_interval_s
+        self.timesync = TimeSync()
+        self.stats = LinkStats()
+        self.state = LinkState.UNOPENED
+        self.vehicle: VehicleIdentity | None = None
+        self.last_heartbeat: Received | None = None
+        self._recorder = recorder
+        self._send_heartbeat = send_heartbeat
+        self._subscribers: list[Subscription] = []
+        self._state_listeners: list[Callable[[LinkState], None]] = []
+        self._connected = asyncio.Event()
+        self._last_heartbeat_s: float | None = None
+        self._pending_timesync: dict[int, float] = {}
+        self._task_group: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._limited = RateLimitedLog(log)
+        self._last_remote_boot_s: float | None = None
+
+    # ---- lifecycle
+
+    async def __aenter__(self) -> MavlinkConnection:
+        if self.state is not LinkState.UNOPENED:
+            raise RuntimeError(f"a MavlinkConnection cannot be reopened (state {self.state.name})")
+        await self.transport.open()
+        self.state = LinkState.SEARCHING
+        self._task_group = asyncio.TaskGroup()
+        await self._task_group.__aenter__()
+        self._start(self._reader(), "mavlink-reader")
+        self._start(self._watchdog(), "mavlink-watchdog")
+        if self._send_heartbeat:
+            self._start(self._heartbeat(), "mavlink-heartbeat")
+        if self.timesync_interval_s > 0:
+            self._start(self._timesync_requests(), "mavlink-timesync")
+        return self
+
+    def _start(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        assert self._task_group is not None
+        self._tasks.append(self._task_group.create_task(coro, name=name))
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self._set_state(LinkState.CLOSED)
+        tg = self._task_group
+        self._task_group = None
+        try:
+            if tg is not None:
+                for task in self._tasks:
+                    task.cancel()
+                await tg.__aexit__(None, None, None)
+        finally:
+            await self.transport.close()
+
+    def _set_state(self, state: LinkState) -> None:
+        if state is self.state:
+            return
+        self.state = state
+        if state is LinkState.CONNECTED:
+            self._connected.set()
+        else:
+            self._connected.clear()
+        for listener in list(self._state_listeners):
+            listener(state)
+
+    def on_state_change(self, listener: Callable[[LinkState], None]) -> None:
+        """Calls `listener(state)` on every state change."""
+        self._state_listeners.append(listener)
+
+    def remove_state_listener(self, listener: Callable[[LinkState], None]) -> None:
+        """Stops calling a listener given to `on_state_change`."""
+        with contextlib.suppress(ValueError):
+            self._state_listeners.remove(listener)
+
+    @property
+    def connected(self) -> bool:
+        return self.state is LinkState.CONNECTED
+
+    async def wait_connected(self, timeout_s: float | None = None) -> VehicleIdentity:
+        """Waits until an autopilot is connected; returns its identity."""
+        if self.state in (LinkState.UNOPENED, LinkState.CLOSED):
+            raise LinkClosed(f"connection is {self.state.value}")
+        async with asyncio.timeout(timeout_s):
+            await self._connected.wait()
+        assert self.vehicle is not None
+        return self.vehicle
+
+    def subscribe(self, types: Iterable[str] | None = None, maxsize: int = 256) -> Subscription:
+        """A bounded stream of the autopilot's messages of these types (None: all)."""
+        sub = Subscription(
+            frozenset(types) if types is not None else None,
+            maxsize,
+            lambda: self._subscribers.remove(sub) if sub in self._subscribers else None,
+        )
+        self._subscribers.append(sub)
+        return sub
+
+    # ---- sending
+
+    def send(self, msg: Message, *, require_connected: bool = False) -> None:
+        """Encodes and sends one message. With `require_connected`, raises `LinkNotReady`
+        while no autopilot is connected (targets must not be sent into a lost link)."""
+        if self.state in (LinkState.UNOPENED, LinkState.CLOSED):
+            raise LinkClosed(f"connection is {self.state.value}")
+        if require_connected and self.state is not LinkState.CONNECTED:
+            self.stats.send_refused_lost += 1
+            raise LinkNotReady(f"no autopilot connected (link {self.state.value})")
+        frame = self.codec.encode(msg)
+        self.transport.send(frame)
+        self.stats.sent += 1
+        if self._recorder is not None:
+            self._recorder(frame, self.clock.now_s())
+
+    @property
+    def target(self) -> tuple[int, int]:
+        """(system, component) of the connected autopilot."""
+        if self.vehicle is None:
+            raise LinkNotReady("no autopilot heard yet")
+        return self.vehicle.system_id, self.vehicle.component_id
+
+    async def command_long(
+        self,
+        command: int,
+        params: tuple[float, ...] = (),
+        *,
+        tries: int = 3,
+        timeout_s: float = 1.0,
+    ) -> int:
+        """Sends COMMAND_LONG (confirmation counting up on retries) until COMMAND_ACK.
+        Returns the MAV_RESULT (ACCEPTED or IN_PROGRESS); raises `CommandDenied` or
+        `CommandTimeout`."""
+        p = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
+        sub = self.subscribe(["COMMAND_ACK"], maxsize=32)
+        try:
+            for attempt in range(tries):
+                ts, tc = self.target
+                self.send(dialect.MAVLink_command_long_message(ts, tc, command, attempt, *p))
+                try:
+                    async with asyncio.timeout(timeout_s):
+                        while True:
+                            ack = (await sub.get()).msg
+                            if ack.command == command:
+                                break
+                except TimeoutError:
+                    continue
+                if ack.result in (dialect.MAV_RESULT_ACCEPTED, dialect.MAV_RESULT_IN_PROGRESS):
+                    return int(ack.result)
+                if ack.result == dialect.MAV_RESULT_TEMPORARILY_REJECTED and attempt + 1 < tries:
+                    continue
+                raise CommandDenied(command, int(ack.result))
+            raise CommandTimeout(command, tries)
+        finally:
+            sub.close()
+
+    # ---- tasks
+
+    async def _heartbeat(self) -> None:
+        msg = dialect.MAVLink_heartbeat_message(
+            dialect.MAV_TYPE_ONBOARD_CONTROLLER,
+            dialect.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            dialect.MAV_STATE_ACTIVE,
+            3,
+        )
+        while True:
+            self.send(msg)
+            self.stats.heartbeats_sent += 1
+            await asyncio.sleep(self.heartbeat_interval_s)
+
+    async def _timesync_requests(self) -> None:
+        while True:
+            if self.state is LinkState.CONNECTED:
+                now_s = self.clock.now_s()
+                ts1 = int(now_s * 1e9)
+                self._pending_timesync[ts1] = now_s
+                if len(self._pending_timesync) > 32:
+                    self._pending_timesync.pop(next(iter(self._pending_timesync)))
+                self.send(dialect.MAVLink_timesync_message(0, ts1))
+            await asyncio.sleep(self.timesync_interval_s)
+
+    async def _watchdog(self) -> None:
+        step_s = min(0.1, self.heartbeat_timeout_s / 4)
+        while True:
+            await asyncio.sleep(step_s)
+            last = self._last_heartbeat_s
+            if (
+                self.state is LinkState.CONNECTED
+                and last is not None
+                and self.clock.now_s() - last > self.heartbeat_timeout_s
+            ):
+                self.stats.link_losses += 1
+                log.warning(
+                    "autopilot link lost: no heartbeat for %.1f s; targets stop until it returns",
+                    self.heartbeat_timeout_s,
+                )
+                self._set_state(LinkState.LOST)
+
+    async def _reader(self) -> None:
+        backoff_s = 0.2
+        while True:
+            try:
+                datagram = await self.transport.recv()
+            except (ConnectionError, OSError) as exc:
+                self.stats.transport_errors += 1
+                self._limited.warning("transport", self.clock.now_s(), "link transport: %s", exc)
+                await self._reopen(backoff_s)
+                backoff_s = min(backoff_s * 2, 5.0)
+                continue
+            backoff_s = 0.2
+            self.handle_datagram(datagram)
+
+    async def _reopen(self, delay_s: float) -> None:
+        await self.transport.close()
+        while True:
+            await asyncio.sleep(delay_s)
+            try:
+                await self.transport.open()
+                self.stats.reconnects += 1
+                return
+            except LinkError as exc:
+                self._limited.warning("reopen", self.clock.now_s(), "link reopen failed: %s", exc)
+                delay_s = min(delay_s * 2, 5.0)
+
+    def handle_datagram(self, datagram: Datagram) -> None:
+        """Decodes and routes one chunk of received bytes. Never raises for bad input."""
+        self.stats.bytes += len(datagram.data)
+        before_bad = sum(self.codec.stats.bad_data.values())
+        messages = self.codec.decode(datagram.data)
+        if self.transport.datagram_boundaries:
+            self.codec.reset()
+        self._sync_codec_stats(before_bad, datagram.t_rx_s)
+        self.stats.queue_dropped = self.transport.dropped
+        for msg in messages:
+            try:
+                self._route(msg, datagram)
+            except Exception:  # a malformed but decodable message must not kill the reader
+                self.stats.parser_errors += 1
+                self._limited.warning(
+                    "route", datagram.t_rx_s, "could not handle %s", msg.get_type()
+                )
+                log.debug("handling %s failed", msg.get_type(), exc_info=True)
+
+    def _sync_codec_stats(self, before_bad: int, now_s: float) -> None:
+        cs = self.codec.stats
+        self.stats.bad_data = dict(cs.bad_data)
+        self.stats.unknown_ids = cs.unknown_ids
+        self.stats.parser_errors = max(self.stats.parser_errors, cs.parser_errors)
+        self.stats.bad_signature = cs.bad_data.get("bad_signature", 0)
+        if sum(cs.bad_data.values()) > before_bad:
+            self._limited.warning(
+                "bad_data", now_s, "dropped bad MAVLink input (so far: %s)", dict(cs.bad_data)
+            )
+
+    def _route(self, msg: Message, datagram: Datagram) -> None:
+        src_system = msg.get_srcSystem()
+        src_component = msg.get_srcComponent()
+        if src_system == self.system_id and src_component == self.component_id:
+            return  # our own frame echoed back
+        kind = msg.get_type()
+        vehicle = self.vehicle
+        if kind == "HEARTBEAT" and self._is_our_autopilot(msg):
+            self._on_autopilot_heartbeat(msg, datagram)
+            vehicle = self.vehicle
+        if vehicle is None:
+            self.stats.before_autopilot += 1
+            return
+        if src_system != vehicle.system_id:
+            self.stats.from_other_systems += 1
+            return
+        self.stats.messages += 1
+        rx = Received(msg, datagram.t_rx_s)
+        if kind == "TIMESYNC":
+            self._on_timesync(msg, datagram.t_rx_s)
+        elif kind in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+            self._observe_boot_time(msg.time_boot_ms * 1e-3, datagram.t_rx_s)
+        for sub in list(self._subscribers):
+            if not sub._offer(rx):
+                self.stats.subscriber_dropped += 1
+
+    def _is_our_autopilot(self, msg: Message) -> bool:
+        if msg.autopilot == dialect.MAV_AUTOPILOT_INVALID or msg.type in _GCS_OR_COMPANION_TYPES:
+            return False
+        if self.target_system is not None and msg.get_srcSystem() != self.target_system:
+            return False
+        v = self.vehicle
+        return v is None or (
+            msg.get_srcSystem() == v.system_id and msg.get_srcComponent() == v.component_id
+        )
+
+    def _on_autopilot_heartbeat(self, msg: Message, datagram: Datagram) -> None:
+        ident = VehicleIdentity(
+            system_id=msg.get_srcSystem(),
+            component_id=msg.get_srcComponent(),
+            flavour=Flavour.from_heartbeat(msg.autopilot),
+            mav_type=int(msg.type),
+            peer=datagram.peer,
+        )
+        if self.vehicle is None:
+            log.info(
+                "autopilot found: %s, system %d component %d",
+                ident.flavour.value,
+                ident.system_id,
+                ident.component_id,
+            )
+        self.vehicle = ident
+        if datagram.peer is not None:
+            self.transport.set_peer(datagram.peer)
+        self._last_heartbeat_s = datagram.t_rx_s
+        self.last_heartbeat = Received(msg, datagram.t_rx_s)
+        if self.state is LinkState.LOST:
+            self.stats.reconnects += 1
+            log.info("autopilot link back")
+        if self.state in (LinkState.SEARCHING, LinkState.LOST):
+            self._set_state(LinkState.CONNECTED)
+
+    def _observe_boot_time(self, t_remote_s: float, t_rx_s: float) -> None:
+        last = self._last_remote_boot_s
+        if last is not None and t_remote_s < last - 1.0:
+            log.warning("autopilot time went back %.1f s: it rebooted; time sync reset", last)
+            self.timesync.reset()
+            self._pending_timesync.clear()
+        self._last_remote_boot_s = t_remote_s
+        self.timesync.add_one_way(t_remote_s, t_rx_s)
+
+    def _on_timesync(self, msg: Message, t_rx_s: float) -> None:
+        if msg.tc1 == 0:
+            # The autopilot's own request (PX4 relies on the answer): tc1 = our time.
+            self.send(dialect.MAVLink_timesync_message(int(self.clock.now_s() * 1e9), msg.ts1))
+            return
+        t_sent_s = self._pending_timesync.pop(int(msg.ts1), None)
+        if t_sent_s is None:
+            return  # not ours (or too old)
+        self.timesync.add_round_trip(t_sent_s, msg.tc1 * 1e-9, t_rx_s)
+
+    def to_local_time(self, t_remote_s: float) -> float:
+        """An autopilot time (since its boot, seconds) on the companion clock."""
+        return self.timesync.to_local(t_remote_s)
+
+    def codec_summary(self) -> dict[str, Any]:
+        """Signing counters and codec state, for health output."""
+        return {"signing": self.codec.signing, **self.codec.signature_counts}
+
+
+def frame_header(frame: bytes) -> tuple[int, int, int] | None:
+    """(system, component, message id) of a raw MAVLink 1 or 2 frame, or None."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        return frame[5], frame[6], frame[7] | frame[8] << 8 | frame[9] << 16
+    if len(frame) >= 6 and frame[0] == 0xFE:
+        return frame[3], frame[4], frame[5]
+    return None

@@ -1,0 +1,219 @@
+"""The autopilot link against the simulated vehicle, over real UDP on loopback, for both
+ArduPilot and PX4: discovery, stream rates, time stamps, link loss, LANDING_TARGET geometry
+and frame rules."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from typing import Any
+
+import numpy as np
+import pytest
+
+from companion.link.autopilot import (
+    MavlinkAutopilot,
+    TargetNotSent,
+    TargetObservation,
+    encode_px4,
+)
+from companion.link.mavlink import Flavour, LinkState, MavlinkConnection, dialect
+from companion.sim.vehicle import Hover, Land, ModelSettings, SimVehicle
+
+FLAVOURS = [Flavour.ARDUPILOT, Flavour.PX4]
+PRECLAND_ON = {"PLND_ENABLED": 1, "PLND_TYPE": 1}
+
+
+def _vehicle(flavour: Flavour, **kwargs: Any) -> SimVehicle:
+    params = PRECLAND_ON if flavour is Flavour.ARDUPILOT else None
+    kwargs.setdefault("clock_drift_ppm", 50.0)
+    return SimVehicle(flavour, params=params, **kwargs)
+
+
+@asynccontextmanager
+async def _linked(
+    vehicle: SimVehicle, **kwargs: Any
+) -> AsyncIterator[tuple[SimVehicle, MavlinkAutopilot]]:
+    conn_kwargs = {"heartbeat_timeout_s": kwargs.pop("heartbeat_timeout_s", 1.0)}
+    async with (
+        vehicle,
+        MavlinkAutopilot(MavlinkConnection(vehicle.url, **conn_kwargs), **kwargs) as ap,
+    ):
+        await ap.wait_ready(5.0)
+        yield vehicle, ap
+
+
+Linked = Callable[..., AbstractAsyncContextManager[tuple[SimVehicle, MavlinkAutopilot]]]
+
+
+async def _until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not predicate():  # noqa: ASYNC110 - polls state owned by other tasks
+            await asyncio.sleep(0.01)
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_finds_vehicle_and_gets_attitude_at_the_asked_rate(flavour: Flavour) -> None:
+    async with _linked(_vehicle(flavour), attitude_rate_hz=50.0) as (vehicle, ap):
+        assert ap.flavour is flavour
+        assert ap.link.vehicle is not None
+        assert (ap.link.vehicle.system_id, ap.link.vehicle.component_id) == (1, 1)
+        assert vehicle.intervals_s[dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] == pytest.approx(
+            0.02
+        )
+        await asyncio.sleep(0.2)  # the new interval takes effect
+        n0, t0 = ap.health.attitude_samples, time.monotonic()
+        await asyncio.sleep(1.0)
+        rate_hz = (ap.health.attitude_samples - n0) / (time.monotonic() - t0)
+        assert 40.0 <= rate_hz <= 55.0
+        assert ap.health.stream_requests["ATTITUDE_QUATERNION"] == "50 Hz"
+        assert ap.health.stream_requests["DISTANCE_SENSOR"].startswith("refused")
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_samples_are_stamped_when_the_autopilot_measured_them(flavour: Flavour) -> None:
+    # The vehicle's clock is 37 s ahead of boot and drifts 50 ppm; stamps must land on the
+    # companion clock at the instant the vehicle sent (measured) each sample.
+    async with _linked(_vehicle(flavour, clock_offset_s=123.456)) as (vehicle, ap):
+        await asyncio.sleep(1.0)
+        assert ap.link.timesync.synced
+        samples = list(ap.attitude._samples)[-20:]
+        for s in samples:
+            t_ap_ms = round(vehicle.autopilot_time_s(s.t_s) * 1000.0)
+            # each stamp maps back onto the vehicle's own millisecond clock
+            true_local = vehicle.local_time_s(t_ap_ms / 1000.0)
+            assert abs(s.t_s - true_local) < 0.002
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_survives_the_vehicle_going_away_and_coming_back(flavour: Flavour) -> None:
+    async with _linked(_vehicle(flavour), heartbeat_timeout_s=0.5) as (vehicle, ap):
+        states: list[LinkState] = []
+        ap.link.on_state_change(states.append)
+        await vehicle.stop()
+        await _until(lambda: ap.link_state is LinkState.LOST)
+        with pytest.raises(TargetNotSent, match="link lost"):
+            ap.send_landing_target(TargetObservation(0.0, np.array([0.0, 0.0, 5.0])))
+        await vehicle.start()  # same port
+        await ap.link.wait_connected(3.0)
+        n = ap.health.attitude_samples
+        await _until(lambda: ap.health.attitude_samples > n + 10)
+        assert states[:2] == [LinkState.LOST, LinkState.CONNECTED]
+        assert ap.link.stats.link_losses == 1
+        assert ap.health.targets_not_sent["link"] == 1
+
+
+def _steady(flavour: Flavour) -> SimVehicle:
+    # Hovering in a steady wind: tilted, yawed, still; no noise, so the geometry is exact.
+    model = ModelSettings(
+        p0_ned_m=(0.5, -0.3, -5.0), yaw_deg=30.0, wind_ned_m_s=(4.0, -3.0, 0.0), settle_s=10.0
+    )
+    return _vehicle(flavour, model=model)
+
+
+PAD_NED_M = np.array([1.7, -1.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("flavour", "frame"),
+    [
+        (Flavour.ARDUPILOT, "body_frd"),
+        (Flavour.ARDUPILOT, "local_frd"),
+        (Flavour.PX4, "body_frd"),
+    ],
+    ids=["ardupilot-body_frd", "ardupilot-local_frd", "px4-local_ned"],
+)
+async def test_landing_target_puts_the_pad_where_geometry_says(
+    flavour: Flavour, frame: str
+) -> None:
+    async with _linked(_steady(flavour), landing_target_frame=frame) as (vehicle, ap):
+        tilt_deg = np.degrees(np.arccos(vehicle.model.body_to_ned.apply([0, 0, 1])[2]))
+        assert tilt_deg > 5.0  # the body frame really differs from NED
+        await _until(lambda: len(ap.position) > 2 and len(ap.attitude) > 2)
+        t_capture = min(ap.attitude.last_s or 0.0, ap.position.last_s or 0.0)
+        p_rel_ned = PAD_NED_M - vehicle.truth_at(time.monotonic()).p_ned_m
+        sent = ap.send_landing_target(TargetObservation(t_capture, p_rel_ned))
+        await _until(lambda: len(vehicle.targets) == 1)
+        report = vehicle.targets[0]
+        msg = report.msg  # decoded by pymavlink on the vehicle's side
+        assert msg.position_valid == 1
+        assert msg.type == dialect.LANDING_TARGET_TYPE_VISION_OTHER
+        assert report.target_ned_m is not None
+        assert np.linalg.norm(report.target_ned_m - PAD_NED_M) < 0.001
+        if flavour is Flavour.ARDUPILOT:
+            want = (
+                dialect.MAV_FRAME_BODY_FRD if frame == "body_frd" else dialect.MAV_FRAME_LOCAL_FRD
+            )
+            assert msg.frame == want
+            assert msg.distance == pytest.approx(np.linalg.norm([msg.x, msg.y, msg.z]), rel=1e-6)
+            # angle_x / angle_y alone, in ArduPilot's convention, give the same place
+            assert report.target_from_angles_ned_m is not None
+            assert np.linalg.norm(report.target_from_angles_ned_m - PAD_NED_M) < 0.001
+        else:
+            assert msg.frame == dialect.MAV_FRAME_LOCAL_NED
+            assert abs(msg.time_usec - sent.time_usec) == 0
+            true_us = vehicle.autopilot_time_s(t_capture) * 1e6
+            assert abs(msg.time_usec - true_us) < 2000  # capture time in autopilot time
+
+
+async def test_simulated_ardupilot_drops_a_wrong_frame_and_says_so_once() -> None:
+    async with _linked(_steady(Flavour.ARDUPILOT)) as (vehicle, ap):
+        wrong = encode_px4([1.0, 2.0, 0.0], [1.0, 2.0, 5.0], time_usec=0).message()
+        for _ in range(3):
+            ap.link.send(wrong)
+        await _until(lambda: vehicle.stats.landing_targets_rejected == 3)
+        await _until(lambda: "Plnd: Frame not supported" in ap.health.statustexts)
+        assert vehicle.targets == []
+        assert vehicle.stats.statustexts.count("Plnd: Frame not supported") == 1
+
+
+async def test_simulated_px4_refuses_body_frd_on_every_message() -> None:
+    async with _linked(_steady(Flavour.PX4)) as (vehicle, ap):
+        ap._flavour_setting = "ardupilot"  # what most published scripts do to PX4
+        await _until(lambda: len(ap.attitude) > 2)
+        for _ in range(2):
+            ap.send_landing_target(TargetObservation(ap.attitude.last_s or 0.0, np.ones(3)))
+        text = "Landing target: coordinate frame 12 unsupported"
+        await _until(lambda: ap.health.statustexts.count(text) == 2)
+        assert vehicle.targets == []
+
+
+async def test_no_target_without_attitude_at_capture_time() -> None:
+    async with _linked(_steady(Flavour.ARDUPILOT)) as (_, ap):
+        with pytest.raises(TargetNotSent, match="no attitude"):
+            ap.send_landing_target(TargetObservation(-100.0, np.ones(3)))
+        assert ap.health.targets_not_sent == {"AttitudeOutOfRange": 1}
+
+
+async def test_refused_quaternion_stream_falls_back_to_attitude() -> None:
+    vehicle = _vehicle(
+        Flavour.ARDUPILOT,
+        refuse_intervals=frozenset({dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}),
+    )
+    async with _linked(vehicle) as (_, ap):
+        assert ap.health.stream_requests["ATTITUDE_QUATERNION"].startswith("refused")
+        assert ap.health.stream_requests["ATTITUDE"] == "50 Hz"
+        await asyncio.sleep(0.2)
+        n0 = ap.health.attitude_samples
+        await asyncio.sleep(0.5)
+        assert ap.health.attitude_samples - n0 >= 18  # ~25 expected at 50 Hz
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_vehicle_lands_on_the_pad_from_the_targets_it_is_sent(flavour: Flavour) -> None:
+    model = ModelSettings(p0_ned_m=(0.0, 0.0, -1.2), gust_sigma_m_s=0.3, seed=3)
+    vehicle = _vehicle(flavour, model=model, script=[Hover(0.2), Land(descent_m_s=1.0)])
+    pad = np.array([0.6, -0.4, 0.0])
+    async with _linked(vehicle) as (_, ap):
+        while not vehicle.model.landed:
+            await asyncio.sleep(0.05)  # 20 Hz, as a camera pipeline would
+            t = min(ap.attitude.last_s or 0.0, ap.position.last_s or 0.0)
+            truth = vehicle.truth_at(time.monotonic())
+            try:
+                ap.send_landing_target(TargetObservation(t, pad - truth.p_ned_m))
+            except TargetNotSent:
+                continue
+        assert np.linalg.norm(vehicle.model.p[:2] - pad[:2]) < 0.1
+        assert not vehicle.armed

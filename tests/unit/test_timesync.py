@@ -1,0 +1,107 @@
+"""TimeSync: offset and drift from TIMESYNC round trips, in simulated time (no sleeping)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.clock import TimeSync, TimeSyncUnavailable
+
+
+def _exchange(
+    sync: TimeSync,
+    rng: np.random.Generator,
+    *,
+    offset_s: float,
+    drift_ppm: float,
+    jitter_s: float,
+    duration_s: float,
+    rate_hz: float = 10.0,
+    outlier_fraction: float = 0.0,
+) -> list[float]:
+    """Runs round trips for `duration_s`; returns each raw midpoint estimate's error (s)."""
+
+    def remote(t_local: float) -> float:
+        return offset_s + t_local * (1.0 + drift_ppm * 1e-6)
+
+    raw_errors = []
+    t = 0.0
+    while t < duration_s:
+        up = 0.0002 + rng.uniform(0.0, jitter_s)
+        down = 0.0002 + rng.uniform(0.0, jitter_s)
+        if rng.uniform() < outlier_fraction:
+            down += rng.uniform(0.05, 0.3)  # a delayed packet (scheduling, a busy link)
+        t_remote = remote(t + up)
+        t_back = t + up + down
+        sync.add_round_trip(t, t_remote, t_back)
+        raw_errors.append(
+            (t_remote - 0.5 * (t + t_back)) - (remote(0.5 * (t + t_back)) - 0.5 * (t + t_back))
+        )
+        t += 1.0 / rate_hz
+    return raw_errors
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_offset_drift_jitter_within_1ms_after_10s(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    offset_s = -1234.5678 + rng.uniform(-100, 100)
+    drift_ppm = 50.0 if seed % 2 else -50.0
+    sync = TimeSync()
+    raw = _exchange(
+        sync,
+        rng,
+        offset_s=offset_s,
+        drift_ppm=drift_ppm,
+        jitter_s=0.005,
+        duration_s=10.0,
+        outlier_fraction=0.05,
+    )
+    # The raw samples are worse than 1 ms, so the bound below says something.
+    assert max(abs(e) for e in raw) > 0.001
+    t_now = 10.0
+    true_remote = offset_s + t_now * (1.0 + drift_ppm * 1e-6)
+    assert abs(sync.to_local(true_remote) - t_now) < 0.001
+    assert abs(sync.to_remote(t_now) - true_remote) < 0.001
+    # A stamp from a second ago maps right too (attitude samples are slightly old).
+    true_remote_past = offset_s + (t_now - 1.0) * (1.0 + drift_ppm * 1e-6)
+    assert abs(sync.to_local(true_remote_past) - (t_now - 1.0)) < 0.001
+    assert sync.synced
+
+
+def test_drift_is_measured_over_a_long_window() -> None:
+    rng = np.random.default_rng(1)
+    sync = TimeSync()
+    _exchange(sync, rng, offset_s=5.0, drift_ppm=50.0, jitter_s=0.001, duration_s=30.0)
+    assert sync.drift_ppm == pytest.approx(50.0, abs=15.0)
+
+
+def test_unavailable_before_any_observation() -> None:
+    with pytest.raises(TimeSyncUnavailable):
+        TimeSync().to_local(1.0)
+
+
+def test_one_way_observations_give_the_least_delayed_bound() -> None:
+    sync = TimeSync()
+    for i, delay in enumerate([0.02, 0.004, 0.03, 0.002, 0.05]):
+        t_remote = 100.0 + 0.02 * i
+        sync.add_one_way(t_remote, t_remote - 100.0 + 7.0 + delay)
+    assert not sync.synced
+    # offset remote - local = 93.0 - min delay (0.002)
+    assert sync.to_local(150.0) == pytest.approx(150.0 - 93.0 + 0.002, abs=1e-9)
+
+
+def test_remote_restart_resets_after_three_jumps() -> None:
+    sync = TimeSync()
+    for i in range(20):
+        t = 0.1 * i
+        sync.add_round_trip(t, t + 50.0 + 0.001, t + 0.002)
+    assert sync.to_local(51.0) == pytest.approx(1.0, abs=1e-3)
+    # one wild sample is ignored
+    assert not sync.add_round_trip(2.1, 3.0, 2.102)
+    assert sync.to_local(51.0) == pytest.approx(1.0, abs=1e-3)
+    # the remote rebooted: its clock now reads ~0 at local 2.2 s
+    for i in range(3):
+        t = 2.2 + 0.1 * i
+        sync.add_round_trip(t, 0.001 + 0.1 * i, t + 0.002)
+    assert sync.resets == 1
+    assert sync.to_local(0.0) == pytest.approx(2.2, abs=2e-3)
