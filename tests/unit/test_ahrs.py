@@ -124,7 +124,7 @@ def test_ellipsoid_fit_refuses_turning_about_one_axis() -> None:
     angle = np.linspace(0, 2 * np.pi, 300)
     raw = np.column_stack([40 * np.cos(angle), 40 * np.sin(angle), np.full_like(angle, 30.0)])
     raw += np.random.default_rng(5).normal(0, 0.3, raw.shape)
-    with pytest.raises(CalibrationError, match="every axis|all orientations"):
+    with pytest.raises(CalibrationError, match=r"every axis|all orientations"):
         ahrs.fit_magnetometer_ellipsoid(raw)
 
 
