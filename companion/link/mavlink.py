@@ -1004,7 +1004,11 @@ class MavlinkConnection:
         self.stats.bad_data = dict(cs.bad_data)
         self.stats.unknown_ids = cs.unknown_ids
         self.stats.parser_errors = max(self.stats.parser_errors, cs.parser_errors)
-        self.stats.bad_signature = cs.bad_data.get("bad_signature", 0)
+        # pymavlink reports unsigned and wrongly signed frames alike ("Invalid signature");
+        # its signing counters tell them apart.
+        bad_sig = self.codec.signature_counts["bad"]
+        self.stats.bad_signature = bad_sig
+        self.stats.unsigned_rejected = max(0, cs.bad_data.get("bad_signature", 0) - bad_sig)
         if sum(cs.bad_data.values()) > before_bad:
             self._limited.warning(
                 "bad_data", now_s, "dropped bad MAVLink input (so far: %s)", dict(cs.bad_data)
@@ -1064,7 +1068,7 @@ class MavlinkConnection:
         self.vehicle = ident
         if datagram.peer is not None:
             self.transport.set_peer(datagram.peer)
-        self._last_heartbeat_s = datagram.t_rx_s
+        self._last_heartbeat_s = max(self._last_heartbeat_s or datagram.t_rx_s, datagram.t_rx_s)
         self.last_heartbeat = Received(msg, datagram.t_rx_s)
         if self.state is LinkState.LOST:
             self.stats.reconnects += 1

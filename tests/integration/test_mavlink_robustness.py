@@ -1,0 +1,145 @@
+"""Bad input over real UDP never breaks the link: garbage, truncated frames, bad CRC,
+unknown ids, a flood from another system; and MAVLink 2 signing."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import socket
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from companion.link.mavlink import (
+    Datagram,
+    LinkState,
+    MavlinkCodec,
+    MavlinkConnection,
+    dialect,
+    load_signing_key,
+)
+from companion.sim.vehicle import SimVehicle
+
+
+async def _until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not predicate():  # noqa: ASYNC110 - polls state owned by other tasks
+            await asyncio.sleep(0.01)
+
+
+def _frames(codec: MavlinkCodec) -> list[bytes]:
+    return [
+        codec.encode(dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)),
+        codec.encode(dialect.MAVLink_attitude_message(1000, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)),
+        codec.encode(dialect.MAVLink_timesync_message(0, 12345)),
+        codec.encode(dialect.MAVLink_statustext_message(6, b"hello")),
+    ]
+
+
+def _mutations(rng: random.Random, frames: list[bytes]) -> bytes:
+    kind = rng.randrange(7)
+    frame = rng.choice(frames)
+    if kind == 0:
+        return rng.randbytes(rng.randrange(1, 300))
+    if kind == 1:  # truncated
+        return frame[: rng.randrange(1, len(frame))]
+    if kind == 2:  # a flipped byte (bad CRC, bad length, bad id...)
+        i = rng.randrange(len(frame))
+        return frame[:i] + bytes([frame[i] ^ (1 << rng.randrange(8))]) + frame[i + 1 :]
+    if kind == 3:  # unknown message id, valid framing otherwise
+        b = bytearray(frame)
+        b[7:10] = rng.randrange(60000, 1 << 24).to_bytes(3, "little")
+        return bytes(b)
+    if kind == 4:  # a start marker and a huge length
+        return bytes([0xFD, 0xFF]) + rng.randbytes(rng.randrange(0, 40))
+    if kind == 5:  # several frames and garbage glued together
+        return b"".join(rng.choice([*frames, rng.randbytes(5)]) for _ in range(4))
+    return frame
+
+
+async def test_fuzzed_datagrams_never_escape_and_are_counted() -> None:
+    async with SimVehicle() as vehicle, MavlinkConnection(vehicle.url) as link:
+        await link.wait_connected(3.0)
+        rng = random.Random(7)
+        frames = _frames(MavlinkCodec(1, 1))
+        for _ in range(3000):
+            link.handle_datagram(Datagram(_mutations(rng, frames), None, link.clock.now_s()))
+        bad = link.stats.bad_data
+        assert bad.get("garbage", 0) > 100
+        assert bad.get("bad_crc", 0) > 50
+        assert link.stats.unknown_ids > 50
+        # still the same vehicle, still connected, still reading
+        n = link.stats.messages
+        await _until(lambda: link.stats.messages > n + 5)
+        assert link.state is LinkState.CONNECTED
+
+
+async def test_garbage_and_a_flood_from_another_system_over_udp() -> None:
+    async with MavlinkConnection("udpin:127.0.0.1:0") as link:
+        port = link.transport.local_address[1]  # type: ignore[attr-defined]
+        async with SimVehicle(peer=("127.0.0.1", port)):
+            await link.wait_connected(3.0)
+            other = MavlinkCodec(42, 1)
+            rng = random.Random(3)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                for i in range(2000):
+                    if i % 2:
+                        sock.sendto(rng.randbytes(rng.randrange(1, 200)), ("127.0.0.1", port))
+                    else:
+                        msg = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)
+                        sock.sendto(other.encode(msg), ("127.0.0.1", port))
+                    if i % 20 == 0:
+                        await asyncio.sleep(0.001)  # a flood, not a kernel-buffer overflow
+            await _until(lambda: link.stats.from_other_systems >= 500)
+            assert link.vehicle is not None and link.vehicle.system_id == 1
+            n = link.stats.messages
+            await _until(lambda: link.stats.messages > n + 5)
+            assert link.state is LinkState.CONNECTED
+            assert sum(link.stats.bad_data.values()) > 0
+
+
+KEY = bytes(range(32))
+
+
+async def test_signed_traffic_is_accepted() -> None:
+    async with (
+        SimVehicle(signing_key=KEY) as vehicle,
+        MavlinkConnection(vehicle.url, signing_key=KEY) as link,
+    ):
+        await link.wait_connected(3.0)
+        n = link.stats.messages
+        await _until(lambda: link.stats.messages > n + 5)
+        assert link.stats.bad_signature == 0
+        assert link.stats.unsigned_rejected == 0
+        assert link.codec.signature_counts["good"] > 5
+
+
+@pytest.mark.parametrize("vehicle_key", [None, bytes(32)], ids=["unsigned", "wrong-key"])
+async def test_unsigned_and_wrongly_signed_traffic_is_dropped(vehicle_key: bytes | None) -> None:
+    async with (
+        SimVehicle(signing_key=vehicle_key) as vehicle,
+        MavlinkConnection(vehicle.url, signing_key=KEY) as link,
+    ):
+        await _until(lambda: vehicle.stats.received["HEARTBEAT"] >= 1)
+        await _until(lambda: link.stats.unsigned_rejected + link.stats.bad_signature >= 10)
+        assert link.vehicle is None
+        assert link.state is LinkState.SEARCHING
+        assert link.stats.messages == 0
+        if vehicle_key is None:
+            assert link.stats.unsigned_rejected >= 10 and link.stats.bad_signature == 0
+        else:
+            assert link.stats.bad_signature >= 10 and link.stats.unsigned_rejected == 0
+
+
+def test_signing_key_file_forms(tmp_path: Path) -> None:
+    raw = tmp_path / "raw.key"
+    raw.write_bytes(KEY)
+    hexed = tmp_path / "hex.key"
+    hexed.write_text(KEY.hex() + "\n")
+    phrase = tmp_path / "phrase.key"
+    phrase.write_text("correct horse\n")
+    assert load_signing_key(raw) == KEY
+    assert load_signing_key(hexed) == KEY
+    assert len(load_signing_key(phrase)) == 32
+    assert load_signing_key(phrase) != KEY

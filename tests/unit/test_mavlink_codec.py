@@ -1,0 +1,64 @@
+"""The codec and the connection string parser; a hypothesis fuzz of the decoder."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.link.mavlink import (
+    ConnectionUrlError,
+    MavlinkCodec,
+    SerialTransport,
+    TcpTransport,
+    UdpTransport,
+    dialect,
+    frame_header,
+    open_transport,
+)
+
+_SENDER = MavlinkCodec(1, 1)
+_VALID = _SENDER.encode(dialect.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.binary(max_size=300), st.just(_VALID)), max_size=8))
+def test_decoder_never_raises(chunks: list[bytes]) -> None:
+    codec = MavlinkCodec(1, 191)
+    for chunk in chunks:
+        for msg in codec.decode(chunk):
+            assert msg.get_type() not in ("BAD_DATA",)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, len(_VALID) - 1), st.integers(1, 255))
+def test_any_corrupted_byte_is_dropped_or_still_a_valid_frame(i: int, xor: int) -> None:
+    data = bytearray(_VALID)
+    data[i] ^= xor
+    codec = MavlinkCodec(1, 191)
+    got = codec.decode(bytes(data)) + codec.decode(_VALID)
+    # the corrupted frame never decodes as an ATTITUDE with other values
+    for msg in got:
+        if msg.get_type() == "ATTITUDE":
+            assert msg.roll == pytest.approx(0.1)
+
+
+def test_round_trip_and_header() -> None:
+    codec = MavlinkCodec(1, 191)
+    (msg,) = codec.decode(_VALID)
+    assert msg.get_type() == "ATTITUDE" and msg.time_boot_ms == 5
+    assert frame_header(_VALID) == (1, 1, dialect.MAVLINK_MSG_ID_ATTITUDE)
+    assert frame_header(b"\x00") is None
+
+
+def test_connection_strings() -> None:
+    t = open_transport("udpin:0.0.0.0:14550")
+    assert isinstance(t, UdpTransport) and t.server
+    t = open_transport("udpout:127.0.0.1:14555")
+    assert isinstance(t, UdpTransport) and not t.server
+    assert isinstance(open_transport("tcp:127.0.0.1:5760"), TcpTransport)
+    s = open_transport("/dev/ttyAMA0,57600")
+    assert isinstance(s, SerialTransport) and s.baud == 57600
+    for bad in ("udpin:14550", "tcp:host:port", "carrier-pigeon", "udpout:h:70000"):
+        with pytest.raises(ConnectionUrlError):
+            open_transport(bad)
