@@ -182,16 +182,68 @@ class LocalizationConfig(_Section):
 
 
 class Mpu9250Config(_Section):
-    """A local MPU9250 (or MPU9255) IMU on I2C."""
+    """A local MPU9250 (or MPU9255) IMU on I2C, with its AK8963 magnetometer.
+
+    Read by `companion.link.mpu9250` (driver) and fused by `companion.estimation.ahrs`
+    (x-io Fusion). The board's axes are the ones printed on the chip; `board_to_body_*_deg`
+    turn them into body FRD as intrinsic Z-Y-X (yaw, then pitch, then roll) Euler angles of
+    the board -> body rotation. The default, roll 180 degrees, is the board flat with its
+    components up and its x arrow toward the nose (chip z up is body z down).
+    """
 
     bus: int = Field(1, ge=0)
+    """I2C bus number: /dev/i2c-N."""
     address: int = Field(0x68, ge=0x03, le=0x77)
+    """0x68 with AD0 low, 0x69 with AD0 high."""
     gyro_range_dps: Literal[250, 500, 1000, 2000] = 500
     accel_range_g: Literal[2, 4, 8, 16] = 4
+    dlpf_bandwidth_hz: Literal[5, 10, 20, 41, 92, 184] = 41
+    """Digital low-pass filter of the gyroscope and accelerometer; below half the rate."""
     sample_rate_hz: int = Field(100, ge=100, le=1000)
+    """1 kHz / n: 100, 111, 125, 142, 166, 200, 250, 333, 500 or 1000."""
+    use_magnetometer: bool = True
+    """Read the AK8963 and fuse it for heading; without it yaw drifts."""
     calibration_file: Path | None = None
+    """JSON written by `companion imu calibrate`; unset means no corrections."""
+    board_to_body_roll_deg: float = Field(180.0, ge=-180, le=180)
+    board_to_body_pitch_deg: float = Field(0.0, ge=-90, le=90)
+    board_to_body_yaw_deg: float = Field(0.0, ge=-180, le=180)
+    fusion_gain: float = Field(0.5, ge=0, le=10)
+    """Fusion's gain: weight of accelerometer and magnetometer against the gyroscope."""
+    acceleration_rejection_deg: float = Field(10.0, ge=0, le=90)
+    """Ignore the accelerometer when it disagrees by more than this; 0 disables."""
+    magnetic_rejection_deg: float = Field(10.0, ge=0, le=90)
+    """Ignore the magnetometer when it disagrees by more than this; 0 disables."""
+    recovery_trigger_period_s: float = Field(5.0, ge=0, le=600)
+    """Fusion's rejection timeout: after about this long rejecting, trust the sensor again."""
+    magnetic_declination_deg: float = Field(0.0, ge=-180, le=180)
+    """East of true north positive; turns magnetic heading into true heading."""
+    data_timeout_s: float = Field(0.1, gt=0, le=10)
+    """No new sample for this long is a read failure."""
+    stuck_samples: int = Field(50, ge=2, le=100_000)
+    """This many identical raw samples in a row means the data registers are stuck."""
+    max_consecutive_errors: int = Field(5, ge=1, le=1000)
+    """Failed reads in a row before the chip is reset and configured again."""
+    max_reinits: int = Field(3, ge=0, le=1000)
+    """Re-initialisations before the source stops."""
 
     _resolve = field_validator("calibration_file")(_resolve_path)
+
+    @field_validator("sample_rate_hz")
+    @classmethod
+    def _rate_divides_1khz(cls, value: int) -> int:
+        if int(1000 / round(1000 / value)) != value:
+            raise ValueError("must be 1000 / n Hz (the chip divides its 1 kHz rate)")
+        return value
+
+    @model_validator(mode="after")
+    def _dlpf_below_nyquist(self) -> Mpu9250Config:
+        if self.dlpf_bandwidth_hz >= self.sample_rate_hz / 2:
+            raise ValueError(
+                f"dlpf_bandwidth_hz {self.dlpf_bandwidth_hz} must be below half of "
+                f"sample_rate_hz {self.sample_rate_hz} (aliasing)"
+            )
+        return self
 
 
 class AttitudeConfig(_Section):
