@@ -1,0 +1,444 @@
+"""link.mpu9250: the real driver against the emulated MPU9250 + AK8963, on simulated time.
+
+Only the bus is emulated (`EmulatedBus`, smbus2-shaped); the driver, the async source, the
+calibration walkthrough and the fusion are the real code.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from companion.clock import ManualClock
+from companion.commands.imu_cmd import CalibrationWalkthrough, Rig, emulated_rig
+from companion.config import Config, ConfigError, Mpu9250Config, load_config
+from companion.estimation.ahrs import ImuCalibration, ImuSample
+from companion.estimation.frames import euler_zyx
+from companion.link import mpu9250 as drv
+from companion.link.mpu9250 import (
+    BusError,
+    DataTimeoutError,
+    I2cAdapter,
+    Mpu9250,
+    Mpu9250AttitudeSource,
+    Mpu9250Source,
+    ProbeError,
+    SourceStopped,
+    StuckDataError,
+)
+from companion.link.mpu9250_emulator import (
+    Angle,
+    EmulatedBus,
+    EulerMotion,
+    Faults,
+    SensorErrors,
+    still,
+    varied_motion,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+G = 9.80665
+
+
+def _driver(
+    config: Mpu9250Config | None = None,
+    motion: Any = None,
+    errors: SensorErrors | None = None,
+    faults: Faults | None = None,
+) -> tuple[Mpu9250, EmulatedBus, ManualClock]:
+    config = config or Mpu9250Config()
+    clock = ManualClock()
+    bus = EmulatedBus(
+        motion or still(),
+        clock,
+        address=config.address,
+        board_to_body=drv.board_to_body(config),
+        errors=errors or SensorErrors.perfect(),
+        faults=faults,
+    )
+    return Mpu9250(I2cAdapter(bus, config.bus), config, clock, sleep=clock.advance), bus, clock
+
+
+# --- probe and configuration ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("who", "chip"), [(0x71, "MPU9250"), (0x73, "MPU9255")])
+def test_probe_accepts_both_chips(who: int, chip: str) -> None:
+    d, _, _ = _driver(faults=Faults(who_am_i=who))
+    d.open()
+    assert d.chip == chip
+    assert d.has_magnetometer
+
+
+@pytest.mark.parametrize("who", [0x68, 0x70, 0x00, 0xFF])
+def test_wrong_who_am_i_names_bus_address_and_value(who: int) -> None:
+    d, _, _ = _driver(Mpu9250Config(bus=3, address=0x69), faults=Faults(who_am_i=who))
+    with pytest.raises(ProbeError) as info:
+        d.open()
+    message = str(info.value)
+    assert "bus 3" in message and "0x69" in message and f"0x{who:02X}" in message
+    assert info.value.value == who
+
+
+def test_nothing_at_the_address_is_a_bus_error_not_an_oserror() -> None:
+    d, _, _ = _driver(faults=Faults(absent=True))
+    with pytest.raises(BusError) as info:
+        d.open()
+    assert "NACK" in str(info.value) and "0x68" in str(info.value)
+    assert info.value.register == drv.WHO_AM_I
+    assert isinstance(info.value.__cause__, OSError)
+    assert d.i2c.errors == 1
+
+
+def test_missing_magnetometer_is_a_bus_error_naming_its_address() -> None:
+    d, _, _ = _driver(faults=Faults(mag_absent=True))
+    with pytest.raises(BusError, match="0x0C"):
+        d.open()
+    d2, _, _ = _driver(Mpu9250Config(use_magnetometer=False), faults=Faults(mag_absent=True))
+    d2.open()
+    assert not d2.has_magnetometer
+    assert d2.read_sample().mag_board_ut is None
+
+
+@pytest.mark.parametrize(
+    ("gyro", "accel", "rate"), [(250, 2, 100), (500, 4, 200), (1000, 8, 500), (2000, 16, 1000)]
+)
+def test_configuration_reaches_the_chip(gyro: Any, accel: Any, rate: int) -> None:
+    dlpf = 41 if rate == 100 else 92
+    config = Mpu9250Config(
+        gyro_range_dps=gyro, accel_range_g=accel, sample_rate_hz=rate, dlpf_bandwidth_hz=dlpf
+    )
+    d, bus, _ = _driver(config)
+    d.open()
+    assert (bus.gyro_range_dps, bus.accel_range_g) == (gyro, accel)
+    assert bus.sample_rate_hz == pytest.approx(rate)
+    samples = [d.read_sample() for _ in range(50)]
+    periods = np.diff([s.t_s for s in samples])
+    assert np.mean(periods) == pytest.approx(1.0 / rate, rel=0.01)
+
+
+def test_si_conversion_uses_the_configured_range() -> None:
+    """Level, board flat (components up): +1 g on board z, and the same yaw rate in rad/s
+    whichever range it is read in."""
+    spin = EulerMotion(yaw=Angle(0.0, math.radians(100.0)))
+    readings = []
+    for gyro_range, accel_range in ((250, 2), (2000, 16)):
+        d, _, _ = _driver(
+            Mpu9250Config(gyro_range_dps=gyro_range, accel_range_g=accel_range), motion=spin
+        )
+        d.open()
+        s = np.mean([d.read_sample().accel_board_m_s2 for _ in range(20)], axis=0)
+        g = np.mean([d.read_sample().gyro_board_rad_s for _ in range(20)], axis=0)
+        readings.append((s, g))
+    for accel, gyro in readings:
+        assert np.allclose(accel, [0.0, 0.0, G], atol=0.02)
+        # Body yaw rate +100 deg/s is board z -100 deg/s (board z is body up).
+        assert np.allclose(gyro, [0.0, 0.0, -math.radians(100.0)], atol=math.radians(0.1))
+
+
+def test_temperature_is_converted() -> None:
+    d, bus, clock = _driver()
+    d.open()
+    s = d.read_sample()
+    assert s.temperature_c == pytest.approx(bus.temperature_c(clock.now_s()), abs=0.01)
+
+
+def test_saturation_is_flagged_and_counted() -> None:
+    fast = EulerMotion(roll=Angle(0.0, math.radians(300.0)))
+    d, _, _ = _driver(Mpu9250Config(gyro_range_dps=250), motion=fast)
+    d.open()
+    s = d.read_sample()
+    assert s.saturated
+    assert d.health.saturated_samples == 1
+    d2, _, _ = _driver(Mpu9250Config(gyro_range_dps=500), motion=fast)
+    d2.open()
+    assert not d2.read_sample().saturated
+
+
+def test_magnetometer_sensitivity_adjustment_and_axes() -> None:
+    """The emulated AK8963 has factory ASA values far from 128 and its own axes; the driver
+    must undo both to get the field in board axes."""
+    rotation = Rotation.from_euler("ZYX", [35, 10, -5], degrees=True)
+    hold = still(-5, 10, 35)
+    errors = SensorErrors.perfect()
+    d, _, _ = _driver(motion=hold, errors=errors)
+    d.open()
+    assert np.allclose(d.mag_adjust, [(a - 128) / 256 + 1 for a in errors.asa])
+    mags = [m for m in (d.read_sample().mag_board_ut for _ in range(30)) if m is not None]
+    assert len(mags) >= 25
+    mounting = drv.board_to_body(Mpu9250Config())
+    expected = mounting.inv().apply(rotation.inv().apply(errors.mag_field_ned_ut))
+    assert np.allclose(np.mean(mags, axis=0), expected, atol=0.2)
+
+
+def test_magnetic_overflow_drops_the_reading() -> None:
+    d, _, _ = _driver(faults=Faults(mag_overflow=True))
+    d.open()
+    samples = [d.read_sample() for _ in range(20)]
+    assert all(s.mag_board_ut is None for s in samples)
+    assert d.health.mag_overflows >= 19
+    assert d.health.mag_samples == 0
+
+
+def test_stuck_registers_are_detected() -> None:
+    d, bus, _ = _driver(Mpu9250Config(stuck_samples=10), motion=varied_motion())
+    d.open()
+    for _ in range(20):
+        d.read_sample()
+    bus.faults.stuck = True
+    with pytest.raises(StuckDataError, match="stuck"):
+        for _ in range(20):
+            d.read_sample()
+    assert d.health.stuck_events == 1
+
+
+def test_data_ready_that_never_comes_times_out() -> None:
+    d, bus, clock = _driver(Mpu9250Config(data_timeout_s=0.2))
+    d.open()
+    d.read_sample()
+    bus.faults.data_ready_never = True
+    before = clock.now_s()
+    with pytest.raises(DataTimeoutError, match="no new sample"):
+        d.read_sample()
+    assert 0.2 <= clock.now_s() - before < 0.3
+    assert d.health.data_timeouts == 1
+
+
+def test_timeouts_on_the_bus_are_bus_errors() -> None:
+    d, bus, _ = _driver()
+    d.open()
+    bus.faults.timeout = True
+    with pytest.raises(BusError, match="timeout"):
+        d.read_sample()
+
+
+# --- the async source ----------------------------------------------------------------------
+
+
+async def _take(source: Mpu9250Source, n: int) -> list[ImuSample]:
+    out: list[ImuSample] = []
+    async with contextlib.aclosing(aiter(source)) as stream:
+        async for sample in stream:
+            out.append(sample)
+            if len(out) >= n:
+                break
+    return out
+
+
+def _source(config: Mpu9250Config, bus: EmulatedBus, clock: ManualClock) -> Mpu9250Source:
+    return Mpu9250Source(config, lambda: bus, clock, sleep=clock.advance, backpressure=True)
+
+
+def _bus(config: Mpu9250Config, faults: Faults | None = None) -> tuple[EmulatedBus, ManualClock]:
+    clock = ManualClock()
+    bus = EmulatedBus(
+        varied_motion(), clock, board_to_body=drv.board_to_body(config), faults=faults
+    )
+    return bus, clock
+
+
+async def test_source_yields_samples_at_the_imu_rate() -> None:
+    config = Mpu9250Config(sample_rate_hz=200, dlpf_bandwidth_hz=92)
+    bus, clock = _bus(config)
+    async with _source(config, bus, clock) as source:
+        samples = await _take(source, 400)
+        health = source.health
+    periods = np.diff([s.t_s for s in samples])
+    assert np.all(periods > 0)
+    assert np.median(periods) == pytest.approx(0.005, rel=0.02)
+    assert health.samples >= 400 and health.bus_errors == 0 and health.dropped == 0
+    assert bus.closed
+
+
+async def test_source_cannot_be_reused() -> None:
+    config = Mpu9250Config()
+    bus, clock = _bus(config)
+    source = _source(config, bus, clock)
+    async with source:
+        await _take(source, 5)
+    with pytest.raises(RuntimeError, match="closed"):
+        async with source:
+            pass
+
+
+async def test_transient_nacks_are_retried_and_counted() -> None:
+    config = Mpu9250Config(max_consecutive_errors=5)
+    bus, clock = _bus(config)
+    async with _source(config, bus, clock) as source:
+        bus.at(0.5, lambda f: setattr(f, "nack_next", 3))
+        samples = await _take(source, 100)
+        health = source.health
+    assert len(samples) == 100
+    assert health.bus_errors == 3 and health.reinits == 0
+    assert health.last_error is not None and "NACK" in health.last_error
+
+
+async def test_many_failures_reinitialise_the_chip() -> None:
+    config = Mpu9250Config(max_consecutive_errors=3, max_reinits=2)
+    bus, clock = _bus(config)
+    async with _source(config, bus, clock) as source:
+        # three failed reads in a row, then the bus is fine
+        bus.at(0.5, lambda f: setattr(f, "nack_next", 3))
+        samples = await _take(source, 100)
+        health = source.health
+    assert len(samples) == 100
+    assert health.reinits == 1 and health.bus_errors == 3
+
+
+async def test_stuck_data_is_cured_by_a_reset() -> None:
+    config = Mpu9250Config(stuck_samples=10)
+    bus, clock = _bus(config, Faults(stuck_until_reset=True))
+    async with _source(config, bus, clock) as source:
+        bus.at(0.5, lambda f: setattr(f, "stuck", True))
+        samples = await _take(source, 150)
+        health = source.health
+    assert health.stuck_events == 1 and health.reinits == 1
+    raws = {s.accel_board_m_s2.tobytes() for s in samples[-50:]}
+    assert len(raws) == 50  # moving again
+
+
+async def test_permanently_stuck_data_stops_the_source_with_a_reason() -> None:
+    config = Mpu9250Config(stuck_samples=10, max_reinits=2)
+    bus, clock = _bus(config, Faults(stuck_until_reset=False))
+    async with _source(config, bus, clock) as source:
+        bus.at(0.5, lambda f: setattr(f, "stuck", True))
+        with pytest.raises(SourceStopped) as info:
+            await _take(source, 1000)
+    assert isinstance(info.value.last_error, StuckDataError)
+    assert "re-initialisations did not help" in info.value.reason
+    assert info.value.health.reinits == 2
+
+
+async def test_unplugged_chip_stops_the_source_with_a_reason() -> None:
+    config = Mpu9250Config(max_consecutive_errors=4, max_reinits=1)
+    bus, clock = _bus(config)
+    async with _source(config, bus, clock) as source:
+        bus.at(0.5, lambda f: setattr(f, "absent", True))
+        with pytest.raises(SourceStopped) as info:
+            await _take(source, 1000)
+    assert isinstance(info.value.last_error, BusError)
+    assert "NACK" in str(info.value)
+    assert info.value.health.bus_errors >= 4
+
+
+async def test_wrong_chip_fails_on_entry() -> None:
+    config = Mpu9250Config()
+    bus, clock = _bus(config, Faults(who_am_i=0x68))
+    with pytest.raises(ProbeError, match="0x68"):
+        async with _source(config, bus, clock):
+            pass
+    assert bus.closed
+
+
+async def test_without_backpressure_a_slow_consumer_drops_samples() -> None:
+    config = Mpu9250Config()
+    bus, clock = _bus(config)
+    source = Mpu9250Source(config, lambda: bus, clock, sleep=clock.advance, queue_size=8)
+    async with source:
+        await asyncio.sleep(0.3)  # the reader runs on simulated time, far ahead
+        samples = await _take(source, 8)
+        health = source.health
+    assert len(samples) == 8
+    assert health.dropped > 0
+
+
+# --- driver + calibration + fusion ----------------------------------------------------------
+
+
+def _calibrate(rig: Rig) -> ImuCalibration:
+    walk = CalibrationWalkthrough(rig, ask=lambda _: "\n", say=lambda _: None)
+    return walk.run()
+
+
+async def _fly(rig: Rig, calibration: ImuCalibration | None, seconds: float) -> np.ndarray:
+    """Flies the varied motion; returns |error| (roll, pitch, yaw) in degrees per sample."""
+    assert rig.motion is not None and rig.emulated is not None
+    rig.motion.motion = varied_motion()
+    source = Mpu9250AttitudeSource.from_config(
+        rig.config, rig.open_bus, rig.clock, calibration, **rig.source_options()
+    )
+    errors = []
+    t0 = None
+    async with source, contextlib.aclosing(aiter(source)) as stream:
+        async for att in stream:
+            t0 = att.t_s if t0 is None else t0
+            if att.t_s - t0 > seconds:
+                break
+            truth = rig.emulated.truth(att.t_s).body_to_ned
+            est = np.degrees(euler_zyx(att.rotation))
+            ref = np.degrees(euler_zyx(truth))
+            err = (est - ref + 180.0) % 360.0 - 180.0
+            errors.append((att.t_s - t0, abs(err[2]), abs(err[1]), abs(err[0])))
+    return np.array(errors)
+
+
+def test_calibrated_attitude_over_a_minute_of_varied_motion() -> None:
+    """The issue's figure: after convergence (15 s), roll and pitch within 1 degree and yaw
+    within 3 degrees of the truth, with bias, temperature drift, offsets, scale errors, hard
+    and soft iron and noise all present in the emulated chip."""
+    rig = emulated_rig(Mpu9250Config(), seed=11)
+    calibration = _calibrate(rig)
+    errors = asyncio.run(_fly(rig, calibration, 60.0))
+    settled = errors[errors[:, 0] >= 15.0]
+    assert len(settled) > 4000
+    max_roll, max_pitch, max_yaw = settled[:, 1:].max(axis=0)
+    assert max_roll < 1.0 and max_pitch < 1.0 and max_yaw < 3.0, settled[:, 1:].max(axis=0)
+
+
+def test_without_calibration_the_same_flight_misses() -> None:
+    """The same flight on raw sensors: hard iron alone throws the heading well off, so the
+    test above is not passing by construction."""
+    rig = emulated_rig(Mpu9250Config(), seed=11)
+    errors = asyncio.run(_fly(rig, None, 30.0))
+    settled = errors[errors[:, 0] >= 15.0]
+    assert settled[:, 3].max() > 10.0
+
+
+def test_calibration_recovers_the_emulated_errors() -> None:
+    rig = emulated_rig(Mpu9250Config(), seed=3)
+    cal = _calibrate(rig)
+    e = rig.emulated.errors if rig.emulated is not None else SensorErrors()
+    # Gyro bias at the calibration's temperature (it drifts with temperature).
+    assert np.allclose(np.degrees(cal.gyro_bias_board_rad_s), e.gyro_bias_dps, atol=0.05)
+    assert np.allclose(cal.accel_offset_board_m_s2, e.accel_offset_m_s2, atol=0.01)
+    assert np.allclose(cal.accel_scale_board, e.accel_scale, atol=0.002)
+    assert np.allclose(cal.mag_hard_iron_board_ut, e.mag_hard_iron_ut, atol=0.3)
+
+
+# --- configuration -------------------------------------------------------------------------
+
+
+def test_default_toml_section_equals_the_built_in_defaults() -> None:
+    with (REPO / "config" / "default.toml").open("rb") as fh:
+        section = tomllib.load(fh)["attitude"]["mpu9250"]
+    assert Mpu9250Config.model_validate(section) == Config().attitude.mpu9250
+    documented = set(section) | {"calibration_file"}
+    assert documented == set(Mpu9250Config.model_fields)
+
+
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("attitude.mpu9250.sample_rate_hz=150", "1000 / n"),
+        ("attitude.mpu9250.dlpf_bandwidth_hz=92", "half"),
+        ("attitude.mpu9250.gyro_range_dps=300", "gyro_range_dps"),
+        ("attitude.mpu9250.fusion_gain=-1", "fusion_gain"),
+    ],
+)
+def test_bad_mpu9250_settings_are_reported(override: str, needle: str) -> None:
+    with pytest.raises(ConfigError, match=needle):
+        load_config(None, [override])
+
+
+def test_mpu9250_source_validates() -> None:
+    config = load_config(None, ["attitude.source=mpu9250", "attitude.mpu9250.sample_rate_hz=250"])
+    assert config.attitude.source == "mpu9250"
+    assert drv.rate_divider(config.attitude.mpu9250.sample_rate_hz) == 3
