@@ -22,13 +22,21 @@ How:
    farther than `inlier_px` from the final ellipse are dropped.
 
 `quality` in [0, 1] is the product of the angular coverage (share of 16 sectors of the ellipse
-holding inlier points), the inlier fraction of the final rays, and the IoU between the fitted
-ellipse's box (clipped to the image) and the detection box. Below `min_quality`, or with too
-few points, refinement fails with `OutlineNotFoundError`.
+holding inlier points), the inlier fraction of the final rays (of those whose point is inside
+the image), and the IoU between the fitted ellipse's box (clipped to the image) and the
+detection box. Below `min_quality`, with too few points, or when an edge of the fitted
+ellipse's box is more than `max_edge_error` of the box size from the detection box's,
+refinement fails with `OutlineNotFoundError`.
 
-Only the part of the outline inside the image is searched (a pad cut by the border keeps its
-visible arc). A polygonal pad (the paper's octagon) is fitted by an ellipse too: its outline
-points then lie within about 4 % of the radius of it.
+Only the part of the outline inside the image is searched: a pad cut by one border keeps its
+visible arc; a box cut by two or more borders is refused.
+
+A polygonal pad (the paper's octagon) is fitted by an ellipse too (its edge points lie within
+about 4 % of the radius of it), and then recognised by the `n`-fold harmonic of the points'
+radius about that ellipse (for `n` in `polygon_sides`, default 8): the points are then moved
+radially onto the polygon's circumscribed ellipse, because a polygonal pad's diameter is its
+circumscribed diameter (as `companion.sim.scene` and the paper's pad measure it);
+`Outline.polygon_sides` says so.
 
 Exceptions::
 
@@ -53,6 +61,8 @@ _SECTORS = 16
 _MIN_POINTS = 10
 _RANSAC_ITERATIONS = 120
 _SAMPLE_STEP_PX = 0.5
+# A polygon is recognised only from an outline seen nearly all round.
+_POLYGON_MIN_COVERAGE = 0.8
 
 
 class RefineError(ValueError):
@@ -130,6 +140,9 @@ class Outline:
     box_iou: float
     polarity: int
     """+1: the image brightens outward across the outline; -1: it darkens."""
+    polygon_sides: int | None = None
+    """Set when the outline was recognised as a regular polygon of this many sides; the
+    points then lie on its circumscribed ellipse (see the module docstring)."""
 
 
 def _check_box(bbox: Sequence[float] | FloatArray, width: int, height: int) -> FloatArray:
@@ -318,6 +331,72 @@ def _coverage(ellipse: Ellipse, points: FloatArray) -> float:
     return len(np.unique(sectors)) / _SECTORS
 
 
+def _polygon_mean_radius(sides: int) -> float:
+    """Mean distance of a regular polygon's boundary from its centre, circumradius 1."""
+    t = math.pi / sides
+    return math.cos(t) * (sides / math.pi) * math.log(1.0 / math.cos(t) + math.tan(t))
+
+
+def _polygon_harmonic(sides: int) -> float:
+    """Amplitude of the `sides`-fold harmonic of a regular polygon's radius (circumradius
+    1), by quadrature."""
+    theta = np.linspace(0.0, 2.0 * np.pi / sides, 512, endpoint=False)
+    phi = theta - np.pi / sides
+    r = math.cos(math.pi / sides) / np.cos(phi)
+    return float(2.0 * np.mean(r * np.cos(sides * theta)))
+
+
+def _circumscribe(
+    ellipse: Ellipse, points: FloatArray, sides: int
+) -> tuple[FloatArray, Ellipse] | None:
+    """If the points' radius about the ellipse (in its own normalised frame) carries the
+    `sides`-fold harmonic of a regular polygon, the points moved radially onto the polygon's
+    circumscribed ellipse, and that ellipse; else None."""
+    t = math.radians(ellipse.angle_deg)
+    cos_t, sin_t = math.cos(t), math.sin(t)
+    d = points - np.asarray(ellipse.centre_px)
+    a, b = ellipse.semi_axes_px
+    u = (d[:, 0] * cos_t + d[:, 1] * sin_t) / a
+    v = (-d[:, 0] * sin_t + d[:, 1] * cos_t) / b
+    rho = np.hypot(u, v)
+    theta = np.arctan2(v, u)
+    design = np.column_stack((np.ones_like(theta), np.cos(sides * theta), np.sin(sides * theta)))
+    coef, *_ = np.linalg.lstsq(design, rho, rcond=None)
+    resid = rho - design @ coef
+    dof = max(1, len(rho) - 3)
+    se = float(np.sqrt(resid @ resid / dof) * math.sqrt(2.0 / len(rho)))
+    amplitude = float(math.hypot(coef[1], coef[2]))
+    mean = float(coef[0])
+    # Expected amplitude relative to the mean radius; blur rounds the corners, so accept
+    # down to 40 % of it.
+    expected = _polygon_harmonic(sides) / _polygon_mean_radius(sides)
+    ratio = amplitude / mean
+    if not (amplitude > 6.0 * se and 0.4 * expected <= ratio <= 1.6 * expected):
+        return None
+    k = mean / _polygon_mean_radius(sides)
+    scale = k / rho
+    moved = np.asarray(ellipse.centre_px) + d * scale[:, None]
+    return moved, Ellipse(ellipse.centre_px, (a * k, b * k), ellipse.angle_deg)
+
+
+def _edge_error(
+    fitted: Sequence[float], box: Sequence[float] | FloatArray, width: int, height: int
+) -> float:
+    """Largest mismatch between the fitted outline's box and the detection box, over the
+    box's edges, as a fraction of the box size. On an edge at the image border the fitted
+    box need only reach the border."""
+    size = max(box[2] - box[0], box[3] - box[1])
+    errors = []
+    for k, limit in ((0, 0.0), (1, 0.0), (2, width - 1.0), (3, height - 1.0)):
+        at_border = abs(box[k] - limit) <= 1.5
+        if at_border:
+            beyond = fitted[k] <= limit + 1.0 if k < 2 else fitted[k] >= limit - 1.0
+            errors.append(0.0 if beyond else abs(fitted[k] - limit))
+        else:
+            errors.append(abs(fitted[k] - box[k]))
+    return float(max(errors) / size)
+
+
 def _clip_box(
     box: Sequence[float] | FloatArray, width: int, height: int
 ) -> tuple[float, float, float, float]:
@@ -337,12 +416,18 @@ def refine_outline(
     margin: float = 0.35,
     inlier_px: float | None = None,
     min_quality: float = 0.3,
+    max_edge_error: float = 0.15,
+    polygon_sides: Sequence[int] = (8,),
     seed: int = 0,
 ) -> Outline:
     """The pad's outer outline near `bbox` (x1, y1, x2, y2), raw pixels; see the module
     docstring. `image` is BGR or grayscale uint8. `margin` widens the search beyond the box
     (a fraction of its size); `inlier_px` is the final fit's tolerance (default: 1 px plus 1 %
-    of the box size); `seed` fixes RANSAC. Raises `InvalidBoxError` or `OutlineNotFoundError`.
+    of the box size); `max_edge_error` is the most any edge of the fitted ellipse's box may
+    differ from the detection box's, as a fraction of the box size (edges on the image border
+    excepted: there the ellipse need only reach the border); `polygon_sides` lists the
+    regular polygons recognised (empty: none); `seed` fixes RANSAC. Raises `InvalidBoxError`
+    or `OutlineNotFoundError`.
     """
     arr = np.asarray(image)
     if arr.ndim == 3:
@@ -355,6 +440,11 @@ def refine_outline(
     size = max(bw, bh)
     if min(bw, bh) < 6:
         raise OutlineNotFoundError(f"box too small to refine ({bw:.1f}x{bh:.1f} px)")
+    cut = int(box[0] <= 1.5) + int(box[1] <= 1.5)
+    cut += int(box[2] >= width - 2.5) + int(box[3] >= height - 2.5)
+    if cut >= 2:
+        # Too little of the outline is left to fix an ellipse, and the box no longer bounds it.
+        raise OutlineNotFoundError(f"the box is cut by the image border on {cut} sides")
     pad = margin * size + 4
     x0 = max(0, math.floor(box[0] - pad))
     y0 = max(0, math.floor(box[1] - pad))
@@ -444,13 +534,27 @@ def refine_outline(
     fraction = len(points) / max(1, int(visible.sum()))
     agree = _iou(_clip_box(ellipse.bbox, width, height), _clip_box(box, width, height))
     quality = coverage * min(1.0, fraction) * agree
+    edge_error = _edge_error(ellipse.bbox, box, width, height)
+    if edge_error > max_edge_error:
+        raise OutlineNotFoundError(
+            f"the fitted outline's box is {edge_error:.0%} of the box size off one of its "
+            f"edges (max {max_edge_error:.0%})"
+        )
     if quality < min_quality:
         raise OutlineNotFoundError(
             f"outline quality {quality:.2f} below {min_quality} (coverage {coverage:.2f}, "
             f"inliers {fraction:.2f}, box IoU {agree:.2f})"
         )
+    sides = None
+    if coverage >= _POLYGON_MIN_COVERAGE:
+        for n in polygon_sides:
+            moved = _circumscribe(ellipse, points, n)
+            if moved is not None:
+                points, ellipse, sides = moved[0], moved[1], n
+                break
     return Outline(
         points_px=np.asarray(points, dtype=np.float64),
+        polygon_sides=sides,
         ellipse=ellipse,
         quality=float(quality),
         rms_px=float(np.sqrt(np.mean(dist[inliers] ** 2))),

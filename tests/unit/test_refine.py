@@ -156,3 +156,38 @@ def test_refine_fails_cleanly() -> None:
     img = _draw((320, 240), square, inside=40, outside=200)
     with pytest.raises(OutlineNotFoundError):
         refine_outline(img, (100, 60, 220, 180), min_quality=0.6)
+
+
+def test_an_octagon_is_recognised_and_moved_onto_its_circumscribed_ellipse(
+    paper_camera: CameraModel,
+) -> None:
+    # The paper's pad: a dark octagon whose diameter is its circumscribed circle's.
+    body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
+    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
+    p_ned = cam_to_ned.apply([-0.2, 0.1, 1.4])
+    corners = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 8)
+    img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
+    out = refine_outline(img, bounding_box(corners))
+    assert out.polygon_sides == 8
+    fix = localize_outline(
+        out.points_px, camera=paper_camera, cam_to_ned=cam_to_ned, pad_diameter_m=0.362
+    )
+    assert np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned) < 0.01
+    plain = refine_outline(img, bounding_box(corners), polygon_sides=())
+    assert plain.polygon_sides is None
+
+
+def test_a_circle_is_not_taken_for_a_polygon() -> None:
+    img = _draw((320, 240), _ellipse_points(TRUE), inside=50, outside=210, noise=3.0)
+    assert refine_outline(img, _box(TRUE)).polygon_sides is None
+
+
+def test_refine_refuses_a_box_cut_by_two_borders_or_far_from_the_outline() -> None:
+    e = Ellipse((300.0, 225.0), (50.0, 50.0), 0.0)
+    img = _draw((320, 240), _ellipse_points(e), inside=40, outside=200)
+    with pytest.raises(OutlineNotFoundError, match="2 sides"):
+        refine_outline(img, (250.0, 175.0, 319.0, 239.0))
+    inner = Ellipse((160.0, 120.0), (40.0, 40.0), 0.0)
+    img = _draw((320, 240), _ellipse_points(inner), inside=40, outside=200)
+    with pytest.raises(OutlineNotFoundError, match="off one of its edges"):
+        refine_outline(img, (120.0, 80.0, 215.0, 160.0), max_edge_error=0.1)

@@ -1,0 +1,373 @@
+"""Accuracy and speed of the helipad detector and of outline refinement, on held-out data only;
+prints JSON.
+
+    .venv/bin/python benchmarks/detector.py --out benchmarks/results/detector.json
+
+What is measured (splits from `companion.vision.training.splits`, never trained or selected on):
+
+- `synthetic_test`: frames 0..N-1 of the synthetic **test** split (`synthetic_scene("test", i)`,
+  its own generator seed; one frame in eight is pad-free, one in about eight shows the pad
+  partly out of view): AP at IoU 0.5 over every detection above a floor score of 0.001
+  (`map50`; one class, so mAP = AP), and at the operating threshold precision/recall, and the
+  median IoU of each labelled frame's top detection with its label (0 where none).
+- `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
+  figures, overall and per source.
+- `flight_2020_09_25`: the share of frames with at least one detection at the operating
+  threshold, over the frames that show the whole pad according to the hand-checked list
+  `benchmarks/flight-2020-09-25-pad-in-view.txt` (and, separately, whole + borderline).
+  These frames have no labels and are in no split; the model never saw them.
+- `pad_free`: detections at the operating threshold on pad-free synthetic test frames
+  (indices 0, 8, 16, ...: the split's own pad-free frames), per 1000 frames.
+- `latency`: per 640x480 frame (the flight frames, real), `detect()` end to end (letterbox,
+  network, decode, NMS) on one thread (onnxruntime and OpenCV both set to one thread), and
+  OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250, default parameters,
+  on the same BGR frames) in the same run; medians and 90th percentiles, and their ratio.
+- `refinement`: on the synthetic test frames whose pad is wholly in view and whose top
+  detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
+  true range, `localize(method="tangent")` on the detector's box against
+  `localize_outline` on `refine_outline(image, box)`; medians over the frames where each
+  succeeded, and over the frames where both did. The tangent solve on the exact label box is
+  given as a reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.estimation.localize import LocalizationError, localize, localize_outline
+from companion.messages import Detection
+from companion.vision.detector import HelipadDetector
+from companion.vision.metrics import DetectionMetrics, box_iou, evaluate, yolo_labels_to_boxes
+from companion.vision.refine import RefineError, refine_outline
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = REPO.parent / "shared" / "data"
+FLIGHT = "helipad-yolo/flight-2020-09-25"
+IN_VIEW = Path(__file__).resolve().parent / "flight-2020-09-25-pad-in-view.txt"
+# Detections down to this score enter the AP (the precision-recall curve needs them).
+AP_FLOOR = 0.001
+
+Boxes = npt.NDArray[np.float64]
+
+
+def _metrics_dict(m: DetectionMetrics) -> dict[str, Any]:
+    return {
+        "ap50": m.ap,
+        "precision": m.precision,
+        "recall": m.recall,
+        "images": m.n_images,
+        "labels": m.n_labels,
+        "detections": m.n_detections,
+        "false_positives": m.false_positives,
+        "median_top_iou": m.median_top_iou,
+    }
+
+
+def _arrays(dets: Sequence[Detection], min_score: float = 0.0) -> tuple[Boxes, Boxes]:
+    kept = [d for d in dets if d.score >= min_score]
+    boxes = np.array([d.bbox for d in kept], dtype=np.float64).reshape(-1, 4)
+    scores = np.array([d.score for d in kept], dtype=np.float64)
+    return boxes, scores
+
+
+def _summary(
+    per_image: list[tuple[Sequence[Detection], Boxes]], threshold: float
+) -> dict[str, Any]:
+    """AP from every detection (floor score), the rest at the operating threshold."""
+    full = evaluate([(*_arrays(d), labels) for d, labels in per_image], 0.5)
+    at_op = evaluate([(*_arrays(d, threshold), labels) for d, labels in per_image], 0.5)
+    out = _metrics_dict(at_op)
+    out["map50"] = full.ap
+    del out["ap50"]
+    ious = []
+    for dets, labels in per_image:
+        if len(labels):
+            best = [d for d in dets if d.score >= threshold]
+            ious.append(float(box_iou(best[0].bbox, labels).max()) if best else 0.0)
+    out["median_top_iou"] = float(np.median(ious)) if ious else float("nan")
+    out["p10_top_iou"] = float(np.percentile(ious, 10)) if ious else float("nan")
+    return out
+
+
+def _pct(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str, Any]:
+    from companion.vision.training.synth import synthetic_scene
+
+    per_image: list[tuple[Sequence[Detection], Boxes]] = []
+    by_design: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
+    refine_rows: list[dict[str, Any]] = []
+    for i in range(n):
+        scene = synthetic_scene("test", i)
+        dets = floor.detect(scene.image_bgr)
+        labels = np.array([scene.bbox], dtype=np.float64) if scene.bbox else np.zeros((0, 4))
+        per_image.append((dets, labels))
+        by_design.setdefault(scene.pad_design, []).append((dets, labels))
+        if scene.bbox is None or scene.outline_px is None or scene.p_ned is None:
+            continue
+        cam = scene.camera
+        if not np.all(cam.contains(scene.outline_px, 2.0)):
+            continue
+        top = [d for d in dets if d.score >= det.score_threshold]
+        if not top or box_iou(top[0].bbox, labels).max() < 0.5:
+            continue
+        refine_rows.append(_refine_case(scene, top[0]))
+    threshold = det.score_threshold
+    return {
+        "frames": n,
+        "overall": _summary(per_image, threshold),
+        "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
+        "refinement": _refine_summary(refine_rows),
+    }
+
+
+def _refine_case(scene: Any, top: Detection) -> dict[str, Any]:
+    true_range = float(np.linalg.norm(scene.p_ned))
+    row: dict[str, Any] = {"design": scene.pad_design}
+
+    def err(p_ned: npt.NDArray[np.float64]) -> float:
+        return float(np.linalg.norm(p_ned - scene.p_ned) / true_range * 100.0)
+
+    common = {
+        "camera": scene.camera,
+        "cam_to_ned": scene.cam_to_ned,
+        "pad_diameter_m": scene.pad_diameter_m,
+    }
+    for name, box in (("tangent", top.bbox), ("tangent_label_box", scene.bbox)):
+        try:
+            row[name] = err(localize(box, method="tangent", **common).p_ned)
+        except LocalizationError:
+            row[name] = None
+    t0 = time.perf_counter()
+    try:
+        outline = refine_outline(scene.image_bgr, top.bbox)
+        row["refine_ms"] = (time.perf_counter() - t0) * 1000.0
+        row["quality"] = outline.quality
+        row["outline"] = err(localize_outline(outline.points_px, **common).p_ned)
+    except (RefineError, LocalizationError):
+        row["refine_ms"] = (time.perf_counter() - t0) * 1000.0
+        row["outline"] = None
+    return row
+
+
+def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def block(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        tan = [r["tangent"] for r in rs if r["tangent"] is not None]
+        out = [r["outline"] for r in rs if r["outline"] is not None]
+        both = [r for r in rs if r["tangent"] is not None and r["outline"] is not None]
+        ref = [r["tangent_label_box"] for r in rs if r["tangent_label_box"] is not None]
+        return {
+            "frames": len(rs),
+            "tangent_ok": len(tan),
+            "outline_ok": len(out),
+            "median_error_pct_tangent_detector_box": _pct(tan, 50),
+            "median_error_pct_outline_refined": _pct(out, 50),
+            "p90_error_pct_tangent_detector_box": _pct(tan, 90),
+            "p90_error_pct_outline_refined": _pct(out, 90),
+            "both_ok": len(both),
+            "both_median_error_pct_tangent": _pct([r["tangent"] for r in both], 50),
+            "both_median_error_pct_outline": _pct([r["outline"] for r in both], 50),
+            "outline_better_share": (
+                float(np.mean([r["outline"] < r["tangent"] for r in both])) if both else None
+            ),
+            "reference_median_error_pct_tangent_label_box": _pct(ref, 50),
+        }
+
+    designs = sorted({r["design"] for r in rows})
+    times = [r["refine_ms"] for r in rows]
+    return {
+        **block(rows),
+        "median_refine_ms": _pct(times, 50),
+        "by_design": {d: block([r for r in rows if r["design"] == d]) for d in designs},
+    }
+
+
+def real(det: HelipadDetector, floor: HelipadDetector) -> dict[str, Any]:
+    from companion.vision.training.splits import real_images
+
+    items = real_images(DATA, "test")
+    per_source: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
+    for item in items:
+        img = cv2.imread(str(item.image))
+        h, w = img.shape[:2]
+        rows = np.loadtxt(item.label, ndmin=2)
+        labels, _ = yolo_labels_to_boxes(rows, w, h)
+        per_source.setdefault(item.source, []).append((floor.detect(img), labels))
+    every = [x for v in per_source.values() for x in v]
+    return {
+        "overall": _summary(every, det.score_threshold),
+        "by_source": {k: _summary(v, det.score_threshold) for k, v in sorted(per_source.items())},
+    }
+
+
+def _in_view() -> dict[int, str]:
+    classes: dict[int, str] = {}
+    for line in IN_VIEW.read_text(encoding="utf-8").splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        cls, span = line.split()
+        lo, _, hi = span.partition("-")
+        for k in range(int(lo), int(hi or lo) + 1):
+            classes[k] = cls
+    return classes
+
+
+def _flight_frames() -> list[Path]:
+    return sorted((DATA / FLIGHT).glob("image*.jpg"))
+
+
+def flight(det: HelipadDetector) -> dict[str, Any]:
+    classes = _in_view()
+    hits: dict[str, list[bool]] = {"whole": [], "borderline": [], "out": []}
+    missed: list[str] = []
+    for path in _flight_frames():
+        idx = int(path.name[5:9])
+        dets = det.detect(cv2.imread(str(path)))
+        cls = classes[idx]
+        hits[cls].append(bool(dets))
+        if cls == "whole" and not dets:
+            missed.append(path.name)
+    whole_or_border = hits["whole"] + hits["borderline"]
+    return {
+        "rule": f"hand-checked list {IN_VIEW.name}",
+        "frames_whole_pad": len(hits["whole"]),
+        "detection_rate_whole_pad": float(np.mean(hits["whole"])),
+        "missed_whole_pad": missed,
+        "frames_whole_or_borderline": len(whole_or_border),
+        "detection_rate_whole_or_borderline": float(np.mean(whole_or_border)),
+        "frames_pad_cut_or_absent": len(hits["out"]),
+        "frames_with_detection_pad_cut_or_absent": int(np.sum(hits["out"])),
+    }
+
+
+def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
+    from companion.vision.training.splits import PAD_FREE_EVERY
+    from companion.vision.training.synth import synthetic_scene
+
+    fps = 0
+    frames_with_fp = 0
+    for k in range(n):
+        scene = synthetic_scene("test", k * PAD_FREE_EVERY)
+        assert scene.bbox is None
+        found = len(det.detect(scene.image_bgr))
+        fps += found
+        frames_with_fp += found > 0
+    return {
+        "frames": n,
+        "false_positives": fps,
+        "frames_with_false_positive": frames_with_fp,
+        "false_positives_per_1000_frames": fps / n * 1000.0,
+    }
+
+
+def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
+    frames = [cv2.imread(str(p)) for p in _flight_frames()]
+    frames = [f for f in frames if f is not None and f.shape[:2] == (480, 640)]
+    aruco = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250),
+        cv2.aruco.DetectorParameters(),
+    )
+    for f in frames[:10]:  # warm-up
+        det.detect(f)
+        aruco.detectMarkers(f)
+    t_det: list[float] = []
+    t_aruco: list[float] = []
+    tags = 0
+    # Interleaved, so that both see the same machine load.
+    for _ in range(repeats):
+        for f in frames:
+            t0 = time.perf_counter()
+            det.detect(f)
+            t1 = time.perf_counter()
+            _corners, ids, _ = aruco.detectMarkers(f)
+            t2 = time.perf_counter()
+            t_det.append((t1 - t0) * 1000.0)
+            t_aruco.append((t2 - t1) * 1000.0)
+            tags += 0 if ids is None else len(ids)
+    med_det, med_aruco = statistics.median(t_det), statistics.median(t_aruco)
+    return {
+        "frames": len(frames),
+        "repeats": repeats,
+        "frame_size": "640x480",
+        "threads": 1,
+        "detector_median_ms": med_det,
+        "detector_p90_ms": _pct(t_det, 90),
+        "aruco_median_ms": med_aruco,
+        "aruco_p90_ms": _pct(t_aruco, 90),
+        "ratio_detector_to_aruco_median": med_det / med_aruco,
+        "aruco_tags_found_per_frame": tags / len(t_aruco),
+    }
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN: undefined figures become null."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs every measurement; prints the JSON (and writes it with --out)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
+    parser.add_argument("--synthetic", type=int, default=600, help="synthetic test frames")
+    parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
+    parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+
+    cv2.setNumThreads(1)
+    det = HelipadDetector(args.model, threads=1)
+    floor = HelipadDetector(args.model, threads=1, score_threshold=AP_FLOOR, max_detections=100)
+    started = time.perf_counter()
+    result: dict[str, Any] = {
+        "model": str(det.model_path),
+        "model_card": {
+            k: det.card.raw.get(k)
+            for k in ("code_commit", "datasets", "metrics")
+            if k in det.card.raw
+        },
+        "input_size": list(det.input_size_px),
+        "operating_threshold": det.score_threshold,
+        "nms_iou": det.nms_iou,
+        "machine": {
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "cpu": platform.processor() or platform.machine(),
+        },
+    }
+    result["latency"] = latency(det, args.repeats)
+    result["flight_2020_09_25"] = flight(det)
+    result["real_test"] = real(det, floor)
+    result["synthetic_test"] = synthetic(det, floor, args.synthetic)
+    result["pad_free"] = pad_free(det, args.pad_free)
+    result["wall_time_s"] = time.perf_counter() - started
+    text = json.dumps(_finite(result), indent=2, default=float)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
