@@ -16,7 +16,7 @@ The contract with the exported model (format `companion-yolo/1`), read from the 
 assumed:
 
 - input `card.input.name`, float32 `1x3xHxW`, RGB, values scaled by `scale` (1/255), the
-  image letterboxed: resized with its aspect kept (bilinear), centred, padded with
+  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA`), centred, padded with
   `letterbox_pad` (114) on every channel;
 - one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
   `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does:
@@ -24,8 +24,11 @@ assumed:
   `bw = exp(tw) * anchor_w`, `bh = exp(th) * anchor_h` (anchors in letterboxed pixels),
   `score = sigmoid(obj) * sigmoid(cls)`.
 
-Boxes use pixel edges: the image spans `[0, width] x [0, height]` (YOLO labels' convention);
-the centre of the top-left pixel is (0.5, 0.5) in it, (0, 0) in `CameraModel`'s convention.
+Boxes come back through the exact inverse of the letterbox that training applies to its
+labels (a normalised label times the image size, scaled and shifted into the input), so they
+are in the pixel convention of the training labels: `companion.sim.scene`'s are OpenCV's (the
+centre of the top-left pixel is (0, 0)), as `CameraModel` and `localize` expect. They are
+clipped to `[0, width] x [0, height]`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -282,10 +285,11 @@ def _head(value: Any, key: str) -> HeadSpec:
 
 @dataclass(frozen=True, slots=True)
 class Letterbox:
-    """How an image of `source_size_px` was fitted into the network input.
+    """How an image of `source_*_px` was fitted into the network input.
 
-    The image was resized by `(scale_x, scale_y)` (equal up to rounding of the resized size)
-    and placed with its top-left corner at `(left_px, top_px)` of the input.
+    The image was resized by `(scale_x, scale_y)` (one scale, aspect kept; the resized size is
+    rounded to whole pixels) and placed with its top-left corner at `(left_px, top_px)` of the
+    input. Boxes map with that scale, as the training labels did.
     """
 
     source_width_px: int
@@ -296,6 +300,8 @@ class Letterbox:
     scale_y: float
     left_px: int
     top_px: int
+    resized_width_px: int
+    resized_height_px: int
 
     @classmethod
     def fit(cls, width: int, height: int, input_width: int, input_height: int) -> Letterbox:
@@ -312,19 +318,18 @@ class Letterbox:
             source_height_px=height,
             input_width_px=input_width,
             input_height_px=input_height,
-            scale_x=new_w / width,
-            scale_y=new_h / height,
+            scale_x=scale,
+            scale_y=scale,
             left_px=(input_width - new_w) // 2,
             top_px=(input_height - new_h) // 2,
+            resized_width_px=new_w,
+            resized_height_px=new_h,
         )
 
     @property
     def resized_size_px(self) -> tuple[int, int]:
         """(width, height) of the resized image inside the input."""
-        return (
-            round(self.source_width_px * self.scale_x),
-            round(self.source_height_px * self.scale_y),
-        )
+        return self.resized_width_px, self.resized_height_px
 
     def to_input(self, boxes: npt.ArrayLike) -> FloatArray:
         """Boxes (N, 4) in source pixels to letterboxed input pixels."""
@@ -371,14 +376,16 @@ def letterbox(
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 
-    Resized with its aspect kept (bilinear), centred, padded with `pad_value`.
+    Resized with its aspect kept (`cv2.INTER_AREA`, as in training), centred (the left/top
+    padding rounded down), padded with `pad_value`.
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]
     box = Letterbox.fit(w, h, input_width, input_height)
     new_w, new_h = box.resized_size_px
     if (new_w, new_h) != (w, h):
-        img = cv2.resize(img, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+        # INTER_AREA, as training resized its images.
+        img = cv2.resize(img, (new_w, new_h), interpolation=cv2.INTER_AREA)
     right = input_width - new_w - box.left_px
     bottom = input_height - new_h - box.top_px
     if box.left_px or box.top_px or right or bottom:

@@ -125,7 +125,9 @@ def test_letterbox_round_trip(size: tuple[int, int]) -> None:
     # The whole image maps onto the resized area, centred.
     full = lb.to_input([0, 0, w, h])[0]
     nw, nh = lb.resized_size_px
-    assert full.tolist() == pytest.approx([lb.left_px, lb.top_px, lb.left_px + nw, lb.top_px + nh])
+    assert full.tolist() == pytest.approx(
+        [lb.left_px, lb.top_px, lb.left_px + nw, lb.top_px + nh], abs=0.5
+    )
     assert abs(lb.left_px - (416 - nw - lb.left_px)) <= 1
     assert abs(lb.top_px - (416 - nh - lb.top_px)) <= 1
     assert max(nw, nh) == 416
@@ -307,3 +309,17 @@ def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
         dets = det.detect(img)
         assert dets, f"no detection in {img_path.name}"
         assert box_iou(dets[0].bbox, labels).max() >= 0.5, img_path.name
+
+
+def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
+    pytest.importorskip("torch", reason="exporting a model needs the [train] extra")
+    from companion.vision.training.export import tiny_test_model
+
+    model_path, card_path = tiny_test_model(tmp_path)
+    det = HelipadDetector(model_path, card_path=card_path, score_threshold=0.01)
+    dets = det.detect(np.full((480, 640, 3), 100, np.uint8))
+    assert len(dets) <= det.max_detections
+    for d in dets:
+        x1, y1, x2, y2 = d.bbox
+        assert 0 <= x1 < x2 <= 640 and 0 <= y1 < y2 <= 480 and 0.01 <= d.score <= 1
+    assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
