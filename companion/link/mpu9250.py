@@ -79,6 +79,7 @@ PWR_MGMT_2 = 0x6C
 WHO_AM_I = 0x75
 
 H_RESET = 0x80
+PWR_SLEEP = 0x40
 CLKSEL_PLL = 0x01
 BYPASS_EN = 0x02
 RAW_RDY_EN = 0x01
@@ -338,6 +339,7 @@ class Mpu9250:
     def open(self) -> None:
         """Probes, resets and configures the IMU (and the magnetometer if configured)."""
         bus, addr = self.i2c.bus_name, self.address
+        self.chip = None
         who = self.i2c.read_byte(addr, WHO_AM_I)
         if who not in WHO_AM_I_VALUES:
             raise ProbeError(bus, addr, WHO_AM_I, who, "0x71 (MPU9250) or 0x73 (MPU9255)")
@@ -480,7 +482,8 @@ class Mpu9250:
         with contextlib.suppress(BusError):
             if self.has_magnetometer:
                 self.i2c.write_byte(AK8963_ADDRESS, AK_CNTL1, AK_MODE_POWER_DOWN)
-            self.i2c.write_byte(self.address, PWR_MGMT_1, 0x40)
+            if self.chip is not None:  # never write to a device that failed the probe
+                self.i2c.write_byte(self.address, PWR_MGMT_1, PWR_SLEEP)
         self.i2c.close()
 
 
@@ -592,7 +595,11 @@ class Mpu9250Source:
         if self._state is not _State.UNOPENED:
             raise RuntimeError(f"Mpu9250Source cannot be entered when {self._state.value}")
         self._state = _State.OPEN
-        self._driver = await asyncio.to_thread(self._open_blocking)
+        try:
+            self._driver = await asyncio.to_thread(self._open_blocking)
+        except BaseException:
+            self._state = _State.CLOSED
+            raise
         # With backpressure the semaphore bounds the queue; without, the queue drops.
         self._queue = asyncio.Queue(0 if self._backpressure else self._queue_size)
         loop = asyncio.get_running_loop()
@@ -634,10 +641,20 @@ class Mpu9250Source:
         loop.call_soon_threadsafe(self._deliver, item)
 
     def _run(self, loop: asyncio.AbstractEventLoop) -> None:
-        """The reader loop (worker thread): read, retry, re-initialise, or stop."""
+        """The reader thread: reads until stopped; the consumer always gets the end marker."""
+        error: SourceStopped | None = None
+        try:
+            error = self._read_loop(loop)
+        except Exception as exc:  # a bug must end the stream, not hang the consumer
+            log.exception("MPU9250 reader failed")
+            error = SourceStopped("unexpected error in the reader", exc, self.health)
+        finally:
+            self._hand_over(loop, _End(error))
+
+    def _read_loop(self, loop: asyncio.AbstractEventLoop) -> SourceStopped | None:
+        """Read, retry, re-initialise, or stop (returning why)."""
         driver = self.driver
         failures = 0
-        error: SourceStopped | None = None
         while not self._stop.is_set():
             try:
                 sample = driver.read_sample()
@@ -650,13 +667,12 @@ class Mpu9250Source:
                 ):
                     continue
                 if self._reinits >= self.config.max_reinits:
-                    error = SourceStopped(
+                    return SourceStopped(
                         f"{failures} failed reads in a row and {self._reinits} "
                         "re-initialisations did not help",
                         exc,
                         self.health,
                     )
-                    break
                 self._reinits += 1
                 log.warning(
                     "re-initialising the MPU9250 (%d of %d)", self._reinits, self.config.max_reinits
@@ -669,13 +685,12 @@ class Mpu9250Source:
                         isinstance(reinit_exc, ProbeError)
                         or self._reinits >= self.config.max_reinits
                     ):
-                        error = SourceStopped("re-initialisation failed", reinit_exc, self.health)
-                        break
+                        return SourceStopped("re-initialisation failed", reinit_exc, self.health)
                 failures = 0
                 continue
             failures = 0
             self._hand_over(loop, sample)
-        self._hand_over(loop, _End(error))
+        return None
 
     def __aiter__(self) -> AsyncGenerator[ImuSample, None]:
         return self._samples()

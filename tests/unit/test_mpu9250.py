@@ -442,3 +442,33 @@ def test_mpu9250_source_validates() -> None:
     config = load_config(None, ["attitude.source=mpu9250", "attitude.mpu9250.sample_rate_hz=250"])
     assert config.attitude.source == "mpu9250"
     assert drv.rate_divider(config.attitude.mpu9250.sample_rate_hz) == 3
+
+
+def test_a_wrong_chip_is_never_written_to() -> None:
+    d, bus, _ = _driver(faults=Faults(who_am_i=0x12))
+    writes: list[int] = []
+    real_write = bus.write_byte_data
+
+    def write(i2c_addr: int, register: int, value: int) -> None:
+        writes.append(register)
+        real_write(i2c_addr, register, value)
+
+    bus.write_byte_data = write  # type: ignore[method-assign]
+    with pytest.raises(ProbeError):
+        d.open()
+    d.close()
+    assert writes == [] and bus.closed
+
+
+async def test_an_unexpected_error_in_the_reader_ends_the_stream() -> None:
+    config = Mpu9250Config()
+    bus, clock = _bus(config)
+
+    def explode(_: Faults) -> None:
+        raise ValueError("emulator bug")
+
+    bus.at(0.5, explode)
+    async with _source(config, bus, clock) as source:
+        with pytest.raises(SourceStopped, match="unexpected error") as info:
+            await _take(source, 1000)
+    assert isinstance(info.value.last_error, ValueError)
