@@ -1,0 +1,117 @@
+"""`companion train`: train the helipad detector, export it to ONNX with its model card.
+
+Needs the `[train]` extra (torch). Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
+`images/`, `labels/`), the real labelled images under `--data-root` split as in
+`companion.vision.training.splits` (train and val only; the test split is never read here),
+and synthetic frames rendered once into `--synth-dir` (`--synthetic N` training frames,
+`--synthetic-val N` validation frames, from the fixed split seeds).
+
+Example (your own pad, labelled in YOLO format, plus synthetic frames)::
+
+    companion train --train mypad/train --val mypad/val --no-real --out runs/mypad \\
+        --export companion/vision/models/helipad.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, _, h = text.lower().partition("x")
+        return int(w), int(h or w)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from exc
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds the `train` command."""
+    parser = sub.add_parser(
+        "train",
+        parents=[common],
+        help="train the helipad detector and export it to ONNX (needs the [train] extra)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--cfg", default="helipad-tiny-3l-s.cfg", help="shipped cfg name or path")
+    parser.add_argument("--size", type=_size, default=(320, 320), help="input WIDTHxHEIGHT")
+    parser.add_argument("--epochs", type=int, default=40)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--patience", type=int, default=10, help="early stop after N flat epochs")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--train", action="append", default=[], metavar="DIR", help="YOLO folder")
+    parser.add_argument("--val", action="append", default=[], metavar="DIR", help="YOLO folder")
+    parser.add_argument(
+        "--data-root", type=Path, default=Path("../shared/data"), help="real data (see splits)"
+    )
+    parser.add_argument("--no-real", action="store_true", help="do not use the real data sets")
+    parser.add_argument("--real-repeat", type=int, default=5, help="real images per epoch, x")
+    parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
+    parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
+    parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
+    parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
+    parser.add_argument("--time-limit-min", type=float, default=None, help="stop after this")
+    parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
+    parser.add_argument(
+        "--export", type=Path, default=None, metavar="ONNX", help="copy the model (and .json) here"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Renders what is missing, trains, exports; prints the summary as JSON."""
+    try:
+        from companion.vision.training.splits import Split
+        from companion.vision.training.synth import render_split
+        from companion.vision.training.train import TrainConfig, train
+    except ImportError as exc:
+        print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
+        return 2
+    logging.getLogger("companion.vision.training").setLevel(logging.INFO)
+    train_dirs = [str(d) for d in args.train]
+    val_dirs = [str(d) for d in args.val]
+    jobs: tuple[tuple[Split, int, list[str]], ...] = (
+        ("train", args.synthetic, train_dirs),
+        ("val", args.synthetic_val, val_dirs),
+    )
+    for split, count, dirs in jobs:
+        if count <= 0:
+            continue
+        folder = args.synth_dir / split
+        for _ in render_split(split, range(count), folder, workers=args.workers):
+            pass
+        dirs.append(str(folder))
+    width, height = args.size
+    config = TrainConfig(
+        cfg=args.cfg,
+        width=width,
+        height=height,
+        epochs=args.epochs,
+        batch=args.batch,
+        lr=args.lr,
+        patience=args.patience,
+        seed=args.seed,
+        threads=args.threads,
+        real_repeat=args.real_repeat,
+        time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
+        train_dirs=tuple(train_dirs),
+        val_dirs=tuple(val_dirs),
+        data_root=None if args.no_real else str(args.data_root),
+    )
+    summary = train(config, args.out, progress=not args.no_progress)
+    if args.export is not None:
+        args.export.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.out / "model.onnx", args.export)
+        shutil.copyfile(args.out / "model.json", args.export.with_suffix(".json"))
+    print(json.dumps(summary, indent=2))
+    return 0

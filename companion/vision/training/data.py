@@ -1,0 +1,231 @@
+"""Datasets in YOLO format, letterboxing and augmentation (numpy and OpenCV; no torch).
+
+A YOLO dataset is a folder with `images/*.jpg|png` and `labels/*.txt`, one line per box,
+`class cx cy w h` normalised to the image size. Boxes here are (x1, y1, x2, y2) pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+U8 = npt.NDArray[np.uint8]
+
+PAD_VALUE = 114
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+
+
+class DatasetError(ValueError):
+    """A dataset folder or label file that cannot be read."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Sample:
+    """One image (BGR, already scaled to fit the network input) and its boxes (N, 4) in its
+    pixels; `source` names where it came from."""
+
+    image: U8
+    boxes: FloatArray
+    source: str
+
+
+def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
+    """Boxes (N, 4) in pixels from a YOLO label file (class column ignored: one class)."""
+    rows: list[list[float]] = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 5:
+            raise DatasetError(f"{path}:{number}: expected 'class cx cy w h', got {line!r}")
+        _, cx, cy, w, h = (float(p) for p in parts)
+        rows.append(
+            [
+                (cx - w / 2) * width,
+                (cy - h / 2) * height,
+                (cx + w / 2) * width,
+                (cy + h / 2) * height,
+            ]
+        )
+    boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, width)
+    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, height)
+    return boxes
+
+
+def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
+    """(image, label) pairs of a YOLO folder; an image without a label file is pad-free."""
+    base = Path(root)
+    images = base / "images"
+    if not images.is_dir():
+        raise DatasetError(f"{base}: no images/ folder")
+    pairs = []
+    for img in sorted(images.iterdir()):
+        if img.suffix.lower() in IMAGE_SUFFIXES:
+            pairs.append((img, base / "labels" / f"{img.stem}.txt"))
+    return pairs
+
+
+def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:
+    """Reads an image and its labels, scaled (aspect kept) to fit `fit` = (width, height)."""
+    img = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{image}: cannot read image")
+    h, w = img.shape[:2]
+    boxes = read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4))
+    s = min(fit[0] / w, fit[1] / h)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    if (nw, nh) != (w, h):
+        img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+    boxes = boxes * np.array([nw / w, nh / h, nw / w, nh / h])
+    return Sample(np.ascontiguousarray(img), boxes, source)
+
+
+def load_samples(
+    pairs: Iterable[tuple[Path, Path]], fit: tuple[int, int], source: str
+) -> list[Sample]:
+    """Reads many (image, label) pairs."""
+    return [load_sample(i, lab, fit, source) for i, lab in pairs]
+
+
+def letterbox(image: U8, size: tuple[int, int]) -> tuple[U8, float, tuple[float, float]]:
+    """Scales (aspect kept) and centres an image on a `size` = (width, height) canvas filled
+    with 114: returns (canvas, scale, (pad_x, pad_y)), input = (canvas - pad) / scale."""
+    h, w = image.shape[:2]
+    s = min(size[0] / w, size[1] / h)
+    nw, nh = round(w * s), round(h * s)
+    px, py = (size[0] - nw) / 2, (size[1] - nh) / 2
+    out = np.full((size[1], size[0], 3), PAD_VALUE, np.uint8)
+    resized = (
+        cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else image
+    )
+    x0, y0 = round(px - 0.1), round(py - 0.1)
+    out[y0 : y0 + nh, x0 : x0 + nw] = resized
+    return out, s, (float(x0), float(y0))
+
+
+def _hsv(rng: np.random.Generator, img: U8, gains: tuple[float, float, float]) -> U8:
+    r = rng.uniform(-1, 1, 3) * np.asarray(gains) + 1
+    hue, sat, val = cv2.split(cv2.cvtColor(img, cv2.COLOR_BGR2HSV))
+    x = np.arange(256, dtype=np.float64)
+    lut_h = ((x * r[0]) % 180).astype(np.uint8)
+    lut_s = np.clip(x * r[1], 0, 255).astype(np.uint8)
+    lut_v = np.clip(x * r[2], 0, 255).astype(np.uint8)
+    hsv = cv2.merge((cv2.LUT(hue, lut_h), cv2.LUT(sat, lut_s), cv2.LUT(val, lut_v)))
+    return np.asarray(cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR), np.uint8)
+
+
+@dataclass(frozen=True, slots=True)
+class Augment:
+    """Augmentation settings (probabilities and ranges)."""
+
+    scale: tuple[float, float] = (0.6, 1.4)
+    translate: float = 0.2
+    flip: float = 0.5
+    rot90: float = 0.5
+    hsv: tuple[float, float, float] = (0.015, 0.6, 0.4)
+    mosaic: float = 0.25
+    blur: float = 0.1
+    gray: float = 0.05
+    min_visible: float = 0.45
+
+
+def _place(
+    rng: np.random.Generator, sample: Sample, size: tuple[int, int], aug: Augment
+) -> tuple[U8, FloatArray]:
+    """One sample under a random rot90/flip, scale and shift on the canvas."""
+    img, boxes = sample.image, sample.boxes.copy()
+    h, w = img.shape[:2]
+    if rng.random() < aug.rot90:
+        k = int(rng.integers(1, 4))
+        for _ in range(k):  # 90 degrees clockwise each time
+            img = np.ascontiguousarray(np.rot90(img, -1))
+            x1, y1, x2, y2 = boxes.T.copy()
+            boxes = np.column_stack((h - y2, x1, h - y1, x2))
+            h, w = w, h
+        s_fit = min(size[0] / w, size[1] / h)
+        if s_fit < 1:
+            img = np.asarray(
+                cv2.resize(
+                    img,
+                    (max(1, round(w * s_fit)), max(1, round(h * s_fit))),
+                    interpolation=cv2.INTER_AREA,
+                ),
+                np.uint8,
+            )
+            boxes = boxes * s_fit
+            h, w = img.shape[:2]
+    if rng.random() < aug.flip:
+        img = np.ascontiguousarray(img[:, ::-1])
+        boxes = np.column_stack((w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]))
+    if rng.random() < aug.flip:
+        img = np.ascontiguousarray(img[::-1])
+        boxes = np.column_stack((boxes[:, 0], h - boxes[:, 3], boxes[:, 2], h - boxes[:, 1]))
+    s = float(np.exp(rng.uniform(np.log(aug.scale[0]), np.log(aug.scale[1]))))
+    tx = (size[0] - s * w) / 2 + rng.uniform(-aug.translate, aug.translate) * size[0]
+    ty = (size[1] - s * h) / 2 + rng.uniform(-aug.translate, aug.translate) * size[1]
+    m = np.array([[s, 0, tx], [0, s, ty]], np.float64)
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    out = cv2.warpAffine(
+        img, m, size, flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=(PAD_VALUE,) * 3
+    )
+    placed = boxes * s + np.array([tx, ty, tx, ty])
+    return np.asarray(out, np.uint8), placed
+
+
+def _clip(boxes: FloatArray, size: tuple[int, int], min_visible: float) -> FloatArray:
+    if len(boxes) == 0:
+        return boxes
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    c = boxes.copy()
+    c[:, [0, 2]] = c[:, [0, 2]].clip(0, size[0])
+    c[:, [1, 3]] = c[:, [1, 3]].clip(0, size[1])
+    w, h = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
+    keep = (w > 3) & (h > 3) & (w * h >= min_visible * np.maximum(area, 1e-9))
+    return c[keep]
+
+
+def augment(
+    rng: np.random.Generator,
+    samples: list[Sample],
+    index: int,
+    size: tuple[int, int],
+    aug: Augment,
+) -> tuple[U8, FloatArray]:
+    """A training image (BGR, `size` = (width, height)) and its boxes: sample `index` placed
+    at random, or a 2x2 mosaic of it and three others at half scale."""
+    if rng.random() < aug.mosaic:
+        half = (size[0] // 2, size[1] // 2)
+        canvas = np.full((size[1], size[0], 3), PAD_VALUE, np.uint8)
+        all_boxes = []
+        picks = [index, *rng.integers(0, len(samples), 3).tolist()]
+        for q, i in enumerate(picks):
+            img, boxes = _place(rng, samples[i], size, aug)
+            small = cv2.resize(img, half, interpolation=cv2.INTER_AREA)
+            ox, oy = (q % 2) * half[0], (q // 2) * half[1]
+            canvas[oy : oy + half[1], ox : ox + half[0]] = small
+            b = _clip(boxes, size, aug.min_visible) * 0.5 + np.array([ox, oy, ox, oy])
+            all_boxes.append(b)
+        img, boxes = canvas, np.vstack(all_boxes)
+    else:
+        img, boxes = _place(rng, samples[index], size, aug)
+        boxes = _clip(boxes, size, aug.min_visible)
+    img = _hsv(rng, img, aug.hsv)
+    if rng.random() < aug.blur:
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 1.5)), np.uint8)
+    if rng.random() < aug.gray:
+        img = np.asarray(
+            cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR), np.uint8
+        )
+    return img, boxes
+
+
+def to_chw_rgb(image_bgr: U8) -> npt.NDArray[np.float32]:
+    """An HxWx3 BGR uint8 image as the network's 3xHxW RGB float32 in 0..1."""
+    return np.ascontiguousarray(image_bgr[..., ::-1].transpose(2, 0, 1), dtype=np.float32) / 255.0

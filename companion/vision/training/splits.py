@@ -1,0 +1,99 @@
+"""The fixed data splits: what is trained on, what selects the model, what is held out.
+
+Real images (YOLO format, read from the data folder at run time, never copied):
+
+- `helipad-yolo/train` (the paper's octagon, 160 frames named `img_NNN.jpg`) and
+  `yolo-mark-helipad` (the circle-and-H sheet, 164 frames from two videos named
+  `<session>_<NNNNNNNN>.jpg`).
+- Neighbouring frames of a video are near duplicates, so frames are split in blocks of
+  `BLOCK` consecutive frames: the block `<source>/<session>/<index // BLOCK>` is hashed (SHA-1)
+  to u in [0, 1); u < 0.25 is **test** (held out: never trained on, never used to select),
+  0.25 <= u < 0.40 is **val** (early stop, best epoch, operating threshold), the rest **train**.
+
+Synthetic frames: `companion.sim.scene.render_random_scene` with the generator
+`numpy.random.default_rng([SYNTH_SEEDS[split], index])`, so every frame of every split can be
+rendered again on its own; the test seed is used by nothing but the benchmark.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+Split = Literal["train", "val", "test"]
+
+BLOCK = 8
+TEST_FRACTION = 0.25
+VAL_FRACTION = 0.15
+
+#: generator seeds of the synthetic splits (test: the benchmark's only)
+SYNTH_SEEDS: dict[str, int] = {"train": 20260101, "val": 20260202, "test": 20260303}
+#: one synthetic frame in `PAD_FREE_EVERY` is pad-free (index % PAD_FREE_EVERY == 0), and so is
+#: every frame from `PAD_FREE_FROM` on (a pad-free series for false-positive counts)
+PAD_FREE_EVERY = 8
+PAD_FREE_FROM = 1_000_000
+
+#: the real labelled sources, relative to the data root (`../shared/data`)
+REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
+
+_FRAME = re.compile(r"^(?P<session>.*?)(?P<index>\d+)$")
+
+
+@dataclass(frozen=True, slots=True)
+class LabelledImage:
+    """One real image and its YOLO label file."""
+
+    source: str
+    image: Path
+    label: Path
+
+
+def block_key(source: str, stem: str) -> str:
+    """The split unit of a frame: its source, its session (the name less the trailing frame
+    number) and its frame number // BLOCK."""
+    m = _FRAME.match(stem)
+    if m is None:
+        return f"{source}/{stem}"
+    return f"{source}/{m.group('session')}/{int(m.group('index')) // BLOCK}"
+
+
+def split_of(source: str, stem: str) -> Split:
+    """Which split a real frame belongs to (fixed; see the module docstring)."""
+    digest = hashlib.sha1(block_key(source, stem).encode()).digest()
+    u = int.from_bytes(digest[:8], "big") / 2**64
+    if u < TEST_FRACTION:
+        return "test"
+    if u < TEST_FRACTION + VAL_FRACTION:
+        return "val"
+    return "train"
+
+
+def real_images(data_root: Path | str, split: Split) -> list[LabelledImage]:
+    """The labelled real images of one split, sorted by path; empty where data is absent."""
+    root = Path(data_root)
+    out: list[LabelledImage] = []
+    for source in REAL_SOURCES:
+        images = root / source / "images"
+        labels = root / source / "labels"
+        if not images.is_dir():
+            continue
+        for img in sorted(images.glob("*.jpg")):
+            label = labels / f"{img.stem}.txt"
+            if label.is_file() and split_of(source, img.stem) == split:
+                out.append(LabelledImage(source, img, label))
+    return out
+
+
+def synthetic_rng(split: Split, index: int) -> np.random.Generator:
+    """The generator of synthetic frame `index` of a split."""
+    return np.random.default_rng([SYNTH_SEEDS[split], index])
+
+
+def synthetic_is_pad_free(index: int) -> bool:
+    """Whether synthetic frame `index` is one of the pad-free frames."""
+    return index % PAD_FREE_EVERY == 0 or index >= PAD_FREE_FROM

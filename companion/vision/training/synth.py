@@ -1,0 +1,61 @@
+"""Renders a synthetic split to disk once (YOLO layout: `images/*.jpg`, `labels/*.txt`), so that
+training spends its CPU on the network, not on the renderer."""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import cv2
+
+from companion.sim.scene import RenderedScene, render_random_scene
+from companion.vision.training.splits import Split, synthetic_is_pad_free, synthetic_rng
+
+
+def synthetic_scene(split: Split, index: int) -> RenderedScene:
+    """Synthetic frame `index` of a split, exactly as the training run and benchmark see it."""
+    return render_random_scene(synthetic_rng(split, index), pad_free=synthetic_is_pad_free(index))
+
+
+def yolo_label(scene: RenderedScene) -> str:
+    """The YOLO label text of a scene (empty for a pad-free frame)."""
+    if scene.bbox is None:
+        return ""
+    x1, y1, x2, y2 = scene.bbox
+    w, h = scene.camera.width, scene.camera.height
+    cx, cy, bw, bh = (x1 + x2) / 2 / w, (y1 + y2) / 2 / h, (x2 - x1) / w, (y2 - y1) / h
+    return f"0 {cx:.6f} {cy:.6f} {bw:.6f} {bh:.6f}\n"
+
+
+def _render_one(job: tuple[Split, int, str]) -> int:
+    split, index, out = job
+    scene = synthetic_scene(split, index)
+    root = Path(out)
+    name = f"{split}_{index:06d}"
+    cv2.imwrite(
+        str(root / "images" / f"{name}.jpg"), scene.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95]
+    )
+    (root / "labels" / f"{name}.txt").write_text(yolo_label(scene))
+    return index
+
+
+def render_split(
+    split: Split, indices: Iterable[int], out_dir: Path | str, *, workers: int = 1
+) -> Iterator[int]:
+    """Renders frames `indices` of a split into `out_dir` (skipping those already there);
+    yields each index as it is done."""
+    root = Path(out_dir)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "labels").mkdir(parents=True, exist_ok=True)
+    jobs = [
+        (split, i, str(root))
+        for i in indices
+        if not (root / "labels" / f"{split}_{i:06d}.txt").exists()
+    ]
+    if workers <= 1:
+        for job in jobs:
+            yield _render_one(job)
+        return
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap_unordered(_render_one, jobs, chunksize=8)

@@ -1,0 +1,415 @@
+"""The training loop: seeded, AdamW with warm-up and cosine decay, an EMA of the weights,
+validation mAP every epoch, best checkpoint, early stop, export of the best to ONNX with its
+model card.
+
+Reproducible: with the same data, settings and seed, the run is the same (data order and
+augmentation come from `numpy.random.default_rng([seed, epoch])`, weights from
+`torch.manual_seed(seed)`, one process). A `time_limit_s` that is reached ends it early.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from tqdm import tqdm
+
+from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
+from companion.vision.training.data import (
+    Augment,
+    Sample,
+    augment,
+    dataset_pairs,
+    letterbox,
+    load_samples,
+    to_chw_rgb,
+)
+from companion.vision.training.export import export_onnx, git_commit, model_card, write_card
+from companion.vision.training.loss import LossWeights, YoloLoss
+from companion.vision.training.metrics import (
+    decode_heads,
+    detection_metrics,
+    nms,
+    recall_and_false_positives,
+)
+from companion.vision.training.model import Darknet, build_model, read_cfg
+from companion.vision.training.splits import real_images
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    """Everything a run depends on (written into the run folder and the model card)."""
+
+    cfg: str = "helipad-tiny-3l-s.cfg"
+    width: int = 320
+    height: int = 320
+    epochs: int = 40
+    batch: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 5e-4
+    warmup_epochs: float = 1.0
+    final_lr_ratio: float = 0.02
+    patience: int = 10
+    seed: int = 0
+    threads: int = 2
+    real_repeat: int = 5
+    ema_decay: float = 0.999
+    time_limit_s: float | None = None
+    train_dirs: tuple[str, ...] = ()
+    val_dirs: tuple[str, ...] = ()
+    data_root: str | None = None
+    augment: Augment = field(default_factory=Augment)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+
+@dataclass(slots=True)
+class EvalSet:
+    """A validation set: letterboxed network inputs and the true boxes in input pixels."""
+
+    name: str
+    images: list[npt.NDArray[np.uint8]]
+    truths: list[FloatArray]
+
+
+def _eval_set(name: str, samples: Sequence[Sample], size: tuple[int, int]) -> EvalSet:
+    images, truths = [], []
+    for s in samples:
+        img, scale, (px, py) = letterbox(s.image, size)
+        images.append(img)
+        truths.append(s.boxes * scale + np.array([px, py, px, py]))
+    return EvalSet(name, images, truths)
+
+
+class ModelEMA:
+    """Exponential moving average of the weights (decay ramps up over the first steps)."""
+
+    def __init__(self, model: Darknet, decay: float) -> None:
+        self.model = copy.deepcopy(model).eval()
+        self.decay = decay
+        self.updates = 0
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    def update(self, model: Darknet) -> None:
+        self.updates += 1
+        d = self.decay * (1 - math.exp(-self.updates / 500))
+        with torch.no_grad():
+            src = model.state_dict()
+            for k, v in self.model.state_dict().items():
+                if v.dtype.is_floating_point:
+                    v.mul_(d).add_(src[k].detach(), alpha=1 - d)
+                else:
+                    v.copy_(src[k])
+
+
+def predict(
+    model: Darknet, images: Sequence[npt.NDArray[np.uint8]], *, batch: int = 32, conf: float = 0.001
+) -> list[FloatArray]:
+    """Detections (N, 5) per letterboxed image, after NMS (IoU 0.45), in input pixels."""
+    model.eval()
+    out: list[FloatArray] = []
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            x = torch.from_numpy(np.stack([to_chw_rgb(im) for im in images[i : i + batch]]))
+            heads = [h.numpy() for h in model(x)]
+            for j in range(x.shape[0]):
+                dets = decode_heads([h[j] for h in heads], model.strides, model.anchors, conf=conf)
+                out.append(nms(dets, 0.45) if len(dets) else dets)
+    return out
+
+
+def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, float]]:
+    """mAP@0.5, mAP@0.5:0.95 and median IoU on each set."""
+    return {s.name: detection_metrics(predict(model, s.images), s.truths) for s in sets}
+
+
+def choose_threshold(
+    detections: Sequence[FloatArray], truths: Sequence[FloatArray], *, margin: float = 0.05
+) -> float:
+    """The operating score threshold: the one maximising F1 on the validation frames, raised
+    above the best false positive on pad-free frames (plus `margin`) where that is higher."""
+    scores = np.unique(np.concatenate([d[:, 4] for d in detections if len(d)] or [np.zeros(1)]))
+    best_t, best_f1 = 0.5, -1.0
+    for t in np.linspace(0.05, 0.95, 91):
+        recall, _, _ = recall_and_false_positives(detections, truths, float(t))
+        tp_fp = sum(int((d[:, 4] >= t).sum()) for d in detections)
+        found = recall * sum(len(x) for x in truths)
+        precision = found / tp_fp if tp_fp else 1.0
+        f1 = 2 * precision * recall / max(precision + recall, 1e-9)
+        if f1 > best_f1 + 1e-9:
+            best_t, best_f1 = float(t), f1
+    free = [d for d, t in zip(detections, truths, strict=True) if len(t) == 0 and len(d)]
+    worst_fp = max((float(d[:, 4].max()) for d in free), default=0.0)
+    del scores
+    return float(min(0.95, max(best_t, worst_fp + margin)))
+
+
+def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _load_dirs(dirs: Sequence[str], size: tuple[int, int]) -> list[Sample]:
+    out: list[Sample] = []
+    for d in dirs:
+        out.extend(load_samples(dataset_pairs(d), size, Path(d).name))
+    return out
+
+
+def train(
+    config: TrainConfig,
+    run_dir: Path | str,
+    *,
+    progress: bool = True,
+    on_epoch: Callable[[int, dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Runs training; writes `best.pt`, `last.pt`, `history.jsonl`, `model.onnx`, `model.json`
+    into `run_dir`. Returns the summary (also the card's `metrics` and `training`)."""
+    t_start = time.monotonic()
+    commit = git_commit()
+    out = Path(run_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    size = (config.width, config.height)
+
+    # ---- data
+    train_samples = _load_dirs(config.train_dirs, size)
+    val_synth = _load_dirs(config.val_dirs, size)
+    real_train: list[Sample] = []
+    real_val: list[Sample] = []
+    if config.data_root is not None:
+        for split, bucket in (("train", real_train), ("val", real_val)):
+            for item in real_images(config.data_root, split):  # type: ignore[arg-type]
+                bucket.extend(load_samples([(item.image, item.label)], size, item.source))
+    samples = train_samples + real_train * config.real_repeat
+    if not samples:
+        raise ValueError("no training images")
+    log.info(
+        "data: %d synthetic + %d real (x%d) train, %d synthetic + %d real val",
+        len(train_samples),
+        len(real_train),
+        config.real_repeat,
+        len(val_synth),
+        len(real_val),
+    )
+    sets = [
+        s
+        for s in (
+            _eval_set("synthetic_val", val_synth, size),
+            _eval_set("real_val", real_val, size),
+        )
+        if s.images
+    ]
+    if not sets:
+        sets = [_eval_set("train_subset", samples[: min(64, len(samples))], size)]
+
+    # ---- model and anchors
+    cfg_name, cfg_text = read_cfg(config.cfg)
+    model = build_model(cfg_text, width=config.width, height=config.height)
+    wh = np.vstack(
+        [s.boxes[:, 2:] - s.boxes[:, :2] for s in train_samples + real_train if len(s.boxes)]
+        or [np.zeros((0, 2))]
+    )
+    n_anchors = sum(len(h.anchors) for h in model.heads)
+    if len(wh) >= 4 * n_anchors:
+        anchors = kmeans_anchors(wh, n_anchors, seed=config.seed)
+        model.set_anchors([(float(a), float(b)) for a, b in anchors])
+        log.info(
+            "anchors %s (mean best IoU %.3f)",
+            np.round(anchors, 1).tolist(),
+            mean_best_iou(wh, anchors),
+        )
+    criterion = YoloLoss(model.heads, config.loss)
+    ema = ModelEMA(model, config.ema_decay)
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
+    opt = torch.optim.AdamW(
+        [
+            {"params": decay, "weight_decay": config.weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ],
+        lr=config.lr,
+        betas=(0.937, 0.999),
+    )
+    steps_per_epoch = max(1, len(samples) // config.batch)
+    total_steps = steps_per_epoch * config.epochs
+    warmup = max(1, int(config.warmup_epochs * steps_per_epoch))
+
+    history = out / "history.jsonl"
+    history.write_text("")
+    best_fit, best_epoch, stale, step = -1.0, -1, 0, 0
+    stopped = "epochs"
+    epoch = 0
+    for epoch in range(config.epochs):
+        model.train()
+        rng = np.random.default_rng([config.seed, epoch])
+        order = rng.permutation(len(samples))
+        running = np.zeros(3)
+        bar = tqdm(
+            range(steps_per_epoch),
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            disable=not progress,
+            mininterval=1.0 if sys.stderr.isatty() else 30.0,
+            file=sys.stderr,
+        )
+        for it in bar:
+            idx = order[it * config.batch : (it + 1) * config.batch]
+            imgs, targets = [], []
+            for bi, k in enumerate(idx):
+                img, boxes = augment(rng, samples, int(k), size, config.augment)
+                imgs.append(to_chw_rgb(img))
+                for x1, y1, x2, y2 in boxes:
+                    targets.append([bi, 0, (x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
+            x = torch.from_numpy(np.stack(imgs))
+            t = torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
+            for g in opt.param_groups:
+                g["lr"] = config.lr * _lr_factor(step, total_steps, warmup, config.final_lr_ratio)
+            loss, parts = criterion(model(x), t)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            ema.update(model)
+            step += 1
+            running = 0.9 * running + 0.1 * parts.numpy() if it else parts.numpy()
+            bar.set_postfix(
+                box=f"{running[0]:.3f}",
+                obj=f"{running[1]:.4f}",
+                lr=f"{opt.param_groups[0]['lr']:.1e}",
+            )
+        bar.close()
+        metrics = evaluate(ema.model, sets)
+        fit = float(np.mean([0.1 * m["map50"] + 0.9 * m["map50_95"] for m in metrics.values()]))
+        record = {
+            "epoch": epoch + 1,
+            "seconds": round(time.monotonic() - t_start, 1),
+            "loss": {"box": float(running[0]), "obj": float(running[1]), "cls": float(running[2])},
+            "val": metrics,
+            "fitness": fit,
+        }
+        with history.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        log.info("epoch %d: %s fitness %.4f", epoch + 1, json.dumps(metrics), fit)
+        ckpt = {
+            "model": ema.model.state_dict(),
+            "anchors": [list(a) for h in model.heads for a in h.anchors],
+            "cfg": cfg_text,
+            "cfg_name": cfg_name,
+            "width": config.width,
+            "height": config.height,
+            "epoch": epoch + 1,
+            "metrics": metrics,
+        }
+        torch.save(ckpt, out / "last.pt")
+        if fit > best_fit:
+            best_fit, best_epoch, stale = fit, epoch + 1, 0
+            torch.save(ckpt, out / "best.pt")
+        else:
+            stale += 1
+        if on_epoch is not None:
+            on_epoch(epoch + 1, record)
+        if stale >= config.patience:
+            stopped = "early stop"
+            break
+        if config.time_limit_s is not None and time.monotonic() - t_start > config.time_limit_s:
+            stopped = "time limit"
+            break
+
+    # ---- the best epoch, its threshold, export
+    best = load_checkpoint(out / "best.pt")
+    val_dets: list[FloatArray] = []
+    val_truths: list[FloatArray] = []
+    for s in sets:
+        val_dets.extend(predict(best, s.images))
+        val_truths.extend(s.truths)
+    threshold = choose_threshold(val_dets, val_truths)
+    seconds = time.monotonic() - t_start
+    metrics_out: dict[str, Any] = {"validation": evaluate(best, sets), "best_epoch": best_epoch}
+    training_out: dict[str, Any] = {
+        "epochs": epoch + 1,
+        "best_epoch": best_epoch,
+        "stopped": stopped,
+        "seconds": round(seconds, 1),
+        "machine": _machine(config.threads),
+        "seed": config.seed,
+        "torch": torch.__version__,
+        "config": _jsonable(asdict(config)),
+    }
+    summary: dict[str, Any] = {
+        "metrics": metrics_out,
+        "training": training_out,
+        "operating_threshold": threshold,
+        "cfg": cfg_name,
+    }
+    export_onnx(best, out / "model.onnx")
+    card = model_card(
+        best,
+        cfg_name=cfg_name,
+        operating_threshold=round(threshold, 3),
+        metrics=metrics_out,
+        training=training_out,
+        code_commit=commit,
+        datasets={
+            "train": {
+                "synthetic": len(train_samples),
+                "real": len(real_train),
+                "real_repeat": config.real_repeat,
+            },
+            "val": {"synthetic": len(val_synth), "real": len(real_val)},
+        },
+    )
+    write_card(card, out / "model.json")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _machine(threads: int) -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} CPUs, {threads} torch threads"
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def load_checkpoint(path: Path | str) -> Darknet:
+    """The network saved in a checkpoint (eval mode, anchors restored)."""
+    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    model = build_model(ckpt["cfg"], width=ckpt["width"], height=ckpt["height"])
+    model.set_anchors([(float(a), float(b)) for a, b in ckpt["anchors"]])
+    model.load_state_dict(ckpt["model"])
+    return model.eval()

@@ -1,0 +1,68 @@
+"""sim.scene: rendered frames and their exact labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.sim.pad_geometry import pad_outline_px
+from companion.sim.scene import DESIGNS, PAPER_CAMERA, pad_boundary_m, render_random_scene
+from companion.vision.camera import CameraModel
+
+SMALL = CameraModel(fx=200.0, fy=200.0, cx=160.0, cy=120.0, width=320, height=240)
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_box_is_the_projected_outline(design: str) -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        scene = render_random_scene(rng, SMALL, design=design)
+        assert scene.image_bgr.shape == (240, 320, 3)
+        assert scene.image_bgr.dtype == np.uint8
+        assert scene.pad_design == design
+        assert scene.bbox is not None and scene.outline_px is not None and scene.p_ned is not None
+        x1, y1, x2, y2 = scene.bbox
+        o = scene.outline_px
+        assert x1 == pytest.approx(max(o[:, 0].min(), 0.0))
+        assert y1 == pytest.approx(max(o[:, 1].min(), 0.0))
+        assert x2 == pytest.approx(min(o[:, 0].max(), 319.0))
+        assert y2 == pytest.approx(min(o[:, 1].max(), 239.0))
+        assert x2 - x1 > 5 and y2 - y1 > 5
+
+
+def test_round_outline_matches_pad_geometry() -> None:
+    scene = render_random_scene(np.random.default_rng(5), PAPER_CAMERA, design="h_in_circle")
+    assert scene.outline_px is not None and scene.p_ned is not None
+    ref = pad_outline_px(
+        scene.camera, scene.cam_to_ned, scene.p_ned, scene.pad_diameter_m, n_points=720
+    )
+    np.testing.assert_allclose(scene.outline_px, ref, atol=1e-6)
+
+
+def test_octagon_boundary_is_circumscribed() -> None:
+    pts = pad_boundary_m("octagon", 0.362)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    assert r.max() == pytest.approx(0.181)
+    assert r.min() == pytest.approx(0.181 * np.cos(np.radians(22.5)), rel=1e-3)
+
+
+def test_pad_free_and_reproducible() -> None:
+    a = render_random_scene(np.random.default_rng(11), SMALL, pad_free=True)
+    b = render_random_scene(np.random.default_rng(11), SMALL, pad_free=True)
+    assert a.bbox is None and a.outline_px is None and a.p_ned is None
+    assert a.pad_design == "none"
+    np.testing.assert_array_equal(a.image_bgr, b.image_bgr)
+
+
+def test_pad_is_visible_where_the_box_is() -> None:
+    # the octagon is dark on a light sheet: the box holds both, so its contrast is high
+    scene = render_random_scene(np.random.default_rng(2), SMALL, design="octagon")
+    assert scene.bbox is not None
+    x1, y1, x2, y2 = (int(v) for v in scene.bbox)
+    patch = scene.image_bgr[y1 : y2 + 1, x1 : x2 + 1].astype(float)
+    assert patch.std() > 10.0
+
+
+def test_unknown_design_is_refused() -> None:
+    with pytest.raises(ValueError, match="design"):
+        render_random_scene(np.random.default_rng(0), SMALL, design="square")

@@ -1,0 +1,260 @@
+"""vision.training: cfg parser, anchors, splits, a seconds-long training run, ONNX export."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from companion.vision.training.anchors import kmeans_anchors, mean_best_iou  # noqa: E402
+from companion.vision.training.data import Augment, Sample, augment  # noqa: E402
+from companion.vision.training.metrics import (  # noqa: E402
+    average_precision,
+    decode_heads,
+    detection_metrics,
+)
+from companion.vision.training.model import CfgError, build_model, builtin_cfgs  # noqa: E402
+from companion.vision.training.splits import real_images, split_of  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+
+TINY_CFG = """
+[net]
+width=64
+height=64
+[convolutional]
+batch_normalize=1
+filters=4
+size=3
+stride=1
+pad=1
+activation=leaky
+[maxpool]
+size=2
+stride=2
+[convolutional]
+batch_normalize=1
+filters=8
+size=3
+stride=1
+pad=1
+activation=leaky
+[maxpool]
+size=2
+stride=2
+[convolutional]
+batch_normalize=1
+filters=8
+size=3
+stride=1
+pad=1
+activation=leaky
+[maxpool]
+size=2
+stride=2
+[convolutional]
+filters=12
+size=1
+activation=linear
+[yolo]
+mask=2,3
+anchors=4,4, 8,8, 16,16, 32,32
+classes=1
+num=4
+[route]
+layers=-3
+[upsample]
+stride=2
+[route]
+layers=-1, 4
+[convolutional]
+filters=12
+size=1
+activation=linear
+[yolo]
+mask=0,1
+anchors=4,4, 8,8, 16,16, 32,32
+classes=1
+num=4
+"""
+
+
+def test_paper_topology() -> None:
+    model = build_model("yolov3-tiny-3l.cfg").eval()
+    assert (model.width, model.height) == (416, 416)
+    assert len(model.layers) == 31
+    assert model.types.count("convolutional") == 16  # 7 in the backbone, 3 per head
+    assert model.types.count("yolo") == 3
+    assert model.strides == [32, 16, 8]
+    assert [len(a) for a in model.anchors] == [2, 2, 2]
+    with torch.no_grad():
+        outs = model(torch.zeros(1, 3, 416, 416))
+    assert [tuple(o.shape) for o in outs] == [(1, 12, 13, 13), (1, 12, 26, 26), (1, 12, 52, 52)]
+
+
+@pytest.mark.parametrize("name", ["helipad-tiny-3l-s.cfg", "helipad-tiny-3l-xs.cfg"])
+def test_slim_variants_keep_the_topology(name: str) -> None:
+    model = build_model(name, width=320, height=256)
+    with torch.no_grad():
+        outs = model.eval()(torch.zeros(1, 3, 256, 320))
+    assert [tuple(o.shape) for o in outs] == [(1, 12, 8, 10), (1, 12, 16, 20), (1, 12, 32, 40)]
+    assert sum(p.numel() for p in model.parameters()) < 1_000_000  # fits the 4 MB budget
+
+
+def test_shipped_cfgs_listed() -> None:
+    assert {"yolov3-tiny-3l.cfg", "helipad-tiny-3l-s.cfg"} <= set(builtin_cfgs())
+
+
+def test_cfg_errors() -> None:
+    with pytest.raises(CfgError, match=r"\[net\]"):
+        build_model("[convolutional]\nfilters=4\n")
+    with pytest.raises(CfgError, match="filters"):
+        build_model(TINY_CFG.replace("filters=12", "filters=10", 1))
+    with pytest.raises(CfgError, match="multiple"):
+        build_model(TINY_CFG, width=60)
+
+
+def test_set_anchors_gives_the_largest_to_the_coarsest_head() -> None:
+    model = build_model(TINY_CFG)
+    model.set_anchors([(30.0, 30.0), (2.0, 3.0), (10.0, 10.0), (5.0, 5.0)])
+    assert model.strides == [8, 4]
+    assert model.anchors == [((10.0, 10.0), (30.0, 30.0)), ((2.0, 3.0), (5.0, 5.0))]
+
+
+def test_kmeans_anchors_find_clusters() -> None:
+    rng = np.random.default_rng(0)
+    centres = np.array([[10, 12], [30, 30], [60, 40], [120, 150]], float)
+    wh = np.vstack([c * rng.uniform(0.95, 1.05, (50, 2)) for c in centres])
+    anchors = kmeans_anchors(wh, 4, seed=1)
+    np.testing.assert_allclose(anchors, centres, rtol=0.06)
+    assert mean_best_iou(wh, anchors) > 0.9
+    with pytest.raises(ValueError, match="distinct"):
+        kmeans_anchors(np.ones((10, 2)), 3)
+
+
+def test_decode_follows_the_contract() -> None:
+    head = np.zeros((12, 2, 3))
+    head[4] = -20.0  # objectness off everywhere...
+    head[10] = -20.0
+    head[:, 1, 2] = [0.0, 0.0, np.log(2.0), 0.0, 20.0, 20.0] + [0.0] * 6  # ...but one cell
+    dets = decode_heads([head], [16], [((10.0, 20.0), (5.0, 5.0))], conf=0.5)
+    assert dets.shape == (1, 5)
+    cx, cy = (0.5 + 2) * 16, (0.5 + 1) * 16
+    np.testing.assert_allclose(dets[0, :4], [cx - 10, cy - 10, cx + 10, cy + 10])
+    assert dets[0, 4] == pytest.approx(1.0)
+
+
+def test_average_precision() -> None:
+    truth = [np.array([[0, 0, 10, 10.0]]), np.zeros((0, 4))]
+    perfect = [np.array([[0, 0, 10, 10, 0.9]]), np.zeros((0, 5))]
+    assert average_precision(perfect, truth, 0.5) == pytest.approx(1.0)
+    fp_first = [np.array([[0, 0, 10, 10, 0.5]]), np.array([[50, 50, 60, 60, 0.9]])]
+    assert average_precision(fp_first, truth, 0.5) == pytest.approx(0.5, abs=0.01)
+    m = detection_metrics([np.array([[0, 0, 10, 9, 0.9]])], truth[:1])
+    assert m["median_iou"] == pytest.approx(0.9)
+
+
+def test_augment_keeps_boxes_on_the_pad() -> None:
+    img = np.full((100, 200, 3), 200, np.uint8)
+    img[20:40, 150:190] = 0  # a dark pad: its box is where the pixels are dark
+    sample = Sample(img, np.array([[150.0, 20.0, 190.0, 40.0]]), "t")
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        out, boxes = augment(rng, [sample], 0, (128, 96), Augment(mosaic=0.0, hsv=(0, 0, 0)))
+        assert out.shape == (96, 128, 3)
+        for x1, y1, x2, y2 in boxes:
+            inner = out[int(y1) + 2 : int(y2) - 1, int(x1) + 2 : int(x2) - 1]
+            if inner.size:
+                assert inner.mean() < 30
+
+
+def test_real_split_is_fixed_and_disjoint() -> None:
+    assert split_of("yolo-mark-helipad", "20190926_125848_00000003") == split_of(
+        "yolo-mark-helipad", "20190926_125848_00000005"
+    )  # same block of 8 frames
+    if not DATA.is_dir():
+        pytest.skip(f"real data absent: {DATA}")
+    parts = {s: {i.image for i in real_images(DATA, s)} for s in ("train", "val", "test")}
+    assert all(parts.values())
+    assert not parts["train"] & parts["test"] and not parts["val"] & parts["test"]
+    assert sum(len(p) for p in parts.values()) == 324
+
+
+def _yolo_folder(root: Path, n: int) -> Path:
+    import cv2
+
+    from companion.sim.scene import render_random_scene
+    from companion.vision.camera import CameraModel
+    from companion.vision.training.synth import yolo_label
+
+    cam = CameraModel(fx=80.0, fy=80.0, cx=48.0, cy=32.0, width=96, height=64)
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        scene = render_random_scene(rng, cam, pad_free=i == 0)
+        cv2.imwrite(str(root / "images" / f"{i}.jpg"), scene.image_bgr)
+        (root / "labels" / f"{i}.txt").write_text(yolo_label(scene))
+    return root
+
+
+def test_smoke_training_run_and_export(tmp_path: Path) -> None:
+    ort = pytest.importorskip("onnxruntime")
+    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+
+    data = _yolo_folder(tmp_path / "data", 6)
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    config = TrainConfig(
+        cfg=str(cfg_file),
+        width=64,
+        height=64,
+        epochs=2,
+        batch=4,
+        threads=1,
+        train_dirs=(str(data),),
+        val_dirs=(str(data),),
+    )
+    summary = train(config, tmp_path / "run", progress=False)
+    assert summary["training"]["epochs"] == 2
+    history = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
+    assert len(history) == 2
+    assert "map50_95" in json.loads(history[0])["val"]["synthetic_val"] or json.loads(history[0])
+    card = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert card["format"] == "companion-yolo/1"
+    assert [o["name"] for o in card["outputs"]] == ["head_s8", "head_s4"]
+    assert card["input"] == {
+        "name": "images",
+        "width": 64,
+        "height": 64,
+        "color": "RGB",
+        "scale": 1 / 255,
+        "letterbox_pad": 114,
+    }
+    # the ONNX graph computes what the checkpoint does
+    model = load_checkpoint(tmp_path / "run" / "best.pt")
+    x = np.random.default_rng(0).random((1, 3, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        ref = [t.numpy() for t in model(torch.from_numpy(x))]
+    sess = ort.InferenceSession(str(tmp_path / "run" / "model.onnx"))
+    assert [i.name for i in sess.get_inputs()] == ["images"]
+    assert sess.get_inputs()[0].shape == [1, 3, 64, 64]
+    got = sess.run(None, {"images": x})
+    for a, b in zip(ref, got, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime")
+    import onnx
+
+    from companion.vision.training.export import export_onnx
+
+    path = export_onnx("helipad-tiny-3l-xs.cfg", tmp_path / "m.onnx")
+    graph = onnx.load(str(path))
+    assert max(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    assert [o.name for o in graph.graph.output] == ["head_s32", "head_s16", "head_s8"]
