@@ -15,10 +15,18 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from companion import __version__
-from companion.commands import config_cmd, demo_cmd, detect_cmd, imu_cmd, localize_cmd
+from companion.commands import (
+    autopilot_cmd,
+    config_cmd,
+    demo_cmd,
+    detect_cmd,
+    imu_cmd,
+    localize_cmd,
+    replay_cmd,
+)
 from companion.config import Config, ConfigError, LoggingConfig, load_config
 
-COMMANDS = (config_cmd, localize_cmd, demo_cmd, detect_cmd, imu_cmd)
+COMMANDS = (config_cmd, localize_cmd, demo_cmd, detect_cmd, imu_cmd, autopilot_cmd, replay_cmd)
 
 
 def common_options() -> argparse.ArgumentParser:

@@ -983,6 +983,8 @@ class MavlinkConnection:
     def handle_datagram(self, datagram: Datagram) -> None:
         """Decodes and routes one chunk of received bytes. Never raises for bad input."""
         self.stats.bytes += len(datagram.data)
+        if self._recorder is not None:
+            self._recorder(datagram.data, datagram.t_rx_s)
         before_bad = sum(self.codec.stats.bad_data.values())
         messages = self.codec.decode(datagram.data)
         if self.transport.datagram_boundaries:

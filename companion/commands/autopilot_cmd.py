@@ -1,0 +1,168 @@
+"""`companion autopilot check [--configure]`: is the autopilot set up for precision landing?
+
+Connects with the `[autopilot]` settings, waits for the autopilot's HEARTBEAT, asks for the
+streams, measures the attitude rate and the time sync, reads the precision-landing
+parameters (ArduPilot PLND_ENABLED, PLND_TYPE, PLND_LAG, PLND_EST_TYPE; PX4 PLD_*) and says
+plainly what is wrong. With `--configure` it sets each wrong one after asking (`--yes`:
+without asking), suggesting PLND_LAG from `--latency-s` (the pipeline latency the service
+measures: capture to LANDING_TARGET sent), and, as ArduPilot makes its precision-landing
+backend only at boot, offers a reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) after changing
+PLND_ENABLED or PLND_TYPE, only while the vehicle is disarmed.
+
+Exit status: 0 all good, 1 something wrong (or left wrong), 2 no autopilot answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from collections.abc import Callable
+from typing import Any, TextIO
+
+from companion.config import AutopilotConfig
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds `autopilot` and its `check` subcommand."""
+    parser = sub.add_parser("autopilot", help="work with the autopilot link")
+    inner = parser.add_subparsers(dest="autopilot_command", required=True, metavar="SUBCOMMAND")
+    check = inner.add_parser(
+        "check",
+        parents=[common],
+        help="connect, check the precision-landing parameters, optionally fix them",
+    )
+    check.add_argument(
+        "--configure", action="store_true", help="set the wrong parameters (asks first)"
+    )
+    check.add_argument("--yes", action="store_true", help="with --configure: do not ask")
+    check.add_argument(
+        "--latency-s",
+        type=float,
+        metavar="S",
+        help="measured capture-to-send latency, for the PLND_LAG suggestion",
+    )
+    check.add_argument(
+        "--timeout-s", type=float, default=10.0, metavar="S", help="wait this long for it"
+    )
+    check.set_defaults(run=run_check)
+
+
+def _ask(question: str) -> bool:
+    try:
+        return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
+    except EOFError:
+        return False
+
+
+async def check(
+    settings: AutopilotConfig,
+    *,
+    configure: bool = False,
+    confirm: Callable[[str], bool] = _ask,
+    latency_s: float | None = None,
+    timeout_s: float = 10.0,
+    out: TextIO = sys.stdout,
+) -> int:
+    """Runs the check (and the configuration); returns the exit status."""
+    from companion.link.autopilot import (
+        ARDUPILOT_PRECLAND_PARAMS,
+        PX4_PRECLAND_PARAMS,
+        REBOOT_PARAMS,
+        AutopilotError,
+        MavlinkAutopilot,
+        check_precland_params,
+    )
+    from companion.link.mavlink import Flavour, LinkError
+
+    def say(text: str) -> None:
+        print(text, file=out, flush=True)
+
+    ap = MavlinkAutopilot.from_config(settings)
+    async with ap:
+        try:
+            flavour = await ap.wait_ready(timeout_s)
+        except TimeoutError:
+            say(f"no autopilot heard on {settings.url} within {timeout_s:g} s")
+            return 2
+        vehicle = ap.link.vehicle
+        assert vehicle is not None
+        say(
+            f"autopilot: {flavour.value}, system {vehicle.system_id} "
+            f"component {vehicle.component_id}, "
+            f"{'armed' if ap.armed else 'disarmed'}"
+        )
+        for name, state in ap.health.stream_requests.items():
+            say(f"  stream {name}: {state}")
+        n0 = ap.health.attitude_samples
+        await asyncio.sleep(1.0)
+        say(f"  attitude: {ap.health.attitude_samples - n0} samples in the last second")
+        ts = ap.link.timesync
+        if ts.synced:
+            say(
+                f"  time sync: {ts.round_trips} round trips, offset {ts.offset_s:.6f} s, "
+                f"spread {ts.residual_s * 1e3:.2f} ms"
+            )
+        else:
+            say("  time sync: no TIMESYNC answers; stamping from arrival times")
+        names = ARDUPILOT_PRECLAND_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PRECLAND_PARAMS
+        params = await ap.read_params(names)
+        findings = check_precland_params(flavour, params, measured_latency_s=latency_s)
+        for f in findings:
+            value = "unanswered" if f.value is None else f"{f.value:g}"
+            say(f"{'ok   ' if f.ok else 'WRONG'} {f.name} = {value}: {f.message}")
+        wrong = [f for f in findings if not f.ok]
+        if not configure:
+            return 1 if wrong else 0
+        changed: list[str] = []
+        left_wrong = 0
+        for f in wrong:
+            if f.wanted is None:
+                left_wrong += 1
+                continue
+            if not confirm(f"set {f.name} from {f.value:g} to {f.wanted:g}?"):
+                left_wrong += 1
+                continue
+            try:
+                got = await ap.set_param(f.name, f.wanted)
+            except LinkError as exc:
+                say(f"could not set {f.name}: {exc}")
+                left_wrong += 1
+                continue
+            say(f"set {f.name} = {got:g}")
+            changed.append(f.name)
+        if flavour is Flavour.ARDUPILOT and REBOOT_PARAMS & set(changed):
+            if ap.armed is not False:
+                say("the vehicle is armed: disarm and reboot it for PLND_* changes to apply")
+                return 1
+            if confirm("reboot the autopilot now (needed for PLND_ENABLED/PLND_TYPE)?"):
+                try:
+                    await ap.reboot()
+                except (AutopilotError, LinkError) as exc:
+                    say(f"reboot failed: {exc}")
+                    return 1
+                say("reboot requested")
+            else:
+                say("reboot the autopilot for PLND_ENABLED/PLND_TYPE to take effect")
+                return 1
+        return 1 if left_wrong else 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    """`companion autopilot check`."""
+    from companion.cli import config_from_args
+
+    config = config_from_args(args)
+
+    def confirm(question: str) -> bool:
+        return True if args.yes else _ask(question)
+
+    return asyncio.run(
+        check(
+            config.autopilot,
+            configure=args.configure,
+            confirm=confirm,
+            latency_s=args.latency_s,
+            timeout_s=args.timeout_s,
+        )
+    )

@@ -1,0 +1,106 @@
+"""`companion replay TLOG`: feed a recorded MAVLink log through the autopilot link.
+
+The log's frames go through the same `MavlinkConnection` and `MavlinkAutopilot` code as a
+live link (discovery, time stamps, attitude and position buffers), at the recorded speed or
+with `--fast` as fast as possible (every time stamp is then the recorded one). `--out FILE`
+records what the application sent (heartbeats, TIMESYNC, stream requests) into another .tlog.
+Prints a JSON summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+from pathlib import Path
+from typing import Any
+
+from companion.clock import ManualClock, MonotonicClock
+from companion.config import AutopilotConfig
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds `replay`."""
+    parser = sub.add_parser(
+        "replay", parents=[common], help="replay a MAVLink .tlog through the autopilot link"
+    )
+    parser.add_argument("tlog", type=Path, help="the .tlog to replay")
+    parser.add_argument(
+        "--fast", action="store_true", help="as fast as possible (default: recorded speed)"
+    )
+    parser.add_argument("--out", type=Path, metavar="FILE", help="record what we send here")
+    parser.set_defaults(run=run)
+
+
+async def replay(
+    path: Path, settings: AutopilotConfig, *, fast: bool, out: Path | None = None
+) -> dict[str, Any]:
+    """Replays `path`; returns a summary (messages, autopilot, samples, link counters)."""
+    from companion.link.autopilot import MavlinkAutopilot
+    from companion.link.mavlink import MavlinkConnection
+    from companion.link.tlog import ReplayTransport, TlogWriter
+
+    clock = ManualClock() if fast else MonotonicClock()
+    writer = TlogWriter(out, clock=clock) if out is not None else None
+    try:
+        transport = ReplayTransport(path, fast=fast, clock=clock, sent=writer)
+        conn = MavlinkConnection(
+            f"replay:{path}",
+            transport=transport,
+            clock=clock,
+            system_id=settings.system_id,
+            component_id=settings.component_id,
+            target_system=settings.target_system,
+            heartbeat_timeout_s=settings.heartbeat_timeout_s,
+        )
+        ap = MavlinkAutopilot(
+            conn,
+            flavour=settings.flavour,
+            attitude_rate_hz=settings.attitude_rate_hz,
+            position_rate_hz=settings.position_rate_hz,
+            request_retries=1,
+            request_timeout_s=0.05,
+            buffer_capacity=1_000_000,
+        )
+        async with ap:
+            await transport.finished.wait()
+            await asyncio.sleep(0.05)  # let the consumers drain
+            attitude = list(ap.attitude._samples)
+            duration = (attitude[-1].t_s - attitude[0].t_s) if len(attitude) > 1 else 0.0
+            flavour = ap.flavour
+            return {
+                "tlog": str(path),
+                "frames": transport.delivered,
+                "autopilot": None if flavour is None else flavour.value,
+                "vehicle": None
+                if conn.vehicle is None
+                else [conn.vehicle.system_id, conn.vehicle.component_id],
+                "attitude_samples": len(attitude),
+                "attitude_rate_hz": round((len(attitude) - 1) / duration, 2) if duration else None,
+                "position_samples": len(ap.position),
+                "statustexts": ap.health.statustexts[-10:],
+                "link": {
+                    "messages": conn.stats.messages,
+                    "from_other_systems": conn.stats.from_other_systems,
+                    "bad_data": conn.stats.bad_data,
+                    "unknown_ids": conn.stats.unknown_ids,
+                    "link_losses": conn.stats.link_losses,
+                },
+                "sent_frames": None if writer is None else writer.records,
+            }
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Prints the replay summary as JSON; exit status 1 if no autopilot was found."""
+    from companion.cli import config_from_args
+
+    config = config_from_args(args)
+    if not args.tlog.is_file():
+        print(f"companion replay: no such file: {args.tlog}")
+        return 2
+    summary = asyncio.run(replay(args.tlog, config.autopilot, fast=args.fast, out=args.out))
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["autopilot"] is not None else 1

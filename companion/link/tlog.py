@@ -1,0 +1,206 @@
+"""MAVLink telemetry logs (.tlog) and timed replay through the connection code.
+
+A .tlog, as MAVProxy and QGroundControl write it, is a sequence of records: an 8-byte
+big-endian timestamp (microseconds since the Unix epoch), then one raw MAVLink 1 or 2 frame.
+`read_tlog` yields the records, `TlogWriter` writes them. `ReplayTransport` is a
+`Transport` for `MavlinkConnection` that feeds a log's frames at their recorded pace (or as
+fast as possible, moving a `ManualClock` to each record's time so that every time stamp is
+the recorded one) and writes what the application sends into another .tlog.
+
+Exceptions::
+
+    TlogError (ValueError)   a file is not a .tlog (`path`, `offset`, `reason`)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import BinaryIO
+
+from companion.clock import Clock, ManualClock, MonotonicClock
+from companion.link.mavlink import Datagram
+
+_STAMP = struct.Struct(">Q")
+_SIGNED = 0x01
+
+
+class TlogError(ValueError):
+    """The file is not a readable .tlog."""
+
+    def __init__(self, path: Path, offset: int, reason: str) -> None:
+        self.path = path
+        self.offset = offset
+        self.reason = reason
+        super().__init__(f"{path}: at byte {offset}: {reason}")
+
+
+@dataclass(frozen=True, slots=True)
+class TlogRecord:
+    """One record: when it was logged (Unix microseconds) and the raw frame."""
+
+    t_unix_us: int
+    frame: bytes
+
+    @property
+    def t_unix_s(self) -> float:
+        return self.t_unix_us * 1e-6
+
+
+def frame_length(head: bytes) -> int | None:
+    """The full length of the MAVLink frame starting with `head` (at least 3 bytes), or
+    None if `head` does not start a frame."""
+    if len(head) < 3:
+        return None
+    if head[0] == 0xFD:
+        return 10 + head[1] + 2 + (13 if head[2] & _SIGNED else 0)
+    if head[0] == 0xFE:
+        return 6 + head[1] + 2
+    return None
+
+
+def read_tlog(path: Path | str, *, strict: bool = False) -> Iterator[TlogRecord]:
+    """The records of a .tlog. A record that does not start a MAVLink frame, or a truncated
+    last record, ends the log (raises `TlogError` instead when `strict`)."""
+    path = Path(path)
+    data = path.read_bytes()
+    i = 0
+    while i + _STAMP.size + 3 <= len(data):
+        (t_us,) = _STAMP.unpack_from(data, i)
+        head = data[i + 8 : i + 11]
+        n = frame_length(head)
+        if n is None or i + 8 + n > len(data):
+            if strict:
+                reason = "not a MAVLink frame" if n is None else "truncated frame"
+                raise TlogError(path, i, reason)
+            return
+        yield TlogRecord(int(t_us), data[i + 8 : i + 8 + n])
+        i += 8 + n
+    if strict and i != len(data):
+        raise TlogError(path, i, "trailing bytes")
+
+
+class TlogWriter:
+    """Writes a .tlog. `record(frame, t_s)` takes a time on `clock` (the companion's
+    monotonic clock) and turns it into Unix time with the offset measured at open; `write`
+    takes Unix microseconds as they are. A context manager (closes the file)."""
+
+    def __init__(self, path: Path | str, *, clock: Clock | None = None) -> None:
+        self.path = Path(path)
+        self._clock = clock or MonotonicClock()
+        self._file: BinaryIO | None = self.path.open("wb")
+        self._unix_minus_clock_s = time.time() - self._clock.now_s()
+        self.records = 0
+
+    def write(self, frame: bytes, t_unix_us: int) -> None:
+        if self._file is None:
+            raise ValueError(f"{self.path} is closed")
+        self._file.write(_STAMP.pack(max(0, int(t_unix_us))) + frame)
+        self.records += 1
+
+    def record(self, frame: bytes, t_s: float) -> None:
+        """A frame at companion-clock time `t_s` (the connection's `recorder` hook)."""
+        self.write(frame, round((t_s + self._unix_minus_clock_s) * 1e6))
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> TlogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class ReplayTransport:
+    """A `Transport` that plays a .tlog into a `MavlinkConnection`.
+
+    `fast=False`: each frame is delivered when its recorded offset from the first record
+    has elapsed on the real clock (recorded speed). `fast=True`: frames go as fast as the
+    connection takes them, and `clock` (a `ManualClock`, which the connection must also use)
+    is moved to each record's time, seconds since the log's first record. `sent`, when set,
+    receives every frame the application sends, stamped in the log's own time base.
+    `finished` is set after the last frame.
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        fast: bool = False,
+        clock: Clock | None = None,
+        sent: TlogWriter | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.fast = fast
+        if fast and not isinstance(clock, ManualClock):
+            raise ValueError("fast replay needs the connection's ManualClock")
+        self.clock: Clock = clock or MonotonicClock()
+        self.description = f"replay:{self.path}"
+        self.sent = sent
+        self.finished = asyncio.Event()
+        self.delivered = 0
+        self._records: Iterator[TlogRecord] | None = None
+        self._t0_unix_us: int | None = None
+        self._t0_clock_s = 0.0
+
+    @property
+    def datagram_boundaries(self) -> bool:
+        return True  # one record is one frame
+
+    @property
+    def dropped(self) -> int:
+        return 0
+
+    async def open(self) -> None:
+        self._records = read_tlog(self.path)
+        self._t0_clock_s = self.clock.now_s()
+
+    def _log_time_s(self, record: TlogRecord) -> float:
+        if self._t0_unix_us is None:
+            self._t0_unix_us = record.t_unix_us
+        return (record.t_unix_us - self._t0_unix_us) * 1e-6
+
+    async def recv(self) -> Datagram:
+        record = next(self._records, None) if self._records is not None else None
+        if record is None:
+            self.finished.set()
+            await asyncio.Event().wait()  # nothing more, ever; the owner closes us
+        assert record is not None
+        offset_s = self._log_time_s(record)
+        if self.fast:
+            clock = self.clock
+            assert isinstance(clock, ManualClock)
+            target = self._t0_clock_s + offset_s
+            if target > clock.now_s():
+                clock.set(target)
+            await asyncio.sleep(0)  # let the consumers run between frames
+        else:
+            delay = self._t0_clock_s + offset_s - self.clock.now_s()
+            await asyncio.sleep(max(0.0, delay))
+        self.delivered += 1
+        return Datagram(record.frame, None, self.clock.now_s())
+
+    def send(self, data: bytes) -> None:
+        if self.sent is None:
+            return
+        base = self._t0_unix_us if self._t0_unix_us is not None else int(time.time() * 1e6)
+        self.sent.write(data, base + round((self.clock.now_s() - self._t0_clock_s) * 1e6))
+
+    def set_peer(self, peer: tuple[str, int] | None) -> None:
+        return None
+
+    async def close(self) -> None:
+        self._records = None

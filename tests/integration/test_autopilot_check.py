@@ -1,0 +1,92 @@
+"""`companion autopilot check [--configure]` against the simulated ArduPilot and PX4."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+
+import pytest
+
+from companion.commands.autopilot_cmd import check
+from companion.config import AutopilotConfig
+from companion.link.mavlink import Flavour
+from companion.sim.vehicle import SimVehicle
+
+
+def _settings(vehicle: SimVehicle) -> AutopilotConfig:
+    return AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.0)
+
+
+async def test_ardupilot_with_precland_off_is_reported_and_fixed_with_a_reboot() -> None:
+    async with SimVehicle(Flavour.ARDUPILOT, armed=False, reboot_s=0.2) as vehicle:
+        out = io.StringIO()
+        status = await check(_settings(vehicle), out=out, timeout_s=3.0, latency_s=0.08)
+        text = out.getvalue()
+        assert status == 1
+        assert "WRONG PLND_ENABLED = 0: precision landing is off" in text
+        assert "WRONG PLND_TYPE = 0" in text
+        assert "WRONG PLND_LAG = 0.02" in text and "set 0.080" in text
+        assert "ok    PLND_EST_TYPE = 1" in text
+
+        questions: list[str] = []
+
+        def yes(question: str) -> bool:
+            questions.append(question)
+            return True
+
+        out = io.StringIO()
+        status = await check(
+            _settings(vehicle), configure=True, confirm=yes, out=out, timeout_s=3.0, latency_s=0.08
+        )
+        assert status == 0, out.getvalue()
+        assert vehicle.param("PLND_ENABLED") == 1 and vehicle.param("PLND_TYPE") == 1
+        assert vehicle.param("PLND_LAG") == pytest.approx(0.08)
+        assert any("reboot" in q for q in questions)
+        assert "reboot requested" in out.getvalue()
+        async with asyncio.timeout(3.0):
+            while vehicle.boots < 1:  # noqa: ASYNC110 - the vehicle's own task reboots it
+                await asyncio.sleep(0.02)
+        # as ArduPilot: the precision-landing backend exists only after that reboot
+        assert vehicle.precland_backend
+
+
+async def test_no_reboot_while_armed() -> None:
+    async with SimVehicle(Flavour.ARDUPILOT, armed=True) as vehicle:
+        out = io.StringIO()
+        status = await check(
+            _settings(vehicle), configure=True, confirm=lambda q: True, out=out, timeout_s=3.0
+        )
+        assert status == 1
+        assert "armed: disarm and reboot it" in out.getvalue()
+        assert vehicle.boots == 0
+
+
+async def test_ardupilot_all_good() -> None:
+    params = {"PLND_ENABLED": 1, "PLND_TYPE": 1, "PLND_LAG": 0.05}
+    async with SimVehicle(Flavour.ARDUPILOT, params=params) as vehicle:
+        out = io.StringIO()
+        assert await check(_settings(vehicle), out=out, latency_s=0.05, timeout_s=3.0) == 0
+
+
+async def test_px4_params_read_with_integers_bytewise() -> None:
+    async with SimVehicle(Flavour.PX4, params={"PLD_BTOUT": 0.1}) as vehicle:
+        out = io.StringIO()
+        status = await check(_settings(vehicle), out=out, timeout_s=3.0)
+        text = out.getvalue()
+        assert status == 1
+        assert "autopilot: px4" in text
+        assert "WRONG PLD_BTOUT = 0.1" in text
+        assert "ok    PLD_MAX_SRCH = 3: 3 search attempts" in text  # an INT32, decoded right
+        out = io.StringIO()
+        status = await check(
+            _settings(vehicle), configure=True, confirm=lambda q: True, out=out, timeout_s=3.0
+        )
+        assert status == 0, out.getvalue()
+        assert vehicle.param("PLD_BTOUT") == pytest.approx(1.0)
+
+
+async def test_no_autopilot() -> None:
+    out = io.StringIO()
+    settings = AutopilotConfig(url="udpin:127.0.0.1:0")
+    assert await check(settings, out=out, timeout_s=0.3) == 2
+    assert "no autopilot heard" in out.getvalue()

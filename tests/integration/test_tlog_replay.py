@@ -1,0 +1,138 @@
+"""Telemetry logs: write what a live link received, replay it through the same code, get
+the same attitude stream; read the real SITL logs where present."""
+
+from __future__ import annotations
+
+import asyncio
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from companion.commands.replay_cmd import replay
+from companion.config import AutopilotConfig
+from companion.link.autopilot import MavlinkAutopilot
+from companion.link.mavlink import Flavour, MavlinkCodec, MavlinkConnection, frame_header
+from companion.link.tlog import TlogError, TlogWriter, read_tlog
+from companion.sim.vehicle import ModelSettings, SimVehicle
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def _decode_all(path: Path) -> list[object]:
+    codec = MavlinkCodec(250, 1)
+    out: list[object] = []
+    for record in read_tlog(path, strict=True):
+        out.extend(codec.decode(record.frame))
+        codec.reset()
+    return out
+
+
+@pytest.mark.parametrize("flavour", [Flavour.ARDUPILOT, Flavour.PX4], ids=lambda f: f.value)
+async def test_replay_of_a_written_tlog_reproduces_the_attitude_stream(
+    tmp_path: Path, flavour: Flavour
+) -> None:
+    log = tmp_path / "live.tlog"
+    model = ModelSettings(gust_sigma_m_s=0.5, attitude_noise_rad=0.01, seed=5)
+    with TlogWriter(log) as writer:
+        async with SimVehicle(flavour, model=model) as vehicle:
+            conn = MavlinkConnection(vehicle.url, recorder=writer.record)
+            async with MavlinkAutopilot(conn) as ap:
+                await ap.wait_ready(5.0)
+                await asyncio.sleep(1.0)
+                await vehicle.stop()  # no traffic in flight when we look
+                await asyncio.sleep(0.1)
+                live = list(ap.attitude._samples)
+    assert len(live) > 30
+
+    sent = tmp_path / "sent.tlog"
+    summary = await replay(log, AutopilotConfig(), fast=True, out=sent)
+    assert summary["autopilot"] == flavour.value
+
+    # Replay through the same code once more to get at the buffer itself.
+    from companion.clock import ManualClock
+    from companion.link.tlog import ReplayTransport
+
+    clock = ManualClock()
+    transport = ReplayTransport(log, fast=True, clock=clock)
+    conn2 = MavlinkConnection("replay", transport=transport, clock=clock)
+    async with MavlinkAutopilot(conn2, request_retries=1, request_timeout_s=0.01) as ap2:
+        await transport.finished.wait()
+        await asyncio.sleep(0.05)
+        replayed = list(ap2.attitude._samples)
+    # Same samples, same order, bit for bit...
+    assert [s.q_body_to_ned for s in replayed] == [s.q_body_to_ned for s in live]
+    # ...at the same times within the mapping's error: the live link stamped them through
+    # TIMESYNC round trips, the replay (whose TIMESYNC answers were meant for the recorded
+    # run) through the recorded arrival times, both from the autopilot's own time_boot_ms.
+    offset = replayed[-1].t_s - live[-1].t_s
+    assert all(abs(r.t_s - offset - s.t_s) < 0.005 for r, s in zip(replayed, live, strict=True))
+    # What the app sent during the replay was recorded too, from our ids.
+    sent_ids = Counter(frame_header(r.frame)[:2] for r in read_tlog(sent))  # type: ignore[index]
+    assert sent_ids[(1, 191)] > 0
+
+
+def test_tlog_round_trip_and_errors(tmp_path: Path) -> None:
+    codec = MavlinkCodec(1, 1)
+    from companion.link.mavlink import dialect
+
+    frames = [
+        codec.encode(dialect.MAVLink_attitude_message(i, 0.0, 0.0, 0.1 * i, 0, 0, 0))
+        for i in range(5)
+    ]
+    path = tmp_path / "x.tlog"
+    with TlogWriter(path) as w:
+        for i, f in enumerate(frames):
+            w.write(f, 1_700_000_000_000_000 + i * 20_000)
+    records = list(read_tlog(path, strict=True))
+    assert [r.frame for r in records] == frames
+    assert records[1].t_unix_us - records[0].t_unix_us == 20_000
+    path.write_bytes(path.read_bytes()[:-3])
+    assert len(list(read_tlog(path))) == 4  # a truncated last record ends the log
+    with pytest.raises(TlogError, match="truncated"):
+        list(read_tlog(path, strict=True))
+
+
+@pytest.mark.skipif(
+    not (DATA / "sitl" / "hover.tlog").is_file(), reason="../shared/data/sitl absent"
+)
+def test_reads_the_real_ardupilot_sitl_log() -> None:
+    counts = Counter(
+        (m.get_type(), m.get_srcSystem(), m.get_srcComponent())  # type: ignore[attr-defined]
+        for m in _decode_all(DATA / "sitl" / "hover.tlog")
+    )
+    # the figures of ../shared/data/sitl/RATES.md
+    assert sum(counts.values()) == 17060
+    assert counts[("ATTITUDE", 1, 1)] == 4431
+    assert counts[("LOCAL_POSITION_NED", 1, 1)] == 2472
+    assert counts[("HEARTBEAT", 255, 190)] == 94
+
+
+@pytest.mark.skipif(
+    not (DATA / "sitl" / "precland_angle_companion.tlog").is_file(),
+    reason="../shared/data/sitl absent",
+)
+async def test_replays_the_real_ardupilot_companion_log() -> None:
+    summary = await replay(
+        DATA / "sitl" / "precland_angle_companion.tlog", AutopilotConfig(), fast=True
+    )
+    assert summary["autopilot"] == "ardupilot"
+    assert summary["vehicle"] == [1, 1]
+    assert summary["attitude_samples"] == 4630
+    assert summary["attitude_rate_hz"] == pytest.approx(50.0, abs=1.0)
+    assert summary["position_samples"] == 2671
+    assert summary["link"]["link_losses"] == 0
+
+
+@pytest.mark.skipif(
+    not (DATA / "px4" / "precland_companion.tlog").is_file(), reason="../shared/data/px4 absent"
+)
+async def test_replays_the_real_px4_companion_log() -> None:
+    summary = await replay(DATA / "px4" / "precland_companion.tlog", AutopilotConfig(), fast=True)
+    assert summary["autopilot"] == "px4"
+    # PX4 streams both; ATTITUDE_QUATERNION is preferred once seen
+    assert summary["attitude_samples"] >= 3900
+    # 2404 in the log, less the few before PX4's first HEARTBEAT (nothing is taken from a
+    # system not yet identified as the autopilot)
+    assert 2350 <= summary["position_samples"] <= 2404
+    assert summary["link"]["unknown_ids"] > 0  # newer messages than our dialect: counted
