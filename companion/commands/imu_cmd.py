@@ -325,6 +325,7 @@ async def _stream(
     t0: float | None = None
     max_err = np.zeros(3)
     compared = 0
+    fused = 0
     async with source, contextlib.aclosing(source.outputs()) as outputs:
         async for out in outputs:
             t = out.attitude.t_s
@@ -332,6 +333,7 @@ async def _stream(
                 t0 = t
             if seconds is not None and t - t0 >= seconds:
                 break
+            fused += 1
             err = None
             if rig.emulated is not None:
                 truth = rig.emulated.truth(t).body_to_ned
@@ -372,7 +374,8 @@ async def _stream(
                 )
     health = source.health
     summary: dict[str, Any] = {
-        "samples": health.samples,
+        "fused_samples": fused,
+        "samples_read": health.samples,
         "sample_rate_hz": round(source.source.driver.sample_rate_hz, 3),
         "bus_errors": health.bus_errors,
         "data_timeouts": health.data_timeouts,

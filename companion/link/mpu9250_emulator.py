@@ -151,7 +151,7 @@ def still(roll_deg: float = 0.0, pitch_deg: float = 0.0, yaw_deg: float = 0.0) -
 def varied_motion() -> EulerMotion:
     """About a minute's worth of varied flying: yawing right round, rolling and pitching by
     up to about 35 degrees at several frequencies, with the gentle accelerations (up to
-    0.3 m/s^2) of a vehicle holding station."""
+    about 0.4 m/s^2) of a vehicle holding station."""
     return EulerMotion(
         yaw=Angle(
             0.3,

@@ -83,6 +83,7 @@ def test_stream_json_prints_attitude_rates_flags_and_a_summary(
     assert last["valid"]
     for key in ("roll_deg", "pitch_deg", "yaw_deg", "rates_body_dps", "q_body_to_ned"):
         assert key in last
+    assert abs(summary["fused_samples"] - 3000) <= 1  # 30 s at 100 Hz
     assert summary["calibrated"] and summary["bus_errors"] == 0
     assert summary["sample_rate_hz"] == 100.0
     roll, pitch, yaw = summary["max_error_rpy_deg"]
@@ -96,7 +97,7 @@ def test_stream_text(capsys: pytest.CaptureFixture[str]) -> None:
     assert "no calibration file" in captured.err
     lines = captured.out.splitlines()
     assert lines[0].startswith("t=") and "roll" in lines[0] and "initialising" in lines[0]
-    assert lines[-1].startswith("summary: samples")
+    assert lines[-1].startswith("summary: fused_samples 20")  # 2 s at 100 Hz
 
 
 def test_stream_with_a_bad_calibration_file(
