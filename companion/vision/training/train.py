@@ -283,8 +283,19 @@ def train(
                     targets.append([bi, 0, (x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
             x = torch.from_numpy(np.stack(imgs))
             t = torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
+            sched_step = step
+            if config.time_limit_s is not None:
+                # with a time budget, the cosine follows whichever is further along: steps
+                # or time, so that a slow machine still ends the run annealed
+                used = (time.monotonic() - t_start) / config.time_limit_s
+                sched_step = max(step, int(used * total_steps))
+                if used >= 1.0:
+                    stopped = "time limit"
+                    break
             for g in opt.param_groups:
-                g["lr"] = config.lr * _lr_factor(step, total_steps, warmup, config.final_lr_ratio)
+                g["lr"] = config.lr * _lr_factor(
+                    sched_step, total_steps, warmup, config.final_lr_ratio
+                )
             loss, parts = criterion(model(x), t)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -297,6 +308,7 @@ def train(
                 box=f"{running[0]:.3f}",
                 obj=f"{running[1]:.4f}",
                 lr=f"{opt.param_groups[0]['lr']:.1e}",
+                refresh=False,
             )
         bar.close()
         metrics = evaluate(ema.model, sets)
@@ -332,8 +344,7 @@ def train(
         if stale >= config.patience:
             stopped = "early stop"
             break
-        if config.time_limit_s is not None and time.monotonic() - t_start > config.time_limit_s:
-            stopped = "time limit"
+        if stopped == "time limit":
             break
 
     # ---- the best epoch, its threshold, export
