@@ -196,7 +196,9 @@ class Mpu9250Config(_Section):
     address: int = Field(0x68, ge=0x03, le=0x77)
     """0x68 with AD0 low, 0x69 with AD0 high."""
     gyro_range_dps: Literal[250, 500, 1000, 2000] = 500
+    """Gyroscope full scale, degrees per second (also arms Fusion's overrange recovery)."""
     accel_range_g: Literal[2, 4, 8, 16] = 4
+    """Accelerometer full scale, g."""
     dlpf_bandwidth_hz: Literal[5, 10, 20, 41, 92, 184] = 41
     """Digital low-pass filter of the gyroscope and accelerometer; below half the rate."""
     sample_rate_hz: int = Field(100, ge=100, le=1000)
@@ -206,8 +208,11 @@ class Mpu9250Config(_Section):
     calibration_file: Path | None = None
     """JSON written by `companion imu calibrate`; unset means no corrections."""
     board_to_body_roll_deg: float = Field(180.0, ge=-180, le=180)
+    """Board -> body FRD rotation, roll (intrinsic Z-Y-X: yaw, then pitch, then roll)."""
     board_to_body_pitch_deg: float = Field(0.0, ge=-90, le=90)
+    """Board -> body FRD rotation, pitch."""
     board_to_body_yaw_deg: float = Field(0.0, ge=-180, le=180)
+    """Board -> body FRD rotation, yaw."""
     fusion_gain: float = Field(0.5, ge=0, le=10)
     """Fusion's gain: weight of accelerometer and magnetometer against the gyroscope."""
     acceleration_rejection_deg: float = Field(10.0, ge=0, le=90)
