@@ -134,7 +134,7 @@ class BusError(Mpu9250Error):
     def __init__(
         self,
         bus: int | str,
-        address: int,
+        address: int | None,
         operation: str,
         register: int | None,
         reason: str,
@@ -146,10 +146,12 @@ class BusError(Mpu9250Error):
         self.register = register
         self.reason = reason
         self.errno = errno_
-        reg = "" if register is None else f" register 0x{register:02X}"
-        super().__init__(
-            f"I2C bus {bus} address 0x{address:02X}{reg}: {operation} failed: {reason}"
-        )
+        where = f"I2C bus {bus}"
+        if address is not None:
+            where += f" address 0x{address:02X}"
+        if register is not None:
+            where += f" register 0x{register:02X}"
+        super().__init__(f"{where}: {operation} failed: {reason}")
 
 
 class ProbeError(Mpu9250Error):
@@ -325,7 +327,6 @@ class Mpu9250:
         self._last_raw: bytes | None = None
         self._repeats = 0
         self._last_sample_t_s: float | None = None
-        self._last_mag_ut: np.ndarray | None = None
         self.health = Mpu9250Health()
 
     @property
@@ -357,17 +358,16 @@ class Mpu9250:
         self.i2c.write_byte(addr, USER_CTRL, 0x00)  # I2C master off: the bypass needs it
         self.i2c.write_byte(addr, INT_PIN_CFG, BYPASS_EN)
         self.i2c.write_byte(addr, INT_ENABLE, RAW_RDY_EN)
-        for register, expected in ((GYRO_CONFIG, GYRO_FS_SEL[self.config.gyro_range_dps] << 3),):
-            value = self.i2c.read_byte(addr, register)
-            if value != expected:
-                raise ProbeError(bus, addr, register, value, f"0x{expected:02X} as written")
+        gyro_config = GYRO_FS_SEL[self.config.gyro_range_dps] << 3
+        value = self.i2c.read_byte(addr, GYRO_CONFIG)  # a write that did not take is a fault
+        if value != gyro_config:
+            raise ProbeError(bus, addr, GYRO_CONFIG, value, f"0x{gyro_config:02X} as written")
         self.has_magnetometer = False
         if self.config.use_magnetometer:
             self._open_magnetometer()
         self._last_raw = None
         self._repeats = 0
         self._last_sample_t_s = None
-        self._last_mag_ut = None
         log.debug(
             "%s on I2C bus %s at 0x%02X: %g Hz, gyro %d dps, accel %d g, DLPF %d Hz, mag %s",
             self.chip,
@@ -502,7 +502,7 @@ def open_smbus(bus: int) -> SmbusLike:
             else ""
         )
         raise BusError(
-            bus, 0, "open", None, f"/dev/i2c-{bus}: {exc.strerror or exc}{hint}"
+            bus, None, "open", None, f"/dev/i2c-{bus}: {exc.strerror or exc}{hint}"
         ) from exc
     return handle
 
