@@ -26,8 +26,8 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
   true range, `localize(method="tangent")` on the detector's box against
   `localize_outline` on `refine_outline(image, box)`; medians over the frames where each
-  succeeded, and over the frames where both did. The tangent solve on the exact label box is
-  given as a reference.
+  succeeded, over the frames where both did, and for the pipeline "outline where refinement
+  succeeds, else tangent". The tangent solve on the exact label box is given as a reference.
 """
 
 from __future__ import annotations
@@ -170,6 +170,8 @@ def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         out = [r["outline"] for r in rs if r["outline"] is not None]
         both = [r for r in rs if r["tangent"] is not None and r["outline"] is not None]
         ref = [r["tangent_label_box"] for r in rs if r["tangent_label_box"] is not None]
+        either = [r["outline"] if r["outline"] is not None else r["tangent"] for r in rs]
+        pipeline = [e for e in either if e is not None]
         return {
             "frames": len(rs),
             "tangent_ok": len(tan),
@@ -184,6 +186,8 @@ def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "outline_better_share": (
                 float(np.mean([r["outline"] < r["tangent"] for r in both])) if both else None
             ),
+            "pipeline_ok": len(pipeline),
+            "pipeline_median_error_pct_outline_else_tangent": _pct(pipeline, 50),
             "reference_median_error_pct_tangent_label_box": _pct(ref, 50),
         }
 

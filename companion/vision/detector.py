@@ -351,7 +351,9 @@ class Letterbox:
         return np.asarray(out, dtype=np.float64)
 
 
-def _as_bgr(image: npt.ArrayLike) -> UInt8Array:
+def _as_bgr(image: npt.ArrayLike | None) -> UInt8Array:
+    if image is None:
+        raise InvalidImageError("no image (None): cv2.imread returns None for unreadable files")
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
         raise InvalidImageError(f"image must be uint8, got {arr.dtype}")

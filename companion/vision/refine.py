@@ -15,7 +15,9 @@ How:
 2. For each polarity an ellipse is fitted robustly (RANSAC over five-point `cv2.fitEllipse`
    fits, then a least-squares refit on the inliers), and the candidate that best agrees with
    the box (IoU of the ellipse's own box with it) and covers the most of its circumference
-   wins. A pad sheet's straight border, the H or a floor tile's edge do not fit one ellipse
+   wins; but when the two polarities found the two concentric edges of one ring (a light
+   ring on dark ground has both), the outer one is the outline. A pad sheet's straight
+   border, the H or a floor tile's edge do not fit one ellipse
    tangent to the box.
 3. The step is searched again in a narrow band around the fitted ellipse along rays from its
    centre, located to sub-pixel by a parabola through the peak, and fitted once more; points
@@ -397,6 +399,38 @@ def _edge_error(
     return float(max(errors) / size)
 
 
+def _mean_radius(e: Ellipse) -> float:
+    return math.sqrt(e.semi_axes_px[0] * e.semi_axes_px[1])
+
+
+def _outer_candidate(
+    candidates: list[tuple[float, Ellipse, int]],
+    box: FloatArray,
+    size: float,
+    width: int,
+    height: int,
+) -> tuple[float, Ellipse, int]:
+    """The better-scoring candidate, unless the two polarities found the two edges of one
+    ring (a light ring on dark ground, a dark ring on paper): concentric, the outer at most
+    25 % larger, nearly as good a fit and as close to the box. The outline is then the outer
+    edge."""
+    best = max(candidates, key=lambda c: c[0])
+    if len(candidates) < 2:
+        return best
+    small, big = sorted(candidates, key=lambda c: _mean_radius(c[1]))
+    shift = math.dist(small[1].centre_px, big[1].centre_px)
+    ratio = _mean_radius(big[1]) / _mean_radius(small[1])
+    if (
+        shift < 0.03 * size
+        and 1.0 < ratio < 1.25
+        and big[0] >= 0.7 * small[0]
+        and _edge_error(big[1].bbox, box, width, height)
+        <= _edge_error(small[1].bbox, box, width, height) + 0.02
+    ):
+        return big
+    return best
+
+
 def _clip_box(
     box: Sequence[float] | FloatArray, width: int, height: int
 ) -> tuple[float, float, float, float]:
@@ -416,18 +450,26 @@ def refine_outline(
     margin: float = 0.35,
     inlier_px: float | None = None,
     min_quality: float = 0.3,
+    min_size_px: float = 30.0,
     max_edge_error: float = 0.15,
     polygon_sides: Sequence[int] = (8,),
     seed: int = 0,
 ) -> Outline:
     """The pad's outer outline near `bbox` (x1, y1, x2, y2), raw pixels; see the module
-    docstring. `image` is BGR or grayscale uint8. `margin` widens the search beyond the box
-    (a fraction of its size); `inlier_px` is the final fit's tolerance (default: 1 px plus 1 %
-    of the box size); `max_edge_error` is the most any edge of the fitted ellipse's box may
-    differ from the detection box's, as a fraction of the box size (edges on the image border
-    excepted: there the ellipse need only reach the border); `polygon_sides` lists the
-    regular polygons recognised (empty: none); `seed` fixes RANSAC. Raises `InvalidBoxError`
-    or `OutlineNotFoundError`.
+    docstring. Raises `InvalidBoxError` or `OutlineNotFoundError`.
+
+    - `image`: BGR or grayscale uint8.
+    - `n_rays`: rays searched around the outline.
+    - `margin`: how far beyond the box the first search reaches, a fraction of its size.
+    - `inlier_px`: the final fit's tolerance (default: 1 px plus 1 % of the box size).
+    - `min_quality`: the least `quality` accepted.
+    - `min_size_px`: narrower boxes are refused (an outline a few pixels across fixes the
+      range worse than the box itself does).
+    - `max_edge_error`: the most any edge of the fitted ellipse's box may differ from the
+      detection box's, a fraction of the box size (an edge on the image border need only be
+      reached).
+    - `polygon_sides`: the regular polygons recognised (empty: none).
+    - `seed`: fixes RANSAC.
     """
     arr = np.asarray(image)
     if arr.ndim == 3:
@@ -438,8 +480,10 @@ def refine_outline(
     box = _check_box(bbox, width, height)
     bw, bh = box[2] - box[0], box[3] - box[1]
     size = max(bw, bh)
-    if min(bw, bh) < 6:
-        raise OutlineNotFoundError(f"box too small to refine ({bw:.1f}x{bh:.1f} px)")
+    if min(bw, bh) < min_size_px:
+        raise OutlineNotFoundError(
+            f"box too small to refine ({bw:.1f}x{bh:.1f} px, min {min_size_px:g} px)"
+        )
     cut = int(box[0] <= 1.5) + int(box[1] <= 1.5)
     cut += int(box[2] >= width - 2.5) + int(box[3] >= height - 2.5)
     if cut >= 2:
@@ -479,7 +523,7 @@ def refine_outline(
         candidates.append((score, e, polarity))
     if not candidates:
         raise OutlineNotFoundError("no elliptical edge near the box")
-    _, ellipse, polarity = max(candidates, key=lambda c: c[0])
+    _, ellipse, polarity = _outer_candidate(candidates, box, size, width, height)
 
     # Narrow search around the fitted ellipse, along rays from its centre; fit again.
     band = max(2.0, 0.05 * size)

@@ -191,3 +191,21 @@ def test_refine_refuses_a_box_cut_by_two_borders_or_far_from_the_outline() -> No
     img = _draw((320, 240), _ellipse_points(inner), inside=40, outside=200)
     with pytest.raises(OutlineNotFoundError, match="off one of its edges"):
         refine_outline(img, (120.0, 80.0, 215.0, 160.0), max_edge_error=0.1)
+
+
+def test_a_light_ring_on_dark_ground_gives_its_outer_edge() -> None:
+    # A standard helipad's ring painted on the ground: both of its edges are strong steps.
+    circle = Ellipse((160.0, 120.0), (50.0, 50.0), 0.0)
+    img = _draw(
+        (320, 240),
+        _ellipse_points(circle),
+        inside=90,
+        outside=90,
+        ring_px=5.0,
+        ring=230,
+        noise=2.0,
+    )
+    out = refine_outline(img, circle.bbox)
+    d = np.hypot(*(out.points_px - circle.centre_px).T) - 50.0
+    assert abs(np.median(d)) < 0.4
+    assert out.polarity == -1
