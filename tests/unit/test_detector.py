@@ -153,6 +153,8 @@ def test_letterbox_accepts_gray_and_bgra_and_rejects_others() -> None:
         letterbox(np.zeros((10, 20, 2), np.uint8), 32, 32)
     with pytest.raises(InvalidImageError):
         letterbox(np.zeros((0, 20, 3), np.uint8), 32, 32)
+    with pytest.raises(InvalidImageError, match="None"):
+        letterbox(None, 32, 32)  # type: ignore[arg-type]
 
 
 # --- post-processing ------------------------------------------------------------------------
