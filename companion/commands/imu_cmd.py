@@ -174,14 +174,23 @@ def emulated_rig(config: Mpu9250Config, seed: int = 0) -> Rig:
     return Rig(config, clock, open_bus, clock.advance, bus, motion)
 
 
+#: Samples in the first moments after the chip's reset are dropped (gyroscope start-up and
+#: low-pass filter settling; a first all-zero sample would bias a position's mean).
+SETTLE_AFTER_RESET_S = 0.2
+
+
 async def collect(rig: Rig, seconds: float) -> list[ImuSample]:
-    """Opens the source, gathers `seconds` of samples, closes it."""
+    """Opens the source, gathers `seconds` of samples after it settles, closes it."""
     samples: list[ImuSample] = []
+    first_s: float | None = None
     async with (
         Mpu9250Source(rig.config, rig.open_bus, rig.clock, **rig.source_options()) as src,
         contextlib.aclosing(aiter(src)) as stream,
     ):
         async for sample in stream:
+            first_s = sample.t_s if first_s is None else first_s
+            if sample.t_s - first_s < SETTLE_AFTER_RESET_S:
+                continue
             samples.append(sample)
             if sample.t_s - samples[0].t_s >= seconds:
                 break

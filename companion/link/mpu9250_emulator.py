@@ -20,7 +20,7 @@ from __future__ import annotations
 import errno
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -490,8 +490,7 @@ class EmulatedBus:
         self._enter("write", i2c_addr, register)
         if i2c_addr == self.address:
             if register == reg.PWR_MGMT_1 and value & reg.H_RESET:
-                self._reset_mpu()
-                self._reset_ak()
+                self._reset_mpu()  # the AK8963 keeps its state (it has its own reset)
                 return
             if register == reg.WHO_AM_I:
                 return
@@ -509,33 +508,3 @@ class EmulatedBus:
     def close(self) -> None:
         """smbus2: close the bus."""
         self.closed = True
-
-
-@dataclass
-class EmulatedRig:
-    """An emulated chip on a simulated clock, ready for `Mpu9250Source(open_bus=rig.open_bus)`."""
-
-    clock: Clock
-    motion: SwitchableMotion
-    bus: EmulatedBus = field(init=False)
-    errors: SensorErrors | None = None
-    faults: Faults | None = None
-    address: int = 0x68
-    board_to_body: Rotation | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.bus = EmulatedBus(
-            self.motion,
-            self.clock,
-            address=self.address,
-            board_to_body=self.board_to_body,
-            errors=self.errors,
-            faults=self.faults,
-            seed=self.seed,
-        )
-
-    def open_bus(self) -> EmulatedBus:
-        """The bus (re-opened: closing it earlier does not stop the chip)."""
-        self.bus.closed = False
-        return self.bus
