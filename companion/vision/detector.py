@@ -16,8 +16,8 @@ The contract with the exported model (format `companion-yolo/1`), read from the 
 assumed:
 
 - input `card.input.name`, float32 `1x3xHxW`, RGB, values scaled by `scale` (1/255), the
-  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA`), centred, padded with
-  `letterbox_pad` (114) on every channel;
+  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA` in training), centred,
+  padded with `letterbox_pad` (114) on every channel;
 - one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
   `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does:
   `bx = (sigmoid(tx) + gx) * stride`, `by = (sigmoid(ty) + gy) * stride`,
@@ -54,7 +54,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -95,6 +95,9 @@ _MODEL_NAME = "models/helipad.onnx"
 # Candidates kept for NMS, highest scores first: bounds the post-processing time when a
 # badly thresholded model lights up every cell.
 _MAX_CANDIDATES = 1000
+
+Resize = Literal["area", "linear"]
+_INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
 
 
 class DetectorError(RuntimeError):
@@ -375,19 +378,20 @@ def letterbox(
     *,
     pad_value: int = 114,
     scale: float = 1.0 / 255.0,
+    resize: Resize = "area",
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 
-    Resized with its aspect kept (`cv2.INTER_AREA`, as in training), centred (the left/top
-    padding rounded down), padded with `pad_value`.
+    Resized with its aspect kept (`resize`: "area" is `cv2.INTER_AREA`, as training resizes;
+    "linear", `cv2.INTER_LINEAR`, is several times faster at a non-integer scale), centred
+    (the left/top padding rounded down), padded with `pad_value`.
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]
     box = Letterbox.fit(w, h, input_width, input_height)
     new_w, new_h = box.resized_size_px
     if (new_w, new_h) != (w, h):
-        # INTER_AREA, as training resized its images.
-        img = cv2.resize(img, (new_w, new_h), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(img, (new_w, new_h), interpolation=_INTERPOLATION[resize])
     right = input_width - new_w - box.left_px
     bottom = input_height - new_h - box.top_px
     if box.left_px or box.top_px or right or bottom:
@@ -568,7 +572,8 @@ class HelipadDetector:
     `model_path` unset loads the shipped model; the card is `card_path`, else the model's path
     with the suffix `.json`. `score_threshold` and `nms_iou` unset take the card's
     `operating_threshold` and `nms_iou`. `threads` sets onnxruntime's intra-op threads; the
-    graph runs sequentially on one inter-op thread. Use it as a context manager or call
+    graph runs sequentially on one inter-op thread. `resize` is the letterbox's interpolation
+    (see `letterbox`). Use it as a context manager or call
     `close()`; a closed detector refuses to run.
     """
 
@@ -581,6 +586,7 @@ class HelipadDetector:
         nms_iou: float | None = None,
         max_detections: int = DEFAULT_MAX_DETECTIONS,
         threads: int = 1,
+        resize: Resize = "area",
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
         if not path.is_file():
@@ -600,8 +606,11 @@ class HelipadDetector:
             raise ValueError(f"max_detections must be >= 1, got {max_detections}")
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
+        if resize not in _INTERPOLATION:
+            raise ValueError(f"resize must be one of {sorted(_INTERPOLATION)}, got {resize!r}")
         self.max_detections = max_detections
         self.threads = threads
+        self.resize: Resize = resize
         self._session = self._open_session(path, threads)
         self._output_names = [h.name for h in self.card.heads]
         self._state = _State.OPEN
@@ -615,6 +624,7 @@ class HelipadDetector:
             nms_iou=config.nms_iou,
             max_detections=config.max_detections,
             threads=config.threads,
+            resize=config.resize,
         )
 
     def _open_session(self, path: Path, threads: int) -> Any:
@@ -668,6 +678,7 @@ class HelipadDetector:
             self.card.input_height_px,
             pad_value=self.card.letterbox_pad,
             scale=self.card.scale,
+            resize=self.resize,
         )
 
     def run_raw(self, blob: Float32Array) -> dict[str, Float32Array]:

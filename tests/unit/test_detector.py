@@ -253,6 +253,14 @@ def test_session_end_to_end(constant_model: Path) -> None:
 
 
 def test_from_config_threads_and_overrides(constant_model: Path) -> None:
+    with pytest.raises(ValueError, match="resize"):
+        HelipadDetector(constant_model, resize="cubic")  # type: ignore[arg-type]
+    assert (
+        HelipadDetector.from_config(
+            DetectorConfig(model_path=constant_model, resize="linear")
+        ).resize
+        == "linear"
+    )
     cfg = DetectorConfig(
         model_path=constant_model, score_threshold=0.25, threads=2, max_detections=1
     )
@@ -325,3 +333,12 @@ def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
         x1, y1, x2, y2 = d.bbox
         assert 0 <= x1 < x2 <= 640 and 0 <= y1 < y2 <= 480 and 0.01 <= d.score <= 1
     assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
+
+
+def test_linear_resize_is_an_option() -> None:
+    img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    area, lb = letterbox(img, 416, 416)
+    linear, lb2 = letterbox(img, 416, 416, resize="linear")
+    assert lb == lb2 and area.shape == linear.shape
+    assert not np.array_equal(area, linear)
+    assert DetectorConfig(resize="linear").resize == "linear"
