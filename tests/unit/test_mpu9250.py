@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from companion.clock import ManualClock
+from companion.clock import ManualClock, MonotonicClock
 from companion.commands.imu_cmd import CalibrationWalkthrough, Rig, emulated_rig
 from companion.config import Config, ConfigError, Mpu9250Config, load_config
 from companion.estimation.ahrs import ImuCalibration, ImuSample
@@ -472,3 +472,23 @@ async def test_an_unexpected_error_in_the_reader_ends_the_stream() -> None:
         with pytest.raises(SourceStopped, match="unexpected error") as info:
             await _take(source, 1000)
     assert isinstance(info.value.last_error, ValueError)
+
+
+@pytest.mark.hardware
+def test_a_real_chip_on_the_bus() -> None:
+    """On a Pi with an MPU9250 wired as in the README: 1 s of samples, at rest."""
+    config = load_config(None, []).attitude.mpu9250
+    if not Path(f"/dev/i2c-{config.bus}").exists():
+        pytest.skip(f"no /dev/i2c-{config.bus} on this machine (no MPU9250 to read)")
+
+    async def read() -> tuple[list[ImuSample], int]:
+        source = Mpu9250Source(config, lambda: drv.open_smbus(config.bus), MonotonicClock())
+        async with source:
+            samples = await _take(source, 100)
+        return samples, source.health.bus_errors
+
+    samples, bus_errors = asyncio.run(read())
+    gravity = np.linalg.norm(np.mean([s.accel_board_m_s2 for s in samples], axis=0))
+    assert gravity == pytest.approx(G, rel=0.1)
+    assert np.median(np.diff([s.t_s for s in samples])) == pytest.approx(0.01, rel=0.1)
+    assert bus_errors == 0
