@@ -336,12 +336,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--synthetic", type=int, default=600, help="synthetic test frames")
     parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
     parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
+    parser.add_argument(
+        "--resize", choices=("area", "linear"), default="area", help="letterbox interpolation"
+    )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
 
     cv2.setNumThreads(1)
-    det = HelipadDetector(args.model, threads=1)
-    floor = HelipadDetector(args.model, threads=1, score_threshold=AP_FLOOR, max_detections=100)
+    det = HelipadDetector(args.model, threads=1, resize=args.resize)
+    floor = HelipadDetector(
+        args.model, threads=1, score_threshold=AP_FLOOR, max_detections=100, resize=args.resize
+    )
+    other = HelipadDetector(
+        args.model, threads=1, resize="linear" if args.resize == "area" else "area"
+    )
     started = time.perf_counter()
     result: dict[str, Any] = {
         "model": str(det.model_path),
@@ -359,7 +367,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "cpu": platform.processor() or platform.machine(),
         },
     }
+    result["resize"] = det.resize
     result["latency"] = latency(det, args.repeats)
+    result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
     result["flight_2020_09_25"] = flight(det)
     result["real_test"] = real(det, floor)
     result["synthetic_test"] = synthetic(det, floor, args.synthetic)
