@@ -4,7 +4,7 @@
 it on each of its six faces (accelerometer offsets and scales), turn it slowly through every
 orientation (magnetometer hard and soft iron); then it saves the calibration file that
 `attitude.mpu9250.calibration_file` names. Each step waits for Enter on stdin, so it can also
-be driven by a script (`printf '\\n\\n\\n\\n\\n\\n\\n\\n\\n' | companion imu calibrate ...`).
+be driven by a script (`yes '' | head -n 8 | companion imu calibrate ...`: eight steps).
 
 `stream` prints the fused attitude, body rates and Fusion's flags at `--print-hz`, then a
 summary of the source's health.

@@ -13,7 +13,7 @@ from companion.cli import COMMANDS, main
 from companion.commands import imu_cmd
 from companion.estimation.ahrs import load_calibration
 
-ANSWERS = "\n" * 9  # Enter for the gyroscope step, six faces, the magnetometer step
+ANSWERS = "\n" * 8  # Enter for the gyroscope step, six faces, the magnetometer step
 
 
 def _calibrate(
@@ -48,7 +48,7 @@ def test_calibrate_walks_through_every_step_and_writes_the_file(
 def test_calibrate_stops_cleanly_when_stdin_ends(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    status, out = _calibrate(tmp_path, monkeypatch, answers="\n\n\n")
+    status, out = _calibrate(tmp_path, monkeypatch, answers="\n" * 7)  # one short
     assert status == 1
     assert "stdin ended" in capsys.readouterr().err
     assert not out.exists()
