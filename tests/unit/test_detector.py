@@ -286,24 +286,26 @@ def test_a_model_that_does_not_match_its_card(constant_model: Path) -> None:
 # --- the shipped model on real images -------------------------------------------------------
 
 
-def _real_samples() -> list[tuple[Path, Path]]:
+def _held_out_samples() -> list[tuple[Path, Path]]:
+    """A few real images of the held-out test split, from each source."""
+    from companion.vision.training.splits import real_images
+
+    items = real_images(DATA, "test")
     out = []
-    for folder, names in (
-        ("helipad-yolo/train", ("img_001", "img_050", "img_120")),
-        ("yolo-mark-helipad", ("20190926_125848_00000010", "20190926_125935_00000040")),
-    ):
-        for n in names:
-            img = DATA / folder / "images" / f"{n}.jpg"
-            lab = DATA / folder / "labels" / f"{n}.txt"
-            if img.is_file() and lab.is_file():
-                out.append((img, lab))
+    for source in sorted({i.source for i in items}):
+        mine = [i for i in items if i.source == source]
+        out += [(i.image, i.label) for i in mine[:: max(1, len(mine) // 3)][:3]]
     return out
+
+
+# Frames of the poor-light flight that show the whole pad (benchmarks/ lists them all).
+FLIGHT_FRAMES = ("image0010_", "image0060_", "image0100_", "image0140_")
 
 
 def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
     if not det_mod.shipped_model_path().is_file():
         pytest.skip("the shipped model (companion/vision/models/helipad.onnx) is not built yet")
-    samples = _real_samples()
+    samples = _held_out_samples()
     if not samples:
         pytest.skip(f"the paper's real images are not under {DATA}")
     import cv2
@@ -314,11 +316,14 @@ def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
     for img_path, lab_path in samples:
         img = cv2.imread(str(img_path))
         h, w = img.shape[:2]
-        rows = np.loadtxt(lab_path, ndmin=2)
-        labels, _ = yolo_labels_to_boxes(rows, w, h)
+        labels, _ = yolo_labels_to_boxes(np.loadtxt(lab_path, ndmin=2), w, h)
         dets = det.detect(img)
         assert dets, f"no detection in {img_path.name}"
         assert box_iou(dets[0].bbox, labels).max() >= 0.5, img_path.name
+    flight = DATA / "helipad-yolo" / "flight-2020-09-25"
+    for prefix in FLIGHT_FRAMES:
+        for path in flight.glob(f"{prefix}*.jpg"):
+            assert det.detect(cv2.imread(str(path))), f"no detection in {path.name}"
 
 
 def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
