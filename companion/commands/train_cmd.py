@@ -65,6 +65,24 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--export", type=Path, default=None, metavar="ONNX", help="copy the model (and .json) here"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--held-out",
+        action="store_true",
+        help="after training, score the exported model on the held-out data into its card",
+    )
+    parser.add_argument(
+        "--evaluate-only",
+        type=Path,
+        default=None,
+        metavar="ONNX",
+        help="train nothing: score this model (its card beside it) on the held-out data",
+    )
+    parser.add_argument(
+        "--synthetic-test", type=int, default=600, help="synthetic test frames (held out)"
+    )
+    parser.add_argument(
+        "--pad-free-test", type=int, default=1000, help="pad-free test frames (held out)"
+    )
     parser.set_defaults(run=run)
 
 
@@ -78,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
+    if args.evaluate_only is not None:
+        card = held_out(args, args.evaluate_only)
+        print(json.dumps(card["metrics"]["held_out"], indent=2))
+        return 0
     train_dirs = [str(d) for d in args.train]
     val_dirs = [str(d) for d in args.val]
     jobs: tuple[tuple[Split, int, list[str]], ...] = (
@@ -109,9 +131,38 @@ def run(args: argparse.Namespace) -> int:
         data_root=None if args.no_real else str(args.data_root),
     )
     summary = train(config, args.out, progress=not args.no_progress)
+    if args.held_out:
+        summary["held_out"] = held_out(args, args.out / "model.onnx")["metrics"]["held_out"]
     if args.export is not None:
         args.export.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(args.out / "model.onnx", args.export)
         shutil.copyfile(args.out / "model.json", args.export.with_suffix(".json"))
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
+    """Renders the synthetic test sets if missing, scores the model, writes the figures into
+    its card (`metrics.held_out`); returns the card."""
+    from companion.vision.training.evaluate import evaluate_held_out, load_card
+    from companion.vision.training.export import write_card
+    from companion.vision.training.splits import PAD_FREE_FROM
+    from companion.vision.training.synth import render_split
+
+    test_dir, free_dir = args.synth_dir / "test", args.synth_dir / "test_free"
+    for _ in render_split("test", range(args.synthetic_test), test_dir, workers=args.workers):
+        pass
+    free = range(PAD_FREE_FROM, PAD_FREE_FROM + args.pad_free_test)
+    for _ in render_split("test", free, free_dir, workers=args.workers):
+        pass
+    card_path = onnx_path.with_suffix(".json")
+    card = load_card(card_path)
+    card.setdefault("metrics", {})["held_out"] = evaluate_held_out(
+        onnx_path,
+        card,
+        data_root=None if args.no_real else args.data_root,
+        synthetic_dirs=[test_dir],
+        pad_free_dirs=[free_dir],
+    )
+    write_card(card, card_path)
+    return card

@@ -223,7 +223,8 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert summary["training"]["epochs"] == 2
     history = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
     assert len(history) == 2
-    assert "map50_95" in json.loads(history[0])["val"]["synthetic_val"] or json.loads(history[0])
+    assert set(json.loads(history[0])["val"]) == {"synthetic_val"}
+    assert "map50_95" in json.loads(history[0])["val"]["synthetic_val"]
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     assert card["format"] == "companion-yolo/1"
     assert [o["name"] for o in card["outputs"]] == ["head_s8", "head_s4"]
@@ -246,6 +247,15 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     got = sess.run(None, {"images": x})
     for a, b in zip(ref, got, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+    # and it can be scored as the card says
+    from companion.vision.training.evaluate import evaluate_held_out
+
+    scores = evaluate_held_out(
+        tmp_path / "run" / "model.onnx", card, data_root=None, synthetic_dirs=[data]
+    )
+    assert scores["synthetic_test/data"]["images"] == 6
+    assert scores["synthetic_test/data"]["pad_free_images"] == 1
+    assert scores["latency_ms_640x480_1thread"] > 0
 
 
 def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:
