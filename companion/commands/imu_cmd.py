@@ -24,7 +24,7 @@ import json
 import math
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,7 @@ from companion.link.mpu9250 import (
 )
 from companion.link.mpu9250_emulator import (
     EmulatedBus,
+    Motion,
     SwitchableMotion,
     board_axis_up,
     still,
@@ -208,9 +209,8 @@ class CalibrationWalkthrough:
     still_s: float = 5.0
     position_s: float = 2.0
     tumble_s: float = 40.0
-    report: dict[str, Any] = field(default_factory=dict)
 
-    def _move(self, motion: Any) -> None:
+    def _move(self, motion: Motion) -> None:
         if self.rig.motion is not None:
             self.rig.motion.motion = motion
 
@@ -224,8 +224,6 @@ class CalibrationWalkthrough:
         samples = asyncio.run(collect(self.rig, self.still_s))
         gyro_bias = estimate_gyro_bias([s.gyro_board_rad_s for s in samples])
         self.say(f"   gyroscope bias {np.round(np.degrees(gyro_bias), 3).tolist()} deg/s")
-        self.report["gyro_samples"] = len(samples)
-        self.report["temperature_c"] = round(float(np.mean([s.temperature_c for s in samples])), 2)
 
         means = []
         for i, axis in enumerate(AXIS_NAMES, start=1):
@@ -259,9 +257,6 @@ class CalibrationWalkthrough:
                 f"   hard iron {np.round(hard, 2).tolist()} uT, field "
                 f"{strength.mean():.1f} +- {strength.std():.2f} uT after correction"
             )
-            self.report["mag_samples"] = len(mags)
-            self.report["field_ut"] = round(float(strength.mean()), 3)
-            self.report["field_spread_ut"] = round(float(strength.std()), 3)
         else:
             self.say("3/3 magnetometer: skipped (attitude.mpu9250.use_magnetometer = false)")
         self._move(still())
