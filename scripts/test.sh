@@ -4,7 +4,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
-COMPANION_EXTRAS="${COMPANION_EXTRAS:-dev}" bash scripts/bootstrap.sh
+COMPANION_EXTRAS="${COMPANION_EXTRAS:-dev,train}" bash scripts/bootstrap.sh
 .venv/bin/ruff check companion tests benchmarks
 .venv/bin/ruff format --check companion tests benchmarks
 .venv/bin/mypy
