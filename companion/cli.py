@@ -23,10 +23,20 @@ from companion.commands import (
     imu_cmd,
     localize_cmd,
     replay_cmd,
+    train_cmd,
 )
 from companion.config import Config, ConfigError, LoggingConfig, load_config
 
-COMMANDS = (config_cmd, localize_cmd, demo_cmd, detect_cmd, imu_cmd, autopilot_cmd, replay_cmd)
+COMMANDS = (
+    config_cmd,
+    localize_cmd,
+    demo_cmd,
+    detect_cmd,
+    imu_cmd,
+    train_cmd,
+    autopilot_cmd,
+    replay_cmd,
+)
 
 
 def common_options() -> argparse.ArgumentParser:
