@@ -134,3 +134,30 @@ def test_stream_reports_a_wrong_chip(
     status = main(["imu", "stream", "--emulate", "--seconds", "1"])
     assert status == 1
     assert "reads 0x70, expected 0x71 (MPU9250) or 0x73 (MPU9255)" in capsys.readouterr().err
+
+
+def test_calibrate_without_the_magnetometer_skips_its_step(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "imu.json"
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n" * 7))
+    status = main(
+        [
+            "imu",
+            "calibrate",
+            "--emulate",
+            "--out",
+            str(out),
+            "--still-s",
+            "1",
+            "--position-s",
+            "1",
+            "--set",
+            "attitude.mpu9250.use_magnetometer=false",
+        ]
+    )
+    assert status == 0
+    assert "3/3 magnetometer: skipped" in capsys.readouterr().out
+    cal = load_calibration(out)
+    assert np.array_equal(cal.mag_soft_iron_board, np.eye(3))
+    assert np.array_equal(cal.mag_hard_iron_board_ut, np.zeros(3))
