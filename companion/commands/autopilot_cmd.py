@@ -71,6 +71,7 @@ async def check(
         REBOOT_PARAMS,
         AutopilotError,
         MavlinkAutopilot,
+        autopilot_from_config,
         check_precland_params,
     )
     from companion.link.mavlink import Flavour, LinkError
@@ -78,33 +79,34 @@ async def check(
     def say(text: str) -> None:
         print(text, file=out, flush=True)
 
-    ap = MavlinkAutopilot.from_config(settings)
+    ap = autopilot_from_config(settings)
     async with ap:
         try:
             flavour = await ap.wait_ready(timeout_s)
         except TimeoutError:
             say(f"no autopilot heard on {settings.url} within {timeout_s:g} s")
             return 2
-        vehicle = ap.link.vehicle
-        assert vehicle is not None
-        say(
-            f"autopilot: {flavour.value}, system {vehicle.system_id} "
-            f"component {vehicle.component_id}, "
-            f"{'armed' if ap.armed else 'disarmed'}"
-        )
+        say(f"autopilot: {flavour.value} (over {settings.backend})")
         for name, state in ap.health.stream_requests.items():
             say(f"  stream {name}: {state}")
         n0 = ap.health.attitude_samples
         await asyncio.sleep(1.0)
         say(f"  attitude: {ap.health.attitude_samples - n0} samples in the last second")
-        ts = ap.link.timesync
-        if ts.synced:
+        if isinstance(ap, MavlinkAutopilot):
+            vehicle = ap.link.vehicle
+            assert vehicle is not None
             say(
-                f"  time sync: {ts.round_trips} round trips, offset {ts.offset_s:.6f} s, "
-                f"spread {ts.residual_s * 1e3:.2f} ms"
+                f"  system {vehicle.system_id} component {vehicle.component_id}, "
+                f"{'armed' if ap.armed else 'disarmed'}"
             )
-        else:
-            say("  time sync: no TIMESYNC answers; stamping from arrival times")
+            ts = ap.link.timesync
+            if ts.synced:
+                say(
+                    f"  time sync: {ts.round_trips} round trips, offset {ts.offset_s:.6f} s, "
+                    f"spread {ts.residual_s * 1e3:.2f} ms"
+                )
+            else:
+                say("  time sync: no TIMESYNC answers; stamping from arrival times")
         names = ARDUPILOT_PRECLAND_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PRECLAND_PARAMS
         params = await ap.read_params(names)
         findings = check_precland_params(flavour, params, measured_latency_s=latency_s)
@@ -132,19 +134,15 @@ async def check(
             say(f"set {f.name} = {got:g}")
             changed.append(f.name)
         if flavour is Flavour.ARDUPILOT and REBOOT_PARAMS & set(changed):
-            if ap.armed is not False:
-                say("the vehicle is armed: disarm and reboot it for PLND_* changes to apply")
-                return 1
-            if confirm("reboot the autopilot now (needed for PLND_ENABLED/PLND_TYPE)?"):
-                try:
-                    await ap.reboot()
-                except (AutopilotError, LinkError) as exc:
-                    say(f"reboot failed: {exc}")
-                    return 1
-                say("reboot requested")
-            else:
+            if not confirm("reboot the autopilot now (needed for PLND_ENABLED/PLND_TYPE)?"):
                 say("reboot the autopilot for PLND_ENABLED/PLND_TYPE to take effect")
                 return 1
+            try:
+                await ap.reboot()  # refuses while armed
+            except (AutopilotError, LinkError) as exc:
+                say(f"not rebooted: {exc}; disarm and reboot it for PLND_* changes to apply")
+                return 1
+            say("reboot requested")
         return 1 if left_wrong else 0
 
 

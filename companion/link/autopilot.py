@@ -395,6 +395,39 @@ class TargetObservation:
     p_rel_frd_m: FloatArray | None = None
 
 
+def encode_observation(
+    obs: TargetObservation,
+    *,
+    flavour: Flavour | None,
+    frame: int,
+    target_num: int,
+    attitude: AttitudeBuffer,
+    position: PositionBuffer,
+    time_usec: int,
+) -> LandingTargetFields:
+    """The LANDING_TARGET for `obs` in `flavour`'s convention, using the attitude (ArduPilot)
+    or the EKF position (PX4) at the capture time. Raises `SampleUnavailable` when the
+    buffers have nothing at that time, `ValueError` for an unknown flavour or bad numbers."""
+    rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
+    t = obs.t_capture_s
+    if flavour is Flavour.PX4:
+        return encode_px4(
+            position.at(t) + rel_ned, rel_ned, time_usec=time_usec, target_num=target_num
+        )
+    if flavour is Flavour.ARDUPILOT:
+        if frame == dialect.MAV_FRAME_BODY_FRD:
+            p = (
+                np.asarray(obs.p_rel_frd_m, dtype=np.float64)
+                if obs.p_rel_frd_m is not None
+                else ned_to_body_frd(rel_ned, attitude.at(t))
+            )
+        else:
+            yaw, _, _ = euler_zyx(attitude.at(t))
+            p = ned_to_local_frd(rel_ned, yaw)
+        return encode_ardupilot(p, frame=frame, time_usec=time_usec, target_num=target_num)
+    raise ValueError(f"no LANDING_TARGET convention for {flavour}")
+
+
 @dataclass(slots=True)
 class AutopilotHealth:
     """What the autopilot layer has done: counters and the streams it got."""
@@ -677,35 +710,24 @@ class MavlinkAutopilot:
 
     def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
         """The LANDING_TARGET for this observation in the connected autopilot's convention."""
-        flavour = self.flavour
-        rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
-        t = obs.t_capture_s
         try:
-            time_usec = int(self.link.timesync.to_remote(t) * 1e6)
+            time_usec = int(self.link.timesync.to_remote(obs.t_capture_s) * 1e6)
         except TimeSyncUnavailable:
             time_usec = 0
         try:
-            if flavour is Flavour.PX4:
-                p_vehicle = self.position.at(t)
-                return encode_px4(
-                    p_vehicle + rel_ned, rel_ned, time_usec=time_usec, target_num=self.target_num
-                )
-            if flavour is Flavour.ARDUPILOT:
-                if self.frame == dialect.MAV_FRAME_BODY_FRD:
-                    p = (
-                        np.asarray(obs.p_rel_frd_m, dtype=np.float64)
-                        if obs.p_rel_frd_m is not None
-                        else ned_to_body_frd(rel_ned, self.attitude.at(t))
-                    )
-                else:
-                    yaw, _, _ = euler_zyx(self.attitude.at(t))
-                    p = ned_to_local_frd(rel_ned, yaw)
-                return encode_ardupilot(
-                    p, frame=self.frame, time_usec=time_usec, target_num=self.target_num
-                )
+            return encode_observation(
+                obs,
+                flavour=self.flavour,
+                frame=self.frame,
+                target_num=self.target_num,
+                attitude=self.attitude,
+                position=self.position,
+                time_usec=time_usec,
+            )
         except SampleUnavailable as exc:
             raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
-        raise self._not_sent(obs, "flavour", f"no LANDING_TARGET convention for {flavour}")
+        except ValueError as exc:
+            raise self._not_sent(obs, "encoding", str(exc)) from exc
 
     def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
         """Encodes and sends one LANDING_TARGET; raises `TargetNotSent` (link down, no
@@ -800,9 +822,27 @@ class MavlinkAutopilot:
     async def reboot(self) -> None:
         """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, only while disarmed (raises `AutopilotError`
         when armed, `CommandDenied` if the autopilot refuses)."""
-        if self.armed is not False:
-            raise AutopilotError("refusing to reboot the autopilot: it is armed (or unknown)")
+        armed = self.armed
+        if armed is not False:
+            why = "it is armed" if armed else "its armed state is unknown"
+            raise AutopilotError(f"refusing to reboot the autopilot: {why}")
         await self.link.command_long(dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, (1.0,))
+
+
+def autopilot_from_config(
+    config: AutopilotConfig, *, buffer_capacity: int = 2048, max_gap_s: float = 0.1
+) -> Autopilot:
+    """The `Autopilot` the `[autopilot]` settings name (`backend`: pymavlink or mavsdk),
+    not yet entered."""
+    if config.backend == "mavsdk":
+        from companion.link.mavsdk_backend import MavsdkAutopilot
+
+        return MavsdkAutopilot.from_config(
+            config, buffer_capacity=buffer_capacity, max_gap_s=max_gap_s
+        )
+    return MavlinkAutopilot.from_config(
+        config, buffer_capacity=buffer_capacity, max_gap_s=max_gap_s
+    )
 
 
 def landing_target_messages(messages: Iterable[Message]) -> list[Message]:

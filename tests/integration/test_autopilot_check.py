@@ -17,10 +17,14 @@ def _settings(vehicle: SimVehicle) -> AutopilotConfig:
     return AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.0)
 
 
-async def test_ardupilot_with_precland_off_is_reported_and_fixed_with_a_reboot() -> None:
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+async def test_ardupilot_with_precland_off_is_reported_and_fixed_with_a_reboot(
+    backend: str,
+) -> None:
     async with SimVehicle(Flavour.ARDUPILOT, armed=False, reboot_s=0.2) as vehicle:
+        settings = _settings(vehicle).model_copy(update={"backend": backend})
         out = io.StringIO()
-        status = await check(_settings(vehicle), out=out, timeout_s=3.0, latency_s=0.08)
+        status = await check(settings, out=out, timeout_s=3.0, latency_s=0.08)
         text = out.getvalue()
         assert status == 1
         assert "WRONG PLND_ENABLED = 0: precision landing is off" in text
@@ -35,9 +39,7 @@ async def test_ardupilot_with_precland_off_is_reported_and_fixed_with_a_reboot()
             return True
 
         out = io.StringIO()
-        status = await check(
-            _settings(vehicle), configure=True, confirm=yes, out=out, timeout_s=3.0, latency_s=0.08
-        )
+        status = await check(settings, configure=True, confirm=yes, out=out, latency_s=0.08)
         assert status == 0, out.getvalue()
         assert vehicle.param("PLND_ENABLED") == 1 and vehicle.param("PLND_TYPE") == 1
         assert vehicle.param("PLND_LAG") == pytest.approx(0.08)
@@ -57,7 +59,7 @@ async def test_no_reboot_while_armed() -> None:
             _settings(vehicle), configure=True, confirm=lambda q: True, out=out, timeout_s=3.0
         )
         assert status == 1
-        assert "armed: disarm and reboot it" in out.getvalue()
+        assert "refusing to reboot the autopilot: it is armed; disarm" in out.getvalue()
         assert vehicle.boots == 0
 
 
@@ -68,19 +70,19 @@ async def test_ardupilot_all_good() -> None:
         assert await check(_settings(vehicle), out=out, latency_s=0.05, timeout_s=3.0) == 0
 
 
-async def test_px4_params_read_with_integers_bytewise() -> None:
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+async def test_px4_params_read_with_integers_bytewise(backend: str) -> None:
     async with SimVehicle(Flavour.PX4, params={"PLD_BTOUT": 0.1}) as vehicle:
         out = io.StringIO()
-        status = await check(_settings(vehicle), out=out, timeout_s=3.0)
+        settings = _settings(vehicle).model_copy(update={"backend": backend})
+        status = await check(settings, out=out, timeout_s=3.0)
         text = out.getvalue()
         assert status == 1
         assert "autopilot: px4" in text
         assert "WRONG PLD_BTOUT = 0.1" in text
         assert "ok    PLD_MAX_SRCH = 3: 3 search attempts" in text  # an INT32, decoded right
         out = io.StringIO()
-        status = await check(
-            _settings(vehicle), configure=True, confirm=lambda q: True, out=out, timeout_s=3.0
-        )
+        status = await check(settings, configure=True, confirm=lambda q: True, out=out)
         assert status == 0, out.getvalue()
         assert vehicle.param("PLD_BTOUT") == pytest.approx(1.0)
 

@@ -1,0 +1,459 @@
+"""The `Autopilot` interface over MAVSDK 4 (`mavsdk.asyncio`, the native libmavsdk binding).
+
+MAVSDK 4.1 ships libmavsdk as a shared library driven through ctypes (no mavsdk_server
+process): `mavsdk.asyncio.Mavsdk` discovers the autopilot, `TelemetryAsync` streams the
+attitude quaternion and the NED position, `ParamAsync` reads and writes parameters, and
+`MavlinkDirectAsync` sends LANDING_TARGET and COMMAND_LONG as JSON fields. MAVSDK itself
+sends our HEARTBEAT and answers TIMESYNC.
+
+What differs from the pymavlink backend, and why:
+
+- Attitude samples carry the autopilot's `timestamp_us`; they are mapped onto the companion
+  clock from one-way observations (remote stamp against arrival time), because MAVSDK does
+  not expose its TIMESYNC offset. On loopback that is within a millisecond or two.
+- MAVSDK's position telemetry drops LOCAL_POSITION_NED's `time_boot_ms`, so position
+  samples are stamped when they arrive.
+- Link loss comes from MAVSDK's own connection state (its heartbeat timeout, about 3 s).
+- No signing, no tlog recording, no replay: those are the pymavlink backend's.
+
+Every MAVSDK call that can block runs in an executor (MAVSDK's asyncio wrappers do that);
+sends go through one bounded queue and one sender task, which counts what it drops.
+
+Exceptions: those of `companion.link.autopilot` (`TargetNotSent`, `ParamError`,
+`AutopilotError`); MAVSDK's own errors are translated at this boundary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from collections.abc import Sequence
+from typing import Any, Literal
+
+from companion.clock import Clock, MonotonicClock, TimeSync, TimeSyncUnavailable
+from companion.config import AutopilotConfig
+from companion.estimation.attitude import (
+    AttitudeBuffer,
+    OutOfOrderSample,
+    PositionBuffer,
+    PositionSample,
+    SampleUnavailable,
+)
+from companion.link.autopilot import (
+    AutopilotError,
+    AutopilotHealth,
+    LandingTargetFields,
+    ParamError,
+    TargetNotSent,
+    TargetObservation,
+    encode_observation,
+)
+from companion.link.mavlink import ConnectionUrlError, Flavour, LinkState, dialect
+from companion.messages import AttitudeSample
+
+log = logging.getLogger(__name__)
+
+
+def mavsdk_url(url: str, baud: int = 921600) -> str:
+    """Our connection string in MAVSDK's form (udpin://, udpout://, tcpout://, serial://)."""
+    scheme, sep, rest = url.partition(":")
+    if sep and scheme in ("udpin", "udp"):
+        return f"udpin://{rest}"
+    if sep and scheme == "udpout":
+        return f"udpout://{rest}"
+    if sep and scheme == "tcp":
+        return f"tcpout://{rest}"
+    if url.startswith("/"):
+        device, _, baud_text = url.partition(",")
+        return f"serial://{device}:{baud_text or baud}"
+    raise ConnectionUrlError(url, "expected udpin:, udpout:, tcp: or a serial device path")
+
+
+class MavsdkAutopilot:
+    """`Autopilot` over MAVSDK. An async context manager owning its tasks."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baud: int = 921600,
+        system_id: int = 1,
+        component_id: int = 191,
+        flavour: Literal["auto", "ardupilot", "px4"] = "auto",
+        attitude_rate_hz: float = 50.0,
+        position_rate_hz: float = 30.0,
+        landing_target_frame: Literal["body_frd", "local_frd"] = "body_frd",
+        target_num: int = 0,
+        buffer_capacity: int = 2048,
+        max_gap_s: float = 0.1,
+        clock: Clock | None = None,
+        send_queue_size: int = 8,
+    ) -> None:
+        self.url = mavsdk_url(url, baud)
+        self.system_id = system_id
+        self.component_id = component_id
+        self._flavour_setting = flavour
+        self.attitude_rate_hz = attitude_rate_hz
+        self.position_rate_hz = position_rate_hz
+        self.frame = (
+            dialect.MAV_FRAME_BODY_FRD
+            if landing_target_frame == "body_frd"
+            else dialect.MAV_FRAME_LOCAL_FRD
+        )
+        self.target_num = target_num
+        self.clock: Clock = clock or MonotonicClock()
+        self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
+        self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
+        self.health = AutopilotHealth()
+        self.timesync = TimeSync()
+        self.state = LinkState.UNOPENED
+        self.sends_dropped = 0
+        self._detected: Flavour | None = None
+        self._system: Any = None
+        self._mavsdk: Any = None
+        self._direct: Any = None
+        self._param: Any = None
+        self._telemetry: Any = None
+        self._ready = asyncio.Event()
+        self._connected = asyncio.Event()
+        self._outbox: asyncio.Queue[Any] = asyncio.Queue(send_queue_size)
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+
+    @classmethod
+    def from_config(
+        cls, config: AutopilotConfig, *, buffer_capacity: int = 2048, max_gap_s: float = 0.1
+    ) -> MavsdkAutopilot:
+        """An autopilot for the `[autopilot]` settings (not yet entered)."""
+        if config.signing_key_file is not None:
+            raise AutopilotError("MAVLink signing is supported by the pymavlink backend only")
+        return cls(
+            config.url,
+            baud=config.baud,
+            system_id=config.system_id,
+            component_id=config.component_id,
+            flavour=config.flavour,
+            attitude_rate_hz=config.attitude_rate_hz,
+            position_rate_hz=config.position_rate_hz,
+            landing_target_frame=config.landing_target_frame,
+            target_num=config.target_num,
+            buffer_capacity=buffer_capacity,
+            max_gap_s=max_gap_s,
+        )
+
+    # ---- lifecycle
+
+    async def __aenter__(self) -> MavsdkAutopilot:
+        if self.state is not LinkState.UNOPENED:
+            raise RuntimeError(f"a MavsdkAutopilot cannot be reopened (state {self.state.name})")
+        from mavsdk.asyncio import Configuration, Mavsdk, MavsdkConnectionError
+
+        config = Configuration.create_manual(self.system_id, self.component_id, True)
+        self._mavsdk = Mavsdk(config)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except MavsdkConnectionError as exc:
+            await self._mavsdk.__aexit__(None, None, None)
+            raise AutopilotError(f"MAVSDK cannot open {self.url}: {exc}") from exc
+        self.state = LinkState.SEARCHING
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        self._tasks.append(self._tg.create_task(self._run(), name="mavsdk-autopilot"))
+        self._tasks.append(self._tg.create_task(self._sender(), name="mavsdk-sender"))
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self.state = LinkState.CLOSED
+        self._connected.clear()
+        try:
+            if self._tg is not None:
+                for task in self._tasks:
+                    task.cancel()
+                await self._tg.__aexit__(None, None, None)
+                self._tg = None
+        finally:
+            if self._direct is not None:
+                self._direct.destroy()
+            await self._mavsdk.__aexit__(None, None, None)
+
+    @property
+    def flavour(self) -> Flavour | None:
+        if self._flavour_setting == "ardupilot":
+            return Flavour.ARDUPILOT
+        if self._flavour_setting == "px4":
+            return Flavour.PX4
+        return self._detected
+
+    @property
+    def link_state(self) -> LinkState:
+        return self.state
+
+    async def wait_ready(self, timeout_s: float | None = None) -> Flavour:
+        """Waits for the autopilot and the stream requests."""
+        async with asyncio.timeout(timeout_s):
+            await self._ready.wait()
+            await self._connected.wait()
+        flavour = self.flavour
+        assert flavour is not None
+        return flavour
+
+    # ---- tasks
+
+    async def _run(self) -> None:
+        from mavsdk.asyncio import Autopilot as MavsdkAutopilotType
+        from mavsdk.asyncio.plugins.mavlink_direct.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.param.param import ParamAsync
+        from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
+
+        system = None
+        while system is None:
+            system = await self._mavsdk.first_autopilot(timeout_s=1.0)
+        self._system = system
+        kind = await system.autopilot_type()
+        self._detected = {
+            MavsdkAutopilotType.ARDUPILOT: Flavour.ARDUPILOT,
+            MavsdkAutopilotType.PX4: Flavour.PX4,
+        }.get(kind, Flavour.OTHER)
+        self._telemetry = TelemetryAsync(system)
+        self._param = ParamAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+        self._set_state(LinkState.CONNECTED)
+        log.info("autopilot found over MAVSDK: %s", self._detected.value)
+        assert self._tg is not None
+        self._tasks.append(self._tg.create_task(self._attitude(), name="mavsdk-attitude"))
+        self._tasks.append(self._tg.create_task(self._position(), name="mavsdk-position"))
+        self._tasks.append(self._tg.create_task(self._statustext(), name="mavsdk-statustext"))
+        await self._request_streams()
+        self._ready.set()
+        async for connected in system.is_connected_state():
+            if connected and self.state is not LinkState.CONNECTED:
+                log.info("autopilot link back (MAVSDK)")
+                self._set_state(LinkState.CONNECTED)
+                await self._request_streams()
+            elif not connected and self.state is LinkState.CONNECTED:
+                log.warning("autopilot link lost (MAVSDK); targets stop until it returns")
+                self._set_state(LinkState.LOST)
+
+    def _set_state(self, state: LinkState) -> None:
+        self.state = state
+        if state is LinkState.CONNECTED:
+            self._connected.set()
+        else:
+            self._connected.clear()
+
+    async def _request_streams(self) -> None:
+        from mavsdk.plugins.telemetry import TelemetryError
+
+        for name, call, rate in (
+            (
+                "ATTITUDE_QUATERNION",
+                self._telemetry.set_rate_attitude_quaternion,
+                self.attitude_rate_hz,
+            ),
+            (
+                "LOCAL_POSITION_NED",
+                self._telemetry.set_rate_position_velocity_ned,
+                self.position_rate_hz,
+            ),
+        ):
+            try:
+                await call(rate)
+            except TelemetryError as exc:
+                self.health.stream_requests[name] = f"refused ({exc.result.name})"
+                log.warning("the autopilot refused %s at %g Hz: %s", name, rate, exc)
+            else:
+                self.health.stream_requests[name] = f"{rate:g} Hz"
+
+    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> None:
+        try:
+            buffer.push(sample)
+        except OutOfOrderSample:
+            last = buffer.last_s
+            if last is not None and sample.t_s < last - 1.0:
+                buffer.clear()
+                buffer.push(sample)
+            else:
+                self.health.samples_out_of_order += 1
+
+    async def _attitude(self) -> None:
+        async for q in self._telemetry.subscribe_attitude_quaternion():
+            t_remote_s = q.timestamp_us * 1e-6
+            self.timesync.add_one_way(t_remote_s, self.clock.now_s())
+            sample = AttitudeSample(
+                self.timesync.to_local(t_remote_s),
+                (float(q.w), float(q.x), float(q.y), float(q.z)),
+            )
+            try:
+                self._push(self.attitude, sample)
+            except ValueError:
+                continue
+            self.health.attitude_samples += 1
+
+    async def _position(self) -> None:
+        async for pv in self._telemetry.subscribe_position_velocity_ned():
+            p, v = pv.position, pv.velocity
+            sample = PositionSample(
+                self.clock.now_s(),
+                (float(p.north_m), float(p.east_m), float(p.down_m)),
+                (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s)),
+            )
+            try:
+                self._push(self.position, sample)
+            except ValueError:
+                continue
+            self.health.position_samples += 1
+
+    async def _statustext(self) -> None:
+        async for message in self._direct.subscribe_message("STATUSTEXT"):
+            try:
+                text = str(json.loads(message.fields_json).get("text", ""))
+            except (ValueError, AttributeError):
+                continue
+            self.health.statustexts.append(text)
+            del self.health.statustexts[:-50]
+            log.info("autopilot says: %s", text)
+
+    async def _sender(self) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkDirectError
+
+        while True:
+            message = await self._outbox.get()
+            try:
+                await self._direct.send_message(message)
+            except MavlinkDirectError as exc:
+                self.health.targets_not_sent["mavsdk"] = (
+                    self.health.targets_not_sent.get("mavsdk", 0) + 1
+                )
+                log.warning("MAVSDK could not send %s: %s", message.message_name, exc)
+
+    # ---- landing targets
+
+    def _not_sent(self, obs: TargetObservation, key: str, reason: str) -> TargetNotSent:
+        self.health.targets_not_sent[key] = self.health.targets_not_sent.get(key, 0) + 1
+        return TargetNotSent(obs.t_capture_s, reason)
+
+    def _message(self, name: str, fields: dict[str, Any]) -> Any:
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        return MavlinkMessage(name, self.system_id, self.component_id, 1, 1, json.dumps(fields))
+
+    def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """The LANDING_TARGET for `obs` in the autopilot's convention."""
+        try:
+            time_usec = int(self.timesync.to_remote(obs.t_capture_s) * 1e6)
+        except TimeSyncUnavailable:
+            time_usec = 0
+        try:
+            return encode_observation(
+                obs,
+                flavour=self.flavour,
+                frame=self.frame,
+                target_num=self.target_num,
+                attitude=self.attitude,
+                position=self.position,
+                time_usec=time_usec,
+            )
+        except SampleUnavailable as exc:
+            raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
+        except ValueError as exc:
+            raise self._not_sent(obs, "encoding", str(exc)) from exc
+
+    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """Encodes one LANDING_TARGET and queues it for the sender (the oldest queued one is
+        dropped, and counted, if the queue is full); raises `TargetNotSent`."""
+        if self.state is not LinkState.CONNECTED:
+            raise self._not_sent(obs, "link", f"link {self.state.value}")
+        f = self.encode_landing_target(obs)
+        fields = {
+            "time_usec": f.time_usec,
+            "target_num": f.target_num,
+            "frame": f.frame,
+            "angle_x": f.angle_x,
+            "angle_y": f.angle_y,
+            "distance": f.distance,
+            "size_x": 0.0,
+            "size_y": 0.0,
+            "x": f.x,
+            "y": f.y,
+            "z": f.z,
+            "q": [1.0, 0.0, 0.0, 0.0],
+            "type": f.type,
+            "position_valid": f.position_valid,
+        }
+        self.send_raw("LANDING_TARGET", fields)
+        self.health.targets_sent += 1
+        return f
+
+    def send_raw(self, name: str, fields: dict[str, Any]) -> None:
+        """Queues any MAVLink message by name and fields (as MAVSDK's mavlink_direct)."""
+        if self._outbox.full():
+            with contextlib.suppress(asyncio.QueueEmpty):
+                self._outbox.get_nowait()
+            self.sends_dropped += 1
+        self._outbox.put_nowait(self._message(name, fields))
+
+    # ---- parameters
+
+    async def read_params(
+        self, names: Sequence[str], timeout_s: float = 1.0
+    ) -> dict[str, float | None]:
+        """Reads parameters (float, else integer); None where MAVSDK gets no answer."""
+        from mavsdk.plugins.param import ParamError as MavsdkParamError
+
+        out: dict[str, float | None] = {}
+        for name in names:
+            value: float | None = None
+            for getter in (self._param.get_param_float, self._param.get_param_int):
+                try:
+                    async with asyncio.timeout(timeout_s * 3):
+                        value = float(await getter(name))
+                    break
+                except (MavsdkParamError, TimeoutError):
+                    continue
+            out[name] = value
+        return out
+
+    async def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> float:
+        """Sets one parameter (float, else integer) and reads it back."""
+        from mavsdk.plugins.param import ParamError as MavsdkParamError
+
+        last: Exception | None = None
+        for setter, cast in (
+            (self._param.set_param_float, float),
+            (self._param.set_param_int, lambda v: round(v)),
+        ):
+            try:
+                await setter(name, cast(value))
+            except MavsdkParamError as exc:
+                last = exc
+                continue
+            got = (await self.read_params([name], timeout_s))[name]
+            if got is None:
+                raise ParamError(name, "set, but it does not read back")
+            return got
+        raise ParamError(name, f"MAVSDK could not set it: {last}")
+
+    async def reboot(self) -> None:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN through mavlink_direct (refused when armed)."""
+        from mavsdk.plugins.mavlink_direct import MavlinkDirectError
+
+        armed = await self._telemetry.armed()
+        if armed:
+            raise AutopilotError("refusing to reboot the autopilot: it is armed")
+        fields = {
+            "target_system": 1,
+            "target_component": 1,
+            "command": dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
+            "confirmation": 0,
+            "param1": 1.0,
+            **{f"param{i}": 0.0 for i in range(2, 8)},
+        }
+        try:
+            ack = await self._direct.send_command(self._message("COMMAND_LONG", fields))
+        except MavlinkDirectError as exc:
+            raise AutopilotError(f"reboot: no answer: {exc}") from exc
+        result = json.loads(ack.fields_json or "{}").get("result")
+        if result != dialect.MAV_RESULT_ACCEPTED:
+            raise AutopilotError(f"reboot refused (MAV_RESULT {result})")
