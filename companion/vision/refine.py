@@ -449,7 +449,7 @@ def refine_outline(
     n_rays: int = 180,
     margin: float = 0.35,
     inlier_px: float | None = None,
-    min_quality: float = 0.3,
+    min_quality: float = 0.5,
     min_size_px: float = 30.0,
     max_edge_error: float = 0.15,
     polygon_sides: Sequence[int] = (8,),
