@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import platform
 import statistics
 import sys
@@ -105,14 +106,35 @@ def _pct(values: Sequence[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str, Any]:
+_CACHE: Path | None = None
+
+
+def held_out_scene(index: int) -> Any:
+    """Synthetic test frame `index` (rendered, or read from the --cache folder, where a
+    previous run of this script stored it: rendering is most of this benchmark's time)."""
     from companion.vision.training.synth import synthetic_scene
 
+    if _CACHE is None:
+        return synthetic_scene("test", index)
+    path = _CACHE / f"test_{index:06d}.pickle"
+    if path.is_file():
+        with path.open("rb") as f:
+            return pickle.load(f)
+    scene = synthetic_scene("test", index)
+    _CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(scene, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)
+    return scene
+
+
+def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str, Any]:
     per_image: list[tuple[Sequence[Detection], Boxes]] = []
     by_design: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     refine_rows: list[dict[str, Any]] = []
     for i in range(n):
-        scene = synthetic_scene("test", i)
+        scene = held_out_scene(i)
         dets = floor.detect(scene.image_bgr)
         labels = np.array([scene.bbox], dtype=np.float64) if scene.bbox else np.zeros((0, 4))
         per_image.append((dets, labels))
@@ -261,12 +283,11 @@ def flight(det: HelipadDetector) -> dict[str, Any]:
 
 def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
     from companion.vision.training.splits import PAD_FREE_EVERY
-    from companion.vision.training.synth import synthetic_scene
 
     fps = 0
     frames_with_fp = 0
     for k in range(n):
-        scene = synthetic_scene("test", k * PAD_FREE_EVERY)
+        scene = held_out_scene(k * PAD_FREE_EVERY)
         assert scene.bbox is None
         found = len(det.detect(scene.image_bgr))
         fps += found
@@ -340,7 +361,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--resize", choices=("area", "linear"), default="area", help="letterbox interpolation"
     )
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--cache", type=Path, default=None, help="folder of rendered test frames (read/write)"
+    )
+    parser.add_argument(
+        "--render-only", action="store_true", help="fill --cache with the frames and stop"
+    )
     args = parser.parse_args(argv)
+    global _CACHE
+    _CACHE = args.cache
+    if args.render_only:
+        from companion.vision.training.splits import PAD_FREE_EVERY
+
+        wanted = sorted(
+            {*range(args.synthetic), *(k * PAD_FREE_EVERY for k in range(args.pad_free))}
+        )
+        for i in wanted:
+            held_out_scene(i)
+        return 0
 
     cv2.setNumThreads(1)
     det = HelipadDetector(args.model, threads=1, resize=args.resize)
