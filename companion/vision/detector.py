@@ -80,6 +80,7 @@ __all__ = [
     "decode_head",
     "letterbox",
     "nms",
+    "postprocess",
     "shipped_model_path",
 ]
 
