@@ -85,9 +85,12 @@ class Approach:
 
 @dataclass(frozen=True, slots=True)
 class Land:
-    """Descend at `descent_m_s` onto the latest accepted landing target (else straight)."""
+    """Descend at `descent_m_s` onto the latest accepted landing target (else straight
+    down). Until a first target arrives it holds its height for up to `wait_for_target_s`
+    (as PX4's precision landing searches before it gives up)."""
 
     descent_m_s: float = 0.5
+    wait_for_target_s: float = 0.0
 
 
 Phase = Hover | Drift | Approach | Land
@@ -102,8 +105,8 @@ class ModelSettings:
     drag_per_s: float = 0.35
     tilt_tau_s: float = 0.08
     max_tilt_deg: float = 35.0
-    kp_per_s2: float = 2.0
-    kd_per_s: float = 2.8
+    kp_per_s2: float = 4.0
+    kd_per_s: float = 4.0
     max_accel_m_s2: float = 5.0
     wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
     gust_sigma_m_s: float = 0.0
@@ -382,6 +385,7 @@ class SimVehicle:
         self._rebooting_until: float | None = None
         self.boots = getattr(self, "boots", -1) + 1
         self._phase_start_s = now
+        self._now_s = now
         self._phase: Phase | None = None
         self._hold_p = self.model.p.copy()
 
@@ -574,6 +578,7 @@ class SimVehicle:
         )
 
     def _advance_script(self, now: float) -> None:
+        self._now_s = now
         if self._phase is None and self.script:
             self._phase = self.script.popleft()
             self._phase_start_s = now
@@ -616,9 +621,12 @@ class SimVehicle:
             if target is not None:
                 p[:2] = target[:2]
                 self._hold_p[:2] = target[:2]
-                # As PX4 (PLD_HACC_RAD) and ArduPilot do: get over the target, then descend.
-                if np.linalg.norm(target[:2] - self.model.p[:2]) > 0.2:
+                # Get over the target, then descend (PX4: within PLD_HACC_RAD).
+                radius = self.param("PLD_HACC_RAD") if self.flavour is Flavour.PX4 else 0.05
+                if np.linalg.norm(target[:2] - self.model.p[:2]) > radius:
                     descent = 0.0
+            elif not self.targets and self._now_s - self._phase_start_s < phase.wait_for_target_s:
+                descent = 0.0
             if descent == 0.0:
                 return p, zero, True
             p[2] = self.model.p[2] + descent * 0.5

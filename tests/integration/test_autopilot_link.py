@@ -20,14 +20,14 @@ from companion.link.autopilot import (
 )
 from companion.link.mavlink import Flavour, LinkState, MavlinkConnection, dialect
 from companion.link.mavsdk_backend import MavsdkAutopilot
-from companion.sim.vehicle import Hover, Land, ModelSettings, SimVehicle
+from companion.sim.vehicle import Land, ModelSettings, SimVehicle
 
 FLAVOURS = [Flavour.ARDUPILOT, Flavour.PX4]
-PRECLAND_ON = {"PLND_ENABLED": 1, "PLND_TYPE": 1}
+PRECLAND_ON = {"PLND_ENABLED": 1.0, "PLND_TYPE": 1.0}
 
 
 def _vehicle(flavour: Flavour, **kwargs: Any) -> SimVehicle:
-    params = PRECLAND_ON if flavour is Flavour.ARDUPILOT else None
+    params = PRECLAND_ON if flavour is Flavour.ARDUPILOT else {"PLD_HACC_RAD": 0.05}
     kwargs.setdefault("clock_drift_ppm", 50.0)
     return SimVehicle(flavour, params=params, **kwargs)
 
@@ -224,8 +224,8 @@ async def test_refused_quaternion_stream_falls_back_to_attitude() -> None:
 async def test_vehicle_lands_on_the_pad_from_the_targets_it_is_sent(
     flavour: Flavour, backend: str
 ) -> None:
-    model = ModelSettings(p0_ned_m=(0.0, 0.0, -1.0), gust_sigma_m_s=0.3, seed=3)
-    vehicle = _vehicle(flavour, model=model, script=[Hover(0.2), Land(descent_m_s=1.0)])
+    model = ModelSettings(p0_ned_m=(0.0, 0.0, -0.8), gust_sigma_m_s=0.3, seed=3)
+    vehicle = _vehicle(flavour, model=model, script=[Land(descent_m_s=1.2, wait_for_target_s=5.0)])
     pad = np.array([0.35, -0.25, 0.0])
     async with _linked(vehicle, backend) as (_, ap):
         while not vehicle.model.landed:
@@ -237,4 +237,4 @@ async def test_vehicle_lands_on_the_pad_from_the_targets_it_is_sent(
             except TargetNotSent:
                 continue
         assert np.linalg.norm(vehicle.model.p[:2] - pad[:2]) < 0.1
-        assert not vehicle.armed
+        await _until(lambda: not vehicle.armed)  # disarms on touchdown, as autopilots do
