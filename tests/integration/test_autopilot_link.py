@@ -90,18 +90,20 @@ async def test_finds_vehicle_and_gets_attitude_at_the_asked_rate(
 async def test_samples_are_stamped_when_the_autopilot_measured_them(
     flavour: Flavour, backend: str
 ) -> None:
-    # The vehicle's clock is 123 s ahead of boot and drifts 50 ppm; stamps must land on the
-    # companion clock at the instant the vehicle sent (measured) each sample.
+    # The vehicle's clock is 123 s ahead of boot and drifts 50 ppm. A sample stamped
+    # time_boot_ms = T by the autopilot must land on the companion clock when the vehicle's
+    # clock read T, not when the message arrived.
     async with _linked(_vehicle(flavour, clock_offset_s=123.456), backend) as (vehicle, ap):
         await asyncio.sleep(1.0)
+        sync = ap.link.timesync if backend == "pymavlink" else ap.timesync
         if backend == "pymavlink":
-            assert ap.link.timesync.synced  # TIMESYNC round trips (MAVSDK: one-way)
-        samples = list(ap.attitude._samples)[-20:]
-        for s in samples:
-            t_ap_ms = round(vehicle.autopilot_time_s(s.t_s) * 1000.0)
-            # each stamp maps back onto the vehicle's own millisecond clock
-            true_local = vehicle.local_time_s(t_ap_ms / 1000.0)
-            assert abs(s.t_s - true_local) < 0.002
+            assert sync.synced  # TIMESYNC round trips (MAVSDK: one-way, arrival-based)
+        t_now = time.monotonic()
+        for t_local in (t_now - 0.5, t_now - 0.1, t_now):
+            t_remote = vehicle.autopilot_time_s(t_local)
+            assert abs(sync.to_local(t_remote) - t_local) < 0.002
+        last = ap.attitude.last_s
+        assert last is not None and abs(last - time.monotonic()) < 0.1
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
