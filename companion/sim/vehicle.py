@@ -319,6 +319,7 @@ class SimVehicle:
         refuse_intervals: frozenset[int] = frozenset(),
         signing_key: bytes | None = None,
         reboot_s: float = 0.5,
+        ignore_commands: int = 0,
     ) -> None:
         if flavour not in (Flavour.ARDUPILOT, Flavour.PX4):
             raise ValueError(f"flavour must be ARDUPILOT or PX4, got {flavour}")
@@ -337,6 +338,8 @@ class SimVehicle:
         self.rangefinder = rangefinder
         self.refuse_intervals = refuse_intervals
         self.reboot_s = reboot_s
+        self.ignore_commands = ignore_commands
+        """COMMAND_LONGs to leave unanswered first (a lossy link), for tests of retries."""
         self._signing_key = signing_key
         self.codec = self._new_codec()
         table = ARDUPILOT_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PARAMS
@@ -689,6 +692,9 @@ class SimVehicle:
 
     def _on_command_long(self, msg: Message, now: float) -> None:
         if not self._for_us(msg):
+            return
+        if self.ignore_commands > 0:
+            self.ignore_commands -= 1
             return
         cmd = int(msg.command)
         result = dialect.MAV_RESULT_UNSUPPORTED
