@@ -17,6 +17,7 @@ from companion.sim.vehicle import (
     Hover,
     ModelSettings,
     MultirotorModel,
+    Phase,
     SimVehicle,
 )
 
@@ -77,7 +78,7 @@ def test_autopilot_clock_has_its_own_offset_and_drift() -> None:
 
 async def test_scripted_hover_approach_drift() -> None:
     goal = (1.0, 0.5, -4.0)
-    script = [Hover(0.1), Approach(goal, speed_m_s=3.0, timeout_s=5.0), Drift(0.3)]
+    script: list[Phase] = [Hover(0.1), Approach(goal, speed_m_s=3.0, timeout_s=5.0), Drift(0.3)]
     model = ModelSettings(p0_ned_m=(0.0, 0.0, -4.0), wind_ned_m_s=(0.0, 2.0, 0.0), settle_s=3.0)
     async with SimVehicle(Flavour.PX4, script=script, model=model) as vehicle:
         async with asyncio.timeout(5.0):
