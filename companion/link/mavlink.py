@@ -670,6 +670,7 @@ class LinkStats:
     messages: int = 0
     bytes: int = 0
     from_other_systems: int = 0
+    from_other_components: int = 0
     before_autopilot: int = 0
     unsigned_rejected: int = 0
     bad_signature: int = 0
@@ -1031,6 +1032,11 @@ class MavlinkConnection:
             return
         if src_system != vehicle.system_id:
             self.stats.from_other_systems += 1
+            return
+        if src_component != vehicle.component_id:
+            # A camera, gimbal or second companion on the vehicle: not the autopilot's
+            # attitude, time or acks.
+            self.stats.from_other_components += 1
             return
         self.stats.messages += 1
         rx = Received(msg, datagram.t_rx_s)

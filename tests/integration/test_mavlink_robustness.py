@@ -93,6 +93,12 @@ async def test_garbage_and_a_flood_from_another_system_over_udp() -> None:
                         await asyncio.sleep(0.001)  # a flood, not a kernel-buffer overflow
             await _until(lambda: link.stats.from_other_systems >= 500)
             assert link.vehicle is not None and link.vehicle.system_id == 1
+            # another component of the same vehicle (a gimbal's ATTITUDE) is not the autopilot
+            gimbal = MavlinkCodec(1, 154)
+            att = dialect.MAVLink_attitude_message(1, 1.0, 1.0, 1.0, 0, 0, 0)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                sock.sendto(gimbal.encode(att), ("127.0.0.1", port))
+            await _until(lambda: link.stats.from_other_components >= 1)
             n = link.stats.messages
             await _until(lambda: link.stats.messages > n + 5)
             assert link.state is LinkState.CONNECTED
