@@ -20,7 +20,12 @@
 
   PX4: `MAV_FRAME_LOCAL_NED`, `position_valid=1`, x/y/z the pad's absolute position in the
   EKF frame (the vehicle's LOCAL_POSITION_NED at capture time plus the relative vector),
-  `time_usec` the capture time in the autopilot's clock (through TIMESYNC).
+  `time_usec` the capture time in microseconds on the companion clock. That is the clock
+  the link answers PX4's TIMESYNC requests with, and PX4 (`Timesync::sync_stamp`) converts
+  `time_usec` into its own time with the offset it measures from those answers, once
+  converged (before, it stamps the arrival time). The recorded PX4 flight in
+  ../shared/data/px4 did the same: its LANDING_TARGET time_usec follows the companion's
+  TIMESYNC tc1, not PX4's boot time.
 
 - reads and checks the precision-landing parameters (`check_precland_params`).
 
@@ -710,10 +715,10 @@ class MavlinkAutopilot:
 
     def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
         """The LANDING_TARGET for this observation in the connected autopilot's convention."""
-        try:
-            time_usec = int(self.link.timesync.to_remote(obs.t_capture_s) * 1e6)
-        except TimeSyncUnavailable:
-            time_usec = 0
+        # The capture time on the companion clock, the clock our TIMESYNC answers carry:
+        # PX4 turns it into its own time with the offset it measured from them (ArduPilot
+        # ignores it).
+        time_usec = round(obs.t_capture_s * 1e6)
         try:
             return encode_observation(
                 obs,

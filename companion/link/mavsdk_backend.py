@@ -8,6 +8,10 @@ sends our HEARTBEAT and answers TIMESYNC.
 
 What differs from the pymavlink backend, and why:
 
+- LANDING_TARGET `time_usec` goes out in the autopilot's time, because MAVSDK answers
+  PX4's TIMESYNC in the autopilot's time (the pymavlink link answers with the companion
+  clock and stamps targets in it); PX4 reads `time_usec` in whatever clock those answers
+  carry.
 - Attitude samples carry the autopilot's `timestamp_us`; they are mapped onto the companion
   clock from one-way observations (remote stamp against arrival time), because MAVSDK does
   not expose its TIMESYNC offset. On loopback that is within a millisecond or two.
@@ -211,6 +215,7 @@ class MavsdkAutopilot:
         while system is None:
             system = await self._mavsdk.first_autopilot(timeout_s=1.0)
         self._system = system
+        await system.enable_timesync()  # answer PX4's TIMESYNC: it reads time_usec through it
         kind = await system.autopilot_type()
         self._detected = {
             MavsdkAutopilotType.ARDUPILOT: Flavour.ARDUPILOT,
@@ -341,8 +346,12 @@ class MavsdkAutopilot:
 
     def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
         """The LANDING_TARGET for `obs` in the autopilot's convention."""
+        # PX4 reads time_usec in the clock our TIMESYNC answers carry. MAVSDK answers in the
+        # autopilot's own time (it shifts its clock onto the autopilot's: measured against
+        # the simulated PX4, its tc1 is PX4's boot time to a few ms), so the capture time
+        # goes out in autopilot time here (ArduPilot ignores it).
         try:
-            time_usec = int(self.timesync.to_remote(obs.t_capture_s) * 1e6)
+            time_usec = round(self.timesync.to_remote(obs.t_capture_s) * 1e6)
         except TimeSyncUnavailable:
             time_usec = 0
         try:

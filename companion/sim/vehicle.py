@@ -10,7 +10,10 @@ and sends its streams at their intervals. It implements, the way the real firmwa
   rangefinder) at intervals set by MAV_CMD_SET_MESSAGE_INTERVAL (COMMAND_LONG, answered with
   COMMAND_ACK; `refuse_intervals` names message ids it refuses, for tests);
 - TIMESYNC: answers requests (tc1 = 0) with its boot clock in ns; as PX4, sends its own
-  requests at 10 Hz and counts the answers;
+  requests at 10 Hz and, from the answers, the offset to the companion's clock; after
+  `timesync_converge_after` of them (PX4: 500) it reads LANDING_TARGET `time_usec` as
+  companion time through that offset (before: arrival time), and a target older than
+  PLD_BTOUT by its stamp is stale;
 - the parameter protocol (PARAM_REQUEST_READ / _LIST / PARAM_SET -> PARAM_VALUE) for the
   precision-landing parameters, PX4's integers bytewise in the float field as PX4 sends them;
 - MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (refused while armed): goes silent, comes back with a new
@@ -233,6 +236,11 @@ class TargetReport:
     target_from_angles_ned_m: FloatArray | None
     """ArduPilot: what angle_x/angle_y and distance alone would put it (position_valid=0)."""
     msg: Message
+    age_s: float = 0.0
+    """PX4: how old the target is by its `time_usec`, once PX4's time sync has converged
+    (before that PX4 stamps it on arrival: 0)."""
+    stale: bool = False
+    """PX4: older than PLD_BTOUT (or from the future) by its stamp; not used."""
 
 
 @dataclass(slots=True)
@@ -320,6 +328,7 @@ class SimVehicle:
         signing_key: bytes | None = None,
         reboot_s: float = 0.5,
         ignore_commands: int = 0,
+        timesync_converge_after: int = 500,
     ) -> None:
         if flavour not in (Flavour.ARDUPILOT, Flavour.PX4):
             raise ValueError(f"flavour must be ARDUPILOT or PX4, got {flavour}")
@@ -339,6 +348,9 @@ class SimVehicle:
         self.refuse_intervals = refuse_intervals
         self.reboot_s = reboot_s
         self.ignore_commands = ignore_commands
+        self.timesync_converge_after = timesync_converge_after
+        self.timesync_sequence = 0
+        self._px4_offsets_us: deque[float] = deque(maxlen=50)
         """COMMAND_LONGs to leave unanswered first (a lossy link), for tests of retries."""
         self._signing_key = signing_key
         self.codec = self._new_codec()
@@ -385,6 +397,9 @@ class SimVehicle:
             self.param("PLND_ENABLED") == 1 and self.param("PLND_TYPE") == 1
         )
         self._wrong_frame_msg_sent = False
+        self.timesync_sequence = 0
+        if hasattr(self, "_px4_offsets_us"):
+            self._px4_offsets_us.clear()
         self._rebooting_until: float | None = None
         self.boots = getattr(self, "boots", -1) + 1
         self._phase_start_s = now
@@ -639,7 +654,7 @@ class SimVehicle:
     def latest_target(self, max_age_s: float) -> FloatArray | None:
         """The newest accepted target position (NED), if no older than `max_age_s`."""
         for report in reversed(self.targets):
-            if report.target_ned_m is None:
+            if report.target_ned_m is None or report.stale:
                 continue
             if self.clock.now_s() - report.t_rx_s <= max_age_s:
                 return report.target_ned_m
@@ -687,8 +702,28 @@ class SimVehicle:
         if msg.tc1 == 0:
             tc1 = int(self.autopilot_time_s(now) * 1e9)
             self.send(dialect.MAVLink_timesync_message(tc1, msg.ts1))
-        else:
-            self.stats.timesync_answers += 1
+            return
+        self.stats.timesync_answers += 1
+        if self.flavour is not Flavour.PX4:
+            return
+        # An answer to our own request, as PX4's Timesync::update reads it: the offset that
+        # turns the companion's clock into ours, offset = (ts1 + now) / 2 - tc1.
+        now_us = self.autopilot_time_s(now) * 1e6
+        offset_us = (msg.ts1 / 1000.0 + now_us) / 2.0 - msg.tc1 / 1000.0
+        self._px4_offsets_us.append(offset_us)
+        self.timesync_sequence += 1
+
+    @property
+    def timesync_converged(self) -> bool:
+        """PX4: its time sync has converged (`timesync_converge_after` round trips)."""
+        return self.timesync_sequence >= self.timesync_converge_after
+
+    def _px4_stamp_us(self, time_usec: int, now: float) -> float:
+        """PX4's Timesync::sync_stamp: the companion-clock `time_usec` in PX4 time once
+        converged, else the arrival time."""
+        if self.timesync_converged and self._px4_offsets_us:
+            return time_usec + float(np.median(self._px4_offsets_us))
+        return self.autopilot_time_s(now) * 1e6
 
     def _on_command_long(self, msg: Message, now: float) -> None:
         if not self._for_us(msg):
@@ -827,7 +862,9 @@ class SimVehicle:
             self.statustext(f"Landing target: coordinate frame {frame} unsupported")
             return
         target = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        self.targets.append(TargetReport(now, frame, 1, target, None, msg))
+        age_s = (self.autopilot_time_s(now) * 1e6 - self._px4_stamp_us(msg.time_usec, now)) * 1e-6
+        stale = not -1.0 < age_s <= self.param("PLD_BTOUT")
+        self.targets.append(TargetReport(now, frame, 1, target, None, msg, age_s, stale))
         if len(self.targets) > 10_000:
             del self.targets[:5000]
 

@@ -5,6 +5,7 @@ and frame rules."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -29,6 +30,7 @@ PRECLAND_ON = {"PLND_ENABLED": 1.0, "PLND_TYPE": 1.0}
 def _vehicle(flavour: Flavour, **kwargs: Any) -> SimVehicle:
     params = PRECLAND_ON if flavour is Flavour.ARDUPILOT else {"PLD_HACC_RAD": 0.05}
     kwargs.setdefault("clock_drift_ppm", 50.0)
+    kwargs.setdefault("timesync_converge_after", 5)  # PX4 waits for 500 (50 s)
     return SimVehicle(flavour, params=params, **kwargs)
 
 
@@ -146,9 +148,9 @@ PAD_NED_M = np.array([1.7, -1.0, 0.0])
     ids=["ardupilot-body_frd", "ardupilot-local_frd", "px4-local_ned"],
 )
 async def test_landing_target_puts_the_pad_where_geometry_says(
-    flavour: Flavour, frame: str
+    flavour: Flavour, frame: str, backend: str
 ) -> None:
-    async with _linked(_steady(flavour), landing_target_frame=frame) as (vehicle, ap):
+    async with _linked(_steady(flavour), backend, landing_target_frame=frame) as (vehicle, ap):
         tilt_deg = np.degrees(np.arccos(vehicle.model.body_to_ned.apply([0, 0, 1])[2]))
         assert tilt_deg > 5.0  # the body frame really differs from NED
         await _until(lambda: len(ap.position) > 2 and len(ap.attitude) > 2)
@@ -174,8 +176,34 @@ async def test_landing_target_puts_the_pad_where_geometry_says(
         else:
             assert msg.frame == dialect.MAV_FRAME_LOCAL_NED
             assert msg.time_usec == sent.time_usec
-            true_us = vehicle.autopilot_time_s(t_capture) * 1e6
-            assert abs(msg.time_usec - true_us) < 3000  # capture time in autopilot time
+
+    if flavour is Flavour.PX4:
+        await _px4_reads_our_time_usec_right(backend)
+
+
+async def _px4_reads_our_time_usec_right(backend: str) -> None:
+    # Once PX4's time sync has converged it reads time_usec through the offset it measured
+    # from our TIMESYNC answers: our targets must come out fresh, the naive "PX4 boot time"
+    # stamp stale.
+    async with _linked(_steady(Flavour.PX4), backend) as (vehicle, ap):
+        await _until(lambda: vehicle.timesync_converged and len(ap.position) > 2)
+        obs = TargetObservation(ap.position.last_s or 0.0, PAD_NED_M - vehicle.model.p)
+        fields = ap.send_landing_target(obs)
+        await _until(lambda: len(vehicle.targets) == 1)
+        report = vehicle.targets[0]
+        assert not report.stale
+        age_true_s = report.t_rx_s - obs.t_capture_s  # its age when it arrived
+        assert abs(report.age_s - age_true_s) < 0.01
+        if backend == "pymavlink":
+            # The link answers TIMESYNC with the companion clock, so a target stamped in
+            # PX4's boot time (the naive reading of "autopilot time") would be stale.
+            assert fields.time_usec == round(obs.t_capture_s * 1e6)
+            naive = dataclasses.replace(
+                fields, time_usec=round(vehicle.autopilot_time_s(obs.t_capture_s) * 1e6)
+            )
+            ap.link.send(naive.message())
+            await _until(lambda: len(vehicle.targets) == 2)
+            assert vehicle.targets[1].stale
 
 
 async def test_simulated_ardupilot_drops_a_wrong_frame_and_says_so_once(backend: str) -> None:
