@@ -65,8 +65,10 @@ async def test_replay_of_a_written_tlog_reproduces_the_attitude_stream(
     # ...at the same times within the mapping's error: the live link stamped them through
     # TIMESYNC round trips, the replay (whose TIMESYNC answers were meant for the recorded
     # run) through the recorded arrival times, both from the autopilot's own time_boot_ms.
+    # (Before its first round trip the live link also stamped from arrival times, so the
+    # first samples may differ by the jitter of a loaded machine.)
     offset = replayed[-1].t_s - live[-1].t_s
-    assert all(abs(r.t_s - offset - s.t_s) < 0.005 for r, s in zip(replayed, live, strict=True))
+    assert all(abs(r.t_s - offset - s.t_s) < 0.02 for r, s in zip(replayed, live, strict=True))
     # What the app sent during the replay was recorded too, from our ids.
     sent_ids = Counter(frame_header(r.frame)[:2] for r in read_tlog(sent))  # type: ignore[index]
     assert sent_ids[(1, 191)] > 0
@@ -136,3 +138,45 @@ async def test_replays_the_real_px4_companion_log() -> None:
     # system not yet identified as the autopilot)
     assert 2350 <= summary["position_samples"] <= 2404
     assert summary["link"]["unknown_ids"] > 0  # newer messages than our dialect: counted
+
+
+async def test_replay_at_recorded_speed_takes_the_recorded_time(tmp_path: Path) -> None:
+    import time
+
+    from companion.link.mavlink import dialect
+
+    codec = MavlinkCodec(1, 1)
+    hb = dialect.MAVLink_heartbeat_message(2, dialect.MAV_AUTOPILOT_PX4, 0, 0, 4, 3)
+    path = tmp_path / "paced.tlog"
+    t0 = 1_700_000_000_000_000
+    with TlogWriter(path) as w:
+        w.write(codec.encode(hb), t0)
+        for i in range(26):  # 0.5 s of attitude at 50 Hz
+            q = dialect.MAVLink_attitude_quaternion_message(
+                1000 + 20 * i, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]
+            )
+            w.write(codec.encode(q), t0 + 20_000 * i)
+    start = time.monotonic()
+    summary = await replay(path, AutopilotConfig(), fast=False)
+    elapsed = time.monotonic() - start
+    assert 0.45 <= elapsed < 2.0
+    assert summary["autopilot"] == "px4"
+    assert summary["attitude_samples"] == 26
+    assert summary["attitude_rate_hz"] == pytest.approx(50.0, rel=0.01)
+
+
+@pytest.mark.skipif(
+    not (DATA / "sitl" / "precland_angle_companion.tlog").is_file(),
+    reason="../shared/data/sitl absent",
+)
+def test_replay_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from companion.cli import main
+
+    out = tmp_path / "sent.tlog"
+    log = str(DATA / "sitl" / "precland_angle_companion.tlog")
+    assert main(["replay", "--fast", log, "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["autopilot"] == "ardupilot"
+    assert summary["sent_frames"] > 0 and out.stat().st_size > 0
