@@ -100,10 +100,13 @@ async def test_samples_are_stamped_when_the_autopilot_measured_them(
         sync = ap.link.timesync if backend == "pymavlink" else ap.timesync
         if backend == "pymavlink":
             assert sync.synced  # TIMESYNC round trips (MAVSDK: one-way, arrival-based)
+        # TIMESYNC round trips: within 1 ms (0.1 ms measured); MAVSDK's arrival-based
+        # mapping: within 3 ms (about 1 ms measured)
+        tolerance_s = 0.001 if backend == "pymavlink" else 0.003
         t_now = time.monotonic()
         for t_local in (t_now - 0.5, t_now - 0.1, t_now):
             t_remote = vehicle.autopilot_time_s(t_local)
-            assert abs(sync.to_local(t_remote) - t_local) < 0.002
+            assert abs(sync.to_local(t_remote) - t_local) < tolerance_s
         last = ap.attitude.last_s
         assert last is not None and abs(last - time.monotonic()) < 0.1
 
