@@ -45,7 +45,16 @@ from companion.vision.training.metrics import (
     recall_and_false_positives,
 )
 from companion.vision.training.model import Darknet, build_model, read_cfg
-from companion.vision.training.splits import real_images
+from companion.vision.training.splits import (
+    BLOCK,
+    PAD_FREE_EVERY,
+    PAD_FREE_FROM,
+    REAL_SOURCES,
+    SYNTH_SEEDS,
+    TEST_FRACTION,
+    VAL_FRACTION,
+    real_images,
+)
 
 log = logging.getLogger(__name__)
 
@@ -381,18 +390,42 @@ def train(
         metrics=metrics_out,
         training=training_out,
         code_commit=commit,
-        datasets={
-            "train": {
-                "synthetic": len(train_samples),
-                "real": len(real_train),
-                "real_repeat": config.real_repeat,
-            },
-            "val": {"synthetic": len(val_synth), "real": len(real_val)},
-        },
+        datasets=describe_datasets(
+            train={"synthetic": len(train_samples), "real": len(real_train)},
+            val={"synthetic": len(val_synth), "real": len(real_val)},
+            real_repeat=config.real_repeat,
+            sources=sorted({s.source for s in train_samples + real_train}),
+        ),
     )
     write_card(card, out / "model.json")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def describe_datasets(
+    *,
+    train: dict[str, int],
+    val: dict[str, int],
+    real_repeat: int,
+    sources: Sequence[str],
+) -> dict[str, Any]:
+    """The card's `datasets`: what was trained on, what selected the model, what is held out."""
+    return {
+        "train": {**train, "real_repeat_per_epoch": real_repeat, "folders": list(sources)},
+        "val": val,
+        "real_sources": list(REAL_SOURCES),
+        "real_split": (
+            f"blocks of {BLOCK} consecutive frames (source/session/frame//{BLOCK}) hashed with "
+            f"SHA-1 to u in [0,1): test u<{TEST_FRACTION}, val u<{TEST_FRACTION + VAL_FRACTION}, "
+            "else train (companion/vision/training/splits.py)"
+        ),
+        "synthetic": (
+            "companion.sim.scene.render_random_scene with numpy.random.default_rng([seed, index]), "
+            f"seeds {SYNTH_SEEDS}; every {PAD_FREE_EVERY}th frame and every index >= "
+            f"{PAD_FREE_FROM} pad-free"
+        ),
+        "held_out": "real test split, synthetic test seed, flight-2020-09-25 (never trained on)",
+    }
 
 
 def _machine(threads: int) -> str:
