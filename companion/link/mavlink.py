@@ -168,6 +168,12 @@ class RateLimitedLog:
         self._skipped: Counter[str] = Counter()
 
     def warning(self, key: str, now_s: float, msg: str, *args: object) -> None:
+        self._emit(logging.WARNING, key, now_s, msg, *args)
+
+    def info(self, key: str, now_s: float, msg: str, *args: object) -> None:
+        self._emit(logging.INFO, key, now_s, msg, *args)
+
+    def _emit(self, level: int, key: str, now_s: float, msg: str, *args: object) -> None:
         last = self._last.get(key)
         if last is not None and now_s - last < self._interval_s:
             self._skipped[key] += 1
@@ -175,7 +181,7 @@ class RateLimitedLog:
         skipped = self._skipped.pop(key, 0)
         self._last[key] = now_s
         suffix = f" ({skipped} more like it not logged)" if skipped else ""
-        self._log.warning(msg + suffix, *args)
+        self._log.log(level, msg + suffix, *args)
 
 
 def load_signing_key(path: Path) -> bytes:
@@ -1005,6 +1011,10 @@ class MavlinkConnection:
     def _sync_codec_stats(self, before_bad: int, now_s: float) -> None:
         cs = self.codec.stats
         self.stats.bad_data = dict(cs.bad_data)
+        if cs.unknown_ids > self.stats.unknown_ids:
+            self._limited.info(
+                "unknown", now_s, "%d messages of ids this dialect lacks (ignored)", cs.unknown_ids
+            )
         self.stats.unknown_ids = cs.unknown_ids
         self.stats.parser_errors = max(self.stats.parser_errors, cs.parser_errors)
         # pymavlink reports unsigned and wrongly signed frames alike ("Invalid signature");

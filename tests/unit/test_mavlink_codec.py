@@ -62,3 +62,17 @@ def test_connection_strings() -> None:
     for bad in ("udpin:14550", "tcp:host:port", "carrier-pigeon", "udpout:h:70000"):
         with pytest.raises(ConnectionUrlError):
             open_transport(bad)
+
+
+def test_bad_input_is_logged_at_a_bounded_rate(caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    from companion.link.mavlink import RateLimitedLog
+
+    limited = RateLimitedLog(logging.getLogger("test.limited"), interval_s=5.0)
+    with caplog.at_level(logging.INFO, logger="test.limited"):
+        for i in range(1000):
+            limited.warning("garbage", i * 0.001, "bad input")
+        limited.warning("garbage", 6.0, "bad input")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == ["bad input", "bad input (999 more like it not logged)"]
