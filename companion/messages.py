@@ -30,6 +30,15 @@ class AttitudeSample:
         return Rotation.from_quat(self.q_body_to_ned, scalar_first=True)
 
 
+@dataclass(frozen=True, slots=True)
+class PositionSample:
+    """Vehicle position (and velocity) at time `t_s` in the EKF's local NED frame."""
+
+    t_s: float
+    p_ned_m: tuple[float, float, float]
+    v_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class TargetFix:
     """One localization of the pad from one frame.

@@ -24,14 +24,13 @@ from __future__ import annotations
 import bisect
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
-from companion.messages import AttitudeSample
+from companion.messages import AttitudeSample, PositionSample
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -104,15 +103,6 @@ class PositionGap(PositionUnavailable):
 
 class OutOfOrderSample(ValueError):
     """A sample older than the newest one in the buffer was pushed."""
-
-
-@dataclass(frozen=True, slots=True)
-class PositionSample:
-    """Vehicle position (and velocity) at time `t_s` in the EKF's local NED frame."""
-
-    t_s: float
-    p_ned_m: tuple[float, float, float]
-    v_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class _Timed(Protocol):

@@ -58,7 +58,6 @@ from companion.estimation.attitude import (
     AttitudeBuffer,
     OutOfOrderSample,
     PositionBuffer,
-    PositionSample,
     SampleUnavailable,
 )
 from companion.estimation.frames import euler_zyx, ned_to_body_frd, ned_to_local_frd
@@ -74,7 +73,7 @@ from companion.link.mavlink import (
     dialect,
     load_signing_key,
 )
-from companion.messages import AttitudeSample
+from companion.messages import AttitudeSample, PositionSample
 
 log = logging.getLogger(__name__)
 

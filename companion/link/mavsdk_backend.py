@@ -42,7 +42,6 @@ from companion.estimation.attitude import (
     AttitudeBuffer,
     OutOfOrderSample,
     PositionBuffer,
-    PositionSample,
     SampleUnavailable,
 )
 from companion.link.autopilot import (
@@ -55,7 +54,7 @@ from companion.link.autopilot import (
     encode_observation,
 )
 from companion.link.mavlink import ConnectionUrlError, Flavour, LinkState, dialect
-from companion.messages import AttitudeSample
+from companion.messages import AttitudeSample, PositionSample
 
 log = logging.getLogger(__name__)
 

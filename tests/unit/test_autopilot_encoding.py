@@ -17,7 +17,6 @@ from companion.estimation.attitude import (
     PositionBuffer,
     PositionGap,
     PositionOutOfRange,
-    PositionSample,
     SampleUnavailable,
 )
 from companion.link.autopilot import (
@@ -29,7 +28,7 @@ from companion.link.autopilot import (
     encode_px4,
 )
 from companion.link.mavlink import Flavour, MavlinkCodec, dialect
-from companion.messages import AttitudeSample
+from companion.messages import AttitudeSample, PositionSample
 
 below = st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(0.2, 50)).map(
     lambda t: np.array(t, dtype=np.float64)
