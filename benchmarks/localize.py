@@ -22,18 +22,10 @@ import numpy as np
 
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.sim.pad_geometry import PadView, random_view
-from companion.vision.camera import CameraModel
+from companion.vision.camera import PAPER_CAMERA
 
 PAD_M = 0.362
-CAMERA = CameraModel(
-    fx=597.0,
-    fy=596.6,
-    cx=306.0,
-    cy=222.0,
-    width=640,
-    height=480,
-    dist=(0.107, 0.0548, -0.00735, 0.00446, 1.309),
-)
+CAMERA = PAPER_CAMERA
 METHODS = ("paper", "corners", "tangent", "outline")
 
 

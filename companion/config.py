@@ -27,7 +27,7 @@ from pydantic import (
     model_validator,
 )
 
-from companion.vision.camera import CalibrationError, CameraModel, load_calibration
+from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
 
 Vector3 = tuple[float, float, float]
 
@@ -93,13 +93,13 @@ class CameraConfig(_Section):
     its image size replaces width and height where the file has one.
     """
 
-    width: int = Field(640, gt=0)
-    height: int = Field(480, gt=0)
-    fx: float = Field(597.0, gt=0)
-    fy: float = Field(596.6, gt=0)
-    cx: float = 306.0
-    cy: float = 222.0
-    dist: tuple[float, float, float, float, float] = (0.107, 0.0548, -0.00735, 0.00446, 1.309)
+    width: int = Field(PAPER_CAMERA.width, gt=0)
+    height: int = Field(PAPER_CAMERA.height, gt=0)
+    fx: float = Field(PAPER_CAMERA.fx, gt=0)
+    fy: float = Field(PAPER_CAMERA.fy, gt=0)
+    cx: float = PAPER_CAMERA.cx
+    cy: float = PAPER_CAMERA.cy
+    dist: tuple[float, float, float, float, float] = PAPER_CAMERA.dist
     """Distortion (k1, k2, p1, p2, k3), OpenCV's order."""
     calibration_file: Path | None = None
     mounting: MountingConfig = MountingConfig()

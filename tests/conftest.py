@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from companion.vision.camera import CameraModel
+from companion.vision.camera import PAPER_CAMERA, CameraModel
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_DATA = Path(os.environ.get("COMPANION_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -26,15 +26,7 @@ settings.load_profile("default")
 @pytest.fixture(scope="session")
 def paper_camera() -> CameraModel:
     """The 640x480 Pi Camera V2 calibration from the paper's rig."""
-    return CameraModel(
-        fx=597.0,
-        fy=596.6,
-        cx=306.0,
-        cy=222.0,
-        width=640,
-        height=480,
-        dist=(0.107, 0.0548, -0.00735, 0.00446, 1.309),
-    )
+    return PAPER_CAMERA
 
 
 @pytest.fixture(scope="session")

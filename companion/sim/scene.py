@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
 from companion.sim.pad_geometry import bounding_box
-from companion.vision.camera import CameraModel, ProjectionError
+from companion.vision.camera import PAPER_CAMERA, CameraModel, ProjectionError
 
 FloatArray = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
@@ -40,16 +40,6 @@ U8 = npt.NDArray[np.uint8]
 
 DESIGNS = ("octagon", "circle_h_sheet", "h_in_circle")
 
-#: the paper's Pi Camera V2 at 640x480 (its published calibration).
-PAPER_CAMERA = CameraModel(
-    fx=597.0,
-    fy=596.6,
-    cx=306.0,
-    cy=222.0,
-    width=640,
-    height=480,
-    dist=(0.107, 0.0548, -0.00735, 0.00446, 1.309),
-)
 
 _DIAMETER_M = {"octagon": 0.362, "circle_h_sheet": 0.25, "h_in_circle": 2.0}
 

@@ -218,6 +218,19 @@ class CameraModel:
             fs.release()
 
 
+#: The Raspberry Pi Camera V2 at 640x480 as calibrated on the paper's rig (the authors'
+#: published `cam_mat.npy` and `dist.npy`); the default camera of the configuration.
+PAPER_CAMERA = CameraModel(
+    fx=597.0,
+    fy=596.6,
+    cx=306.0,
+    cy=222.0,
+    width=640,
+    height=480,
+    dist=(0.107, 0.0548, -0.00735, 0.00446, 1.309),
+)
+
+
 def load_calibration(path: Path | str, *, width: int, height: int) -> CameraModel:
     """Loads an OpenCV YAML/XML file, or a folder holding `cam_mat.npy` and `dist.npy`.
 

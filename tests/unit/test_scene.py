@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from companion.sim.pad_geometry import pad_outline_px
-from companion.sim.scene import DESIGNS, PAPER_CAMERA, pad_boundary_m, render_random_scene
-from companion.vision.camera import CameraModel
+from companion.sim.scene import DESIGNS, pad_boundary_m, render_random_scene
+from companion.vision.camera import PAPER_CAMERA, CameraModel
 
 SMALL = CameraModel(fx=200.0, fy=200.0, cx=160.0, cy=120.0, width=320, height=240)
 
