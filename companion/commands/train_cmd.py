@@ -64,6 +64,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--export", type=Path, default=None, metavar="ONNX", help="copy the model (and .json) here"
     )
+    parser.add_argument(
+        "--init-from", type=Path, default=None, metavar="PT", help="start from a checkpoint"
+    )
+    parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--held-out",
@@ -126,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         real_repeat=args.real_repeat,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
+        init_from=None if args.init_from is None else str(args.init_from),
+        warmup_epochs=args.warmup_epochs,
         train_dirs=tuple(train_dirs),
         val_dirs=tuple(val_dirs),
         data_root=None if args.no_real else str(args.data_root),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -256,6 +257,10 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert scores["synthetic_test/data"]["images"] == 6
     assert scores["synthetic_test/data"]["pad_free_images"] == 1
     assert scores["latency_ms_640x480_1thread"] > 0
+    # a run can continue from a checkpoint, keeping its anchors
+    again = dataclasses.replace(config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"))
+    train(again, tmp_path / "run2", progress=False)
+    assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
 
 
 def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:

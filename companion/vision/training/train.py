@@ -80,6 +80,7 @@ class TrainConfig:
     real_repeat: int = 5
     ema_decay: float = 0.999
     time_limit_s: float | None = None
+    init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
     data_root: str | None = None
@@ -239,7 +240,14 @@ def train(
         or [np.zeros((0, 2))]
     )
     n_anchors = sum(len(h.anchors) for h in model.heads)
-    if len(wh) >= 4 * n_anchors:
+    if config.init_from is not None:
+        # continue from a checkpoint: its weights and its anchors
+        start = load_checkpoint(config.init_from)
+        if (start.width, start.height) != (model.width, model.height):
+            raise ValueError(f"{config.init_from}: trained at {start.width}x{start.height}")
+        model = start.train()
+        log.info("starting from %s, anchors %s", config.init_from, model.anchors)
+    elif len(wh) >= 4 * n_anchors:
         anchors = kmeans_anchors(wh, n_anchors, seed=config.seed)
         model.set_anchors([(float(a), float(b)) for a, b in anchors])
         log.info(
