@@ -1,7 +1,8 @@
 """ArduPilot and PX4 specifics: attitude and position in, LANDING_TARGET out, parameters.
 
 `Autopilot` is the interface the service uses; `MavlinkAutopilot` implements it over
-`MavlinkConnection` (the MAVSDK backend would be a second implementation). It:
+`MavlinkConnection` (`MavsdkAutopilot`, in `mavsdk_backend`, is the second implementation;
+what the two share is `AutopilotBackend`). It:
 
 - asks for the streams it needs with MAV_CMD_SET_MESSAGE_INTERVAL (ATTITUDE_QUATERNION, or
   ATTITUDE where that is refused, at `attitude_rate_hz`; LOCAL_POSITION_NED; DISTANCE_SENSOR
@@ -39,14 +40,15 @@ Exceptions::
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import contextlib
 import logging
 import math
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Coroutine, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -475,10 +477,153 @@ class Autopilot(Protocol):
     async def reboot(self) -> None: ...
 
 
+class AutopilotBackend(abc.ABC):
+    """What the pymavlink and MAVSDK backends share: the settings, the sample buffers and
+    health, the task group, sample bookkeeping and LANDING_TARGET encoding and sending.
+
+    A backend says which flavour it detected (`_detected_flavour`), its link state
+    (`link_state`), the clock LANDING_TARGET's `time_usec` goes out in
+    (`_target_time_usec`) and how a target goes out (`_send_target`)."""
+
+    #: where "autopilot says" lines go (each backend logs under its own module)
+    _log: ClassVar[logging.Logger] = log
+
+    def __init__(
+        self,
+        *,
+        flavour: Literal["auto", "ardupilot", "px4"],
+        attitude_rate_hz: float,
+        position_rate_hz: float,
+        landing_target_frame: Literal["body_frd", "local_frd"],
+        target_num: int,
+        buffer_capacity: int,
+        max_gap_s: float,
+    ) -> None:
+        self._flavour_setting = flavour
+        self.attitude_rate_hz = attitude_rate_hz
+        self.position_rate_hz = position_rate_hz
+        self.frame = (
+            dialect.MAV_FRAME_BODY_FRD
+            if landing_target_frame == "body_frd"
+            else dialect.MAV_FRAME_LOCAL_FRD
+        )
+        self.target_num = target_num
+        self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
+        self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
+        self.health = AutopilotHealth()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._tg: asyncio.TaskGroup | None = None
+
+    @property
+    def flavour(self) -> Flavour | None:
+        if self._flavour_setting == "ardupilot":
+            return Flavour.ARDUPILOT
+        if self._flavour_setting == "px4":
+            return Flavour.PX4
+        return self._detected_flavour()
+
+    @abc.abstractmethod
+    def _detected_flavour(self) -> Flavour | None:
+        """The flavour the autopilot announced (None before it was heard)."""
+
+    @property
+    @abc.abstractmethod
+    def link_state(self) -> LinkState: ...
+
+    # ---- tasks
+
+    async def _open_tasks(self) -> None:
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+
+    def _start_task(self, coro: Coroutine[Any, Any, None], name: str) -> None:
+        assert self._tg is not None
+        self._tasks.append(self._tg.create_task(coro, name=name))
+
+    async def _close_tasks(self) -> None:
+        if self._tg is not None:
+            for task in self._tasks:
+                task.cancel()
+            await self._tg.__aexit__(None, None, None)
+            self._tg = None
+
+    # ---- samples
+
+    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> None:
+        try:
+            buffer.push(sample)
+        except OutOfOrderSample:
+            last = buffer.last_s
+            if last is not None and sample.t_s < last - 1.0:
+                buffer.clear()  # the autopilot rebooted: its old samples mean nothing now
+                buffer.push(sample)
+            else:
+                self.health.samples_out_of_order += 1
+
+    def _add_attitude(self, sample: AttitudeSample) -> None:
+        """Buffers and counts one attitude sample (`ValueError`: not buffered, not counted)."""
+        self._push(self.attitude, sample)
+        self.health.attitude_samples += 1
+
+    def _add_position(self, sample: PositionSample) -> None:
+        """Buffers and counts one position sample (`ValueError`: not buffered, not counted)."""
+        self._push(self.position, sample)
+        self.health.position_samples += 1
+
+    def _add_statustext(self, text: str) -> None:
+        self.health.statustexts.append(text)
+        del self.health.statustexts[:-50]
+        self._log.info("autopilot says: %s", text)
+
+    # ---- landing targets
+
+    def _not_sent(self, obs: TargetObservation, key: str, reason: str) -> TargetNotSent:
+        self.health.targets_not_sent[key] = self.health.targets_not_sent.get(key, 0) + 1
+        return TargetNotSent(obs.t_capture_s, reason)
+
+    @abc.abstractmethod
+    def _target_time_usec(self, obs: TargetObservation) -> int:
+        """LANDING_TARGET's `time_usec` for `obs`: its capture time in the clock the
+        autopilot reads it in."""
+
+    @abc.abstractmethod
+    def _send_target(self, obs: TargetObservation, fields: LandingTargetFields) -> None:
+        """Sends (or queues) one encoded LANDING_TARGET; raises `TargetNotSent`."""
+
+    def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """The LANDING_TARGET for this observation in the connected autopilot's convention."""
+        time_usec = self._target_time_usec(obs)
+        try:
+            return encode_observation(
+                obs,
+                flavour=self.flavour,
+                frame=self.frame,
+                target_num=self.target_num,
+                attitude=self.attitude,
+                position=self.position,
+                time_usec=time_usec,
+            )
+        except SampleUnavailable as exc:
+            raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
+        except ValueError as exc:
+            raise self._not_sent(obs, "encoding", str(exc)) from exc
+
+    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
+        """Encodes and sends one LANDING_TARGET; raises `TargetNotSent` (link down, no
+        attitude or position at the capture time)."""
+        state = self.link_state
+        if state is not LinkState.CONNECTED:
+            raise self._not_sent(obs, "link", f"link {state.value}")
+        fields = self.encode_landing_target(obs)
+        self._send_target(obs, fields)
+        self.health.targets_sent += 1
+        return fields
+
+
 # ---------------------------------------------------------------------- pymavlink backend
 
 
-class MavlinkAutopilot:
+class MavlinkAutopilot(AutopilotBackend):
     """`Autopilot` over `MavlinkConnection`. An async context manager owning its tasks."""
 
     def __init__(
@@ -495,24 +640,19 @@ class MavlinkAutopilot:
         request_retries: int = 3,
         request_timeout_s: float = 0.5,
     ) -> None:
-        self.link = connection
-        self._flavour_setting = flavour
-        self.attitude_rate_hz = attitude_rate_hz
-        self.position_rate_hz = position_rate_hz
-        self.frame = (
-            dialect.MAV_FRAME_BODY_FRD
-            if landing_target_frame == "body_frd"
-            else dialect.MAV_FRAME_LOCAL_FRD
+        super().__init__(
+            flavour=flavour,
+            attitude_rate_hz=attitude_rate_hz,
+            position_rate_hz=position_rate_hz,
+            landing_target_frame=landing_target_frame,
+            target_num=target_num,
+            buffer_capacity=buffer_capacity,
+            max_gap_s=max_gap_s,
         )
-        self.target_num = target_num
-        self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
-        self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
-        self.health = AutopilotHealth()
+        self.link = connection
         self.request_retries = request_retries
         self.request_timeout_s = request_timeout_s
         self._have_quaternion = False
-        self._tasks: list[asyncio.Task[None]] = []
-        self._tg: asyncio.TaskGroup | None = None
         self._streams_requested = asyncio.Event()
         self._param_types: dict[str, int] = {}
 
@@ -551,10 +691,9 @@ class MavlinkAutopilot:
                 ["ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "STATUSTEXT"],
                 maxsize=1024,
             )
-            self._tg = asyncio.TaskGroup()
-            await self._tg.__aenter__()
-            self._tasks.append(self._tg.create_task(self._consume(), name="autopilot-samples"))
-            self._tasks.append(self._tg.create_task(self._streams(), name="autopilot-streams"))
+            await self._open_tasks()
+            self._start_task(self._consume(), name="autopilot-samples")
+            self._start_task(self._streams(), name="autopilot-streams")
         except BaseException:
             await self.link.__aexit__(None, None, None)
             raise
@@ -562,20 +701,11 @@ class MavlinkAutopilot:
 
     async def __aexit__(self, *exc_info: object) -> None:
         try:
-            if self._tg is not None:
-                for task in self._tasks:
-                    task.cancel()
-                await self._tg.__aexit__(None, None, None)
-                self._tg = None
+            await self._close_tasks()
         finally:
             await self.link.__aexit__(None, None, None)
 
-    @property
-    def flavour(self) -> Flavour | None:
-        if self._flavour_setting == "ardupilot":
-            return Flavour.ARDUPILOT
-        if self._flavour_setting == "px4":
-            return Flavour.PX4
+    def _detected_flavour(self) -> Flavour | None:
         return self.link.vehicle.flavour if self.link.vehicle is not None else None
 
     @property
@@ -669,82 +799,40 @@ class MavlinkAutopilot:
     def _stamp(self, time_boot_ms: int) -> float:
         return self.link.to_local_time(time_boot_ms * 1e-3)
 
-    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> None:
-        try:
-            buffer.push(sample)
-        except OutOfOrderSample:
-            last = buffer.last_s
-            if last is not None and sample.t_s < last - 1.0:
-                buffer.clear()  # the autopilot rebooted: its old samples mean nothing now
-                buffer.push(sample)
-            else:
-                self.health.samples_out_of_order += 1
-
     def _on_sample(self, msg: Message) -> None:
         kind = msg.get_type()
         if kind == "ATTITUDE_QUATERNION":
             self._have_quaternion = True
             q = (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
-            self._push(self.attitude, AttitudeSample(self._stamp(msg.time_boot_ms), q))
-            self.health.attitude_samples += 1
+            self._add_attitude(AttitudeSample(self._stamp(msg.time_boot_ms), q))
         elif kind == "ATTITUDE" and not self._have_quaternion:
             rot = Rotation.from_euler("ZYX", [msg.yaw, msg.pitch, msg.roll])
             w, x, y, z = (float(v) for v in rot.as_quat(canonical=True, scalar_first=True))
-            self._push(self.attitude, AttitudeSample(self._stamp(msg.time_boot_ms), (w, x, y, z)))
-            self.health.attitude_samples += 1
+            self._add_attitude(AttitudeSample(self._stamp(msg.time_boot_ms), (w, x, y, z)))
         elif kind == "LOCAL_POSITION_NED":
             sample = PositionSample(
                 self._stamp(msg.time_boot_ms),
                 (float(msg.x), float(msg.y), float(msg.z)),
                 (float(msg.vx), float(msg.vy), float(msg.vz)),
             )
-            self._push(self.position, sample)
-            self.health.position_samples += 1
+            self._add_position(sample)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            self.health.statustexts.append(text)
-            del self.health.statustexts[:-50]
-            log.info("autopilot says: %s", text)
+            self._add_statustext(text)
 
     # ---- landing targets
 
-    def _not_sent(self, obs: TargetObservation, key: str, reason: str) -> TargetNotSent:
-        self.health.targets_not_sent[key] = self.health.targets_not_sent.get(key, 0) + 1
-        return TargetNotSent(obs.t_capture_s, reason)
-
-    def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
-        """The LANDING_TARGET for this observation in the connected autopilot's convention."""
+    def _target_time_usec(self, obs: TargetObservation) -> int:
         # The capture time on the companion clock, the clock our TIMESYNC answers carry:
         # PX4 turns it into its own time with the offset it measured from them (ArduPilot
         # ignores it).
-        time_usec = round(obs.t_capture_s * 1e6)
-        try:
-            return encode_observation(
-                obs,
-                flavour=self.flavour,
-                frame=self.frame,
-                target_num=self.target_num,
-                attitude=self.attitude,
-                position=self.position,
-                time_usec=time_usec,
-            )
-        except SampleUnavailable as exc:
-            raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
-        except ValueError as exc:
-            raise self._not_sent(obs, "encoding", str(exc)) from exc
+        return round(obs.t_capture_s * 1e6)
 
-    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
-        """Encodes and sends one LANDING_TARGET; raises `TargetNotSent` (link down, no
-        attitude or position at the capture time)."""
-        if self.link.state is not LinkState.CONNECTED:
-            raise self._not_sent(obs, "link", f"link {self.link.state.value}")
-        fields = self.encode_landing_target(obs)
+    def _send_target(self, obs: TargetObservation, fields: LandingTargetFields) -> None:
         try:
             self.link.send(fields.message(), require_connected=True)
         except LinkNotReady as exc:
             raise self._not_sent(obs, "link", str(exc)) from exc
-        self.health.targets_sent += 1
-        return fields
 
     # ---- parameters
 

@@ -34,24 +34,16 @@ import contextlib
 import json
 import logging
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from companion.clock import Clock, MonotonicClock, TimeSync, TimeSyncUnavailable
 from companion.config import AutopilotConfig
-from companion.estimation.attitude import (
-    AttitudeBuffer,
-    OutOfOrderSample,
-    PositionBuffer,
-    SampleUnavailable,
-)
 from companion.link.autopilot import (
+    AutopilotBackend,
     AutopilotError,
-    AutopilotHealth,
     LandingTargetFields,
     ParamError,
-    TargetNotSent,
     TargetObservation,
-    encode_observation,
 )
 from companion.link.mavlink import ConnectionUrlError, Flavour, LinkState, dialect
 from companion.messages import AttitudeSample, PositionSample
@@ -74,8 +66,10 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
     raise ConnectionUrlError(url, "expected udpin:, udpout:, tcp: or a serial device path")
 
 
-class MavsdkAutopilot:
+class MavsdkAutopilot(AutopilotBackend):
     """`Autopilot` over MAVSDK. An async context manager owning its tasks."""
+
+    _log: ClassVar[logging.Logger] = log
 
     def __init__(
         self,
@@ -95,21 +89,18 @@ class MavsdkAutopilot:
         send_queue_size: int = 8,
     ) -> None:
         self.url = mavsdk_url(url, baud)
+        super().__init__(
+            flavour=flavour,
+            attitude_rate_hz=attitude_rate_hz,
+            position_rate_hz=position_rate_hz,
+            landing_target_frame=landing_target_frame,
+            target_num=target_num,
+            buffer_capacity=buffer_capacity,
+            max_gap_s=max_gap_s,
+        )
         self.system_id = system_id
         self.component_id = component_id
-        self._flavour_setting = flavour
-        self.attitude_rate_hz = attitude_rate_hz
-        self.position_rate_hz = position_rate_hz
-        self.frame = (
-            dialect.MAV_FRAME_BODY_FRD
-            if landing_target_frame == "body_frd"
-            else dialect.MAV_FRAME_LOCAL_FRD
-        )
-        self.target_num = target_num
         self.clock: Clock = clock or MonotonicClock()
-        self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
-        self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
-        self.health = AutopilotHealth()
         self.timesync = TimeSync()
         self.state = LinkState.UNOPENED
         self.sends_dropped = 0
@@ -122,8 +113,6 @@ class MavsdkAutopilot:
         self._ready = asyncio.Event()
         self._connected = asyncio.Event()
         self._outbox: asyncio.Queue[Any] = asyncio.Queue(send_queue_size)
-        self._tg: asyncio.TaskGroup | None = None
-        self._tasks: list[asyncio.Task[None]] = []
 
     @classmethod
     def from_config(
@@ -161,32 +150,22 @@ class MavsdkAutopilot:
             await self._mavsdk.__aexit__(None, None, None)
             raise AutopilotError(f"MAVSDK cannot open {self.url}: {exc}") from exc
         self.state = LinkState.SEARCHING
-        self._tg = asyncio.TaskGroup()
-        await self._tg.__aenter__()
-        self._tasks.append(self._tg.create_task(self._run(), name="mavsdk-autopilot"))
-        self._tasks.append(self._tg.create_task(self._sender(), name="mavsdk-sender"))
+        await self._open_tasks()
+        self._start_task(self._run(), name="mavsdk-autopilot")
+        self._start_task(self._sender(), name="mavsdk-sender")
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
         self.state = LinkState.CLOSED
         self._connected.clear()
         try:
-            if self._tg is not None:
-                for task in self._tasks:
-                    task.cancel()
-                await self._tg.__aexit__(None, None, None)
-                self._tg = None
+            await self._close_tasks()
         finally:
             if self._direct is not None:
                 self._direct.destroy()
             await self._mavsdk.__aexit__(None, None, None)
 
-    @property
-    def flavour(self) -> Flavour | None:
-        if self._flavour_setting == "ardupilot":
-            return Flavour.ARDUPILOT
-        if self._flavour_setting == "px4":
-            return Flavour.PX4
+    def _detected_flavour(self) -> Flavour | None:
         return self._detected
 
     @property
@@ -225,10 +204,9 @@ class MavsdkAutopilot:
         self._direct = MavlinkDirectAsync(system)
         self._set_state(LinkState.CONNECTED)
         log.info("autopilot found over MAVSDK: %s", self._detected.value)
-        assert self._tg is not None
-        self._tasks.append(self._tg.create_task(self._attitude(), name="mavsdk-attitude"))
-        self._tasks.append(self._tg.create_task(self._position(), name="mavsdk-position"))
-        self._tasks.append(self._tg.create_task(self._statustext(), name="mavsdk-statustext"))
+        self._start_task(self._attitude(), name="mavsdk-attitude")
+        self._start_task(self._position(), name="mavsdk-position")
+        self._start_task(self._statustext(), name="mavsdk-statustext")
         await self._request_streams()
         self._ready.set()
         async for connected in system.is_connected_state():
@@ -270,17 +248,6 @@ class MavsdkAutopilot:
             else:
                 self.health.stream_requests[name] = f"{rate:g} Hz"
 
-    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> None:
-        try:
-            buffer.push(sample)
-        except OutOfOrderSample:
-            last = buffer.last_s
-            if last is not None and sample.t_s < last - 1.0:
-                buffer.clear()
-                buffer.push(sample)
-            else:
-                self.health.samples_out_of_order += 1
-
     async def _attitude(self) -> None:
         async for q in self._telemetry.subscribe_attitude_quaternion():
             t_remote_s = q.timestamp_us * 1e-6
@@ -289,11 +256,8 @@ class MavsdkAutopilot:
                 self.timesync.to_local(t_remote_s),
                 (float(q.w), float(q.x), float(q.y), float(q.z)),
             )
-            try:
-                self._push(self.attitude, sample)
-            except ValueError:
-                continue
-            self.health.attitude_samples += 1
+            with contextlib.suppress(ValueError):
+                self._add_attitude(sample)
 
     async def _position(self) -> None:
         async for pv in self._telemetry.subscribe_position_velocity_ned():
@@ -303,11 +267,8 @@ class MavsdkAutopilot:
                 (float(p.north_m), float(p.east_m), float(p.down_m)),
                 (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s)),
             )
-            try:
-                self._push(self.position, sample)
-            except ValueError:
-                continue
-            self.health.position_samples += 1
+            with contextlib.suppress(ValueError):
+                self._add_position(sample)
 
     async def _statustext(self) -> None:
         async for message in self._direct.subscribe_message("STATUSTEXT"):
@@ -315,9 +276,7 @@ class MavsdkAutopilot:
                 text = str(json.loads(message.fields_json).get("text", ""))
             except (ValueError, AttributeError):
                 continue
-            self.health.statustexts.append(text)
-            del self.health.statustexts[:-50]
-            log.info("autopilot says: %s", text)
+            self._add_statustext(text)
 
     async def _sender(self) -> None:
         from mavsdk.plugins.mavlink_direct import MavlinkDirectError
@@ -334,65 +293,41 @@ class MavsdkAutopilot:
 
     # ---- landing targets
 
-    def _not_sent(self, obs: TargetObservation, key: str, reason: str) -> TargetNotSent:
-        self.health.targets_not_sent[key] = self.health.targets_not_sent.get(key, 0) + 1
-        return TargetNotSent(obs.t_capture_s, reason)
-
     def _message(self, name: str, fields: dict[str, Any]) -> Any:
         from mavsdk.plugins.mavlink_direct import MavlinkMessage
 
         return MavlinkMessage(name, self.system_id, self.component_id, 1, 1, json.dumps(fields))
 
-    def encode_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
-        """The LANDING_TARGET for `obs` in the autopilot's convention."""
+    def _target_time_usec(self, obs: TargetObservation) -> int:
         # PX4 reads time_usec in the clock our TIMESYNC answers carry. MAVSDK answers in the
         # autopilot's own time (it shifts its clock onto the autopilot's: measured against
         # the simulated PX4, its tc1 is PX4's boot time to a few ms), so the capture time
         # goes out in autopilot time here (ArduPilot ignores it).
         try:
-            time_usec = round(self.timesync.to_remote(obs.t_capture_s) * 1e6)
+            return round(self.timesync.to_remote(obs.t_capture_s) * 1e6)
         except TimeSyncUnavailable:
-            time_usec = 0
-        try:
-            return encode_observation(
-                obs,
-                flavour=self.flavour,
-                frame=self.frame,
-                target_num=self.target_num,
-                attitude=self.attitude,
-                position=self.position,
-                time_usec=time_usec,
-            )
-        except SampleUnavailable as exc:
-            raise self._not_sent(obs, type(exc).__name__, str(exc)) from exc
-        except ValueError as exc:
-            raise self._not_sent(obs, "encoding", str(exc)) from exc
+            return 0
 
-    def send_landing_target(self, obs: TargetObservation) -> LandingTargetFields:
-        """Encodes one LANDING_TARGET and queues it for the sender (the oldest queued one is
-        dropped, and counted, if the queue is full); raises `TargetNotSent`."""
-        if self.state is not LinkState.CONNECTED:
-            raise self._not_sent(obs, "link", f"link {self.state.value}")
-        f = self.encode_landing_target(obs)
-        fields = {
-            "time_usec": f.time_usec,
-            "target_num": f.target_num,
-            "frame": f.frame,
-            "angle_x": f.angle_x,
-            "angle_y": f.angle_y,
-            "distance": f.distance,
+    def _send_target(self, obs: TargetObservation, fields: LandingTargetFields) -> None:
+        # Queued for the sender: the oldest queued one is dropped, and counted, if the
+        # queue is full.
+        values = {
+            "time_usec": fields.time_usec,
+            "target_num": fields.target_num,
+            "frame": fields.frame,
+            "angle_x": fields.angle_x,
+            "angle_y": fields.angle_y,
+            "distance": fields.distance,
             "size_x": 0.0,
             "size_y": 0.0,
-            "x": f.x,
-            "y": f.y,
-            "z": f.z,
+            "x": fields.x,
+            "y": fields.y,
+            "z": fields.z,
             "q": [1.0, 0.0, 0.0, 0.0],
-            "type": f.type,
-            "position_valid": f.position_valid,
+            "type": fields.type,
+            "position_valid": fields.position_valid,
         }
-        self.send_raw("LANDING_TARGET", fields)
-        self.health.targets_sent += 1
-        return f
+        self.send_raw("LANDING_TARGET", values)
 
     def send_raw(self, name: str, fields: dict[str, Any]) -> None:
         """Queues any MAVLink message by name and fields (as MAVSDK's mavlink_direct)."""
