@@ -256,40 +256,31 @@ def check_precland_params(
     def missing(name: str) -> ParamFinding:
         return ParamFinding(name, None, False, "not answered: this firmware may lack it")
 
+    def boot_switch(name: str, wrong: str, right: str) -> ParamFinding:
+        # A setting ArduPilot reads at boot only, which must be 1; `wrong` may name {v}.
+        v = params.get(name)
+        if v is None:
+            return missing(name)
+        if int(v) != 1:
+            return ParamFinding(name, v, False, wrong.format(v=int(v)), 1.0, True)
+        return ParamFinding(name, v, True, right)
+
     if flavour is Flavour.ARDUPILOT:
-        v = params.get("PLND_ENABLED")
-        if v is None:
-            out.append(missing("PLND_ENABLED"))
-        elif int(v) != 1:
-            out.append(
-                ParamFinding(
-                    "PLND_ENABLED",
-                    v,
-                    False,
-                    "precision landing is off: set 1, then reboot (the backend is made at boot)",
-                    1.0,
-                    True,
-                )
+        out.append(
+            boot_switch(
+                "PLND_ENABLED",
+                "precision landing is off: set 1, then reboot (the backend is made at boot)",
+                "precision landing on",
             )
-        else:
-            out.append(ParamFinding("PLND_ENABLED", v, True, "precision landing on"))
-        v = params.get("PLND_TYPE")
-        if v is None:
-            out.append(missing("PLND_TYPE"))
-        elif int(v) != 1:
-            out.append(
-                ParamFinding(
-                    "PLND_TYPE",
-                    v,
-                    False,
-                    f"type {int(v)} does not read LANDING_TARGET from a companion: set 1 "
-                    "(MAVLink), then reboot",
-                    1.0,
-                    True,
-                )
+        )
+        out.append(
+            boot_switch(
+                "PLND_TYPE",
+                "type {v} does not read LANDING_TARGET from a companion: set 1 (MAVLink), "
+                "then reboot",
+                "MAVLink (companion) targets",
             )
-        else:
-            out.append(ParamFinding("PLND_TYPE", v, True, "MAVLink (companion) targets"))
+        )
         v = params.get("PLND_LAG")
         if v is None:
             out.append(missing("PLND_LAG"))
