@@ -77,7 +77,8 @@ def _score(model: OnnxYolo, pairs: Sequence[tuple[Path, Path]], threshold: float
     if any(len(t) for t in truths):
         out.update(detection_metrics(dets, truths))
     recall, fp, free = recall_and_false_positives(dets, truths, threshold)
-    out["recall_at_threshold"] = recall
+    if recall == recall:  # not NaN: there were pads to find
+        out["recall_at_threshold"] = recall
     if free:
         out["pad_free_images"] = free
         out["false_positives_at_threshold"] = fp
