@@ -339,6 +339,18 @@ def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
     }
 
 
+def _git(*args: str) -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", *args], cwd=REPO, capture_output=True, text=True, check=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
 def _finite(value: Any) -> Any:
     """JSON has no NaN: undefined figures become null."""
     if isinstance(value, float) and not np.isfinite(value):
@@ -391,6 +403,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     result: dict[str, Any] = {
         "model": str(det.model_path),
+        "model_commit": _git("log", "-1", "--format=%h", "--", str(det.model_path)),
+        "code_commit": _git("rev-parse", "--short", "HEAD"),
         "model_card": {
             k: det.card.raw.get(k)
             for k in ("code_commit", "datasets", "metrics")
