@@ -74,7 +74,7 @@ def export_onnx(
 
 def _simplify(path: Path) -> bool:
     try:
-        import onnxslim  # type: ignore[import-untyped]
+        import onnxslim  # type: ignore[import-untyped,import-not-found,unused-ignore]
     except ImportError:
         return False
     import onnx
