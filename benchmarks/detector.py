@@ -370,7 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
     parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
     parser.add_argument(
-        "--resize", choices=("area", "linear"), default="area", help="letterbox interpolation"
+        "--resize", choices=("area", "linear"), default="linear", help="letterbox interpolation"
     )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(

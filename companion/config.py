@@ -162,9 +162,10 @@ class DetectorConfig(_Section):
     """At most this many detections per frame, best first."""
     threads: int = Field(1, ge=1, le=64)
     """onnxruntime intra-op threads (the graph runs sequentially, one inter-op thread)."""
-    resize: Literal["area", "linear"] = "area"
-    """Letterbox interpolation: `area` (cv2.INTER_AREA, as training resizes) or `linear`
-    (cv2.INTER_LINEAR, several times faster when the scale is not a whole fraction)."""
+    resize: Literal["area", "linear"] = "linear"
+    """Letterbox interpolation: `linear` (cv2.INTER_LINEAR) or `area` (cv2.INTER_AREA, as
+    training resizes: several times slower when the scale is not a whole fraction, and no
+    better on the validation split)."""
 
     _resolve = field_validator("model_path")(_resolve_path)
 

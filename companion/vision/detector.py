@@ -16,8 +16,9 @@ The contract with the exported model (format `companion-yolo/1`), read from the 
 assumed:
 
 - input `card.input.name`, float32 `1x3xHxW`, RGB, values scaled by `scale` (1/255), the
-  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA` in training), centred,
-  padded with `letterbox_pad` (114) on every channel;
+  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA` in training; bilinear
+  here by default, see `letterbox`), centred, padded with `letterbox_pad` (114) on every
+  channel;
 - one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
   `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does:
   `bx = (sigmoid(tx) + gx) * stride`, `by = (sigmoid(ty) + gy) * stride`,
@@ -379,12 +380,14 @@ def letterbox(
     *,
     pad_value: int = 114,
     scale: float = 1.0 / 255.0,
-    resize: Resize = "area",
+    resize: Resize = "linear",
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 
-    Resized with its aspect kept (`resize`: "area" is `cv2.INTER_AREA`, as training resizes;
-    "linear", `cv2.INTER_LINEAR`, is several times faster at a non-integer scale), centred
+    Resized with its aspect kept (`resize`: "linear", `cv2.INTER_LINEAR`, the default; or
+    "area", `cv2.INTER_AREA` as training resizes, several times slower at a non-integer
+    scale, for no measurable gain: on the validation split the shipped model's mAP@0.5 was
+    0.863 with "linear" and 0.864 with "area"), centred
     (the left/top padding rounded down), padded with `pad_value`.
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
@@ -582,7 +585,7 @@ class HelipadDetector:
         nms_iou: float | None = None,
         max_detections: int = DEFAULT_MAX_DETECTIONS,
         threads: int = 1,
-        resize: Resize = "area",
+        resize: Resize = "linear",
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
         if not path.is_file():

@@ -347,8 +347,8 @@ def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
 
 def test_linear_resize_is_an_option() -> None:
     img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    area, lb = letterbox(img, 416, 416)
-    linear, lb2 = letterbox(img, 416, 416, resize="linear")
+    area, lb = letterbox(img, 416, 416, resize="area")
+    linear, lb2 = letterbox(img, 416, 416)
     assert lb == lb2 and area.shape == linear.shape
     assert not np.array_equal(area, linear)
     assert DetectorConfig(resize="linear").resize == "linear"
