@@ -9,7 +9,9 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   its own generator seed; one frame in eight is pad-free, one in about eight shows the pad
   partly out of view): AP at IoU 0.5 over every detection above a floor score of 0.001
   (`map50`; one class, so mAP = AP), and at the operating threshold precision/recall, and the
-  median IoU of each labelled frame's top detection with its label (0 where none).
+  median IoU of each labelled frame's top detection with its label (0 where none); also that
+  median for the top detection at any score (`median_top_iou_any_score`: box tightness apart
+  from the threshold).
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
   figures, overall and per source.
 - `flight_2020_09_25`: the share of frames with at least one detection at the operating
@@ -92,13 +94,16 @@ def _summary(
     out = _metrics_dict(at_op)
     out["map50"] = full.ap
     del out["ap50"]
-    ious = []
+    ious, any_score = [], []
     for dets, labels in per_image:
         if len(labels):
             best = [d for d in dets if d.score >= threshold]
             ious.append(float(box_iou(best[0].bbox, labels).max()) if best else 0.0)
+            any_score.append(float(box_iou(dets[0].bbox, labels).max()) if dets else 0.0)
     out["median_top_iou"] = float(np.median(ious)) if ious else float("nan")
     out["p10_top_iou"] = float(np.percentile(ious, 10)) if ious else float("nan")
+    # The box quality apart from the threshold: the best-scoring box at any score.
+    out["median_top_iou_any_score"] = float(np.median(any_score)) if any_score else float("nan")
     return out
 
 
