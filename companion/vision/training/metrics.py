@@ -11,6 +11,8 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
+from companion.vision.metrics import box_iou
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -50,18 +52,6 @@ def decode_heads(
     if not out:
         return np.zeros((0, 5))
     return np.vstack(out)
-
-
-def box_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
-    """IoU matrix (N, M) of boxes (x1, y1, x2, y2)."""
-    p = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    q = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    lt = np.maximum(p[:, None, :2], q[None, :, :2])
-    rb = np.minimum(p[:, None, 2:], q[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_p = np.prod(p[:, 2:] - p[:, :2], axis=1)
-    area_q = np.prod(q[:, 2:] - q[:, :2], axis=1)
-    return np.asarray(inter / np.maximum(area_p[:, None] + area_q[None, :] - inter, 1e-12))
 
 
 def nms(dets: FloatArray, iou: float = 0.45, max_det: int = 100, top_k: int = 300) -> FloatArray:
