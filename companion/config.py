@@ -27,6 +27,7 @@ from pydantic import (
     model_validator,
 )
 
+from companion.estimation.frames import CameraMounting
 from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
 
 Vector3 = tuple[float, float, float]
@@ -82,6 +83,12 @@ class MountingConfig(_Section):
     yaw_deg: float = Field(0.0, ge=-180, le=180)
     offset_m: Vector3 = (0.0, 0.0, 0.0)
     """Camera optical centre in body FRD axes, from the vehicle's reference point, metres."""
+
+    def camera_mounting(self) -> CameraMounting:
+        """The `CameraMounting` these settings describe."""
+        return CameraMounting.from_euler_deg(
+            self.roll_deg, self.pitch_deg, self.yaw_deg, self.offset_m
+        )
 
 
 class CameraConfig(_Section):

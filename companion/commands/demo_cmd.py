@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
+from companion.estimation.frames import rotation_from_euler_zyx
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.sim.pad_geometry import NotInView, view_of_pad
 
@@ -45,8 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     camera = config.camera.camera_model()
-    m = config.camera.mounting
-    mounting = CameraMounting.from_euler_deg(m.roll_deg, m.pitch_deg, m.yaw_deg, m.offset_m)
+    mounting = config.camera.mounting.camera_mounting()
     diameter = config.pad.diameter_m
     rng = np.random.default_rng(args.seed)
     errors: dict[str, list[float]] = {name: [] for name in DEMO_METHODS}
@@ -64,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         body_to_ned = rotation_from_euler_zyx(yaw, pitch, roll)
         offset = (1.0 - s) * 0.25 * height
         p_vehicle_to_pad = np.array([offset, -0.5 * offset, height])
-        p_cam = p_vehicle_to_pad - body_to_ned.apply(np.asarray(m.offset_m))
+        p_cam = p_vehicle_to_pad - body_to_ned.apply(np.asarray(mounting.offset_body_m))
         try:
             view = view_of_pad(camera, body_to_ned, p_cam, diameter, mounting, n_points=2048)
         except NotInView:

@@ -165,8 +165,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     camera = config.camera.camera_model()
-    m = config.camera.mounting
-    mounting = CameraMounting.from_euler_deg(m.roll_deg, m.pitch_deg, m.yaw_deg, m.offset_m)
+    mounting = config.camera.mounting.camera_mounting()
     with contextlib.ExitStack() as stack:
         if args.box is not None:
             record: dict[str, Any] = {"bbox": args.box}

@@ -50,7 +50,6 @@ from companion.messages import TargetFix
 from companion.vision.camera import CameraModel
 
 FloatArray = npt.NDArray[np.float64]
-Method = Literal["paper", "corners", "tangent"]
 METHODS: tuple[str, ...] = ("paper", "corners", "tangent", "outline")
 
 _DOWN = np.array([0.0, 0.0, 1.0])

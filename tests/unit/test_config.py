@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from companion.config import Config, ConfigError, load_config, parse_override
-from companion.estimation.frames import CAM_DOWN_TO_BODY, CameraMounting
+from companion.estimation.frames import CAM_DOWN_TO_BODY
 from companion.vision.camera import CameraModel
 from tests.conftest import REPO
 
@@ -128,6 +128,5 @@ def test_calibration_file_relative_to_the_config(tmp_path: Path, paper_camera: C
 
 
 def test_default_mounting_is_the_reference() -> None:
-    m = Config().camera.mounting
-    mounting = CameraMounting.from_euler_deg(m.roll_deg, m.pitch_deg, m.yaw_deg, m.offset_m)
+    mounting = Config().camera.mounting.camera_mounting()
     assert mounting.cam_to_body.approx_equal(CAM_DOWN_TO_BODY)
