@@ -20,8 +20,9 @@ assumed:
   here by default, see `letterbox`), centred, padded with `letterbox_pad` (114) on every
   channel;
 - one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
-  `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does:
-  `bx = (sigmoid(tx) + gx) * stride`, `by = (sigmoid(ty) + gy) * stride`,
+  `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does, with Darknet's
+  `scale_x_y` (the head's `xy_scale`, 1 when the card omits it):
+  `bx = (xy_scale * sigmoid(tx) - (xy_scale - 1) / 2 + gx) * stride` (and `by` alike),
   `bw = exp(tw) * anchor_w`, `bh = exp(th) * anchor_h` (anchors in letterboxed pixels),
   `score = sigmoid(obj) * sigmoid(cls)`.
 
@@ -137,11 +138,13 @@ class InferenceError(DetectorError):
 
 @dataclass(frozen=True, slots=True)
 class HeadSpec:
-    """One YOLO head: its output name, stride (letterboxed pixels per cell) and anchors."""
+    """One YOLO head: its output name, stride (letterboxed pixels per cell), anchors and the
+    centre scale (Darknet's `scale_x_y`: 2 lets a cell reach half a cell past its edges)."""
 
     name: str
     stride: int
     anchors_px: tuple[tuple[float, float], ...]
+    xy_scale: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,7 +285,12 @@ def _head(value: Any, key: str) -> HeadSpec:
                 _posfloat(a[1], f"{key}.anchors_px[{j}][1]"),
             )
         )
-    return HeadSpec(name=name, stride=stride, anchors_px=tuple(pairs))
+    xy_scale = value.get("xy_scale", 1.0)
+    if isinstance(xy_scale, bool) or not isinstance(xy_scale, int | float):
+        raise ValueError(f"{key}.xy_scale: must be a number, got {xy_scale!r}")
+    if not 1.0 <= float(xy_scale) <= 4.0:
+        raise ValueError(f"{key}.xy_scale: must be in [1, 4], got {xy_scale}")
+    return HeadSpec(name=name, stride=stride, anchors_px=tuple(pairs), xy_scale=float(xy_scale))
 
 
 # --- letterbox --------------------------------------------------------------------------------
@@ -424,6 +432,7 @@ def decode_head(
     anchors_px: Sequence[tuple[float, float]],
     n_classes: int,
     score_threshold: float = 0.0,
+    xy_scale: float = 1.0,
 ) -> tuple[FloatArray, FloatArray, IntArray]:
     """Decodes one raw YOLO head `(1, A*(5+C), Hs, Ws)` (see the module docstring).
 
@@ -458,8 +467,9 @@ def decode_head(
     sel, score, class_id = sel[good], score[good], class_id[good]
     a_idx, gx, gy = a_idx[good], gx[good], gy[good]
     anchors = np.asarray(anchors_px, dtype=np.float64)[a_idx]
-    bx = (_sigmoid(sel[:, 0]) + gx) * stride
-    by = (_sigmoid(sel[:, 1]) + gy) * stride
+    shift = (xy_scale - 1.0) / 2.0
+    bx = (xy_scale * _sigmoid(sel[:, 0]) - shift + gx) * stride
+    by = (xy_scale * _sigmoid(sel[:, 1]) - shift + gy) * stride
     # Clamp the exponent: a wild logit must not overflow to inf (and then NaN boxes).
     bw = np.exp(np.clip(sel[:, 2], -20.0, 20.0)) * anchors[:, 0]
     bh = np.exp(np.clip(sel[:, 3], -20.0, 20.0)) * anchors[:, 1]
@@ -517,7 +527,12 @@ def postprocess(
         if head.name not in outputs:
             raise ModelLoadError(f"the model has no output {head.name!r}")
         b, s, c = decode_head(
-            outputs[head.name], head.stride, head.anchors_px, card.n_classes, score_threshold
+            outputs[head.name],
+            head.stride,
+            head.anchors_px,
+            card.n_classes,
+            score_threshold,
+            head.xy_scale,
         )
         all_boxes.append(b)
         all_scores.append(s)

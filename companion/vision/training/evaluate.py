@@ -44,13 +44,16 @@ class OnnxYolo:
         self.names = [o["name"] for o in card["outputs"]]
         self.strides = [int(o["stride"]) for o in card["outputs"]]
         self.anchors = [[(float(w), float(h)) for w, h in o["anchors_px"]] for o in card["outputs"]]
+        self.xy_scales = [float(o.get("xy_scale", 1.0)) for o in card["outputs"]]
         self.nms_iou = float(card.get("nms_iou", 0.45))
 
     def detect(self, image_bgr: npt.NDArray[np.uint8], conf: float = 0.001) -> FloatArray:
         """Detections (N, 5) = (x1, y1, x2, y2, score) in the image's pixels, best first."""
         canvas, scale, (px, py) = letterbox(image_bgr, self.size)
         heads = self.session.run(self.names, {"images": to_chw_rgb(canvas)[None]})
-        dets = decode_heads([h[0] for h in heads], self.strides, self.anchors, conf=conf)
+        dets = decode_heads(
+            [h[0] for h in heads], self.strides, self.anchors, conf=conf, xy_scales=self.xy_scales
+        )
         if len(dets) == 0:
             return dets
         dets = nms(dets, self.nms_iou)

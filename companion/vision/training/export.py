@@ -133,6 +133,7 @@ def model_card(
                 "name": name,
                 "stride": head.stride,
                 "anchors_px": [[round(w, 2), round(h, 2)] for w, h in head.anchors],
+                "xy_scale": head.xy_scale,
             }
             for name, head in zip(head_names(model), model.heads, strict=True)
         ],

@@ -2,7 +2,9 @@
 
 Targets are assigned as in YOLOv3 to the grid cell holding the box centre, for every anchor
 (of any head) whose width and height are within a factor `anchor_t` of the box's, and always
-for the best-fitting anchor.
+for the best-fitting anchor. On heads with `xy_scale` >= 2 (Darknet's `scale_x_y`), whose
+cells reach half a cell past their edges, the two neighbouring cells nearest the centre are
+assigned too, as YOLOv5 does: three times the positives, for faster and steadier training.
 """
 
 from __future__ import annotations
@@ -91,13 +93,30 @@ class YoloLoss(nn.Module):
             if len(t_idx):
                 tg = targets[t_idx]
                 slot = slot_of.to(device)[anc_global]
-                img = tg[:, 0].long()
                 gxy = tg[:, 2:4] / head.stride
-                gi = gxy[:, 0].long().clamp(0, ws - 1)
-                gj = gxy[:, 1].long().clamp(0, hs - 1)
+                cells = gxy.long()
+                if head.xy_scale >= 2.0:
+                    # A cell reaches half a cell past its edges: the two neighbours nearest
+                    # the centre may predict the box too (YOLOv5's assignment).
+                    frac = gxy - cells.float()
+                    limit = torch.tensor([ws, hs], device=device)
+                    near = [
+                        (torch.tensor([-1, 0]), (frac[:, 0] < 0.5) & (cells[:, 0] > 0)),
+                        (torch.tensor([0, -1]), (frac[:, 1] < 0.5) & (cells[:, 1] > 0)),
+                        (torch.tensor([1, 0]), (frac[:, 0] >= 0.5) & (cells[:, 0] < limit[0] - 1)),
+                        (torch.tensor([0, 1]), (frac[:, 1] >= 0.5) & (cells[:, 1] < limit[1] - 1)),
+                    ]
+                    extra = [(tg[m], slot[m], cells[m] + off.to(device)) for off, m in near]
+                    tg = torch.cat([tg] + [e[0] for e in extra])
+                    slot = torch.cat([slot] + [e[1] for e in extra])
+                    cells = torch.cat([cells] + [e[2] for e in extra])
+                img = tg[:, 0].long()
+                gi = cells[:, 0].clamp(0, ws - 1)
+                gj = cells[:, 1].clamp(0, hs - 1)
                 ps = p[img, slot, gj, gi]
-                anc = all_anchors[anc_global]
-                pxy = torch.sigmoid(ps[:, :2]) + torch.stack((gi, gj), 1).float()
+                anc = torch.tensor(head.anchors, dtype=torch.float32, device=device)[slot]
+                shift = (head.xy_scale - 1.0) / 2.0
+                pxy = head.xy_scale * torch.sigmoid(ps[:, :2]) - shift + torch.stack((gi, gj), 1)
                 pwh = torch.exp(ps[:, 2:4].clamp(max=6.0)) * anc
                 pbox = torch.cat((pxy * head.stride, pwh), 1)
                 ciou = bbox_ciou(pbox, tg[:, 2:6])
@@ -107,7 +126,7 @@ class YoloLoss(nn.Module):
                 cls_t = torch.zeros_like(ps[:, 5:])
                 cls_t[torch.arange(len(tg)), tg[:, 1].long()] = 1.0
                 lcls = lcls + self.bce(ps[:, 5:], cls_t)
-                n_pos += len(t_idx)
+                n_pos += len(tg)
             lobj = lobj + self.balance[hi] * self.bce(p[..., 4], tobj)
         total = self.w.box * lbox + self.w.obj * lobj + self.w.cls * lcls
         return total, torch.stack((lbox, lobj, lcls)).detach()

@@ -1,7 +1,7 @@
 """Detection metrics (numpy): decoding the raw heads, NMS, average precision, IoU.
 
-`decode_heads` follows the export contract exactly (see `export`), so validation scores the
-same boxes the runtime will see.
+Decoding and NMS are the runtime's (`companion.vision.detector`), so validation scores the
+same boxes the detector will see.
 """
 
 from __future__ import annotations
@@ -11,13 +11,11 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
+from companion.vision.detector import decode_head
+from companion.vision.detector import nms as detector_nms
 from companion.vision.metrics import box_iou
 
 FloatArray = npt.NDArray[np.float64]
-
-
-def _sigmoid(x: FloatArray) -> FloatArray:
-    return np.asarray(1.0 / (1.0 + np.exp(-np.clip(x, -60, 60))), dtype=np.float64)
 
 
 def decode_heads(
@@ -26,48 +24,28 @@ def decode_heads(
     anchors: Sequence[Sequence[tuple[float, float]]],
     *,
     conf: float = 0.001,
+    xy_scales: Sequence[float] | None = None,
 ) -> FloatArray:
     """Boxes (N, 5) = (x1, y1, x2, y2, score) in network-input pixels from raw head tensors
-    (A*(5+C), Hs, Ws) of one image, score = sigmoid(obj) * max sigmoid(cls), above `conf`."""
+    (A*(5+C), Hs, Ws) of one image, score = sigmoid(obj) * max sigmoid(cls), at least `conf`.
+
+    The runtime's own `decode_head` does the work, so validation scores the boxes the
+    detector will see."""
+    scales = [1.0] * len(strides) if xy_scales is None else list(xy_scales)
     out = []
-    for raw, stride, anc in zip(heads, strides, anchors, strict=True):
-        t = np.asarray(raw, dtype=np.float64)
-        a = len(anc)
-        c, hs, ws = t.shape
-        t = t.reshape(a, c // a, hs, ws)
-        gy, gx = np.mgrid[0:hs, 0:ws]
-        for i, (aw, ah) in enumerate(anc):
-            p = t[i]
-            score = _sigmoid(p[4]) * _sigmoid(p[5:]).max(axis=0)
-            keep = score > conf
-            if not keep.any():
-                continue
-            bx = (_sigmoid(p[0][keep]) + gx[keep]) * stride
-            by = (_sigmoid(p[1][keep]) + gy[keep]) * stride
-            bw = np.exp(np.clip(p[2][keep], -20, 10)) * aw
-            bh = np.exp(np.clip(p[3][keep], -20, 10)) * ah
-            out.append(
-                np.column_stack((bx - bw / 2, by - bh / 2, bx + bw / 2, by + bh / 2, score[keep]))
-            )
-    if not out:
-        return np.zeros((0, 5))
-    return np.vstack(out)
+    for raw, stride, anc, xy in zip(heads, strides, anchors, scales, strict=True):
+        t = np.asarray(raw)
+        n_classes = t.shape[0] // len(anc) - 5
+        boxes, scores, _ = decode_head(t[None], stride, anc, n_classes, conf, xy)
+        out.append(np.column_stack((boxes, scores)))
+    return np.vstack(out) if out else np.zeros((0, 5))
 
 
 def nms(dets: FloatArray, iou: float = 0.45, max_det: int = 100, top_k: int = 300) -> FloatArray:
-    """Greedy non-maximum suppression of (N, 5) detections (the `top_k` best), best first."""
-    order = np.argsort(-dets[:, 4])[:top_k]
-    d = dets[order]
-    keep: list[int] = []
-    suppressed = np.zeros(len(d), bool)
-    for i in range(len(d)):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        if len(keep) >= max_det:
-            break
-        suppressed |= box_iou(d[i, :4], d[:, :4])[0] > iou
-    return d[keep]
+    """Greedy non-maximum suppression of (N, 5) detections (the `top_k` best), best first:
+    the runtime's `nms` on (x1, y1, x2, y2, score) rows."""
+    d = dets[np.argsort(-dets[:, 4], kind="stable")[:top_k]]
+    return d[detector_nms(d[:, :4], d[:, 4], iou, max_det)]
 
 
 def average_precision(

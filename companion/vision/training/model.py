@@ -14,6 +14,7 @@ Exceptions::
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -51,6 +52,13 @@ class Section:
             return [int(v) for v in self.options.get(key, "").split(",") if v.strip()]
         except ValueError as exc:
             raise CfgError(f"line {self.line}: {key}= must be integers") from exc
+
+    def get_float(self, key: str, default: float) -> float:
+        try:
+            return float(self.options.get(key, default))
+        except ValueError as exc:
+            bad = self.options[key]
+            raise CfgError(f"line {self.line}: {key}={bad!r} is not a number") from exc
 
     def get_floats(self, key: str) -> list[float]:
         try:
@@ -125,12 +133,14 @@ class _Shortcut(nn.Module):
 
 @dataclass(frozen=True, slots=True)
 class YoloHead:
-    """One `[yolo]` layer: the layer index, its stride, its anchors in input pixels."""
+    """One `[yolo]` layer: the layer index, its stride, its anchors in input pixels and its
+    centre scale (`scale_x_y`, see `companion.vision.detector`)."""
 
     layer: int
     stride: int
     anchors: tuple[tuple[float, float], ...]
     classes: int
+    xy_scale: float = 1.0
 
 
 def _activation(name: str, line: int) -> nn.Module | None:
@@ -222,7 +232,10 @@ class Darknet(nn.Module):
                         f"line {sec.line}: the layer before [yolo] has {ch} filters; "
                         f"{len(mask)} anchors and {classes} classes need {need}"
                     )
-                heads.append(YoloHead(index, stride, tuple(pairs), classes))
+                xy_scale = sec.get_float("scale_x_y", 1.0)
+                if not 1.0 <= xy_scale <= 4.0:
+                    raise CfgError(f"line {sec.line}: scale_x_y must be in [1, 4], got {xy_scale}")
+                heads.append(YoloHead(index, stride, tuple(pairs), classes, xy_scale))
                 module = nn.Identity()
             else:
                 raise CfgError(f"line {sec.line}: unsupported section [{sec.type}]")
@@ -257,12 +270,7 @@ class Darknet(nn.Module):
         new = list(self.heads)
         for i in by_stride:
             k = len(self.heads[i].anchors)
-            new[i] = YoloHead(
-                self.heads[i].layer,
-                self.heads[i].stride,
-                tuple(ordered[start : start + k]),
-                self.heads[i].classes,
-            )
+            new[i] = dataclasses.replace(self.heads[i], anchors=tuple(ordered[start : start + k]))
             start += k
         self.heads = new
 

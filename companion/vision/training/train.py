@@ -139,7 +139,13 @@ def predict(
             x = torch.from_numpy(np.stack([to_chw_rgb(im) for im in images[i : i + batch]]))
             heads = [h.numpy() for h in model(x)]
             for j in range(x.shape[0]):
-                dets = decode_heads([h[j] for h in heads], model.strides, model.anchors, conf=conf)
+                dets = decode_heads(
+                    [h[j] for h in heads],
+                    model.strides,
+                    model.anchors,
+                    conf=conf,
+                    xy_scales=[h.xy_scale for h in model.heads],
+                )
                 out.append(nms(dets, 0.45) if len(dets) else dets)
     return out
 
