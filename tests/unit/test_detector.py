@@ -74,6 +74,31 @@ def test_decode_uses_anchor_major_channel_layout() -> None:
     np.testing.assert_allclose(boxes[0], [28.0, 1.0, 68.0, 31.0], atol=1e-4)
 
 
+def test_decode_with_darknet_xy_scale() -> None:
+    # scale_x_y = 2: bx = (2 * sigmoid(tx) - 0.5 + gx) * stride, so the cell at gx=2 reaches
+    # from 1.5 to 3.5 cells; sigmoid(tx) = 0.9 puts the centre 1.3 cells right of the cell's
+    # corner, past its edge, which xy_scale = 1 could never do.
+    head = np.full((1, 12, 3, 4), -30.0)
+    logit = math.log(0.9 / 0.1)
+    head[0, 0:6, 1, 2] = [logit, 0.0, 0.0, 0.0, 30.0, 30.0]
+    boxes, _, _ = decode_head(head, 16, ((10.0, 8.0), (5.0, 5.0)), 1, 0.5, xy_scale=2.0)
+    cx, cy = (2 * 0.9 - 0.5 + 2) * 16, (2 * 0.5 - 0.5 + 1) * 16
+    np.testing.assert_allclose(boxes[0], [cx - 5, cy - 4, cx + 5, cy + 4], atol=1e-6)
+    plain, _, _ = decode_head(head, 16, ((10.0, 8.0), (5.0, 5.0)), 1, 0.5)
+    assert plain[0, 0] + 5 == pytest.approx((0.9 + 2) * 16)
+
+
+def test_card_xy_scale_defaults_to_one_and_is_checked() -> None:
+    assert all(h.xy_scale == 1.0 for h in _card().heads)
+    data = card()
+    data["outputs"][2]["xy_scale"] = 2.0
+    assert ModelCard.from_dict(data).heads[2].xy_scale == 2.0
+    for bad in (0.5, "2", True):
+        data["outputs"][2]["xy_scale"] = bad
+        with pytest.raises(ModelCardError, match=r"outputs\[2\]\.xy_scale"):
+            ModelCard.from_dict(data)
+
+
 def test_decode_rejects_a_head_of_the_wrong_shape() -> None:
     with pytest.raises(ModelLoadError):
         decode_head(np.zeros((1, 10, 2, 2)), 32, ((1.0, 1.0), (2.0, 2.0)), 1)

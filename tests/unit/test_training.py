@@ -13,12 +13,18 @@ torch = pytest.importorskip("torch")
 
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou  # noqa: E402
 from companion.vision.training.data import Augment, Sample, augment  # noqa: E402
+from companion.vision.training.loss import LossWeights, YoloLoss  # noqa: E402
 from companion.vision.training.metrics import (  # noqa: E402
     average_precision,
     decode_heads,
     detection_metrics,
 )
-from companion.vision.training.model import CfgError, build_model, builtin_cfgs  # noqa: E402
+from companion.vision.training.model import (  # noqa: E402
+    CfgError,
+    YoloHead,
+    build_model,
+    builtin_cfgs,
+)
 from companion.vision.training.splits import real_images, split_of  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
@@ -97,13 +103,46 @@ def test_paper_topology() -> None:
     assert [tuple(o.shape) for o in outs] == [(1, 12, 13, 13), (1, 12, 26, 26), (1, 12, 52, 52)]
 
 
-@pytest.mark.parametrize("name", ["helipad-tiny-3l-s.cfg", "helipad-tiny-3l-xs.cfg"])
+@pytest.mark.parametrize(
+    "name", ["helipad-tiny-3l-s.cfg", "helipad-tiny-3l-xs.cfg", "helipad-tiny-3l-m.cfg"]
+)
 def test_slim_variants_keep_the_topology(name: str) -> None:
     model = build_model(name, width=320, height=256)
     with torch.no_grad():
         outs = model.eval()(torch.zeros(1, 3, 256, 320))
     assert [tuple(o.shape) for o in outs] == [(1, 12, 8, 10), (1, 12, 16, 20), (1, 12, 32, 40)]
     assert sum(p.numel() for p in model.parameters()) < 1_000_000  # fits the 4 MB budget
+
+
+def test_scale_x_y_is_read_from_the_cfg_and_kept_by_set_anchors() -> None:
+    model = build_model("helipad-tiny-3l-m.cfg", width=384, height=288)
+    assert [h.xy_scale for h in model.heads] == [2.0, 2.0, 2.0]
+    model.set_anchors([(float(k), float(k)) for k in range(10, 70, 10)])
+    assert [h.xy_scale for h in model.heads] == [2.0, 2.0, 2.0]
+    assert [h.xy_scale for h in build_model(TINY_CFG).heads] == [1.0, 1.0]
+    with pytest.raises(CfgError, match="scale_x_y"):
+        build_model(TINY_CFG.replace("classes=1", "classes=1\nscale_x_y=0.5", 1))
+    with pytest.raises(CfgError, match="not a number"):
+        build_model(TINY_CFG.replace("classes=1", "classes=1\nscale_x_y=two", 1))
+
+
+def test_neighbour_cells_are_positives_only_with_xy_scale_2() -> None:
+    # One box whose centre sits in the lower-right quarter of cell (2, 1): with scale_x_y = 2
+    # the cells to its right and below are trained as positives too, so they score high.
+    torch.manual_seed(0)
+    for scale, expected in ((1.0, {(2, 1)}), (2.0, {(2, 1), (3, 1), (2, 2)})):
+        head = YoloHead(layer=0, stride=8, anchors=((16.0, 16.0),), classes=1, xy_scale=scale)
+        raw = torch.zeros(1, 6, 5, 6, requires_grad=True)
+        target = torch.tensor([[0, 0, 2.7 * 8, 1.8 * 8, 16.0, 16.0]])
+        loss = YoloLoss([head], LossWeights(balance=((8, 1.0),)))
+        opt = torch.optim.Adam([raw], lr=0.1)
+        for _ in range(150):
+            opt.zero_grad()
+            loss([raw], target)[0].backward()
+            opt.step()
+        obj = torch.sigmoid(raw.detach()[0, 4])
+        hot = {(int(x), int(y)) for y, x in zip(*np.nonzero(obj.numpy() > 0.5), strict=True)}
+        assert hot == expected
 
 
 def test_shipped_cfgs_listed() -> None:
