@@ -15,7 +15,6 @@ from companion.vision.training.anchors import kmeans_anchors, mean_best_iou  # n
 from companion.vision.training.data import Augment, Sample, augment  # noqa: E402
 from companion.vision.training.loss import LossWeights, YoloLoss  # noqa: E402
 from companion.vision.training.metrics import (  # noqa: E402
-    average_precision,
     decode_heads,
     detection_metrics,
 )
@@ -188,14 +187,23 @@ def test_decode_follows_the_contract() -> None:
     assert dets[0, 4] == pytest.approx(1.0)
 
 
-def test_average_precision() -> None:
+def test_validation_metrics_are_the_benchmarks() -> None:
     truth = [np.array([[0, 0, 10, 10.0]]), np.zeros((0, 4))]
     perfect = [np.array([[0, 0, 10, 10, 0.9]]), np.zeros((0, 5))]
-    assert average_precision(perfect, truth, 0.5) == pytest.approx(1.0)
+    assert detection_metrics(perfect, truth) == pytest.approx(
+        {"map50": 1.0, "map50_95": 1.0, "median_iou": 1.0}
+    )
+    # a false positive ranked first halves the precision at full recall (all-points AP)
     fp_first = [np.array([[0, 0, 10, 10, 0.5]]), np.array([[50, 50, 60, 60, 0.9]])]
-    assert average_precision(fp_first, truth, 0.5) == pytest.approx(0.5, abs=0.01)
-    m = detection_metrics([np.array([[0, 0, 10, 9, 0.9]])], truth[:1])
-    assert m["median_iou"] == pytest.approx(0.9)
+    assert detection_metrics(fp_first, truth)["map50"] == pytest.approx(0.5)
+    # the median IoU is the top-scoring box's, not the best-overlapping one's
+    two = [np.array([[0, 0, 10, 5, 0.9], [0, 0, 10, 9.2, 0.8]])]
+    m = detection_metrics(two, truth[:1])
+    assert m["median_iou"] == pytest.approx(0.5)
+    assert m["map50"] == pytest.approx(1.0)
+    # at IoU 0.55..0.9 only the second box matches, behind a false positive: AP 0.5 at those
+    # eight thresholds, 1 at 0.5 and 0 at 0.95
+    assert m["map50_95"] == pytest.approx((1.0 + 8 * 0.5) / 10)
 
 
 def test_augment_keeps_boxes_on_the_pad() -> None:

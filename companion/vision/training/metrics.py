@@ -1,7 +1,9 @@
-"""Detection metrics (numpy): decoding the raw heads, NMS, average precision, IoU.
+"""Validation metrics (numpy) on raw heads: decode, NMS, mAP, median IoU, recall and false
+positives at a threshold.
 
-Decoding and NMS are the runtime's (`companion.vision.detector`), so validation scores the
-same boxes the detector will see.
+Decoding and NMS are the runtime's (`companion.vision.detector`) and the scores are
+`companion.vision.metrics`' (all-points AP, the top box's IoU), so validation and the held-out
+benchmark score the same boxes the detector will see, the same way.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import numpy.typing as npt
 
 from companion.vision.detector import decode_head
 from companion.vision.detector import nms as detector_nms
-from companion.vision.metrics import box_iou
+from companion.vision.metrics import box_iou, evaluate
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -48,61 +50,19 @@ def nms(dets: FloatArray, iou: float = 0.45, max_det: int = 100, top_k: int = 30
     return d[detector_nms(d[:, :4], d[:, 4], iou, max_det)]
 
 
-def average_precision(
-    detections: Sequence[FloatArray], truths: Sequence[FloatArray], iou_threshold: float
-) -> float:
-    """COCO-style (101-point interpolated) AP over images: detections (N, 5) and true boxes
-    (M, 4) per image; a detection matches the best unmatched truth above the threshold."""
-    scores, hits = [], []
-    n_true = sum(len(t) for t in truths)
-    for det, tru in zip(detections, truths, strict=True):
-        order = np.argsort(-det[:, 4]) if len(det) else np.zeros(0, int)
-        used = np.zeros(len(tru), bool)
-        ious = box_iou(det[:, :4], tru) if len(tru) and len(det) else np.zeros((len(det), 0))
-        for i in order:
-            scores.append(det[i, 4])
-            hit = False
-            if ious.shape[1]:
-                cand = np.where(~used, ious[i], -1.0)
-                j = int(np.argmax(cand))
-                if cand[j] >= iou_threshold:
-                    used[j] = True
-                    hit = True
-            hits.append(hit)
-    if n_true == 0:
-        return float("nan")
-    if not scores:
-        return 0.0
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    tp = np.cumsum(np.asarray(hits)[order])
-    fp = np.cumsum(~np.asarray(hits)[order])
-    recall = tp / n_true
-    precision = tp / np.maximum(tp + fp, 1e-12)
-    envelope = np.maximum.accumulate(precision[::-1])[::-1]
-    points = np.linspace(0, 1, 101)
-    idx = np.searchsorted(recall, points, side="left")
-    return float(np.mean([envelope[i] if i < len(envelope) else 0.0 for i in idx]))
-
-
 def detection_metrics(
     detections: Sequence[FloatArray], truths: Sequence[FloatArray]
 ) -> dict[str, float]:
-    """mAP@0.5, mAP@0.5:0.95 and the median IoU of each true box with its best detection
-    (0 where none overlaps)."""
-    map50 = average_precision(detections, truths, 0.5)
-    maps = [average_precision(detections, truths, t) for t in np.arange(0.5, 0.96, 0.05)]
-    best = []
-    for det, tru in zip(detections, truths, strict=True):
-        if len(tru) == 0:
-            continue
-        if len(det) == 0:
-            best.extend([0.0] * len(tru))
-            continue
-        best.extend(box_iou(tru, det[:, :4]).max(axis=1).tolist())
+    """mAP@0.5, mAP@0.5:0.95 and the median IoU of each labelled image's top-scoring
+    detection (0 where none), all as `companion.vision.metrics.evaluate` defines them (the
+    benchmark's definitions), from detections (N, 5) and true boxes (M, 4) per image."""
+    images = [(d[:, :4], d[:, 4], t) for d, t in zip(detections, truths, strict=True)]
+    at50 = evaluate(images, 0.5)
+    maps = [evaluate(images, float(t)).ap for t in np.arange(0.5, 0.96, 0.05)]
     return {
-        "map50": map50,
+        "map50": at50.ap,
         "map50_95": float(np.mean(maps)),
-        "median_iou": float(np.median(best)) if best else float("nan"),
+        "median_iou": at50.median_top_iou,
     }
 
 
