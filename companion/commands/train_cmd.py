@@ -57,6 +57,24 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--real-repeat", type=int, default=5, help="real images per epoch, x")
     parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
     parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
+    parser.add_argument(
+        "--pad-free-train",
+        type=int,
+        default=1200,
+        help="extra pad-free synthetic training frames (hard negatives)",
+    )
+    parser.add_argument(
+        "--pad-free-val",
+        type=int,
+        default=1000,
+        help="pad-free synthetic validation frames, for the operating threshold",
+    )
+    parser.add_argument(
+        "--fp-per-1000",
+        type=float,
+        default=1.0,
+        help="false positives per 1000 pad-free validation frames the threshold allows",
+    )
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--time-limit-min", type=float, default=None, help="stop after this")
@@ -69,6 +87,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--rethreshold",
+        type=Path,
+        default=None,
+        metavar="RUN",
+        help="train nothing: choose a finished run's threshold again on the validation data",
+    )
     parser.add_argument(
         "--held-out",
         action="store_true",
@@ -93,9 +118,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the summary as JSON."""
     try:
-        from companion.vision.training.splits import Split
+        from companion.vision.training.splits import PAD_FREE_FROM, Split
         from companion.vision.training.synth import render_split
-        from companion.vision.training.train import TrainConfig, train
+        from companion.vision.training.train import TrainConfig, rethreshold, train
     except ImportError as exc:
         print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
         return 2
@@ -106,17 +131,32 @@ def run(args: argparse.Namespace) -> int:
         return 0
     train_dirs = [str(d) for d in args.train]
     val_dirs = [str(d) for d in args.val]
-    jobs: tuple[tuple[Split, int, list[str]], ...] = (
-        ("train", args.synthetic, train_dirs),
-        ("val", args.synthetic_val, val_dirs),
+    free = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_train))
+    free_val = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_val))
+    jobs: tuple[tuple[Split, range, str, list[str]], ...] = (
+        ("train", range(args.synthetic), "train", train_dirs),
+        ("train", free, "train_free", train_dirs),
+        ("val", range(args.synthetic_val), "val", val_dirs),
+        ("val", free_val, "val_free", val_dirs),
     )
-    for split, count, dirs in jobs:
-        if count <= 0:
+    if args.rethreshold is not None:
+        jobs = jobs[2:]
+    for split, indices, name, dirs in jobs:
+        if len(indices) == 0:
             continue
-        folder = args.synth_dir / split
-        for _ in render_split(split, range(count), folder, workers=args.workers):
+        folder = args.synth_dir / name
+        for _ in render_split(split, indices, folder, workers=args.workers):
             pass
         dirs.append(str(folder))
+    if args.rethreshold is not None:
+        card = rethreshold(
+            args.rethreshold,
+            val_dirs=val_dirs,
+            data_root=None if args.no_real else str(args.data_root),
+            fp_per_1000=args.fp_per_1000,
+        )
+        print(json.dumps({"operating_threshold": card["operating_threshold"]}))
+        return 0
     width, height = args.size
     config = TrainConfig(
         cfg=args.cfg,
@@ -130,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         real_repeat=args.real_repeat,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
+        fp_per_1000=args.fp_per_1000,
         init_from=None if args.init_from is None else str(args.init_from),
         warmup_epochs=args.warmup_epochs,
         train_dirs=tuple(train_dirs),

@@ -206,6 +206,25 @@ def test_validation_metrics_are_the_benchmarks() -> None:
     assert m["map50_95"] == pytest.approx((1.0 + 8 * 0.5) / 10)
 
 
+def test_threshold_keeps_false_positives_within_the_allowance() -> None:
+    from companion.vision.training.train import choose_threshold
+
+    pad = np.array([[0, 0, 10, 10.0]])
+    hit = np.array([[0, 0, 10, 10, 0.3], [30, 30, 40, 40, 0.2]])
+    # 10 labelled frames found at 0.3 (each with a stray box at 0.2, so that F1 peaks just
+    # above 0.2), and 2000 pad-free frames, three of them with a false
+    # positive (0.9, 0.8, 0.7): one per 1000 allows two, so the threshold clears the third
+    dets = [hit] * 10 + [np.array([[50, 50, 60, 60, s]]) for s in (0.9, 0.8, 0.7)]
+    dets += [np.zeros((0, 5))] * 1997
+    truths = [pad] * 10 + [np.zeros((0, 4))] * 2000
+    t = choose_threshold(dets, truths)
+    assert 0.7 < t < 0.71
+    assert choose_threshold(dets, truths, fp_per_1000=0.5) > 0.8
+    assert choose_threshold(dets, truths, fp_per_1000=1.5) == pytest.approx(0.21)  # F1-best
+    # with fewer than 1000 pad-free frames, 1 per 1000 allows none
+    assert choose_threshold(dets[:11], truths[:11]) > 0.9
+
+
 def test_augment_keeps_boxes_on_the_pad() -> None:
     img = np.full((100, 200, 3), 200, np.uint8)
     img[20:40, 150:190] = 0  # a dark pad: its box is where the pixels are dark
@@ -304,6 +323,26 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert scores["synthetic_test/data"]["images"] == 6
     assert scores["synthetic_test/data"]["pad_free_images"] == 1
     assert scores["latency_ms_640x480_1thread"] > 0
+    # its threshold can be chosen again on other validation frames, rewriting the card
+    from companion.vision.training.train import rethreshold
+
+    again_card = rethreshold(tmp_path / "run", val_dirs=[str(data)], data_root=None)
+    assert again_card == json.loads((tmp_path / "run" / "model.json").read_text())
+    assert 0.05 <= again_card["operating_threshold"] <= 0.95
+    assert "1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
+    assert again_card["datasets"]["val"]["synthetic_pad_free"] == 1
+    assert set(again_card["metrics"]["validation"]) == {"synthetic_val"}
+    # the same from the command line, rendering nothing
+    from companion.cli import main
+
+    args = ["train", "--rethreshold", str(tmp_path / "run"), "--val", str(data), "--no-real"]
+    args += ["--synthetic-val", "0", "--pad-free-val", "0", "--fp-per-1000", "0"]
+    args += ["--synth-dir", str(tmp_path / "synth")]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "run" / "model.json").read_text())["metrics"][
+        "threshold_rule"
+    ].startswith("F1-best on the validation frames, raised to allow at most 0 false")
+    assert not (tmp_path / "synth").exists()
     # a run can continue from a checkpoint, keeping its anchors
     again = dataclasses.replace(config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"))
     train(again, tmp_path / "run2", progress=False)

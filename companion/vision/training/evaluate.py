@@ -1,5 +1,5 @@
-"""Scores an exported model (ONNX + card) on the held-out data, with onnxruntime and the
-card's own decoding contract (no torch): the figures that go into the model card.
+"""Scores an exported model (ONNX + card) on the held-out data with the runtime's own
+`HelipadDetector` (no torch): the figures that go into the model card.
 
 Held out (see `splits`): the real test split, the synthetic test split, a synthetic pad-free
 series with the test seed, and the frames of `helipad-yolo/flight-2020-09-25` (unlabelled:
@@ -18,48 +18,18 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from companion.vision.training.data import dataset_pairs, letterbox, read_yolo_labels, to_chw_rgb
-from companion.vision.training.metrics import (
-    decode_heads,
-    detection_metrics,
-    nms,
-    recall_and_false_positives,
-)
+from companion.vision.detector import HelipadDetector
+from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
 
 FloatArray = npt.NDArray[np.float64]
 
 
-class OnnxYolo:
-    """An exported model run as its card says (letterbox, decode, NMS), one image at a time."""
-
-    def __init__(self, onnx_path: Path | str, card: dict[str, Any], *, threads: int = 1) -> None:
-        import onnxruntime as ort
-
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
-        self.size = (int(card["input"]["width"]), int(card["input"]["height"]))
-        self.names = [o["name"] for o in card["outputs"]]
-        self.strides = [int(o["stride"]) for o in card["outputs"]]
-        self.anchors = [[(float(w), float(h)) for w, h in o["anchors_px"]] for o in card["outputs"]]
-        self.xy_scales = [float(o.get("xy_scale", 1.0)) for o in card["outputs"]]
-        self.nms_iou = float(card.get("nms_iou", 0.45))
-
-    def detect(self, image_bgr: npt.NDArray[np.uint8], conf: float = 0.001) -> FloatArray:
-        """Detections (N, 5) = (x1, y1, x2, y2, score) in the image's pixels, best first."""
-        canvas, scale, (px, py) = letterbox(image_bgr, self.size)
-        heads = self.session.run(self.names, {"images": to_chw_rgb(canvas)[None]})
-        dets = decode_heads(
-            [h[0] for h in heads], self.strides, self.anchors, conf=conf, xy_scales=self.xy_scales
-        )
-        if len(dets) == 0:
-            return dets
-        dets = nms(dets, self.nms_iou)
-        dets[:, [0, 2]] = ((dets[:, [0, 2]] - px) / scale).clip(0, image_bgr.shape[1])
-        dets[:, [1, 3]] = ((dets[:, [1, 3]] - py) / scale).clip(0, image_bgr.shape[0])
-        return dets
+def _detections(det: HelipadDetector, image_bgr: npt.NDArray[np.uint8]) -> FloatArray:
+    """Detections (N, 5) = (x1, y1, x2, y2, score) in the image's pixels, best first."""
+    found = det.detect(image_bgr)
+    return np.array([[*d.bbox, d.score] for d in found], dtype=np.float64).reshape(-1, 5)
 
 
 def _imread(path: Path) -> npt.NDArray[np.uint8]:
@@ -69,13 +39,15 @@ def _imread(path: Path) -> npt.NDArray[np.uint8]:
     return np.asarray(img, np.uint8)
 
 
-def _score(model: OnnxYolo, pairs: Sequence[tuple[Path, Path]], threshold: float) -> dict[str, Any]:
+def _score(
+    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]], threshold: float
+) -> dict[str, Any]:
     dets, truths = [], []
     for image, label in pairs:
         img = _imread(image)
         h, w = img.shape[:2]
         truths.append(read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4)))
-        dets.append(model.detect(img))
+        dets.append(_detections(model, img))
     out: dict[str, Any] = {"images": len(pairs)}
     if any(len(t) for t in truths):
         out.update(detection_metrics(dets, truths))
@@ -97,7 +69,8 @@ def evaluate_held_out(
     pad_free_dirs: Sequence[Path | str] = (),
 ) -> dict[str, Any]:
     """Held-out figures of a model at its card's operating threshold."""
-    model = OnnxYolo(onnx_path, card)
+    # The runtime itself, down to score 0.001 for the AP; the card's threshold for the rest.
+    model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
     thr = float(card["operating_threshold"])
     result: dict[str, Any] = {"operating_threshold": thr}
     if data_root is not None and Path(data_root).is_dir():
@@ -110,7 +83,7 @@ def evaluate_held_out(
         if flight:
             hits = sum(
                 int(len(d) > 0 and d[0, 4] >= thr)
-                for d in (model.detect(_imread(f)) for f in flight)
+                for d in (_detections(model, _imread(f)) for f in flight)
             )
             result["flight-2020-09-25"] = {
                 "frames": len(flight),
@@ -121,17 +94,18 @@ def evaluate_held_out(
         result[f"synthetic_test/{Path(d).name}"] = _score(model, dataset_pairs(d), thr)
     for d in pad_free_dirs:
         result[f"synthetic_pad_free/{Path(d).name}"] = _score(model, dataset_pairs(d), thr)
-    result["latency_ms_640x480_1thread"] = round(_latency(model), 2)
+    result["latency_ms_640x480_1thread"] = round(_latency(onnx_path, thr), 2)
     return result
 
 
-def _latency(model: OnnxYolo, n: int = 100) -> float:
+def _latency(onnx_path: Path | str, threshold: float, n: int = 100) -> float:
     img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    model = HelipadDetector(onnx_path, score_threshold=threshold)
     for _ in range(5):
-        model.detect(img, conf=0.25)
+        model.detect(img)
     t = time.perf_counter()
     for _ in range(n):
-        model.detect(img, conf=0.25)
+        model.detect(img)
     return (time.perf_counter() - t) / n * 1000.0
 
 

@@ -80,6 +80,7 @@ class TrainConfig:
     real_repeat: int = 5
     ema_decay: float = 0.999
     time_limit_s: float | None = None
+    fp_per_1000: float = 1.0
     init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
@@ -156,11 +157,15 @@ def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, flo
 
 
 def choose_threshold(
-    detections: Sequence[FloatArray], truths: Sequence[FloatArray], *, margin: float = 0.05
+    detections: Sequence[FloatArray],
+    truths: Sequence[FloatArray],
+    *,
+    fp_per_1000: float = 1.0,
 ) -> float:
     """The operating score threshold: the one maximising F1 on the validation frames, raised
-    above the best false positive on pad-free frames (plus `margin`) where that is higher."""
-    scores = np.unique(np.concatenate([d[:, 4] for d in detections if len(d)] or [np.zeros(1)]))
+    where needed so that the pad-free validation frames (those with no true box) get at most
+    `fp_per_1000` false positives per 1000 frames (rounded down; so with fewer than 1000
+    pad-free frames at 1 per 1000, none at all). Capped at 0.95."""
     best_t, best_f1 = 0.5, -1.0
     for t in np.linspace(0.05, 0.95, 91):
         recall, _, _ = recall_and_false_positives(detections, truths, float(t))
@@ -170,10 +175,13 @@ def choose_threshold(
         f1 = 2 * precision * recall / max(precision + recall, 1e-9)
         if f1 > best_f1 + 1e-9:
             best_t, best_f1 = float(t), f1
-    free = [d for d, t in zip(detections, truths, strict=True) if len(t) == 0 and len(d)]
-    worst_fp = max((float(d[:, 4].max()) for d in free), default=0.0)
-    del scores
-    return float(min(0.95, max(best_t, worst_fp + margin)))
+    free = [d for d, t in zip(detections, truths, strict=True) if len(t) == 0]
+    allowed = int(fp_per_1000 * len(free) / 1000.0)
+    fp_scores = np.sort(np.concatenate([d[:, 4] for d in free] + [np.zeros(0)]))[::-1]
+    if len(fp_scores) > allowed:
+        # just above the (allowed + 1)-th highest false positive
+        best_t = max(best_t, float(np.nextafter(fp_scores[allowed], 1.0)))
+    return float(min(0.95, best_t))
 
 
 def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
@@ -377,7 +385,7 @@ def train(
     for s in sets:
         val_dets.extend(predict(best, s.images))
         val_truths.extend(s.truths)
-    threshold = choose_threshold(val_dets, val_truths)
+    threshold = choose_threshold(val_dets, val_truths, fp_per_1000=config.fp_per_1000)
     seconds = time.monotonic() - t_start
     metrics_out: dict[str, Any] = {"validation": evaluate(best, sets), "best_epoch": best_epoch}
     training_out: dict[str, Any] = {
@@ -400,7 +408,7 @@ def train(
     card = model_card(
         best,
         cfg_name=cfg_name,
-        operating_threshold=round(threshold, 3),
+        operating_threshold=_card_threshold(threshold),
         metrics=metrics_out,
         training=training_out,
         code_commit=commit,
@@ -414,6 +422,60 @@ def train(
     write_card(card, out / "model.json")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _card_threshold(threshold: float) -> float:
+    # Rounded up, never down: rounding down could readmit the false positive it excludes.
+    return math.ceil(threshold * 1000.0 - 1e-9) / 1000.0
+
+
+def rethreshold(
+    run_dir: Path | str,
+    *,
+    val_dirs: Sequence[str],
+    data_root: str | None,
+    fp_per_1000: float = 1.0,
+) -> dict[str, Any]:
+    """Chooses the operating threshold of a finished run again (`choose_threshold` on the
+    best epoch's detections), on the validation folders given and the real validation split,
+    for example with a longer pad-free validation series than training had; rescores the
+    validation sets and rewrites the run's `model.json`. Returns the card."""
+    out = Path(run_dir)
+    card_path = out / "model.json"
+    card: dict[str, Any] = json.loads(card_path.read_text())
+    best = load_checkpoint(out / "best.pt")
+    size = (best.width, best.height)
+    sets = [_eval_set("synthetic_val", _load_dirs(val_dirs, size), size)]
+    if data_root is not None:
+        real = [
+            sample
+            for item in real_images(data_root, "val")
+            for sample in load_samples([(item.image, item.label)], size, item.source)
+        ]
+        sets.append(_eval_set("real_val", real, size))
+    sets = [s for s in sets if s.images]
+    if not sets:
+        raise ValueError("no validation images")
+    dets = [d for s in sets for d in predict(best, s.images)]
+    truths = [t for s in sets for t in s.truths]
+    threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000)
+    n_free = sum(len(t) == 0 for t in truths)
+    card["operating_threshold"] = _card_threshold(threshold)
+    card["metrics"]["validation"] = evaluate(best, sets)
+    card["metrics"]["threshold_rule"] = (
+        f"F1-best on the validation frames, raised to allow at most {fp_per_1000:g} false "
+        f"positive(s) per 1000 of the {n_free} pad-free validation frames"
+    )
+    card["datasets"]["val"] = {
+        "synthetic": sum(len(s.images) for s in sets if s.name == "synthetic_val"),
+        "synthetic_pad_free": sum(
+            len(t) == 0 for s in sets if s.name == "synthetic_val" for t in s.truths
+        ),
+        "real": sum(len(s.images) for s in sets if s.name == "real_val"),
+        "folders": [Path(d).name for d in val_dirs],
+    }
+    write_card(card, card_path)
+    return card
 
 
 def describe_datasets(
