@@ -31,6 +31,16 @@ def _size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from exc
 
 
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
     """Adds the `train` command."""
     parser = sub.add_parser(
@@ -71,7 +81,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--fp-per-1000",
-        type=float,
+        type=_non_negative,
         default=1.0,
         help="false positives per 1000 pad-free validation frames the threshold allows",
     )
@@ -92,7 +102,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="RUN",
-        help="train nothing: choose a finished run's threshold again on the validation data",
+        help=(
+            "train nothing: choose a finished run's threshold again on the validation data "
+            "(rewrites its model.json and summary.json; --export copies the result)"
+        ),
     )
     parser.add_argument(
         "--held-out",
@@ -155,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
             data_root=None if args.no_real else str(args.data_root),
             fp_per_1000=args.fp_per_1000,
         )
+        if args.export is not None:
+            _export(args.rethreshold, args.export)
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0
     width, height = args.size
@@ -181,11 +196,15 @@ def run(args: argparse.Namespace) -> int:
     if args.held_out:
         summary["held_out"] = held_out(args, args.out / "model.onnx")["metrics"]["held_out"]
     if args.export is not None:
-        args.export.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(args.out / "model.onnx", args.export)
-        shutil.copyfile(args.out / "model.json", args.export.with_suffix(".json"))
+        _export(args.out, args.export)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _export(run_dir: Path, onnx_path: Path) -> None:
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run_dir / "model.onnx", onnx_path)
+    shutil.copyfile(run_dir / "model.json", onnx_path.with_suffix(".json"))
 
 
 def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:

@@ -419,7 +419,9 @@ def letterbox(
 
 
 def _sigmoid(x: npt.NDArray[Any]) -> FloatArray:
-    return np.asarray(1.0 / (1.0 + np.exp(-np.asarray(x, dtype=np.float64))), dtype=np.float64)
+    # clipped: exp of a wild logit must not overflow (a warning, and an error under pytest)
+    z = np.clip(np.asarray(x, dtype=np.float64), -60.0, 60.0)
+    return np.asarray(1.0 / (1.0 + np.exp(-z)), dtype=np.float64)
 
 
 def _logit(p: float) -> float:

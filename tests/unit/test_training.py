@@ -218,11 +218,13 @@ def test_threshold_keeps_false_positives_within_the_allowance() -> None:
     dets += [np.zeros((0, 5))] * 1997
     truths = [pad] * 10 + [np.zeros((0, 4))] * 2000
     t = choose_threshold(dets, truths)
-    assert 0.7 < t < 0.71
+    assert t == 0.701  # on the card's 0.001 grid, strictly above the excluded 0.7
     assert choose_threshold(dets, truths, fp_per_1000=0.5) > 0.8
     assert choose_threshold(dets, truths, fp_per_1000=1.5) == pytest.approx(0.21)  # F1-best
     # with fewer than 1000 pad-free frames, 1 per 1000 allows none
-    assert choose_threshold(dets[:11], truths[:11]) > 0.9
+    assert choose_threshold(dets[:11], truths[:11]) == 0.901
+    with pytest.raises(ValueError, match="fp_per_1000"):
+        choose_threshold(dets, truths, fp_per_1000=-1.0)
 
 
 def test_augment_keeps_boxes_on_the_pad() -> None:
@@ -347,6 +349,42 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     again = dataclasses.replace(config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"))
     train(again, tmp_path / "run2", progress=False)
     assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
+
+
+def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime")
+    from companion.vision.detector import HelipadDetector
+    from companion.vision.training.export import export_onnx, model_card, write_card
+    from companion.vision.training.metrics import decode_heads
+
+    torch.manual_seed(3)
+    model = build_model("helipad-tiny-3l-m.cfg", width=128, height=96).eval()
+    export_onnx(model, tmp_path / "m.onnx")
+    write_card(
+        model_card(model, cfg_name="helipad-tiny-3l-m.cfg", operating_threshold=0.5),
+        tmp_path / "m.json",
+    )
+    det = HelipadDetector(tmp_path / "m.onnx", score_threshold=0.01)
+    assert [h.xy_scale for h in det.card.heads] == [2.0, 2.0, 2.0]
+    x = np.random.default_rng(0).random((1, 3, 96, 128)).astype(np.float32)
+    with torch.no_grad():
+        ref = decode_heads(
+            [t[0].numpy() for t in model(torch.from_numpy(x))],
+            model.strides,
+            model.anchors,
+            conf=0.01,
+            xy_scales=[h.xy_scale for h in model.heads],
+        )
+    raw = det.run_raw(x)
+    got = decode_heads(
+        [raw[h.name][0] for h in det.card.heads],
+        [h.stride for h in det.card.heads],
+        [h.anchors_px for h in det.card.heads],
+        conf=0.01,
+        xy_scales=[h.xy_scale for h in det.card.heads],
+    )
+    assert len(ref) > 10 and ref.shape == got.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=2e-3)  # card anchors: 0.01 px
 
 
 def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:

@@ -68,7 +68,9 @@ def evaluate_held_out(
     synthetic_dirs: Sequence[Path | str] = (),
     pad_free_dirs: Sequence[Path | str] = (),
 ) -> dict[str, Any]:
-    """Held-out figures of a model at its card's operating threshold."""
+    """Held-out figures of a model at the operating threshold of `card`; the network's
+    geometry (heads, anchors, NMS) is read by `HelipadDetector` from the card file beside
+    `onnx_path`."""
     # The runtime itself, down to score 0.001 for the AP; the card's threshold for the rest.
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
     thr = float(card["operating_threshold"])

@@ -93,13 +93,14 @@ class YoloLoss(nn.Module):
             if len(t_idx):
                 tg = targets[t_idx]
                 slot = slot_of.to(device)[anc_global]
+                limit = torch.tensor([ws, hs], device=device)
+                # clamped first, so that a centre on the far edge is still in its own cell
+                cells = torch.minimum((tg[:, 2:4] / head.stride).long().clamp(min=0), limit - 1)
                 gxy = tg[:, 2:4] / head.stride
-                cells = gxy.long()
                 if head.xy_scale >= 2.0:
                     # A cell reaches half a cell past its edges: the two neighbours nearest
                     # the centre may predict the box too (YOLOv5's assignment).
                     frac = gxy - cells.float()
-                    limit = torch.tensor([ws, hs], device=device)
                     near = [
                         (torch.tensor([-1, 0]), (frac[:, 0] < 0.5) & (cells[:, 0] > 0)),
                         (torch.tensor([0, -1]), (frac[:, 1] < 0.5) & (cells[:, 1] > 0)),

@@ -3,7 +3,9 @@ positives at a threshold.
 
 Decoding and NMS are the runtime's (`companion.vision.detector`) and the scores are
 `companion.vision.metrics`' (all-points AP, the top box's IoU), so validation and the held-out
-benchmark score the same boxes the detector will see, the same way.
+benchmark score alike. Validation works on the letterboxed input and neither clips boxes to
+the image nor takes the card's NMS IoU (0.45 here, as the shipped cards say), so a box cut by
+the image border can differ from the runtime's.
 """
 
 from __future__ import annotations
@@ -31,8 +33,7 @@ def decode_heads(
     """Boxes (N, 5) = (x1, y1, x2, y2, score) in network-input pixels from raw head tensors
     (A*(5+C), Hs, Ws) of one image, score = sigmoid(obj) * max sigmoid(cls), at least `conf`.
 
-    The runtime's own `decode_head` does the work, so validation scores the boxes the
-    detector will see."""
+    The runtime's own `decode_head` does the work."""
     scales = [1.0] * len(strides) if xy_scales is None else list(xy_scales)
     out = []
     for raw, stride, anc, xy in zip(heads, strides, anchors, scales, strict=True):

@@ -81,6 +81,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     time_limit_s: float | None = None
     fp_per_1000: float = 1.0
+    """False positives per 1000 pad-free validation frames the threshold allows."""
     init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
@@ -165,7 +166,11 @@ def choose_threshold(
     """The operating score threshold: the one maximising F1 on the validation frames, raised
     where needed so that the pad-free validation frames (those with no true box) get at most
     `fp_per_1000` false positives per 1000 frames (rounded down; so with fewer than 1000
-    pad-free frames at 1 per 1000, none at all). Capped at 0.95."""
+    pad-free frames at 1 per 1000, none at all). On the card's 0.001 grid, at least 1e-4 above
+    the highest false positive it excludes (the ONNX model's scores differ from torch's by
+    less). Capped at 0.95."""
+    if not fp_per_1000 >= 0.0:
+        raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
     best_t, best_f1 = 0.5, -1.0
     for t in np.linspace(0.05, 0.95, 91):
         recall, _, _ = recall_and_false_positives(detections, truths, float(t))
@@ -179,9 +184,9 @@ def choose_threshold(
     allowed = int(fp_per_1000 * len(free) / 1000.0)
     fp_scores = np.sort(np.concatenate([d[:, 4] for d in free] + [np.zeros(0)]))[::-1]
     if len(fp_scores) > allowed:
-        # just above the (allowed + 1)-th highest false positive
-        best_t = max(best_t, float(np.nextafter(fp_scores[allowed], 1.0)))
-    return float(min(0.95, best_t))
+        # above the (allowed + 1)-th highest false positive
+        best_t = max(best_t, math.ceil((float(fp_scores[allowed]) + 1e-4) * 1000.0) / 1000.0)
+    return round(min(0.95, best_t), 3)
 
 
 def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
@@ -207,6 +212,8 @@ def train(
 ) -> dict[str, Any]:
     """Runs training; writes `best.pt`, `last.pt`, `history.jsonl`, `model.onnx`, `model.json`
     into `run_dir`. Returns the summary (also the card's `metrics` and `training`)."""
+    if not config.fp_per_1000 >= 0.0:
+        raise ValueError(f"fp_per_1000 must be >= 0, got {config.fp_per_1000}")
     t_start = time.monotonic()
     commit = git_commit()
     out = Path(run_dir)
@@ -387,7 +394,11 @@ def train(
         val_truths.extend(s.truths)
     threshold = choose_threshold(val_dets, val_truths, fp_per_1000=config.fp_per_1000)
     seconds = time.monotonic() - t_start
-    metrics_out: dict[str, Any] = {"validation": evaluate(best, sets), "best_epoch": best_epoch}
+    metrics_out: dict[str, Any] = {
+        "validation": evaluate(best, sets),
+        "best_epoch": best_epoch,
+        "threshold_rule": threshold_rule(config.fp_per_1000, sum(len(t) == 0 for t in val_truths)),
+    }
     training_out: dict[str, Any] = {
         "epochs": epoch + 1,
         "best_epoch": best_epoch,
@@ -408,7 +419,7 @@ def train(
     card = model_card(
         best,
         cfg_name=cfg_name,
-        operating_threshold=_card_threshold(threshold),
+        operating_threshold=threshold,
         metrics=metrics_out,
         training=training_out,
         code_commit=commit,
@@ -424,9 +435,12 @@ def train(
     return summary
 
 
-def _card_threshold(threshold: float) -> float:
-    # Rounded up, never down: rounding down could readmit the false positive it excludes.
-    return math.ceil(threshold * 1000.0 - 1e-9) / 1000.0
+def threshold_rule(fp_per_1000: float, n_pad_free: int) -> str:
+    """The card's words for how `choose_threshold` chose its threshold."""
+    return (
+        f"F1-best on the validation frames, raised to allow at most {fp_per_1000:g} false "
+        f"positive(s) per 1000 of the {n_pad_free} pad-free validation frames"
+    )
 
 
 def rethreshold(
@@ -439,7 +453,8 @@ def rethreshold(
     """Chooses the operating threshold of a finished run again (`choose_threshold` on the
     best epoch's detections), on the validation folders given and the real validation split,
     for example with a longer pad-free validation series than training had; rescores the
-    validation sets and rewrites the run's `model.json`. Returns the card."""
+    validation sets and rewrites the run's `model.json` (dropping its held-out figures, which
+    were taken at the old threshold) and `summary.json`. Returns the card."""
     out = Path(run_dir)
     card_path = out / "model.json"
     card: dict[str, Any] = json.loads(card_path.read_text())
@@ -460,12 +475,16 @@ def rethreshold(
     truths = [t for s in sets for t in s.truths]
     threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000)
     n_free = sum(len(t) == 0 for t in truths)
-    card["operating_threshold"] = _card_threshold(threshold)
+    card["operating_threshold"] = threshold
     card["metrics"]["validation"] = evaluate(best, sets)
-    card["metrics"]["threshold_rule"] = (
-        f"F1-best on the validation frames, raised to allow at most {fp_per_1000:g} false "
-        f"positive(s) per 1000 of the {n_free} pad-free validation frames"
-    )
+    card["metrics"].pop("held_out", None)
+    card["metrics"]["threshold_rule"] = threshold_rule(fp_per_1000, n_free)
+    card["metrics"]["rethreshold"] = {
+        "fp_per_1000": fp_per_1000,
+        "val_dirs": list(val_dirs),
+        "real_val": data_root is not None,
+        "code_commit": git_commit(),
+    }
     card["datasets"]["val"] = {
         "synthetic": sum(len(s.images) for s in sets if s.name == "synthetic_val"),
         "synthetic_pad_free": sum(
@@ -475,6 +494,12 @@ def rethreshold(
         "folders": [Path(d).name for d in val_dirs],
     }
     write_card(card, card_path)
+    summary_path = out / "summary.json"
+    if summary_path.is_file():
+        summary = json.loads(summary_path.read_text())
+        summary["operating_threshold"] = threshold
+        summary["metrics"] = card["metrics"]
+        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return card
 
 
