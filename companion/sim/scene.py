@@ -66,6 +66,9 @@ class RenderedScene:
     cam_to_ned: Rotation
     p_ned: FloatArray | None
     """Camera -> pad centre, NED metres."""
+    distractors_m: tuple[tuple[float, float, float], ...] = ()
+    """The pad-like decals on the ground: (north, east) of each centre from the pad's (or,
+    pad-free, the point the pad would have been at), and its size, metres."""
 
 
 # --------------------------------------------------------------------------- geometry
@@ -450,6 +453,12 @@ def _decal_texture(rng: np.random.Generator, n: int) -> tuple[U8, F32, float]:
     return img, alpha, size_m
 
 
+def _clear_of(centre: FloatArray, size_m: float, placed: list[tuple[float, float, float]]) -> bool:
+    """Whether a decal of `size_m` at `centre` stays off every decal in `placed` (half
+    diagonals: squares of any rotation never touch)."""
+    return all(np.hypot(centre[0] - n, centre[1] - e) > 0.75 * (size_m + s) for n, e, s in placed)
+
+
 def _paste(
     canvas: F32,
     gn: F32,
@@ -764,16 +773,23 @@ def render_random_scene(
 
     # distractor decals on the ground
     n_decals = int(rng.integers(1, 4)) if pad_free else int(rng.random() < 0.3)
+    placed: list[tuple[float, float, float]] = []
     for _ in range(n_decals):
         dtex, dalpha, dsize = _decal_texture(rng, 256)
         for _try in range(10):
             centre = rng.uniform(-3.0, 3.0, 2) * max(diameter, dsize)
-            if pad_free or np.hypot(*centre) > 0.6 * (diameter + dsize) * 1.2:
+            if pad_free:
+                if not placed and rng.random() < 0.5:
+                    centre = rng.uniform(-0.3, 0.3, 2) * diameter  # one under the camera
+                # Apart: an H decal inside a ring decal would be a helipad in a frame
+                # labelled pad-free.
+                if _clear_of(centre, dsize, placed):
+                    break
+            elif np.hypot(*centre) > 0.6 * (diameter + dsize) * 1.2:
                 break
         else:
             continue
-        if pad_free and rng.random() < 0.5:
-            centre = rng.uniform(-0.3, 0.3, 2) * diameter
+        placed.append((float(centre[0]), float(centre[1]), dsize))
         _paste(
             canvas,
             gn,
@@ -812,4 +828,5 @@ def render_random_scene(
         camera=cam,
         cam_to_ned=cam_to_ned,
         p_ned=None if pad_free else p_ned,
+        distractors_m=tuple(placed),
     )

@@ -54,6 +54,20 @@ def test_pad_free_and_reproducible() -> None:
     np.testing.assert_array_equal(a.image_bgr, b.image_bgr)
 
 
+def test_pad_free_decals_never_overlap() -> None:
+    # Overlapping decals could compose a helipad (an H inside a ring) in a pad-free frame.
+    several = 0
+    for seed in range(40):
+        scene = render_random_scene(np.random.default_rng([5, seed]), SMALL, pad_free=True)
+        decals = scene.distractors_m
+        assert 1 <= len(decals) <= 3
+        several += len(decals) > 1
+        for i, (n1, e1, s1) in enumerate(decals):
+            for n2, e2, s2 in decals[i + 1 :]:
+                assert np.hypot(n1 - n2, e1 - e2) > 0.707 * (s1 + s2)
+    assert several >= 10
+
+
 def test_pad_is_visible_where_the_box_is() -> None:
     # the octagon is dark on a light sheet: the box holds both, so its contrast is high
     scene = render_random_scene(np.random.default_rng(2), SMALL, design="octagon")
