@@ -96,6 +96,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--init-from", type=Path, default=None, metavar="PT", help="start from a checkpoint"
     )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
+    parser.add_argument(
+        "--iou-ratio",
+        type=float,
+        default=None,
+        help="share of the box's IoU in the objectness target (default 0.7; 0: 1 for a positive)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--rethreshold",
@@ -131,6 +137,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the summary as JSON."""
     try:
+        from companion.vision.training.loss import LossWeights
         from companion.vision.training.splits import PAD_FREE_FROM, Split
         from companion.vision.training.synth import render_split
         from companion.vision.training.train import TrainConfig, rethreshold, train
@@ -167,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
             val_dirs=val_dirs,
             data_root=None if args.no_real else str(args.data_root),
             fp_per_1000=args.fp_per_1000,
+            loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         )
         if args.export is not None:
             _export(args.rethreshold, args.export)
@@ -186,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
         real_repeat=args.real_repeat,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
         fp_per_1000=args.fp_per_1000,
+        loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         init_from=None if args.init_from is None else str(args.init_from),
         warmup_epochs=args.warmup_epochs,
         train_dirs=tuple(train_dirs),
