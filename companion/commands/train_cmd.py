@@ -174,7 +174,6 @@ def run(args: argparse.Namespace) -> int:
             val_dirs=val_dirs,
             data_root=None if args.no_real else str(args.data_root),
             fp_per_1000=args.fp_per_1000,
-            loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         )
         if args.export is not None:
             _export(args.rethreshold, args.export)
