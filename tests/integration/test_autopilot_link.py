@@ -60,7 +60,9 @@ async def _linked(
             yield vehicle, ap
 
 
-async def _until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
+async def _until(predicate: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    # Generous: a loaded CI machine can take seconds to converge time sync; a pass is as
+    # quick as ever, only a failure waits the whole time.
     async with asyncio.timeout(timeout_s):
         while not predicate():  # noqa: ASYNC110 - polls state owned by other tasks
             await asyncio.sleep(0.01)
