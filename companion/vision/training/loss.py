@@ -94,9 +94,9 @@ class YoloLoss(nn.Module):
                 tg = targets[t_idx]
                 slot = slot_of.to(device)[anc_global]
                 limit = torch.tensor([ws, hs], device=device)
-                # clamped first, so that a centre on the far edge is still in its own cell
-                cells = torch.minimum((tg[:, 2:4] / head.stride).long().clamp(min=0), limit - 1)
                 gxy = tg[:, 2:4] / head.stride
+                # clamped first, so that a centre on the far edge is still in its own cell
+                cells = torch.minimum(gxy.long().clamp(min=0), limit - 1)
                 if head.xy_scale >= 2.0:
                     # A cell reaches half a cell past its edges: the two neighbours nearest
                     # the centre may predict the box too (YOLOv5's assignment).
@@ -112,8 +112,7 @@ class YoloLoss(nn.Module):
                     slot = torch.cat([slot] + [e[1] for e in extra])
                     cells = torch.cat([cells] + [e[2] for e in extra])
                 img = tg[:, 0].long()
-                gi = cells[:, 0].clamp(0, ws - 1)
-                gj = cells[:, 1].clamp(0, hs - 1)
+                gi, gj = cells[:, 0], cells[:, 1]
                 ps = p[img, slot, gj, gi]
                 anc = torch.tensor(head.anchors, dtype=torch.float32, device=device)[slot]
                 shift = (head.xy_scale - 1.0) / 2.0
