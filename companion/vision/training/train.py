@@ -53,6 +53,7 @@ from companion.vision.training.splits import (
     SYNTH_SEEDS,
     TEST_FRACTION,
     VAL_FRACTION,
+    Split,
     real_images,
 )
 
@@ -203,6 +204,15 @@ def _load_dirs(dirs: Sequence[str], size: tuple[int, int]) -> list[Sample]:
     return out
 
 
+def _real_samples(data_root: str, split: Split, size: tuple[int, int]) -> list[Sample]:
+    """The real labelled images of one split (see `splits`), loaded for the network."""
+    return [
+        sample
+        for item in real_images(data_root, split)
+        for sample in load_samples([(item.image, item.label)], size, item.source)
+    ]
+
+
 def train(
     config: TrainConfig,
     run_dir: Path | str,
@@ -228,9 +238,8 @@ def train(
     real_train: list[Sample] = []
     real_val: list[Sample] = []
     if config.data_root is not None:
-        for split, bucket in (("train", real_train), ("val", real_val)):
-            for item in real_images(config.data_root, split):  # type: ignore[arg-type]
-                bucket.extend(load_samples([(item.image, item.label)], size, item.source))
+        real_train = _real_samples(config.data_root, "train", size)
+        real_val = _real_samples(config.data_root, "val", size)
     samples = train_samples + real_train * config.real_repeat
     if not samples:
         raise ValueError("no training images")
@@ -462,12 +471,7 @@ def rethreshold(
     size = (best.width, best.height)
     sets = [_eval_set("synthetic_val", _load_dirs(val_dirs, size), size)]
     if data_root is not None:
-        real = [
-            sample
-            for item in real_images(data_root, "val")
-            for sample in load_samples([(item.image, item.label)], size, item.source)
-        ]
-        sets.append(_eval_set("real_val", real, size))
+        sets.append(_eval_set("real_val", _real_samples(data_root, "val", size), size))
     sets = [s for s in sets if s.images]
     if not sets:
         raise ValueError("no validation images")
