@@ -330,7 +330,7 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
 
     again_card = rethreshold(tmp_path / "run", val_dirs=[str(data)], data_root=None)
     assert again_card == json.loads((tmp_path / "run" / "model.json").read_text())
-    assert 0.05 <= again_card["operating_threshold"] <= 0.95
+    assert 0.05 <= again_card["operating_threshold"] <= 0.995
     assert "1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
     assert again_card["datasets"]["val"]["synthetic_pad_free"] == 1
     assert set(again_card["metrics"]["validation"]) == {"synthetic_val"}

@@ -169,7 +169,7 @@ def choose_threshold(
     `fp_per_1000` false positives per 1000 frames (rounded down; so with fewer than 1000
     pad-free frames at 1 per 1000, none at all). On the card's 0.001 grid, at least 1e-4 above
     the highest false positive it excludes (the ONNX model's scores differ from torch's by
-    less). Capped at 0.95."""
+    less). Capped at 0.995: a model whose found pads score near 1 may need more than 0.95."""
     if not fp_per_1000 >= 0.0:
         raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
     best_t, best_f1 = 0.5, -1.0
@@ -187,7 +187,7 @@ def choose_threshold(
     if len(fp_scores) > allowed:
         # above the (allowed + 1)-th highest false positive
         best_t = max(best_t, math.ceil((float(fp_scores[allowed]) + 1e-4) * 1000.0) / 1000.0)
-    return round(min(0.95, best_t), 3)
+    return round(min(0.995, best_t), 3)
 
 
 def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
