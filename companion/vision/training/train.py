@@ -396,17 +396,12 @@ def train(
 
     # ---- the best epoch, its threshold, export
     best = load_checkpoint(out / "best.pt")
-    val_dets: list[FloatArray] = []
-    val_truths: list[FloatArray] = []
-    for s in sets:
-        val_dets.extend(predict(best, s.images))
-        val_truths.extend(s.truths)
-    threshold = choose_threshold(val_dets, val_truths, fp_per_1000=config.fp_per_1000)
+    threshold, validation, n_free = _threshold_and_metrics(best, sets, config.fp_per_1000)
     seconds = time.monotonic() - t_start
     metrics_out: dict[str, Any] = {
-        "validation": evaluate(best, sets),
+        "validation": validation,
         "best_epoch": best_epoch,
-        "threshold_rule": threshold_rule(config.fp_per_1000, sum(len(t) == 0 for t in val_truths)),
+        "threshold_rule": threshold_rule(config.fp_per_1000, n_free),
     }
     training_out: dict[str, Any] = {
         "epochs": epoch + 1,
@@ -444,6 +439,21 @@ def train(
     return summary
 
 
+def _threshold_and_metrics(
+    model: Darknet, sets: Sequence[EvalSet], fp_per_1000: float
+) -> tuple[float, dict[str, dict[str, float]], int]:
+    """One pass of `model` over the validation sets: the operating threshold, each set's
+    metrics, and how many pad-free frames the threshold was chosen on."""
+    per_set = [predict(model, s.images) for s in sets]
+    dets = [d for found in per_set for d in found]
+    truths = [t for s in sets for t in s.truths]
+    threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000)
+    metrics = {
+        s.name: detection_metrics(found, s.truths) for s, found in zip(sets, per_set, strict=True)
+    }
+    return threshold, metrics, sum(len(t) == 0 for t in truths)
+
+
 def threshold_rule(fp_per_1000: float, n_pad_free: int) -> str:
     """The card's words for how `choose_threshold` chose its threshold."""
     return (
@@ -475,12 +485,9 @@ def rethreshold(
     sets = [s for s in sets if s.images]
     if not sets:
         raise ValueError("no validation images")
-    dets = [d for s in sets for d in predict(best, s.images)]
-    truths = [t for s in sets for t in s.truths]
-    threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000)
-    n_free = sum(len(t) == 0 for t in truths)
+    threshold, validation, n_free = _threshold_and_metrics(best, sets, fp_per_1000)
     card["operating_threshold"] = threshold
-    card["metrics"]["validation"] = evaluate(best, sets)
+    card["metrics"]["validation"] = validation
     card["metrics"].pop("held_out", None)
     card["metrics"]["threshold_rule"] = threshold_rule(fp_per_1000, n_free)
     card["metrics"]["rethreshold"] = {
