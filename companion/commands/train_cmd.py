@@ -71,7 +71,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--pad-free-train",
         type=int,
         default=1200,
-        help="extra pad-free synthetic training frames (hard negatives)",
+        help="extra pad-free synthetic training frames",
+    )
+    parser.add_argument(
+        "--hard-negatives",
+        type=int,
+        default=1600,
+        help="extra pad-free training frames showing only pad-like decals (rings, H's)",
     )
     parser.add_argument(
         "--pad-free-val",
@@ -138,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the summary as JSON."""
     try:
         from companion.vision.training.loss import LossWeights
-        from companion.vision.training.splits import PAD_FREE_FROM, Split
+        from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
         from companion.vision.training.synth import render_split
         from companion.vision.training.train import TrainConfig, rethreshold, train
     except ImportError as exc:
@@ -152,15 +158,17 @@ def run(args: argparse.Namespace) -> int:
     train_dirs = [str(d) for d in args.train]
     val_dirs = [str(d) for d in args.val]
     free = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_train))
+    hard = range(HARD_NEGATIVE_FROM, HARD_NEGATIVE_FROM + max(0, args.hard_negatives))
     free_val = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_val))
     jobs: tuple[tuple[Split, range, str, list[str]], ...] = (
         ("train", range(args.synthetic), "train", train_dirs),
         ("train", free, "train_free", train_dirs),
+        ("train", hard, "train_hard", train_dirs),
         ("val", range(args.synthetic_val), "val", val_dirs),
         ("val", free_val, "val_free", val_dirs),
     )
     if args.rethreshold is not None:
-        jobs = jobs[2:]
+        jobs = jobs[3:]
     for split, indices, name, dirs in jobs:
         if len(indices) == 0:
             continue

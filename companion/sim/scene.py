@@ -43,6 +43,12 @@ DESIGNS = ("octagon", "circle_h_sheet", "h_in_circle")
 
 _DIAMETER_M = {"octagon": 0.362, "circle_h_sheet": 0.25, "h_in_circle": 2.0}
 
+#: the distractor decals a frame may show
+DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "text", "disc", "square_ring")
+#: the decals made of a pad's own parts (a ring, an H, a disc, a square outline): the ones a
+#: detector confuses with pads, for hard-negative frames
+CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "disc", "square_ring")
+
 
 class SceneError(RuntimeError):
     """No acceptable camera pose was found for the requested scene."""
@@ -69,6 +75,8 @@ class RenderedScene:
     distractors_m: tuple[tuple[float, float, float], ...] = ()
     """The pad-like decals on the ground: (north, east) of each centre from the pad's (or,
     pad-free, the point the pad would have been at), and its size, metres."""
+    distractor_kinds: tuple[str, ...] = ()
+    """The kind (one of `DECAL_KINDS`) of each decal in `distractors_m`."""
 
 
 # --------------------------------------------------------------------------- geometry
@@ -381,10 +389,13 @@ def _pad_texture(
     return out, alpha.astype(np.float32) / 255.0
 
 
-def _decal_texture(rng: np.random.Generator, n: int) -> tuple[U8, F32, float]:
-    """A pad-like distractor: an H alone, a ring alone, a square with an H, a tag, text.
-    Returns the texture, its alpha and its size in metres."""
-    kind = rng.choice(["h_sheet", "ring", "h_square", "tag", "text", "disc", "square_ring"])
+def _decal_texture(
+    rng: np.random.Generator, n: int, kinds: tuple[str, ...] = DECAL_KINDS
+) -> tuple[U8, F32, float, str]:
+    """A pad-like distractor of one of `kinds`: an H alone, a ring alone, a square with an H,
+    a tag, text, a disc, a square outline. Returns the texture, its alpha, its size in metres
+    and its kind."""
+    kind = str(rng.choice(list(kinds)))
     img = np.zeros((n, n, 3), np.uint8)
     alpha = np.zeros((n, n), np.float32)
     paper = np.clip(rng.uniform(190, 250) + rng.normal(0, 6, 3), 0, 255).tolist()
@@ -450,7 +461,7 @@ def _decal_texture(rng: np.random.Generator, n: int) -> tuple[U8, F32, float]:
         cv2.rectangle(
             img, (int(0.1 * n), int(0.1 * n)), (int(0.9 * n), int(0.9 * n)), ink, max(1, n // 60)
         )
-    return img, alpha, size_m
+    return img, alpha, size_m, kind
 
 
 def _clear_of(centre: FloatArray, size_m: float, placed: list[tuple[float, float, float]]) -> bool:
@@ -723,12 +734,18 @@ def render_random_scene(
     *,
     pad_free: bool = False,
     design: str | None = None,
+    decal_kinds: tuple[str, ...] = DECAL_KINDS,
 ) -> RenderedScene:
     """A random frame of a pad (or, with `pad_free`, of pad-like distractors only).
 
     The camera defaults to `random_camera(rng)`; `design` to a random one of `DESIGNS`. About
     one frame in eight shows the pad partly out of the image (its box then clipped).
+    Distractor decals are drawn from `decal_kinds` (`CONFUSING_DECAL_KINDS` for hard
+    negatives).
     """
+    unknown = set(decal_kinds) - set(DECAL_KINDS)
+    if not decal_kinds or unknown:
+        raise ValueError(f"decal_kinds must be a non-empty subset of {DECAL_KINDS}")
     cam = camera if camera is not None else random_camera(rng)
     h, w = cam.height, cam.width
     if pad_free:
@@ -774,8 +791,9 @@ def render_random_scene(
     # distractor decals on the ground
     n_decals = int(rng.integers(1, 4)) if pad_free else int(rng.random() < 0.3)
     placed: list[tuple[float, float, float]] = []
+    kinds_placed: list[str] = []
     for _ in range(n_decals):
-        dtex, dalpha, dsize = _decal_texture(rng, 256)
+        dtex, dalpha, dsize, dkind = _decal_texture(rng, 256, decal_kinds)
         for _try in range(10):
             centre = rng.uniform(-3.0, 3.0, 2) * max(diameter, dsize)
             if pad_free:
@@ -790,6 +808,7 @@ def render_random_scene(
         else:
             continue
         placed.append((float(centre[0]), float(centre[1]), dsize))
+        kinds_placed.append(dkind)
         _paste(
             canvas,
             gn,
@@ -829,4 +848,5 @@ def render_random_scene(
         cam_to_ned=cam_to_ned,
         p_ned=None if pad_free else p_ned,
         distractors_m=tuple(placed),
+        distractor_kinds=tuple(kinds_placed),
     )

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from companion.sim.pad_geometry import pad_outline_px
-from companion.sim.scene import DESIGNS, pad_boundary_m, render_random_scene
+from companion.sim.scene import (
+    CONFUSING_DECAL_KINDS,
+    DECAL_KINDS,
+    DESIGNS,
+    pad_boundary_m,
+    render_random_scene,
+)
 from companion.vision.camera import PAPER_CAMERA, CameraModel
 
 SMALL = CameraModel(fx=200.0, fy=200.0, cx=160.0, cy=120.0, width=320, height=240)
@@ -80,3 +86,39 @@ def test_pad_is_visible_where_the_box_is() -> None:
 def test_unknown_design_is_refused() -> None:
     with pytest.raises(ValueError, match="design"):
         render_random_scene(np.random.default_rng(0), SMALL, design="square")
+
+
+def test_decal_kinds_are_the_ones_asked_for() -> None:
+    seen: set[str] = set()
+    hard: set[str] = set()
+    for seed in range(30):
+        rng = np.random.default_rng([6, seed])
+        scene = render_random_scene(rng, SMALL, pad_free=True)
+        assert len(scene.distractor_kinds) == len(scene.distractors_m)
+        seen.update(scene.distractor_kinds)
+        rng = np.random.default_rng([6, seed])
+        scene = render_random_scene(rng, SMALL, pad_free=True, decal_kinds=CONFUSING_DECAL_KINDS)
+        hard.update(scene.distractor_kinds)
+    assert seen == set(DECAL_KINDS)
+    assert hard == set(CONFUSING_DECAL_KINDS)
+
+
+@pytest.mark.parametrize("kinds", [(), ("h_sheet", "sticker")])
+def test_unknown_decal_kinds_are_refused(kinds: tuple[str, ...]) -> None:
+    with pytest.raises(ValueError, match="decal_kinds"):
+        render_random_scene(np.random.default_rng(0), SMALL, pad_free=True, decal_kinds=kinds)
+
+
+def test_hard_negative_frames_show_only_pad_like_decals() -> None:
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM
+    from companion.vision.training.synth import synthetic_scene
+
+    for i in range(4):
+        hard = synthetic_scene("train", HARD_NEGATIVE_FROM + i)
+        assert hard.bbox is None and hard.distractor_kinds
+        assert set(hard.distractor_kinds) <= set(CONFUSING_DECAL_KINDS)
+    # the pad-free series before it keeps every kind of decal
+    kinds = {
+        k for i in range(12) for k in synthetic_scene("val", PAD_FREE_FROM + i).distractor_kinds
+    }
+    assert kinds - set(CONFUSING_DECAL_KINDS)

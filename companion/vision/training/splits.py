@@ -12,7 +12,9 @@ Real images (YOLO format, read from the data folder at run time, never copied):
 
 Synthetic frames: `companion.sim.scene.render_random_scene` with the generator
 `numpy.random.default_rng([SYNTH_SEEDS[split], index])`, so every frame of every split can be
-rendered again on its own; the test seed is used by nothing but the benchmark.
+rendered again on its own; the test seed is used by nothing but the benchmark. Indices from
+`PAD_FREE_FROM` on are pad-free, and from `HARD_NEGATIVE_FROM` on hard negatives (pad-free,
+with pad-like decals only).
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ SYNTH_SEEDS: dict[str, int] = {"train": 20260101, "val": 20260202, "test": 20260
 #: every frame from `PAD_FREE_FROM` on (a pad-free series for false-positive counts)
 PAD_FREE_EVERY = 8
 PAD_FREE_FROM = 1_000_000
+#: frames from `HARD_NEGATIVE_FROM` on are pad-free too, with only the decals a detector
+#: confuses with pads (`scene.CONFUSING_DECAL_KINDS`: rings, H's, discs, square outlines)
+HARD_NEGATIVE_FROM = 2_000_000
 
 #: the real labelled sources, relative to the data root (`../shared/data`)
 REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
@@ -97,3 +102,8 @@ def synthetic_rng(split: Split, index: int) -> np.random.Generator:
 def synthetic_is_pad_free(index: int) -> bool:
     """Whether synthetic frame `index` is one of the pad-free frames."""
     return index % PAD_FREE_EVERY == 0 or index >= PAD_FREE_FROM
+
+
+def synthetic_is_hard_negative(index: int) -> bool:
+    """Whether synthetic frame `index` is a hard negative (pad-free, pad-like decals only)."""
+    return index >= HARD_NEGATIVE_FROM

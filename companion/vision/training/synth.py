@@ -9,13 +9,26 @@ from pathlib import Path
 
 import cv2
 
-from companion.sim.scene import RenderedScene, render_random_scene
-from companion.vision.training.splits import Split, synthetic_is_pad_free, synthetic_rng
+from companion.sim.scene import (
+    CONFUSING_DECAL_KINDS,
+    DECAL_KINDS,
+    RenderedScene,
+    render_random_scene,
+)
+from companion.vision.training.splits import (
+    Split,
+    synthetic_is_hard_negative,
+    synthetic_is_pad_free,
+    synthetic_rng,
+)
 
 
 def synthetic_scene(split: Split, index: int) -> RenderedScene:
     """Synthetic frame `index` of a split, exactly as the training run and benchmark see it."""
-    return render_random_scene(synthetic_rng(split, index), pad_free=synthetic_is_pad_free(index))
+    kinds = CONFUSING_DECAL_KINDS if synthetic_is_hard_negative(index) else DECAL_KINDS
+    return render_random_scene(
+        synthetic_rng(split, index), pad_free=synthetic_is_pad_free(index), decal_kinds=kinds
+    )
 
 
 def yolo_label(scene: RenderedScene) -> str:

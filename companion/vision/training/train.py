@@ -26,6 +26,7 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
+from companion.sim.scene import CONFUSING_DECAL_KINDS
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
 from companion.vision.training.data import (
     Augment,
@@ -47,6 +48,7 @@ from companion.vision.training.metrics import (
 from companion.vision.training.model import Darknet, build_model, read_cfg
 from companion.vision.training.splits import (
     BLOCK,
+    HARD_NEGATIVE_FROM,
     PAD_FREE_EVERY,
     PAD_FREE_FROM,
     REAL_SOURCES,
@@ -534,7 +536,8 @@ def describe_datasets(
         "synthetic": (
             "companion.sim.scene.render_random_scene with numpy.random.default_rng([seed, index]), "
             f"seeds {SYNTH_SEEDS}; every {PAD_FREE_EVERY}th frame and every index >= "
-            f"{PAD_FREE_FROM} pad-free"
+            f"{PAD_FREE_FROM} pad-free, from {HARD_NEGATIVE_FROM} with only the pad-like decals "
+            f"{list(CONFUSING_DECAL_KINDS)} (hard negatives)"
         ),
         "held_out": "real test split, synthetic test seed, flight-2020-09-25 (never trained on)",
     }
