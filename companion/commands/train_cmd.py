@@ -82,7 +82,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--pad-free-val",
         type=int,
-        default=1000,
+        default=3000,
         help="pad-free synthetic validation frames, for the operating threshold",
     )
     parser.add_argument(

@@ -213,18 +213,32 @@ def test_threshold_keeps_false_positives_within_the_allowance() -> None:
     hit = np.array([[0, 0, 10, 10, 0.3], [30, 30, 40, 40, 0.2]])
     # 10 labelled frames found at 0.3 (each with a stray box at 0.2, so that F1 peaks just
     # above 0.2), and 2000 pad-free frames, three of them with a false
-    # positive (0.9, 0.8, 0.7): one per 1000 allows two, so the threshold clears the third
+    # positive (0.9, 0.8, 0.7): an expected 1 per 1000 new frames lets one through (a new
+    # frame passes the 2nd highest of 2000 with probability 2/2001), so it clears the second
     dets = [hit] * 10 + [np.array([[50, 50, 60, 60, s]]) for s in (0.9, 0.8, 0.7)]
     dets += [np.zeros((0, 5))] * 1997
     truths = [pad] * 10 + [np.zeros((0, 4))] * 2000
     t = choose_threshold(dets, truths)
-    assert t == 0.701  # on the card's 0.001 grid, strictly above the excluded 0.7
-    assert choose_threshold(dets, truths, fp_per_1000=0.5) > 0.8
-    assert choose_threshold(dets, truths, fp_per_1000=1.5) == pytest.approx(0.21)  # F1-best
-    # with fewer than 1000 pad-free frames, 1 per 1000 allows none
+    assert t == 0.801  # on the card's 0.001 grid, strictly above the excluded 0.8
+    assert choose_threshold(dets, truths, fp_per_1000=0.5) == 0.901
+    assert choose_threshold(dets, truths, fp_per_1000=1.5) == 0.701
+    assert choose_threshold(dets, truths, fp_per_1000=2.0) == pytest.approx(0.21)  # F1-best
+    # with fewer than 999 pad-free frames, 1 per 1000 lets none through
     assert choose_threshold(dets[:11], truths[:11]) == 0.901
     with pytest.raises(ValueError, match="fp_per_1000"):
         choose_threshold(dets, truths, fp_per_1000=-1.0)
+
+
+def test_false_positives_allowed_follows_the_order_statistic() -> None:
+    from companion.vision.training.train import false_positives_allowed, threshold_rule
+
+    cases = {0: 0, 50: 0, 999: 0, 1050: 0, 1998: 0, 1999: 1, 2998: 1, 2999: 2}
+    assert {n: false_positives_allowed(1.0, n) for n in cases} == cases
+    assert false_positives_allowed(0.0, 3000) == 0
+    assert threshold_rule(1.0, 3000).endswith(
+        "for at most 1 expected false positive(s) per 1000 new pad-free frames: 2 of the false "
+        "positives on the 3000 pad-free validation frames let through"
+    )
 
 
 def test_augment_keeps_boxes_on_the_pad() -> None:
@@ -331,7 +345,7 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     again_card = rethreshold(tmp_path / "run", val_dirs=[str(data)], data_root=None)
     assert again_card == json.loads((tmp_path / "run" / "model.json").read_text())
     assert 0.05 <= again_card["operating_threshold"] <= 0.995
-    assert "1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
+    assert "on the 1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
     assert again_card["datasets"]["val"]["synthetic_pad_free"] == 1
     assert set(again_card["metrics"]["validation"]) == {"synthetic_val"}
     # the same from the command line, rendering nothing
@@ -343,7 +357,7 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert main(args) == 0
     assert json.loads((tmp_path / "run" / "model.json").read_text())["metrics"][
         "threshold_rule"
-    ].startswith("F1-best on the validation frames, raised to allow at most 0 false")
+    ].startswith("F1-best on the validation frames, raised for at most 0 expected false")
     assert not (tmp_path / "synth").exists()
     # a run can continue from a checkpoint, keeping its anchors
     again = dataclasses.replace(config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"))

@@ -160,6 +160,13 @@ def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, flo
     return {s.name: detection_metrics(predict(model, s.images), s.truths) for s in sets}
 
 
+def false_positives_allowed(fp_per_1000: float, n_pad_free: int) -> int:
+    """How many false positives `choose_threshold` lets through on `n_pad_free` validation
+    frames for an expected `fp_per_1000` per 1000 new frames (see there)."""
+    k = math.floor(fp_per_1000 * (n_pad_free + 1) / 1000.0 + 1e-9)
+    return max(1, k) - 1
+
+
 def choose_threshold(
     detections: Sequence[FloatArray],
     truths: Sequence[FloatArray],
@@ -167,11 +174,18 @@ def choose_threshold(
     fp_per_1000: float = 1.0,
 ) -> float:
     """The operating score threshold: the one maximising F1 on the validation frames, raised
-    where needed so that the pad-free validation frames (those with no true box) get at most
-    `fp_per_1000` false positives per 1000 frames (rounded down; so with fewer than 1000
-    pad-free frames at 1 per 1000, none at all). On the card's 0.001 grid, at least 1e-4 above
-    the highest false positive it excludes (the ONNX model's scores differ from torch's by
-    less). Capped at 0.995: a model whose found pads score near 1 may need more than 0.95."""
+    where needed so that a new pad-free frame is expected to get at most `fp_per_1000` false
+    positives per 1000 frames.
+
+    The n pad-free validation frames (those with no true box) bound that rate: for frames
+    drawn alike, a new one's false positive scores above the k-th highest of the n with
+    probability k/(n+1). So the threshold goes above the k-th highest false-positive score,
+    k = floor(fp_per_1000 * (n+1) / 1000), at least 1 (then a bound of 1/(n+1) only: with fewer
+    than 999 frames, 1 per 1000 cannot be shown). Allowing `fp_per_1000 * n / 1000` false
+    positives on the validation frames instead would expect about one more per n on new ones.
+    On the card's 0.001 grid, at least 1e-4 above the score it excludes (the ONNX model's
+    scores differ from torch's by less). Capped at 0.995: a model whose found pads score near
+    1 may need more than 0.95."""
     if not fp_per_1000 >= 0.0:
         raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
     best_t, best_f1 = 0.5, -1.0
@@ -184,7 +198,7 @@ def choose_threshold(
         if f1 > best_f1 + 1e-9:
             best_t, best_f1 = float(t), f1
     free = [d for d, t in zip(detections, truths, strict=True) if len(t) == 0]
-    allowed = int(fp_per_1000 * len(free) / 1000.0)
+    allowed = false_positives_allowed(fp_per_1000, len(free))
     fp_scores = np.sort(np.concatenate([d[:, 4] for d in free] + [np.zeros(0)]))[::-1]
     if len(fp_scores) > allowed:
         # above the (allowed + 1)-th highest false positive
@@ -458,9 +472,11 @@ def _threshold_and_metrics(
 
 def threshold_rule(fp_per_1000: float, n_pad_free: int) -> str:
     """The card's words for how `choose_threshold` chose its threshold."""
+    allowed = false_positives_allowed(fp_per_1000, n_pad_free)
     return (
-        f"F1-best on the validation frames, raised to allow at most {fp_per_1000:g} false "
-        f"positive(s) per 1000 of the {n_pad_free} pad-free validation frames"
+        f"F1-best on the validation frames, raised for at most {fp_per_1000:g} expected false "
+        f"positive(s) per 1000 new pad-free frames: {allowed} of the false positives on the "
+        f"{n_pad_free} pad-free validation frames let through"
     )
 
 
