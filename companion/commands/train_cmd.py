@@ -89,7 +89,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--fp-per-1000",
         type=_non_negative,
         default=1.0,
-        help="false positives per 1000 pad-free validation frames the threshold allows",
+        help="expected false positives per 1000 new pad-free frames the threshold allows",
     )
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
