@@ -77,7 +77,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--hard-negatives",
         type=int,
         default=1600,
-        help="extra pad-free training frames showing only pad-like decals (rings, H's)",
+        help="extra pad-free training frames with only pad-like decals (rings, H's, discs)",
     )
     parser.add_argument(
         "--pad-free-val",
@@ -168,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         ("val", free_val, "val_free", val_dirs),
     )
     if args.rethreshold is not None:
-        jobs = jobs[3:]
+        jobs = tuple(job for job in jobs if job[0] == "val")
     for split, indices, name, dirs in jobs:
         if len(indices) == 0:
             continue

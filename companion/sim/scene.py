@@ -43,7 +43,8 @@ DESIGNS = ("octagon", "circle_h_sheet", "h_in_circle")
 
 _DIAMETER_M = {"octagon": 0.362, "circle_h_sheet": 0.25, "h_in_circle": 2.0}
 
-#: the distractor decals a frame may show
+#: the distractor decals a frame may show (the order is part of every rendered frame: the
+#: generator picks by index, so reordering it renders every stored frame differently)
 DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "text", "disc", "square_ring")
 #: the decals made of a pad's own parts (a ring, an H, a disc, a square outline): the ones a
 #: detector confuses with pads, for hard-negative frames

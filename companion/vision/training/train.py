@@ -178,11 +178,13 @@ def choose_threshold(
     positives per 1000 frames.
 
     The n pad-free validation frames (those with no true box) bound that rate: for frames
-    drawn alike, a new one's false positive scores above the k-th highest of the n with
-    probability k/(n+1). So the threshold goes above the k-th highest false-positive score,
-    k = floor(fp_per_1000 * (n+1) / 1000), at least 1 (then a bound of 1/(n+1) only: with fewer
-    than 999 frames, 1 per 1000 cannot be shown). Allowing `fp_per_1000 * n / 1000` false
-    positives on the validation frames instead would expect about one more per n on new ones.
+    drawn alike, a new one's highest false positive scores above the k-th highest of the n
+    with probability at most k/(n+1) (every box of those frames is pooled here, a little more
+    conservative than each frame's highest; NMS leaves about one box per object). So the
+    threshold goes above the k-th highest false-positive score, k = floor(fp_per_1000 *
+    (n+1) / 1000), at least 1 (then a bound of 1/(n+1) only: with fewer than 999 frames,
+    1 per 1000 cannot be shown). Allowing `fp_per_1000 * n / 1000` false positives on the
+    validation frames instead would expect about one more per n on new ones.
     On the card's 0.001 grid, at least 1e-4 above the score it excludes (the ONNX model's
     scores differ from torch's by less). Capped at 0.995: a model whose found pads score near
     1 may need more than 0.95."""
