@@ -84,7 +84,8 @@ class TrainConfig:
     ema_decay: float = 0.999
     time_limit_s: float | None = None
     fp_per_1000: float = 1.0
-    """False positives per 1000 pad-free validation frames the threshold allows."""
+    """Expected false positives per 1000 new pad-free frames the threshold allows (see
+    `choose_threshold`)."""
     init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
