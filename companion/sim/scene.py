@@ -48,7 +48,7 @@ _DIAMETER_M = {"octagon": 0.362, "circle_h_sheet": 0.25, "h_in_circle": 2.0}
 DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "text", "disc", "square_ring")
 #: the decals made of a pad's own parts (a ring, an H, a disc, a square outline): the ones a
 #: detector confuses with pads, for hard-negative frames
-CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "disc", "square_ring")
+CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "disc", "square_ring")
 
 
 class SceneError(RuntimeError):
@@ -736,14 +736,19 @@ def render_random_scene(
     pad_free: bool = False,
     design: str | None = None,
     decal_kinds: tuple[str, ...] = DECAL_KINDS,
+    decals_at_pad_scale: bool = False,
 ) -> RenderedScene:
     """A random frame of a pad (or, with `pad_free`, of pad-like distractors only).
 
     The camera defaults to `random_camera(rng)`; `design` to a random one of `DESIGNS`. About
     one frame in eight shows the pad partly out of the image (its box then clipped).
     Distractor decals are drawn from `decal_kinds` (`CONFUSING_DECAL_KINDS` for hard
-    negatives).
+    negatives). With `decals_at_pad_scale` (pad-free frames only) each decal is 0.6-1.4 times
+    the absent pad's diameter and the first lies where the pad would have been, so that the
+    distractors take the pixel sizes and places pads are seen at, up to filling the frame.
     """
+    if decals_at_pad_scale and not pad_free:
+        raise ValueError("decals_at_pad_scale is for pad-free frames")
     unknown = set(decal_kinds) - set(DECAL_KINDS)
     if not decal_kinds or unknown:
         raise ValueError(f"decal_kinds must be a non-empty subset of {DECAL_KINDS}")
@@ -795,10 +800,13 @@ def render_random_scene(
     kinds_placed: list[str] = []
     for _ in range(n_decals):
         dtex, dalpha, dsize, dkind = _decal_texture(rng, 256, decal_kinds)
+        if decals_at_pad_scale:
+            dsize = diameter * float(rng.uniform(0.6, 1.4))
         for _try in range(10):
             centre = rng.uniform(-3.0, 3.0, 2) * max(diameter, dsize)
             if pad_free:
-                if not placed and rng.random() < 0.5:
+                # (short-circuit: frames without decals_at_pad_scale draw as they always did)
+                if not placed and (decals_at_pad_scale or rng.random() < 0.5):
                     centre = rng.uniform(-0.3, 0.3, 2) * diameter  # one under the camera
                 # Apart: an H decal inside a ring decal would be a helipad in a frame
                 # labelled pad-free.

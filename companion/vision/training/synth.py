@@ -25,9 +25,12 @@ from companion.vision.training.splits import (
 
 def synthetic_scene(split: Split, index: int) -> RenderedScene:
     """Synthetic frame `index` of a split, exactly as the training run and benchmark see it."""
-    kinds = CONFUSING_DECAL_KINDS if synthetic_is_hard_negative(index) else DECAL_KINDS
+    hard = synthetic_is_hard_negative(index)
     return render_random_scene(
-        synthetic_rng(split, index), pad_free=synthetic_is_pad_free(index), decal_kinds=kinds
+        synthetic_rng(split, index),
+        pad_free=synthetic_is_pad_free(index),
+        decal_kinds=CONFUSING_DECAL_KINDS if hard else DECAL_KINDS,
+        decals_at_pad_scale=hard,
     )
 
 
