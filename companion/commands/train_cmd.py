@@ -77,7 +77,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--hard-negatives",
         type=int,
         default=1600,
-        help="extra pad-free training frames with only pad-like decals (rings, H's, discs)",
+        help="extra pad-free training frames with only pad-like decals (rings, H's, tags, discs) "
+        "at the sizes and places pads are seen at",
     )
     parser.add_argument(
         "--pad-free-val",

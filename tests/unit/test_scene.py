@@ -117,8 +117,33 @@ def test_hard_negative_frames_show_only_pad_like_decals() -> None:
         hard = synthetic_scene("train", HARD_NEGATIVE_FROM + i)
         assert hard.bbox is None and hard.distractor_kinds
         assert set(hard.distractor_kinds) <= set(CONFUSING_DECAL_KINDS)
+        d = hard.pad_diameter_m
+        assert all(0.6 * d <= s <= 1.4 * d for _, _, s in hard.distractors_m)
     # the pad-free series before it keeps every kind of decal
     kinds = {
         k for i in range(12) for k in synthetic_scene("val", PAD_FREE_FROM + i).distractor_kinds
     }
     assert kinds - set(CONFUSING_DECAL_KINDS)
+
+
+def test_decals_at_pad_scale_are_pad_sized_and_where_the_pad_would_be() -> None:
+    for seed in range(8):
+        rng = np.random.default_rng([7, seed])
+        scene = render_random_scene(
+            rng,
+            SMALL,
+            pad_free=True,
+            decal_kinds=CONFUSING_DECAL_KINDS,
+            decals_at_pad_scale=True,
+        )
+        d = scene.pad_diameter_m
+        assert scene.distractors_m
+        for _, _, size_m in scene.distractors_m:
+            assert 0.6 * d <= size_m <= 1.4 * d
+        north, east, _ = scene.distractors_m[0]
+        assert max(abs(north), abs(east)) <= 0.3 * d
+
+
+def test_decals_at_pad_scale_need_a_pad_free_frame() -> None:
+    with pytest.raises(ValueError, match="pad-free"):
+        render_random_scene(np.random.default_rng(0), SMALL, decals_at_pad_scale=True)

@@ -556,7 +556,8 @@ def describe_datasets(
             "companion.sim.scene.render_random_scene with numpy.random.default_rng([seed, index]), "
             f"seeds {SYNTH_SEEDS}; every {PAD_FREE_EVERY}th frame and every index >= "
             f"{PAD_FREE_FROM} pad-free, from {HARD_NEGATIVE_FROM} with only the pad-like decals "
-            f"{list(CONFUSING_DECAL_KINDS)} (hard negatives)"
+            f"{list(CONFUSING_DECAL_KINDS)}, each 0.6-1.4 times the absent pad's diameter and the "
+            "first where the pad would have been (hard negatives)"
         ),
         "held_out": "real test split, synthetic test seed, flight-2020-09-25 (never trained on)",
     }
