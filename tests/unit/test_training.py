@@ -310,6 +310,10 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert "map50_95" in json.loads(history[0])["val"]["synthetic_val"]
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     assert card["format"] == "companion-yolo/1"
+    assert card["datasets"]["train"]["synthetic_by_folder"] == {
+        "data": {"frames": 6, "pad_free": 1}
+    }
+    assert card["datasets"]["val"]["synthetic_pad_free"] == 1
     assert [o["name"] for o in card["outputs"]] == ["head_s8", "head_s4"]
     assert card["input"] == {
         "name": "images",

@@ -447,8 +447,8 @@ def train(
         training=training_out,
         code_commit=commit,
         datasets=describe_datasets(
-            train={"synthetic": len(train_samples), "real": len(real_train)},
-            val={"synthetic": len(val_synth), "real": len(real_val)},
+            train=_counts(train_samples, real_train),
+            val=_counts(val_synth, real_val),
             real_repeat=config.real_repeat,
             sources=sorted({s.source for s in train_samples + real_train}),
         ),
@@ -533,6 +533,21 @@ def rethreshold(
         summary["metrics"] = card["metrics"]
         summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return card
+
+
+def _counts(synthetic: Sequence[Sample], real: Sequence[Sample]) -> dict[str, Any]:
+    """Frame counts for the card: in all, pad-free, and by folder (its frames, pad-free ones)."""
+    by_folder: dict[str, list[int]] = {}
+    for s in synthetic:
+        n = by_folder.setdefault(s.source, [0, 0])
+        n[0] += 1
+        n[1] += len(s.boxes) == 0
+    return {
+        "synthetic": len(synthetic),
+        "synthetic_pad_free": sum(len(s.boxes) == 0 for s in synthetic),
+        "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
+        "real": len(real),
+    }
 
 
 def describe_datasets(
