@@ -77,8 +77,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--hard-negatives",
         type=int,
         default=1600,
-        help="extra pad-free training frames with only pad-like decals (rings, H's, tags, discs) "
-        "at the sizes and places pads are seen at",
+        help="extra pad-free training frames with only pad-like decals (H sheets, rings, H's on "
+        "squares, ArUco tags, discs, square outlines) at the sizes and places pads are seen at",
     )
     parser.add_argument(
         "--pad-free-val",
@@ -144,14 +144,24 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the summary as JSON."""
     try:
-        from companion.vision.training.loss import LossWeights
-        from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
-        from companion.vision.training.synth import render_split
-        from companion.vision.training.train import TrainConfig, rethreshold, train
+        import companion.vision.training.train  # noqa: F401  (torch: the [train] extra)
     except ImportError as exc:
         print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
+    try:
+        return _run(args)
+    except ValueError as exc:  # bad settings, no images, stale frames (StaleFramesError)
+        print(f"companion train: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from companion.vision.training.loss import LossWeights
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
+    from companion.vision.training.synth import render_split
+    from companion.vision.training.train import TrainConfig, rethreshold, train
+
     if args.evaluate_only is not None:
         card = held_out(args, args.evaluate_only)
         print(json.dumps(card["metrics"]["held_out"], indent=2))

@@ -46,8 +46,8 @@ _DIAMETER_M = {"octagon": 0.362, "circle_h_sheet": 0.25, "h_in_circle": 2.0}
 #: the distractor decals a frame may show (the order is part of every rendered frame: the
 #: generator picks by index, so reordering it renders every stored frame differently)
 DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "text", "disc", "square_ring")
-#: the decals made of a pad's own parts (a ring, an H, a disc, a square outline): the ones a
-#: detector confuses with pads, for hard-negative frames
+#: the decals a detector confuses with pads most (a pad's parts: an H, a ring, a disc, a
+#: square outline; and ArUco tags), for hard-negative frames
 CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "disc", "square_ring")
 
 
@@ -743,9 +743,10 @@ def render_random_scene(
     The camera defaults to `random_camera(rng)`; `design` to a random one of `DESIGNS`. About
     one frame in eight shows the pad partly out of the image (its box then clipped).
     Distractor decals are drawn from `decal_kinds` (`CONFUSING_DECAL_KINDS` for hard
-    negatives). With `decals_at_pad_scale` (pad-free frames only) each decal is 0.6-1.4 times
-    the absent pad's diameter and the first lies where the pad would have been, so that the
-    distractors take the pixel sizes and places pads are seen at, up to filling the frame.
+    negatives). With `decals_at_pad_scale` (pad-free frames only) each decal's extent (its
+    texture's side; rings and discs fill 0.9 of it) is 0.6-1.4 times the absent pad's
+    diameter and the first lies where the pad would have been, so that the distractors take
+    the pixel sizes and places pads are seen at, up to filling the frame.
     """
     if decals_at_pad_scale and not pad_free:
         raise ValueError("decals_at_pad_scale is for pad-free frames")

@@ -147,3 +147,37 @@ def test_decals_at_pad_scale_are_pad_sized_and_where_the_pad_would_be() -> None:
 def test_decals_at_pad_scale_need_a_pad_free_frame() -> None:
     with pytest.raises(ValueError, match="pad-free"):
         render_random_scene(np.random.default_rng(0), SMALL, decals_at_pad_scale=True)
+
+
+# Geometry of stored frames as first rendered (at 3a223a5, before hard negatives at the pad's
+# scale): a change in the generator's draws shows here before it silently re-renders every
+# frame on disk differently.
+_STORED = {
+    ("train", 1): (
+        1.7147173072811683,
+        (-4.623956745913597, -2.968378633953599, 0.8990477719662232),
+    ),
+    ("train", 8): (
+        1.8965287019327077,
+        (-0.39175323127609984, 0.025991033756750086, 0.1509097141996457),
+    ),
+    ("val", 1_000_003): (
+        0.3900562928175597,
+        (-0.022504486675158347, -0.004233751900243328, 1.3174699585954488),
+    ),
+}
+
+
+@pytest.mark.parametrize(("split", "index"), list(_STORED))
+def test_frames_render_as_they_were_stored(split: str, index: int) -> None:
+    from companion.vision.training.synth import synthetic_scene
+
+    scene = synthetic_scene(split, index)  # type: ignore[arg-type]
+    diameter, first_decal = _STORED[split, index]
+    assert scene.pad_diameter_m == pytest.approx(diameter, rel=1e-9)
+    assert scene.distractors_m[0] == pytest.approx(first_decal, rel=1e-9)
+
+
+def test_tags_are_among_the_hard_negatives() -> None:
+    # ArUco tags were among the pad-free frames' highest-scoring boxes
+    assert {"tag", "ring", "h_sheet"} <= set(CONFUSING_DECAL_KINDS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -314,6 +315,7 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
         "data": {"frames": 6, "pad_free": 1}
     }
     assert card["datasets"]["val"]["synthetic_pad_free"] == 1
+    assert card["datasets"]["val"]["folders"] == ["data"]
     assert [o["name"] for o in card["outputs"]] == ["head_s8", "head_s4"]
     assert card["input"] == {
         "name": "images",
@@ -351,6 +353,9 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     assert 0.05 <= again_card["operating_threshold"] <= 0.995
     assert "on the 1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
     assert again_card["datasets"]["val"]["synthetic_pad_free"] == 1
+    assert again_card["datasets"]["val"]["synthetic_by_folder"] == {
+        "data": {"frames": 6, "pad_free": 1}
+    }
     assert set(again_card["metrics"]["validation"]) == {"synthetic_val"}
     # the same from the command line, rendering nothing
     from companion.cli import main
@@ -415,3 +420,39 @@ def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:
     graph = onnx.load(str(path))
     assert max(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 17
     assert [o.name for o in graph.graph.output] == ["head_s32", "head_s16", "head_s8"]
+
+
+def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path) -> None:
+    from companion.vision.training.synth import StaleFramesError, render_split
+
+    out = tmp_path / "val"
+    assert sorted(render_split("val", [0, 1], out)) == [0, 1]
+    assert list(render_split("val", [0, 1, 2], out)) == [2]  # only the missing one
+    images = out / "images"
+    (images / "val_000000.jpg").write_bytes((images / "val_000001.jpg").read_bytes())
+    with pytest.raises(StaleFramesError, match="val_000000 differs"):
+        list(render_split("val", [0, 1, 2, 3], out))
+    assert not (out / "labels" / "val_000003.txt").exists()
+
+
+@pytest.mark.parametrize(
+    "bad", [{"epochs": 0}, {"batch": 0}, {"width": -32}, {"lr": 0.0}, {"time_limit_s": 0.0}]
+)
+def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:
+    from companion.vision.training.train import TrainConfig
+
+    with pytest.raises(ValueError, match="must be"):
+        TrainConfig(**bad)
+
+
+def test_train_command_refuses_bad_settings_with_status_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion.cli import main
+
+    args = ["train", "--epochs", "0", "--no-real", "--synthetic", "0", "--pad-free-train", "0"]
+    args += ["--hard-negatives", "0", "--synthetic-val", "0", "--pad-free-val", "0"]
+    args += ["--synth-dir", str(tmp_path / "synth"), "--out", str(tmp_path / "run")]
+    assert main(args) == 2
+    assert "epochs must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -40,7 +40,8 @@ SYNTH_SEEDS: dict[str, int] = {"train": 20260101, "val": 20260202, "test": 20260
 PAD_FREE_EVERY = 8
 PAD_FREE_FROM = 1_000_000
 #: frames from `HARD_NEGATIVE_FROM` on are pad-free too, with only the decals a detector
-#: confuses with pads (`scene.CONFUSING_DECAL_KINDS`: rings, H's, discs, square outlines)
+#: confuses with pads (`scene.CONFUSING_DECAL_KINDS`: H sheets, rings, H's on squares, ArUco
+#: tags, discs, square outlines), at the pad's scale (`render_random_scene(decals_at_pad_scale)`)
 HARD_NEGATIVE_FROM = 2_000_000
 
 #: the real labelled sources, relative to the data root (`../shared/data`)

@@ -44,31 +44,59 @@ def yolo_label(scene: RenderedScene) -> str:
     return f"0 {cx:.6f} {cy:.6f} {bw:.6f} {bh:.6f}\n"
 
 
+class StaleFramesError(ValueError):
+    """A folder holds synthetic frames that the current renderer no longer draws."""
+
+
+def _encoded(scene: RenderedScene) -> bytes:
+    ok, buf = cv2.imencode(".jpg", scene.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return bytes(buf)
+
+
 def _render_one(job: tuple[Split, int, str]) -> int:
     split, index, out = job
     scene = synthetic_scene(split, index)
     root = Path(out)
     name = f"{split}_{index:06d}"
-    cv2.imwrite(
-        str(root / "images" / f"{name}.jpg"), scene.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95]
-    )
+    (root / "images" / f"{name}.jpg").write_bytes(_encoded(scene))
     (root / "labels" / f"{name}.txt").write_text(yolo_label(scene))
     return index
+
+
+def _check_stored(split: Split, index: int, root: Path) -> None:
+    """Renders stored frame `index` again and refuses the folder if it differs: frames from an
+    older renderer would otherwise be trained on in silence."""
+    name = f"{split}_{index:06d}"
+    image, label = root / "images" / f"{name}.jpg", root / "labels" / f"{name}.txt"
+    scene = synthetic_scene(split, index)
+    if (
+        not image.is_file()
+        or image.read_bytes() != _encoded(scene)
+        or label.read_text() != yolo_label(scene)
+    ):
+        raise StaleFramesError(
+            f"{root} holds frames this renderer does not draw ({name} differs): "
+            "delete the folder to render it again"
+        )
 
 
 def render_split(
     split: Split, indices: Iterable[int], out_dir: Path | str, *, workers: int = 1
 ) -> Iterator[int]:
     """Renders frames `indices` of a split into `out_dir` (skipping those already there);
-    yields each index as it is done."""
+    yields each index as it is done. The first frame already there is rendered again and
+    compared: `StaleFramesError` if the renderer has changed since."""
     root = Path(out_dir)
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "labels").mkdir(parents=True, exist_ok=True)
-    jobs = [
-        (split, i, str(root))
-        for i in indices
-        if not (root / "labels" / f"{split}_{i:06d}.txt").exists()
-    ]
+    wanted = list(indices)
+    stored = [i for i in wanted if (root / "labels" / f"{split}_{i:06d}.txt").exists()]
+    if stored:
+        _check_stored(split, stored[0], root)
+    done = set(stored)
+    jobs = [(split, i, str(root)) for i in wanted if i not in done]
     if workers <= 1:
         for job in jobs:
             yield _render_one(job)

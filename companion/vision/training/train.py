@@ -93,6 +93,19 @@ class TrainConfig:
     augment: Augment = field(default_factory=Augment)
     loss: LossWeights = field(default_factory=LossWeights)
 
+    def __post_init__(self) -> None:
+        counts = {"epochs": self.epochs, "batch": self.batch, "threads": self.threads}
+        counts |= {"width": self.width, "height": self.height}
+        for name, value in counts.items():
+            if value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
+        if self.real_repeat < 0 or self.patience < 1:
+            raise ValueError("real_repeat must be >= 0 and patience >= 1")
+        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.fp_per_1000 >= 0):
+            raise ValueError("lr must be > 0, ema_decay in [0, 1), fp_per_1000 >= 0")
+        if self.time_limit_s is not None and self.time_limit_s <= 0:
+            raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
+
 
 @dataclass(slots=True)
 class EvalSet:
@@ -448,7 +461,7 @@ def train(
         code_commit=commit,
         datasets=describe_datasets(
             train=_counts(train_samples, real_train),
-            val=_counts(val_synth, real_val),
+            val=_counts(val_synth, real_val, config.val_dirs),
             real_repeat=config.real_repeat,
             sources=sorted({s.source for s in train_samples + real_train}),
         ),
@@ -500,9 +513,9 @@ def rethreshold(
     card: dict[str, Any] = json.loads(card_path.read_text())
     best = load_checkpoint(out / "best.pt")
     size = (best.width, best.height)
-    sets = [_eval_set("synthetic_val", _load_dirs(val_dirs, size), size)]
-    if data_root is not None:
-        sets.append(_eval_set("real_val", _real_samples(data_root, "val", size), size))
+    val_synth = _load_dirs(val_dirs, size)
+    real_val = _real_samples(data_root, "val", size) if data_root is not None else []
+    sets = [_eval_set("synthetic_val", val_synth, size), _eval_set("real_val", real_val, size)]
     sets = [s for s in sets if s.images]
     if not sets:
         raise ValueError("no validation images")
@@ -517,14 +530,7 @@ def rethreshold(
         "real_val": data_root is not None,
         "code_commit": git_commit(),
     }
-    card["datasets"]["val"] = {
-        "synthetic": sum(len(s.images) for s in sets if s.name == "synthetic_val"),
-        "synthetic_pad_free": sum(
-            len(t) == 0 for s in sets if s.name == "synthetic_val" for t in s.truths
-        ),
-        "real": sum(len(s.images) for s in sets if s.name == "real_val"),
-        "folders": [Path(d).name for d in val_dirs],
-    }
+    card["datasets"]["val"] = _counts(val_synth, real_val, val_dirs)
     write_card(card, card_path)
     summary_path = out / "summary.json"
     if summary_path.is_file():
@@ -535,8 +541,11 @@ def rethreshold(
     return card
 
 
-def _counts(synthetic: Sequence[Sample], real: Sequence[Sample]) -> dict[str, Any]:
-    """Frame counts for the card: in all, pad-free, and by folder (its frames, pad-free ones)."""
+def _counts(
+    synthetic: Sequence[Sample], real: Sequence[Sample], folders: Sequence[str] = ()
+) -> dict[str, Any]:
+    """Frame counts for the card: in all, pad-free, by folder (its frames, pad-free ones);
+    with `folders`, their names too."""
     by_folder: dict[str, list[int]] = {}
     for s in synthetic:
         n = by_folder.setdefault(s.source, [0, 0])
@@ -547,13 +556,14 @@ def _counts(synthetic: Sequence[Sample], real: Sequence[Sample]) -> dict[str, An
         "synthetic_pad_free": sum(len(s.boxes) == 0 for s in synthetic),
         "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
         "real": len(real),
+        **({"folders": [Path(d).name for d in folders]} if folders else {}),
     }
 
 
 def describe_datasets(
     *,
-    train: dict[str, int],
-    val: dict[str, int],
+    train: dict[str, Any],
+    val: dict[str, Any],
     real_repeat: int,
     sources: Sequence[str],
 ) -> dict[str, Any]:
