@@ -49,6 +49,9 @@ DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "text", "disc", "square_rin
 #: the decals a detector confuses with pads most (a pad's parts: an H, a ring, a disc, a
 #: square outline; and ArUco tags), for hard-negative frames
 CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "disc", "square_ring")
+#: with `render_random_scene(decals_at_pad_scale=True)`, each decal's extent over the absent
+#: pad's diameter is drawn uniformly from this range
+PAD_SCALE_DECAL_RANGE = (0.6, 1.4)
 
 
 class SceneError(RuntimeError):
@@ -802,7 +805,7 @@ def render_random_scene(
     for _ in range(n_decals):
         dtex, dalpha, dsize, dkind = _decal_texture(rng, 256, decal_kinds)
         if decals_at_pad_scale:
-            dsize = diameter * float(rng.uniform(0.6, 1.4))
+            dsize = diameter * float(rng.uniform(*PAD_SCALE_DECAL_RANGE))
         for _try in range(10):
             centre = rng.uniform(-3.0, 3.0, 2) * max(diameter, dsize)
             if pad_free:

@@ -26,7 +26,7 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
-from companion.sim.scene import CONFUSING_DECAL_KINDS
+from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
 from companion.vision.training.data import (
     Augment,
@@ -553,7 +553,7 @@ def _counts(
         n[1] += len(s.boxes) == 0
     return {
         "synthetic": len(synthetic),
-        "synthetic_pad_free": sum(len(s.boxes) == 0 for s in synthetic),
+        "synthetic_pad_free": sum(b for _, b in by_folder.values()),
         "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
         "real": len(real),
         **({"folders": [Path(d).name for d in folders]} if folders else {}),
@@ -581,8 +581,9 @@ def describe_datasets(
             "companion.sim.scene.render_random_scene with numpy.random.default_rng([seed, index]), "
             f"seeds {SYNTH_SEEDS}; every {PAD_FREE_EVERY}th frame and every index >= "
             f"{PAD_FREE_FROM} pad-free, from {HARD_NEGATIVE_FROM} with only the pad-like decals "
-            f"{list(CONFUSING_DECAL_KINDS)}, each 0.6-1.4 times the absent pad's diameter and the "
-            "first where the pad would have been (hard negatives)"
+            f"{list(CONFUSING_DECAL_KINDS)}, each {PAD_SCALE_DECAL_RANGE[0]:g}-"
+            f"{PAD_SCALE_DECAL_RANGE[1]:g} times the absent pad's diameter and the first where the "
+            "pad would have been (hard negatives)"
         ),
         "held_out": "real test split, synthetic test seed, flight-2020-09-25 (never trained on)",
     }
