@@ -351,7 +351,6 @@ class SimVehicle:
         self.timesync_converge_after = timesync_converge_after
         self.timesync_sequence = 0
         self._px4_offsets_us: deque[float] = deque(maxlen=50)
-        """COMMAND_LONGs to leave unanswered first (a lossy link), for tests of retries."""
         self._signing_key = signing_key
         self.codec = self._new_codec()
         table = ARDUPILOT_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PARAMS
@@ -366,6 +365,9 @@ class SimVehicle:
         self._task: asyncio.Task[None] | None = None
         self._last_sender: tuple[str, int] | None = None
         self._history: deque[TruthState] = deque(maxlen=400)
+        self.stamped_s: dict[int, deque[float]] = {}
+        """For each stream message id, the local-clock times of its last 400 sends: what a
+        companion's time mapping must recover from the message's time_boot_ms."""
         self._boot()
 
     # ---- lifecycle
@@ -549,6 +551,8 @@ class SimVehicle:
 
     def _send_stream(self, msg_id: int, now: float) -> None:
         t_ms = self._boot_ms(now)
+        if msg_id != dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR or self.rangefinder:
+            self.stamped_s.setdefault(msg_id, deque(maxlen=400)).append(now)
         m = self.model
         if msg_id == dialect.MAVLINK_MSG_ID_ATTITUDE:
             yaw, pitch, roll = m.reported_attitude().as_euler("ZYX")

@@ -109,8 +109,17 @@ async def test_samples_are_stamped_when_the_autopilot_measured_them(
         for t_local in (t_now - 0.5, t_now - 0.1, t_now):
             t_remote = vehicle.autopilot_time_s(t_local)
             assert abs(sync.to_local(t_remote) - t_local) < tolerance_s
+        # The newest sample is stamped when the vehicle sent it (time_boot_ms is whole
+        # milliseconds, so up to 1 ms early), not when it arrived: compared with the
+        # vehicle's own record, so a loaded machine delaying delivery cannot fail it.
         last = ap.attitude.last_s
-        assert last is not None and abs(last - time.monotonic()) < 0.1
+        assert last is not None and last <= time.monotonic()
+        attitude_ids = (
+            dialect.MAVLINK_MSG_ID_ATTITUDE,
+            dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+        )
+        sent_s = np.concatenate([list(vehicle.stamped_s.get(i, ())) for i in attitude_ids])
+        assert np.min(np.abs(sent_s - last)) < tolerance_s + 0.001
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
