@@ -104,6 +104,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="bf16: training's forward passes in bfloat16 autocast (about 2.4x faster a step "
+        "on CPUs with AVX512-BF16/AMX, slower without); the threshold is chosen in fp32",
+    )
+    parser.add_argument(
         "--iou-ratio",
         type=float,
         default=None,
@@ -215,6 +222,7 @@ def _run(args: argparse.Namespace) -> int:
         loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         init_from=None if args.init_from is None else str(args.init_from),
         warmup_epochs=args.warmup_epochs,
+        precision=args.precision,
         train_dirs=tuple(train_dirs),
         val_dirs=tuple(val_dirs),
         data_root=None if args.no_real else str(args.data_root),

@@ -368,10 +368,36 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
         "threshold_rule"
     ].startswith("F1-best on the validation frames, raised for at most 0 expected false")
     assert not (tmp_path / "synth").exists()
-    # a run can continue from a checkpoint, keeping its anchors
-    again = dataclasses.replace(config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"))
-    train(again, tmp_path / "run2", progress=False)
+    # a run can continue from a checkpoint, keeping its anchors; here in bfloat16 autocast
+    again = dataclasses.replace(
+        config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"), precision="bf16"
+    )
+    summary2 = train(again, tmp_path / "run2", progress=False)
     assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
+    assert summary2["training"]["config"]["precision"] == "bf16"
+    assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])
+
+
+def test_bf16_autocast_heads_are_close_to_float32() -> None:
+    # The bf16 training path runs the same network: its heads differ by bfloat16 rounding
+    # only (8 bits of mantissa), and come back as float32 for the loss.
+    from companion.vision.training.model import build_model
+    from companion.vision.training.train import _autocast
+
+    torch.manual_seed(0)
+    model = build_model("helipad-tiny-3l-m.cfg", width=96, height=64).eval()
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        ref = model(x)
+        with _autocast("bf16"):
+            low = model(x)
+        with _autocast("fp32"):
+            same = model(x)
+    assert all(h.dtype == torch.bfloat16 for h in low)
+    for a, b, c in zip(ref, low, same, strict=True):
+        assert torch.equal(a, c)
+        err = (a - b.float()).abs().max().item()
+        assert 0 < err < 0.05 * a.abs().max().item()
 
 
 def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Path) -> None:
@@ -436,7 +462,15 @@ def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path)
 
 
 @pytest.mark.parametrize(
-    "bad", [{"epochs": 0}, {"batch": 0}, {"width": -32}, {"lr": 0.0}, {"time_limit_s": 0.0}]
+    "bad",
+    [
+        {"epochs": 0},
+        {"batch": 0},
+        {"width": -32},
+        {"lr": 0.0},
+        {"time_limit_s": 0.0},
+        {"precision": "fp16"},
+    ],
 )
 def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:
     from companion.vision.training.train import TrainConfig

@@ -61,6 +61,8 @@ from companion.vision.training.splits import (
 
 log = logging.getLogger(__name__)
 
+PRECISIONS = ("fp32", "bf16")
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -86,6 +88,11 @@ class TrainConfig:
     fp_per_1000: float = 1.0
     """Expected false positives per 1000 new pad-free frames the threshold allows (see
     `choose_threshold`)."""
+    precision: str = "fp32"
+    """"fp32", or "bf16": the forward passes of training and of the per-epoch validation
+    under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
+    and metrics are float32, as the exported model runs). About 2.4 times faster a step
+    where the CPU has bfloat16 units (AVX512-BF16 / AMX), slower where it has not."""
     init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
@@ -105,6 +112,8 @@ class TrainConfig:
             raise ValueError("lr must be > 0, ema_decay in [0, 1), fp_per_1000 >= 0")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass(slots=True)
@@ -156,7 +165,7 @@ def predict(
     with torch.no_grad():
         for i in range(0, len(images), batch):
             x = torch.from_numpy(np.stack([to_chw_rgb(im) for im in images[i : i + batch]]))
-            heads = [h.numpy() for h in model(x)]
+            heads = [h.float().numpy() for h in model(x)]
             for j in range(x.shape[0]):
                 dets = decode_heads(
                     [h[j] for h in heads],
@@ -222,6 +231,10 @@ def choose_threshold(
     return round(min(0.995, best_t), 3)
 
 
+def _autocast(precision: str) -> torch.autocast:
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
     if step < warmup:
         return (step + 1) / warmup
@@ -263,6 +276,8 @@ def train(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
+    if config.precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        log.warning("this CPU has no bfloat16 units: precision bf16 will be slower than fp32")
 
     # ---- data
     train_samples = _load_dirs(config.train_dirs, size)
@@ -375,7 +390,9 @@ def train(
                 g["lr"] = config.lr * _lr_factor(
                     sched_step, total_steps, warmup, config.final_lr_ratio
                 )
-            loss, parts = criterion(model(x), t)
+            with _autocast(config.precision):
+                heads = model(x)
+            loss, parts = criterion([h.float() for h in heads], t)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -390,7 +407,8 @@ def train(
                 refresh=False,
             )
         bar.close()
-        metrics = evaluate(ema.model, sets)
+        with _autocast(config.precision):
+            metrics = evaluate(ema.model, sets)
         fit = float(np.mean([0.1 * m["map50"] + 0.9 * m["map50_95"] for m in metrics.values()]))
         record = {
             "epoch": epoch + 1,
