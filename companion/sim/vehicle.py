@@ -348,6 +348,7 @@ class SimVehicle:
         self.refuse_intervals = refuse_intervals
         self.reboot_s = reboot_s
         self.ignore_commands = ignore_commands
+        """COMMAND_LONGs to leave unanswered first (a lossy link), for tests of retries."""
         self.timesync_converge_after = timesync_converge_after
         self.timesync_sequence = 0
         self._px4_offsets_us: deque[float] = deque(maxlen=50)
@@ -366,8 +367,9 @@ class SimVehicle:
         self._last_sender: tuple[str, int] | None = None
         self._history: deque[TruthState] = deque(maxlen=400)
         self.stamped_s: dict[int, deque[float]] = {}
-        """For each stream message id, the local-clock times of its last 400 sends: what a
-        companion's time mapping must recover from the message's time_boot_ms."""
+        """For each stream message id, the local-clock times at which its last 400 messages
+        that went out were stamped: what a companion's time mapping must recover from the
+        message's time_boot_ms."""
         self._boot()
 
     # ---- lifecycle
@@ -483,13 +485,16 @@ class SimVehicle:
 
     # ---- sending
 
-    def send(self, msg: Message) -> None:
+    def send(self, msg: Message) -> bool:
+        """Sends `msg` to the peer; False where nothing went out (stopped, silent, rebooting,
+        or no peer heard from yet)."""
         if self._transport is None or self.silent or self._rebooting_until is not None:
-            return
+            return False
         target = self.peer or self._last_sender
         if target is None:
-            return
+            return False
         self._transport.sendto(self.codec.encode(msg), target)
+        return True
 
     def send_raw(self, data: bytes) -> None:
         """Sends bytes as they are (tests: garbage, floods)."""
@@ -551,40 +556,37 @@ class SimVehicle:
 
     def _send_stream(self, msg_id: int, now: float) -> None:
         t_ms = self._boot_ms(now)
-        if msg_id != dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR or self.rangefinder:
-            self.stamped_s.setdefault(msg_id, deque(maxlen=400)).append(now)
         m = self.model
+        msg: Message | None = None
         if msg_id == dialect.MAVLINK_MSG_ID_ATTITUDE:
             yaw, pitch, roll = m.reported_attitude().as_euler("ZYX")
             r = m.rates_rad_s
-            self.send(dialect.MAVLink_attitude_message(t_ms, roll, pitch, yaw, r[0], r[1], r[2]))
+            msg = dialect.MAVLink_attitude_message(t_ms, roll, pitch, yaw, r[0], r[1], r[2])
         elif msg_id == dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             q = m.reported_attitude().as_quat(canonical=True, scalar_first=True)
             r = m.rates_rad_s
-            self.send(
-                dialect.MAVLink_attitude_quaternion_message(
-                    t_ms, q[0], q[1], q[2], q[3], r[0], r[1], r[2], [0.0, 0.0, 0.0, 0.0]
-                )
+            msg = dialect.MAVLink_attitude_quaternion_message(
+                t_ms, q[0], q[1], q[2], q[3], r[0], r[1], r[2], [0.0, 0.0, 0.0, 0.0]
             )
         elif msg_id == dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p = m.reported_position()
             v = m.v
-            self.send(dialect.MAVLink_local_position_ned_message(t_ms, *p, *v))
+            msg = dialect.MAVLink_local_position_ned_message(t_ms, *p, *v)
         elif msg_id == dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR and self.rangefinder:
             tilt = m.body_to_ned.apply([0.0, 0.0, 1.0])[2]
             rng_cm = int(max(0.0, -m.p[2]) / max(tilt, 0.1) * 100)
-            self.send(
-                dialect.MAVLink_distance_sensor_message(
-                    t_ms,
-                    20,
-                    4000,
-                    rng_cm,
-                    dialect.MAV_DISTANCE_SENSOR_LASER,
-                    0,
-                    dialect.MAV_SENSOR_ROTATION_PITCH_270,
-                    0,
-                )
+            msg = dialect.MAVLink_distance_sensor_message(
+                t_ms,
+                20,
+                4000,
+                rng_cm,
+                dialect.MAV_DISTANCE_SENSOR_LASER,
+                0,
+                dialect.MAV_SENSOR_ROTATION_PITCH_270,
+                0,
             )
+        if msg is not None and self.send(msg):
+            self.stamped_s.setdefault(msg_id, deque(maxlen=400)).append(now)
 
     def _step_model(self, now: float) -> None:
         dt = now - self._t_last_step

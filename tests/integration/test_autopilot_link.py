@@ -113,13 +113,12 @@ async def test_samples_are_stamped_when_the_autopilot_measured_them(
         # milliseconds, so up to 1 ms early), not when it arrived: compared with the
         # vehicle's own record, so a loaded machine delaying delivery cannot fail it.
         last = ap.attitude.last_s
-        assert last is not None and last <= time.monotonic()
-        attitude_ids = (
-            dialect.MAVLINK_MSG_ID_ATTITUDE,
-            dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-        )
-        sent_s = np.concatenate([list(vehicle.stamped_s.get(i, ())) for i in attitude_ids])
-        assert np.min(np.abs(sent_s - last)) < tolerance_s + 0.001
+        # Only the quaternions (the stream the link asked for; ArduPilot's default ATTITUDE
+        # is ignored once they come), and only the last 0.3 s of them.
+        assert last is not None and last <= time.monotonic() + tolerance_s
+        sent_s = np.array(vehicle.stamped_s[dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION])
+        recent_s = sent_s[sent_s > sent_s[-1] - 0.3]
+        assert np.min(np.abs(recent_s - last)) < tolerance_s + 0.001
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)

@@ -286,7 +286,7 @@ def _yolo_folder(root: Path, n: int) -> Path:
     return root
 
 
-def test_smoke_training_run_and_export(tmp_path: Path) -> None:
+def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
     from companion.vision.training.train import TrainConfig, load_checkpoint, train
 
@@ -372,7 +372,20 @@ def test_smoke_training_run_and_export(tmp_path: Path) -> None:
     again = dataclasses.replace(
         config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"), precision="bf16"
     )
+    from companion.vision.training.model import Darknet
+
+    calls: list[tuple[bool, bool]] = []  # (training mode, under bfloat16 autocast)
+    forward = Darknet.forward
+
+    def recording(self: Darknet, x: torch.Tensor) -> list[torch.Tensor]:
+        calls.append((self.training, torch.is_autocast_enabled("cpu")))
+        return forward(self, x)
+
+    monkeypatch.setattr(Darknet, "forward", recording)
     summary2 = train(again, tmp_path / "run2", progress=False)
+    monkeypatch.undo()
+    # training steps and the epoch's validation in autocast, the final threshold not
+    assert calls[0] == (True, True) and (False, True) in calls and calls[-1] == (False, False)
     assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
     assert summary2["training"]["config"]["precision"] == "bf16"
     assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])

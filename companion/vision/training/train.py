@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -88,7 +88,7 @@ class TrainConfig:
     fp_per_1000: float = 1.0
     """Expected false positives per 1000 new pad-free frames the threshold allows (see
     `choose_threshold`)."""
-    precision: str = "fp32"
+    precision: Literal["fp32", "bf16"] = "fp32"
     """"fp32", or "bf16": the forward passes of training and of the per-epoch validation
     under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
     and metrics are float32, as the exported model runs). About 2.4 times faster a step
@@ -231,6 +231,12 @@ def choose_threshold(
     return round(min(0.995, best_t), 3)
 
 
+def _has_bf16_units() -> bool:
+    # AVX512-BF16 (Cooper Lake, Zen 4 on) or AMX (Sapphire Rapids on): without them oneDNN
+    # converts to and from float32 around every bfloat16 kernel.
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 def _autocast(precision: str) -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
@@ -276,7 +282,7 @@ def train(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
-    if config.precision == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+    if config.precision == "bf16" and not _has_bf16_units():
         log.warning("this CPU has no bfloat16 units: precision bf16 will be slower than fp32")
 
     # ---- data
