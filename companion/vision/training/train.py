@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -61,7 +61,8 @@ from companion.vision.training.splits import (
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "bf16")
+Precision = Literal["fp32", "bf16"]
+PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -88,7 +89,7 @@ class TrainConfig:
     fp_per_1000: float = 1.0
     """Expected false positives per 1000 new pad-free frames the threshold allows (see
     `choose_threshold`)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: Precision = "fp32"
     """"fp32", or "bf16": the forward passes of training and of the per-epoch validation
     under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
     and metrics are float32, as the exported model runs). About 2.4 times faster a step
