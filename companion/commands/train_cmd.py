@@ -104,6 +104,14 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument(
+        "--epoch-pad-free-val",
+        type=int,
+        default=None,
+        metavar="N",
+        help="score only the first N pad-free validation frames each epoch (all of them for "
+        "the final threshold and metrics; default: all each epoch)",
+    )
+    parser.add_argument(
         "--precision",
         choices=("fp32", "bf16"),
         default="fp32",
@@ -223,6 +231,7 @@ def _run(args: argparse.Namespace) -> int:
         init_from=None if args.init_from is None else str(args.init_from),
         warmup_epochs=args.warmup_epochs,
         precision=args.precision,
+        epoch_pad_free_val=args.epoch_pad_free_val,
         train_dirs=tuple(train_dirs),
         val_dirs=tuple(val_dirs),
         data_root=None if args.no_real else str(args.data_root),

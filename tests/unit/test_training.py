@@ -370,7 +370,11 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert not (tmp_path / "synth").exists()
     # a run can continue from a checkpoint, keeping its anchors; here in bfloat16 autocast
     again = dataclasses.replace(
-        config, epochs=1, init_from=str(tmp_path / "run" / "best.pt"), precision="bf16"
+        config,
+        epochs=1,
+        init_from=str(tmp_path / "run" / "best.pt"),
+        precision="bf16",
+        epoch_pad_free_val=0,
     )
     from companion.vision.training.model import Darknet
 
@@ -388,7 +392,25 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert calls[0] == (True, True) and (False, True) in calls and calls[-1] == (False, False)
     assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
     assert summary2["training"]["config"]["precision"] == "bf16"
+    # the epoch scored the 5 frames with a pad only, the threshold all 6
+    record = json.loads((tmp_path / "run2" / "history.jsonl").read_text())
+    assert record["val_frames"] == {"synthetic_val": 5}
+    assert "on the 1 pad-free validation frames" in summary2["metrics"]["threshold_rule"]
     assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])
+
+
+def test_per_epoch_validation_keeps_the_first_pad_free_frames_and_every_pad() -> None:
+    from companion.vision.training.train import EvalSet, with_pad_free
+
+    pad, free = np.array([[1.0, 1.0, 5.0, 5.0]]), np.zeros((0, 4))
+    truths = [free, pad, free, free, pad, free]
+    images = [np.full((2, 2, 3), i, np.uint8) for i in range(6)]
+    s = EvalSet("v", images, truths)
+    assert with_pad_free(s, None) is s
+    two = with_pad_free(s, 2)
+    assert [int(im[0, 0, 0]) for im in two.images] == [0, 1, 2, 4]
+    assert [len(t) for t in two.truths] == [0, 1, 0, 1]
+    assert [int(im[0, 0, 0]) for im in with_pad_free(s, 0).images] == [1, 4]
 
 
 def test_bf16_autocast_heads_are_close_to_float32() -> None:
@@ -483,6 +505,7 @@ def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path)
         {"lr": 0.0},
         {"time_limit_s": 0.0},
         {"precision": "fp16"},
+        {"epoch_pad_free_val": -1},
     ],
 )
 def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:

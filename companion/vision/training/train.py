@@ -94,6 +94,10 @@ class TrainConfig:
     under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
     and metrics are float32, as the exported model runs). About 2.4 times faster a step
     where the CPU has bfloat16 units (AVX512-BF16 / AMX), slower where it has not."""
+    epoch_pad_free_val: int | None = None
+    """How many of the pad-free validation frames (the first ones) the per-epoch validation
+    scores; None: all. The final threshold and metrics always use all of them. Pad-free
+    frames are most of the validation time (3000 of 3458 frames in the shipped recipe)."""
     init_from: str | None = None
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
@@ -113,6 +117,8 @@ class TrainConfig:
             raise ValueError("lr must be > 0, ema_decay in [0, 1), fp_per_1000 >= 0")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
+        if self.epoch_pad_free_val is not None and self.epoch_pad_free_val < 0:
+            raise ValueError(f"epoch_pad_free_val must be >= 0, got {self.epoch_pad_free_val}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -177,6 +183,20 @@ def predict(
                 )
                 out.append(nms(dets, 0.45) if len(dets) else dets)
     return out
+
+
+def with_pad_free(s: EvalSet, n: int | None) -> EvalSet:
+    """`s` with only its first `n` pad-free frames (every frame with a pad kept); None: all."""
+    if n is None:
+        return s
+    keep, free = [], 0
+    for i, t in enumerate(s.truths):
+        if len(t) == 0:
+            free += 1
+            if free > n:
+                continue
+        keep.append(i)
+    return EvalSet(s.name, [s.images[i] for i in keep], [s.truths[i] for i in keep])
 
 
 def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, float]]:
@@ -315,6 +335,7 @@ def train(
     ]
     if not sets:
         sets = [_eval_set("train_subset", samples[: min(64, len(samples))], size)]
+    epoch_sets = [with_pad_free(s, config.epoch_pad_free_val) for s in sets]
 
     # ---- model and anchors
     cfg_name, cfg_text = read_cfg(config.cfg)
@@ -415,13 +436,14 @@ def train(
             )
         bar.close()
         with _autocast(config.precision):
-            metrics = evaluate(ema.model, sets)
+            metrics = evaluate(ema.model, epoch_sets)
         fit = float(np.mean([0.1 * m["map50"] + 0.9 * m["map50_95"] for m in metrics.values()]))
         record = {
             "epoch": epoch + 1,
             "seconds": round(time.monotonic() - t_start, 1),
             "loss": {"box": float(running[0]), "obj": float(running[1]), "cls": float(running[2])},
             "val": metrics,
+            "val_frames": {e.name: len(e.images) for e in epoch_sets},
             "fitness": fit,
         }
         with history.open("a") as f:
