@@ -258,7 +258,7 @@ def _has_bf16_units() -> bool:
     return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
-def _autocast(precision: str) -> torch.autocast:
+def _autocast(precision: Precision) -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
@@ -294,8 +294,6 @@ def train(
 ) -> dict[str, Any]:
     """Runs training; writes `best.pt`, `last.pt`, `history.jsonl`, `model.onnx`, `model.json`
     into `run_dir`. Returns the summary (also the card's `metrics` and `training`)."""
-    if not config.fp_per_1000 >= 0.0:
-        raise ValueError(f"fp_per_1000 must be >= 0, got {config.fp_per_1000}")
     t_start = time.monotonic()
     commit = git_commit()
     out = Path(run_dir)
