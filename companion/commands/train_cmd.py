@@ -129,10 +129,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--rethreshold",
         type=Path,
         default=None,
-        metavar="RUN",
+        metavar="RUN_OR_ONNX",
         help=(
-            "train nothing: choose a finished run's threshold again on the validation data "
-            "(rewrites its model.json and summary.json; --export copies the result)"
+            "train nothing: choose the threshold again on the validation data, of a finished "
+            "run (its best.pt, in torch; rewrites its model.json and summary.json; --export "
+            "copies the result) or of an exported MODEL.onnx and its card, scored by the "
+            "runtime without torch (rewrites the card; with --export, the copy's only)"
         ),
     )
     parser.add_argument(
@@ -156,26 +158,32 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.set_defaults(run=run)
 
 
+def _onnx_rethreshold(args: argparse.Namespace) -> bool:
+    return args.rethreshold is not None and args.rethreshold.suffix.lower() == ".onnx"
+
+
 def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the summary as JSON."""
-    try:
-        import companion.vision.training.train  # noqa: F401  (torch: the [train] extra)
-    except ImportError as exc:
-        print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
-        return 2
+    if args.evaluate_only is None and not _onnx_rethreshold(args):
+        try:
+            import companion.vision.training.train  # noqa: F401  (torch: the [train] extra)
+        except ImportError as exc:
+            print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
+            return 2
+    from companion.vision.detector import DetectorError
+
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
     try:
         return _run(args)
-    except ValueError as exc:  # bad settings, no images, stale frames (StaleFramesError)
+    except (ValueError, DetectorError) as exc:
+        # bad settings, no images, stale frames (StaleFramesError), a model or card unusable
         print(f"companion train: {exc}", file=sys.stderr)
         return 2
 
 
 def _run(args: argparse.Namespace) -> int:
-    from companion.vision.training.loss import LossWeights
     from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
     from companion.vision.training.synth import render_split
-    from companion.vision.training.train import TrainConfig, rethreshold, train
 
     if args.evaluate_only is not None:
         card = held_out(args, args.evaluate_only)
@@ -195,6 +203,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     if args.rethreshold is not None:
         jobs = tuple(job for job in jobs if job[0] == "val")
+        if not args.rethreshold.exists():
+            raise ValueError(f"{args.rethreshold}: no such run or model")
     for split, indices, name, dirs in jobs:
         if len(indices) == 0:
             continue
@@ -202,6 +212,24 @@ def _run(args: argparse.Namespace) -> int:
         for _ in render_split(split, indices, folder, workers=args.workers):
             pass
         dirs.append(str(folder))
+    if _onnx_rethreshold(args):
+        from companion.vision.training.evaluate import rethreshold_model
+
+        model = args.rethreshold
+        if args.export is not None:
+            _export(model, args.export)
+            model = args.export
+        card = rethreshold_model(
+            model,
+            val_dirs=val_dirs,
+            data_root=None if args.no_real else args.data_root,
+            fp_per_1000=args.fp_per_1000,
+        )
+        print(json.dumps({"operating_threshold": card["operating_threshold"]}))
+        return 0
+    from companion.vision.training.loss import LossWeights
+    from companion.vision.training.train import TrainConfig, rethreshold, train
+
     if args.rethreshold is not None:
         card = rethreshold(
             args.rethreshold,
@@ -210,7 +238,7 @@ def _run(args: argparse.Namespace) -> int:
             fp_per_1000=args.fp_per_1000,
         )
         if args.export is not None:
-            _export(args.rethreshold, args.export)
+            _export(args.rethreshold / "model.onnx", args.export)
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0
     width, height = args.size
@@ -240,22 +268,23 @@ def _run(args: argparse.Namespace) -> int:
     if args.held_out:
         summary["held_out"] = held_out(args, args.out / "model.onnx")["metrics"]["held_out"]
     if args.export is not None:
-        _export(args.out, args.export)
+        _export(args.out / "model.onnx", args.export)
     print(json.dumps(summary, indent=2))
     return 0
 
 
-def _export(run_dir: Path, onnx_path: Path) -> None:
+def _export(model: Path, onnx_path: Path) -> None:
+    """Copies a model and its card (the .json beside it) to `onnx_path`."""
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run_dir / "model.onnx", onnx_path)
-    shutil.copyfile(run_dir / "model.json", onnx_path.with_suffix(".json"))
+    shutil.copyfile(model, onnx_path)
+    shutil.copyfile(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
 
 
 def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
     """Renders the synthetic test sets if missing, scores the model, writes the figures into
     its card (`metrics.held_out`); returns the card."""
-    from companion.vision.training.evaluate import evaluate_held_out, load_card
-    from companion.vision.training.export import write_card
+    from companion.vision.training.card import load_card, write_card
+    from companion.vision.training.evaluate import evaluate_held_out
     from companion.vision.training.splits import PAD_FREE_FROM
     from companion.vision.training.synth import render_split
 

@@ -208,7 +208,7 @@ def test_validation_metrics_are_the_benchmarks() -> None:
 
 
 def test_threshold_keeps_false_positives_within_the_allowance() -> None:
-    from companion.vision.training.train import choose_threshold
+    from companion.vision.training.threshold import choose_threshold
 
     pad = np.array([[0, 0, 10, 10.0]])
     hit = np.array([[0, 0, 10, 10, 0.3], [30, 30, 40, 40, 0.2]])
@@ -231,7 +231,7 @@ def test_threshold_keeps_false_positives_within_the_allowance() -> None:
 
 
 def test_false_positives_allowed_follows_the_order_statistic() -> None:
-    from companion.vision.training.train import false_positives_allowed, threshold_rule
+    from companion.vision.training.threshold import false_positives_allowed, threshold_rule
 
     cases = {0: 0, 50: 0, 999: 0, 1050: 0, 1998: 0, 1999: 1, 2998: 1, 2999: 2}
     assert {n: false_positives_allowed(1.0, n) for n in cases} == cases
@@ -438,7 +438,8 @@ def test_bf16_autocast_heads_are_close_to_float32() -> None:
 def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime")
     from companion.vision.detector import HelipadDetector
-    from companion.vision.training.export import export_onnx, model_card, write_card
+    from companion.vision.training.card import write_card
+    from companion.vision.training.export import export_onnx, model_card
     from companion.vision.training.metrics import decode_heads
 
     torch.manual_seed(3)

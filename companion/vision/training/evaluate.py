@@ -8,7 +8,6 @@ reported as the share of frames with a detection at the operating threshold).
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,9 +18,11 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector
-from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.card import git_commit, load_card, write_card
+from companion.vision.training.data import dataset_pairs, frame_counts, read_yolo_labels
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
+from companion.vision.training.threshold import choose_threshold, threshold_rule
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -39,16 +40,23 @@ def _imread(path: Path) -> npt.NDArray[np.uint8]:
     return np.asarray(img, np.uint8)
 
 
-def _score(
-    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]], threshold: float
-) -> dict[str, Any]:
+def _run(
+    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]]
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """The model's detections and the true boxes, per image, in the image's pixels."""
     dets, truths = [], []
     for image, label in pairs:
         img = _imread(image)
         h, w = img.shape[:2]
         truths.append(read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4)))
         dets.append(_detections(model, img))
-    out: dict[str, Any] = {"images": len(pairs)}
+    return dets, truths
+
+
+def _summarise(
+    dets: Sequence[FloatArray], truths: Sequence[FloatArray], threshold: float
+) -> dict[str, Any]:
+    out: dict[str, Any] = {"images": len(dets)}
     if any(len(t) for t in truths):
         out.update(detection_metrics(dets, truths))
     recall, fp, free = recall_and_false_positives(dets, truths, threshold)
@@ -58,6 +66,12 @@ def _score(
         out["pad_free_images"] = free
         out["false_positives_at_threshold"] = fp
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
+
+
+def _score(
+    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]], threshold: float
+) -> dict[str, Any]:
+    return _summarise(*_run(model, pairs), threshold)
 
 
 def evaluate_held_out(
@@ -111,7 +125,52 @@ def _latency(onnx_path: Path | str, threshold: float, n: int = 100) -> float:
     return (time.perf_counter() - t) / n * 1000.0
 
 
-def load_card(path: Path | str) -> dict[str, Any]:
-    """Reads a model card."""
-    card: dict[str, Any] = json.loads(Path(path).read_text())
+def rethreshold_model(
+    onnx_path: Path | str,
+    *,
+    val_dirs: Sequence[Path | str],
+    data_root: Path | str | None,
+    fp_per_1000: float = 1.0,
+) -> dict[str, Any]:
+    """Chooses an exported model's operating threshold again with the runtime itself (no
+    torch, no checkpoint: a shipped model will do), by `choose_threshold` on its detections in
+    the YOLO folders `val_dirs` (an image without a label file is pad-free, so a folder of
+    footage of your own site without the pad is enough) and in the real validation split under
+    `data_root`. Rewrites the card beside the model: the threshold, the validation figures
+    (the runtime's, at the new threshold), the rule and its data; the held-out figures, taken
+    at the old threshold, are dropped. Returns the card."""
+    card_path = Path(onnx_path).with_suffix(".json")
+    card = load_card(card_path)
+    model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
+    runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
+    frames: list[tuple[str, bool]] = []
+    for d in val_dirs:
+        dets, truths = _run(model, dataset_pairs(d))
+        runs[f"val/{Path(d).name}"] = (dets, truths)
+        frames += [(Path(d).name, len(t) == 0) for t in truths]
+    real = real_images(data_root, "val") if data_root is not None else []
+    if real:
+        runs["real_val"] = _run(model, [(i.image, i.label) for i in real])
+    all_dets = [d for dets, _ in runs.values() for d in dets]
+    all_truths = [t for _, truths in runs.values() for t in truths]
+    if not all_dets:
+        raise ValueError("no validation images")
+    threshold = choose_threshold(all_dets, all_truths, fp_per_1000=fp_per_1000)
+    n_free = sum(len(t) == 0 for t in all_truths)
+    previous = card.get("operating_threshold")
+    card["operating_threshold"] = threshold
+    metrics = card.setdefault("metrics", {})
+    metrics["validation"] = {k: _summarise(*v, threshold) for k, v in runs.items()}
+    metrics.pop("held_out", None)
+    metrics["threshold_rule"] = threshold_rule(fp_per_1000, n_free)
+    metrics["rethreshold"] = {
+        "fp_per_1000": fp_per_1000,
+        "previous_threshold": previous,
+        "val_dirs": [str(d) for d in val_dirs],
+        "real_val": bool(real),
+        "scored_by": "onnxruntime (HelipadDetector)",
+        "code_commit": git_commit(),
+    }
+    card.setdefault("datasets", {})["val"] = frame_counts(frames, len(real), val_dirs)
+    write_card(card, card_path)
     return card

@@ -12,8 +12,6 @@ score = sigmoid(obj) * sigmoid(cls).
 
 from __future__ import annotations
 
-import json
-import subprocess
 import tempfile
 import warnings
 from pathlib import Path
@@ -21,6 +19,7 @@ from typing import Any
 
 import torch
 
+from companion.vision.training.card import git_commit, write_card
 from companion.vision.training.model import Darknet, build_model
 
 OPSET = 17
@@ -86,25 +85,6 @@ def _simplify(path: Path) -> bool:
     return True
 
 
-def git_commit(repo: Path | None = None) -> str:
-    """The checked-out commit (with `+dirty` when the work tree differs), or "unknown"."""
-    cwd = repo or Path(__file__).resolve().parents[3]
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "companion/vision", "companion/sim"],
-            cwd=cwd,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return sha + ("+dirty" if dirty else "")
-
-
 def model_card(
     model: Darknet,
     *,
@@ -146,13 +126,6 @@ def model_card(
         "training": training or {},
         "code_commit": code_commit or git_commit(),
     }
-
-
-def write_card(card: dict[str, Any], path: Path | str) -> Path:
-    """Writes a model card as indented JSON."""
-    out = Path(path)
-    out.write_text(json.dumps(card, indent=2) + "\n")
-    return out
 
 
 def tiny_test_model(directory: Path | str | None = None) -> tuple[Path, Path]:

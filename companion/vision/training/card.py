@@ -1,0 +1,40 @@
+"""Model cards on disk (JSON beside the ONNX model) and the code commit they record; no torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+
+def git_commit(repo: Path | None = None) -> str:
+    """The checked-out commit (with `+dirty` when the work tree differs), or "unknown"."""
+    cwd = repo or Path(__file__).resolve().parents[3]
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "companion/vision", "companion/sim"],
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+dirty" if dirty else "")
+
+
+def load_card(path: Path | str) -> dict[str, Any]:
+    """Reads a model card."""
+    card: dict[str, Any] = json.loads(Path(path).read_text())
+    return card
+
+
+def write_card(card: dict[str, Any], path: Path | str) -> Path:
+    """Writes a model card as indented JSON."""
+    out = Path(path)
+    out.write_text(json.dumps(card, indent=2) + "\n")
+    return out

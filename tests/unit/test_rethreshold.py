@@ -1,0 +1,104 @@
+"""Choosing an exported model's operating threshold again with the runtime (no torch): on a
+model whose heads are constant, so that every frame's detections are known."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.vision.detector import HelipadDetector
+from tests.unit.detector_helpers import empty_heads, place, write_constant_model
+
+# For a 128x96 frame (letterboxed into the 64x64 input at scale 0.5, 8 px of padding above)
+# the model finds the same two boxes in every frame: this one, scoring 0.95**2 ...
+PAD_BOX = (60.0, 22.0, 100.0, 42.0)
+PAD_SCORE = 0.95**2
+# ... and a small one scoring 0.3.
+
+
+@pytest.fixture()
+def model(tmp_path: Path) -> Path:
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    heads = empty_heads()
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    place(heads, "head_s8", 0, 1, 1, (12.0, 12.0, 6.0, 5.0), math.sqrt(0.3))
+    (tmp_path / "model").mkdir()
+    return write_constant_model(tmp_path / "model", heads)
+
+
+def _folder(root: Path, n: int, *, labelled: bool) -> Path:
+    """A YOLO folder of `n` 128x96 frames, labelled with PAD_BOX, or without label files (the
+    way footage of a site without the pad is given)."""
+    (root / "images").mkdir(parents=True)
+    x1, y1, x2, y2 = PAD_BOX
+    for i in range(n):
+        cv2.imwrite(str(root / "images" / f"f{i}.jpg"), np.full((96, 128, 3), 90, np.uint8))
+        if labelled:
+            (root / "labels").mkdir(exist_ok=True)
+            cx, cy, w, h = (x1 + x2) / 256, (y1 + y2) / 192, (x2 - x1) / 128, (y2 - y1) / 96
+            (root / "labels" / f"f{i}.txt").write_text(f"0 {cx} {cy} {w} {h}\n")
+    return root
+
+
+def test_the_threshold_rises_above_the_pad_free_frames_false_positives(
+    model: Path, tmp_path: Path
+) -> None:
+    from companion.vision.training.evaluate import rethreshold_model
+
+    val = _folder(tmp_path / "val", 3, labelled=True)
+    site = _folder(tmp_path / "site", 2, labelled=False)
+    card = rethreshold_model(model, val_dirs=[val, site], data_root=None)
+    assert card == json.loads(model.with_suffix(".json").read_text())
+    # 2 pad-free frames: none of their false positives may pass, so above the pad's own
+    # score (the site shows it unlabelled), on the card's 0.001 grid
+    assert card["operating_threshold"] == math.ceil((PAD_SCORE + 1e-4) * 1000) / 1000
+    assert card["metrics"]["rethreshold"]["previous_threshold"] == 0.5
+    assert "0 of the false positives on the 2 pad-free" in card["metrics"]["threshold_rule"]
+    assert card["datasets"]["val"]["synthetic_by_folder"] == {
+        "val": {"frames": 3, "pad_free": 0},
+        "site": {"frames": 2, "pad_free": 2},
+    }
+    validation = card["metrics"]["validation"]
+    assert validation["val/site"]["false_positives_at_threshold"] == 0
+    assert validation["val/val"]["recall_at_threshold"] == 0.0
+    assert validation["val/val"]["map50"] == pytest.approx(1.0)
+    # the runtime takes the new threshold from the card
+    det = HelipadDetector(model)
+    assert det.score_threshold == card["operating_threshold"]
+    assert det.detect(np.full((96, 128, 3), 90, np.uint8)) == []
+    # with labelled frames only, the F1-best threshold: the pad passes, the small box not
+    card = rethreshold_model(model, val_dirs=[val], data_root=None)
+    assert 0.3 < card["operating_threshold"] <= PAD_SCORE
+    assert card["metrics"]["validation"]["val/val"]["recall_at_threshold"] == 1.0
+    with pytest.raises(ValueError, match="no validation images"):
+        rethreshold_model(
+            model, val_dirs=[_folder(tmp_path / "empty", 0, labelled=False)], data_root=None
+        )
+
+
+def test_companion_train_rethresholds_a_model_without_training(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    val = _folder(tmp_path / "val", 3, labelled=True)
+    site = _folder(tmp_path / "site", 2, labelled=False)
+    out = tmp_path / "out" / "tuned.onnx"
+    args = ["train", "--rethreshold", str(model), "--val", str(val), "--val", str(site)]
+    args += ["--no-real", "--synthetic-val", "0", "--pad-free-val", "0", "--export", str(out)]
+    args += ["--synth-dir", str(tmp_path / "synth")]
+    assert main(args) == 0
+    threshold = json.loads(capsys.readouterr().out)["operating_threshold"]
+    assert threshold > PAD_SCORE
+    # the copy is tuned, the original untouched; nothing rendered
+    assert json.loads(out.with_suffix(".json").read_text())["operating_threshold"] == threshold
+    assert json.loads(model.with_suffix(".json").read_text())["operating_threshold"] == 0.5
+    assert out.read_bytes() == model.read_bytes()
+    assert not (tmp_path / "synth").exists()
+    missing = ["train", "--rethreshold", str(tmp_path / "nothing.onnx"), "--no-real"]
+    assert main([*missing, "--synth-dir", str(tmp_path / "synth")]) == 2
+    assert "nothing.onnx: no such run or model" in capsys.readouterr().err
