@@ -100,7 +100,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--export", type=Path, default=None, metavar="ONNX", help="copy the model (and .json) here"
     )
     parser.add_argument(
-        "--init-from", type=Path, default=None, metavar="PT", help="start from a checkpoint"
+        "--init-from",
+        type=Path,
+        default=None,
+        metavar="PT_OR_ONNX",
+        help="start from a checkpoint (.pt), or from an exported model (.onnx, its card beside "
+        "it: the shipped one, to fine-tune it on your own pad; its batch norms stay frozen)",
     )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument(

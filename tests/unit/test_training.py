@@ -527,3 +527,77 @@ def test_train_command_refuses_bad_settings_with_status_2(
     assert main(args) == 2
     assert "epochs must be at least 1" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
+    tmp_path: Path,
+) -> None:
+    pytest.importorskip("onnxruntime")
+    from companion.vision.training.card import write_card
+    from companion.vision.training.export import (
+        export_onnx,
+        freeze_batch_norm,
+        import_onnx,
+        model_card,
+    )
+    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    torch.manual_seed(5)
+    net = build_model(str(cfg_file), width=64, height=64)
+    net.set_anchors([(6.25, 5.5), (11.0, 9.75), (20.5, 17.0), (33.0, 30.25)])
+    bns = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    with torch.no_grad():  # batch norms that do something, for the folding to undo
+        for bn in bns:
+            bn.weight.uniform_(0.5, 1.5)
+            bn.bias.uniform_(-0.5, 0.5)
+            bn.running_mean.uniform_(-0.3, 0.3)
+            bn.running_var.uniform_(0.5, 2.0)
+    net.eval()
+    export_onnx(net, tmp_path / "m.onnx")
+    write_card(model_card(net, cfg_name="tiny.cfg", operating_threshold=0.5), tmp_path / "m.json")
+
+    got = import_onnx(tmp_path / "m.onnx", cfg=cfg_file)
+    assert got.anchors == net.anchors
+    x = torch.from_numpy(np.random.default_rng(1).random((2, 3, 64, 64)).astype(np.float32))
+    with torch.no_grad():
+        for a, b in zip(net(x), got(x), strict=True):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-4)
+        # frozen batch norms: training mode computes what eval mode does, stats untouched
+        got.train()
+        freeze_batch_norm(got)
+        trained_mode = got(x)
+        got.eval()
+        for a, b in zip(got(x), trained_mode, strict=True):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-6, atol=1e-6)
+    # the card's "tiny.cfg" is no shipped cfg; another network does not fit the graph
+    with pytest.raises(ValueError, match="cfg"):
+        import_onnx(tmp_path / "m.onnx")
+    with pytest.raises(ValueError):
+        import_onnx(tmp_path / "m.onnx", cfg="helipad-tiny-3l-xs.cfg")
+
+    data = _yolo_folder(tmp_path / "data", 6)
+    config = TrainConfig(
+        cfg=str(cfg_file),
+        width=64,
+        height=64,
+        epochs=1,
+        batch=4,
+        threads=1,
+        init_from=str(tmp_path / "m.onnx"),
+        train_dirs=(str(data),),
+        val_dirs=(str(data),),
+    )
+    summary = train(config, tmp_path / "run", progress=False)
+    assert summary["training"]["batch_norm"] == "frozen (started from an exported model)"
+    best = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert best.anchors == net.anchors
+    for bn in (m for m in best.modules() if isinstance(m, torch.nn.BatchNorm2d)):
+        np.testing.assert_allclose(bn.running_mean.numpy(), 0.0)
+        np.testing.assert_allclose(bn.running_var.numpy(), 1.0 - bn.eps)
+    # and the weights moved
+    moved = next(m for m in best.modules() if isinstance(m, torch.nn.Conv2d)).weight
+    first = next(m for m in got.modules() if isinstance(m, torch.nn.Conv2d)).weight
+    assert not torch.allclose(moved, first)
+    assert json.loads((tmp_path / "run" / "model.json").read_text())["cfg"] == "tiny.cfg"

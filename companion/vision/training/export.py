@@ -12,14 +12,16 @@ score = sigmoid(obj) * sigmoid(cls).
 
 from __future__ import annotations
 
+import re
 import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
-from companion.vision.training.card import git_commit, write_card
+from companion.vision.training.card import git_commit, load_card, write_card
 from companion.vision.training.model import Darknet, build_model
 
 OPSET = 17
@@ -83,6 +85,113 @@ def _simplify(path: Path) -> bool:
         return False
     onnx.save(slim, str(path))
     return True
+
+
+def import_onnx(path: Path | str, *, cfg: str | Path | None = None) -> Darknet:
+    """The network of an exported model (the ONNX file and the card beside it) as a `Darknet`
+    in eval mode, with its weights and its card's anchors: to fine-tune a shipped model, on
+    your own pad for example, without the checkpoint it came from. `cfg` (a shipped name, a
+    path or cfg text): the network's description where the card's `cfg` is not a shipped one.
+
+    Export folded each batch norm into its convolution, so each such layer gets the folded
+    weights and a batch norm that adds the folded bias and nothing else (scale 1, running
+    mean 0, running variance 1 - eps): the network then computes what the graph does, in eval
+    mode. In training mode a batch norm normalises by the batch's own statistics instead,
+    which the folded weights never saw; `freeze_batch_norm` keeps them in eval mode. The
+    result is checked against the graph on one input (onnxruntime): `ValueError` if the
+    graph does not fit the cfg or computes something else."""
+    import onnx
+    from onnx import numpy_helper
+
+    onnx_path = Path(path)
+    card = load_card(onnx_path.with_suffix(".json"))
+    try:
+        size = (int(card["input"]["width"]), int(card["input"]["height"]))
+        anchors = [tuple(map(float, a)) for o in card["outputs"] for a in o["anchors_px"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{onnx_path.with_suffix('.json')}: not a model card ({exc})") from exc
+    name = cfg if cfg is not None else onnx_cfg(onnx_path)
+    model = build_model(name, width=size[0], height=size[1])
+    model.set_anchors([(a[0], a[1]) for a in anchors])
+    if [a for h in model.heads for a in h.anchors] != anchors:
+        raise ValueError(f"{onnx_path}: the card's anchors are not in the cfg's head order")
+    graph = onnx.load(str(onnx_path)).graph
+    weights = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    # The exporter names each node by the module it came from ("/layers.18/conv/Conv"); the
+    # graph's order is only topological, and branches may come in either order.
+    convs: dict[int, Any] = {}
+    for node in graph.node:
+        found = re.search(r"/layers\.(\d+)/", node.name)
+        if node.op_type == "Conv" and found:
+            convs[int(found.group(1))] = node
+    layers: dict[int, tuple[torch.nn.Conv2d, torch.nn.BatchNorm2d | None]] = {}
+    for i, m in enumerate(model.layers):
+        conv = getattr(m, "conv", None)
+        if isinstance(conv, torch.nn.Conv2d):
+            bn = getattr(m, "bn", None)
+            layers[i] = (conv, bn if isinstance(bn, torch.nn.BatchNorm2d) else None)
+    if sorted(convs) != sorted(layers):
+        raise ValueError(
+            f"{onnx_path}: convolutions at layers {sorted(convs)}, the cfg has them at "
+            f"{sorted(layers)}"
+        )
+    with torch.no_grad():
+        for i, (conv, bn) in layers.items():
+            node = convs[i]
+            w = weights.get(node.input[1])
+            b = weights[node.input[2]] if len(node.input) > 2 else np.zeros(conv.out_channels)
+            if w is None or tuple(w.shape) != tuple(conv.weight.shape):
+                got = None if w is None else tuple(w.shape)
+                raise ValueError(
+                    f"{onnx_path}: convolution {node.name} is {got}, the cfg's "
+                    f"{tuple(conv.weight.shape)}"
+                )
+            conv.weight.copy_(torch.from_numpy(np.array(w, np.float32)))
+            bias = torch.from_numpy(np.array(b, np.float32))
+            if bn is not None:
+                bn.weight.fill_(1.0)
+                bn.bias.copy_(bias)
+                running_mean, running_var = bn.running_mean, bn.running_var
+                assert running_mean is not None and running_var is not None  # tracked stats
+                running_mean.zero_()
+                running_var.fill_(1.0 - bn.eps)
+            elif conv.bias is not None:
+                conv.bias.copy_(bias)
+            elif np.any(b):
+                raise ValueError(f"{onnx_path}: convolution {node.name} has a bias, the cfg's not")
+    model.eval()
+    _check_against_graph(model, onnx_path)
+    return model
+
+
+def onnx_cfg(path: Path | str) -> str:
+    """The cfg name an exported model's card gives (`ValueError` where it gives none)."""
+    card_path = Path(path).with_suffix(".json")
+    name = load_card(card_path).get("cfg")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{card_path}: the card names no cfg")
+    return name
+
+
+def _check_against_graph(model: Darknet, onnx_path: Path) -> None:
+    import onnxruntime as ort
+
+    x = np.random.default_rng(0).random((1, 3, model.height, model.width), dtype=np.float32)
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = session.run(head_names(model), {session.get_inputs()[0].name: x})
+    with torch.no_grad():
+        mine = [t.numpy() for t in model(torch.from_numpy(x))]
+    for name, a, b in zip(head_names(model), mine, got, strict=True):
+        if a.shape != b.shape or not np.allclose(a, b, rtol=1e-3, atol=1e-3):
+            raise ValueError(f"{onnx_path}: the imported network's {name} differs from the graph's")
+
+
+def freeze_batch_norm(model: torch.nn.Module) -> None:
+    """Puts every batch norm of `model` in eval mode (its running statistics used and kept,
+    its scale and shift still trained), the rest as it is; call after each `model.train()`."""
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
 
 
 def model_card(

@@ -39,7 +39,13 @@ from companion.vision.training.data import (
     load_samples,
     to_chw_rgb,
 )
-from companion.vision.training.export import export_onnx, model_card
+from companion.vision.training.export import (
+    export_onnx,
+    freeze_batch_norm,
+    import_onnx,
+    model_card,
+    onnx_cfg,
+)
 from companion.vision.training.loss import LossWeights, YoloLoss
 from companion.vision.training.metrics import (
     decode_heads,
@@ -300,13 +306,25 @@ def train(
         or [np.zeros((0, 2))]
     )
     n_anchors = sum(len(h.anchors) for h in model.heads)
+    frozen_bn = False
     if config.init_from is not None:
-        # continue from a checkpoint: its weights and its anchors
-        start = load_checkpoint(config.init_from)
+        # continue from a checkpoint, or an exported model: its network, weights and anchors
+        init = Path(config.init_from)
+        if init.suffix.lower() == ".onnx":
+            # its batch norms are folded into the convolutions: trained frozen (import_onnx)
+            cfg_name, cfg_text = read_cfg(
+                config.cfg if Path(config.cfg).is_file() else onnx_cfg(init)
+            )
+            start = import_onnx(init, cfg=cfg_text)
+            frozen_bn = True
+        else:
+            start = load_checkpoint(init)
+            saved = torch.load(str(init), map_location="cpu", weights_only=False)
+            cfg_name, cfg_text = saved["cfg_name"], saved["cfg"]
         if (start.width, start.height) != (model.width, model.height):
             raise ValueError(f"{config.init_from}: trained at {start.width}x{start.height}")
         model = start.train()
-        log.info("starting from %s, anchors %s", config.init_from, model.anchors)
+        log.info("starting from %s (%s), anchors %s", config.init_from, cfg_name, model.anchors)
     elif len(wh) >= 4 * n_anchors:
         anchors = kmeans_anchors(wh, n_anchors, seed=config.seed)
         model.set_anchors([(float(a), float(b)) for a, b in anchors])
@@ -340,6 +358,8 @@ def train(
     epoch = 0
     for epoch in range(config.epochs):
         model.train()
+        if frozen_bn:
+            freeze_batch_norm(model)
         rng = np.random.default_rng([config.seed, epoch])
         order = rng.permutation(len(samples))
         running = np.zeros(3)
@@ -446,6 +466,7 @@ def train(
         "seed": config.seed,
         "torch": torch.__version__,
         "config": _jsonable(asdict(config)),
+        "batch_norm": "frozen (started from an exported model)" if frozen_bn else "trained",
     }
     summary: dict[str, Any] = {
         "metrics": metrics_out,
