@@ -59,6 +59,7 @@ def test_the_threshold_rises_above_the_pad_free_frames_false_positives(
     # score (the site shows it unlabelled), on the card's 0.001 grid
     assert card["operating_threshold"] == math.ceil((PAD_SCORE + 1e-4) * 1000) / 1000
     assert card["metrics"]["rethreshold"]["previous_threshold"] == 0.5
+    assert card["metrics"]["rethreshold"]["highest_pad_free_scores"] == [0.9025, 0.9025, 0.3, 0.3]
     assert "0 of the false positives on the 2 pad-free" in card["metrics"]["threshold_rule"]
     assert card["datasets"]["val"]["synthetic_by_folder"] == {
         "val": {"frames": 3, "pad_free": 0},

@@ -157,6 +157,8 @@ def rethreshold_model(
         raise ValueError("no validation images")
     threshold = choose_threshold(all_dets, all_truths, fp_per_1000=fp_per_1000)
     n_free = sum(len(t) == 0 for t in all_truths)
+    free_scores = [d[:, 4] for d, t in zip(all_dets, all_truths, strict=True) if len(t) == 0]
+    highest = np.sort(np.concatenate([*free_scores, np.zeros(0)]))[::-1][:10]
     previous = card.get("operating_threshold")
     card["operating_threshold"] = threshold
     metrics = card.setdefault("metrics", {})
@@ -168,6 +170,8 @@ def rethreshold_model(
         "previous_threshold": previous,
         "val_dirs": [str(d) for d in val_dirs],
         "real_val": bool(real),
+        # the margin the rule had: the highest-scoring boxes on the pad-free frames
+        "highest_pad_free_scores": [round(float(x), 4) for x in highest],
         "scored_by": "onnxruntime (HelipadDetector)",
         "code_commit": git_commit(),
     }
