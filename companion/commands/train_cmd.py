@@ -1,6 +1,7 @@
 """`companion train`: train the helipad detector, export it to ONNX with its model card.
 
-Needs the `[train]` extra (torch). Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
+Training needs the `[train]` extra (torch); `--rethreshold MODEL.onnx` and `--evaluate-only`
+run on the runtime alone. Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
 `images/`, `labels/`), the real labelled images under `--data-root` split as in
 `companion.vision.training.splits` (train and val only; the test split is never read here),
 and synthetic frames rendered once into `--synth-dir` (`--synthetic N` training frames,
@@ -46,7 +47,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "train",
         parents=[common],
-        help="train the helipad detector and export it to ONNX (needs the [train] extra)",
+        help="train the helipad detector and export it to ONNX (training needs the [train] extra)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -210,6 +211,8 @@ def _run(args: argparse.Namespace) -> int:
         jobs = tuple(job for job in jobs if job[0] == "val")
         if not args.rethreshold.exists():
             raise ValueError(f"{args.rethreshold}: no such run or model")
+        if _onnx_rethreshold(args) and not args.rethreshold.with_suffix(".json").is_file():
+            raise ValueError(f"{args.rethreshold}: no model card beside it (.json)")
     for split, indices, name, dirs in jobs:
         if len(indices) == 0:
             continue
@@ -221,7 +224,7 @@ def _run(args: argparse.Namespace) -> int:
         from companion.vision.training.evaluate import rethreshold_model
 
         model = args.rethreshold
-        if args.export is not None:
+        if args.export is not None and args.export.resolve() != model.resolve():
             _export(model, args.export)
             model = args.export
         card = rethreshold_model(

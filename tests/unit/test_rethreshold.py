@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -103,3 +105,49 @@ def test_companion_train_rethresholds_a_model_without_training(
     missing = ["train", "--rethreshold", str(tmp_path / "nothing.onnx"), "--no-real"]
     assert main([*missing, "--synth-dir", str(tmp_path / "synth")]) == 2
     assert "nothing.onnx: no such run or model" in capsys.readouterr().err
+
+
+def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:
+    from companion.vision.training.evaluate import rethreshold_model
+
+    a = _folder(tmp_path / "a" / "val", 3, labelled=True)
+    b = _folder(tmp_path / "b" / "val", 2, labelled=False)
+    card = rethreshold_model(model, val_dirs=[a, b], data_root=None)
+    assert "on the 2 pad-free validation frames" in card["metrics"]["threshold_rule"]
+    assert card["operating_threshold"] > PAD_SCORE
+    assert set(card["metrics"]["validation"]) == {"val/val", f"val/{b}"}
+    assert card["datasets"]["val"]["synthetic"] == 5
+
+
+def test_bad_models_are_refused_before_anything_is_rendered(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    val = _folder(tmp_path / "val", 2, labelled=True)
+    common = ["--val", str(val), "--no-real", "--synth-dir", str(tmp_path / "synth")]
+    bare = tmp_path / "bare.onnx"
+    bare.write_bytes(model.read_bytes())  # no card beside it
+    out = tmp_path / "out" / "m.onnx"
+    assert main(["train", "--rethreshold", str(bare), *common, "--export", str(out)]) == 2
+    assert "no model card" in capsys.readouterr().err
+    assert not (tmp_path / "synth").exists() and not out.exists()
+    # --export naming the model itself tunes it in place
+    same = ["--synthetic-val", "0", "--pad-free-val", "0", "--export", str(model)]
+    assert main(["train", "--rethreshold", str(model), *common, *same]) == 0
+    assert json.loads(model.with_suffix(".json").read_text())["metrics"]["rethreshold"]
+
+
+def test_rethresholding_a_model_does_not_import_torch(model: Path, tmp_path: Path) -> None:
+    val = _folder(tmp_path / "val", 2, labelled=True)
+    site = _folder(tmp_path / "site", 1, labelled=False)
+    code = (
+        "import sys\n"
+        "from companion.cli import main\n"
+        f"rc = main(['train', '--rethreshold', {str(model)!r}, '--val', {str(val)!r},"
+        f" '--val', {str(site)!r}, '--no-real', '--synthetic-val', '0', '--pad-free-val', '0'])\n"
+        "assert rc == 0, rc\n"
+        "loaded = sorted(m for m in ('torch', 'onnx') if m in sys.modules)\n"
+        "assert not loaded, loaded\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(model.with_suffix(".json").read_text())["operating_threshold"] > PAD_SCORE

@@ -574,8 +574,9 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
     # the card's "tiny.cfg" is no shipped cfg; another network does not fit the graph
     with pytest.raises(ValueError, match="cfg"):
         import_onnx(tmp_path / "m.onnx")
-    with pytest.raises(ValueError):
-        import_onnx(tmp_path / "m.onnx", cfg="helipad-tiny-3l-xs.cfg")
+    narrower = TINY_CFG.replace("filters=8", "filters=6", 1)
+    with pytest.raises(ValueError, match="convolution"):
+        import_onnx(tmp_path / "m.onnx", cfg=narrower)
 
     data = _yolo_folder(tmp_path / "data", 6)
     config = TrainConfig(
@@ -590,7 +591,7 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
         val_dirs=(str(data),),
     )
     summary = train(config, tmp_path / "run", progress=False)
-    assert summary["training"]["batch_norm"] == "frozen (started from an exported model)"
+    assert summary["training"]["batch_norm"] == "frozen (from an exported model)"
     best = load_checkpoint(tmp_path / "run" / "best.pt")
     assert best.anchors == net.anchors
     for bn in (m for m in best.modules() if isinstance(m, torch.nn.BatchNorm2d)):
@@ -601,3 +602,7 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
     first = next(m for m in got.modules() if isinstance(m, torch.nn.Conv2d)).weight
     assert not torch.allclose(moved, first)
     assert json.loads((tmp_path / "run" / "model.json").read_text())["cfg"] == "tiny.cfg"
+    # continuing from that run's checkpoint keeps them frozen
+    again = dataclasses.replace(config, init_from=str(tmp_path / "run" / "best.pt"))
+    summary = train(again, tmp_path / "run2", progress=False)
+    assert summary["training"]["batch_norm"] == "frozen (from an exported model)"

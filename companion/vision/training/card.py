@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,3 +39,22 @@ def write_card(card: dict[str, Any], path: Path | str) -> Path:
     out = Path(path)
     out.write_text(json.dumps(card, indent=2) + "\n")
     return out
+
+
+def frame_counts(
+    frames: Iterable[tuple[str, bool]], n_real: int, folders: Sequence[Path | str] = ()
+) -> dict[str, Any]:
+    """Frame counts for a model card from (folder, pad-free) per frame: in all, pad-free, by
+    folder (its frames, pad-free ones), the real images; with `folders`, their names too."""
+    by_folder: dict[str, list[int]] = {}
+    for folder, pad_free in frames:
+        n = by_folder.setdefault(folder, [0, 0])
+        n[0] += 1
+        n[1] += pad_free
+    return {
+        "synthetic": sum(a for a, _ in by_folder.values()),
+        "synthetic_pad_free": sum(b for _, b in by_folder.values()),
+        "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
+        "real": n_real,
+        **({"folders": [Path(d).name for d in folders]} if folders else {}),
+    }

@@ -6,10 +6,9 @@ A YOLO dataset is a folder with `images/*.jpg|png` and `labels/*.txt`, one line 
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -71,25 +70,6 @@ def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
         if img.suffix.lower() in IMAGE_SUFFIXES:
             pairs.append((img, base / "labels" / f"{img.stem}.txt"))
     return pairs
-
-
-def frame_counts(
-    frames: Iterable[tuple[str, bool]], n_real: int, folders: Sequence[Path | str] = ()
-) -> dict[str, Any]:
-    """Frame counts for a model card from (folder, pad-free) per frame: in all, pad-free, by
-    folder (its frames, pad-free ones), the real images; with `folders`, their names too."""
-    by_folder: dict[str, list[int]] = {}
-    for folder, pad_free in frames:
-        n = by_folder.setdefault(folder, [0, 0])
-        n[0] += 1
-        n[1] += pad_free
-    return {
-        "synthetic": sum(a for a, _ in by_folder.values()),
-        "synthetic_pad_free": sum(b for _, b in by_folder.values()),
-        "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
-        "real": n_real,
-        **({"folders": [Path(d).name for d in folders]} if folders else {}),
-    }
 
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:

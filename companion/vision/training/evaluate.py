@@ -1,5 +1,6 @@
 """Scores an exported model (ONNX + card) on the held-out data with the runtime's own
-`HelipadDetector` (no torch): the figures that go into the model card.
+`HelipadDetector` (no torch): the figures that go into the model card; and chooses an exported
+model's operating threshold again on validation frames (`rethreshold_model`), likewise.
 
 Held out (see `splits`): the real test split, the synthetic test split, a synthetic pad-free
 series with the test seed, and the frames of `helipad-yolo/flight-2020-09-25` (unlabelled:
@@ -18,8 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector
-from companion.vision.training.card import git_commit, load_card, write_card
-from companion.vision.training.data import dataset_pairs, frame_counts, read_yolo_labels
+from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
+from companion.vision.training.data import DatasetError, dataset_pairs, read_yolo_labels
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
 from companion.vision.training.threshold import choose_threshold, threshold_rule
@@ -137,8 +138,10 @@ def rethreshold_model(
     the YOLO folders `val_dirs` (an image without a label file is pad-free, so a folder of
     footage of your own site without the pad is enough) and in the real validation split under
     `data_root`. Rewrites the card beside the model: the threshold, the validation figures
-    (the runtime's, at the new threshold), the rule and its data; the held-out figures, taken
-    at the old threshold, are dropped. Returns the card."""
+    (the runtime's, at the new threshold, one entry per folder, `val/<name>`, and `real_val`,
+    where training writes one pooled `synthetic_val`), the rule and its data; the held-out
+    figures, taken at the old threshold, are dropped. Returns the card; `DatasetError` when
+    there is nothing to score."""
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
@@ -146,7 +149,10 @@ def rethreshold_model(
     frames: list[tuple[str, bool]] = []
     for d in val_dirs:
         dets, truths = _run(model, dataset_pairs(d))
-        runs[f"val/{Path(d).name}"] = (dets, truths)
+        key = f"val/{Path(d).name}"
+        if key in runs:  # two folders of one name (mypad/val and runs/synth/val): both count
+            key = f"val/{d}"
+        runs[key] = (dets, truths)
         frames += [(Path(d).name, len(t) == 0) for t in truths]
     real = real_images(data_root, "val") if data_root is not None else []
     if real:
@@ -154,7 +160,7 @@ def rethreshold_model(
     all_dets = [d for dets, _ in runs.values() for d in dets]
     all_truths = [t for _, truths in runs.values() for t in truths]
     if not all_dets:
-        raise ValueError("no validation images")
+        raise DatasetError(f"no validation images in {[str(d) for d in val_dirs]} nor real ones")
     threshold = choose_threshold(all_dets, all_truths, fp_per_1000=fp_per_1000)
     n_free = sum(len(t) == 0 for t in all_truths)
     free_scores = [d[:, 4] for d, t in zip(all_dets, all_truths, strict=True) if len(t) == 0]

@@ -190,7 +190,7 @@ def freeze_batch_norm(model: torch.nn.Module) -> None:
     """Puts every batch norm of `model` in eval mode (its running statistics used and kept,
     its scale and shift still trained), the rest as it is; call after each `model.train()`."""
     for m in model.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+        if isinstance(m, torch.nn.BatchNorm2d):
             m.eval()
 
 

@@ -28,13 +28,12 @@ from tqdm import tqdm
 
 from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
-from companion.vision.training.card import git_commit, write_card
+from companion.vision.training.card import frame_counts, git_commit, write_card
 from companion.vision.training.data import (
     Augment,
     Sample,
     augment,
     dataset_pairs,
-    frame_counts,
     letterbox,
     load_samples,
     to_chw_rgb,
@@ -321,6 +320,8 @@ def train(
             start = load_checkpoint(init)
             saved = torch.load(str(init), map_location="cpu", weights_only=False)
             cfg_name, cfg_text = saved["cfg_name"], saved["cfg"]
+            # a fine-tune of an exported model: its batch norms still hold the folded form
+            frozen_bn = saved.get("batch_norm") == "frozen"
         if (start.width, start.height) != (model.width, model.height):
             raise ValueError(f"{config.init_from}: trained at {start.width}x{start.height}")
         model = start.train()
@@ -429,6 +430,7 @@ def train(
             "anchors": [list(a) for h in model.heads for a in h.anchors],
             "cfg": cfg_text,
             "cfg_name": cfg_name,
+            "batch_norm": "frozen" if frozen_bn else "trained",
             "width": config.width,
             "height": config.height,
             "epoch": epoch + 1,
@@ -466,7 +468,7 @@ def train(
         "seed": config.seed,
         "torch": torch.__version__,
         "config": _jsonable(asdict(config)),
-        "batch_norm": "frozen (started from an exported model)" if frozen_bn else "trained",
+        "batch_norm": "frozen (from an exported model)" if frozen_bn else "trained",
     }
     summary: dict[str, Any] = {
         "metrics": metrics_out,
