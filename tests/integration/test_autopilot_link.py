@@ -102,9 +102,11 @@ async def test_samples_are_stamped_when_the_autopilot_measured_them(
         sync = ap.link.timesync if backend == "pymavlink" else ap.timesync
         if backend == "pymavlink":
             assert sync.synced  # TIMESYNC round trips (MAVSDK: one-way, arrival-based)
-        # TIMESYNC round trips: within 1 ms (0.1 ms measured); MAVSDK's arrival-based
-        # mapping: within 3 ms (about 1 ms measured)
-        tolerance_s = 0.001 if backend == "pymavlink" else 0.003
+        # TIMESYNC round trips: within 1 ms (0.1 ms measured). MAVSDK's mapping is
+        # arrival-based, so its error is the delivery time through mavsdk_server, which
+        # scales with the machine: about 1 ms measured on a fast CI machine, 4 ms on one
+        # 3.5 times slower; 10 ms still tells a mapped clock from one 123 s off.
+        tolerance_s = 0.001 if backend == "pymavlink" else 0.010
         t_now = time.monotonic()
         for t_local in (t_now - 0.5, t_now - 0.1, t_now):
             t_remote = vehicle.autopilot_time_s(t_local)
@@ -206,7 +208,10 @@ async def _px4_reads_our_time_usec_right(backend: str) -> None:
         report = vehicle.targets[0]
         assert not report.stale
         age_true_s = report.t_rx_s - obs.t_capture_s  # its age when it arrived
-        assert abs(report.age_s - age_true_s) < 0.01
+        # PX4's offset from our TIMESYNC answers; through MAVSDK those answers are MAVSDK's,
+        # delayed by mavsdk_server (10.4 ms measured on a slow machine). Either is far inside
+        # PLD_BTOUT (5 s), the bound that decides whether PX4 uses the target.
+        assert abs(report.age_s - age_true_s) < (0.01 if backend == "pymavlink" else 0.03)
         if backend == "pymavlink":
             # The link answers TIMESYNC with the companion clock, so a target stamped in
             # PX4's boot time (the naive reading of "autopilot time") would be stale.

@@ -82,15 +82,21 @@ async def test_garbage_and_a_flood_from_another_system_over_udp() -> None:
             await link.wait_connected(3.0)
             other = MavlinkCodec(42, 1)
             rng = random.Random(3)
+            base, sent = link.stats.bytes, 0
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
                 for i in range(2000):
                     if i % 2:
-                        sock.sendto(rng.randbytes(rng.randrange(1, 200)), ("127.0.0.1", port))
+                        data = rng.randbytes(rng.randrange(1, 200))
                     else:
                         msg = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)
-                        sock.sendto(other.encode(msg), ("127.0.0.1", port))
-                    if i % 20 == 0:
-                        await asyncio.sleep(0.001)  # a flood, not a kernel-buffer overflow
+                        data = other.encode(msg)
+                    sent += sock.sendto(data, ("127.0.0.1", port))
+                    if i % 20 == 19:
+                        # A flood, not a kernel-buffer overflow: at most about 8 kB ahead of
+                        # what the link has read, however slow the machine (a fixed pace
+                        # outran the event loop on a slow one and the kernel dropped most).
+                        behind = sent - 8000
+                        await _until(lambda behind=behind: link.stats.bytes - base >= behind)
             await _until(lambda: link.stats.from_other_systems >= 500)
             assert link.vehicle is not None and link.vehicle.system_id == 1
             # another component of the same vehicle (a gimbal's ATTITUDE) is not the autopilot
