@@ -208,10 +208,11 @@ async def _px4_reads_our_time_usec_right(backend: str) -> None:
         report = vehicle.targets[0]
         assert not report.stale
         age_true_s = report.t_rx_s - obs.t_capture_s  # its age when it arrived
-        # PX4's offset from our TIMESYNC answers; through MAVSDK those answers are MAVSDK's,
-        # delayed by mavsdk_server (10.4 ms measured on a slow machine). Either is far inside
-        # PLD_BTOUT (5 s), the bound that decides whether PX4 uses the target.
-        assert abs(report.age_s - age_true_s) < (0.01 if backend == "pymavlink" else 0.03)
+        # PX4's offset from our TIMESYNC answers (through MAVSDK, MAVSDK's answers, delayed by
+        # mavsdk_server) is as good as their round trips: 10-13 ms off was measured on a slow,
+        # loaded machine, far inside PLD_BTOUT (5 s), the bound that decides whether PX4
+        # uses the target.
+        assert abs(report.age_s - age_true_s) < 0.03
         if backend == "pymavlink":
             # The link answers TIMESYNC with the companion clock, so a target stamped in
             # PX4's boot time (the naive reading of "autopilot time") would be stale.
