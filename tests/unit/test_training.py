@@ -477,11 +477,16 @@ def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:
     import onnx
 
     from companion.vision.training.export import export_onnx
+    from companion.vision.training.graph import fused_convolutions
 
     path = export_onnx("helipad-tiny-3l-xs.cfg", tmp_path / "m.onnx")
     graph = onnx.load(str(path))
     assert max(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 17
     assert [o.name for o in graph.graph.output] == ["head_s32", "head_s16", "head_s8"]
+    # its 4- and 8-filter stages are fused with their pools; the 16-filter one is not
+    assert fused_convolutions(graph) == ["/layers.0/conv/Conv", "/layers.2/conv/Conv"]
+    unfused = export_onnx("helipad-tiny-3l-xs.cfg", tmp_path / "plain.onnx", fuse=False)
+    assert fused_convolutions(onnx.load(str(unfused))) == []
 
 
 def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path) -> None:
@@ -556,7 +561,12 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
             bn.running_var.uniform_(0.5, 2.0)
     net.eval()
     export_onnx(net, tmp_path / "m.onnx")
-    write_card(model_card(net, cfg_name="tiny.cfg", operating_threshold=0.5), tmp_path / "m.json")
+    card = model_card(
+        net, cfg_name="tiny.cfg", operating_threshold=0.5, onnx_path=tmp_path / "m.onnx"
+    )
+    # the 4- and 8-filter convolutions are exported fused with their pools, and come back
+    assert card["graph"]["fused_conv_pools"] == ["/layers.0/conv/Conv", "/layers.2/conv/Conv"]
+    write_card(card, tmp_path / "m.json")
 
     got = import_onnx(tmp_path / "m.onnx", cfg=cfg_file)
     assert got.anchors == net.anchors

@@ -22,6 +22,12 @@ import numpy as np
 import torch
 
 from companion.vision.training.card import git_commit, load_card, write_card
+from companion.vision.training.graph import (
+    FUSED_SUFFIX,
+    fuse_file,
+    fused_convolutions,
+    unphase_kernels,
+)
 from companion.vision.training.model import Darknet, build_model
 
 OPSET = 17
@@ -38,12 +44,15 @@ def export_onnx(
     path: Path | str,
     *,
     simplify: bool = True,
+    fuse: bool = True,
 ) -> Path:
     """Writes `model` (a built network, or a cfg name or path for a randomly initialised one) to
     `path` as ONNX (opset 17, static input 1x3xHxW at the model's `width` x `height`).
 
-    The graph is simplified with onnxslim when it is installed. Returns the path. A test can
-    make a small model with `export_onnx("helipad-tiny-3l-xs.cfg", tmp_path / "m.onnx")`.
+    The graph is simplified with onnxslim when it is installed, and with `fuse` its narrow
+    convolution + pool stages are fused (`graph.fuse_conv_pools`: the same outputs, checked,
+    in less time). Returns the path. A test can make a small model with
+    `export_onnx("helipad-tiny-3l-xs.cfg", tmp_path / "m.onnx")`.
     """
     net = build_model(model) if isinstance(model, str | Path) else model
     out = Path(path)
@@ -70,6 +79,8 @@ def export_onnx(
         net.train(was_training)
     if simplify:
         _simplify(out)
+    if fuse:
+        fuse_file(out)
     return out
 
 
@@ -140,6 +151,8 @@ def import_onnx(path: Path | str, *, cfg: str | Path | None = None) -> Darknet:
             node = convs[i]
             w = weights.get(node.input[1])
             b = weights[node.input[2]] if len(node.input) > 2 else np.zeros(conv.out_channels)
+            if w is not None and node.name.endswith(FUSED_SUFFIX):
+                w, b = unphase_kernels(w, b)  # a fused convolution + pool (graph.py)
             if w is None or tuple(w.shape) != tuple(conv.weight.shape):
                 got = None if w is None else tuple(w.shape)
                 raise ValueError(
@@ -205,9 +218,12 @@ def model_card(
     training: dict[str, Any] | None = None,
     class_names: tuple[str, ...] = ("helipad",),
     code_commit: str | None = None,
+    onnx_path: Path | str | None = None,
 ) -> dict[str, Any]:
-    """The model card (format `companion-yolo/1`) describing an exported network."""
-    return {
+    """The model card (format `companion-yolo/1`) describing an exported network; with
+    `onnx_path`, the graph's rewrites too (`graph.fused_conv_pools`: the convolutions fused
+    with their pools)."""
+    card = {
         "format": CARD_FORMAT,
         "input": {
             "name": "images",
@@ -235,6 +251,11 @@ def model_card(
         "training": training or {},
         "code_commit": code_commit or git_commit(),
     }
+    if onnx_path is not None:
+        import onnx
+
+        card["graph"] = {"fused_conv_pools": fused_convolutions(onnx.load(str(onnx_path)))}
+    return card
 
 
 def tiny_test_model(directory: Path | str | None = None) -> tuple[Path, Path]:
@@ -243,5 +264,7 @@ def tiny_test_model(directory: Path | str | None = None) -> tuple[Path, Path]:
     root = Path(directory or tempfile.mkdtemp(prefix="companion-model-"))
     net = build_model("helipad-tiny-3l-xs.cfg")
     onnx_path = export_onnx(net, root / "model.onnx")
-    card = model_card(net, cfg_name="helipad-tiny-3l-xs.cfg", operating_threshold=0.5)
+    card = model_card(
+        net, cfg_name="helipad-tiny-3l-xs.cfg", operating_threshold=0.5, onnx_path=onnx_path
+    )
     return onnx_path, write_card(card, root / "model.json")

@@ -484,6 +484,7 @@ def train(
         metrics=metrics_out,
         training=training_out,
         code_commit=commit,
+        onnx_path=out / "model.onnx",
         datasets=describe_datasets(
             train=_counts(train_samples, real_train),
             val=_counts(val_synth, real_val, config.val_dirs),

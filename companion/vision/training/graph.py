@@ -1,0 +1,234 @@
+"""Exact rewrites of an exported ONNX graph for onnxruntime's CPU kernels (onnx and numpy only).
+
+`fuse_conv_pools` rewrites each narrow `Conv 3x3 (stride 1, pad 1) -> LeakyRelu -> MaxPool 2x2
+(stride 2)` chain as one `Conv 4x4 (stride 2, pad 1)` with four times the filters, one set per
+position of the 2x2 pooling window, then the activation, then the elementwise `Max` of the
+four filter groups. Pooling output (Y, X) is the maximum of the 3x3 convolution at rows
+2Y+dy and columns 2X+dx, dy, dx in {0, 1}; those four 3x3 windows lie in the 4x4 window at
+(2Y-1, 2X-1), so each is the 3x3 kernel placed at (dy, dx) in a 4x4 kernel of zeros. The
+activation is non-decreasing, so it commutes with the maximum. The result is the same
+arithmetic (onnxruntime gave identical outputs for the shipped model); only the work moves.
+
+Why it pays: on x86, onnxruntime runs convolutions in blocks of 16 channels (AVX-512; 8 with
+AVX2), so the shipped network's first convolution (4 filters at 384x288) filled a quarter of
+each block and took a quarter of the whole network's time, and its full-resolution output
+was written, reordered and pooled. Fused, it computes 16 filters at a quarter of the pixels.
+Measured on one thread of a 2.0 GHz Xeon (Skylake-SP, AVX-512), the shipped network went from
+18.1 to 13.4 ms median (interleaved runs); fusing a 16-filter layer as well gained nothing,
+hence `max_filters`. A convolution whose output is also used elsewhere (a route) is left alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+# The fused convolution's name: the original's with this suffix, so that its layer index
+# ("/layers.N/") still maps it back to the cfg (export.import_onnx).
+FUSED_SUFFIX = "_pool2x2"
+# Fuse convolutions with fewer filters than onnxruntime's AVX-512 channel block (see above).
+MAX_FUSED_FILTERS = 15
+# Window positions (dy, dx) in the order of the fused convolution's filter groups.
+_PHASES = ((0, 0), (0, 1), (1, 0), (1, 1))
+
+
+def _attrs(node: Any) -> dict[str, Any]:
+    from onnx import helper
+
+    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+
+
+def _is_plain_conv3x3(node: Any) -> bool:
+    a = _attrs(node)
+    return (
+        list(a.get("kernel_shape", [])) == [3, 3]
+        and list(a.get("strides", [1, 1])) == [1, 1]
+        and list(a.get("pads", [0, 0, 0, 0])) == [1, 1, 1, 1]
+        and list(a.get("dilations", [1, 1])) == [1, 1]
+        and a.get("group", 1) == 1
+        and a.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET")
+    )
+
+
+def _is_non_decreasing(node: Any) -> bool:
+    if node.op_type == "Relu":
+        return True
+    return node.op_type == "LeakyRelu" and float(_attrs(node).get("alpha", 0.01)) >= 0.0
+
+
+def _is_pool2x2(node: Any) -> bool:
+    a = _attrs(node)
+    return (
+        node.op_type == "MaxPool"
+        and len(node.output) == 1
+        and list(a.get("kernel_shape", [])) == [2, 2]
+        and list(a.get("strides", [1, 1])) == [2, 2]
+        and list(a.get("pads", [0, 0, 0, 0])) == [0, 0, 0, 0]
+        and list(a.get("dilations", [1, 1])) == [1, 1]
+        and a.get("ceil_mode", 0) == 0
+        and a.get("storage_order", 0) == 0
+        and a.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET")
+    )
+
+
+def phase_kernels(
+    weight: npt.ArrayLike, bias: npt.ArrayLike
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """The fused convolution's (4F, C, 4, 4) weights and (4F,) bias for a 3x3 convolution's
+    (F, C, 3, 3) weights and (F,) bias."""
+    w = np.asarray(weight, dtype=np.float32)
+    b = np.asarray(bias, dtype=np.float32).reshape(-1)
+    if w.ndim != 4 or w.shape[2:] != (3, 3) or b.shape != (w.shape[0],):
+        raise ValueError(f"need (F, C, 3, 3) weights and (F,) bias, got {w.shape}, {b.shape}")
+    f, c = w.shape[:2]
+    out = np.zeros((4 * f, c, 4, 4), dtype=np.float32)
+    for p, (dy, dx) in enumerate(_PHASES):
+        out[p * f : (p + 1) * f, :, dy : dy + 3, dx : dx + 3] = w
+    return out, np.tile(b, 4)
+
+
+def unphase_kernels(
+    weight: npt.ArrayLike, bias: npt.ArrayLike
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """The inverse of `phase_kernels`; `ValueError` where the weights are not of that form."""
+    w = np.asarray(weight, dtype=np.float32)
+    b = np.asarray(bias, dtype=np.float32).reshape(-1)
+    if w.ndim != 4 or w.shape[2:] != (4, 4) or w.shape[0] % 4 or b.shape != (w.shape[0],):
+        raise ValueError(f"not a fused 2x2-pool convolution: weights {w.shape}, bias {b.shape}")
+    f = w.shape[0] // 4
+    base, base_bias = w[:f, :, :3, :3], b[:f]
+    again, again_bias = phase_kernels(base, base_bias)
+    if not (np.array_equal(again, w) and np.array_equal(again_bias, b)):
+        raise ValueError("not a fused 2x2-pool convolution: its filter groups differ")
+    return np.ascontiguousarray(base), np.ascontiguousarray(base_bias)
+
+
+def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list[str]:
+    """Rewrites `model` (an `onnx.ModelProto`, opset >= 13) in place as the module docstring
+    says, for each chain whose convolution has at most `max_filters` filters, constant
+    weights, and an output used by nothing but the chain. Returns the names of the
+    convolutions fused, in graph order."""
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    users: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            users.setdefault(name, []).append(node)
+    outputs = {o.name for o in graph.output}
+
+    def only_user(tensor: str) -> Any | None:
+        found = users.get(tensor, [])
+        return found[0] if len(found) == 1 and tensor not in outputs else None
+
+    fused: list[str] = []
+    replace: dict[int, list[Any]] = {}  # id(conv node) -> its replacement
+    drop: set[int] = set()
+    for conv in graph.node:
+        if conv.op_type != "Conv" or not _is_plain_conv3x3(conv) or conv.input[1] not in inits:
+            continue
+        if len(conv.input) > 2 and conv.input[2] and conv.input[2] not in inits:
+            continue
+        act = only_user(conv.output[0])
+        if act is None or not _is_non_decreasing(act):
+            continue
+        pool = only_user(act.output[0])
+        if pool is None or not _is_pool2x2(pool):
+            continue
+        w = numpy_helper.to_array(inits[conv.input[1]])
+        if w.shape[0] > max_filters:
+            continue
+        has_bias = len(conv.input) > 2 and bool(conv.input[2])
+        b = numpy_helper.to_array(inits[conv.input[2]]) if has_bias else np.zeros(w.shape[0])
+        w4, b4 = phase_kernels(w, b)
+        name = conv.name or conv.output[0]
+        w_name, b_name, split_name = (f"{name}{FUSED_SUFFIX}/{k}" for k in ("W", "B", "split"))
+        graph.initializer.extend(
+            [
+                numpy_helper.from_array(w4, w_name),
+                numpy_helper.from_array(b4, b_name),
+                numpy_helper.from_array(np.full(4, w.shape[0], dtype=np.int64), split_name),
+            ]
+        )
+        pre, post = f"{name}{FUSED_SUFFIX}/conv", f"{name}{FUSED_SUFFIX}/act"
+        groups = [f"{name}{FUSED_SUFFIX}/group{p}" for p in range(len(_PHASES))]
+        replace[id(conv)] = [
+            helper.make_node(
+                "Conv",
+                [conv.input[0], w_name, b_name],
+                [pre],
+                name=f"{name}{FUSED_SUFFIX}",
+                kernel_shape=[4, 4],
+                strides=[2, 2],
+                pads=[1, 1, 1, 1],
+            ),
+            helper.make_node(act.op_type, [pre], [post], name=act.name, **_attrs(act)),
+            helper.make_node(
+                "Split", [post, split_name], groups, name=f"{name}{FUSED_SUFFIX}/Split", axis=1
+            ),
+            helper.make_node("Max", groups, [pool.output[0]], name=pool.name),
+        ]
+        drop.update((id(act), id(pool)))
+        fused.append(name)
+    if not fused:
+        return fused
+    # The replacement sits where the convolution was: it needs only the convolution's input
+    # and yields the pool's output, which nothing before the pool can have used.
+    nodes = []
+    for node in graph.node:
+        if id(node) in replace:
+            nodes.extend(replace[id(node)])
+        elif id(node) not in drop:
+            nodes.append(node)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    used = {name for node in graph.node for name in node.input}
+    kept = [i for i in graph.initializer if i.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    return fused
+
+
+def fused_convolutions(model: Any) -> list[str]:
+    """The names of the convolutions `fuse_conv_pools` fused in `model`, in graph order."""
+    return [
+        n.name[: -len(FUSED_SUFFIX)]
+        for n in model.graph.node
+        if n.op_type == "Conv" and n.name.endswith(FUSED_SUFFIX)
+    ]
+
+
+def _run(model: Any, x: npt.NDArray[np.float32]) -> Sequence[npt.NDArray[Any]]:
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, {session.get_inputs()[0].name: x})  # type: ignore[no-any-return]
+
+
+def fuse_file(
+    src: Path | str, dst: Path | str | None = None, *, max_filters: int = MAX_FUSED_FILTERS
+) -> list[str]:
+    """`fuse_conv_pools` on an ONNX file (static input shape), written to `dst` (default: in
+    place) only after onnxruntime gave the same outputs as the original, to within 1e-5, on
+    a random input (`ValueError` otherwise). Returns the names of the convolutions fused."""
+    import onnx
+
+    src = Path(src)
+    original = onnx.load(str(src))
+    model = onnx.load(str(src))
+    fused = fuse_conv_pools(model, max_filters=max_filters)
+    dims = original.graph.input[0].type.tensor_type.shape.dim
+    if any(d.dim_value <= 0 for d in dims):
+        raise ValueError(f"{src}: the input shape must be static")
+    onnx.checker.check_model(model)
+    x = np.random.default_rng(0).random([d.dim_value for d in dims], dtype=np.float32)
+    for a, b in zip(_run(original, x), _run(model, x), strict=True):
+        if a.shape != b.shape or not np.allclose(a, b, rtol=1e-5, atol=1e-5):
+            raise ValueError(f"{src}: the fused graph computes something else")
+    onnx.save(model, str(Path(dst) if dst is not None else src))
+    return fused
