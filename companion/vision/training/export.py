@@ -8,6 +8,9 @@ named `head_s<stride>` in cfg order (coarsest first for the shipped cfgs), each 
 Decoding (YOLOv3): bx = (sigmoid(tx) + grid_x) * stride, by = (sigmoid(ty) + grid_y) * stride,
 bw = exp(tw) * anchor_w, bh = exp(th) * anchor_h (anchors in input pixels), and
 score = sigmoid(obj) * sigmoid(cls).
+
+The graph's narrow convolution + pool stages are fused (`graph.fuse_conv_pools`): the same
+outputs, computed faster by onnxruntime; the card's `graph.fused_conv_pools` lists them.
 """
 
 from __future__ import annotations
