@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
@@ -167,6 +168,21 @@ def test_letterbox_tensor_layout_and_padding() -> None:
     assert (lb.left_px, lb.top_px) == (0, 8)
     np.testing.assert_allclose(blob[0, :, 0, 0], [114 / 255] * 3, rtol=1e-6)
     np.testing.assert_allclose(blob[0, :, 32, 32], [200 / 255, 0.0, 10 / 255], rtol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(64, 48), (40, 48)])
+def test_letterbox_values_are_the_scaled_rgb_pixels_and_the_rest_padding(
+    size: tuple[int, int],
+) -> None:
+    # (64, 48) fills the input exactly (no padding written); (40, 48) leaves columns to pad
+    img = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    blob, lb = letterbox(img, *size, pad_value=7, scale=0.5)
+    nw, nh = lb.resized_size_px
+    resized = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_LINEAR) if nw != 64 else img
+    want = np.full((3, size[1], size[0]), np.float32(7) * np.float32(0.5), dtype=np.float32)
+    region = resized[:, :, ::-1].transpose(2, 0, 1).astype(np.float32) * np.float32(0.5)
+    want[:, lb.top_px : lb.top_px + nh, lb.left_px : lb.left_px + nw] = region
+    np.testing.assert_array_equal(blob[0], want)
 
 
 def test_letterbox_accepts_gray_and_bgra_and_rejects_others() -> None:
