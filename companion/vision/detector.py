@@ -422,7 +422,8 @@ def letterbox(
 
 def _sigmoid(x: npt.NDArray[Any]) -> FloatArray:
     # clipped: exp of a wild logit must not overflow (a warning, and an error under pytest)
-    z = np.clip(np.asarray(x, dtype=np.float64), -60.0, 60.0)
+    # (np.minimum/np.maximum: the same values as np.clip, without its per-call overhead)
+    z = np.minimum(np.maximum(np.asarray(x, dtype=np.float64), -60.0), 60.0)
     return np.asarray(1.0 / (1.0 + np.exp(-z)), dtype=np.float64)
 
 
@@ -464,20 +465,20 @@ def decode_head(
     if len(a_idx) == 0:
         return np.zeros((0, 4)), np.zeros(0), np.zeros(0, dtype=np.int64)
     sel = v[a_idx, :, gy, gx].astype(np.float64)  # (N, 5 + C)
-    cls_prob = _sigmoid(sel[:, 5:])
+    # Few rows, so the cost is per numpy call: one sigmoid for every column (tw and th unused).
+    sig = _sigmoid(sel)
+    cls_prob = sig[:, 5:]
     class_id = np.argmax(cls_prob, axis=1).astype(np.int64)
-    score = _sigmoid(sel[:, 4]) * cls_prob[np.arange(len(sel)), class_id]
+    score = sig[:, 4] * cls_prob[np.arange(len(sel)), class_id]
     good = score >= score_threshold
-    sel, score, class_id = sel[good], score[good], class_id[good]
+    sel, sig, score, class_id = sel[good], sig[good], score[good], class_id[good]
     a_idx, gx, gy = a_idx[good], gx[good], gy[good]
     anchors = np.asarray(anchors_px, dtype=np.float64)[a_idx]
     shift = (xy_scale - 1.0) / 2.0
-    bx = (xy_scale * _sigmoid(sel[:, 0]) - shift + gx) * stride
-    by = (xy_scale * _sigmoid(sel[:, 1]) - shift + gy) * stride
+    centre = (xy_scale * sig[:, 0:2] - shift + np.column_stack((gx, gy))) * stride
     # Clamp the exponent: a wild logit must not overflow to inf (and then NaN boxes).
-    bw = np.exp(np.clip(sel[:, 2], -20.0, 20.0)) * anchors[:, 0]
-    bh = np.exp(np.clip(sel[:, 3], -20.0, 20.0)) * anchors[:, 1]
-    boxes = np.column_stack((bx - bw / 2, by - bh / 2, bx + bw / 2, by + bh / 2))
+    half = np.exp(np.minimum(np.maximum(sel[:, 2:4], -20.0), 20.0)) * anchors / 2
+    boxes = np.concatenate((centre - half, centre + half), axis=1)
     return boxes, score, class_id
 
 
