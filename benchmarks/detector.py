@@ -24,6 +24,7 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   network, decode, NMS) on one thread (onnxruntime and OpenCV both set to one thread), and
   OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250, default parameters,
   on the same BGR frames) in the same run; medians and 90th percentiles, and their ratio.
+  With `--latency-baseline OTHER.onnx`, that model too, in the same loop (`latency.baseline`).
 - `refinement`: on the synthetic test frames whose pad is wholly in view and whose top
   detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
   true range, `localize(method="tangent")` on the detector's box against
@@ -305,7 +306,12 @@ def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
     }
 
 
-def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
+def latency(
+    det: HelipadDetector, repeats: int, baseline: HelipadDetector | None = None
+) -> dict[str, Any]:
+    """`det` and ArUco, interleaved frame by frame; with `baseline`, another model as well,
+    on the same frames in the same loop (a shared machine's speed drifts by a quarter from
+    minute to minute, so two models timed in separate runs do not compare)."""
     frames = [cv2.imread(str(p)) for p in _flight_frames()]
     frames = [f for f in frames if f is not None and f.shape[:2] == (480, 640)]
     aruco = cv2.aruco.ArucoDetector(
@@ -315,8 +321,11 @@ def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
     for f in frames[:10]:  # warm-up
         det.detect(f)
         aruco.detectMarkers(f)
+        if baseline is not None:
+            baseline.detect(f)
     t_det: list[float] = []
     t_aruco: list[float] = []
+    t_base: list[float] = []
     tags = 0
     # Interleaved, so that both see the same machine load.
     for _ in range(repeats):
@@ -329,8 +338,11 @@ def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
             t_det.append((t1 - t0) * 1000.0)
             t_aruco.append((t2 - t1) * 1000.0)
             tags += 0 if ids is None else len(ids)
+            if baseline is not None:
+                baseline.detect(f)
+                t_base.append((time.perf_counter() - t2) * 1000.0)
     med_det, med_aruco = statistics.median(t_det), statistics.median(t_aruco)
-    return {
+    out: dict[str, Any] = {
         "frames": len(frames),
         "repeats": repeats,
         "frame_size": "640x480",
@@ -342,6 +354,14 @@ def latency(det: HelipadDetector, repeats: int) -> dict[str, Any]:
         "ratio_detector_to_aruco_median": med_det / med_aruco,
         "aruco_tags_found_per_frame": tags / len(t_aruco),
     }
+    if baseline is not None:
+        out["baseline"] = {
+            "model": str(baseline.model_path),
+            "median_ms": statistics.median(t_base),
+            "p90_ms": _pct(t_base, 90),
+            "ratio_detector_to_baseline_median": med_det / statistics.median(t_base),
+        }
+    return out
 
 
 def _git(*args: str) -> str | None:
@@ -376,6 +396,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
     parser.add_argument(
         "--resize", choices=("area", "linear"), default="linear", help="letterbox interpolation"
+    )
+    parser.add_argument(
+        "--latency-baseline",
+        type=Path,
+        default=None,
+        help="another ONNX model (card beside it) timed in the same latency loop",
     )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
@@ -425,7 +451,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         },
     }
     result["resize"] = det.resize
-    result["latency"] = latency(det, args.repeats)
+    baseline = (
+        None
+        if args.latency_baseline is None
+        else HelipadDetector(args.latency_baseline, threads=1, resize=args.resize)
+    )
+    result["latency"] = latency(det, args.repeats, baseline)
     result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
     result["flight_2020_09_25"] = flight(det)
     result["real_test"] = real(det, floor)
