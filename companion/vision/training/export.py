@@ -25,12 +25,7 @@ import numpy as np
 import torch
 
 from companion.vision.training.card import git_commit, load_card, write_card
-from companion.vision.training.graph import (
-    FUSED_SUFFIX,
-    fuse_file,
-    fused_convolutions,
-    unphase_kernels,
-)
+from companion.vision.training.graph import fuse_file, fused_convolutions, unphase_kernels
 from companion.vision.training.model import Darknet, build_model
 
 OPSET = 17
@@ -154,7 +149,7 @@ def import_onnx(path: Path | str, *, cfg: str | Path | None = None) -> Darknet:
             node = convs[i]
             w = weights.get(node.input[1])
             b = weights[node.input[2]] if len(node.input) > 2 else np.zeros(conv.out_channels)
-            if w is not None and node.name.endswith(FUSED_SUFFIX):
+            if w is not None and w.shape[2:] == (4, 4) and conv.weight.shape[2:] == (3, 3):
                 w, b = unphase_kernels(w, b)  # a fused convolution + pool (graph.py)
             if w is None or tuple(w.shape) != tuple(conv.weight.shape):
                 got = None if w is None else tuple(w.shape)

@@ -6,8 +6,10 @@ position of the 2x2 pooling window, then the activation, then the elementwise `M
 four filter groups. Pooling output (Y, X) is the maximum of the 3x3 convolution at rows
 2Y+dy and columns 2X+dx, dy, dx in {0, 1}; those four 3x3 windows lie in the 4x4 window at
 (2Y-1, 2X-1), so each is the 3x3 kernel placed at (dy, dx) in a 4x4 kernel of zeros. The
-activation is non-decreasing, so it commutes with the maximum. The result is the same
-arithmetic (onnxruntime gave identical outputs for the shipped model); only the work moves.
+activation is non-decreasing, so it commutes with the maximum. So the rewrite is exact in
+exact arithmetic; in float32 onnxruntime's x86 kernels gave the shipped model's outputs to
+the last bit (the sums in another order could differ in the last bits elsewhere), and
+`fuse_file` checks them to within 1e-5 before it writes. `unfuse_conv_pools` undoes it.
 
 Why it pays: on x86, onnxruntime runs convolutions in blocks of 16 channels (AVX-512; 8 with
 AVX2), so the shipped network's first convolution (4 filters at 384x288) filled a quarter of
@@ -16,6 +18,9 @@ was written, reordered and pooled. Fused, it computes 16 filters at a quarter of
 Measured on one thread of a 2.0 GHz Xeon (Skylake-SP, AVX-512), the shipped network went from
 18.1 to 13.4 ms median (interleaved runs); fusing a 16-filter layer as well gained nothing,
 hence `max_filters`. A convolution whose output is also used elsewhere (a route) is left alone.
+On ARM (a Raspberry Pi) onnxruntime has no such blocks: there the fused form does 16/9 of
+those layers' multiply-adds (7 % more in the whole shipped network) and saves a full-size
+pool; which wins there is not measured (`unfuse_file` gives the plain graph to compare).
 """
 
 from __future__ import annotations
@@ -107,47 +112,103 @@ def unphase_kernels(
     return np.ascontiguousarray(base), np.ascontiguousarray(base_bias)
 
 
-def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list[str]:
-    """Rewrites `model` (an `onnx.ModelProto`, opset >= 13) in place as the module docstring
-    says, for each chain whose convolution has at most `max_filters` filters, constant
-    weights, and an output used by nothing but the chain. Returns the names of the
-    convolutions fused, in graph order."""
-    from onnx import helper, numpy_helper
+def _opset(model: Any) -> int:
+    return max((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), default=0)
 
-    graph = model.graph
-    inits = {i.name: i for i in graph.initializer}
+
+def _used_names(graph: Any) -> set[str]:
+    """Every tensor name a node of `graph`, or of a subgraph of one, reads; and its outputs."""
+    from onnx import AttributeProto
+
+    used = {o.name for o in graph.output}
+    for node in graph.node:
+        used.update(node.input)
+        for a in node.attribute:
+            if a.type == AttributeProto.GRAPH:
+                used |= _used_names(a.g)
+            elif a.type == AttributeProto.GRAPHS:
+                for g in a.graphs:
+                    used |= _used_names(g)
+    return used
+
+
+def _replace_nodes(
+    graph: Any, replace: dict[int, list[Any]], drop: set[int], removed: set[str]
+) -> None:
+    """Puts each replacement where its first node was, drops `drop`, and then the
+    initializers and shape records of the `removed` tensors that nothing reads any more."""
+    nodes = []
+    for node in graph.node:
+        if id(node) in replace:
+            nodes.extend(replace[id(node)])
+        elif id(node) not in drop:
+            nodes.append(node)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    gone = removed - _used_names(graph)
+    for field in (graph.initializer, graph.value_info):
+        kept = [t for t in field if t.name not in gone]
+        del field[:]
+        field.extend(kept)
+
+
+def _users(graph: Any) -> tuple[dict[str, list[Any]], set[str]]:
+    """The nodes reading each tensor, and the graph's input and output names."""
     users: dict[str, list[Any]] = {}
     for node in graph.node:
         for name in node.input:
             users.setdefault(name, []).append(node)
-    outputs = {o.name for o in graph.output}
+    return users, {i.name for i in graph.input} | {o.name for o in graph.output}
+
+
+def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list[str]:
+    """Rewrites `model` (an `onnx.ModelProto`) in place as the module docstring says, for each
+    chain of standard-domain nodes whose convolution has at most `max_filters` filters and
+    float32 weights (and bias) held as initializers, and whose intermediate outputs nothing
+    else uses. Returns the names of the convolutions fused, in graph order; none below
+    opset 13 (the two-input Split)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    if _opset(model) < 13:
+        return []
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    users, boundary = _users(graph)
 
     def only_user(tensor: str) -> Any | None:
         found = users.get(tensor, [])
-        return found[0] if len(found) == 1 and tensor not in outputs else None
+        return found[0] if len(found) == 1 and tensor not in boundary else None
+
+    def constant(name: str) -> bool:  # a float32 initializer that is no graph input
+        t = inits.get(name)
+        return t is not None and t.data_type == TensorProto.FLOAT and name not in boundary
 
     fused: list[str] = []
     replace: dict[int, list[Any]] = {}  # id(conv node) -> its replacement
     drop: set[int] = set()
+    removed: set[str] = set()
     for conv in graph.node:
-        if conv.op_type != "Conv" or not _is_plain_conv3x3(conv) or conv.input[1] not in inits:
+        if conv.op_type != "Conv" or conv.domain not in ("", "ai.onnx"):
             continue
-        if len(conv.input) > 2 and conv.input[2] and conv.input[2] not in inits:
+        has_bias = len(conv.input) > 2 and bool(conv.input[2])
+        if not (_is_plain_conv3x3(conv) and constant(conv.input[1])):
+            continue
+        if has_bias and not constant(conv.input[2]):
             continue
         act = only_user(conv.output[0])
-        if act is None or not _is_non_decreasing(act):
+        if act is None or act.domain not in ("", "ai.onnx") or not _is_non_decreasing(act):
             continue
         pool = only_user(act.output[0])
-        if pool is None or not _is_pool2x2(pool):
+        if pool is None or pool.domain not in ("", "ai.onnx") or not _is_pool2x2(pool):
             continue
         w = numpy_helper.to_array(inits[conv.input[1]])
         if w.shape[0] > max_filters:
             continue
-        has_bias = len(conv.input) > 2 and bool(conv.input[2])
         b = numpy_helper.to_array(inits[conv.input[2]]) if has_bias else np.zeros(w.shape[0])
         w4, b4 = phase_kernels(w, b)
         name = conv.name or conv.output[0]
-        w_name, b_name, split_name = (f"{name}{FUSED_SUFFIX}/{k}" for k in ("W", "B", "split"))
+        base = f"{conv.output[0]}{FUSED_SUFFIX}"  # tensor names: outputs are unique
+        w_name, b_name, split_name = (f"{base}/{k}" for k in ("W", "B", "split"))
         graph.initializer.extend(
             [
                 numpy_helper.from_array(w4, w_name),
@@ -155,8 +216,8 @@ def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list
                 numpy_helper.from_array(np.full(4, w.shape[0], dtype=np.int64), split_name),
             ]
         )
-        pre, post = f"{name}{FUSED_SUFFIX}/conv", f"{name}{FUSED_SUFFIX}/act"
-        groups = [f"{name}{FUSED_SUFFIX}/group{p}" for p in range(len(_PHASES))]
+        pre, post = f"{base}/conv", f"{base}/act"
+        groups = [f"{base}/group{p}" for p in range(len(_PHASES))]
         replace[id(conv)] = [
             helper.make_node(
                 "Conv",
@@ -174,24 +235,88 @@ def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list
             helper.make_node("Max", groups, [pool.output[0]], name=pool.name),
         ]
         drop.update((id(act), id(pool)))
+        removed.update((*conv.input[1:], conv.output[0], act.output[0]))
         fused.append(name)
-    if not fused:
-        return fused
-    # The replacement sits where the convolution was: it needs only the convolution's input
-    # and yields the pool's output, which nothing before the pool can have used.
-    nodes = []
-    for node in graph.node:
-        if id(node) in replace:
-            nodes.extend(replace[id(node)])
-        elif id(node) not in drop:
-            nodes.append(node)
-    del graph.node[:]
-    graph.node.extend(nodes)
-    used = {name for node in graph.node for name in node.input}
-    kept = [i for i in graph.initializer if i.name in used]
-    del graph.initializer[:]
-    graph.initializer.extend(kept)
+    if fused:
+        # Each replacement sits where its convolution was: it reads only the convolution's
+        # input and yields the pool's output, which nothing before the pool can have read.
+        _replace_nodes(graph, replace, drop, removed)
     return fused
+
+
+def unfuse_conv_pools(model: Any) -> list[str]:
+    """The inverse of `fuse_conv_pools`, in place: each fused stage becomes its `Conv 3x3 ->
+    activation -> MaxPool 2x2` again (to compare the two on a machine, an ARM board for
+    example). Returns the names of the convolutions restored, in graph order."""
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    inits = {i.name: i for i in graph.initializer}
+    users, boundary = _users(graph)
+
+    def only_user(tensor: str) -> Any | None:
+        found = users.get(tensor, [])
+        return found[0] if len(found) == 1 and tensor not in boundary else None
+
+    taken = _used_names(graph) | {t.name for t in graph.initializer} | boundary
+    taken |= {o for node in graph.node for o in node.output}
+    restored: list[str] = []
+    replace: dict[int, list[Any]] = {}
+    drop: set[int] = set()
+    removed: set[str] = set()
+    for conv in graph.node:
+        if conv.op_type != "Conv" or not conv.name.endswith(FUSED_SUFFIX):
+            continue
+        act = only_user(conv.output[0])
+        split = only_user(act.output[0]) if act is not None else None
+        if act is None or split is None or split.op_type != "Split":
+            continue
+        maxes = [only_user(g) for g in split.output]
+        top = maxes[0]
+        if top is None or top.op_type != "Max" or any(m is not top for m in maxes):
+            continue
+        if sorted(top.input) != sorted(split.output) or len(conv.input) < 3:
+            continue
+        w, b = unphase_kernels(
+            numpy_helper.to_array(inits[conv.input[1]]),
+            numpy_helper.to_array(inits[conv.input[2]]),
+        )
+        name = conv.name[: -len(FUSED_SUFFIX)]
+        # the convolution's output gets its name from before the fusion back, where it is free
+        base = conv.output[0].removesuffix(f"{FUSED_SUFFIX}/conv")
+        if base == conv.output[0] or base in taken:
+            base = f"{conv.output[0]}/unfused"
+        w_name, b_name = f"{base}/W", f"{base}/B"
+        graph.initializer.extend(
+            [numpy_helper.from_array(w, w_name), numpy_helper.from_array(b, b_name)]
+        )
+        replace[id(conv)] = [
+            helper.make_node(
+                "Conv",
+                [conv.input[0], w_name, b_name],
+                [base],
+                name=name,
+                kernel_shape=[3, 3],
+                strides=[1, 1],
+                pads=[1, 1, 1, 1],
+            ),
+            helper.make_node(act.op_type, [base], [f"{base}/act"], name=act.name, **_attrs(act)),
+            helper.make_node(
+                "MaxPool",
+                [f"{base}/act"],
+                [top.output[0]],
+                name=top.name,
+                kernel_shape=[2, 2],
+                strides=[2, 2],
+            ),
+        ]
+        drop.update((id(act), id(split), id(top)))
+        removed.update((*conv.input[1:], *split.input[1:], conv.output[0], act.output[0]))
+        removed.update(split.output)
+        restored.append(name)
+    if restored:
+        _replace_nodes(graph, replace, drop, removed)
+    return restored
 
 
 def fused_convolutions(model: Any) -> list[str]:
@@ -210,25 +335,45 @@ def _run(model: Any, x: npt.NDArray[np.float32]) -> Sequence[npt.NDArray[Any]]:
     return session.run(None, {session.get_inputs()[0].name: x})  # type: ignore[no-any-return]
 
 
-def fuse_file(
-    src: Path | str, dst: Path | str | None = None, *, max_filters: int = MAX_FUSED_FILTERS
-) -> list[str]:
-    """`fuse_conv_pools` on an ONNX file (static input shape), written to `dst` (default: in
-    place) only after onnxruntime gave the same outputs as the original, to within 1e-5, on
-    a random input (`ValueError` otherwise). Returns the names of the convolutions fused."""
+def _rewrite_file(src: Path | str, dst: Path | str | None, rewrite: Any) -> list[str]:
     import onnx
 
     src = Path(src)
     original = onnx.load(str(src))
     model = onnx.load(str(src))
-    fused = fuse_conv_pools(model, max_filters=max_filters)
+    if len(original.graph.input) != 1:
+        raise ValueError(
+            f"{src}: the graph must have one input, it has {len(original.graph.input)}"
+        )
     dims = original.graph.input[0].type.tensor_type.shape.dim
-    if any(d.dim_value <= 0 for d in dims):
+    if not dims or any(d.dim_value <= 0 for d in dims):
         raise ValueError(f"{src}: the input shape must be static")
-    onnx.checker.check_model(model)
+    changed = rewrite(model)
     x = np.random.default_rng(0).random([d.dim_value for d in dims], dtype=np.float32)
-    for a, b in zip(_run(original, x), _run(model, x), strict=True):
+    try:
+        onnx.checker.check_model(model)
+        before, after = _run(original, x), _run(model, x)
+    except Exception as exc:  # onnx and onnxruntime raise their own untyped errors
+        raise ValueError(f"{src}: the rewritten graph does not run: {exc}") from exc
+    for a, b in zip(before, after, strict=True):
         if a.shape != b.shape or not np.allclose(a, b, rtol=1e-5, atol=1e-5):
-            raise ValueError(f"{src}: the fused graph computes something else")
+            raise ValueError(f"{src}: the rewritten graph computes something else")
     onnx.save(model, str(Path(dst) if dst is not None else src))
-    return fused
+    return list(changed)
+
+
+def fuse_file(
+    src: Path | str, dst: Path | str | None = None, *, max_filters: int = MAX_FUSED_FILTERS
+) -> list[str]:
+    """`fuse_conv_pools` on an ONNX file (one input, of static shape), written to `dst`
+    (default: in place) only after onnxruntime gave the same outputs as the original, to
+    within 1e-5, on a random input; `ValueError` otherwise, with nothing written. Returns the
+    names of the convolutions fused."""
+    return _rewrite_file(src, dst, lambda m: fuse_conv_pools(m, max_filters=max_filters))
+
+
+def unfuse_file(src: Path | str, dst: Path | str | None = None) -> list[str]:
+    """`unfuse_conv_pools` on an ONNX file, checked and written as `fuse_file` does. Returns
+    the names of the convolutions restored. For example, the shipped network's plain form:
+    `unfuse_file(shipped_model_path(), "helipad-plain.onnx")` (copy the card beside it)."""
+    return _rewrite_file(src, dst, unfuse_conv_pools)
