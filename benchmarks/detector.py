@@ -24,7 +24,8 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   network, decode, NMS) on one thread (onnxruntime and OpenCV both set to one thread), and
   OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250, default parameters,
   on the same BGR frames) in the same run; medians and 90th percentiles, and their ratio.
-  With `--latency-baseline OTHER.onnx`, that model too, in the same loop (`latency.baseline`).
+  With `--latency-baseline OTHER.onnx`, that model too, in the same loop (`latency.baseline`,
+  with the number of passes over a frame where its detections differ from the detector's).
 - `refinement`: on the synthetic test frames whose pad is wholly in view and whose top
   detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
   true range, `localize(method="tangent")` on the detector's box against
@@ -312,8 +313,10 @@ def latency(
     """`det` and ArUco, interleaved frame by frame; with `baseline`, another model as well,
     on the same frames in the same loop (a shared machine's speed drifts by a quarter from
     minute to minute, so two models timed in separate runs do not compare)."""
-    frames = [cv2.imread(str(p)) for p in _flight_frames()]
-    frames = [f for f in frames if f is not None and f.shape[:2] == (480, 640)]
+    read = [cv2.imread(str(p)) for p in _flight_frames()]
+    frames: list[npt.NDArray[np.uint8]] = [
+        np.asarray(f, np.uint8) for f in read if f is not None and f.shape[:2] == (480, 640)
+    ]
     aruco = cv2.aruco.ArucoDetector(
         cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250),
         cv2.aruco.DetectorParameters(),
@@ -323,24 +326,27 @@ def latency(
         aruco.detectMarkers(f)
         if baseline is not None:
             baseline.detect(f)
-    t_det: list[float] = []
-    t_aruco: list[float] = []
-    t_base: list[float] = []
+    times: dict[str, list[float]] = {"det": [], "aruco": [], "base": []}
     tags = 0
-    # Interleaved, so that both see the same machine load.
-    for _ in range(repeats):
-        for f in frames:
-            t0 = time.perf_counter()
-            det.detect(f)
-            t1 = time.perf_counter()
-            _corners, ids, _ = aruco.detectMarkers(f)
-            t2 = time.perf_counter()
-            t_det.append((t1 - t0) * 1000.0)
-            t_aruco.append((t2 - t1) * 1000.0)
+    differ = 0  # frames where the baseline's detections are not the detector's, to the bit
+    detectors = {"det": det} if baseline is None else {"det": det, "base": baseline}
+    order = ["det", "aruco"] + ([] if baseline is None else ["base"])
+    # Interleaved, in an order turned by one each frame, so that all see the same machine load
+    # and none always runs after the same other.
+    for r in range(repeats):
+        for k, f in enumerate(frames):
+            shift = (r * len(frames) + k) % len(order)
+            found: dict[str, Any] = {}
+            for name in order[shift:] + order[:shift]:
+                t0 = time.perf_counter()
+                if name == "aruco":
+                    _corners, ids, _ = aruco.detectMarkers(f)
+                else:
+                    found[name] = detectors[name].detect(f)
+                times[name].append((time.perf_counter() - t0) * 1000.0)
             tags += 0 if ids is None else len(ids)
-            if baseline is not None:
-                baseline.detect(f)
-                t_base.append((time.perf_counter() - t2) * 1000.0)
+            differ += baseline is not None and found["det"] != found["base"]
+    t_det, t_aruco, t_base = times["det"], times["aruco"], times["base"]
     med_det, med_aruco = statistics.median(t_det), statistics.median(t_aruco)
     out: dict[str, Any] = {
         "frames": len(frames),
@@ -360,6 +366,7 @@ def latency(
             "median_ms": statistics.median(t_base),
             "p90_ms": _pct(t_base, 90),
             "ratio_detector_to_baseline_median": med_det / statistics.median(t_base),
+            "frames_with_other_detections": differ,
         }
     return out
 
@@ -436,6 +443,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "model": str(det.model_path),
         "model_commit": _git("log", "-1", "--format=%h", "--", str(det.model_path)),
         "code_commit": _git("rev-parse", "--short", "HEAD"),
+        # uncommitted changes to tracked files: then the commit is not the code that ran
+        "code_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "model_card": {
             k: det.card.raw.get(k)
             for k in ("code_commit", "datasets", "metrics")

@@ -174,13 +174,17 @@ def test_letterbox_tensor_layout_and_padding() -> None:
 def test_letterbox_values_are_the_scaled_rgb_pixels_and_the_rest_padding(
     size: tuple[int, int],
 ) -> None:
-    # (64, 48) fills the input exactly (no padding written); (40, 48) leaves columns to pad
+    # (64, 48) fills the input exactly (no padding written); (40, 48) resizes the image to
+    # 40x30 and pads rows above and below. 1/255 is inexact in float32: the values must be
+    # float32(pixel) * float32(scale), rounded once.
     img = np.random.default_rng(4).integers(0, 256, (48, 64, 3), dtype=np.uint8)
-    blob, lb = letterbox(img, *size, pad_value=7, scale=0.5)
+    blob, lb = letterbox(img, *size, pad_value=7)
+    assert (lb.top_px > 0) == (size == (40, 48))
     nw, nh = lb.resized_size_px
     resized = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_LINEAR) if nw != 64 else img
-    want = np.full((3, size[1], size[0]), np.float32(7) * np.float32(0.5), dtype=np.float32)
-    region = resized[:, :, ::-1].transpose(2, 0, 1).astype(np.float32) * np.float32(0.5)
+    scale = np.float32(1.0 / 255.0)
+    want = np.full((3, size[1], size[0]), np.float32(7) * scale, dtype=np.float32)
+    region = resized[:, :, ::-1].transpose(2, 0, 1).astype(np.float32) * scale
     want[:, lb.top_px : lb.top_px + nh, lb.left_px : lb.left_px + nw] = region
     np.testing.assert_array_equal(blob[0], want)
 
