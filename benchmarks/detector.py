@@ -11,7 +11,9 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   (`map50`; one class, so mAP = AP), and at the operating threshold precision/recall, and the
   median IoU of each labelled frame's top detection with its label (0 where none); also that
   median for the top detection at any score (`median_top_iou_any_score`: box tightness apart
-  from the threshold).
+  from the threshold). The same figures over the frames with a pad, by the pad's longer box
+  side in network-input pixels (`by_size_px`) and by whether the whole outline is in view
+  (`by_view`).
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
   figures, overall and per source.
 - `flight_2020_09_25`: the share of frames with at least one detection at the operating
@@ -139,7 +141,10 @@ def held_out_scene(index: int) -> Any:
 def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str, Any]:
     per_image: list[tuple[Sequence[Detection], Boxes]] = []
     by_design: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
+    by_size: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
+    by_view: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     refine_rows: list[dict[str, Any]] = []
+    in_w, in_h = det.input_size_px
     for i in range(n):
         scene = held_out_scene(i)
         dets = floor.detect(scene.image_bgr)
@@ -149,7 +154,13 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
         if scene.bbox is None or scene.outline_px is None or scene.p_ned is None:
             continue
         cam = scene.camera
-        if not np.all(cam.contains(scene.outline_px, 2.0)):
+        h, w = scene.image_bgr.shape[:2]
+        x1, y1, x2, y2 = scene.bbox
+        side = max(x2 - x1, y2 - y1) * min(in_w / w, in_h / h)
+        by_size.setdefault(_size_bin(side), []).append((dets, labels))
+        whole = bool(np.all(cam.contains(scene.outline_px, 2.0)))
+        by_view.setdefault("whole" if whole else "partly_out_of_view", []).append((dets, labels))
+        if not whole:
             continue
         top = [d for d in dets if d.score >= det.score_threshold]
         if not top or box_iou(top[0].bbox, labels).max() < 0.5:
@@ -160,8 +171,22 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
         "frames": n,
         "overall": _summary(per_image, threshold),
         "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
+        "by_size_px": {k: _summary(by_size[k], threshold) for k in _SIZE_KEYS if k in by_size},
+        "by_view": {k: _summary(v, threshold) for k, v in sorted(by_view.items())},
         "refinement": _refine_summary(refine_rows),
     }
+
+
+# Bins of the pad's longer box side in network-input pixels (after the letterbox's scale).
+_SIZE_EDGES_PX = (12, 20, 40, 80, 160)
+_SIZE_KEYS = [
+    f"{lo}-{hi}" for lo, hi in zip((0, *_SIZE_EDGES_PX[:-1]), _SIZE_EDGES_PX, strict=True)
+] + [f"{_SIZE_EDGES_PX[-1]}+"]
+
+
+def _size_bin(side_px: float) -> str:
+    k = sum(side_px >= e for e in _SIZE_EDGES_PX)
+    return _SIZE_KEYS[k]
 
 
 def _refine_case(scene: Any, top: Detection) -> dict[str, Any]:
