@@ -25,7 +25,7 @@ pool; which wins there is not measured (`unfuse_file` gives the plain graph to c
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -152,13 +152,20 @@ def _replace_nodes(
         field.extend(kept)
 
 
-def _users(graph: Any) -> tuple[dict[str, list[Any]], set[str]]:
-    """The nodes reading each tensor, and the graph's input and output names."""
-    users: dict[str, list[Any]] = {}
+def _readers(graph: Any) -> tuple[Callable[[str], Any | None], set[str]]:
+    """`only_reader(tensor)`: the one node that reads the tensor (None where no node or several
+    do, or where it is a graph input or output); and the graph's input and output names."""
+    readers: dict[str, list[Any]] = {}
     for node in graph.node:
         for name in node.input:
-            users.setdefault(name, []).append(node)
-    return users, {i.name for i in graph.input} | {o.name for o in graph.output}
+            readers.setdefault(name, []).append(node)
+    boundary = {i.name for i in graph.input} | {o.name for o in graph.output}
+
+    def only_reader(tensor: str) -> Any | None:
+        found = readers.get(tensor, [])
+        return found[0] if len(found) == 1 and tensor not in boundary else None
+
+    return only_reader, boundary
 
 
 def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list[str]:
@@ -173,11 +180,7 @@ def fuse_conv_pools(model: Any, *, max_filters: int = MAX_FUSED_FILTERS) -> list
         return []
     graph = model.graph
     inits = {i.name: i for i in graph.initializer}
-    users, boundary = _users(graph)
-
-    def only_user(tensor: str) -> Any | None:
-        found = users.get(tensor, [])
-        return found[0] if len(found) == 1 and tensor not in boundary else None
+    only_user, boundary = _readers(graph)
 
     def constant(name: str) -> bool:  # a float32 initializer that is no graph input
         t = inits.get(name)
@@ -252,11 +255,7 @@ def unfuse_conv_pools(model: Any) -> list[str]:
 
     graph = model.graph
     inits = {i.name: i for i in graph.initializer}
-    users, boundary = _users(graph)
-
-    def only_user(tensor: str) -> Any | None:
-        found = users.get(tensor, [])
-        return found[0] if len(found) == 1 and tensor not in boundary else None
+    only_user, boundary = _readers(graph)
 
     taken = _used_names(graph) | {t.name for t in graph.initializer} | boundary
     taken |= {o for node in graph.node for o in node.output}
@@ -276,6 +275,8 @@ def unfuse_conv_pools(model: Any) -> list[str]:
         if top is None or top.op_type != "Max" or any(m is not top for m in maxes):
             continue
         if sorted(top.input) != sorted(split.output) or len(conv.input) < 3:
+            continue
+        if conv.input[1] not in inits or conv.input[2] not in inits:
             continue
         w, b = unphase_kernels(
             numpy_helper.to_array(inits[conv.input[1]]),
