@@ -82,6 +82,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "squares, ArUco tags, discs, square outlines) at the sizes and places pads are seen at",
     )
     parser.add_argument(
+        "--close-pads",
+        type=int,
+        default=0,
+        help="extra training frames that each show a pad partly out of view, as at the close "
+        "range of a descent (one frame in about eight of the others does)",
+    )
+    parser.add_argument(
         "--pad-free-val",
         type=int,
         default=3000,
@@ -188,7 +195,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
+    from companion.vision.training.splits import (
+        CLOSE_PAD_FROM,
+        HARD_NEGATIVE_FROM,
+        PAD_FREE_FROM,
+        Split,
+    )
     from companion.vision.training.synth import render_split
 
     if args.evaluate_only is not None:
@@ -199,11 +211,13 @@ def _run(args: argparse.Namespace) -> int:
     val_dirs = [str(d) for d in args.val]
     free = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_train))
     hard = range(HARD_NEGATIVE_FROM, HARD_NEGATIVE_FROM + max(0, args.hard_negatives))
+    close = range(CLOSE_PAD_FROM, CLOSE_PAD_FROM + max(0, args.close_pads))
     free_val = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_val))
     jobs: tuple[tuple[Split, range, str, list[str]], ...] = (
         ("train", range(args.synthetic), "train", train_dirs),
         ("train", free, "train_free", train_dirs),
         ("train", hard, "train_hard", train_dirs),
+        ("train", close, "train_close", train_dirs),
         ("val", range(args.synthetic_val), "val", val_dirs),
         ("val", free_val, "val_free", val_dirs),
     )

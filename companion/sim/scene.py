@@ -740,11 +740,13 @@ def render_random_scene(
     design: str | None = None,
     decal_kinds: tuple[str, ...] = DECAL_KINDS,
     decals_at_pad_scale: bool = False,
+    partial: bool | None = None,
 ) -> RenderedScene:
     """A random frame of a pad (or, with `pad_free`, of pad-like distractors only).
 
     The camera defaults to `random_camera(rng)`; `design` to a random one of `DESIGNS`. About
-    one frame in eight shows the pad partly out of the image (its box then clipped).
+    one frame in eight shows the pad partly out of the image (its box then clipped); with
+    `partial` True every one does, with False none (None: by chance, as said).
     Distractor decals are drawn from `decal_kinds` (`CONFUSING_DECAL_KINDS` for hard
     negatives). With `decals_at_pad_scale` (pad-free frames only) each decal's extent (its
     texture's side; rings and discs fill 0.9 of it) is 0.6-1.4 times the absent pad's
@@ -753,6 +755,8 @@ def render_random_scene(
     """
     if decals_at_pad_scale and not pad_free:
         raise ValueError("decals_at_pad_scale is for pad-free frames")
+    if partial is not None and pad_free:
+        raise ValueError("partial is for frames with a pad")
     unknown = set(decal_kinds) - set(DECAL_KINDS)
     if not decal_kinds or unknown:
         raise ValueError(f"decal_kinds must be a non-empty subset of {DECAL_KINDS}")
@@ -771,7 +775,8 @@ def render_random_scene(
         diameter = _DIAMETER_M[des] * (
             float(rng.uniform(0.6, 1.6)) if des == "h_in_circle" else 1.0
         )
-        partial = rng.random() < 0.12
+        by_chance = rng.random() < 0.12  # drawn either way: the same draws after it
+        partial = by_chance if partial is None else partial
     cam_to_ned, p_ned, outline = _random_pose(rng, cam, chosen, diameter, partial)
     gn, ge, ground, rng_m = _ground_coords(cam, cam_to_ned, p_ned)
 

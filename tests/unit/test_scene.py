@@ -181,3 +181,56 @@ def test_frames_render_as_they_were_stored(split: str, index: int) -> None:
 def test_tags_are_among_the_hard_negatives() -> None:
     # ArUco tags were among the pad-free frames' highest-scoring boxes
     assert {"tag", "ring", "h_sheet"} <= set(CONFUSING_DECAL_KINDS)
+
+
+def test_partial_forces_the_pad_partly_out_of_view_without_moving_the_draws() -> None:
+    seen = {True: 0, False: 0}
+    for seed in range(12):
+        chance = render_random_scene(np.random.default_rng(seed), SMALL)
+        assert chance.outline_px is not None
+        by_chance = not bool(np.all(SMALL.contains(chance.outline_px, 1.0)))
+        seen[by_chance] += 1
+        # forcing what chance gave renders the same frame: the draws after it are unchanged
+        same = render_random_scene(np.random.default_rng(seed), SMALL, partial=by_chance)
+        np.testing.assert_array_equal(same.image_bgr, chance.image_bgr)
+        forced = render_random_scene(np.random.default_rng(seed), SMALL, partial=True)
+        assert forced.outline_px is not None and forced.bbox is not None
+        assert not np.all(SMALL.contains(forced.outline_px, 1.0))
+        x1, y1, x2, y2 = forced.bbox  # clipped to the frame, and at least 12 px of it seen
+        assert 0 <= x1 < x2 <= 319 and 0 <= y1 < y2 <= 239
+        assert min(x2 - x1, y2 - y1) >= 12
+        whole = render_random_scene(np.random.default_rng(seed), SMALL, partial=False)
+        assert whole.outline_px is not None and np.all(SMALL.contains(whole.outline_px, 1.0))
+    assert seen[False] > 0  # the seeds include frames wholly in view by chance
+    with pytest.raises(ValueError, match="partial"):
+        render_random_scene(np.random.default_rng(0), SMALL, pad_free=True, partial=True)
+
+
+def test_the_close_pad_series_shows_a_pad_partly_out_of_view_in_every_frame() -> None:
+    from companion.vision.training.splits import (
+        CLOSE_PAD_FROM,
+        HARD_NEGATIVE_FROM,
+        PAD_FREE_FROM,
+        synthetic_is_close_pad,
+        synthetic_is_hard_negative,
+        synthetic_is_pad_free,
+    )
+    from companion.vision.training.synth import synthetic_scene
+
+    # the series below it keep their meaning
+    assert [synthetic_is_pad_free(i) for i in (0, 1, 8, PAD_FREE_FROM, HARD_NEGATIVE_FROM)] == [
+        True,
+        False,
+        True,
+        True,
+        True,
+    ]
+    assert synthetic_is_hard_negative(CLOSE_PAD_FROM - 1)
+    assert not synthetic_is_close_pad(CLOSE_PAD_FROM - 1)
+    for i in (CLOSE_PAD_FROM, CLOSE_PAD_FROM + 8, CLOSE_PAD_FROM + 3):  # +8: no pad-free 8th
+        assert synthetic_is_close_pad(i)
+        assert not synthetic_is_pad_free(i) and not synthetic_is_hard_negative(i)
+    for i in range(CLOSE_PAD_FROM, CLOSE_PAD_FROM + 3):
+        scene = synthetic_scene("train", i)
+        assert scene.bbox is not None and scene.outline_px is not None
+        assert not np.all(scene.camera.contains(scene.outline_px, 1.0))

@@ -13,8 +13,9 @@ Real images (YOLO format, read from the data folder at run time, never copied):
 Synthetic frames: `companion.sim.scene.render_random_scene` with the generator
 `numpy.random.default_rng([SYNTH_SEEDS[split], index])`, so every frame of every split can be
 rendered again on its own; the test seed is used by nothing but the benchmark. Indices from
-`PAD_FREE_FROM` on are pad-free, and from `HARD_NEGATIVE_FROM` on hard negatives (pad-free,
-with pad-like decals only).
+`PAD_FREE_FROM` on are pad-free, from `HARD_NEGATIVE_FROM` on hard negatives (pad-free,
+with pad-like decals only), and from `CLOSE_PAD_FROM` on close pads (a pad partly out of view
+in every frame).
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ PAD_FREE_FROM = 1_000_000
 #: confuses with pads (`scene.CONFUSING_DECAL_KINDS`: H sheets, rings, H's on squares, ArUco
 #: tags, discs, square outlines), at the pad's scale (`render_random_scene(decals_at_pad_scale)`)
 HARD_NEGATIVE_FROM = 2_000_000
+#: frames from `CLOSE_PAD_FROM` on show a pad again, always partly out of view
+#: (`render_random_scene(partial=True)`): the close range of a descent, which the series
+#: below it shows in one frame in about eight
+CLOSE_PAD_FROM = 3_000_000
 
 #: the real labelled sources, relative to the data root (`../shared/data`)
 REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
@@ -102,9 +107,16 @@ def synthetic_rng(split: Split, index: int) -> np.random.Generator:
 
 def synthetic_is_pad_free(index: int) -> bool:
     """Whether synthetic frame `index` is one of the pad-free frames."""
-    return index % PAD_FREE_EVERY == 0 or index >= PAD_FREE_FROM
+    if index < PAD_FREE_FROM:
+        return index % PAD_FREE_EVERY == 0
+    return index < CLOSE_PAD_FROM
 
 
 def synthetic_is_hard_negative(index: int) -> bool:
     """Whether synthetic frame `index` is a hard negative (pad-free, pad-like decals only)."""
-    return index >= HARD_NEGATIVE_FROM
+    return HARD_NEGATIVE_FROM <= index < CLOSE_PAD_FROM
+
+
+def synthetic_is_close_pad(index: int) -> bool:
+    """Whether synthetic frame `index` is of the close-pad series (a pad partly out of view)."""
+    return index >= CLOSE_PAD_FROM

@@ -17,6 +17,7 @@ from companion.sim.scene import (
 )
 from companion.vision.training.splits import (
     Split,
+    synthetic_is_close_pad,
     synthetic_is_hard_negative,
     synthetic_is_pad_free,
     synthetic_rng,
@@ -31,6 +32,7 @@ def synthetic_scene(split: Split, index: int) -> RenderedScene:
         pad_free=synthetic_is_pad_free(index),
         decal_kinds=CONFUSING_DECAL_KINDS if hard else DECAL_KINDS,
         decals_at_pad_scale=hard,
+        partial=True if synthetic_is_close_pad(index) else None,
     )
 
 

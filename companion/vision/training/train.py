@@ -54,6 +54,7 @@ from companion.vision.training.metrics import (
 from companion.vision.training.model import Darknet, build_model, read_cfg
 from companion.vision.training.splits import (
     BLOCK,
+    CLOSE_PAD_FROM,
     HARD_NEGATIVE_FROM,
     PAD_FREE_EVERY,
     PAD_FREE_FROM,
@@ -586,7 +587,8 @@ def describe_datasets(
             f"{PAD_FREE_FROM} pad-free, from {HARD_NEGATIVE_FROM} with only the pad-like decals "
             f"{list(CONFUSING_DECAL_KINDS)}, each {PAD_SCALE_DECAL_RANGE[0]:g}-"
             f"{PAD_SCALE_DECAL_RANGE[1]:g} times the absent pad's diameter and the first where the "
-            "pad would have been (hard negatives)"
+            "pad would have been (hard negatives), from "
+            f"{CLOSE_PAD_FROM} a pad partly out of view in every frame (close pads)"
         ),
         "held_out": "real test split, synthetic test seed, flight-2020-09-25 (never trained on)",
     }
