@@ -13,7 +13,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou  # noqa: E402
-from companion.vision.training.data import Augment, Sample, augment  # noqa: E402
+from companion.vision.training.data import (  # noqa: E402
+    PAD_VALUE,
+    Augment,
+    Sample,
+    augment,
+    load_sample,
+    scale_boxes,
+)
 from companion.vision.training.loss import LossWeights, YoloLoss  # noqa: E402
 from companion.vision.training.metrics import (  # noqa: E402
     decode_heads,
@@ -254,6 +261,58 @@ def test_augment_keeps_boxes_on_the_pad() -> None:
             inner = out[int(y1) + 2 : int(y2) - 1, int(x1) + 2 : int(x2) - 1]
             if inner.size:
                 assert inner.mean() < 30
+
+
+def _centroid_px(img: np.ndarray) -> np.ndarray:
+    w = img[:, :, 0].astype(np.float64) - PAD_VALUE  # the canvas and the floor are PAD_VALUE
+    ys, xs = np.nonzero(w)
+    return np.array([(xs * w[ys, xs]).sum(), (ys * w[ys, xs]).sum()]) / w[ys, xs].sum()
+
+
+@pytest.mark.parametrize("mosaic", [0.0, 1.0])
+def test_augment_moves_boxes_with_their_pixels(mosaic: float) -> None:
+    # A bright square's centre of intensity is its box's centre, in OpenCV's convention (the
+    # centre of the top-left pixel is (0, 0)); after every flip, quarter turn, shift and the
+    # mosaic's halving it must still be. (Flips once put the box a whole pixel off.)
+    img = np.full((60, 80, 3), PAD_VALUE, np.uint8)
+    img[20:30, 44:58] = 255
+    sample = Sample(img, np.array([[43.5, 19.5, 57.5, 29.5]]), "t")
+    aug = Augment(scale=(1.0, 1.0), mosaic=mosaic, hsv=(0, 0, 0), blur=0.0, gray=0.0)
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(40):
+        out, boxes = augment(rng, [sample], 0, (96, 96), aug)
+        inner = boxes[:1]
+        edge = 48 if mosaic else 96
+        if len(boxes) != (4 if mosaic else 1) or inner.min() < 1 or inner.max() > edge - 2:
+            continue  # a square shifted partly off the canvas: its centroid moved with the cut
+        region = out[:edge, :edge]
+        centre = (inner[0, :2] + inner[0, 2:]) / 2
+        np.testing.assert_allclose(centre, _centroid_px(region), atol=0.01)
+        checked += 1
+    assert checked >= 20
+
+
+def test_resized_samples_keep_boxes_on_their_pixels(tmp_path: Path) -> None:
+    import cv2
+
+    img = np.full((480, 640, 3), PAD_VALUE, np.uint8)
+    img[200:260, 300:372] = 255
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
+    # the box's edges, normalised: pixels 300..371 span 299.5 .. 371.5
+    (tmp_path / "labels" / "a.txt").write_text(
+        f"0 {335.5 / 640} {229.5 / 480} {72 / 640} {60 / 480}\n"
+    )
+    sample = load_sample(
+        tmp_path / "images" / "a.png", tmp_path / "labels" / "a.txt", (384, 288), "t"
+    )
+    box = sample.boxes[0]
+    np.testing.assert_allclose((box[:2] + box[2:]) / 2, _centroid_px(sample.image), atol=0.01)
+    np.testing.assert_allclose(
+        scale_boxes(np.array([[-0.5, -0.5, 639.5, 479.5]]), 0.6, 0.6), [[-0.5, -0.5, 383.5, 287.5]]
+    )
 
 
 def test_real_split_is_fixed_and_disjoint() -> None:

@@ -2,6 +2,13 @@
 
 A YOLO dataset is a folder with `images/*.jpg|png` and `labels/*.txt`, one line per box,
 `class cx cy w h` normalised to the image size. Boxes here are (x1, y1, x2, y2) pixels.
+
+Boxes follow OpenCV's pixel convention, as `companion.sim.scene`'s exact labels do: the centre
+of the top-left pixel is (0, 0), so an image of width `w` spans -0.5 .. w - 0.5. Every
+transform here moves a box exactly as it moves the pixels under it: a flip maps x to
+`w - 1 - x`, a clockwise quarter turn (x, y) to `(h - 1 - y, x)`, and `cv2.resize` by `s`
+maps x to `(x + 0.5) * s - 0.5` (`scale_boxes`). (Until this was so, a flip moved a box one
+pixel off its pad, and every resize a fraction of one.)
 """
 
 from __future__ import annotations
@@ -33,6 +40,14 @@ class Sample:
     image: U8
     boxes: FloatArray
     source: str
+
+
+def scale_boxes(boxes: FloatArray, sx: float, sy: float) -> FloatArray:
+    """Boxes (N, 4) of an image resized by (`sx`, `sy`) with `cv2.resize`, which maps pixel
+    centres so: x -> (x + 0.5) * sx - 0.5."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    s = np.array([sx, sy, sx, sy])
+    return np.asarray((b + 0.5) * s - 0.5, dtype=np.float64)
 
 
 def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
@@ -83,7 +98,7 @@ def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> 
     nw, nh = max(1, round(w * s)), max(1, round(h * s))
     if (nw, nh) != (w, h):
         img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
-    boxes = boxes * np.array([nw / w, nh / h, nw / w, nh / h])
+    boxes = scale_boxes(boxes, nw / w, nh / h)
     return Sample(np.ascontiguousarray(img), boxes, source)
 
 
@@ -96,7 +111,8 @@ def load_samples(
 
 def letterbox(image: U8, size: tuple[int, int]) -> tuple[U8, float, tuple[float, float]]:
     """Scales (aspect kept) and centres an image on a `size` = (width, height) canvas filled
-    with 114: returns (canvas, scale, (pad_x, pad_y)), input = (canvas - pad) / scale."""
+    with 114: returns (canvas, scale, (pad_x, pad_y)); a box moves to
+    `scale_boxes(box, scale, scale) + pad`."""
     h, w = image.shape[:2]
     s = min(size[0] / w, size[1] / h)
     nw, nh = round(w * s), round(h * s)
@@ -144,32 +160,31 @@ def _place(
     h, w = img.shape[:2]
     if rng.random() < aug.rot90:
         k = int(rng.integers(1, 4))
-        for _ in range(k):  # 90 degrees clockwise each time
+        for _ in range(k):  # 90 degrees clockwise each time: pixel (x, y) -> (h - 1 - y, x)
             img = np.ascontiguousarray(np.rot90(img, -1))
             x1, y1, x2, y2 = boxes.T.copy()
-            boxes = np.column_stack((h - y2, x1, h - y1, x2))
+            boxes = np.column_stack((h - 1 - y2, x1, h - 1 - y1, x2))
             h, w = w, h
         s_fit = min(size[0] / w, size[1] / h)
         if s_fit < 1:
-            img = np.asarray(
-                cv2.resize(
-                    img,
-                    (max(1, round(w * s_fit)), max(1, round(h * s_fit))),
-                    interpolation=cv2.INTER_AREA,
-                ),
-                np.uint8,
-            )
-            boxes = boxes * s_fit
+            nw, nh = max(1, round(w * s_fit)), max(1, round(h * s_fit))
+            img = np.asarray(cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA), np.uint8)
+            boxes = scale_boxes(boxes, nw / w, nh / h)
             h, w = img.shape[:2]
-    if rng.random() < aug.flip:
+    if rng.random() < aug.flip:  # pixel x -> w - 1 - x
         img = np.ascontiguousarray(img[:, ::-1])
-        boxes = np.column_stack((w - boxes[:, 2], boxes[:, 1], w - boxes[:, 0], boxes[:, 3]))
+        boxes = np.column_stack(
+            (w - 1 - boxes[:, 2], boxes[:, 1], w - 1 - boxes[:, 0], boxes[:, 3])
+        )
     if rng.random() < aug.flip:
         img = np.ascontiguousarray(img[::-1])
-        boxes = np.column_stack((boxes[:, 0], h - boxes[:, 3], boxes[:, 2], h - boxes[:, 1]))
+        boxes = np.column_stack(
+            (boxes[:, 0], h - 1 - boxes[:, 3], boxes[:, 2], h - 1 - boxes[:, 1])
+        )
     s = float(np.exp(rng.uniform(np.log(aug.scale[0]), np.log(aug.scale[1]))))
     tx = (size[0] - s * w) / 2 + rng.uniform(-aug.translate, aug.translate) * size[0]
     ty = (size[1] - s * h) / 2 + rng.uniform(-aug.translate, aug.translate) * size[1]
+    # warpAffine maps pixel centres by the matrix itself, so boxes take it unchanged
     m = np.array([[s, 0, tx], [0, s, ty]], np.float64)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     out = cv2.warpAffine(
@@ -210,7 +225,9 @@ def augment(
             small = cv2.resize(img, half, interpolation=cv2.INTER_AREA)
             ox, oy = (q % 2) * half[0], (q // 2) * half[1]
             canvas[oy : oy + half[1], ox : ox + half[0]] = small
-            b = _clip(boxes, size, aug.min_visible) * 0.5 + np.array([ox, oy, ox, oy])
+            b = scale_boxes(
+                _clip(boxes, size, aug.min_visible), half[0] / size[0], half[1] / size[1]
+            ) + np.array([ox, oy, ox, oy])
             all_boxes.append(b)
         img, boxes = canvas, np.vstack(all_boxes)
     else:

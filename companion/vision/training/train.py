@@ -36,6 +36,7 @@ from companion.vision.training.data import (
     dataset_pairs,
     letterbox,
     load_samples,
+    scale_boxes,
     to_chw_rgb,
 )
 from companion.vision.training.export import (
@@ -148,7 +149,7 @@ def _eval_set(name: str, samples: Sequence[Sample], size: tuple[int, int]) -> Ev
     for s in samples:
         img, scale, (px, py) = letterbox(s.image, size)
         images.append(img)
-        truths.append(s.boxes * scale + np.array([px, py, px, py]))
+        truths.append(scale_boxes(s.boxes, scale, scale) + np.array([px, py, px, py]))
     return EvalSet(name, images, truths)
 
 
