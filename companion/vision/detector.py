@@ -26,11 +26,11 @@ assumed:
   `bw = exp(tw) * anchor_w`, `bh = exp(th) * anchor_h` (anchors in letterboxed pixels),
   `score = sigmoid(obj) * sigmoid(cls)`.
 
-Boxes come back through the exact inverse of the letterbox that training applies to its
-labels (a normalised label times the image size, scaled and shifted into the input), so they
-are in the pixel convention of the training labels: `companion.sim.scene`'s are OpenCV's (the
-centre of the top-left pixel is (0, 0)), as `CameraModel` and `localize` expect. They are
-clipped to `[0, width] x [0, height]`.
+Boxes are in OpenCV's pixel convention (the centre of the top-left pixel is (0, 0)), the
+convention of `companion.sim.scene`'s exact labels, of `CameraModel` and of `localize`. They
+come back through the exact inverse of what the letterbox does to the pixels under them:
+`cv2.resize` by `s` maps x to `(x + 0.5) * s - 0.5`, as training maps its labels
+(`companion.vision.training.data`). They are clipped to `[0, width] x [0, height]`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -300,9 +300,10 @@ def _head(value: Any, key: str) -> HeadSpec:
 class Letterbox:
     """How an image of `source_*_px` was fitted into the network input.
 
-    The image was resized by `(scale_x, scale_y)` (one scale, aspect kept; the resized size is
-    rounded to whole pixels) and placed with its top-left corner at `(left_px, top_px)` of the
-    input. Boxes map with that scale, as the training labels did.
+    The image was resized to `resized_*_px` (one scale, aspect kept, rounded to whole pixels),
+    so by `scale_x = resized_width_px / source_width_px` (and `scale_y` alike), and placed with
+    its top-left pixel at `(left_px, top_px)` of the input. Boxes move with the pixels:
+    `x_input = (x + 0.5) * scale_x - 0.5 + left_px`, the map of `cv2.resize`.
     """
 
     source_width_px: int
@@ -331,8 +332,8 @@ class Letterbox:
             source_height_px=height,
             input_width_px=input_width,
             input_height_px=input_height,
-            scale_x=scale,
-            scale_y=scale,
+            scale_x=new_w / width,
+            scale_y=new_h / height,
             left_px=(input_width - new_w) // 2,
             top_px=(input_height - new_h) // 2,
             resized_width_px=new_w,
@@ -349,7 +350,7 @@ class Letterbox:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
         o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
-        return np.asarray(b * s + o, dtype=np.float64)
+        return np.asarray((b + 0.5) * s - 0.5 + o, dtype=np.float64)
 
     def to_source(self, boxes: npt.ArrayLike, *, clip: bool = True) -> FloatArray:
         """Boxes (N, 4) in letterboxed input pixels back to source pixels, clipped to the
@@ -357,7 +358,7 @@ class Letterbox:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
         o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
-        out = (b - o) / s
+        out = (b - o + 0.5) / s - 0.5
         if clip:
             w, h = self.source_width_px, self.source_height_px
             out = np.clip(out, 0.0, np.array([w, h, w, h], dtype=np.float64))

@@ -148,11 +148,13 @@ def test_letterbox_round_trip(size: tuple[int, int]) -> None:
         (x1, y1, x1 + rng.uniform(1, w / 2, 20), y1 + rng.uniform(1, h / 2, 20))
     )
     np.testing.assert_allclose(lb.to_source(lb.to_input(boxes)), boxes, atol=1e-9)
-    # The whole image maps onto the resized area, centred.
-    full = lb.to_input([0, 0, w, h])[0]
+    # The whole image (its pixels span -0.5 .. w - 0.5: the centre of the first is 0) maps
+    # exactly onto the resized area's pixels, centred.
+    full = lb.to_input([-0.5, -0.5, w - 0.5, h - 0.5])[0]
     nw, nh = lb.resized_size_px
     assert full.tolist() == pytest.approx(
-        [lb.left_px, lb.top_px, lb.left_px + nw, lb.top_px + nh], abs=0.5
+        [lb.left_px - 0.5, lb.top_px - 0.5, lb.left_px + nw - 0.5, lb.top_px + nh - 0.5],
+        abs=1e-9,
     )
     assert abs(lb.left_px - (416 - nw - lb.left_px)) <= 1
     assert abs(lb.top_px - (416 - nh - lb.top_px)) <= 1
@@ -207,7 +209,8 @@ def test_letterbox_accepts_gray_and_bgra_and_rejects_others() -> None:
 
 def test_postprocess_maps_to_source_pixels_suppresses_and_clips() -> None:
     heads = empty_heads()
-    # Image 128x96 into 64x64: scale 0.5, 8 px of padding above and below.
+    # Image 128x96 into 64x64: scale 0.5, 8 px of padding above and below; an input edge at x
+    # is at (x - left + 0.5) / 0.5 - 0.5 in the image (cv2.resize's map of pixel centres).
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
     place(heads, "head_s8", 1, 5, 3, (41.0, 25.0, 20.0, 10.0), 0.9)  # a duplicate: suppressed
     place(heads, "head_s32", 0, 1, 1, (60.0, 40.0, 30.0, 30.0), 0.8)  # runs off the right edge
@@ -215,10 +218,10 @@ def test_postprocess_maps_to_source_pixels_suppresses_and_clips() -> None:
     dets = postprocess(heads, _card(), lb, score_threshold=0.5, nms_iou=0.45, max_detections=10)
     assert len(dets) == 2
     assert isinstance(dets[0], Detection)
-    np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
+    np.testing.assert_allclose(dets[0].bbox, (60.5, 22.5, 100.5, 42.5), atol=1e-3)
     assert dets[0].score == pytest.approx(0.95**2, abs=1e-5)
     assert dets[0].label == "helipad"
-    np.testing.assert_allclose(dets[1].bbox, (90.0, 34.0, 128.0, 94.0), atol=1e-3)
+    np.testing.assert_allclose(dets[1].bbox, (90.5, 34.5, 128.0, 94.5), atol=1e-3)
     assert dets[0].score > dets[1].score
     only = postprocess(heads, _card(), lb, score_threshold=0.7, nms_iou=0.45, max_detections=1)
     assert len(only) == 1
@@ -286,7 +289,7 @@ def test_session_end_to_end(constant_model: Path) -> None:
         assert det.score_threshold == 0.5 and det.input_size_px == (64, 64)
         dets = det.detect(np.full((96, 128, 3), 90, np.uint8))
         assert len(dets) == 1
-        np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
+        np.testing.assert_allclose(dets[0].bbox, (60.5, 22.5, 100.5, 42.5), atol=1e-3)
         assert dets[0].score == pytest.approx(0.95**2, abs=1e-4)
         low = HelipadDetector(constant_model, score_threshold=0.2).detect(
             np.zeros((96, 128, 3), np.uint8)
