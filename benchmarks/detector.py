@@ -260,7 +260,7 @@ def real(det: HelipadDetector, floor: HelipadDetector) -> dict[str, Any]:
     items = real_images(DATA, "test")
     per_source: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     for item in items:
-        img = cv2.imread(str(item.image))
+        img = _read(item.image)
         h, w = img.shape[:2]
         rows = np.loadtxt(item.label, ndmin=2)
         labels, _ = yolo_labels_to_boxes(rows, w, h)
@@ -270,6 +270,13 @@ def real(det: HelipadDetector, floor: HelipadDetector) -> dict[str, Any]:
         "overall": _summary(every, det.score_threshold),
         "by_source": {k: _summary(v, det.score_threshold) for k, v in sorted(per_source.items())},
     }
+
+
+def _read(path: Path) -> npt.NDArray[np.uint8]:
+    img = cv2.imread(str(path))
+    if img is None:
+        raise SystemExit(f"cannot read {path}")
+    return np.asarray(img, np.uint8)
 
 
 def _in_view() -> dict[int, str]:
@@ -295,7 +302,7 @@ def flight(det: HelipadDetector) -> dict[str, Any]:
     missed: list[str] = []
     for path in _flight_frames():
         idx = int(path.name[5:9])
-        dets = det.detect(cv2.imread(str(path)))
+        dets = det.detect(_read(path))
         cls = classes[idx]
         hits[cls].append(bool(dets))
         if cls == "whole" and not dets:
