@@ -293,25 +293,68 @@ def _peak_offset(
     return np.asarray(np.clip(np.nan_to_num(offset), -0.5, 0.5), dtype=np.float64)
 
 
+def _distances_px(ellipses: Sequence[Ellipse], points: FloatArray) -> FloatArray:
+    """`Ellipse.distance_px` of `points` (N, 2) for each ellipse, (K, N), the same values."""
+    centres = np.array([e.centre_px for e in ellipses], dtype=np.float64)
+    # math.cos/sin, as distance_px uses: numpy's vectorised ones may differ in the last bit
+    cos = np.array([math.cos(math.radians(e.angle_deg)) for e in ellipses])[:, None]
+    sin = np.array([math.sin(math.radians(e.angle_deg)) for e in ellipses])[:, None]
+    axes = np.array([e.semi_axes_px for e in ellipses], dtype=np.float64)
+    a, b = axes[:, :1], axes[:, 1:]
+    dx = points[None, :, 0] - centres[:, :1]
+    dy = points[None, :, 1] - centres[:, 1:]
+    u = dx * cos + dy * sin
+    v = -dx * sin + dy * cos
+    rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+    norm = np.hypot(u, v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist = np.where(rho > 0, norm * np.abs(1.0 - 1.0 / rho), np.minimum(a, b))
+    return np.asarray(dist, dtype=np.float64)
+
+
+# RANSAC fits this many samples between checks for a fit that every point agrees with.
+_RANSAC_BATCH = 16
+
+
 def _ransac(
     points: FloatArray, threshold_px: float, rng: np.random.Generator
 ) -> tuple[Ellipse, npt.NDArray[np.bool_]] | None:
     n = len(points)
     if n < _MIN_POINTS:
         return None
+    too_big = 10 * (np.ptp(points, axis=0).max() + 1)
     best_inliers: npt.NDArray[np.bool_] | None = None
     best_count = 0
-    for _ in range(_RANSAC_ITERATIONS):
-        sample = points[rng.choice(n, 5, replace=False)]
-        e = _fit(sample)
-        if e is None or max(e.semi_axes_px) > 10 * (np.ptp(points, axis=0).max() + 1):
+    done = 0
+    # Each sample is drawn and fitted in turn, and the fits are scored a batch at a time (the
+    # points' distances to all of them in one array operation: most of the time went on
+    # scoring one fit after another). The result, and the generator's state after it, are
+    # those of scoring each fit as it comes and stopping at the first that every point fits.
+    while done < _RANSAC_ITERATIONS:
+        state = rng.bit_generator.state
+        batch = min(_RANSAC_BATCH, _RANSAC_ITERATIONS - done)
+        fits: list[tuple[int, Ellipse]] = []
+        for k in range(batch):
+            e = _fit(points[rng.choice(n, 5, replace=False)])
+            if e is not None and max(e.semi_axes_px) <= too_big:
+                fits.append((k, e))
+        done += batch
+        if not fits:
             continue
-        inliers = e.distance_px(points) < threshold_px
-        count = int(inliers.sum())
-        if count > best_count:
-            best_count, best_inliers = count, inliers
-            if count == n:
-                break
+        inliers = _distances_px([e for _, e in fits], points) < threshold_px
+        counts = inliers.sum(axis=1)
+        full = np.flatnonzero(counts == n)
+        if len(full):
+            # the first fit of every point ends the search: undo the draws after it
+            last = fits[int(full[0])][0]
+            rng.bit_generator.state = state
+            for _ in range(last + 1):
+                rng.choice(n, 5, replace=False)
+            counts = counts[: int(full[0]) + 1]
+            done = _RANSAC_ITERATIONS
+        top = int(np.argmax(counts))  # the first of the highest, as a running best keeps
+        if counts[top] > best_count:
+            best_count, best_inliers = int(counts[top]), inliers[top]
     if best_inliers is None or best_count < _MIN_POINTS:
         return None
     e = _fit(points[best_inliers])

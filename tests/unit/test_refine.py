@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from companion.estimation.frames import CameraMounting, rotation_from_euler_zyx
 from companion.estimation.localize import localize_outline
 from companion.sim.pad_geometry import bounding_box, pad_outline_px
+from companion.vision import refine as refine_module
 from companion.vision.camera import CameraModel
 from companion.vision.refine import (
     Ellipse,
@@ -209,3 +210,58 @@ def test_a_light_ring_on_dark_ground_gives_its_outer_edge() -> None:
     d = np.hypot(*(out.points_px - circle.centre_px).T) - 50.0
     assert abs(np.median(d)) < 0.4
     assert out.polarity == -1
+
+
+def _ransac_one_by_one(
+    points: npt.NDArray[np.float64], threshold_px: float, rng: np.random.Generator
+) -> tuple[Ellipse, npt.NDArray[np.bool_]] | None:
+    """RANSAC as it was written first: each fit scored as it comes, stopping at the first that
+    every point fits. The batched `_ransac` must give the same, and leave `rng` the same."""
+    n = len(points)
+    best, best_count = None, 0
+    for _ in range(refine_module._RANSAC_ITERATIONS):
+        e = refine_module._fit(points[rng.choice(n, 5, replace=False)])
+        if e is None or max(e.semi_axes_px) > 10 * (np.ptp(points, axis=0).max() + 1):
+            continue
+        inliers = e.distance_px(points) < threshold_px
+        if int(inliers.sum()) > best_count:
+            best_count, best = int(inliers.sum()), inliers
+            if best_count == n:
+                break
+    if best is None or best_count < refine_module._MIN_POINTS:
+        return None
+    e = refine_module._fit(points[best])
+    assert e is not None
+    return e, e.distance_px(points) < threshold_px
+
+
+@pytest.mark.parametrize("outliers", [0, 10, 60, 170])
+def test_batched_ransac_is_the_one_by_one_search(outliers: int) -> None:
+    # 0 outliers: a fit of every point ends the search early, and the generator must be left
+    # as if the later samples were never drawn; 170 of 180: mostly noise.
+    rng = np.random.default_rng(outliers)
+    t = rng.uniform(-np.pi, np.pi, 180 - outliers)
+    on = np.column_stack((50 + 30 * np.cos(t), 40 + 18 * np.sin(t)))
+    on = on @ np.array([[0.96, 0.28], [-0.28, 0.96]]) + rng.normal(0, 0.3, on.shape)
+    points = np.vstack((on, rng.uniform(0, 100, (outliers, 2))))
+    for seed in range(3):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        want = _ransac_one_by_one(points, 1.5, a)
+        got = refine_module._ransac(points, 1.5, b)
+        assert (got is None) == (want is None)
+        if got is not None and want is not None:
+            assert got[0] == want[0]
+            assert np.array_equal(got[1], want[1])
+        assert a.random() == b.random()
+
+
+def test_batched_distances_are_distance_px() -> None:
+    rng = np.random.default_rng(3)
+    ellipses = [
+        Ellipse(tuple(rng.uniform(0, 100, 2)), tuple(rng.uniform(1, 40, 2)), rng.uniform(0, 180))
+        for _ in range(20)
+    ]
+    points = rng.uniform(-20, 120, (200, 2))
+    points[0] = ellipses[0].centre_px  # at a centre: the smaller semi-axis
+    batch = refine_module._distances_px(ellipses, points)
+    assert np.array_equal(batch, np.array([e.distance_px(points) for e in ellipses]))
