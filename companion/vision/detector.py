@@ -28,9 +28,19 @@ assumed:
 
 Boxes are in OpenCV's pixel convention (the centre of the top-left pixel is (0, 0)), the
 convention of `companion.sim.scene`'s exact labels, of `CameraModel` and of `localize`. They
-come back through the exact inverse of what the letterbox does to the pixels under them:
-`cv2.resize` by `s` maps x to `(x + 0.5) * s - 0.5`, as training maps its labels
-(`companion.vision.training.data`). They are clipped to `[0, width] x [0, height]`.
+come back through the inverse of the letterbox's map that the model was trained with, which
+its card names in `input.box_map`:
+
+- `"pixel_centres"`: `cv2.resize` by `s` maps x to `(x + 0.5) * s - 0.5`, so a box moves with
+  the pixels under it; training has mapped its labels so since 8bcd5fd
+  (`companion.vision.training.data`), and `export_onnx` writes it;
+- `"scaled"`, the default for cards without the key: x to `x * s`, as training mapped its
+  labels before; its flips and quarter turns also put labels a pixel off, and the network
+  learnt the mean of that. The shipped model was trained so: with `"pixel_centres"` its
+  held-out boxes moved a third of a pixel further from the labels (synthetic median IoU
+  0.877 -> 0.869).
+
+They are clipped to `[0, width] x [0, height]`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -66,6 +76,7 @@ from companion.config import DetectorConfig
 from companion.messages import Detection
 
 __all__ = [
+    "BOX_MAPS",
     "CARD_FORMAT",
     "DEFAULT_MAX_DETECTIONS",
     "Detection",
@@ -100,6 +111,9 @@ _MODEL_NAME = "models/helipad.onnx"
 _MAX_CANDIDATES = 1000
 
 Resize = Literal["area", "linear"]
+BoxMap = Literal["pixel_centres", "scaled"]
+#: how boxes map into the letterboxed input (see the module docstring)
+BOX_MAPS: tuple[BoxMap, ...] = ("pixel_centres", "scaled")
 _INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
 
 
@@ -160,6 +174,7 @@ class ModelCard:
     class_names: tuple[str, ...]
     operating_threshold: float
     nms_iou: float
+    box_map: BoxMap = "scaled"
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -193,6 +208,9 @@ class ModelCard:
             pad = inp.get("letterbox_pad", 114)
             if not isinstance(pad, int) or isinstance(pad, bool) or not 0 <= pad <= 255:
                 raise ValueError(f"input.letterbox_pad: must be an integer 0..255, got {pad!r}")
+            box_map = inp.get("box_map", "scaled")
+            if box_map not in BOX_MAPS:
+                raise ValueError(f"input.box_map: must be one of {list(BOX_MAPS)}, got {box_map!r}")
             outputs = data.get("outputs")
             if not isinstance(outputs, Sequence) or isinstance(outputs, str) or not outputs:
                 raise ValueError("outputs: must be a non-empty list")
@@ -221,6 +239,7 @@ class ModelCard:
             class_names=tuple(names),
             operating_threshold=threshold,
             nms_iou=nms_iou,
+            box_map=box_map,
             raw=dict(data),
         )
 
@@ -302,8 +321,9 @@ class Letterbox:
 
     The image was resized to `resized_*_px` (one scale, aspect kept, rounded to whole pixels),
     so by `scale_x = resized_width_px / source_width_px` (and `scale_y` alike), and placed with
-    its top-left pixel at `(left_px, top_px)` of the input. Boxes move with the pixels:
-    `x_input = (x + 0.5) * scale_x - 0.5 + left_px`, the map of `cv2.resize`.
+    its top-left pixel at `(left_px, top_px)` of the input. Boxes map by `box_map`:
+    "pixel_centres", `x_input = (x + 0.5) * scale_x - 0.5 + left_px` (they move with the
+    pixels, as `cv2.resize` maps them); "scaled", `x_input = x * scale_x + left_px`.
     """
 
     source_width_px: int
@@ -316,9 +336,17 @@ class Letterbox:
     top_px: int
     resized_width_px: int
     resized_height_px: int
+    box_map: BoxMap = "pixel_centres"
 
     @classmethod
-    def fit(cls, width: int, height: int, input_width: int, input_height: int) -> Letterbox:
+    def fit(
+        cls,
+        width: int,
+        height: int,
+        input_width: int,
+        input_height: int,
+        box_map: BoxMap = "pixel_centres",
+    ) -> Letterbox:
         """The letterbox of a `width` x `height` image into `input_width` x `input_height`."""
         if min(width, height, input_width, input_height) <= 0:
             raise InvalidImageError(
@@ -332,12 +360,14 @@ class Letterbox:
             source_height_px=height,
             input_width_px=input_width,
             input_height_px=input_height,
-            scale_x=new_w / width,
-            scale_y=new_h / height,
+            # the scale cv2.resize applies; "scaled" kept the requested one, as before
+            scale_x=scale if box_map == "scaled" else new_w / width,
+            scale_y=scale if box_map == "scaled" else new_h / height,
             left_px=(input_width - new_w) // 2,
             top_px=(input_height - new_h) // 2,
             resized_width_px=new_w,
             resized_height_px=new_h,
+            box_map=box_map,
         )
 
     @property
@@ -350,6 +380,8 @@ class Letterbox:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
         o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
+        if self.box_map == "scaled":
+            return np.asarray(b * s + o, dtype=np.float64)
         return np.asarray((b + 0.5) * s - 0.5 + o, dtype=np.float64)
 
     def to_source(self, boxes: npt.ArrayLike, *, clip: bool = True) -> FloatArray:
@@ -358,7 +390,7 @@ class Letterbox:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
         o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
-        out = (b - o + 0.5) / s - 0.5
+        out = (b - o) / s if self.box_map == "scaled" else (b - o + 0.5) / s - 0.5
         if clip:
             w, h = self.source_width_px, self.source_height_px
             out = np.clip(out, 0.0, np.array([w, h, w, h], dtype=np.float64))
@@ -390,6 +422,7 @@ def letterbox(
     pad_value: int = 114,
     scale: float = 1.0 / 255.0,
     resize: Resize = "linear",
+    box_map: BoxMap = "pixel_centres",
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 
@@ -397,11 +430,12 @@ def letterbox(
     "area", `cv2.INTER_AREA` as training resizes, several times slower at a non-integer
     scale, for no measurable gain: on the validation split the shipped model's mAP@0.5 was
     0.863 with "linear" and 0.864 with "area"), centred
-    (the left/top padding rounded down), padded with `pad_value`.
+    (the left/top padding rounded down), padded with `pad_value`. `box_map`: how the returned
+    `Letterbox` maps boxes (see `Letterbox`).
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]
-    box = Letterbox.fit(w, h, input_width, input_height)
+    box = Letterbox.fit(w, h, input_width, input_height, box_map)
     new_w, new_h = box.resized_size_px
     if (new_w, new_h) != (w, h):
         img = cv2.resize(img, (new_w, new_h), interpolation=_INTERPOLATION[resize])
@@ -699,6 +733,7 @@ class HelipadDetector:
             pad_value=self.card.letterbox_pad,
             scale=self.card.scale,
             resize=self.resize,
+            box_map=self.card.box_map,
         )
 
     def run_raw(self, blob: Float32Array) -> dict[str, Float32Array]:

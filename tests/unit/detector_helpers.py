@@ -84,10 +84,14 @@ def card(operating_threshold: float = 0.5) -> dict[str, Any]:
 
 
 def write_constant_model(
-    directory: Path, heads: dict[str, np.ndarray[Any, Any]], name: str = "helipad"
+    directory: Path,
+    heads: dict[str, np.ndarray[Any, Any]],
+    name: str = "helipad",
+    box_map: str | None = None,
 ) -> Path:
     """Writes `<name>.onnx` (input "images" 1x3x64x64; each output the constant head plus
-    0 times the input's mean, so that the input is used) and `<name>.json`."""
+    0 times the input's mean, so that the input is used) and `<name>.json` (with
+    `input.box_map` where given)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -113,5 +117,8 @@ def write_constant_model(
     onnx.checker.check_model(model)
     path = directory / f"{name}.onnx"
     onnx.save(model, str(path))
-    (directory / f"{name}.json").write_text(json.dumps(card()), encoding="utf-8")
+    data = card()
+    if box_map is not None:
+        data["input"]["box_map"] = box_map
+    (directory / f"{name}.json").write_text(json.dumps(data), encoding="utf-8")
     return path

@@ -17,8 +17,7 @@ from tests.unit.detector_helpers import empty_heads, place, write_constant_model
 def model(tmp_path: Path) -> Path:
     pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
     heads = empty_heads()
-    # 128x96 images into 64x64: a box (60.5, 22.5, 100.5, 62.5) in image pixels (input edge x
-    # at (x - left + 0.5) / 0.5 - 0.5).
+    # 128x96 images into 64x64: a box (60, 22, 100, 62) in image pixels.
     place(heads, "head_s16", 1, 2, 1, (40.0, 29.0, 20.0, 20.0), 0.95)
     return write_constant_model(tmp_path, heads)
 
@@ -46,7 +45,7 @@ def test_detect_folder_json_and_annotated_images(
     first = lines[0]
     assert first["ok"] and (first["width"], first["height"]) == (128, 96)
     det = first["detections"][0]
-    np.testing.assert_allclose(det["bbox"], [60.5, 22.5, 100.5, 62.5], atol=0.01)
+    np.testing.assert_allclose(det["bbox"], [60, 22, 100, 62], atol=0.01)
     assert det["score"] == pytest.approx(0.9025, abs=1e-3)
     assert det["outline"]["quality"] > 0.5
     np.testing.assert_allclose(det["outline"]["centre_px"], [80, 42], atol=0.3)

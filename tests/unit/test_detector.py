@@ -141,6 +141,7 @@ def test_nms_threshold_is_strict_and_respects_max_keep() -> None:
 def test_letterbox_round_trip(size: tuple[int, int]) -> None:
     w, h = size
     lb = Letterbox.fit(w, h, 416, 416)
+    old = Letterbox.fit(w, h, 416, 416, "scaled")
     rng = np.random.default_rng(1)
     x1 = rng.uniform(0, w / 2, 20)
     y1 = rng.uniform(0, h / 2, 20)
@@ -148,6 +149,9 @@ def test_letterbox_round_trip(size: tuple[int, int]) -> None:
         (x1, y1, x1 + rng.uniform(1, w / 2, 20), y1 + rng.uniform(1, h / 2, 20))
     )
     np.testing.assert_allclose(lb.to_source(lb.to_input(boxes)), boxes, atol=1e-9)
+    np.testing.assert_allclose(old.to_source(old.to_input(boxes)), boxes, atol=1e-9)
+    scale = min(416 / w, 416 / h)
+    np.testing.assert_allclose(old.to_input(boxes), boxes * scale + [lb.left_px, lb.top_px] * 2)
     # The whole image (its pixels span -0.5 .. w - 0.5: the centre of the first is 0) maps
     # exactly onto the resized area's pixels, centred.
     full = lb.to_input([-0.5, -0.5, w - 0.5, h - 0.5])[0]
@@ -249,6 +253,7 @@ def test_card_reads_heads_from_the_card() -> None:
         (lambda d: d.update(class_names=[]), "class_names"),
         (lambda d: d.update(operating_threshold=1.5), "operating_threshold"),
         (lambda d: d.pop("operating_threshold"), "operating_threshold"),
+        (lambda d: d["input"].update(box_map="corners"), "input.box_map"),
     ],
 )
 def test_card_errors_name_the_key(edit: Any, message: str) -> None:
@@ -287,9 +292,10 @@ def constant_model(tmp_path: Path) -> Path:
 def test_session_end_to_end(constant_model: Path) -> None:
     with HelipadDetector(constant_model) as det:
         assert det.score_threshold == 0.5 and det.input_size_px == (64, 64)
+        assert det.card.box_map == "scaled"  # a card without input.box_map
         dets = det.detect(np.full((96, 128, 3), 90, np.uint8))
         assert len(dets) == 1
-        np.testing.assert_allclose(dets[0].bbox, (60.5, 22.5, 100.5, 42.5), atol=1e-3)
+        np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
         assert dets[0].score == pytest.approx(0.95**2, abs=1e-4)
         low = HelipadDetector(constant_model, score_threshold=0.2).detect(
             np.zeros((96, 128, 3), np.uint8)
@@ -298,6 +304,18 @@ def test_session_end_to_end(constant_model: Path) -> None:
         assert asyncio.run(det.detect_async(np.zeros((96, 128, 3), np.uint8)))[0] == dets[0]
     with pytest.raises(RuntimeError, match="closed"):
         det.detect(np.zeros((96, 128, 3), np.uint8))
+
+
+def test_a_card_with_pixel_centres_maps_boxes_with_their_pixels(tmp_path: Path) -> None:
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    heads = empty_heads()
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    path = write_constant_model(tmp_path, heads, box_map="pixel_centres")
+    with HelipadDetector(path) as det:
+        assert det.card.box_map == "pixel_centres"
+        (found,) = det.detect(np.full((96, 128, 3), 90, np.uint8))
+    # input edge x at (x - left + 0.5) / 0.5 - 0.5: the map of cv2.resize's pixel centres
+    np.testing.assert_allclose(found.bbox, (60.5, 22.5, 100.5, 42.5), atol=1e-3)
 
 
 def test_from_config_threads_and_overrides(constant_model: Path) -> None:

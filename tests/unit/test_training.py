@@ -383,6 +383,7 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
         "color": "RGB",
         "scale": 1 / 255,
         "letterbox_pad": 114,
+        "box_map": "pixel_centres",  # trained with labels that move with their pixels
     }
     # the ONNX graph computes what the checkpoint does
     model = load_checkpoint(tmp_path / "run" / "best.pt")

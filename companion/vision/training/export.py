@@ -230,6 +230,8 @@ def model_card(
             "color": "RGB",
             "scale": 1.0 / 255.0,
             "letterbox_pad": 114,
+            # boxes move with their pixels through the letterbox, as training maps its labels
+            "box_map": "pixel_centres",
         },
         "outputs": [
             {
