@@ -485,6 +485,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "input_size": list(det.input_size_px),
         "operating_threshold": det.score_threshold,
         "nms_iou": det.nms_iou,
+        "box_map": det.card.box_map,
         "machine": {
             "python": sys.version.split()[0],
             "platform": platform.platform(),

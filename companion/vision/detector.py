@@ -40,7 +40,8 @@ its card names in `input.box_map`:
   held-out boxes moved a third of a pixel further from the labels (synthetic median IoU
   0.877 -> 0.869).
 
-They are clipped to `[0, width] x [0, height]`.
+They are clipped to the image: `[-0.5, width - 0.5] x [-0.5, height - 0.5]` with
+`"pixel_centres"` (its pixels' extent), `[0, width] x [0, height]` with `"scaled"`, as before.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -319,11 +320,15 @@ def _head(value: Any, key: str) -> HeadSpec:
 class Letterbox:
     """How an image of `source_*_px` was fitted into the network input.
 
-    The image was resized to `resized_*_px` (one scale, aspect kept, rounded to whole pixels),
-    so by `scale_x = resized_width_px / source_width_px` (and `scale_y` alike), and placed with
-    its top-left pixel at `(left_px, top_px)` of the input. Boxes map by `box_map`:
-    "pixel_centres", `x_input = (x + 0.5) * scale_x - 0.5 + left_px` (they move with the
-    pixels, as `cv2.resize` maps them); "scaled", `x_input = x * scale_x + left_px`.
+    The image was resized to `resized_*_px` (one scale, aspect kept, rounded to whole pixels)
+    and placed with its top-left pixel at `(left_px, top_px)` of the input. Boxes map by
+    `box_map` (the module docstring says which model takes which):
+
+    - "pixel_centres": `x_input = (x + 0.5) * scale_x - 0.5 + left_px`, with the scale
+      `cv2.resize` applied, `scale_x = resized_width_px / source_width_px` (`scale_y` alike):
+      boxes move with the pixels;
+    - "scaled" (the default, as before the key existed): `x_input = x * scale_x + left_px`,
+      with the requested scale `min(input_width / width, input_height / height)` on both axes.
     """
 
     source_width_px: int
@@ -336,7 +341,7 @@ class Letterbox:
     top_px: int
     resized_width_px: int
     resized_height_px: int
-    box_map: BoxMap = "pixel_centres"
+    box_map: BoxMap = "scaled"
 
     @classmethod
     def fit(
@@ -345,7 +350,7 @@ class Letterbox:
         height: int,
         input_width: int,
         input_height: int,
-        box_map: BoxMap = "pixel_centres",
+        box_map: BoxMap = "scaled",
     ) -> Letterbox:
         """The letterbox of a `width` x `height` image into `input_width` x `input_height`."""
         if min(width, height, input_width, input_height) <= 0:
@@ -386,14 +391,16 @@ class Letterbox:
 
     def to_source(self, boxes: npt.ArrayLike, *, clip: bool = True) -> FloatArray:
         """Boxes (N, 4) in letterboxed input pixels back to source pixels, clipped to the
-        source image unless `clip` is false."""
+        source image (see the module docstring) unless `clip` is false."""
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         s = np.array([self.scale_x, self.scale_y, self.scale_x, self.scale_y])
         o = np.array([self.left_px, self.top_px, self.left_px, self.top_px], dtype=np.float64)
-        out = (b - o) / s if self.box_map == "scaled" else (b - o + 0.5) / s - 0.5
+        scaled = self.box_map == "scaled"
+        out = (b - o) / s if scaled else (b - o + 0.5) / s - 0.5
         if clip:
             w, h = self.source_width_px, self.source_height_px
-            out = np.clip(out, 0.0, np.array([w, h, w, h], dtype=np.float64))
+            edge = 0.0 if scaled else 0.5
+            out = np.clip(out, -edge, np.array([w, h, w, h], dtype=np.float64) - edge)
         return np.asarray(out, dtype=np.float64)
 
 
@@ -422,7 +429,7 @@ def letterbox(
     pad_value: int = 114,
     scale: float = 1.0 / 255.0,
     resize: Resize = "linear",
-    box_map: BoxMap = "pixel_centres",
+    box_map: BoxMap = "scaled",
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 

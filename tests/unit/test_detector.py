@@ -140,8 +140,8 @@ def test_nms_threshold_is_strict_and_respects_max_keep() -> None:
 @pytest.mark.parametrize("size", [(640, 480), (480, 640), (64, 64), (641, 359), (10, 300)])
 def test_letterbox_round_trip(size: tuple[int, int]) -> None:
     w, h = size
-    lb = Letterbox.fit(w, h, 416, 416)
-    old = Letterbox.fit(w, h, 416, 416, "scaled")
+    lb = Letterbox.fit(w, h, 416, 416, "pixel_centres")
+    old = Letterbox.fit(w, h, 416, 416)  # "scaled", the default
     rng = np.random.default_rng(1)
     x1 = rng.uniform(0, w / 2, 20)
     y1 = rng.uniform(0, h / 2, 20)
@@ -163,6 +163,10 @@ def test_letterbox_round_trip(size: tuple[int, int]) -> None:
     assert abs(lb.left_px - (416 - nw - lb.left_px)) <= 1
     assert abs(lb.top_px - (416 - nh - lb.top_px)) <= 1
     assert max(nw, nh) == 416
+    # clipped to the image: its pixels' extent, or 0 .. w as before
+    far = [[-9.0, -9.0, w + 9.0, h + 9.0]]
+    assert lb.to_source(lb.to_input(far))[0].tolist() == [-0.5, -0.5, w - 0.5, h - 0.5]
+    assert old.to_source(old.to_input(far))[0].tolist() == [0, 0, w, h]
 
 
 def test_letterbox_tensor_layout_and_padding() -> None:
@@ -213,8 +217,7 @@ def test_letterbox_accepts_gray_and_bgra_and_rejects_others() -> None:
 
 def test_postprocess_maps_to_source_pixels_suppresses_and_clips() -> None:
     heads = empty_heads()
-    # Image 128x96 into 64x64: scale 0.5, 8 px of padding above and below; an input edge at x
-    # is at (x - left + 0.5) / 0.5 - 0.5 in the image (cv2.resize's map of pixel centres).
+    # Image 128x96 into 64x64: scale 0.5, 8 px of padding above and below.
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
     place(heads, "head_s8", 1, 5, 3, (41.0, 25.0, 20.0, 10.0), 0.9)  # a duplicate: suppressed
     place(heads, "head_s32", 0, 1, 1, (60.0, 40.0, 30.0, 30.0), 0.8)  # runs off the right edge
@@ -222,10 +225,10 @@ def test_postprocess_maps_to_source_pixels_suppresses_and_clips() -> None:
     dets = postprocess(heads, _card(), lb, score_threshold=0.5, nms_iou=0.45, max_detections=10)
     assert len(dets) == 2
     assert isinstance(dets[0], Detection)
-    np.testing.assert_allclose(dets[0].bbox, (60.5, 22.5, 100.5, 42.5), atol=1e-3)
+    np.testing.assert_allclose(dets[0].bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
     assert dets[0].score == pytest.approx(0.95**2, abs=1e-5)
     assert dets[0].label == "helipad"
-    np.testing.assert_allclose(dets[1].bbox, (90.5, 34.5, 128.0, 94.5), atol=1e-3)
+    np.testing.assert_allclose(dets[1].bbox, (90.0, 34.0, 128.0, 94.0), atol=1e-3)
     assert dets[0].score > dets[1].score
     only = postprocess(heads, _card(), lb, score_threshold=0.7, nms_iou=0.45, max_detections=1)
     assert len(only) == 1
@@ -405,9 +408,10 @@ def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
     det = HelipadDetector(model_path, card_path=card_path, score_threshold=0.01)
     dets = det.detect(np.full((480, 640, 3), 100, np.uint8))
     assert len(dets) <= det.max_detections
+    assert det.card.box_map == "pixel_centres"  # export writes it: clipped to -0.5 .. w - 0.5
     for d in dets:
         x1, y1, x2, y2 = d.bbox
-        assert 0 <= x1 < x2 <= 640 and 0 <= y1 < y2 <= 480 and 0.01 <= d.score <= 1
+        assert -0.5 <= x1 < x2 <= 639.5 and -0.5 <= y1 < y2 <= 479.5 and 0.01 <= d.score <= 1
     assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
 
 

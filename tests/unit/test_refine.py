@@ -218,6 +218,8 @@ def _ransac_one_by_one(
     """RANSAC as it was written first: each fit scored as it comes, stopping at the first that
     every point fits. The batched `_ransac` must give the same, and leave `rng` the same."""
     n = len(points)
+    if n < refine_module._MIN_POINTS:
+        return None
     best, best_count = None, 0
     for _ in range(refine_module._RANSAC_ITERATIONS):
         e = refine_module._fit(points[rng.choice(n, 5, replace=False)])
@@ -235,24 +237,42 @@ def _ransac_one_by_one(
     return e, e.distance_px(points) < threshold_px
 
 
-@pytest.mark.parametrize("outliers", [0, 10, 60, 170])
-def test_batched_ransac_is_the_one_by_one_search(outliers: int) -> None:
-    # 0 outliers: a fit of every point ends the search early, and the generator must be left
-    # as if the later samples were never drawn; 170 of 180: mostly noise.
-    rng = np.random.default_rng(outliers)
-    t = rng.uniform(-np.pi, np.pi, 180 - outliers)
-    on = np.column_stack((50 + 30 * np.cos(t), 40 + 18 * np.sin(t)))
-    on = on @ np.array([[0.96, 0.28], [-0.28, 0.96]]) + rng.normal(0, 0.3, on.shape)
-    points = np.vstack((on, rng.uniform(0, 100, (outliers, 2))))
-    for seed in range(3):
-        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
-        want = _ransac_one_by_one(points, 1.5, a)
-        got = refine_module._ransac(points, 1.5, b)
-        assert (got is None) == (want is None)
-        if got is not None and want is not None:
-            assert got[0] == want[0]
-            assert np.array_equal(got[1], want[1])
-        assert a.random() == b.random()
+def _ransac_cases(rng: np.random.Generator, count: int) -> list[tuple[np.ndarray, float]]:
+    """Point sets of every kind RANSAC meets: clean outlines (a fit of every point ends the
+    search early), outlines with outliers, pure noise (many ties and fits rejected as too
+    big), short arcs; at tolerances from tight to loose."""
+    out = []
+    for k in range(count):
+        n = int(rng.integers(5, 60))
+        t = rng.uniform(-np.pi, np.pi, n) if k % 4 != 3 else rng.uniform(0, 1.0, n)
+        p = np.column_stack((50 + 20 * np.cos(t), 40 + 12 * np.sin(t)))
+        p += rng.normal(0, 0.2 if k % 4 == 0 else 0.5, p.shape)
+        if k % 4 == 1:
+            p[: n // 3] = rng.uniform(0, 100, (n // 3, 2))
+        elif k % 4 == 2:
+            p = rng.uniform(0, 30, (n, 2))
+        out.append((p, float(rng.choice([0.3, 1.0, 1.5, 3.0, 10.0]))))
+    for _ in range(count // 2):  # few clean points: early stops, after some rejected fits
+        t = rng.uniform(-3.0, 3.0, int(rng.integers(10, 30)))
+        p = np.column_stack((50 + 20 * np.cos(t), 40 + 12 * np.sin(t)))
+        out.append((p + rng.normal(0, 0.2, p.shape), 1.0))
+    return out
+
+
+def test_batched_ransac_is_the_one_by_one_search() -> None:
+    # The same inliers, and the generator left the same (the early stop must undo the draws
+    # after the fit of every point), on 600 point sets: fewer let a tie broken the other way
+    # or a miscounted early stop through.
+    mismatches = 0
+    for k, (points, tol) in enumerate(_ransac_cases(np.random.default_rng(123), 400)):
+        a, b = np.random.default_rng(k), np.random.default_rng(k)
+        want = _ransac_one_by_one(points, tol, a)
+        got = refine_module._ransac(points, tol, b)
+        same = (got is None) == (want is None) and a.bit_generator.state == b.bit_generator.state
+        if same and got is not None and want is not None:
+            same = got[0] == want[0] and np.array_equal(got[1], want[1])
+        mismatches += not same
+    assert mismatches == 0
 
 
 def test_batched_distances_are_distance_px() -> None:

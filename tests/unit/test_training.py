@@ -269,26 +269,29 @@ def _centroid_px(img: np.ndarray) -> np.ndarray:
     return np.array([(xs * w[ys, xs]).sum(), (ys * w[ys, xs]).sum()]) / w[ys, xs].sum()
 
 
-@pytest.mark.parametrize("mosaic", [0.0, 1.0])
-def test_augment_moves_boxes_with_their_pixels(mosaic: float) -> None:
+@pytest.mark.parametrize(("mosaic", "canvas"), [(0.0, (96, 96)), (1.0, (96, 96)), (0.0, (96, 67))])
+def test_augment_moves_boxes_with_their_pixels(mosaic: float, canvas: tuple[int, int]) -> None:
     # A bright square's centre of intensity is its box's centre, in OpenCV's convention (the
     # centre of the top-left pixel is (0, 0)); after every flip, quarter turn, shift and the
-    # mosaic's halving it must still be. (Flips once put the box a whole pixel off.)
+    # mosaic's halving it must still be. (Flips once put the box a whole pixel off.) On the
+    # 96x67 canvas a quarter-turned 80x60 sample no longer fits and is shrunk to 50x67 (the
+    # two axes by 50/60 and 67/80).
     img = np.full((60, 80, 3), PAD_VALUE, np.uint8)
     img[20:30, 44:58] = 255
     sample = Sample(img, np.array([[43.5, 19.5, 57.5, 29.5]]), "t")
     aug = Augment(scale=(1.0, 1.0), mosaic=mosaic, hsv=(0, 0, 0), blur=0.0, gray=0.0)
     rng = np.random.default_rng(7)
     checked = 0
-    for _ in range(40):
-        out, boxes = augment(rng, [sample], 0, (96, 96), aug)
-        inner = boxes[:1]
-        edge = 48 if mosaic else 96
-        if len(boxes) != (4 if mosaic else 1) or inner.min() < 1 or inner.max() > edge - 2:
+    w, h = (canvas[0] // 2, canvas[1] // 2) if mosaic else canvas
+    for _ in range(60):
+        out, boxes = augment(rng, [sample], 0, canvas, aug)
+        b = boxes[:1]
+        inside = len(b) and b[0, 0] >= 1 and b[0, 1] >= 1 and b[0, 2] <= w - 2 and b[0, 3] <= h - 2
+        if len(boxes) != (4 if mosaic else 1) or not inside:
             continue  # a square shifted partly off the canvas: its centroid moved with the cut
-        region = out[:edge, :edge]
-        centre = (inner[0, :2] + inner[0, 2:]) / 2
-        np.testing.assert_allclose(centre, _centroid_px(region), atol=0.01)
+        centre = (b[0, :2] + b[0, 2:]) / 2
+        # to 0.03 px: an area resize at 50/60 and uint8 rounding move it by up to 0.015
+        np.testing.assert_allclose(centre, _centroid_px(out[:h, :w]), atol=0.03)
         checked += 1
     assert checked >= 20
 
@@ -296,22 +299,26 @@ def test_augment_moves_boxes_with_their_pixels(mosaic: float) -> None:
 def test_resized_samples_keep_boxes_on_their_pixels(tmp_path: Path) -> None:
     import cv2
 
-    img = np.full((480, 640, 3), PAD_VALUE, np.uint8)
-    img[200:260, 300:372] = 255
+    # 641x359 into 384x288: 384x215, scales 384/641 and 215/359, which differ (by 0.05 px
+    # at the square)
+    img = np.full((359, 641, 3), PAD_VALUE, np.uint8)
+    img[280:340, 500:572] = 255
     (tmp_path / "images").mkdir()
     (tmp_path / "labels").mkdir()
     cv2.imwrite(str(tmp_path / "images" / "a.png"), img)
-    # the box's edges, normalised: pixels 300..371 span 299.5 .. 371.5
+    # the box's edges, normalised: pixels 500..571 span 499.5 .. 571.5
     (tmp_path / "labels" / "a.txt").write_text(
-        f"0 {335.5 / 640} {229.5 / 480} {72 / 640} {60 / 480}\n"
+        f"0 {535.5 / 641} {309.5 / 359} {72 / 641} {60 / 359}\n"
     )
     sample = load_sample(
         tmp_path / "images" / "a.png", tmp_path / "labels" / "a.txt", (384, 288), "t"
     )
+    assert sample.image.shape == (215, 384, 3)
     box = sample.boxes[0]
     np.testing.assert_allclose((box[:2] + box[2:]) / 2, _centroid_px(sample.image), atol=0.01)
     np.testing.assert_allclose(
-        scale_boxes(np.array([[-0.5, -0.5, 639.5, 479.5]]), 0.6, 0.6), [[-0.5, -0.5, 383.5, 287.5]]
+        scale_boxes(np.array([[-0.5, -0.5, 639.5, 479.5]]), 0.6, 0.6),
+        [[-0.5, -0.5, 383.5, 287.5]],
     )
 
 

@@ -69,8 +69,9 @@ def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
             ]
         )
     boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
-    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, width)
-    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, height)
+    # the image spans -0.5 .. width - 0.5 (the centre of its first pixel is 0)
+    boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, width - 0.5)
+    boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, height - 0.5)
     return boxes
 
 
@@ -109,10 +110,12 @@ def load_samples(
     return [load_sample(i, lab, fit, source) for i, lab in pairs]
 
 
-def letterbox(image: U8, size: tuple[int, int]) -> tuple[U8, float, tuple[float, float]]:
+def letterbox(
+    image: U8, size: tuple[int, int]
+) -> tuple[U8, tuple[float, float], tuple[float, float]]:
     """Scales (aspect kept) and centres an image on a `size` = (width, height) canvas filled
-    with 114: returns (canvas, scale, (pad_x, pad_y)); a box moves to
-    `scale_boxes(box, scale, scale) + pad`."""
+    with 114: returns (canvas, (scale_x, scale_y), (pad_x, pad_y)), the scales those of the
+    rounded size; a box moves to `scale_boxes(box, scale_x, scale_y) + pad`."""
     h, w = image.shape[:2]
     s = min(size[0] / w, size[1] / h)
     nw, nh = round(w * s), round(h * s)
@@ -123,7 +126,7 @@ def letterbox(image: U8, size: tuple[int, int]) -> tuple[U8, float, tuple[float,
     )
     x0, y0 = round(px - 0.1), round(py - 0.1)
     out[y0 : y0 + nh, x0 : x0 + nw] = resized
-    return out, s, (float(x0), float(y0))
+    return out, (nw / w, nh / h), (float(x0), float(y0))
 
 
 def _hsv(rng: np.random.Generator, img: U8, gains: tuple[float, float, float]) -> U8:
@@ -199,8 +202,8 @@ def _clip(boxes: FloatArray, size: tuple[int, int], min_visible: float) -> Float
         return boxes
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     c = boxes.copy()
-    c[:, [0, 2]] = c[:, [0, 2]].clip(0, size[0])
-    c[:, [1, 3]] = c[:, [1, 3]].clip(0, size[1])
+    c[:, [0, 2]] = c[:, [0, 2]].clip(-0.5, size[0] - 0.5)  # the canvas's extent
+    c[:, [1, 3]] = c[:, [1, 3]].clip(-0.5, size[1] - 0.5)
     w, h = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
     keep = (w > 3) & (h > 3) & (w * h >= min_visible * np.maximum(area, 1e-9))
     return c[keep]

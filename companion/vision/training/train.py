@@ -147,9 +147,9 @@ class EvalSet:
 def _eval_set(name: str, samples: Sequence[Sample], size: tuple[int, int]) -> EvalSet:
     images, truths = [], []
     for s in samples:
-        img, scale, (px, py) = letterbox(s.image, size)
+        img, (sx, sy), (px, py) = letterbox(s.image, size)
         images.append(img)
-        truths.append(scale_boxes(s.boxes, scale, scale) + np.array([px, py, px, py]))
+        truths.append(scale_boxes(s.boxes, sx, sy) + np.array([px, py, px, py]))
     return EvalSet(name, images, truths)
 
 
