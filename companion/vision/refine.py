@@ -106,17 +106,7 @@ class Ellipse:
         """Approximate distance of points (N, 2) from the ellipse, pixels (exact on a circle;
         along the ray from the centre otherwise)."""
         pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-        t = math.radians(self.angle_deg)
-        c, s = math.cos(t), math.sin(t)
-        d = pts - np.asarray(self.centre_px)
-        u = d[:, 0] * c + d[:, 1] * s
-        v = -d[:, 0] * s + d[:, 1] * c
-        a, b = self.semi_axes_px
-        rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
-        norm = np.hypot(u, v)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dist = np.where(rho > 0, norm * np.abs(1.0 - 1.0 / rho), min(a, b))
-        return np.asarray(dist, dtype=np.float64)
+        return np.asarray(_distances_px([self], pts)[0], dtype=np.float64)
 
     def radius_along(self, angles_rad: FloatArray) -> FloatArray:
         """Distance from the centre to the ellipse along image directions `angles_rad`."""
@@ -294,9 +284,10 @@ def _peak_offset(
 
 
 def _distances_px(ellipses: Sequence[Ellipse], points: FloatArray) -> FloatArray:
-    """`Ellipse.distance_px` of `points` (N, 2) for each ellipse, (K, N), the same values."""
+    """`Ellipse.distance_px` of `points` (N, 2) for each ellipse, (K, N): one array operation
+    for many ellipses (RANSAC scores its fits so)."""
     centres = np.array([e.centre_px for e in ellipses], dtype=np.float64)
-    # math.cos/sin, as distance_px uses: numpy's vectorised ones may differ in the last bit
+    # math.cos/sin per ellipse, so that a batch gives each ellipse's values to the bit
     cos = np.array([math.cos(math.radians(e.angle_deg)) for e in ellipses])[:, None]
     sin = np.array([math.sin(math.radians(e.angle_deg)) for e in ellipses])[:, None]
     axes = np.array([e.semi_axes_px for e in ellipses], dtype=np.float64)

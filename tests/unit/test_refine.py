@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 import pytest
@@ -283,5 +285,17 @@ def test_batched_distances_are_distance_px() -> None:
     ]
     points = rng.uniform(-20, 120, (200, 2))
     points[0] = ellipses[0].centre_px  # at a centre: the smaller semi-axis
+
+    def one(e: Ellipse) -> np.ndarray:  # the formula, one ellipse at a time
+        t = math.radians(e.angle_deg)
+        d = points - np.asarray(e.centre_px)
+        u = d[:, 0] * math.cos(t) + d[:, 1] * math.sin(t)
+        v = -d[:, 0] * math.sin(t) + d[:, 1] * math.cos(t)
+        a, b = e.semi_axes_px
+        rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(rho > 0, np.hypot(u, v) * np.abs(1.0 - 1.0 / rho), min(a, b))
+
     batch = refine_module._distances_px(ellipses, points)
-    assert np.array_equal(batch, np.array([e.distance_px(points) for e in ellipses]))
+    assert np.array_equal(batch, np.array([one(e) for e in ellipses]))
+    assert np.array_equal(ellipses[3].distance_px(points), batch[3])
