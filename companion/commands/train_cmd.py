@@ -115,6 +115,16 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="start from a checkpoint (.pt), or from an exported model (.onnx, its card beside "
         "it: the shipped one, to fine-tune it on your own pad; its batch norms stay frozen)",
     )
+    parser.add_argument(
+        "--distill-from",
+        type=Path,
+        default=None,
+        metavar="ONNX",
+        help="train --cfg's network to reproduce this exported model's outputs (its card "
+        "beside it) instead of the labels: a cheaper network in a fraction of a training run; "
+        "the layers the two cfgs share start with its weights, those before the first change "
+        "frozen (see companion.vision.training.distill)",
+    )
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument(
         "--epoch-pad-free-val",
@@ -279,6 +289,7 @@ def _run(args: argparse.Namespace) -> int:
         fp_per_1000=args.fp_per_1000,
         loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         init_from=None if args.init_from is None else str(args.init_from),
+        distill_from=None if args.distill_from is None else str(args.distill_from),
         warmup_epochs=args.warmup_epochs,
         precision=args.precision,
         epoch_pad_free_val=args.epoch_pad_free_val,

@@ -31,6 +31,7 @@ from companion.vision.training.model import (  # noqa: E402
     YoloHead,
     build_model,
     builtin_cfgs,
+    parse_cfg,
 )
 from companion.vision.training.splits import real_images, split_of  # noqa: E402
 
@@ -111,7 +112,13 @@ def test_paper_topology() -> None:
 
 
 @pytest.mark.parametrize(
-    "name", ["helipad-tiny-3l-s.cfg", "helipad-tiny-3l-xs.cfg", "helipad-tiny-3l-m.cfg"]
+    "name",
+    [
+        "helipad-tiny-3l-s.cfg",
+        "helipad-tiny-3l-xs.cfg",
+        "helipad-tiny-3l-m.cfg",
+        "helipad-tiny-3l-m-dw.cfg",
+    ],
 )
 def test_slim_variants_keep_the_topology(name: str) -> None:
     model = build_model(name, width=320, height=256)
@@ -163,6 +170,27 @@ def test_cfg_errors() -> None:
         build_model(TINY_CFG.replace("filters=12", "filters=10", 1))
     with pytest.raises(CfgError, match="multiple"):
         build_model(TINY_CFG, width=60)
+
+
+def test_groups_make_a_depthwise_convolution() -> None:
+    # The second convolution (8 filters, 3x3) as a depthwise one: each filter sees one channel.
+    text = TINY_CFG.replace("filters=8\nsize=3", "filters=8\nsize=3\ngroups=8", 1)
+    text = text.replace("filters=4", "filters=8", 1)
+    model = build_model(text).eval()
+    conv = model.layers[2].conv
+    assert conv.groups == 8 and tuple(conv.weight.shape) == (8, 1, 3, 3)
+    x = torch.randn(1, 8, 6, 6)
+    with torch.no_grad():
+        per_channel = torch.cat(
+            [
+                torch.nn.functional.conv2d(x[:, c : c + 1], conv.weight[c : c + 1], padding=1)
+                for c in range(8)
+            ],
+            1,
+        )
+        np.testing.assert_allclose(conv(x).numpy(), per_channel.numpy(), atol=1e-6)
+    with pytest.raises(CfgError, match="groups=3 must divide"):
+        build_model(TINY_CFG.replace("filters=8\nsize=3", "filters=8\nsize=3\ngroups=3", 1))
 
 
 def test_set_anchors_gives_the_largest_to_the_coarsest_head() -> None:
@@ -683,3 +711,170 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
     again = dataclasses.replace(config, init_from=str(tmp_path / "run" / "best.pt"))
     summary = train(again, tmp_path / "run2", progress=False)
     assert summary["training"]["batch_norm"] == "frozen (from an exported model)"
+
+
+# The tiny network with its 8-filter 3x3 convolution replaced by a depthwise 3x3 and a 1x1:
+# a cheaper student of the same depth there, the rest as it was.
+DEPTHWISE_STUDENT_CFG = TINY_CFG.replace(
+    "filters=8\nsize=3\nstride=1\npad=1\nactivation=leaky\n",
+    "filters=4\nsize=3\nstride=1\npad=1\ngroups=4\nactivation=leaky\n"
+    "[convolutional]\nbatch_normalize=1\nfilters=8\nsize=1\nstride=1\npad=1\n"
+    "activation=leaky\n",
+    1,
+).replace("layers=-1, 4", "layers=-1, 5")
+
+
+def _teacher(tmp_path: Path, box_map: str = "scaled") -> Path:
+    from companion.vision.training.card import write_card
+    from companion.vision.training.export import export_onnx, model_card
+
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    torch.manual_seed(3)
+    net = build_model(str(cfg_file)).eval()
+    net.set_anchors([(6.25, 5.5), (11.0, 9.75), (20.5, 17.0), (33.0, 30.25)])
+    onnx_path = export_onnx(net, tmp_path / "teacher.onnx")
+    card = model_card(
+        net,
+        cfg_name=str(cfg_file),
+        operating_threshold=0.5,
+        onnx_path=onnx_path,
+        box_map=box_map,
+    )
+    write_card(card, tmp_path / "teacher.json")
+    return onnx_path
+
+
+def test_run_from_a_layer_is_the_forward_pass() -> None:
+    torch.manual_seed(0)
+    model = build_model(TINY_CFG).eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        whole = model(x)
+        _, trunk = model.run(x, stop=3, record=[2])
+        assert set(trunk) == {2} | (model.routed & {0, 1, 2})
+        heads, _ = model.run(trunk[2], start=3, outputs=trunk)
+    for a, b in zip(whole, heads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_layer_map_of_a_replaced_block() -> None:
+    from companion.vision.training.distill import map_layers
+
+    teacher, student = build_model(TINY_CFG), build_model(DEPTHWISE_STUDENT_CFG)
+    sections = [parse_cfg(TINY_CFG)[1:], parse_cfg(DEPTHWISE_STUDENT_CFG)[1:]]
+    m = map_layers(*sections, teacher.depths, student.depths)
+    # conv 4, pool | conv 8 -> (depthwise 4, 1x1 8) | pool, conv, pool, conv, yolo, route,
+    # upsample | route -1, 4 -> route -1, 5 | conv, yolo
+    assert m.trunk == 2
+    assert m.copied == {0: 0, 1: 1, 3: 4, 4: 5, 5: 6, 6: 7, 7: 8, 8: 9, 9: 10, 11: 12, 12: 13}
+    assert m.matched == ((2, 3),)  # the block's output, 8 channels in both
+    assert m.new_layers(len(student.layers)) == [2, 3, 11]  # and the re-pointed route
+
+
+def test_distillation_learns_the_teacher(tmp_path: Path) -> None:
+    from companion.vision.training.distill import (
+        Distiller,
+        DistillError,
+        map_layers,
+        prepare_student,
+    )
+    from companion.vision.training.export import import_onnx
+
+    teacher = import_onnx(_teacher(tmp_path), cfg=TINY_CFG)
+    student = build_model(DEPTHWISE_STUDENT_CFG)
+    m = map_layers(
+        parse_cfg(TINY_CFG)[1:],
+        parse_cfg(DEPTHWISE_STUDENT_CFG)[1:],
+        teacher.depths,
+        student.depths,
+    )
+    new = prepare_student(teacher, student, m)
+    assert new == [2, 3, 11]
+    assert student.anchors == teacher.anchors
+    for i, j in m.copied.items():
+        for a, b in zip(
+            teacher.layers[i].state_dict().values(),
+            student.layers[j].state_dict().values(),
+            strict=True,
+        ):
+            torch.testing.assert_close(a, b)
+    assert not any(p.requires_grad for p in student.layers[0].parameters())
+    trunk_before = [p.clone() for p in student.layers[0].parameters()]
+    distiller = Distiller(teacher, student, m)
+    x = torch.rand(4, 3, 64, 64)
+    first = float(distiller.loss(x)[0].detach())
+    parts = distiller.loss(x)[1]
+    assert parts.shape == (3,) and float(parts[2]) > 0  # the block's output is compared
+    opt = torch.optim.Adam([p for p in student.parameters() if p.requires_grad], lr=3e-3)
+    for _ in range(60):
+        loss, _ = distiller.loss(x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(distiller.loss(x)[0].detach()) < 0.3 * first
+    for a, b in zip(trunk_before, student.layers[0].parameters(), strict=True):
+        torch.testing.assert_close(a, b)  # frozen
+    # a student with other heads cannot learn from this teacher
+    other = build_model(
+        TINY_CFG.replace("filters=12", "filters=18", 1).replace("mask=2,3", "mask=1,2,3")
+    )
+    with pytest.raises(DistillError, match="heads"):
+        prepare_student(teacher, other, m)
+
+
+def test_smoke_distillation_run(tmp_path: Path) -> None:
+    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+
+    teacher = _teacher(tmp_path, box_map="scaled")
+    student_cfg = tmp_path / "student.cfg"
+    student_cfg.write_text(DEPTHWISE_STUDENT_CFG)
+    data = _yolo_folder(tmp_path / "data", 6)
+    config = TrainConfig(
+        cfg=str(student_cfg),
+        width=64,
+        height=64,
+        epochs=2,
+        batch=2,
+        threads=1,
+        distill_from=str(teacher),
+        train_dirs=(str(data),),
+        val_dirs=(str(data),),
+    )
+    summary = train(config, tmp_path / "run", progress=False)
+    layers = summary["training"]["distilled_from"]["layers"]
+    assert layers == {"copied": 11, "new": [2, 3, 11], "trunk": 2, "feature_matched": [[2, 3]]}
+    history = [
+        json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()
+    ]
+    assert set(history[0]["loss"]) == {"box", "obj_cls", "feature"}
+    card = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert card["input"]["box_map"] == "scaled"  # the teacher's, whose boxes it copies
+    assert card["cfg"] == "student.cfg"
+    best = load_checkpoint(tmp_path / "run" / "best.pt")
+    from companion.vision.training.export import import_onnx
+
+    ref = import_onnx(teacher, cfg=TINY_CFG)
+    torch.testing.assert_close(best.layers[0].conv.weight, ref.layers[0].conv.weight)
+    assert not torch.allclose(
+        best.layers[3].conv.weight, build_model(DEPTHWISE_STUDENT_CFG).layers[3].conv.weight
+    )
+    with pytest.raises(ValueError, match="exclude"):
+        dataclasses.replace(config, init_from=str(teacher))
+    with pytest.raises(ValueError, match=r"\.onnx"):
+        dataclasses.replace(config, distill_from=str(tmp_path / "run" / "best.pt"))
+
+
+def test_the_depthwise_cfg_is_the_shipped_one_with_three_blocks_replaced() -> None:
+    # what `--distill-from` relies on: every other layer of -m is in -m-dw, in order
+    from companion.vision.training.distill import map_layers
+    from companion.vision.training.model import read_cfg
+
+    m, dw = (read_cfg(n)[1] for n in ("helipad-tiny-3l-m.cfg", "helipad-tiny-3l-m-dw.cfg"))
+    teacher, student = build_model(m), build_model(dw)
+    layer_map = map_layers(parse_cfg(m)[1:], parse_cfg(dw)[1:], teacher.depths, student.depths)
+    assert layer_map.trunk == 12
+    assert len(layer_map.copied) == len(teacher.layers) - 3
+    assert layer_map.matched == ((12, 13), (21, 23), (28, 31))
+    depthwise = [layer.conv for layer in student.layers if getattr(layer, "conv", None) is not None]
+    assert [c.in_channels for c in depthwise if c.groups > 1] == [192, 128, 80]

@@ -217,10 +217,13 @@ def model_card(
     class_names: tuple[str, ...] = ("helipad",),
     code_commit: str | None = None,
     onnx_path: Path | str | None = None,
+    box_map: str = "pixel_centres",
 ) -> dict[str, Any]:
     """The model card (format `companion-yolo/1`) describing an exported network; with
     `onnx_path`, the graph's rewrites too (`graph.fused_conv_pools`: the convolutions fused
-    with their pools)."""
+    with their pools). `box_map`: how the network's boxes map back to input pixels
+    (`companion.vision.detector.BOX_MAPS`): "pixel_centres", as training maps its labels, or
+    a teacher's where the network learnt from one."""
     card = {
         "format": CARD_FORMAT,
         "input": {
@@ -230,8 +233,7 @@ def model_card(
             "color": "RGB",
             "scale": 1.0 / 255.0,
             "letterbox_pad": 114,
-            # boxes move with their pixels through the letterbox, as training maps its labels
-            "box_map": "pixel_centres",
+            "box_map": box_map,
         },
         "outputs": [
             {

@@ -15,6 +15,7 @@ Exceptions::
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -185,8 +186,17 @@ class Darknet(nn.Module):
                 conv_stride = sec.get_int("stride", 1)
                 pad = (size - 1) // 2 if sec.get_int("pad", 0) else sec.get_int("padding", 0)
                 bn = bool(sec.get_int("batch_normalize", 0))
+                groups = sec.get_int("groups", 1)
+                if groups < 1 or ch % groups or filters % groups:
+                    raise CfgError(
+                        f"line {sec.line}: groups={groups} must divide the {ch} input "
+                        f"channels and the {filters} filters"
+                    )
                 seq = nn.Sequential()
-                seq.add_module("conv", nn.Conv2d(ch, filters, size, conv_stride, pad, bias=not bn))
+                seq.add_module(
+                    "conv",
+                    nn.Conv2d(ch, filters, size, conv_stride, pad, groups=groups, bias=not bn),
+                )
                 if bn:
                     seq.add_module("bn", nn.BatchNorm2d(filters, momentum=0.03, eps=1e-4))
                 act = _activation(sec.options.get("activation", "linear"), sec.line)
@@ -245,10 +255,17 @@ class Darknet(nn.Module):
         if not heads:
             raise CfgError("the cfg has no [yolo] layer")
         self.heads: list[YoloHead] = heads
+        self.depths: list[int] = out_channels
+        """Each layer's output depth (channels)."""
         self.types = [s.type for s in sections[1:]]
         self._keep = {j for m in self.layers if isinstance(m, _Route) for j in m.layers} | {
             m.source for m in self.layers if isinstance(m, _Shortcut)
         }
+
+    @property
+    def routed(self) -> set[int]:
+        """The layers whose outputs a route or shortcut reads."""
+        return set(self._keep)
 
     @property
     def strides(self) -> list[int]:
@@ -275,21 +292,39 @@ class Darknet(nn.Module):
         self.heads = new
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        outputs: dict[int, torch.Tensor] = {}
+        return self.run(x)[0]
+
+    def run(
+        self,
+        x: torch.Tensor,
+        *,
+        start: int = 0,
+        stop: int | None = None,
+        outputs: dict[int, torch.Tensor] | None = None,
+        record: Iterable[int] = (),
+    ) -> tuple[list[torch.Tensor], dict[int, torch.Tensor]]:
+        """Layers `start` up to `stop` (default: the last) on `x`, the input of layer `start`
+        (the image, or layer `start - 1`'s output), with `outputs` holding the earlier layers'
+        outputs that routes and shortcuts need. Returns the yolo-head tensors reached and the
+        outputs kept: `outputs`' own, those later layers need, and those of `record` (for
+        distillation, which compares a layer's output to another network's)."""
+        kept = dict(outputs or {})
+        wanted = self.routed | set(record)
         heads: list[torch.Tensor] = []
-        for i, module in enumerate(self.layers):
+        for i in range(start, len(self.layers) if stop is None else stop):
+            module = self.layers[i]
             if isinstance(module, _Route):
-                parts = [outputs[j] for j in module.layers]
+                parts = [kept[j] for j in module.layers]
                 x = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
             elif isinstance(module, _Shortcut):
-                x = x + outputs[module.source]
+                x = x + kept[module.source]
             elif self.types[i] == "yolo":
                 heads.append(x)
             else:
                 x = module(x)
-            if i in self._keep:
-                outputs[i] = x
-        return heads
+            if i in wanted:
+                kept[i] = x
+        return heads, kept
 
 
 def build_model(cfg: str | Path, *, width: int | None = None, height: int | None = None) -> Darknet:

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
-from companion.vision.training.card import frame_counts, git_commit, write_card
+from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
 from companion.vision.training.data import (
     Augment,
     Sample,
@@ -38,6 +38,12 @@ from companion.vision.training.data import (
     load_samples,
     scale_boxes,
     to_chw_rgb,
+)
+from companion.vision.training.distill import (
+    COPIED_LR_RATIO,
+    Distiller,
+    map_layers,
+    prepare_student,
 )
 from companion.vision.training.export import (
     export_onnx,
@@ -52,7 +58,7 @@ from companion.vision.training.metrics import (
     detection_metrics,
     nms,
 )
-from companion.vision.training.model import Darknet, build_model, read_cfg
+from companion.vision.training.model import Darknet, build_model, parse_cfg, read_cfg
 from companion.vision.training.splits import (
     BLOCK,
     CLOSE_PAD_FROM,
@@ -111,6 +117,9 @@ class TrainConfig:
     scores; None: all. The final threshold and metrics always use all of them. Pad-free
     frames are most of the validation time (3000 of 3458 frames in the shipped recipe)."""
     init_from: str | None = None
+    distill_from: str | None = None
+    """An exported model (.onnx, its card beside it) whose outputs `cfg`'s network learns
+    instead of the labels (`companion.vision.training.distill`)."""
     train_dirs: tuple[str, ...] = ()
     val_dirs: tuple[str, ...] = ()
     data_root: str | None = None
@@ -131,6 +140,10 @@ class TrainConfig:
             raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
         if self.epoch_pad_free_val is not None and self.epoch_pad_free_val < 0:
             raise ValueError(f"epoch_pad_free_val must be >= 0, got {self.epoch_pad_free_val}")
+        if self.init_from is not None and self.distill_from is not None:
+            raise ValueError("init_from and distill_from exclude each other")
+        if self.distill_from is not None and Path(self.distill_from).suffix.lower() != ".onnx":
+            raise ValueError(f"distill_from must be an exported model (.onnx): {self.distill_from}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -308,6 +321,10 @@ def train(
     )
     n_anchors = sum(len(h.anchors) for h in model.heads)
     frozen_bn = False
+    distiller: Distiller | None = None
+    new_layers: set[int] = set()
+    box_map = "pixel_centres"  # the labels move with their pixels (data.scale_boxes)
+    distilled: dict[str, Any] | None = None
     if config.init_from is not None:
         # continue from a checkpoint, or an exported model: its network, weights and anchors
         init = Path(config.init_from)
@@ -328,6 +345,40 @@ def train(
             raise ValueError(f"{config.init_from}: trained at {start.width}x{start.height}")
         model = start.train()
         log.info("starting from %s (%s), anchors %s", config.init_from, cfg_name, model.anchors)
+    elif config.distill_from is not None:
+        teacher_path = Path(config.distill_from)
+        teacher_card = load_card(teacher_path.with_suffix(".json"))
+        teacher_cfg = read_cfg(onnx_cfg(teacher_path))[1]
+        teacher = import_onnx(teacher_path, cfg=teacher_cfg)
+        layer_map = map_layers(
+            parse_cfg(teacher_cfg)[1:], parse_cfg(cfg_text)[1:], teacher.depths, model.depths
+        )
+        new_layers = set(prepare_student(teacher, model, layer_map))
+        distiller = Distiller(teacher, model, layer_map)
+        frozen_bn = True  # the copied layers' batch norms are folded; the new ones start so
+        box_map = str(teacher_card.get("input", {}).get("box_map", "scaled"))
+        distilled = {
+            "model": str(teacher_path),
+            "cfg": teacher_card.get("cfg"),
+            "code_commit": teacher_card.get("code_commit"),
+            "training": {
+                k: teacher_card.get("training", {}).get(k) for k in ("epochs", "seconds", "machine")
+            },
+            "datasets": teacher_card.get("datasets", {}).get("train"),
+            "layers": {
+                "copied": len(layer_map.copied),
+                "new": sorted(new_layers),
+                "trunk": layer_map.trunk,
+                "feature_matched": [list(m) for m in layer_map.matched],
+            },
+        }
+        log.info(
+            "distilling %s: %d layers copied (the first %d frozen), new %s",
+            teacher_path,
+            len(layer_map.copied),
+            layer_map.trunk,
+            sorted(new_layers),
+        )
     elif len(wh) >= 4 * n_anchors:
         anchors = kmeans_anchors(wh, n_anchors, seed=config.seed)
         model.set_anchors([(float(a), float(b)) for a, b in anchors])
@@ -338,18 +389,26 @@ def train(
         )
     criterion = YoloLoss(model.heads, config.loss)
     ema = ModelEMA(model, config.ema_decay)
-    decay: list[torch.nn.Parameter] = []
-    no_decay: list[torch.nn.Parameter] = []
+    # (weight decay, learning-rate ratio) -> parameters; with a teacher, the layers copied
+    # from it train at a fifth of the rate of the new ones, and its trunk not at all
+    groups: dict[tuple[float, float], list[torch.nn.Parameter]] = {}
     for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
+        if not p.requires_grad:
+            continue
+        wd = 0.0 if p.ndim <= 1 or name.endswith(".bias") else config.weight_decay
+        layer = int(name.split(".")[1])
+        ratio = 1.0 if distiller is None or layer in new_layers else COPIED_LR_RATIO
+        groups.setdefault((wd, ratio), []).append(p)
     opt = torch.optim.AdamW(
         [
-            {"params": decay, "weight_decay": config.weight_decay},
-            {"params": no_decay, "weight_decay": 0.0},
+            {"params": ps, "weight_decay": wd, "lr": config.lr * ratio, "lr_ratio": ratio}
+            for (wd, ratio), ps in groups.items()
         ],
         lr=config.lr,
         betas=(0.937, 0.999),
     )
+    # distillation: box, objectness and class (against the teacher's), feature terms
+    part_names = ("box", "obj", "cls") if distiller is None else ("box", "obj_cls", "feature")
     steps_per_epoch = max(1, len(samples) // config.batch)
     total_steps = steps_per_epoch * config.epochs
     warmup = max(1, int(config.warmup_epochs * steps_per_epoch))
@@ -393,12 +452,18 @@ def train(
                     stopped = "time limit"
                     break
             for g in opt.param_groups:
-                g["lr"] = config.lr * _lr_factor(
-                    sched_step, total_steps, warmup, config.final_lr_ratio
+                g["lr"] = (
+                    config.lr
+                    * g["lr_ratio"]
+                    * _lr_factor(sched_step, total_steps, warmup, config.final_lr_ratio)
                 )
-            with _autocast(config.precision):
-                heads = model(x)
-            loss, parts = criterion([h.float() for h in heads], t)
+            if distiller is None:
+                with _autocast(config.precision):
+                    heads = model(x)
+                loss, parts = criterion([h.float() for h in heads], t)
+            else:
+                with _autocast(config.precision):
+                    loss, parts = distiller.loss(x)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
@@ -409,6 +474,7 @@ def train(
             bar.set_postfix(
                 box=f"{running[0]:.3f}",
                 obj=f"{running[1]:.4f}",
+                **({} if distiller is None else {"feature": f"{running[2]:.4f}"}),
                 lr=f"{opt.param_groups[0]['lr']:.1e}",
                 refresh=False,
             )
@@ -419,7 +485,7 @@ def train(
         record = {
             "epoch": epoch + 1,
             "seconds": round(time.monotonic() - t_start, 1),
-            "loss": {"box": float(running[0]), "obj": float(running[1]), "cls": float(running[2])},
+            "loss": dict(zip(part_names, map(float, running), strict=True)),
             "val": metrics,
             "val_frames": {e.name: len(e.images) for e in epoch_sets},
             "fitness": fit,
@@ -472,6 +538,8 @@ def train(
         "config": _jsonable(asdict(config)),
         "batch_norm": "frozen (from an exported model)" if frozen_bn else "trained",
     }
+    if distilled is not None:
+        training_out["distilled_from"] = distilled
     summary: dict[str, Any] = {
         "metrics": metrics_out,
         "training": training_out,
@@ -487,6 +555,7 @@ def train(
         training=training_out,
         code_commit=commit,
         onnx_path=out / "model.onnx",
+        box_map=box_map,
         datasets=describe_datasets(
             train=_counts(train_samples, real_train),
             val=_counts(val_synth, real_val, config.val_dirs),
