@@ -3,7 +3,6 @@ source matches a `[tool.setuptools.package-data]` pattern of pyproject.toml."""
 
 from __future__ import annotations
 
-import fnmatch
 import tomllib
 from pathlib import Path
 
@@ -20,5 +19,7 @@ def test_every_data_file_is_packaged() -> None:
         if p.is_file() and p.suffix not in (".py", ".pyc") and "__pycache__" not in p.parts
     ]
     assert any(d.startswith("vision/training/cfg/") for d in data)
-    missing = [d for d in data if not any(fnmatch.fnmatch(d, pat) for pat in patterns)]
+    # setuptools expands each pattern as a glob from the package's folder
+    packaged = {p.relative_to(package).as_posix() for pat in patterns for p in package.glob(pat)}
+    missing = sorted(set(data) - packaged)
     assert not missing, f"not in the wheel (pyproject.toml package-data): {missing}"

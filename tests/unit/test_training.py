@@ -31,7 +31,6 @@ from companion.vision.training.model import (  # noqa: E402
     YoloHead,
     build_model,
     builtin_cfgs,
-    parse_cfg,
 )
 from companion.vision.training.splits import real_images, split_of  # noqa: E402
 
@@ -762,14 +761,65 @@ def test_layer_map_of_a_replaced_block() -> None:
     from companion.vision.training.distill import map_layers
 
     teacher, student = build_model(TINY_CFG), build_model(DEPTHWISE_STUDENT_CFG)
-    sections = [parse_cfg(TINY_CFG)[1:], parse_cfg(DEPTHWISE_STUDENT_CFG)[1:]]
-    m = map_layers(*sections, teacher.depths, student.depths)
+    m = map_layers(teacher, student)
     # conv 4, pool | conv 8 -> (depthwise 4, 1x1 8) | pool, conv, pool, conv, yolo, route,
-    # upsample | route -1, 4 -> route -1, 5 | conv, yolo
+    # upsample | route -1, 4 -> route -1, 5 (the same layers, renumbered) | conv, yolo
     assert m.trunk == 2
-    assert m.copied == {0: 0, 1: 1, 3: 4, 4: 5, 5: 6, 6: 7, 7: 8, 8: 9, 9: 10, 11: 12, 12: 13}
+    assert m.copied == {i: i + (i >= 3) for i in range(13) if i != 2}
     assert m.matched == ((2, 3),)  # the block's output, 8 channels in both
-    assert m.new_layers(len(student.layers)) == [2, 3, 11]  # and the re-pointed route
+    assert m.new_layers(len(student.layers)) == [2, 3]
+
+
+def test_layer_map_copies_nothing_that_reads_another_layer() -> None:
+    from companion.vision.training.distill import Distiller, map_layers, prepare_student
+
+    # a convolution inserted after layer 5: the route -3 behind it now reads the new layer,
+    # so it, and everything that reads it, is new, although their sections are unchanged
+    inserted = TINY_CFG.replace(
+        "[convolutional]\nfilters=12",
+        "[convolutional]\nbatch_normalize=1\nfilters=8\nsize=3\nstride=1\npad=1\n"
+        "activation=leaky\n[convolutional]\nfilters=12",
+        1,
+    )
+    teacher, student = build_model(TINY_CFG), build_model(inserted)
+    m = map_layers(teacher, student)
+    assert m.copied == {i: i for i in range(6)}
+    assert m.trunk == 6
+    assert m.new_layers(len(student.layers)) == list(range(6, 14))
+    # a change behind the first head: the trunk stops before that head, whose output the
+    # loss needs from both networks
+    at = TINY_CFG.rindex("filters=12\nsize=1")
+    late = TINY_CFG[:at] + "filters=12\nsize=3\npad=1" + TINY_CFG[at + len("filters=12\nsize=1") :]
+    teacher.eval()
+    student = build_model(late)
+    m = map_layers(teacher, student)
+    assert m.trunk == 7 and m.new_layers(len(student.layers)) == [11]
+    prepare_student(teacher, student, m)
+    total, parts = Distiller(teacher, student, m).loss(torch.rand(2, 3, 64, 64))
+    assert float(total.detach()) > 0 and float(parts[2]) > 0
+
+
+def test_distill_loss_is_zero_for_a_copy_and_compares_decoded_boxes() -> None:
+    from companion.vision.training.distill import BOX_GAIN, distill_loss
+
+    head = YoloHead(
+        layer=0, stride=8, anchors=((16.0, 16.0), (32.0, 32.0)), classes=1, xy_scale=2.0
+    )
+    teacher = torch.zeros(1, 12, 2, 3)
+    teacher[:, [4, 10]] = -30.0  # no pad anywhere...
+    teacher[0, 4, 1, 2] = 30.0  # ...but one cell of the first anchor
+    total, parts = distill_loss([teacher.clone()], [teacher], [], [head])
+    torch.testing.assert_close(parts, torch.zeros(3))
+    assert float(total) == 0.0
+    student = teacher.clone()
+    student[0, 0, 1, 2] += 1.0  # that cell's x logit: 2 * (sigmoid(1) - sigmoid(0)) cells
+    student[0, 6, 0, 0] += 5.0  # a box where the teacher sees none: does not count
+    _, parts = distill_loss([student], [teacher], [], [head])
+    expected = BOX_GAIN * (2.0 * (torch.sigmoid(torch.tensor(1.0)) - 0.5)) ** 2
+    torch.testing.assert_close(parts[0], expected, rtol=1e-4, atol=1e-6)
+    assert float(parts[1]) == pytest.approx(0.0, abs=1e-6)
+    student[0, 4, 1, 2] = 0.0  # the pad's objectness, lost: the objectness term sees it
+    assert float(distill_loss([student], [teacher], [], [head])[1][1]) > 0.1
 
 
 def test_distillation_learns_the_teacher(tmp_path: Path) -> None:
@@ -783,14 +833,9 @@ def test_distillation_learns_the_teacher(tmp_path: Path) -> None:
 
     teacher = import_onnx(_teacher(tmp_path), cfg=TINY_CFG)
     student = build_model(DEPTHWISE_STUDENT_CFG)
-    m = map_layers(
-        parse_cfg(TINY_CFG)[1:],
-        parse_cfg(DEPTHWISE_STUDENT_CFG)[1:],
-        teacher.depths,
-        student.depths,
-    )
+    m = map_layers(teacher, student)
     new = prepare_student(teacher, student, m)
-    assert new == [2, 3, 11]
+    assert new == [2, 3]
     assert student.anchors == teacher.anchors
     for i, j in m.copied.items():
         for a, b in zip(
@@ -843,7 +888,8 @@ def test_smoke_distillation_run(tmp_path: Path) -> None:
     )
     summary = train(config, tmp_path / "run", progress=False)
     layers = summary["training"]["distilled_from"]["layers"]
-    assert layers == {"copied": 11, "new": [2, 3, 11], "trunk": 2, "feature_matched": [[2, 3]]}
+    assert layers == {"copied": 12, "new": [2, 3], "trunk": 2, "feature_matched": [[2, 3]]}
+    assert summary["training"]["batch_norm"] == "frozen (from an exported model)"
     history = [
         json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()
     ]
@@ -872,7 +918,7 @@ def test_the_depthwise_cfg_is_the_shipped_one_with_three_blocks_replaced() -> No
 
     m, dw = (read_cfg(n)[1] for n in ("helipad-tiny-3l-m.cfg", "helipad-tiny-3l-m-dw.cfg"))
     teacher, student = build_model(m), build_model(dw)
-    layer_map = map_layers(parse_cfg(m)[1:], parse_cfg(dw)[1:], teacher.depths, student.depths)
+    layer_map = map_layers(teacher, student)
     assert layer_map.trunk == 12
     assert len(layer_map.copied) == len(teacher.layers) - 3
     assert layer_map.matched == ((12, 13), (21, 23), (28, 31))

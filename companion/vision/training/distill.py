@@ -63,30 +63,58 @@ def _key(section: Section) -> tuple[str, tuple[tuple[str, str], ...]]:
     return section.type, tuple(sorted(section.options.items()))
 
 
-def map_layers(
-    teacher: list[Section],
-    student: list[Section],
-    teacher_depths: list[int],
-    student_depths: list[int],
-) -> LayerMap:
-    """Aligns two cfgs' layer sections (without `[net]`), with each layer's output depth."""
-    a, b = [_key(s) for s in teacher], [_key(s) for s in student]
-    copied: dict[int, int] = {}
+def _same_shapes(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(sa[k].shape == sb[k].shape for k in sa)
+
+
+def map_layers(teacher: Darknet, student: Darknet) -> LayerMap:
+    """Aligns two networks' cfg sections. A pair of layers is copied where the sections are
+    the same (or, for routes and shortcuts, which have no weights, the same kind at the same
+    place of a block of equal length, since their layer numbers move with an insertion) and
+    what they read is a copied or matched pair too: a section that reads another layer than
+    its counterpart, or weights of another shape, makes a new layer, not a wrong copy."""
+    a, b = [_key(x) for x in teacher.sections], [_key(x) for x in student.sections]
+    candidates: list[tuple[int, int]] = []
     matched: list[tuple[int, int]] = []
     ops = difflib.SequenceMatcher(a=a, b=b, autojunk=False).get_opcodes()
     for tag, i1, i2, j1, j2 in ops:
         if tag == "equal":
-            copied.update({i1 + k: j1 + k for k in range(i2 - i1)})
-        elif (
-            tag == "replace"
-            and teacher[i2 - 1].type == student[j2 - 1].type == "convolutional"
-            and teacher_depths[i2 - 1] == student_depths[j2 - 1]
+            candidates += [(i1 + k, j1 + k) for k in range(i2 - i1)]
+        elif tag == "replace":
+            if i2 - i1 == j2 - j1:
+                candidates += [
+                    (i1 + k, j1 + k)
+                    for k in range(i2 - i1)
+                    if teacher.types[i1 + k] == student.types[j1 + k]
+                    and teacher.types[i1 + k] in ("route", "shortcut")
+                ]
+            if (
+                teacher.types[i2 - 1] == student.types[j2 - 1] == "convolutional"
+                and teacher.depths[i2 - 1] == student.depths[j2 - 1]
+            ):
+                matched.append((i2 - 1, j2 - 1))
+    pairs = set(matched) | {(-1, -1)}
+    copied: dict[int, int] = {}
+    for i, j in sorted(candidates):
+        ins_t, ins_s = teacher.inputs_of(i), student.inputs_of(j)
+        if (
+            len(ins_t) == len(ins_s)
+            and all((x, y) in pairs for x, y in zip(ins_t, ins_s, strict=True))
+            and _same_shapes(teacher.layers[i], student.layers[j])
         ):
-            matched.append((i2 - 1, j2 - 1))
-    first = ops[0]
-    trunk = first[2] if first[0] == "equal" and first[1] == first[3] == 0 else 0
+            copied[i] = j
+            pairs.add((i, j))
     if not copied:
         raise DistillError("the student's cfg shares no layer with the teacher's")
+    # the trunk: the same first layers, up to the first head (whose output the loss needs)
+    trunk = 0
+    while (
+        trunk < min(len(teacher.layers), len(student.layers))
+        and copied.get(trunk) == trunk
+        and teacher.types[trunk] != "yolo"
+    ):
+        trunk += 1
     return LayerMap(copied=copied, matched=tuple(matched), trunk=trunk)
 
 
@@ -138,7 +166,9 @@ def distill_loss(
 
     Boxes are compared as the detector decodes them (the centre's offset in cells, the log
     of the size), weighted by the teacher's objectness: only where it sees a pad do its boxes
-    mean anything, and a logit's difference where the sigmoid is flat means nothing."""
+    mean anything, and a logit's difference where the sigmoid is flat means nothing. The
+    objectness and class terms are cross-entropies less the teacher's own: a perfect copy
+    scores 0 on every term."""
     box = torch.zeros(())
     obj = torch.zeros(())
     for s, t, head in zip(student_heads, teacher_heads, heads, strict=True):
@@ -146,16 +176,19 @@ def distill_loss(
         b, c, h, w = t.shape
         s5, t5 = s.float().view(b, n, c // n, h, w), t.float().view(b, n, c // n, h, w)
         p = torch.sigmoid(t5[:, :, 4])
-        norm = p.sum() + 1e-6
+        # at least 1: where the teacher sees no pad at all, its boxes and classes hardly count
+        norm = p.sum().clamp(min=1.0)
         obj = obj + OBJECTNESS_GAIN * (
             functional.binary_cross_entropy_with_logits(s5[:, :, 4], p)
             - functional.binary_cross_entropy_with_logits(t5[:, :, 4], p)
         )
         if c // n > 5:
-            cls = functional.binary_cross_entropy_with_logits(
-                s5[:, :, 5:], torch.sigmoid(t5[:, :, 5:]), reduction="none"
-            ).sum(2)
-            obj = obj + (p * cls).sum() / norm
+            q = torch.sigmoid(t5[:, :, 5:])
+            cls = functional.binary_cross_entropy_with_logits(s5[:, :, 5:], q, reduction="none")
+            cls = cls - functional.binary_cross_entropy_with_logits(
+                t5[:, :, 5:], q, reduction="none"
+            )
+            obj = obj + (p * cls.sum(2)).sum() / norm
         dxy = head.xy_scale * (torch.sigmoid(s5[:, :, :2]) - torch.sigmoid(t5[:, :, :2]))
         dwh = s5[:, :, 2:4] - t5[:, :, 2:4]
         err = (dxy**2).sum(2) + (dwh**2).sum(2)

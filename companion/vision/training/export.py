@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from companion.vision.detector import BOX_MAPS
 from companion.vision.training.card import git_commit, load_card, write_card
 from companion.vision.training.graph import fuse_file, fused_convolutions, unphase_kernels
 from companion.vision.training.model import Darknet, build_model
@@ -224,6 +225,8 @@ def model_card(
     with their pools). `box_map`: how the network's boxes map back to input pixels
     (`companion.vision.detector.BOX_MAPS`): "pixel_centres", as training maps its labels, or
     a teacher's where the network learnt from one."""
+    if box_map not in BOX_MAPS:
+        raise ValueError(f"box_map must be one of {list(BOX_MAPS)}, got {box_map!r}")
     card = {
         "format": CARD_FORMAT,
         "input": {

@@ -255,12 +255,23 @@ class Darknet(nn.Module):
         if not heads:
             raise CfgError("the cfg has no [yolo] layer")
         self.heads: list[YoloHead] = heads
+        self.sections: list[Section] = sections[1:]
+        """The cfg's layer sections, one per layer."""
         self.depths: list[int] = out_channels
         """Each layer's output depth (channels)."""
         self.types = [s.type for s in sections[1:]]
         self._keep = {j for m in self.layers if isinstance(m, _Route) for j in m.layers} | {
             m.source for m in self.layers if isinstance(m, _Shortcut)
         }
+
+    def inputs_of(self, i: int) -> list[int]:
+        """The layers layer `i` reads (-1: the image)."""
+        module = self.layers[i]
+        if isinstance(module, _Route):
+            return list(module.layers)
+        if isinstance(module, _Shortcut):
+            return [i - 1, module.source]
+        return [i - 1]
 
     @property
     def routed(self) -> set[int]:

@@ -58,7 +58,7 @@ from companion.vision.training.metrics import (
     detection_metrics,
     nms,
 )
-from companion.vision.training.model import Darknet, build_model, parse_cfg, read_cfg
+from companion.vision.training.model import Darknet, build_model, read_cfg
 from companion.vision.training.splits import (
     BLOCK,
     CLOSE_PAD_FROM,
@@ -350,9 +350,7 @@ def train(
         teacher_card = load_card(teacher_path.with_suffix(".json"))
         teacher_cfg = read_cfg(onnx_cfg(teacher_path))[1]
         teacher = import_onnx(teacher_path, cfg=teacher_cfg)
-        layer_map = map_layers(
-            parse_cfg(teacher_cfg)[1:], parse_cfg(cfg_text)[1:], teacher.depths, model.depths
-        )
+        layer_map = map_layers(teacher, model)
         new_layers = set(prepare_student(teacher, model, layer_map))
         distiller = Distiller(teacher, model, layer_map)
         frozen_bn = True  # the copied layers' batch norms are folded; the new ones start so
