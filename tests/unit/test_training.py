@@ -379,23 +379,24 @@ def _yolo_folder(root: Path, n: int) -> Path:
     return root
 
 
+def _tiny_train_config(cfg: Path, data: Path, **overrides: Any) -> Any:
+    """A seconds-long training configuration: 64x64 inputs, one thread, `data` to train and
+    validate on."""
+    from companion.vision.training.train import TrainConfig
+
+    settings: dict[str, Any] = {"width": 64, "height": 64, "batch": 4, "threads": 1}
+    settings |= {"train_dirs": (str(data),), "val_dirs": (str(data),)}
+    return TrainConfig(cfg=str(cfg), **(settings | overrides))
+
+
 def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
-    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+    from companion.vision.training.train import load_checkpoint, train
 
     data = _yolo_folder(tmp_path / "data", 6)
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
-    config = TrainConfig(
-        cfg=str(cfg_file),
-        width=64,
-        height=64,
-        epochs=2,
-        batch=4,
-        threads=1,
-        train_dirs=(str(data),),
-        val_dirs=(str(data),),
-    )
+    config = _tiny_train_config(cfg_file, data, epochs=2)
     summary = train(config, tmp_path / "run", progress=False)
     assert summary["training"]["epochs"] == 2
     history = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
@@ -639,7 +640,7 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
         import_onnx,
         model_card,
     )
-    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+    from companion.vision.training.train import load_checkpoint, train
 
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
@@ -683,17 +684,7 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
         import_onnx(tmp_path / "m.onnx", cfg=narrower)
 
     data = _yolo_folder(tmp_path / "data", 6)
-    config = TrainConfig(
-        cfg=str(cfg_file),
-        width=64,
-        height=64,
-        epochs=1,
-        batch=4,
-        threads=1,
-        init_from=str(tmp_path / "m.onnx"),
-        train_dirs=(str(data),),
-        val_dirs=(str(data),),
-    )
+    config = _tiny_train_config(cfg_file, data, epochs=1, init_from=str(tmp_path / "m.onnx"))
     summary = train(config, tmp_path / "run", progress=False)
     assert summary["training"]["batch_norm"] == "frozen (from an exported model)"
     best = load_checkpoint(tmp_path / "run" / "best.pt")
@@ -869,23 +860,13 @@ def test_distillation_learns_the_teacher(tmp_path: Path) -> None:
 
 
 def test_smoke_distillation_run(tmp_path: Path) -> None:
-    from companion.vision.training.train import TrainConfig, load_checkpoint, train
+    from companion.vision.training.train import load_checkpoint, train
 
     teacher = _teacher(tmp_path, box_map="scaled")
     student_cfg = tmp_path / "student.cfg"
     student_cfg.write_text(DEPTHWISE_STUDENT_CFG)
     data = _yolo_folder(tmp_path / "data", 6)
-    config = TrainConfig(
-        cfg=str(student_cfg),
-        width=64,
-        height=64,
-        epochs=2,
-        batch=2,
-        threads=1,
-        distill_from=str(teacher),
-        train_dirs=(str(data),),
-        val_dirs=(str(data),),
-    )
+    config = _tiny_train_config(student_cfg, data, epochs=2, batch=2, distill_from=str(teacher))
     summary = train(config, tmp_path / "run", progress=False)
     layers = summary["training"]["distilled_from"]["layers"]
     assert layers == {"copied": 12, "new": [2, 3], "trunk": 2, "feature_matched": [[2, 3]]}
