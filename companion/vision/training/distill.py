@@ -136,8 +136,7 @@ def prepare_student(teacher: Darknet, student: Darknet, layer_map: LayerMap) -> 
     student.set_anchors([a for h in teacher.heads for a in h.anchors])
     with torch.no_grad():
         for i, j in layer_map.copied.items():
-            src, dst = teacher.layers[i].state_dict(), student.layers[j]
-            dst.load_state_dict(src)
+            student.layers[j].load_state_dict(teacher.layers[i].state_dict())
         new = layer_map.new_layers(len(student.layers))
         for j in new:
             bn = getattr(student.layers[j], "bn", None)

@@ -348,8 +348,7 @@ def train(
     elif config.distill_from is not None:
         teacher_path = Path(config.distill_from)
         teacher_card = load_card(teacher_path.with_suffix(".json"))
-        teacher_cfg = read_cfg(onnx_cfg(teacher_path))[1]
-        teacher = import_onnx(teacher_path, cfg=teacher_cfg)
+        teacher = import_onnx(teacher_path)  # the network its card's cfg names
         layer_map = map_layers(teacher, model)
         new_layers = set(prepare_student(teacher, model, layer_map))
         distiller = Distiller(teacher, model, layer_map)
