@@ -888,6 +888,12 @@ def test_smoke_distillation_run(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="exclude"):
         dataclasses.replace(config, init_from=str(teacher))
+    # a teacher that is not there, or has no card, is refused before the data is read
+    with pytest.raises(ValueError, match="no such file"):
+        train(dataclasses.replace(config, distill_from=str(tmp_path / "x.onnx")), tmp_path / "r")
+    teacher.with_suffix(".json").rename(tmp_path / "card.json")
+    with pytest.raises(ValueError, match="no model card"):
+        train(config, tmp_path / "r")
     with pytest.raises(ValueError, match=r"\.onnx"):
         dataclasses.replace(config, distill_from=str(tmp_path / "run" / "best.pt"))
 

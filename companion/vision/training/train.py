@@ -272,6 +272,13 @@ def train(
     """Runs training; writes `best.pt`, `last.pt`, `history.jsonl`, `model.onnx`, `model.json`
     into `run_dir`. Returns the summary (also the card's `metrics` and `training`)."""
     t_start = time.monotonic()
+    # a missing model is an error now, not after minutes of loading the data
+    for what, start_from in (
+        ("init_from", config.init_from),
+        ("distill_from", config.distill_from),
+    ):
+        if start_from is not None:
+            _check_model_file(Path(start_from), what)
     commit = git_commit()
     out = Path(run_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -563,6 +570,13 @@ def train(
     write_card(card, out / "model.json")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _check_model_file(path: Path, what: str) -> None:
+    if not path.is_file():
+        raise ValueError(f"{what} {path}: no such file")
+    if path.suffix.lower() == ".onnx" and not path.with_suffix(".json").is_file():
+        raise ValueError(f"{what} {path}: no model card beside it ({path.with_suffix('.json')})")
 
 
 def _threshold_and_metrics(
