@@ -259,10 +259,12 @@ class Darknet(nn.Module):
         """The cfg's layer sections, one per layer."""
         self.depths: list[int] = out_channels
         """Each layer's output depth (channels)."""
-        self.types = [s.type for s in sections[1:]]
-        self._keep = {j for m in self.layers if isinstance(m, _Route) for j in m.layers} | {
-            m.source for m in self.layers if isinstance(m, _Shortcut)
-        }
+        self.types = [s.type for s in self.sections]
+        self.routed: frozenset[int] = frozenset(
+            {j for m in self.layers if isinstance(m, _Route) for j in m.layers}
+            | {m.source for m in self.layers if isinstance(m, _Shortcut)}
+        )
+        """The layers whose outputs a route or shortcut reads."""
 
     def inputs_of(self, i: int) -> list[int]:
         """The layers layer `i` reads (-1: the image)."""
@@ -272,11 +274,6 @@ class Darknet(nn.Module):
         if isinstance(module, _Shortcut):
             return [i - 1, module.source]
         return [i - 1]
-
-    @property
-    def routed(self) -> set[int]:
-        """The layers whose outputs a route or shortcut reads."""
-        return set(self._keep)
 
     @property
     def strides(self) -> list[int]:
