@@ -1,7 +1,8 @@
 """`companion train`: train the helipad detector, export it to ONNX with its model card.
 
 Training needs the `[train]` extra (torch); `--rethreshold MODEL.onnx` and `--evaluate-only`
-run on the runtime alone. Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
+run on the runtime alone. `--resize MODEL.onnx --size WxH --export OUT.onnx` writes an exported
+model's network at another input size (torch) and chooses its threshold again. Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
 `images/`, `labels/`), the real labelled images under `--data-root` split as in
 `companion.vision.training.splits` (train and val only; the test split is never read here),
 and synthetic frames rendered once into `--synth-dir` (`--synthetic N` training frames,
@@ -52,7 +53,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--cfg", default="helipad-tiny-3l-s.cfg", help="shipped cfg name or path")
-    parser.add_argument("--size", type=_size, default=(320, 320), help="input WIDTHxHEIGHT")
+    parser.add_argument(
+        "--size", type=_size, default=None, help="input WIDTHxHEIGHT (default 320x320)"
+    )
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--lr", type=float, default=2e-3)
@@ -161,6 +164,15 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         ),
     )
     parser.add_argument(
+        "--resize",
+        type=Path,
+        default=None,
+        metavar="ONNX",
+        help="train nothing: write this exported model's network at --size (same weights; "
+        "fewer pixels are faster, and lose small pads) to --export, and choose its threshold "
+        "again on the validation data, as --rethreshold does",
+    )
+    parser.add_argument(
         "--held-out",
         action="store_true",
         help="after training, score the exported model on the held-out data into its card",
@@ -231,8 +243,16 @@ def _run(args: argparse.Namespace) -> int:
         ("val", range(args.synthetic_val), "val", val_dirs),
         ("val", free_val, "val_free", val_dirs),
     )
-    if args.rethreshold is not None:
+    if args.resize is not None:
+        if args.rethreshold is not None:
+            raise ValueError("--resize and --rethreshold exclude each other")
+        if args.size is None or args.export is None:
+            raise ValueError("--resize needs --size WIDTHxHEIGHT and --export OUT.onnx")
+        if not args.resize.is_file() or not args.resize.with_suffix(".json").is_file():
+            raise ValueError(f"{args.resize}: no such model, or no model card beside it (.json)")
+    if args.rethreshold is not None or args.resize is not None:
         jobs = tuple(job for job in jobs if job[0] == "val")
+    if args.rethreshold is not None:
         if not args.rethreshold.exists():
             raise ValueError(f"{args.rethreshold}: no such run or model")
         if _onnx_rethreshold(args) and not args.rethreshold.with_suffix(".json").is_file():
@@ -244,10 +264,16 @@ def _run(args: argparse.Namespace) -> int:
         for _ in render_split(split, indices, folder, workers=args.workers):
             pass
         dirs.append(str(folder))
-    if _onnx_rethreshold(args):
+    if _onnx_rethreshold(args) or args.resize is not None:
         from companion.vision.training.evaluate import rethreshold_model
 
-        model = args.rethreshold
+        if args.resize is not None:
+            from companion.vision.training.export import resize_onnx
+
+            resize_onnx(args.resize, args.export, *args.size)
+            model = args.export
+        else:
+            model = args.rethreshold
         if args.export is not None and args.export.resolve() != model.resolve():
             _export(model, args.export)
             model = args.export
@@ -273,7 +299,7 @@ def _run(args: argparse.Namespace) -> int:
             _export(args.rethreshold / "model.onnx", args.export)
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0
-    width, height = args.size
+    width, height = args.size or (320, 320)
     config = TrainConfig(
         cfg=args.cfg,
         width=width,

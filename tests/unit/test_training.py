@@ -911,3 +911,83 @@ def test_the_depthwise_cfg_is_the_shipped_one_with_three_blocks_replaced() -> No
     assert layer_map.matched == ((12, 13), (21, 23), (28, 31))
     depthwise = [layer.conv for layer in student.layers if getattr(layer, "conv", None) is not None]
     assert [c.in_channels for c in depthwise if c.groups > 1] == [192, 128, 80]
+
+
+def test_an_exported_model_is_written_again_at_another_input_size(tmp_path: Path) -> None:
+    ort = pytest.importorskip("onnxruntime")
+    from companion.vision.detector import HelipadDetector
+    from companion.vision.training.card import write_card
+    from companion.vision.training.export import import_onnx, resize_onnx
+
+    src = _teacher(tmp_path, box_map="pixel_centres")
+    before = json.loads(src.with_suffix(".json").read_text())
+    before["metrics"] = {"held_out": {"x": 1}, "validation": {"y": 2}, "best_epoch": 3}
+    write_card(before, src.with_suffix(".json"))
+    out = tmp_path / "out" / "wide.onnx"
+    card = resize_onnx(src, out, 96, 48)
+    assert card == json.loads(out.with_suffix(".json").read_text())
+    assert (card["input"]["width"], card["input"]["height"]) == (96, 48)
+    assert card["input"]["box_map"] == "pixel_centres"
+    assert card["outputs"] == before["outputs"] and card["cfg"] == before["cfg"]
+    assert card["training"]["resized_from"] == {
+        "model": str(src),
+        "width": 64,
+        "height": 64,
+        "operating_threshold": 0.5,
+        "code_commit": before["code_commit"],
+    }
+    # the figures were taken at the old size: gone; the rest of the card kept
+    assert card["metrics"] == {"best_epoch": 3}
+    assert card["graph"] == before["graph"]
+    # the same weights: the graph computes what the source network does at the new size
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert session.get_inputs()[0].shape == [1, 3, 48, 96]
+    x = np.random.default_rng(2).random((1, 3, 48, 96), dtype=np.float32)
+    with torch.no_grad():
+        want = [t.numpy() for t in import_onnx(src)(torch.from_numpy(x))]
+    for a, b in zip(session.run(None, {"images": x}), want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    assert HelipadDetector(out).input_size_px == (96, 48)
+    # a size the network cannot take is refused, and nothing is written
+    with pytest.raises(ValueError, match="multiple of the largest stride 8"):
+        resize_onnx(src, tmp_path / "bad.onnx", 100, 64)
+    assert not (tmp_path / "bad.onnx").exists()
+    # in place
+    resize_onnx(out, out, 32, 32)
+    assert import_onnx(out).width == 32
+    again = json.loads(out.with_suffix(".json").read_text())
+    assert again["training"]["resized_from"]["width"] == 96
+
+
+def test_companion_train_resizes_a_model_and_chooses_its_threshold_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("onnxruntime")
+    from companion.cli import main
+
+    src = _teacher(tmp_path)
+    data = _yolo_folder(tmp_path / "val", 4)
+    out = tmp_path / "small.onnx"
+    common = ["--val", str(data), "--no-real", "--synthetic-val", "0", "--pad-free-val", "0"]
+    common += ["--synth-dir", str(tmp_path / "synth")]
+    assert main(["train", "--resize", str(src), "--size", "48x32", *common]) == 2
+    assert "--resize needs --size WIDTHxHEIGHT and --export" in capsys.readouterr().err
+    both = ["--rethreshold", str(src), "--size", "48x32", "--export", str(out)]
+    assert main(["train", "--resize", str(src), *both, *common]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    gone = ["--resize", str(tmp_path / "none.onnx"), "--size", "48x32", "--export", str(out)]
+    assert main(["train", *gone, *common]) == 2
+    assert "none.onnx: no such model" in capsys.readouterr().err
+    assert not out.exists()
+
+    args = ["train", "--resize", str(src), "--size", "48x32", "--export", str(out), *common]
+    assert main(args) == 0
+    threshold = json.loads(capsys.readouterr().out)["operating_threshold"]
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert (card["input"]["width"], card["input"]["height"]) == (48, 32)
+    assert card["operating_threshold"] == threshold
+    assert card["metrics"]["rethreshold"]["previous_threshold"] == 0.5
+    assert set(card["metrics"]["validation"]) == {"val/val"}
+    assert card["training"]["resized_from"]["model"] == str(src)
+    # the source is untouched
+    assert json.loads(src.with_suffix(".json").read_text())["input"]["width"] == 64

@@ -16,6 +16,7 @@ outputs, computed faster by onnxruntime; the card's `graph.fused_conv_pools` lis
 from __future__ import annotations
 
 import re
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -174,6 +175,55 @@ def import_onnx(path: Path | str, *, cfg: str | Path | None = None) -> Darknet:
     model.eval()
     _check_against_graph(model, onnx_path)
     return model
+
+
+def resize_onnx(
+    src: Path | str, dst: Path | str, width: int, height: int, *, cfg: str | Path | None = None
+) -> dict[str, Any]:
+    """Writes the network of an exported model (`src` and the card beside it) to `dst` at
+    another input size, `width` x `height` (multiples of its largest stride), with the same
+    weights: the network is convolutional, so it runs at any such size, and one trained with
+    scale augmentation sees its pads at sizes it was trained on. Fewer input pixels cost
+    less time and small pads. `cfg` as for `import_onnx`. `dst` may be `src`.
+
+    The card beside `dst` is the source's with the new size, the new graph's fused stages and
+    `training.resized_from` (the source's path, size, threshold and code commit); its
+    threshold and figures were taken at the old size, so the validation and held-out figures
+    are dropped and the threshold must be chosen again (`evaluate.rethreshold_model`, which
+    `companion train --resize` runs). Returns the card."""
+    import onnx
+
+    src_path, out = Path(src), Path(dst)
+    source = import_onnx(src_path, cfg=cfg)
+    card = load_card(src_path.with_suffix(".json"))
+    name = cfg if cfg is not None else onnx_cfg(src_path)
+    net = build_model(name, width=width, height=height)
+    net.set_anchors([a for head in source.heads for a in head.anchors])
+    net.load_state_dict(source.state_dict())
+    net.eval()
+    with tempfile.TemporaryDirectory() as tmp:
+        # the source is read by now: `dst` may be `src`
+        staged = export_onnx(net, Path(tmp) / "model.onnx")
+        _check_against_graph(net, staged)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(staged, out)
+    inp = card["input"]
+    card["training"] = dict(card.get("training") or {})
+    card["training"]["resized_from"] = {
+        "model": str(src_path),
+        "width": inp["width"],
+        "height": inp["height"],
+        "operating_threshold": card.get("operating_threshold"),
+        "code_commit": card.get("code_commit"),
+    }
+    card["input"] = {**inp, "width": width, "height": height}
+    card["graph"] = {"fused_conv_pools": fused_convolutions(onnx.load(str(out)))}
+    metrics = card.setdefault("metrics", {})
+    metrics.pop("held_out", None)
+    metrics.pop("validation", None)
+    card["code_commit"] = git_commit()
+    write_card(card, out.with_suffix(".json"))
+    return card
 
 
 def onnx_cfg(path: Path | str) -> str:
