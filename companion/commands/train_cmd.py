@@ -2,11 +2,12 @@
 
 Training needs the `[train]` extra (torch); `--rethreshold MODEL.onnx` and `--evaluate-only`
 run on the runtime alone. `--resize MODEL.onnx --size WxH --export OUT.onnx` writes an exported
-model's network at another input size (torch) and chooses its threshold again. Data: any number of YOLO folders (`--train DIR`, `--val DIR`:
-`images/`, `labels/`), the real labelled images under `--data-root` split as in
-`companion.vision.training.splits` (train and val only; the test split is never read here),
-and synthetic frames rendered once into `--synth-dir` (`--synthetic N` training frames,
-`--synthetic-val N` validation frames, from the fixed split seeds).
+model's network at another input size (torch) and chooses its threshold again. Data: any
+number of YOLO folders (`--train DIR`, `--val DIR`: `images/`, `labels/`), the real labelled
+images under `--data-root` split as in `companion.vision.training.splits` (train and val
+only; the test split is never read here), and synthetic frames rendered once into
+`--synth-dir` (`--synthetic N` training frames, `--synthetic-val N` validation frames, from
+the fixed split seeds).
 
 Example (your own pad, labelled in YOLO format, plus synthetic frames)::
 
