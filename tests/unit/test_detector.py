@@ -126,6 +126,47 @@ def test_nms_keeps_the_best_of_overlapping_boxes_and_separate_ones() -> None:
     assert kept.tolist() == [3, 2, 4]
 
 
+def _greedy_nms(boxes: np.ndarray, scores: np.ndarray, thr: float, max_keep: int | None) -> list:
+    # the definition, one box at a time: the best left is kept, what overlaps it dropped
+    order = list(np.argsort(-scores, kind="stable"))
+    keep: list[int] = []
+    while order and (max_keep is None or len(keep) < max_keep):
+        i = int(order.pop(0))
+        keep.append(i)
+        a = boxes[i]
+        left = []
+        for j in order:
+            c = boxes[j]
+            iw = max(min(a[2], c[2]) - max(a[0], c[0]), 0.0)
+            ih = max(min(a[3], c[3]) - max(a[1], c[1]), 0.0)
+            inter = iw * ih
+            area_a = max(a[2] - a[0], 0.0) * max(a[3] - a[1], 0.0)
+            area_c = max(c[2] - c[0], 0.0) * max(c[3] - c[1], 0.0)
+            union = area_a + area_c - inter
+            if (inter / union if union > 0 else 0.0) <= thr:
+                left.append(j)
+        order = left
+    return keep
+
+
+@pytest.mark.parametrize("n", [1, 7, 60, 300, 600])  # 600: past the all-pairs path's limit
+def test_nms_is_the_greedy_definition(n: int) -> None:
+    rng = np.random.default_rng(n)
+    for trial in range(12 if n < 300 else 2):
+        centres = rng.uniform(0, 200, (n, 2))
+        sizes = rng.uniform(0, 60, (n, 2))
+        if trial % 3 == 0:  # whole pixels: exact ties in IoU and boxes repeated
+            centres, sizes = np.round(centres / 8) * 8, np.round(sizes / 8) * 8
+        boxes = np.column_stack((centres - sizes / 2, centres + sizes / 2))
+        scores = rng.random(n)
+        if trial % 2:
+            scores = np.round(scores, 1)  # ties in score
+        for thr, max_keep in ((0.45, None), (0.45, 100), (0.0, None), (0.8, 5)):
+            assert nms(boxes, scores, thr, max_keep).tolist() == _greedy_nms(
+                boxes, scores, thr, max_keep
+            )
+
+
 def test_nms_threshold_is_strict_and_respects_max_keep() -> None:
     boxes = np.array([[0, 0, 10, 10], [5, 0, 15, 10]], dtype=float)  # IoU = 1/3
     assert nms(boxes, [0.9, 0.8], 1 / 3 + 1e-9).tolist() == [0, 1]

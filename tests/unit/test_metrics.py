@@ -41,6 +41,31 @@ def test_matching_is_greedy_by_score_and_one_to_one() -> None:
     assert m.iou[1] == 1.0
 
 
+@pytest.mark.parametrize("iou_threshold", [0.5, 0.75])
+def test_matching_is_the_greedy_definition(iou_threshold: float) -> None:
+    rng = np.random.default_rng(4)
+    for n_det, n_gt in [(0, 2), (5, 0), (40, 1), (40, 3), (100, 6)]:
+        centres = rng.uniform(0, 100, (n_gt, 2))
+        labels = np.column_stack((centres - 10, centres + 10))
+        near = labels[rng.integers(0, max(n_gt, 1), n_det)] if n_gt else np.zeros((n_det, 4))
+        boxes = near + rng.normal(0, 4, (n_det, 4))
+        scores = np.round(rng.random(n_det), 1)  # ties too
+        m = match_detections(boxes, scores, labels, iou_threshold)
+        # the definition: each detection in score order takes the free label it overlaps most
+        ious = box_iou(boxes, labels) if n_gt else np.zeros((n_det, 0))
+        taken: set[int] = set()
+        want = []
+        for k in np.argsort(-scores, kind="stable"):
+            free = [(ious[k, j], j) for j in range(n_gt) if j not in taken]
+            best = max(free, default=(0.0, -1), key=lambda t: (t[0], -t[1]))
+            hit = best[0] >= iou_threshold
+            want.append(best[1] if hit else -1)
+            if hit:
+                taken.add(best[1])
+        assert m.matched_label.tolist() == want
+        assert m.true_positive.tolist() == [j >= 0 for j in want]
+
+
 def test_ap_of_a_perfect_detector_is_one_and_of_none_is_zero() -> None:
     assert average_precision([0.9, 0.8], [True, True], 2) == pytest.approx(1.0)
     assert average_precision([], [], 3) == 0.0
