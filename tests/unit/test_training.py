@@ -991,3 +991,36 @@ def test_companion_train_resizes_a_model_and_chooses_its_threshold_again(
     assert card["training"]["resized_from"]["model"] == str(src)
     # the source is untouched
     assert json.loads(src.with_suffix(".json").read_text())["input"]["width"] == 64
+
+
+@pytest.mark.parametrize("cfg", ["yolov3-tiny-3l.cfg", "helipad-tiny-3l-m.cfg"])
+def test_the_channels_last_layout_of_training_computes_the_same_network(cfg: str) -> None:
+    torch.manual_seed(0)
+    plain = build_model(cfg, width=96, height=64).train()
+    nhwc = build_model(cfg, width=96, height=64).train()
+    nhwc.load_state_dict(plain.state_dict())
+    nhwc.to(memory_format=torch.channels_last)
+    assert next(nhwc.parameters()).is_contiguous(memory_format=torch.channels_last)
+    x = torch.rand(2, 3, 64, 96)
+    criterion = YoloLoss(plain.heads, LossWeights())
+    targets = torch.tensor([[0, 0, 40.0, 30.0, 20.0, 16.0], [1, 0, 60.0, 20.0, 30.0, 28.0]])
+    steps = []
+    for net, inp in ((plain, x), (nhwc, x.contiguous(memory_format=torch.channels_last))):
+        opt = torch.optim.SGD(net.parameters(), lr=0.1)
+        heads = net(inp)
+        assert all(h.is_contiguous() for h in heads)  # the loss's views need the usual layout
+        loss, _ = criterion(heads, targets)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        steps.append((loss.detach(), [h.detach() for h in heads], net.state_dict()))
+    (loss_a, heads_a, state_a), (loss_b, heads_b, state_b) = steps
+    torch.testing.assert_close(loss_a, loss_b, rtol=1e-4, atol=1e-5)
+    for a, b in zip(heads_a, heads_b, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    if cfg == "yolov3-tiny-3l.cfg":
+        # its stride-1 maxpool pads by repeating the edge, and the two layouts' kernels send
+        # the gradient of a tie to different (equally valid) inputs
+        return
+    for name, value in state_a.items():
+        torch.testing.assert_close(value, state_b[name], rtol=1e-4, atol=1e-4, msg=name)

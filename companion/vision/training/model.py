@@ -327,7 +327,9 @@ class Darknet(nn.Module):
             elif isinstance(module, _Shortcut):
                 x = x + kept[module.source]
             elif self.types[i] == "yolo":
-                heads.append(x)
+                # in the usual layout whatever the network's (training runs channels-last),
+                # for the loss's views; a no-op, and no graph node, when it is already so
+                heads.append(x.contiguous())
             else:
                 x = module(x)
             if i in wanted:
