@@ -616,6 +616,23 @@ def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:
         TrainConfig(**bad)
 
 
+def test_validation_frames_without_a_labelled_pad_are_refused_before_training(
+    tmp_path: Path,
+) -> None:
+    from companion.vision.training.train import train
+
+    data = _yolo_folder(tmp_path / "data", 3)
+    free = tmp_path / "free"
+    (free / "images").mkdir(parents=True)
+    (free / "images" / "0.jpg").write_bytes((data / "images" / "0.jpg").read_bytes())  # pad-free
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    config = dataclasses.replace(_tiny_train_config(cfg_file, data), val_dirs=(str(free),))
+    with pytest.raises(ValueError, match="the 1 validation frames have no labelled pad"):
+        train(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "history.jsonl").exists()
+
+
 def test_train_command_refuses_bad_settings_with_status_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -319,6 +319,14 @@ def train(
     ]
     if not sets:
         sets = [_eval_set("train_subset", samples[: min(64, len(samples))], size)]
+    if not any(len(t) for s in sets for t in s.truths):
+        # no mAP to choose the best epoch by (nor recall for the threshold): refused now, not
+        # after the whole run with no best checkpoint
+        frames = sum(len(s.images) for s in sets)
+        raise ValueError(
+            f"the {frames} validation frames have no labelled pad: give a labelled --val "
+            "folder (pad-free frames are welcome beside it) or the real data"
+        )
     epoch_sets = [with_pad_free(s, config.epoch_pad_free_val) for s in sets]
 
     # ---- model and anchors
