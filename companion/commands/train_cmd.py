@@ -251,6 +251,7 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError("--resize needs --size WIDTHxHEIGHT and --export OUT.onnx")
         if not args.resize.is_file() or not args.resize.with_suffix(".json").is_file():
             raise ValueError(f"{args.resize}: no such model, or no model card beside it (.json)")
+        _check_size(args.resize, args.size)
     if args.rethreshold is not None or args.resize is not None:
         jobs = tuple(job for job in jobs if job[0] == "val")
     if args.rethreshold is not None:
@@ -331,6 +332,20 @@ def _run(args: argparse.Namespace) -> int:
         _export(args.out / "model.onnx", args.export)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _check_size(model: Path, size: tuple[int, int]) -> None:
+    """Refuses, before any frame is rendered, a size the model's coarsest head cannot take."""
+    from companion.vision.training.card import load_card
+
+    try:
+        stride = max(int(o["stride"]) for o in load_card(model.with_suffix(".json"))["outputs"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{model.with_suffix('.json')}: not a model card ({exc})") from exc
+    if min(size) <= 0 or size[0] % stride or size[1] % stride:
+        raise ValueError(
+            f"--size {size[0]}x{size[1]}: must be a multiple of the model's largest stride {stride}"
+        )
 
 
 def _export(model: Path, onnx_path: Path) -> None:

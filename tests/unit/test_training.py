@@ -992,6 +992,12 @@ def test_companion_train_resizes_a_model_and_chooses_its_threshold_again(
     both = ["--rethreshold", str(src), "--size", "48x32", "--export", str(out)]
     assert main(["train", "--resize", str(src), *both, *common]) == 2
     assert "exclude each other" in capsys.readouterr().err
+    # a size the model cannot take, with validation frames to render: refused first
+    odd = ["--resize", str(src), "--size", "50x32", "--export", str(out), "--val", str(data)]
+    odd += ["--no-real", "--synthetic-val", "2", "--synth-dir", str(tmp_path / "synth")]
+    assert main(["train", *odd]) == 2
+    assert "must be a multiple of the model's largest stride 8" in capsys.readouterr().err
+    assert not (tmp_path / "synth").exists()  # refused before anything was rendered
     gone = ["--resize", str(tmp_path / "none.onnx"), "--size", "48x32", "--export", str(out)]
     assert main(["train", *gone, *common]) == 2
     assert "none.onnx: no such model" in capsys.readouterr().err
