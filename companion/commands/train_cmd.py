@@ -63,6 +63,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--patience", type=int, default=10, help="early stop after N flat epochs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--loader-workers",
+        type=int,
+        default=1,
+        help="processes augmenting the next batches while the network trains (0: none)",
+    )
     parser.add_argument("--train", action="append", default=[], metavar="DIR", help="YOLO folder")
     parser.add_argument("--val", action="append", default=[], metavar="DIR", help="YOLO folder")
     parser.add_argument(
@@ -312,6 +318,7 @@ def _run(args: argparse.Namespace) -> int:
         patience=args.patience,
         seed=args.seed,
         threads=args.threads,
+        loader_workers=args.loader_workers,
         real_repeat=args.real_repeat,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
         fp_per_1000=args.fp_per_1000,

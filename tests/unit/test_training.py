@@ -18,7 +18,9 @@ from companion.vision.training.data import (  # noqa: E402
     Augment,
     Sample,
     augment,
+    dataset_pairs,
     load_sample,
+    load_samples,
     scale_boxes,
 )
 from companion.vision.training.loss import LossWeights, YoloLoss  # noqa: E402
@@ -607,6 +609,7 @@ def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path)
         {"time_limit_s": 0.0},
         {"precision": "fp16"},
         {"epoch_pad_free_val": -1},
+        {"loader_workers": -1},
     ],
 )
 def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:
@@ -614,6 +617,66 @@ def test_bad_training_settings_are_refused(bad: dict[str, Any]) -> None:
 
     with pytest.raises(ValueError, match="must be"):
         TrainConfig(**bad)
+
+
+def test_batches_augmented_by_a_worker_process_are_the_ones_made_in_the_training_process(
+    tmp_path: Path,
+) -> None:
+    import cv2
+
+    from companion.vision.training.train import TrainBatches, _loader
+
+    data = _yolo_folder(tmp_path / "data", 6)
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    # frames large enough for OpenCV to warp them on its thread pool, in both processes
+    config = _tiny_train_config(cfg_file, data, batch=2, width=640, height=480)
+    samples = load_samples(dataset_pairs(data), (640, 480), "data")
+    batches = TrainBatches(samples, config, epoch=3)
+    assert len(batches) == 3
+    threads = cv2.getNumThreads()
+    inline = list(_loader(batches, 0))
+    # out of order, and again: each batch depends on its step alone
+    assert torch.equal(batches[2][0], inline[2][0]) and torch.equal(batches[0][1], inline[0][1])
+    worker = list(_loader(batches, 1))
+    assert cv2.getNumThreads() == threads  # the training process's own, back
+    assert len(worker) == 3
+    for (xa, ta), (xb, tb) in zip(inline, worker, strict=True):
+        assert xa.shape == (2, 3, 480, 640) and xa.dtype == torch.float32
+        assert torch.equal(xa, xb) and torch.equal(ta, tb)
+    assert not torch.equal(inline[0][0], inline[1][0])
+    other_epoch = TrainBatches(samples, config, epoch=4)
+    assert not torch.equal(other_epoch[0][0], inline[0][0])
+    with pytest.raises(IndexError):
+        batches[3]
+
+
+def test_a_run_is_the_same_with_and_without_loader_workers(tmp_path: Path) -> None:
+    from companion.vision.training.train import load_checkpoint, train
+
+    data = _yolo_folder(tmp_path / "data", 6)
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    weights = []
+    for workers in (0, 1):
+        config = _tiny_train_config(cfg_file, data, epochs=1, batch=2, loader_workers=workers)
+        train(config, tmp_path / f"run{workers}", progress=False)
+        weights.append(load_checkpoint(tmp_path / f"run{workers}" / "last.pt").state_dict())
+    for name, w in weights[0].items():
+        assert torch.equal(w, weights[1][name]), name
+    # a time limit ends the epoch with batches still to come: their worker does not outlive it
+    import multiprocessing
+
+    config = _tiny_train_config(cfg_file, data, epochs=3, batch=2, time_limit_s=1e-3)
+    alive: list[int] = []
+    summary = train(
+        config,
+        tmp_path / "limited",
+        progress=False,
+        on_epoch=lambda *_: alive.append(len(multiprocessing.active_children())),
+    )
+    assert summary["training"]["stopped"] == "time limit"
+    assert alive == [0]  # by the end of the epoch's validation
 
 
 def test_validation_frames_without_a_labelled_pad_are_refused_before_training(

@@ -2,9 +2,10 @@
 validation mAP every epoch, best checkpoint, early stop, export of the best to ONNX with its
 model card.
 
-Reproducible: with the same data, settings and seed, the run is the same (data order and
-augmentation come from `numpy.random.default_rng([seed, epoch])`, weights from
-`torch.manual_seed(seed)`, one process). A `time_limit_s` that is reached ends it early.
+Reproducible: with the same data, settings and seed, the run is the same (the data order
+comes from `numpy.random.default_rng([seed, epoch])`, each batch's augmentation from
+`default_rng([seed, epoch, step])`, so that it does not matter which process augments it;
+weights from `torch.manual_seed(seed)`). A `time_limit_s` that is reached ends it early.
 """
 
 from __future__ import annotations
@@ -13,14 +14,17 @@ import copy
 import json
 import logging
 import math
+import multiprocessing
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -101,6 +105,14 @@ class TrainConfig:
     patience: int = 10
     seed: int = 0
     threads: int = 2
+    loader_workers: int = 1
+    """Processes that augment the next batches while the network trains (torch's DataLoader,
+    two batches ahead each, forked where the system can fork); 0: the training process
+    augments each batch itself. The batches are the same either way. On the README's 2-core
+    machine, with 2 torch threads, one worker took a median 5 % off a step of the shipped
+    recipe (13 interleaved pairs of 30 steps, 0.4 to 17 %): the augmentation (a fifth of
+    the step) then competes with the network for the two cores. Where there are more cores
+    than torch threads it is hidden whole."""
     real_repeat: int = 5
     ema_decay: float = 0.999
     time_limit_s: float | None = None
@@ -127,6 +139,8 @@ class TrainConfig:
     loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
+        if self.loader_workers < 0:
+            raise ValueError(f"loader_workers must be >= 0, got {self.loader_workers}")
         counts = {"epochs": self.epochs, "batch": self.batch, "threads": self.threads}
         counts |= {"width": self.width, "height": self.height}
         for name, value in counts.items():
@@ -155,6 +169,78 @@ class EvalSet:
     name: str
     images: list[npt.NDArray[np.uint8]]
     truths: list[FloatArray]
+
+
+class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
+    """One epoch's training batches, augmented: item `step` is (images, targets), the images
+    float32 RGB in [0, 1] of shape (batch, 3, height, width), channels-last, the targets rows
+    of (image in the batch, class, cx, cy, w, h) in input pixels. An item depends only on the
+    samples, the config, the epoch and the step, not on which process makes it or what it
+    made before."""
+
+    def __init__(
+        self,
+        samples: list[Sample],
+        config: TrainConfig,
+        epoch: int,
+    ) -> None:
+        self.samples = samples
+        self.config = config
+        self.epoch = epoch
+        self.order = np.random.default_rng([config.seed, epoch]).permutation(len(samples))
+        self.steps = max(1, len(samples) // config.batch)
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def __getitem__(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if not 0 <= step < self.steps:
+            raise IndexError(step)
+        c = self.config
+        rng = np.random.default_rng([c.seed, self.epoch, step])
+        imgs, targets = [], []
+        for bi, k in enumerate(self.order[step * c.batch : (step + 1) * c.batch]):
+            img, boxes = augment(rng, self.samples, int(k), (c.width, c.height), c.augment)
+            imgs.append(to_chw_rgb(img))
+            for x1, y1, x2, y2 in boxes:
+                targets.append([bi, 0, (x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
+        # channels-last here, in the worker, not in the training process (see train)
+        x = torch.from_numpy(np.stack(imgs)).contiguous(memory_format=torch.channels_last)
+        return x, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
+
+
+def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    if workers == 0:
+        return (batches[i] for i in range(len(batches)))
+    # Forked where the system can (Python 3.14 starts workers by forkserver by default,
+    # which would pickle every training frame to each epoch's worker).
+    fork = "fork" in multiprocessing.get_all_start_methods()
+    loader = torch.utils.data.DataLoader(
+        batches,
+        batch_size=None,  # the items are batches already
+        shuffle=False,
+        num_workers=workers,
+        prefetch_factor=2,
+        timeout=300.0,  # seconds for a batch (they take under one): a stuck worker is an error
+        multiprocessing_context="fork" if fork else None,
+    )
+    # A forked child inherits OpenCV's thread pool without its threads: here,
+    # cv2.setNumThreads in the child hung every time, and a child's OpenCV calls on large
+    # images once in 24 tries. With one thread at the fork there is no pool to inherit; the
+    # training process gets its own back. torch resets its own pools in a forked child, so
+    # Python's warning (3.12+) on forking a process with threads is not for this fork.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings(
+                "ignore",
+                message=r".*use of fork\(\) may lead to deadlocks",
+                category=DeprecationWarning,
+            )
+            return iter(loader)
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def _eval_set(name: str, samples: Sequence[Sample], size: tuple[int, int]) -> EvalSet:
@@ -443,8 +529,7 @@ def train(
         model.train()
         if frozen_bn:
             freeze_batch_norm(model)
-        rng = np.random.default_rng([config.seed, epoch])
-        order = rng.permutation(len(samples))
+        batches = _loader(TrainBatches(samples, config, epoch), config.loader_workers)
         running = np.zeros(3)
         bar = tqdm(
             range(steps_per_epoch),
@@ -454,15 +539,7 @@ def train(
             file=sys.stderr,
         )
         for it in bar:
-            idx = order[it * config.batch : (it + 1) * config.batch]
-            imgs, targets = [], []
-            for bi, k in enumerate(idx):
-                img, boxes = augment(rng, samples, int(k), size, config.augment)
-                imgs.append(to_chw_rgb(img))
-                for x1, y1, x2, y2 in boxes:
-                    targets.append([bi, 0, (x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1])
-            x = torch.from_numpy(np.stack(imgs)).contiguous(memory_format=torch.channels_last)
-            t = torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
+            x, t = next(batches)
             sched_step = step
             if config.time_limit_s is not None:
                 # with a time budget, the cosine follows whichever is further along: steps
@@ -500,6 +577,7 @@ def train(
                 refresh=False,
             )
         bar.close()
+        del batches  # a time limit leaves batches unread: their workers stop now
         with _autocast(config.precision):
             metrics = evaluate(ema.model, epoch_sets)
         fit = float(np.mean([0.1 * m["map50"] + 0.9 * m["map50_95"] for m in metrics.values()]))
