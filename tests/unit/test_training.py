@@ -1110,3 +1110,34 @@ def test_the_channels_last_layout_of_training_computes_the_same_network(cfg: str
         return
     for name, value in state_a.items():
         torch.testing.assert_close(value, state_b[name], rtol=1e-4, atol=1e-4, msg=name)
+
+
+@pytest.mark.parametrize("channels", [4, 16])
+def test_a_batch_norm_trains_channels_last_as_it_does_in_the_usual_layout(channels: int) -> None:
+    from companion.vision.training.model import BatchNorm2d
+
+    model = build_model("helipad-tiny-3l-m.cfg", width=96, height=64)
+    assert isinstance(model.layers[0].bn, BatchNorm2d)  # every convolution's
+    torch.manual_seed(0)
+    bns = [BatchNorm2d(channels, momentum=0.03, eps=1e-4).train() for _ in range(2)]
+    x = torch.randn(4, channels, 32, 48) * 3 + 5
+    outs, grads = [], []
+    for bn, inp in ((bns[0], x.clone()), (bns[1], x.contiguous(memory_format=torch.channels_last))):
+        inp.requires_grad_(True)
+        y = bn(inp)
+        if inp.is_contiguous(memory_format=torch.channels_last) and channels > 1:
+            assert y.is_contiguous(memory_format=torch.channels_last)  # the layout it came in
+        (y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        outs.append(y.detach())
+        grads.append(inp.grad)
+    # 4 channels: the usual layout's kernel on the same values; 16: torch's channels-last one
+    assert (channels < BatchNorm2d.CONTIGUOUS_BELOW) == (channels == 4)
+    tol = {"rtol": 0.0, "atol": 0.0} if channels == 4 else {}
+    torch.testing.assert_close(outs[0], outs[1], **tol)
+    torch.testing.assert_close(grads[0], grads[1], **tol)
+    torch.testing.assert_close(bns[0].running_mean, bns[1].running_mean, **tol)
+    torch.testing.assert_close(bns[0].running_var, bns[1].running_var, **tol)
+    # against float64: the channels-last statistics kernel is the inexact one on 4 channels
+    ref = torch.nn.functional.batch_norm(x.double(), None, None, training=True, eps=1e-4)
+    w, b = bns[1].weight.double().view(1, -1, 1, 1), bns[1].bias.double().view(1, -1, 1, 1)
+    assert (outs[1].double() - (ref * w + b)).abs().max() < 1e-5

@@ -108,6 +108,30 @@ def read_cfg(name_or_path: str | Path) -> tuple[str, str]:
     return str(name_or_path), res.read_text()
 
 
+class BatchNorm2d(nn.BatchNorm2d):
+    """`nn.BatchNorm2d` that, in training on a channels-last input of fewer than
+    `CONTIGUOUS_BELOW` channels, normalises a contiguous copy and gives the result back
+    channels-last. torch's channels-last kernel for the batch statistics is slow and
+    inexact on so few channels: on the shipped cfg's first layer (4 channels, batch 16 at
+    384x288; 2-core Skylake-SP) forward and backward took 246 ms against 115 ms with the two
+    copies, and its output was 9e-4 off a float64 reference against 4e-7. With 8 channels
+    the channels-last kernel is the faster (45 against 62 ms), so it is kept there; in
+    evaluation, where only the running statistics are applied, the two take the same time."""
+
+    CONTIGUOUS_BELOW = 8
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (
+            self.training
+            and self.num_features < self.CONTIGUOUS_BELOW
+            and not x.is_contiguous()
+            and x.is_contiguous(memory_format=torch.channels_last)
+        ):
+            y = super().forward(x.contiguous())
+            return y.contiguous(memory_format=torch.channels_last)
+        return super().forward(x)
+
+
 class _MaxPoolS1(nn.Module):
     """Darknet's size-2 stride-1 maxpool: keeps the size by padding right and bottom."""
 
@@ -198,7 +222,7 @@ class Darknet(nn.Module):
                     nn.Conv2d(ch, filters, size, conv_stride, pad, groups=groups, bias=not bn),
                 )
                 if bn:
-                    seq.add_module("bn", nn.BatchNorm2d(filters, momentum=0.03, eps=1e-4))
+                    seq.add_module("bn", BatchNorm2d(filters, momentum=0.03, eps=1e-4))
                 act = _activation(sec.options.get("activation", "linear"), sec.line)
                 if act is not None:
                     seq.add_module("act", act)
