@@ -69,8 +69,10 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         default=1,
         help="processes augmenting the next batches while the network trains (0: none)",
     )
-    parser.add_argument("--train", action="append", default=[], metavar="DIR", help="YOLO folder")
-    parser.add_argument("--val", action="append", default=[], metavar="DIR", help="YOLO folder")
+    for flag in ("--train", "--val"):
+        parser.add_argument(
+            flag, action="append", default=[], metavar="DIR", help="YOLO folder or list file"
+        )
     parser.add_argument(
         "--data-root", type=Path, default=Path("../shared/data"), help="real data (see splits)"
     )
@@ -230,7 +232,7 @@ def _run(args: argparse.Namespace) -> int:
         PAD_FREE_FROM,
         Split,
     )
-    from companion.vision.training.synth import render_split
+    from companion.vision.training.synth import render_split, rendered_frames
 
     if args.evaluate_only is not None:
         card = held_out(args, args.evaluate_only)
@@ -271,7 +273,7 @@ def _run(args: argparse.Namespace) -> int:
         folder = args.synth_dir / name
         for _ in render_split(split, indices, folder, workers=args.workers):
             pass
-        dirs.append(str(folder))
+        dirs.append(str(rendered_frames(split, indices, folder)))
     if _onnx_rethreshold(args) or args.resize is not None:
         from companion.vision.training.evaluate import rethreshold_model
 
@@ -368,14 +370,18 @@ def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
     from companion.vision.training.card import load_card, write_card
     from companion.vision.training.evaluate import evaluate_held_out
     from companion.vision.training.splits import PAD_FREE_FROM
-    from companion.vision.training.synth import render_split
+    from companion.vision.training.synth import render_split, rendered_frames
 
-    test_dir, free_dir = args.synth_dir / "test", args.synth_dir / "test_free"
-    for _ in render_split("test", range(args.synthetic_test), test_dir, workers=args.workers):
-        pass
-    free = range(PAD_FREE_FROM, PAD_FREE_FROM + args.pad_free_test)
-    for _ in render_split("test", free, free_dir, workers=args.workers):
-        pass
+    dirs: dict[str, Path] = {}
+    for name, indices in (
+        ("test", range(args.synthetic_test)),
+        ("test_free", range(PAD_FREE_FROM, PAD_FREE_FROM + args.pad_free_test)),
+    ):
+        folder = args.synth_dir / name
+        for _ in render_split("test", indices, folder, workers=args.workers):
+            pass
+        dirs[name] = rendered_frames("test", indices, folder) if len(indices) else folder
+    test_dir, free_dir = dirs["test"], dirs["test_free"]
     card_path = onnx_path.with_suffix(".json")
     card = load_card(card_path)
     card.setdefault("metrics", {})["held_out"] = evaluate_held_out(

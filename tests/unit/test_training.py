@@ -16,8 +16,10 @@ from companion.vision.training.anchors import kmeans_anchors, mean_best_iou  # n
 from companion.vision.training.data import (  # noqa: E402
     PAD_VALUE,
     Augment,
+    DatasetError,
     Sample,
     augment,
+    dataset_name,
     dataset_pairs,
     load_sample,
     load_samples,
@@ -597,6 +599,70 @@ def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path)
     with pytest.raises(StaleFramesError, match="val_000000 differs"):
         list(render_split("val", [0, 1, 2, 3], out))
     assert not (out / "labels" / "val_000003.txt").exists()
+
+
+def test_a_run_takes_the_frames_it_asks_for_from_a_folder_holding_more(tmp_path: Path) -> None:
+    from companion.vision.training.synth import render_split, rendered_frames
+
+    out = tmp_path / "val"
+    list(render_split("val", [0, 1, 2], out))
+    assert rendered_frames("val", [0, 1, 2], out) == out  # the folder holds just those
+    listing = rendered_frames("val", [0, 1], out)  # an earlier run asked for more
+    assert listing.parent == out and listing.suffix == ".txt"
+    assert dataset_pairs(listing) == dataset_pairs(out)[:2]
+    assert dataset_name(listing) == dataset_name(out) == "val"
+    assert rendered_frames("val", [0, 1], out) == listing  # written again, the same
+    with pytest.raises(ValueError, match="no frames asked for"):
+        rendered_frames("val", [], out)
+
+
+def test_companion_train_uses_the_synthetic_frames_asked_for_not_all_those_stored(
+    tmp_path: Path,
+) -> None:
+    from companion.cli import main
+
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    cards = []
+    for n_train, n_val in ((3, 3), (2, 2)):
+        args = ["train", "--cfg", str(cfg_file), "--size", "64x64", "--epochs", "1"]
+        args += ["--batch", "1", "--threads", "1", "--no-real", "--no-progress"]
+        args += ["--synthetic", str(n_train), "--pad-free-train", "0", "--hard-negatives", "0"]
+        args += ["--synthetic-val", str(n_val), "--pad-free-val", "0"]
+        args += ["--synth-dir", str(tmp_path / "synth"), "--out", str(tmp_path / f"run{n_val}")]
+        assert main(args) == 0
+        cards.append(json.loads((tmp_path / f"run{n_val}" / "model.json").read_text()))
+    # the second run asked for fewer than the first left in the folders
+    assert len(list((tmp_path / "synth" / "val" / "images").iterdir())) == 3
+    for card, n in zip(cards, (3, 2), strict=True):
+        assert card["datasets"]["train"]["synthetic_by_folder"]["train"]["frames"] == n
+        assert card["datasets"]["val"]["synthetic_by_folder"]["val"]["frames"] == n
+        assert card["datasets"]["val"]["folders"] == ["val"]
+
+
+def test_a_list_file_names_images_of_a_yolo_folder(tmp_path: Path) -> None:
+    data = _yolo_folder(tmp_path / "data", 3)
+    pairs = dataset_pairs(data)
+    listing = tmp_path / "lists" / "some.txt"
+    listing.parent.mkdir()
+    first, last = pairs[0][0], pairs[2][0]
+    listing.write_text(f"# a subset\n{last}\n\n../data/images/{first.name}  # relative\n")
+    resolved = [(i.resolve(), lab.resolve()) for i, lab in dataset_pairs(listing)]
+    assert resolved == [pairs[2], pairs[0]]  # in the list's order
+    assert dataset_name(listing) == "lists"
+    for text, message in (
+        ("../data/images/none.jpg\n", "some.txt:1: ../data/images/none.jpg: no such image"),
+        (f"{data / 'labels' / '0.txt'}\n", "no such image"),  # not an image
+        ("# nothing\n", "lists no image"),
+    ):
+        listing.write_text(text)
+        with pytest.raises(DatasetError, match=message):
+            dataset_pairs(listing)
+    elsewhere = tmp_path / "loose.jpg"
+    elsewhere.write_bytes(first.read_bytes())
+    listing.write_text(f"{elsewhere}\n")
+    with pytest.raises(DatasetError, match="not in an images/ folder"):
+        dataset_pairs(listing)
 
 
 @pytest.mark.parametrize(

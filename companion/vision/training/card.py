@@ -8,6 +8,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from companion.vision.training.data import dataset_name
+
 
 def git_commit(repo: Path | None = None) -> str:
     """The checked-out commit (with `+dirty` when the work tree differs), or "unknown"."""
@@ -56,5 +58,5 @@ def frame_counts(
         "synthetic_pad_free": sum(b for _, b in by_folder.values()),
         "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
         "real": n_real,
-        **({"folders": [Path(d).name for d in folders]} if folders else {}),
+        **({"folders": [dataset_name(d) for d in folders]} if folders else {}),
     }

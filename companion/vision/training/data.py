@@ -1,7 +1,10 @@
 """Datasets in YOLO format, letterboxing and augmentation (numpy and OpenCV; no torch).
 
 A YOLO dataset is a folder with `images/*.jpg|png` and `labels/*.txt`, one line per box,
-`class cx cy w h` normalised to the image size. Boxes here are (x1, y1, x2, y2) pixels.
+`class cx cy w h` normalised to the image size, or a list file (`.txt`) naming some of a
+folder's images, one path a line (relative to the list's folder, or absolute; `#` starts a
+comment), each image's labels in the `labels/` folder beside its `images/` folder. Boxes here
+are (x1, y1, x2, y2) pixels.
 
 Boxes follow OpenCV's pixel convention, as `companion.sim.scene`'s exact labels do: the centre
 of the top-left pixel is (0, 0), so an image of width `w` spans -0.5 .. w - 0.5. Every
@@ -76,8 +79,11 @@ def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
 
 
 def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
-    """(image, label) pairs of a YOLO folder; an image without a label file is pad-free."""
+    """(image, label) pairs of a YOLO folder, or of a list file (see the module docstring) in
+    its order; an image without a label file is pad-free."""
     base = Path(root)
+    if base.is_file():
+        return _listed_pairs(base)
     images = base / "images"
     if not images.is_dir():
         raise DatasetError(f"{base}: no images/ folder")
@@ -86,6 +92,31 @@ def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
         if img.suffix.lower() in IMAGE_SUFFIXES:
             pairs.append((img, base / "labels" / f"{img.stem}.txt"))
     return pairs
+
+
+def _listed_pairs(listing: Path) -> list[tuple[Path, Path]]:
+    pairs = []
+    for n, line in enumerate(listing.read_text().splitlines(), 1):
+        entry = line.split("#", 1)[0].strip()
+        if not entry:
+            continue
+        img = listing.parent / entry  # an absolute entry stays itself
+        if img.suffix.lower() not in IMAGE_SUFFIXES or not img.is_file():
+            raise DatasetError(f"{listing}:{n}: {entry}: no such image")
+        if img.parent.name != "images":
+            raise DatasetError(f"{listing}:{n}: {entry}: not in an images/ folder")
+        pairs.append((img, img.parent.parent / "labels" / f"{img.stem}.txt"))
+    if not pairs:
+        raise DatasetError(f"{listing}: lists no image")
+    return pairs
+
+
+def dataset_name(root: Path | str) -> str:
+    """The name a dataset goes by in cards and metrics: its folder's; for a list file, the
+    name of the folder holding it (the dataset folder whose images it lists, in the way
+    `companion train` writes them)."""
+    base = Path(root)
+    return base.parent.name if base.is_file() else base.name
 
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:

@@ -20,7 +20,12 @@ import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector
 from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
-from companion.vision.training.data import DatasetError, dataset_pairs, read_yolo_labels
+from companion.vision.training.data import (
+    DatasetError,
+    dataset_name,
+    dataset_pairs,
+    read_yolo_labels,
+)
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
 from companion.vision.training.threshold import choose_threshold, threshold_rule
@@ -108,9 +113,9 @@ def evaluate_held_out(
                 "note": "all frames, including those where the pad is partly out of view",
             }
     for d in synthetic_dirs:
-        result[f"synthetic_test/{Path(d).name}"] = _score(model, dataset_pairs(d), thr)
+        result[f"synthetic_test/{dataset_name(d)}"] = _score(model, dataset_pairs(d), thr)
     for d in pad_free_dirs:
-        result[f"synthetic_pad_free/{Path(d).name}"] = _score(model, dataset_pairs(d), thr)
+        result[f"synthetic_pad_free/{dataset_name(d)}"] = _score(model, dataset_pairs(d), thr)
     result["latency_ms_640x480_1thread"] = round(_latency(onnx_path, thr), 2)
     return result
 
@@ -149,11 +154,11 @@ def rethreshold_model(
     frames: list[tuple[str, bool]] = []
     for d in val_dirs:
         dets, truths = _run(model, dataset_pairs(d))
-        key = f"val/{Path(d).name}"
+        key = f"val/{dataset_name(d)}"
         if key in runs:  # two folders of one name (mypad/val and runs/synth/val): both count
             key = f"val/{d}"
         runs[key] = (dets, truths)
-        frames += [(Path(d).name, len(t) == 0) for t in truths]
+        frames += [(dataset_name(d), len(t) == 0) for t in truths]
     real = real_images(data_root, "val") if data_root is not None else []
     if real:
         runs["real_val"] = _run(model, [(i.image, i.label) for i in real])

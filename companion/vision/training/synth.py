@@ -15,6 +15,7 @@ from companion.sim.scene import (
     RenderedScene,
     render_random_scene,
 )
+from companion.vision.training.data import IMAGE_SUFFIXES
 from companion.vision.training.splits import (
     Split,
     synthetic_is_close_pad,
@@ -105,3 +106,22 @@ def render_split(
         return
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         yield from pool.imap_unordered(_render_one, jobs, chunksize=8)
+
+
+def rendered_frames(split: Split, indices: Iterable[int], out_dir: Path | str) -> Path:
+    """Where a run finds exactly frames `indices` of a split, once `render_split` has put them
+    in `out_dir`: the folder itself where it holds no other frames, else a list file of them
+    written into it (`data.dataset_pairs` reads either). A folder is a cache that keeps every
+    frame any run asked for, so without the list a run asking for fewer frames than an earlier
+    one would get all of them."""
+    root = Path(out_dir)
+    wanted = [f"{split}_{i:06d}.jpg" for i in indices]
+    if not wanted:
+        raise ValueError(f"{root}: no frames asked for")
+    held = sum(1 for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if held == len(wanted) and all((root / "images" / name).is_file() for name in wanted):
+        return root
+    first, last = wanted[0].removesuffix(".jpg"), wanted[-1].removesuffix(".jpg")
+    listing = root / f"frames-{first}-to-{last}-{len(wanted)}.txt"
+    listing.write_text("".join(f"images/{name}\n" for name in wanted))
+    return listing

@@ -37,6 +37,7 @@ from companion.vision.training.data import (
     Augment,
     Sample,
     augment,
+    dataset_name,
     dataset_pairs,
     letterbox,
     load_samples,
@@ -337,7 +338,7 @@ def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
 def _load_dirs(dirs: Sequence[str], size: tuple[int, int]) -> list[Sample]:
     out: list[Sample] = []
     for d in dirs:
-        out.extend(load_samples(dataset_pairs(d), size, Path(d).name))
+        out.extend(load_samples(dataset_pairs(d), size, dataset_name(d)))
     return out
 
 
