@@ -58,11 +58,16 @@ def _encoded(scene: RenderedScene) -> bytes:
     return bytes(buf)
 
 
+def _frame_name(split: Split, index: int) -> str:
+    """A stored frame's file stem: `images/STEM.jpg`, `labels/STEM.txt`."""
+    return f"{split}_{index:06d}"
+
+
 def _render_one(job: tuple[Split, int, str]) -> int:
     split, index, out = job
     scene = synthetic_scene(split, index)
     root = Path(out)
-    name = f"{split}_{index:06d}"
+    name = _frame_name(split, index)
     (root / "images" / f"{name}.jpg").write_bytes(_encoded(scene))
     (root / "labels" / f"{name}.txt").write_text(yolo_label(scene))
     return index
@@ -71,7 +76,7 @@ def _render_one(job: tuple[Split, int, str]) -> int:
 def _check_stored(split: Split, index: int, root: Path) -> None:
     """Renders stored frame `index` again and refuses the folder if it differs: frames from an
     older renderer would otherwise be trained on in silence."""
-    name = f"{split}_{index:06d}"
+    name = _frame_name(split, index)
     image, label = root / "images" / f"{name}.jpg", root / "labels" / f"{name}.txt"
     scene = synthetic_scene(split, index)
     if (
@@ -95,7 +100,7 @@ def render_split(
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "labels").mkdir(parents=True, exist_ok=True)
     wanted = list(indices)
-    stored = [i for i in wanted if (root / "labels" / f"{split}_{i:06d}.txt").exists()]
+    stored = [i for i in wanted if (root / "labels" / f"{_frame_name(split, i)}.txt").exists()]
     if stored:
         _check_stored(split, stored[0], root)
     done = set(stored)
@@ -115,13 +120,12 @@ def rendered_frames(split: Split, indices: Iterable[int], out_dir: Path | str) -
     frame any run asked for, so without the list a run asking for fewer frames than an earlier
     one would get all of them."""
     root = Path(out_dir)
-    wanted = [f"{split}_{i:06d}.jpg" for i in indices]
+    wanted = [_frame_name(split, i) for i in indices]
     if not wanted:
         raise ValueError(f"{root}: no frames asked for")
     held = sum(1 for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    if held == len(wanted) and all((root / "images" / name).is_file() for name in wanted):
+    if held == len(wanted) and all((root / "images" / f"{n}.jpg").is_file() for n in wanted):
         return root
-    first, last = wanted[0].removesuffix(".jpg"), wanted[-1].removesuffix(".jpg")
-    listing = root / f"frames-{first}-to-{last}-{len(wanted)}.txt"
-    listing.write_text("".join(f"images/{name}\n" for name in wanted))
+    listing = root / f"frames-{wanted[0]}-to-{wanted[-1]}-{len(wanted)}.txt"
+    listing.write_text("".join(f"images/{n}.jpg\n" for n in wanted))
     return listing
