@@ -172,6 +172,12 @@ class EvalSet:
     truths: list[FloatArray]
 
 
+def _steps_per_epoch(n_samples: int, batch: int) -> int:
+    """Whole batches an epoch, the rest of the samples left out; one (partial) batch where
+    there are fewer samples than a batch."""
+    return max(1, n_samples // batch)
+
+
 class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
     """One epoch's training batches, augmented: item `step` is (images, targets), the images
     float32 RGB in [0, 1] of shape (batch, 3, height, width), channels-last, the targets rows
@@ -189,7 +195,7 @@ class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
         self.config = config
         self.epoch = epoch
         self.order = np.random.default_rng([config.seed, epoch]).permutation(len(samples))
-        self.steps = max(1, len(samples) // config.batch)
+        self.steps = _steps_per_epoch(len(samples), config.batch)
 
     def __len__(self) -> int:
         return self.steps
@@ -517,7 +523,7 @@ def train(
     )
     # distillation: box, objectness and class (against the teacher's), feature terms
     part_names = ("box", "obj", "cls") if distiller is None else ("box", "obj_cls", "feature")
-    steps_per_epoch = max(1, len(samples) // config.batch)
+    steps_per_epoch = _steps_per_epoch(len(samples), config.batch)
     total_steps = steps_per_epoch * config.epochs
     warmup = max(1, int(config.warmup_epochs * steps_per_epoch))
 
