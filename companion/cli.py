@@ -24,6 +24,7 @@ from companion.commands import (
     localize_cmd,
     replay_cmd,
     train_cmd,
+    train_refiner_cmd,
 )
 from companion.config import Config, ConfigError, LoggingConfig, load_config
 
@@ -34,6 +35,7 @@ COMMANDS = (
     detect_cmd,
     imu_cmd,
     train_cmd,
+    train_refiner_cmd,
     autopilot_cmd,
     replay_cmd,
 )

@@ -173,6 +173,9 @@ class DetectorConfig(_Section):
     """Letterbox interpolation: `linear` (cv2.INTER_LINEAR) or `area` (cv2.INTER_AREA, as
     training resizes: several times slower when the scale is not a whole fraction, and no
     better on the validation split)."""
+    refine_boxes: bool = True
+    """Tighten each detection's box with the box refiner its model card names
+    (`companion.vision.box_refiner`; the shipped model has one); false: the network's boxes."""
 
     _resolve = field_validator("model_path")(_resolve_path)
 

@@ -60,6 +60,7 @@ Exceptions::
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import enum
 import json
 import math
@@ -67,7 +68,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import cv2
 import numpy as np
@@ -75,6 +76,9 @@ import numpy.typing as npt
 
 from companion.config import DetectorConfig
 from companion.messages import Detection
+
+if TYPE_CHECKING:
+    from companion.vision.box_refiner import BoxRefiner
 
 __all__ = [
     "BOX_MAPS",
@@ -94,6 +98,7 @@ __all__ = [
     "decode_head",
     "letterbox",
     "nms",
+    "open_session",
     "postprocess",
     "shipped_model_path",
 ]
@@ -176,6 +181,9 @@ class ModelCard:
     operating_threshold: float
     nms_iou: float
     box_map: BoxMap = "scaled"
+    box_refiner: str | None = None
+    """The box refiner's ONNX file (`companion.vision.box_refiner`), relative to the card's
+    folder; None: the model has none."""
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -228,6 +236,15 @@ class ModelCard:
                 raise ValueError("class_names: must be a non-empty list of strings")
             threshold = _unit(data.get("operating_threshold"), "operating_threshold")
             nms_iou = _unit(data.get("nms_iou", 0.45), "nms_iou")
+            refiner = data.get("box_refiner")
+            if refiner is not None:
+                if not isinstance(refiner, Mapping):
+                    raise ValueError("box_refiner: must be an object or null")
+                refiner = refiner.get("model")
+                if not isinstance(refiner, str) or not refiner or Path(refiner).is_absolute():
+                    raise ValueError(
+                        f"box_refiner.model: must be a relative file name, got {refiner!r}"
+                    )
         except ValueError as exc:
             raise fail(str(exc)) from exc
         return cls(
@@ -241,6 +258,7 @@ class ModelCard:
             operating_threshold=threshold,
             nms_iou=nms_iou,
             box_map=box_map,
+            box_refiner=refiner,
             raw=dict(data),
         )
 
@@ -622,6 +640,25 @@ def card_path_for(model_path: Path) -> Path:
     return model_path.with_suffix(".json")
 
 
+def open_session(path: Path, threads: int) -> Any:
+    """An onnxruntime CPU session for `path`: `threads` intra-op threads, sequential
+    execution, every graph optimisation; `ModelLoadError` where onnxruntime refuses it."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(
+            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        raise ModelLoadError(f"{path}: onnxruntime cannot load it: {exc}") from exc
+
+
 class _State(enum.Enum):
     OPEN = "open"
     CLOSED = "closed"
@@ -648,6 +685,7 @@ class HelipadDetector:
         max_detections: int = DEFAULT_MAX_DETECTIONS,
         threads: int = 1,
         resize: Resize = "linear",
+        refine_boxes: bool = True,
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
         if not path.is_file():
@@ -674,6 +712,12 @@ class HelipadDetector:
         self.resize: Resize = resize
         self._session = self._open_session(path, threads)
         self._output_names = [h.name for h in self.card.heads]
+        self.box_refiner: BoxRefiner | None = None
+        if refine_boxes and self.card.box_refiner is not None:
+            # imported here: box_refiner imports this module's errors and session opener
+            from companion.vision.box_refiner import BoxRefiner
+
+            self.box_refiner = BoxRefiner(card_file.parent / self.card.box_refiner, threads=threads)
         self._state = _State.OPEN
 
     @classmethod
@@ -686,23 +730,11 @@ class HelipadDetector:
             max_detections=config.max_detections,
             threads=config.threads,
             resize=config.resize,
+            refine_boxes=config.refine_boxes,
         )
 
     def _open_session(self, path: Path, threads: int) -> Any:
-        import onnxruntime as ort
-
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3
-        try:
-            session = ort.InferenceSession(
-                str(path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # onnxruntime raises its own untyped errors
-            raise ModelLoadError(f"{path}: onnxruntime cannot load it: {exc}") from exc
+        session = open_session(path, threads)
         card = self.card
         inputs = {i.name: i for i in session.get_inputs()}
         if card.input_name not in inputs:
@@ -760,7 +792,7 @@ class HelipadDetector:
         """Helipads in a BGR (or grayscale, BGRA) uint8 image, best first, boxes in its
         pixels, clipped to it. Raises `InvalidImageError` for a bad image."""
         blob, box = self.preprocess(image_bgr)
-        return postprocess(
+        dets = postprocess(
             self.run_raw(blob),
             self.card,
             box,
@@ -768,6 +800,14 @@ class HelipadDetector:
             nms_iou=self.nms_iou,
             max_detections=self.max_detections,
         )
+        if self.box_refiner is None or not dets:
+            return dets
+        image = _as_bgr(image_bgr)
+        boxes = self.box_refiner.refine(image, [d.bbox for d in dets])
+        return [
+            dataclasses.replace(d, bbox=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))
+            for d, b in zip(dets, boxes, strict=True)
+        ]
 
     async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """`detect` in a worker thread, so that the event loop is never blocked."""
@@ -777,6 +817,8 @@ class HelipadDetector:
         """Releases the session; later calls to `detect` raise `RuntimeError`."""
         self._state = _State.CLOSED
         self._session = None
+        if self.box_refiner is not None:
+            self.box_refiner.close()
 
     def __enter__(self) -> HelipadDetector:
         return self

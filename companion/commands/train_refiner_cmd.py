@@ -1,0 +1,135 @@
+"""`companion train-refiner`: train the box refiner, export it with its card.
+
+The box refiner (`companion.vision.box_refiner`) tightens the detector's boxes from a crop
+around each. It trains on jittered crops of every labelled pad in `--train` (YOLO folders or
+list files), in the synthetic training frames (`--synthetic N`, rendered into `--synth-dir`
+as `companion train` renders them) and in the real labelled images' train split under
+`--data-root`, and is validated on the detector's boxes of `--val`, the synthetic validation
+frames and the real val split, which set its `max_box_side_px`. Training needs the `[train]`
+extra (torch); a run of the shipped recipe takes some 25 minutes on 2 cores.
+
+Example (the shipped refiner)::
+
+    companion train-refiner --out runs/box-refiner \\
+        --export companion/vision/models/helipad-box.onnx \\
+        --link companion/vision/models/helipad.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any, common: argparse.ArgumentParser) -> None:
+    """Adds the `train-refiner` command."""
+    parser = sub.add_parser(
+        "train-refiner",
+        parents=[common],
+        help="train the box refiner that tightens the detector's boxes ([train] extra)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    for flag in ("--train", "--val"):
+        parser.add_argument(
+            flag, action="append", default=[], metavar="DIR", help="YOLO folder or list file"
+        )
+    parser.add_argument(
+        "--data-root", type=Path, default=Path("../shared/data"), help="real data (see splits)"
+    )
+    parser.add_argument("--no-real", action="store_true", help="do not use the real data sets")
+    parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
+    parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
+    parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
+    parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
+    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--batch", type=int, default=128)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
+    parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
+    parser.add_argument("--context", type=float, default=2.0, help="crop side / box side")
+    parser.add_argument("--crops-per-box", type=int, default=6, help="per synthetic pad")
+    parser.add_argument("--real-crops-per-box", type=int, default=40, help="per real pad")
+    parser.add_argument(
+        "--detector", type=Path, default=None, help="the detector validated (default: shipped)"
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs/box-refiner"), help="run folder")
+    parser.add_argument("--export", type=Path, default=None, help="copy the model (and card) here")
+    parser.add_argument(
+        "--link",
+        type=Path,
+        default=None,
+        metavar="DETECTOR_ONNX",
+        help="name the exported refiner in this detector's card (same folder as --export)",
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Renders what is missing, trains, exports; prints the card as JSON."""
+    try:
+        from companion.vision.training import box_refiner as br
+    except ImportError as exc:
+        print(f"companion train-refiner needs the [train] extra: {exc}", file=sys.stderr)
+        return 2
+    from companion.vision.detector import DetectorError
+    from companion.vision.training.splits import Split
+    from companion.vision.training.synth import render_split, rendered_frames
+
+    logging.getLogger("companion.vision.training").setLevel(logging.INFO)
+    try:
+        if args.link is not None and args.export is None:
+            raise ValueError("--link needs --export (the refiner beside the detector)")
+        train, val = [str(d) for d in args.train], [str(d) for d in args.val]
+        jobs: tuple[tuple[Split, int, list[str]], ...] = (
+            ("train", args.synthetic, train),
+            ("val", args.synthetic_val, val),
+        )
+        for split, n, dirs in jobs:
+            if n > 0:
+                folder = args.synth_dir / split
+                for _ in render_split(split, range(n), folder, workers=args.workers):
+                    pass
+                dirs.append(str(rendered_frames(split, range(n), folder)))
+        config = br.RefinerConfig(
+            train=tuple(train),
+            val=tuple(val),
+            data_root=None if args.no_real else str(args.data_root),
+            out_dir=str(args.out),
+            size_px=args.size,
+            context=args.context,
+            width=args.width,
+            epochs=args.epochs,
+            batch=args.batch,
+            lr=args.lr,
+            seed=args.seed,
+            threads=args.threads,
+            crops_per_box=args.crops_per_box,
+            real_crops_per_box=args.real_crops_per_box,
+            detector=None if args.detector is None else str(args.detector),
+        )
+        card = br.train_refiner(
+            config,
+            on_epoch=lambda epoch, loss: print(
+                f"epoch {epoch}/{config.epochs}: loss {loss:.4f}", file=sys.stderr, flush=True
+            ),
+        )
+        if args.export is not None:
+            src = args.out / "box-refiner.onnx"
+            args.export.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, args.export)
+            shutil.copyfile(src.with_suffix(".json"), args.export.with_suffix(".json"))
+            if args.link is not None:
+                br.link_refiner(args.link, args.export)
+    except (ValueError, DetectorError) as exc:
+        print(f"companion train-refiner: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(card, indent=2))
+    return 0

@@ -1,0 +1,290 @@
+"""A second stage that tightens the detector's boxes: a small CNN on a crop around each box.
+
+The detector sees a 640x480 frame at 0.6 of its size and places box edges on its grid; a pad
+20 px across in its input is 33 px in the frame. `BoxRefiner` cuts a square around each box
+from the source image itself (`context` times the box's longer side, resampled to
+`size_px` x `size_px`), and a network trained on exact synthetic labels and the real labelled
+images predicts how far each of the box's four edges is from the pad's, in units of the box's
+longer side. `HelipadDetector` runs it on its detections when its model card names one
+(`box_refiner` in the card; `refine_boxes=False` turns it off); scores are left as they are.
+
+The contract with the exported refiner (format `companion-box-refiner/1`, a JSON card beside
+the ONNX file with the same stem):
+
+- input `input.name`, float32 `Nx3xSxS` (any N), RGB, values scaled by `input.scale`
+  (1/255): the crop of `crop_box`, padded with `input.pad` (114) where it leaves the image;
+- output `output.name`, float32 `Nx4`: the offsets `(dx1, dy1, dx2, dy2)` of the true box's
+  edges from the given box's, divided by the given box's longer side;
+- `max_box_side_px`: boxes with a longer side above it (source pixels) are left as they are,
+  where the refiner did worse than the detector on validation (absent or null: no limit; 0:
+  it refines no box).
+
+Boxes are in OpenCV's pixel convention (the centre of the top-left pixel is (0, 0)), as the
+synthetic labels are; refined boxes are clipped to `[-0.5, width - 0.5] x [-0.5, height - 0.5]`.
+
+Errors are the detector's (`companion.vision.detector`): `ModelNotFoundError`,
+`ModelCardError`, `ModelLoadError`, `InferenceError`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from companion.vision.detector import (
+    InferenceError,
+    ModelCardError,
+    ModelLoadError,
+    ModelNotFoundError,
+    card_path_for,
+    open_session,
+)
+
+__all__ = [
+    "REFINER_FORMAT",
+    "BoxRefiner",
+    "BoxRefinerCard",
+    "apply_offsets",
+    "crop_box",
+    "edge_offsets",
+]
+
+FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
+UInt8Array = npt.NDArray[np.uint8]
+
+REFINER_FORMAT = "companion-box-refiner/1"
+# A box's longer side is taken as at least this (px), so that a degenerate box still
+# gives a crop of some context and finite offsets.
+MIN_SIDE_PX = 4.0
+
+
+@dataclass(frozen=True, slots=True)
+class BoxRefinerCard:
+    """What the runtime needs to know about an exported box refiner (see the module doc)."""
+
+    input_name: str
+    size_px: int
+    context: float
+    scale: float
+    pad: int
+    output_name: str
+    max_box_side_px: float | None
+    raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def from_dict(cls, data: Any, path: Path | None = None) -> BoxRefinerCard:
+        """Validates a parsed card; raises `ModelCardError` naming the bad key."""
+        if not isinstance(data, Mapping):
+            raise ModelCardError(path, "a box refiner card must be a JSON object")
+        try:
+            fmt = data.get("format")
+            if fmt != REFINER_FORMAT:
+                raise ValueError(f"format must be {REFINER_FORMAT!r}, got {fmt!r}")
+            inp, out = data.get("input"), data.get("output")
+            if not isinstance(inp, Mapping):
+                raise ValueError("input: must be an object")
+            if not isinstance(out, Mapping):
+                raise ValueError("output: must be an object")
+            name, out_name = inp.get("name"), out.get("name")
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"input.name: must be a non-empty string, got {name!r}")
+            if not isinstance(out_name, str) or not out_name:
+                raise ValueError(f"output.name: must be a non-empty string, got {out_name!r}")
+            size = inp.get("size_px")
+            if not isinstance(size, int) or isinstance(size, bool) or not 8 <= size <= 1024:
+                raise ValueError(f"input.size_px: must be an integer 8..1024, got {size!r}")
+            context = _positive(inp.get("context"), "input.context")
+            if context < 1.0:
+                raise ValueError(f"input.context: must be >= 1 (the box fits), got {context}")
+            scale = _positive(inp.get("scale", 1.0 / 255.0), "input.scale")
+            pad = inp.get("pad", 114)
+            if not isinstance(pad, int) or isinstance(pad, bool) or not 0 <= pad <= 255:
+                raise ValueError(f"input.pad: must be an integer 0..255, got {pad!r}")
+            limit = data.get("max_box_side_px")
+            max_side = None if limit is None else _non_negative(limit, "max_box_side_px")
+        except ValueError as exc:
+            raise ModelCardError(path, str(exc)) from exc
+        return cls(name, size, context, scale, pad, out_name, max_side, dict(data))
+
+    @classmethod
+    def load(cls, path: Path | str) -> BoxRefinerCard:
+        """Reads a card from a JSON file; `ModelNotFoundError` or `ModelCardError` if bad."""
+        p = Path(path)
+        if not p.is_file():
+            raise ModelNotFoundError(p, "box refiner card")
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ModelCardError(p, f"not readable JSON: {exc}") from exc
+        return cls.from_dict(data, p)
+
+
+def _number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{key}: must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _positive(value: Any, key: str) -> float:
+    if not _number(value, key) > 0:
+        raise ValueError(f"{key}: must be > 0, got {value!r}")
+    return float(value)
+
+
+def _non_negative(value: Any, key: str) -> float:
+    if not _number(value, key) >= 0:
+        raise ValueError(f"{key}: must be >= 0, got {value!r}")
+    return float(value)
+
+
+def _longer_sides(boxes: FloatArray) -> FloatArray:
+    sides = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    return np.asarray(np.maximum(sides, MIN_SIDE_PX), dtype=np.float64)
+
+
+def crop_box(
+    image_bgr: UInt8Array, box: npt.ArrayLike, size_px: int, context: float, pad: int = 114
+) -> UInt8Array:
+    """The `size_px` x `size_px` crop centred on `box` (x1, y1, x2, y2; source pixels) that
+    spans `context` times its longer side, padded with `pad` outside the image.
+
+    The map is `u = s * (x - cx) + (size_px - 1) / 2` with `s = size_px / side`, pixel
+    centres to pixel centres, so the box's centre lands on the crop's. Where the crop shrinks
+    the image more than twice, its region is first shrunk with `cv2.INTER_AREA`, so that the
+    bilinear resampling does not alias."""
+    b = np.asarray(box, dtype=np.float64).reshape(4)
+    cx, cy = (b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0
+    side = float(_longer_sides(b[None])[0]) * context
+    s = size_px / side
+    src: npt.NDArray[Any] = image_bgr
+    if s < 0.5:
+        h, w = image_bgr.shape[:2]
+        x0 = max(0, math.floor(cx - side / 2) - 1)
+        y0 = max(0, math.floor(cy - side / 2) - 1)
+        x1 = min(w, math.ceil(cx + side / 2) + 2)
+        y1 = min(h, math.ceil(cy + side / 2) + 2)
+        if x1 > x0 and y1 > y0:
+            f = 2.0 * s
+            roi = image_bgr[y0:y1, x0:x1]
+            rw, rh = max(1, round((x1 - x0) * f)), max(1, round((y1 - y0) * f))
+            src = cv2.resize(roi, (rw, rh), interpolation=cv2.INTER_AREA)
+            # x in the image is (x - x0 + 0.5) * fx - 0.5 in the shrunk region
+            fx, fy = rw / (x1 - x0), rh / (y1 - y0)
+            cx, cy = (cx - x0 + 0.5) * fx - 0.5, (cy - y0 + 0.5) * fy - 0.5
+            s_x, s_y = s / fx, s / fy
+        else:  # the crop lies wholly outside the image
+            s_x = s_y = s
+    else:
+        s_x = s_y = s
+    c = (size_px - 1) / 2.0
+    m = np.array([[s_x, 0.0, c - s_x * cx], [0.0, s_y, c - s_y * cy]], dtype=np.float64)
+    out = cv2.warpAffine(
+        src,
+        m,
+        (size_px, size_px),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(pad, pad, pad),
+    )
+    return np.asarray(out, dtype=np.uint8)
+
+
+def edge_offsets(boxes: npt.ArrayLike, targets: npt.ArrayLike) -> FloatArray:
+    """The refiner's training target: `targets - boxes` (N, 4), divided by each box's longer
+    side (at least `MIN_SIDE_PX`). `apply_offsets` inverts it."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    t = np.asarray(targets, dtype=np.float64).reshape(-1, 4)
+    return np.asarray((t - b) / _longer_sides(b)[:, None], dtype=np.float64)
+
+
+def apply_offsets(boxes: npt.ArrayLike, offsets: npt.ArrayLike) -> FloatArray:
+    """Boxes (N, 4) moved by the refiner's offsets (N, 4), in units of their longer sides."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    o = np.asarray(offsets, dtype=np.float64).reshape(-1, 4)
+    return np.asarray(b + o * _longer_sides(b)[:, None], dtype=np.float64)
+
+
+def crop_batch(image_bgr: UInt8Array, boxes: FloatArray, card: BoxRefinerCard) -> Float32Array:
+    """The network input for `boxes` of one image: (N, 3, S, S) float32 RGB, scaled."""
+    crops = np.stack([crop_box(image_bgr, b, card.size_px, card.context, card.pad) for b in boxes])
+    rgb = crops[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32)
+    return np.ascontiguousarray(rgb * np.float32(card.scale))
+
+
+class BoxRefiner:
+    """Runs an exported box refiner with onnxruntime (the card beside the model, or
+    `card_path`); `threads` as for `HelipadDetector`."""
+
+    def __init__(
+        self, model_path: Path | str, *, card_path: Path | str | None = None, threads: int = 1
+    ) -> None:
+        path = Path(model_path)
+        if not path.is_file():
+            raise ModelNotFoundError(path, "box refiner ONNX model")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.card = BoxRefinerCard.load(card_path_for(path) if card_path is None else card_path)
+        self.model_path = path
+        self._session = open_session(path, threads)
+        inputs = {i.name: i for i in self._session.get_inputs()}
+        if self.card.input_name not in inputs:
+            raise ModelLoadError(
+                f"{path}: no input {self.card.input_name!r} (it has {sorted(inputs)})"
+            )
+        shape = list(inputs[self.card.input_name].shape)
+        s = self.card.size_px
+        if len(shape) != 4 or any(
+            isinstance(d, int) and d != e for d, e in zip(shape[1:], [3, s, s], strict=True)
+        ):
+            raise ModelLoadError(f"{path}: input shape {shape} is not Nx3x{s}x{s}")
+        if self.card.output_name not in {o.name for o in self._session.get_outputs()}:
+            raise ModelLoadError(f"{path}: no output {self.card.output_name!r}")
+
+    def offsets(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
+        """The network's edge offsets (N, 4) for `boxes` of a BGR uint8 image, every box."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        if not len(b):
+            return np.zeros((0, 4))
+        blob = crop_batch(image_bgr, b, self.card)
+        try:
+            (out,) = self._session.run([self.card.output_name], {self.card.input_name: blob})
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise InferenceError(f"onnxruntime failed on the box refiner: {exc}") from exc
+        o = np.asarray(out, dtype=np.float64)
+        if o.shape != (len(b), 4):
+            raise InferenceError(f"box refiner output has shape {o.shape}, not ({len(b)}, 4)")
+        return o
+
+    def refine(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
+        """`boxes` (N, 4; source pixels) of a BGR uint8 image, tightened, clipped to the
+        image; boxes longer than the card's `max_box_side_px` come back as they were."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        out = b.copy()
+        limit = self.card.max_box_side_px
+        todo = np.ones(len(b), bool) if limit is None else _longer_sides(b) <= limit
+        if todo.any():
+            h, w = image_bgr.shape[:2]
+            moved = apply_offsets(b[todo], self.offsets(image_bgr, b[todo]))
+            upper = np.array([w, h, w, h], dtype=np.float64) - 0.5
+            moved = np.clip(moved, -0.5, upper)
+            # a refined box that collapsed (it cannot, trained; a guard) keeps the old one
+            ok = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
+            idx = np.flatnonzero(todo)
+            out[idx[ok]] = moved[ok]
+        return out
+
+    def close(self) -> None:
+        """Releases the session."""
+        self._session = None
+
+    def __repr__(self) -> str:
+        return f"BoxRefiner({str(self.model_path)!r}, size={self.card.size_px})"

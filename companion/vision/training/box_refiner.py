@@ -1,0 +1,443 @@
+"""Training the box refiner (`companion.vision.box_refiner`): data, network, loop, export.
+
+Each labelled pad of the training folders gives `crops_per_box` crops around boxes jittered
+from its label (each edge moved by a normal draw of sigma 0.03, 0.06 or 0.1 of the box's
+longer side, one sigma per crop: about the spread of the detector's own boxes, whose median
+IoU is 0.88), cut by the runtime's own `crop_box`; the target is the label's
+`edge_offsets` from the jittered box. Training flips and transposes the crops (the offsets
+with them) and varies their gain and brightness; the loss is the smooth L1 of the offsets,
+times `OFFSET_GAIN` so that it sees numbers near 1. Seeded: the same data and seed give the
+same weights.
+
+Validation runs a detector (by default the shipped one) on the validation frames, refines
+its best box where it overlaps the label (IoU >= 0.3), and sets the card's
+`max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
+the label's longer side) where the refined boxes' median IoU falls below the detector's are
+left as the detector gave them; 0 (refine none) where that is the first bin with boxes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from companion.vision.box_refiner import (
+    REFINER_FORMAT,
+    apply_offsets,
+    crop_box,
+    edge_offsets,
+)
+from companion.vision.detector import HelipadDetector
+from companion.vision.metrics import box_iou
+from companion.vision.training.card import git_commit, write_card
+from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.splits import Split, real_images
+
+__all__ = [
+    "OFFSET_GAIN",
+    "SIZE_BINS_PX",
+    "CropSet",
+    "RefinerConfig",
+    "box_side_limit",
+    "build_refiner",
+    "export_refiner",
+    "jittered_crops",
+    "train_refiner",
+    "validate_refiner",
+]
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+#: the network's outputs are the offsets times this (offsets are a few hundredths)
+OFFSET_GAIN = 10.0
+#: jitter of each box edge, in units of the box's longer side (one drawn per crop)
+JITTER_SIGMAS = (0.03, 0.06, 0.1)
+#: bins of the label's longer side (source pixels) for validation and `max_box_side_px`
+SIZE_BINS_PX = (16, 32, 64, 128, 256, 512)
+
+
+@dataclass(frozen=True, slots=True)
+class RefinerConfig:
+    """A box refiner's training run."""
+
+    train: tuple[str, ...]
+    """YOLO folders or list files; each folder's name is its source in the card."""
+    val: tuple[str, ...] = ()
+    data_root: str | None = None
+    """Where the real labelled sources lie (`splits.REAL_SOURCES`): their train split is
+    trained on, their val split validated on; None: none."""
+    out_dir: str = "runs/box-refiner"
+    size_px: int = 64
+    context: float = 2.0
+    width: int = 16
+    """Filters of the first convolution (the others are multiples of it)."""
+    epochs: int = 10
+    batch: int = 128
+    lr: float = 2e-3
+    seed: int = 0
+    threads: int = 2
+    crops_per_box: int = 6
+    real_crops_per_box: int = 40
+    """Crops per box of the real images: few images, many crops."""
+    detector: str | None = None
+    """The detector whose boxes validation refines (None: the shipped model)."""
+
+
+@dataclass(frozen=True)
+class CropSet:
+    """Crops (N, S, S, 3) uint8 BGR and their offsets (N, 4) float32, with their sources."""
+
+    crops: npt.NDArray[np.uint8]
+    offsets: npt.NDArray[np.float32]
+    counts: dict[str, dict[str, int]]
+
+
+def build_refiner(width: int = 16, size_px: int = 64) -> nn.Sequential:
+    """The refiner: five 3x3 convolutions (batch norm, leaky ReLU), four 2x2 max pools,
+    two fully connected layers, four outputs. About 113k weights at width 16."""
+    if size_px % 16:
+        raise ValueError(f"size_px must be a multiple of 16, got {size_px}")
+    w = width
+
+    def conv(i: int, o: int) -> list[nn.Module]:
+        return [nn.Conv2d(i, o, 3, padding=1, bias=False), nn.BatchNorm2d(o), nn.LeakyReLU(0.1)]
+
+    cells = (size_px // 16) ** 2
+    return nn.Sequential(
+        *conv(3, w),
+        nn.MaxPool2d(2),
+        *conv(w, 2 * w),
+        nn.MaxPool2d(2),
+        *conv(2 * w, 4 * w),
+        nn.MaxPool2d(2),
+        *conv(4 * w, 4 * w),
+        nn.MaxPool2d(2),
+        *conv(4 * w, 3 * w),
+        nn.Flatten(),
+        nn.Linear(3 * w * cells, 2 * w),
+        nn.LeakyReLU(0.1),
+        nn.Linear(2 * w, 4),
+    )
+
+
+def _jitter(rng: np.random.Generator, box: FloatArray) -> FloatArray:
+    side = max(box[2] - box[0], box[3] - box[1])
+    for _ in range(10):
+        b = box + rng.normal(0.0, float(rng.choice(JITTER_SIGMAS)), 4) * side
+        if b[2] - b[0] > 2.0 and b[3] - b[1] > 2.0:
+            return np.asarray(b, dtype=np.float64)
+    return box.copy()
+
+
+Pairs = Sequence[tuple[Path, Path]]
+
+
+def labelled_sources(
+    folders: Sequence[str], data_root: str | None, split: Split
+) -> list[tuple[str, Pairs, bool]]:
+    """(name, image and label pairs, real) of each folder and, under `data_root`, of each
+    real source's `split`."""
+    from companion.vision.training.data import dataset_name
+
+    out: list[tuple[str, Pairs, bool]] = [
+        (dataset_name(f), dataset_pairs(f), False) for f in folders
+    ]
+    if data_root is not None:
+        images = real_images(data_root, split)
+        for source in sorted({i.source for i in images}):
+            pairs = [(i.image, i.label) for i in images if i.source == source]
+            out.append((source, pairs, True))
+    return out
+
+
+def jittered_crops(
+    sources: Sequence[tuple[str, Pairs, bool]],
+    *,
+    size_px: int,
+    context: float,
+    crops_per_box: int,
+    rng: np.random.Generator,
+    real_crops_per_box: int = 40,
+) -> CropSet:
+    """The training crops of every labelled box of `sources` (see `labelled_sources`)."""
+    crops: list[npt.NDArray[np.uint8]] = []
+    offsets: list[FloatArray] = []
+    counts: dict[str, dict[str, int]] = {}
+    for name, pairs, real in sources:
+        per = real_crops_per_box if real else crops_per_box
+        n_images = n_boxes = 0
+        for image_path, label_path in pairs:
+            read = cv2.imread(str(image_path))
+            if read is None:
+                raise ValueError(f"{image_path}: not a readable image")
+            image = np.asarray(read, dtype=np.uint8)
+            h, w = image.shape[:2]
+            labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else None
+            if labels is None or not len(labels):
+                continue
+            n_images += 1
+            for label in labels:
+                n_boxes += 1
+                for _ in range(per):
+                    box = _jitter(rng, label)
+                    crops.append(crop_box(image, box, size_px, context))
+                    offsets.append(edge_offsets(box, label)[0])
+        counts[name] = {"images": n_images, "boxes": n_boxes, "crops": n_boxes * per}
+    return CropSet(
+        np.asarray(crops, dtype=np.uint8).reshape(-1, size_px, size_px, 3),
+        np.asarray(offsets, dtype=np.float32).reshape(-1, 4),
+        counts,
+    )
+
+
+def _augment(
+    rng: np.random.Generator, x: npt.NDArray[np.float32], y: npt.NDArray[np.float32]
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """One dihedral transform of the batch (the offsets moved with it), gain and offset."""
+    if rng.random() < 0.5:  # left-right: x1' = -x2, x2' = -x1
+        x, y = x[:, :, ::-1], y[:, [2, 1, 0, 3]] * np.array([-1, 1, -1, 1], np.float32)
+    if rng.random() < 0.5:  # up-down
+        x, y = x[:, ::-1], y[:, [0, 3, 2, 1]] * np.array([1, -1, 1, -1], np.float32)
+    if rng.random() < 0.5:  # transpose
+        x, y = x.transpose(0, 2, 1, 3), y[:, [1, 0, 3, 2]]
+    n = len(x)
+    gain = rng.uniform(0.7, 1.3, (n, 1, 1, 1)).astype(np.float32)
+    bias = rng.uniform(-0.1, 0.1, (n, 1, 1, 1)).astype(np.float32)
+    return np.clip(x * gain + bias, 0.0, 1.0), y
+
+
+def _to_input(x: npt.NDArray[np.float32]) -> torch.Tensor:
+    """(N, S, S, 3) BGR in [0, 1] to the network's (N, 3, S, S) RGB."""
+    return torch.from_numpy(np.ascontiguousarray(x[..., ::-1].transpose(0, 3, 1, 2)))
+
+
+def train_refiner(
+    config: RefinerConfig, *, on_epoch: Callable[[int, float], None] | None = None
+) -> dict[str, Any]:
+    """Trains a refiner on `config.train`, exports it to `out_dir/box-refiner.onnx` with its
+    card (validated on `config.val` where given), and returns the card."""
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    rng = np.random.default_rng(config.seed)
+    started = time.monotonic()
+    data = jittered_crops(
+        labelled_sources(config.train, config.data_root, "train"),
+        size_px=config.size_px,
+        context=config.context,
+        crops_per_box=config.crops_per_box,
+        rng=rng,
+        real_crops_per_box=config.real_crops_per_box,
+    )
+    n = len(data.crops)
+    if n == 0:
+        raise ValueError("no labelled boxes in the training folders")
+    steps = max(1, n // config.batch)
+    net = build_refiner(config.width, config.size_px)
+    opt = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, config.lr, total_steps=config.epochs * steps, pct_start=0.1
+    )
+    history = []
+    for epoch in range(config.epochs):
+        net.train()
+        order = rng.permutation(n)
+        total = 0.0
+        for step in range(steps):
+            idx = order[step * config.batch : (step + 1) * config.batch]
+            x, y = _augment(rng, data.crops[idx].astype(np.float32) / 255.0, data.offsets[idx])
+            target = torch.from_numpy(np.ascontiguousarray(y)) * OFFSET_GAIN
+            loss = nn.functional.smooth_l1_loss(net(_to_input(x)), target, beta=0.1)
+            opt.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            sched.step()
+            total += float(loss.detach())
+        history.append(round(total / steps, 5))
+        log.info("epoch %d: loss %.4f", epoch + 1, history[-1])
+        if on_epoch is not None:
+            on_epoch(epoch + 1, history[-1])
+    net.eval()
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    card: dict[str, Any] = {
+        "format": REFINER_FORMAT,
+        "input": {
+            "name": "crops",
+            "size_px": config.size_px,
+            "context": config.context,
+            "scale": 1.0 / 255.0,
+            "pad": 114,
+            "color": "RGB",
+        },
+        "output": {"name": "offsets", "units": "edge offsets / the box's longer side"},
+        "max_box_side_px": None,
+        "training": {
+            "config": asdict(config),
+            "crops": data.counts,
+            "loss_by_epoch": history,
+            "jitter_sigmas": list(JITTER_SIGMAS),
+            "train_seconds": round(time.monotonic() - started, 1),
+        },
+        "code_commit": git_commit(),
+    }
+    path = export_refiner(net, out / "box-refiner.onnx", card)
+    val = labelled_sources(config.val, config.data_root, "val")
+    if val:
+        card = validate_refiner(path, val, detector=config.detector)
+    return card
+
+
+class _Exported(nn.Module):
+    """The network with its output in offsets (not times OFFSET_GAIN)."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.net(x) / OFFSET_GAIN
+        return out
+
+
+def export_refiner(net: nn.Module, path: Path | str, card: dict[str, Any]) -> Path:
+    """Writes `net` (eval mode) as ONNX (opset 17, dynamic batch) and `card` beside it;
+    checks onnxruntime against torch on random crops first."""
+    import onnxruntime as ort
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    size = int(card["input"]["size_px"])
+    wrapped = _Exported(net).eval()
+    example = torch.rand(3, 3, size, size, generator=torch.Generator().manual_seed(0))
+    with warnings.catch_warnings():
+        # torch's TorchScript exporter (dynamo=False, as export_onnx uses) is deprecated
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            wrapped,
+            (example,),
+            str(p),
+            input_names=[card["input"]["name"]],
+            output_names=[card["output"]["name"]],
+            dynamic_axes={card["input"]["name"]: {0: "n"}, card["output"]["name"]: {0: "n"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    session = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {card["input"]["name"]: example.numpy()})
+    with torch.no_grad():
+        want = wrapped(example).numpy()
+    if not np.allclose(got, want, atol=1e-4):
+        raise RuntimeError(f"{p}: onnxruntime differs from torch by {np.abs(got - want).max()}")
+    write_card(card, p.with_suffix(".json"))
+    return p
+
+
+def _size_bins() -> list[tuple[str, float, float]]:
+    """(name, lower edge, upper edge) of each bin of `SIZE_BINS_PX`."""
+    edges = (0, *SIZE_BINS_PX)
+    bins = [(f"{lo}-{hi}", float(lo), float(hi)) for lo, hi in itertools.pairwise(edges)]
+    return [*bins, (f"{edges[-1]}+", float(edges[-1]), float("inf"))]
+
+
+def _ious(rows: Sequence[tuple[str, float, float, float]]) -> dict[str, float | int]:
+    return {
+        "boxes": len(rows),
+        "median_iou_detector": round(float(np.median([r[2] for r in rows])), 4),
+        "median_iou_refined": round(float(np.median([r[3] for r in rows])), 4),
+    }
+
+
+def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
+    """`max_box_side_px` from (lower edge, median IoU of the detector's boxes, of the refined
+    ones) per size bin, smallest first: the lower edge of the first bin where refining is
+    worse; 0 where that is the first bin (it helps nowhere); None where it is never worse."""
+    for i, (lower, detector, refined) in enumerate(bins):
+        if refined < detector:
+            return lower if i > 0 else 0.0
+    return None
+
+
+def validate_refiner(
+    model: Path | str, val: Sequence[tuple[str, Pairs, bool]], *, detector: str | None = None
+) -> dict[str, Any]:
+    """Scores the refiner at `model` on the detector's best boxes of `val` (see
+    `labelled_sources`), sets `max_box_side_px` in its card from them (see the module
+    docstring), writes the card and returns it."""
+    from companion.vision.box_refiner import BoxRefiner
+
+    refiner = BoxRefiner(model)
+    det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False)
+    rows: list[tuple[str, float, float, float]] = []  # source, side, IoU before, after
+    for name, pairs, _ in val:
+        for image_path, label_path in pairs:
+            read = cv2.imread(str(image_path))
+            if read is None or not label_path.is_file():
+                continue
+            image = np.asarray(read, dtype=np.uint8)
+            h, w = image.shape[:2]
+            labels = read_yolo_labels(label_path, w, h)
+            if not len(labels):
+                continue
+            dets = det.detect(image)
+            if not dets:
+                continue
+            box = np.asarray(dets[0].bbox, dtype=np.float64)
+            before = float(box_iou(box, labels).max())
+            if before < 0.3:
+                continue
+            refined = apply_offsets(box, refiner.offsets(image, box))
+            after = float(box_iou(refined[0], labels).max())
+            # binned by the box's side, as the runtime's limit sees it
+            rows.append((name, float(max(box[2] - box[0], box[3] - box[1])), before, after))
+    card = dict(refiner.card.raw)
+    by_bin: dict[str, dict[str, float | int]] = {}
+    edges: list[tuple[float, float, float]] = []
+    for key, lo, hi in _size_bins():
+        sel = [r for r in rows if lo <= r[1] < hi]
+        if sel:
+            by_bin[key] = _ious(sel)
+            edges.append(
+                (lo, float(np.median([r[2] for r in sel])), float(np.median([r[3] for r in sel])))
+            )
+    limit = box_side_limit(edges)
+    names = sorted({r[0] for r in rows})
+    by_source = {name: _ious([r for r in rows if r[0] == name]) for name in names}
+    card["max_box_side_px"] = limit
+    card["validation"] = {
+        "detector": str(det.model_path),
+        "rule": (
+            "the detector's best box where it overlaps a label (IoU >= 0.3); boxes longer "
+            "than the lower edge of the first size bin where the refined median IoU falls "
+            "below the detector's are left as they are"
+        ),
+        "by_size_px": by_bin,
+        "by_source": by_source,
+    }
+    write_card(card, Path(model).with_suffix(".json"))
+    return card
+
+
+def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[str, Any]:
+    """Names the refiner (which must lie in the same folder) in the detector's card."""
+    det, ref = Path(detector_onnx), Path(refiner_onnx)
+    if det.resolve().parent != ref.resolve().parent:
+        raise ValueError(f"{ref} must lie in the folder of {det}")
+    card_path = det.with_suffix(".json")
+    card = json.loads(card_path.read_text(encoding="utf-8"))
+    card["box_refiner"] = {"model": ref.name}
+    write_card(card, card_path)
+    return dict(card)

@@ -1,0 +1,363 @@
+"""The box refiner: crop geometry, offsets, its card, the runtime with a hand-made ONNX
+model, the detector's use of it, the shipped one, and a seconds-long training run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.vision import detector as det_mod
+from companion.vision.box_refiner import (
+    REFINER_FORMAT,
+    BoxRefiner,
+    BoxRefinerCard,
+    apply_offsets,
+    crop_box,
+    edge_offsets,
+)
+from companion.vision.detector import (
+    HelipadDetector,
+    ModelCardError,
+    ModelLoadError,
+    ModelNotFoundError,
+)
+from companion.vision.metrics import box_iou
+from tests.unit.detector_helpers import empty_heads, place, write_constant_model
+
+SIZE = 32
+
+
+def _square_image(box: tuple[float, float, float, float], shape: tuple[int, int]) -> np.ndarray:
+    """A white square on black with exactly `box` as its extent (integer pixel edges)."""
+    img = np.zeros((*shape, 3), np.uint8)
+    x1, y1, x2, y2 = (round(v) for v in box)
+    img[y1:y2, x1:x2] = 255
+    return img
+
+
+def _centroid_and_extent(crop: np.ndarray) -> tuple[float, float, float]:
+    g = crop[..., 0].astype(np.float64)
+    ys, xs = np.mgrid[: g.shape[0], : g.shape[1]]
+    total = g.sum()
+    return float((g * xs).sum() / total), float((g * ys).sum() / total), float(total / 255.0)
+
+
+@pytest.mark.parametrize(
+    ("box", "context"),
+    [
+        ((40, 30, 52, 42), 2.0),  # enlarged 32 / 24
+        ((100, 80, 300, 280), 2.0),  # shrunk 8 / 400 < 0.5: through INTER_AREA first
+        ((10, 10, 26, 18), 1.5),  # a flat box: the longer side sets the scale
+    ],
+)
+def test_crop_centres_the_box_and_scales_it_by_the_longer_side(
+    box: tuple[int, int, int, int], context: float
+) -> None:
+    img = _square_image(box, (480, 640))
+    crop = crop_box(img, box, SIZE, context, pad=0)  # black outside, as the image
+    assert crop.shape == (SIZE, SIZE, 3) and crop.dtype == np.uint8
+    # pixel centres: the square of pixels x1 .. x2 - 1 is centred at (x1 + x2 - 1) / 2
+    x1, y1, x2, y2 = box
+    cx, cy, area = _centroid_and_extent(crop)
+    s = SIZE / (max(x2 - x1, y2 - y1) * context)
+    # the crop is centred on the box's centre, (x1 + x2) / 2: half a pixel right of the
+    # square's pixel centres, so the square sits s / 2 left of the crop's centre
+    assert cx == pytest.approx((SIZE - 1) / 2 - s / 2, abs=0.05)
+    assert cy == pytest.approx((SIZE - 1) / 2 - s / 2, abs=0.05)
+    assert area == pytest.approx((x2 - x1) * (y2 - y1) * s * s, rel=0.03)
+
+
+def test_crop_pads_outside_the_image() -> None:
+    img = np.full((100, 100, 3), 7, np.uint8)
+    crop = crop_box(img, (0, 0, 20, 20), SIZE, 3.0, pad=114)
+    assert crop[0, 0, 0] == 114 and crop[-1, -1, 0] == 7
+    far = crop_box(img, (1000, 1000, 1200, 1200), SIZE, 2.0)
+    assert (far == 114).all()
+
+
+def test_offsets_round_trip_in_units_of_the_longer_side() -> None:
+    boxes = np.array([[10.0, 20.0, 50.0, 40.0], [0.0, 0.0, 1.0, 1.0]])
+    targets = np.array([[12.0, 18.0, 49.0, 44.0], [0.5, 0.0, 2.0, 1.5]])
+    off = edge_offsets(boxes, targets)
+    np.testing.assert_allclose(off[0], [2 / 40, -2 / 40, -1 / 40, 4 / 40])
+    np.testing.assert_allclose(off[1], [0.5 / 4, 0, 1 / 4, 0.5 / 4])  # at least 4 px
+    np.testing.assert_allclose(apply_offsets(boxes, off), targets)
+
+
+def _refiner_card(**edits: Any) -> dict[str, Any]:
+    data: dict[str, Any] = {
+        "format": REFINER_FORMAT,
+        "input": {"name": "crops", "size_px": SIZE, "context": 2.0, "scale": 1 / 255, "pad": 114},
+        "output": {"name": "offsets"},
+        "max_box_side_px": None,
+    }
+    data.update(edits)
+    return data
+
+
+def write_constant_refiner(
+    directory: Path, offsets: tuple[float, float, float, float], name: str = "box", **edits: Any
+) -> Path:
+    """`<name>.onnx`: every crop's offsets the constant `offsets` (plus 0 times the crop's
+    mean, so that the input is used), and its card `<name>.json`."""
+    onnx = pytest.importorskip("onnx", reason="building a test model needs the onnx package")
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes = [
+        helper.make_node("ReduceMean", ["crops", "axes"], ["mean"], keepdims=1),
+        helper.make_node("Reshape", ["mean", "col"], ["mean_n1"]),
+        helper.make_node("Mul", ["mean_n1", "zero"], ["zeros_n1"]),
+        helper.make_node("Add", ["zeros_n1", "const"], ["offsets"]),
+    ]
+    inits = [
+        numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes"),
+        numpy_helper.from_array(np.array([-1, 1], np.int64), "col"),
+        numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+        numpy_helper.from_array(np.array([offsets], np.float32), "const"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "constant-offsets",
+        [helper.make_tensor_value_info("crops", TensorProto.FLOAT, ["n", 3, SIZE, SIZE])],
+        [helper.make_tensor_value_info("offsets", TensorProto.FLOAT, ["n", 4])],
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    path = directory / f"{name}.onnx"
+    onnx.save(model, str(path))
+    (directory / f"{name}.json").write_text(json.dumps(_refiner_card(**edits)), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"format": "other/1"}, "format"),
+        ({"input": {"name": "crops", "size_px": 4, "context": 2.0}}, "size_px"),
+        ({"input": {"name": "crops", "size_px": 32, "context": 0.5}}, "context"),
+        ({"input": {"name": "", "size_px": 32, "context": 2.0}}, "input.name"),
+        ({"output": {}}, "output.name"),
+        ({"max_box_side_px": -1}, "max_box_side_px"),
+        ({"max_box_side_px": "big"}, "max_box_side_px"),
+    ],
+)
+def test_refiner_card_errors_name_the_key(edit: dict[str, Any], message: str) -> None:
+    with pytest.raises(ModelCardError, match=message):
+        BoxRefinerCard.from_dict(_refiner_card(**edit))
+
+
+def test_refiner_applies_offsets_times_the_longer_side_and_clips(tmp_path: Path) -> None:
+    path = write_constant_refiner(tmp_path, (0.1, -0.05, 0.0, 0.25))
+    ref = BoxRefiner(path)
+    img = np.full((100, 200, 3), 50, np.uint8)
+    boxes = [(20.0, 10.0, 60.0, 30.0), (150.0, 70.0, 190.0, 90.0)]
+    got = ref.refine(img, boxes)
+    np.testing.assert_allclose(got[0], (24.0, 8.0, 60.0, 40.0))
+    np.testing.assert_allclose(got[1], (154.0, 68.0, 190.0, 99.5))  # y2 clipped at h - 0.5
+    assert ref.refine(img, np.zeros((0, 4))).shape == (0, 4)
+
+
+def test_refiner_leaves_boxes_over_its_limit_as_they_are(tmp_path: Path) -> None:
+    path = write_constant_refiner(tmp_path, (0.1, 0.1, 0.1, 0.1), max_box_side_px=30)
+    img = np.zeros((100, 100, 3), np.uint8)
+    got = BoxRefiner(path).refine(img, [(10, 10, 40, 30), (10, 10, 41, 30)])
+    np.testing.assert_allclose(got, [(13, 13, 43, 33), (10, 10, 41, 30)])
+    none = write_constant_refiner(tmp_path, (0.1, 0.1, 0.1, 0.1), name="off", max_box_side_px=0)
+    np.testing.assert_allclose(BoxRefiner(none).refine(img, [(10, 10, 40, 30)]), [(10, 10, 40, 30)])
+
+
+def test_refiner_model_errors(tmp_path: Path) -> None:
+    with pytest.raises(ModelNotFoundError):
+        BoxRefiner(tmp_path / "none.onnx")
+    path = write_constant_refiner(tmp_path, (0, 0, 0, 0))
+    (tmp_path / "box.json").write_text(
+        json.dumps(_refiner_card(input={"name": "crops", "size_px": 48, "context": 2.0})),
+        encoding="utf-8",
+    )
+    with pytest.raises(ModelLoadError, match="input shape"):
+        BoxRefiner(path)
+    (tmp_path / "box.json").write_text(
+        json.dumps(_refiner_card(output={"name": "boxes"})), encoding="utf-8"
+    )
+    with pytest.raises(ModelLoadError, match="boxes"):
+        BoxRefiner(path)
+
+
+# --- the detector with a refiner -------------------------------------------------------------
+
+
+def _detector_with_refiner(tmp_path: Path, offsets: tuple[float, ...], **refiner: Any) -> Path:
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
+    heads = empty_heads()
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    path = write_constant_model(tmp_path, heads)
+    write_constant_refiner(tmp_path, offsets, **refiner)  # type: ignore[arg-type]
+    data = json.loads(path.with_suffix(".json").read_text())
+    data["box_refiner"] = {"model": "box.onnx"}
+    path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
+    return path
+
+
+def test_the_detector_refines_its_boxes_where_its_card_names_a_refiner(tmp_path: Path) -> None:
+    path = _detector_with_refiner(tmp_path, (0.05, 0.0, -0.05, 0.1))
+    img = np.full((96, 128, 3), 90, np.uint8)
+    with HelipadDetector(path) as det:
+        assert det.box_refiner is not None
+        (found,) = det.detect(img)
+    raw = HelipadDetector(path, refine_boxes=False)
+    assert raw.box_refiner is None
+    (plain,) = raw.detect(img)
+    np.testing.assert_allclose(plain.bbox, (60.0, 22.0, 100.0, 42.0), atol=1e-3)
+    # offsets in units of the box's longer side, 40 px
+    np.testing.assert_allclose(found.bbox, (62.0, 22.0, 98.0, 46.0), atol=1e-3)
+    assert found.score == plain.score
+
+
+def test_a_detector_card_naming_a_bad_refiner(tmp_path: Path) -> None:
+    path = _detector_with_refiner(tmp_path, (0, 0, 0, 0))
+    data = json.loads(path.with_suffix(".json").read_text())
+    for bad, error in (
+        ({"model": "/abs/box.onnx"}, ModelCardError),
+        ("box.onnx", ModelCardError),
+        ({"model": "missing.onnx"}, ModelNotFoundError),
+    ):
+        data["box_refiner"] = bad
+        path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
+        with pytest.raises(error):
+            HelipadDetector(path)
+    assert HelipadDetector(path, refine_boxes=False).box_refiner is None  # not even read
+
+
+# --- the shipped refiner -------------------------------------------------------------------
+
+
+def test_the_shipped_refiner_tightens_the_shipped_models_boxes() -> None:
+    """On synthetic validation frames (rendered here) with small pads, where the detector's
+    boxes are loosest, the refined boxes are tighter at the median."""
+    shipped = det_mod.shipped_model_path()
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    if "box_refiner" not in card:
+        pytest.skip("the shipped model's card names no box refiner")
+    from companion.vision.training.synth import synthetic_scene
+
+    det = HelipadDetector(score_threshold=0.05)
+    assert det.box_refiner is not None
+    raw = HelipadDetector(score_threshold=0.05, refine_boxes=False)
+    before, after = [], []
+    index = 0
+    while len(before) < 12:
+        index += 1
+        scene = synthetic_scene("val", index)
+        if (
+            scene.bbox is None
+            or max(scene.bbox[2] - scene.bbox[0], scene.bbox[3] - scene.bbox[1]) > 64
+        ):
+            continue
+        label = np.array([scene.bbox])
+        plain, refined = raw.detect(scene.image_bgr), det.detect(scene.image_bgr)
+        if not plain or box_iou(plain[0].bbox, label).max() < 0.3:
+            continue
+        before.append(box_iou(plain[0].bbox, label).max())
+        after.append(box_iou(refined[0].bbox, label).max())
+    assert np.median(after) > np.median(before) + 0.01, (np.median(before), np.median(after))
+
+
+# --- training ----------------------------------------------------------------------------
+
+
+def _tiny_folder(root: Path, n: int = 3) -> Path:
+    from companion.vision.training.synth import synthetic_scene, yolo_label
+
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    index = 0
+    while n:
+        index += 1
+        scene = synthetic_scene("train", index)
+        if scene.bbox is None:
+            continue
+        cv2.imwrite(str(root / "images" / f"f{index}.jpg"), scene.image_bgr)
+        (root / "labels" / f"f{index}.txt").write_text(yolo_label(scene))
+        n -= 1
+    return root
+
+
+def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path: Path) -> None:
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    from companion.vision.training.box_refiner import RefinerConfig, train_refiner
+
+    data = _tiny_folder(tmp_path / "data")
+    cfg = RefinerConfig(
+        train=(str(data),), out_dir=str(tmp_path / "a"), epochs=2, batch=8, crops_per_box=8
+    )
+    card = train_refiner(cfg)
+    assert card["training"]["crops"] == {"data": {"images": 3, "boxes": 3, "crops": 24}}
+    assert len(card["training"]["loss_by_epoch"]) == 2
+    ref = BoxRefiner(tmp_path / "a" / "box-refiner.onnx")
+    img = cv2.imread(str(next((data / "images").glob("*.jpg"))))
+    out = ref.refine(img, [(100.0, 100.0, 160.0, 150.0)])
+    assert out.shape == (1, 4) and np.isfinite(out).all()
+    # seeded: the same run again gives the same network
+    again = train_refiner(dataclasses.replace(cfg, out_dir=str(tmp_path / "b")))
+    assert again["training"]["loss_by_epoch"] == card["training"]["loss_by_epoch"]
+    ref_b = BoxRefiner(tmp_path / "b" / "box-refiner.onnx")
+    np.testing.assert_array_equal(
+        ref.offsets(img, [(1, 2, 30, 40)]), ref_b.offsets(img, [(1, 2, 30, 40)])
+    )
+
+
+def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -> None:
+    """A refiner that moves every box by 0.3 of its side, right and down, is worse at every
+    size: the limit is 0, and the card says so."""
+    pytest.importorskip("torch", reason="validation lives in the [train] extra")
+    from companion.vision.training.box_refiner import labelled_sources, validate_refiner
+
+    data = _tiny_folder(tmp_path / "data", n=4)
+    path = write_constant_refiner(tmp_path, (0.3, 0.3, 0.3, 0.3))
+    card = validate_refiner(path, labelled_sources([str(data)], None, "val"))
+    assert card["max_box_side_px"] == 0.0
+    assert card["validation"]["by_source"]["data"]["boxes"] >= 1
+    stats = card["validation"]["by_source"]["data"]
+    assert stats["median_iou_refined"] < stats["median_iou_detector"]
+    assert json.loads(path.with_suffix(".json").read_text())["max_box_side_px"] == 0.0
+
+
+def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import box_side_limit
+
+    assert box_side_limit([(0, 0.8, 0.85), (64, 0.9, 0.92), (128, 0.93, 0.92)]) == 128
+    assert box_side_limit([(16, 0.8, 0.75), (64, 0.9, 0.95)]) == 0.0
+    assert box_side_limit([(0, 0.8, 0.85), (256, 0.9, 0.9)]) is None  # level is not worse
+    assert box_side_limit([]) is None
+
+
+def test_train_refiner_command_refuses_link_without_export(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    from companion.cli import main
+
+    assert main(["train-refiner", "--link", "x.onnx", "--synthetic", "0"]) == 2
+    assert "--link needs --export" in capsys.readouterr().err
+
+
+def test_shipped_refiner_sits_beside_the_shipped_model() -> None:
+    shipped = det_mod.shipped_model_path()
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    if "box_refiner" not in card:
+        pytest.skip("the shipped model's card names no box refiner")
+    ref = shipped.parent / card["box_refiner"]["model"]
+    assert ref.is_file() and ref.with_suffix(".json").is_file()
+    total = sum(p.stat().st_size for p in shipped.parent.glob("*.onnx"))
+    assert total <= 4_000_000, total  # the issue's 4 MB for what HelipadDetector() loads
+    assert math.isfinite(BoxRefinerCard.load(ref.with_suffix(".json")).context)
