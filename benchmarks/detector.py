@@ -23,11 +23,17 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
 - `pad_free`: detections at the operating threshold on pad-free synthetic test frames
   (indices 0, 8, 16, ...: the split's own pad-free frames), per 1000 frames.
 - `latency`: per 640x480 frame (the flight frames, real), `detect()` end to end (letterbox,
-  network, decode, NMS) on one thread (onnxruntime and OpenCV both set to one thread), and
-  OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250, default parameters,
-  on the same BGR frames) in the same run; medians and 90th percentiles, and their ratio.
-  With `--latency-baseline OTHER.onnx`, that model too, in the same loop (`latency.baseline`,
-  with the number of passes over a frame where its detections differ from the detector's).
+  network, decode, NMS, the box refiner) on one thread (onnxruntime and OpenCV both set to
+  one thread), and OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250,
+  default parameters, on the same BGR frames) in the same run; medians and 90th percentiles,
+  and their ratio. With `--latency-baseline OTHER.onnx`, that model too, in the same loop
+  (`latency.baseline`, with the number of passes over a frame where its detections differ
+  from the detector's); without it, where the model's card names a box refiner, the same
+  model without it.
+- Box refiner (`companion.vision.box_refiner`, where the card names one): every figure above
+  is of the boxes as `detect()` returns them, refined; `real_test.without_box_refiner` and
+  `synthetic_test.without_box_refiner` give the network's own boxes on the same frames.
+  `--no-box-refiner` measures the network alone throughout.
 - `refinement`: on the synthetic test frames whose pad is wholly in view and whose top
   detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
   true range, `localize(method="tangent")` on the detector's box against
@@ -138,8 +144,14 @@ def held_out_scene(index: int) -> Any:
     return scene
 
 
-def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str, Any]:
+def synthetic(
+    det: HelipadDetector, floor: HelipadDetector, n: int, raw: HelipadDetector | None = None
+) -> dict[str, Any]:
+    """The synthetic test figures of `floor`'s detections (`det` gives the threshold); with
+    `raw` (the same network without its box refiner), its overall and by-size figures too."""
     per_image: list[tuple[Sequence[Detection], Boxes]] = []
+    raw_images: list[tuple[Sequence[Detection], Boxes]] = []
+    raw_by_size: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     by_design: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     by_size: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     by_view: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
@@ -150,6 +162,9 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
         dets = floor.detect(scene.image_bgr)
         labels = np.array([scene.bbox], dtype=np.float64) if scene.bbox else np.zeros((0, 4))
         per_image.append((dets, labels))
+        raw_dets = None if raw is None else raw.detect(scene.image_bgr)
+        if raw_dets is not None:
+            raw_images.append((raw_dets, labels))
         by_design.setdefault(scene.pad_design, []).append((dets, labels))
         if scene.bbox is None or scene.outline_px is None or scene.p_ned is None:
             continue
@@ -158,6 +173,8 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
         x1, y1, x2, y2 = scene.bbox
         side = max(x2 - x1, y2 - y1) * min(in_w / w, in_h / h)
         by_size.setdefault(_size_bin(side), []).append((dets, labels))
+        if raw_dets is not None:
+            raw_by_size.setdefault(_size_bin(side), []).append((raw_dets, labels))
         whole = bool(np.all(cam.contains(scene.outline_px, 2.0)))
         by_view.setdefault("whole" if whole else "partly_out_of_view", []).append((dets, labels))
         if not whole:
@@ -167,7 +184,7 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
             continue
         refine_rows.append(_refine_case(scene, top[0]))
     threshold = det.score_threshold
-    return {
+    out = {
         "frames": n,
         "overall": _summary(per_image, threshold),
         "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
@@ -175,6 +192,14 @@ def synthetic(det: HelipadDetector, floor: HelipadDetector, n: int) -> dict[str,
         "by_view": {k: _summary(v, threshold) for k, v in sorted(by_view.items())},
         "refinement": _refine_summary(refine_rows),
     }
+    if raw is not None:
+        out["without_box_refiner"] = {
+            "overall": _summary(raw_images, threshold),
+            "by_size_px": {
+                k: _summary(raw_by_size[k], threshold) for k in _SIZE_KEYS if k in raw_by_size
+            },
+        }
+    return out
 
 
 # Bins of the pad's longer box side in network-input pixels (after the letterbox's scale).
@@ -254,22 +279,36 @@ def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def real(det: HelipadDetector, floor: HelipadDetector) -> dict[str, Any]:
+def real(
+    det: HelipadDetector, floor: HelipadDetector, raw: HelipadDetector | None = None
+) -> dict[str, Any]:
+    """As `synthetic`, on the real test split, overall and by source."""
     from companion.vision.training.splits import real_images
 
     items = real_images(DATA, "test")
-    per_source: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
+    runs = {"with": floor} if raw is None else {"with": floor, "raw": raw}
+    per_source: dict[str, dict[str, list[tuple[Sequence[Detection], Boxes]]]] = {}
     for item in items:
         img = _read(item.image)
         h, w = img.shape[:2]
         rows = np.loadtxt(item.label, ndmin=2)
         labels, _ = yolo_labels_to_boxes(rows, w, h)
-        per_source.setdefault(item.source, []).append((floor.detect(img), labels))
-    every = [x for v in per_source.values() for x in v]
-    return {
-        "overall": _summary(every, det.score_threshold),
-        "by_source": {k: _summary(v, det.score_threshold) for k, v in sorted(per_source.items())},
-    }
+        for name, d in runs.items():
+            per_source.setdefault(name, {}).setdefault(item.source, []).append(
+                (d.detect(img), labels)
+            )
+
+    def figures(by: dict[str, list[tuple[Sequence[Detection], Boxes]]]) -> dict[str, Any]:
+        every = [x for v in by.values() for x in v]
+        return {
+            "overall": _summary(every, det.score_threshold),
+            "by_source": {k: _summary(v, det.score_threshold) for k, v in sorted(by.items())},
+        }
+
+    out = figures(per_source.get("with", {}))
+    if raw is not None:
+        out["without_box_refiner"] = figures(per_source.get("raw", {}))
+    return out
 
 
 def _read(path: Path) -> npt.NDArray[np.uint8]:
@@ -395,6 +434,7 @@ def latency(
     if baseline is not None:
         out["baseline"] = {
             "model": str(baseline.model_path),
+            "box_refiner": baseline.box_refiner is not None,
             "median_ms": statistics.median(t_base),
             "p90_ms": _pct(t_base, 90),
             "ratio_detector_to_baseline_median": med_det / statistics.median(t_base),
@@ -442,6 +482,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="another ONNX model (card beside it) timed in the same latency loop",
     )
+    parser.add_argument(
+        "--no-box-refiner",
+        action="store_true",
+        help="the network's boxes only, without the box refiner its card names",
+    )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
         "--cache", type=Path, default=None, help="folder of rendered test frames (read/write)"
@@ -463,12 +508,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     cv2.setNumThreads(1)
-    det = HelipadDetector(args.model, threads=1, resize=args.resize)
+    refine = not args.no_box_refiner
+    det = HelipadDetector(args.model, threads=1, resize=args.resize, refine_boxes=refine)
+    floor_kw: dict[str, Any] = {"score_threshold": AP_FLOOR, "max_detections": 100}
     floor = HelipadDetector(
-        args.model, threads=1, score_threshold=AP_FLOOR, max_detections=100, resize=args.resize
+        args.model, threads=1, resize=args.resize, refine_boxes=refine, **floor_kw
     )
     other = HelipadDetector(
-        args.model, threads=1, resize="linear" if args.resize == "area" else "area"
+        args.model,
+        threads=1,
+        resize="linear" if args.resize == "area" else "area",
+        refine_boxes=refine,
+    )
+    # the same network without its box refiner, for the figures it changes
+    raw, raw_floor = (
+        (None, None)
+        if det.box_refiner is None
+        else (
+            HelipadDetector(args.model, threads=1, resize=args.resize, refine_boxes=False),
+            HelipadDetector(
+                args.model, threads=1, resize=args.resize, refine_boxes=False, **floor_kw
+            ),
+        )
     )
     started = time.perf_counter()
     result: dict[str, Any] = {
@@ -486,6 +547,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         "operating_threshold": det.score_threshold,
         "nms_iou": det.nms_iou,
         "box_map": det.card.box_map,
+        "box_refiner": None
+        if det.box_refiner is None
+        else {
+            "model": str(det.box_refiner.model_path),
+            **{
+                k: det.box_refiner.card.raw.get(k)
+                for k in ("max_box_side_px", "code_commit", "validation")
+            },
+            "training_crops": (det.box_refiner.card.raw.get("training") or {}).get("crops"),
+        },
         "machine": {
             "python": sys.version.split()[0],
             "platform": platform.platform(),
@@ -493,16 +564,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         },
     }
     result["resize"] = det.resize
+    # timed in the same loop: another model where asked for, else the network without its
+    # box refiner, for what the refiner costs
     baseline = (
-        None
+        raw
         if args.latency_baseline is None
         else HelipadDetector(args.latency_baseline, threads=1, resize=args.resize)
     )
     result["latency"] = latency(det, args.repeats, baseline)
     result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
     result["flight_2020_09_25"] = flight(det)
-    result["real_test"] = real(det, floor)
-    result["synthetic_test"] = synthetic(det, floor, args.synthetic)
+    result["real_test"] = real(det, floor, raw_floor)
+    result["synthetic_test"] = synthetic(det, floor, args.synthetic, raw_floor)
     result["pad_free"] = pad_free(det, args.pad_free)
     result["wall_time_s"] = time.perf_counter() - started
     text = json.dumps(_finite(result), indent=2, default=float)

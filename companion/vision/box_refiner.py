@@ -159,32 +159,33 @@ def crop_box(
 
     The map is `u = s * (x - cx) + (size_px - 1) / 2` with `s = size_px / side`, pixel
     centres to pixel centres, so the box's centre lands on the crop's. Where the crop shrinks
-    the image more than twice, its region is first shrunk with `cv2.INTER_AREA`, so that the
-    bilinear resampling does not alias."""
+    the image more than twice, its region is first halved with `cv2.INTER_AREA` (2x2 means)
+    until it does not, so that the bilinear resampling does not alias."""
     b = np.asarray(box, dtype=np.float64).reshape(4)
     cx, cy = (b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0
     side = float(_longer_sides(b[None])[0]) * context
     s = size_px / side
     src: npt.NDArray[Any] = image_bgr
+    s_x = s_y = s
     if s < 0.5:
+        # Halve the region first, n times with INTER_AREA (2x2 means: OpenCV's fast path;
+        # one fractional shrink took 1 ms here), leaving the warp a scale in (0.5, 1].
+        n = math.floor(math.log2(1.0 / s))
+        k = 2**n
         h, w = image_bgr.shape[:2]
-        x0 = max(0, math.floor(cx - side / 2) - 1)
-        y0 = max(0, math.floor(cy - side / 2) - 1)
-        x1 = min(w, math.ceil(cx + side / 2) + 2)
-        y1 = min(h, math.ceil(cy + side / 2) + 2)
+        x0 = max(0, math.floor(cx - side / 2) - k)
+        y0 = max(0, math.floor(cy - side / 2) - k)
+        x1 = min(w, math.ceil(cx + side / 2) + k)
+        y1 = min(h, math.ceil(cy + side / 2) + k)
+        x1, y1 = x0 + (x1 - x0) // k * k, y0 + (y1 - y0) // k * k  # whole blocks only
         if x1 > x0 and y1 > y0:
-            f = 2.0 * s
-            roi = image_bgr[y0:y1, x0:x1]
-            rw, rh = max(1, round((x1 - x0) * f)), max(1, round((y1 - y0) * f))
-            src = cv2.resize(roi, (rw, rh), interpolation=cv2.INTER_AREA)
-            # x in the image is (x - x0 + 0.5) * fx - 0.5 in the shrunk region
-            fx, fy = rw / (x1 - x0), rh / (y1 - y0)
-            cx, cy = (cx - x0 + 0.5) * fx - 0.5, (cy - y0 + 0.5) * fy - 0.5
-            s_x, s_y = s / fx, s / fy
-        else:  # the crop lies wholly outside the image
-            s_x = s_y = s
-    else:
-        s_x = s_y = s
+            src = image_bgr[y0:y1, x0:x1]
+            for _ in range(n):
+                half = (src.shape[1] // 2, src.shape[0] // 2)
+                src = cv2.resize(src, half, interpolation=cv2.INTER_AREA)
+            # pixel centre x of the image is (x - x0 + 0.5) / k - 0.5 in the shrunk region
+            cx, cy = (cx - x0 + 0.5) / k - 0.5, (cy - y0 + 0.5) / k - 0.5
+            s_x = s_y = s * k
     c = (size_px - 1) / 2.0
     m = np.array([[s_x, 0.0, c - s_x * cx], [0.0, s_y, c - s_y * cy]], dtype=np.float64)
     out = cv2.warpAffine(
