@@ -358,10 +358,14 @@ def _check_size(model: Path, size: tuple[int, int]) -> None:
 
 
 def _export(model: Path, onnx_path: Path) -> None:
-    """Copies a model and its card (the .json beside it) to `onnx_path`."""
+    """Copies a model and its card (the .json beside it) to `onnx_path`, and the box
+    refiner the card names, beside it."""
+    from companion.vision.box_refiner import copy_named_refiner
+
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(model, onnx_path)
     shutil.copyfile(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
+    copy_named_refiner(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
 
 
 def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:

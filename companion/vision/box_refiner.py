@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +54,7 @@ __all__ = [
     "BoxRefiner",
     "BoxRefinerCard",
     "apply_offsets",
+    "copy_named_refiner",
     "crop_box",
     "edge_offsets",
 ]
@@ -219,6 +221,28 @@ def crop_batch(image_bgr: UInt8Array, boxes: FloatArray, card: BoxRefinerCard) -
     crops = np.stack([crop_box(image_bgr, b, card.size_px, card.context, card.pad) for b in boxes])
     rgb = crops[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32)
     return np.ascontiguousarray(rgb * np.float32(card.scale))
+
+
+def copy_named_refiner(src_card: Path | str, dst_card: Path | str) -> Path | None:
+    """Where the detector card `src_card` names a box refiner, copies it (model and card)
+    into the folder of `dst_card`, the detector's copy, which names it by file name; returns
+    the copied model's path (None where the card names none)."""
+    src, dst = Path(src_card), Path(dst_card)
+    try:
+        named = json.loads(src.read_text(encoding="utf-8")).get("box_refiner")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelCardError(src, f"not readable JSON: {exc}") from exc
+    name = named.get("model") if isinstance(named, Mapping) else None
+    if not isinstance(name, str):
+        return None
+    model, target = src.parent / name, dst.parent / name
+    if model.resolve() != target.resolve():
+        for a, b in ((model, target), (card_path_for(model), card_path_for(target))):
+            if not a.is_file():
+                raise ModelNotFoundError(a, "box refiner named by the card")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(a, b)
+    return target
 
 
 class BoxRefiner:

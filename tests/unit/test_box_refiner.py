@@ -196,6 +196,7 @@ def test_refiner_model_errors(tmp_path: Path) -> None:
 
 
 def _detector_with_refiner(tmp_path: Path, offsets: tuple[float, ...], **refiner: Any) -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
@@ -361,3 +362,22 @@ def test_shipped_refiner_sits_beside_the_shipped_model() -> None:
     total = sum(p.stat().st_size for p in shipped.parent.glob("*.onnx"))
     assert total <= 4_000_000, total  # the 4 MB for what HelipadDetector() loads
     assert math.isfinite(BoxRefinerCard.load(ref.with_suffix(".json")).context)
+
+
+def test_a_copied_detector_takes_its_refiner_along(tmp_path: Path) -> None:
+    from companion.commands.train_cmd import _export
+    from companion.vision.box_refiner import copy_named_refiner
+
+    path = _detector_with_refiner(tmp_path / "a", (0.05, 0.0, -0.05, 0.1))
+    _export(path, tmp_path / "b" / "copy.onnx")
+    assert (tmp_path / "b" / "box.onnx").is_file() and (tmp_path / "b" / "box.json").is_file()
+    img = np.full((96, 128, 3), 90, np.uint8)
+    assert HelipadDetector(tmp_path / "b" / "copy.onnx").detect(img) == HelipadDetector(
+        path
+    ).detect(img)
+    # a card naming none copies nothing; one naming a missing refiner is refused
+    plain = write_constant_model(tmp_path, empty_heads(), name="plain")
+    assert copy_named_refiner(plain.with_suffix(".json"), tmp_path / "c" / "x.json") is None
+    (tmp_path / "a" / "box.onnx").unlink()
+    with pytest.raises(ModelNotFoundError):
+        copy_named_refiner(path.with_suffix(".json"), tmp_path / "d" / "x.json")

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from companion.vision.box_refiner import copy_named_refiner
 from companion.vision.detector import BOX_MAPS
 from companion.vision.training.card import git_commit, load_card, write_card
 from companion.vision.training.graph import fuse_file, fused_convolutions, unphase_kernels
@@ -223,6 +224,8 @@ def resize_onnx(
     metrics.pop("validation", None)
     card["code_commit"] = git_commit()
     write_card(card, out.with_suffix(".json"))
+    # the refiner works on the source image, whatever the network's size: it goes along
+    copy_named_refiner(src_path.with_suffix(".json"), out.with_suffix(".json"))
     return card
 
 
