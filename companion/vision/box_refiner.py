@@ -276,6 +276,8 @@ class BoxRefiner:
 
     def offsets(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
         """The network's edge offsets (N, 4) for `boxes` of a BGR uint8 image, every box."""
+        if self._session is None:
+            raise RuntimeError("BoxRefiner is closed")
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         if not len(b):
             return np.zeros((0, 4))
@@ -301,14 +303,14 @@ class BoxRefiner:
             moved = apply_offsets(b[todo], self.offsets(image_bgr, b[todo]))
             upper = np.array([w, h, w, h], dtype=np.float64) - 0.5
             moved = np.clip(moved, -0.5, upper)
-            # a refined box that collapsed (it cannot, trained; a guard) keeps the old one
+            # a box the network collapsed (nothing in it forbids that) keeps the old one
             ok = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
             idx = np.flatnonzero(todo)
             out[idx[ok]] = moved[ok]
         return out
 
     def close(self) -> None:
-        """Releases the session."""
+        """Releases the session; later calls raise `RuntimeError`."""
         self._session = None
 
     def __repr__(self) -> str:

@@ -43,6 +43,11 @@ its card names in `input.box_map`:
 They are clipped to the image: `[-0.5, width - 0.5] x [-0.5, height - 0.5]` with
 `"pixel_centres"` (its pixels' extent), `[0, width] x [0, height]` with `"scaled"`, as before.
 
+Where the card names a box refiner (`box_refiner.model`, a file beside the card), `detect`
+tightens each detection's box with it (`companion.vision.box_refiner`: a small network on a crop
+of the source image around the box), its score left as it is; `refine_boxes=False` gives the
+network's boxes.
+
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
 threads (onnxruntime's `run` is thread-safe).
@@ -791,7 +796,8 @@ class HelipadDetector:
     def detect(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """Helipads in a BGR (or grayscale, BGRA) uint8 image, best first, boxes in its
         pixels, clipped to it. Raises `InvalidImageError` for a bad image."""
-        blob, box = self.preprocess(image_bgr)
+        image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
+        blob, box = self.preprocess(image)
         dets = postprocess(
             self.run_raw(blob),
             self.card,
@@ -802,7 +808,6 @@ class HelipadDetector:
         )
         if self.box_refiner is None or not dets:
             return dets
-        image = _as_bgr(image_bgr)
         boxes = self.box_refiner.refine(image, [d.bbox for d in dets])
         return [
             dataclasses.replace(d, bbox=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))

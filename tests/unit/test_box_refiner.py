@@ -381,3 +381,47 @@ def test_a_copied_detector_takes_its_refiner_along(tmp_path: Path) -> None:
     (tmp_path / "a" / "box.onnx").unlink()
     with pytest.raises(ModelNotFoundError):
         copy_named_refiner(path.with_suffix(".json"), tmp_path / "d" / "x.json")
+
+
+@pytest.mark.parametrize("flips", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1)])
+def test_flipped_crops_carry_the_offsets_of_the_flipped_image(flips: tuple[int, ...]) -> None:
+    """Training's dihedral transforms of a crop and its offsets are what cropping the
+    transformed image around the transformed box gives."""
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import dihedral
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (120, 120, 3), dtype=np.uint8)
+    box = np.array([40.0, 50.0, 70.0, 74.0])
+    label = np.array([42.5, 47.0, 69.0, 78.5])
+    lr, ud, tr = (bool(f) for f in flips)
+    crop = crop_box(img, box, SIZE, 2.0)[None].astype(np.float32)
+    got_x, got_y = dihedral(
+        crop, edge_offsets(box, label).astype(np.float32), left_right=lr, up_down=ud, transpose=tr
+    )
+    # the same transforms of the image, and of the boxes (pixel centres: x -> 119 - x)
+    t_img, t_box, t_label = img, box.copy(), label.copy()
+    if lr:
+        t_img = t_img[:, ::-1]
+        t_box, t_label = (np.array([119 - b[2], b[1], 119 - b[0], b[3]]) for b in (t_box, t_label))
+    if ud:
+        t_img = t_img[::-1]
+        t_box, t_label = (np.array([b[0], 119 - b[3], b[2], 119 - b[1]]) for b in (t_box, t_label))
+    if tr:
+        t_img = t_img.transpose(1, 0, 2)
+        t_box, t_label = (b[[1, 0, 3, 2]] for b in (t_box, t_label))
+    want_x = crop_box(np.ascontiguousarray(t_img), t_box, SIZE, 2.0).astype(np.float32)
+    np.testing.assert_allclose(got_y[0], edge_offsets(t_box, t_label)[0], atol=1e-6)
+    np.testing.assert_allclose(got_x[0], want_x, atol=1.0)
+
+
+def test_a_collapsed_refined_box_keeps_the_old_one_and_a_closed_refiner_refuses(
+    tmp_path: Path,
+) -> None:
+    path = write_constant_refiner(tmp_path, (0.6, 0.0, -0.6, 0.0))
+    ref = BoxRefiner(path)
+    img = np.zeros((100, 100, 3), np.uint8)
+    np.testing.assert_allclose(ref.refine(img, [(10, 10, 40, 30)]), [(10, 10, 40, 30)])
+    ref.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        ref.refine(img, [(10, 10, 40, 30)])

@@ -53,6 +53,7 @@ __all__ = [
     "RefinerConfig",
     "box_side_limit",
     "build_refiner",
+    "dihedral",
     "export_refiner",
     "jittered_crops",
     "train_refiner",
@@ -204,16 +205,31 @@ def jittered_crops(
     )
 
 
+def dihedral(
+    x: npt.NDArray[np.float32],
+    y: npt.NDArray[np.float32],
+    *,
+    left_right: bool,
+    up_down: bool,
+    transpose: bool,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Crops (N, S, S, C) mirrored and/or transposed about their centre (where their box is
+    centred), and their offsets (N, 4) with them."""
+    if left_right:  # x1' = -x2, x2' = -x1
+        x, y = x[:, :, ::-1], y[:, [2, 1, 0, 3]] * np.array([-1, 1, -1, 1], np.float32)
+    if up_down:
+        x, y = x[:, ::-1], y[:, [0, 3, 2, 1]] * np.array([1, -1, 1, -1], np.float32)
+    if transpose:
+        x, y = x.transpose(0, 2, 1, 3), y[:, [1, 0, 3, 2]]
+    return x, y
+
+
 def _augment(
     rng: np.random.Generator, x: npt.NDArray[np.float32], y: npt.NDArray[np.float32]
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """One dihedral transform of the batch (the offsets moved with it), gain and offset."""
-    if rng.random() < 0.5:  # left-right: x1' = -x2, x2' = -x1
-        x, y = x[:, :, ::-1], y[:, [2, 1, 0, 3]] * np.array([-1, 1, -1, 1], np.float32)
-    if rng.random() < 0.5:  # up-down
-        x, y = x[:, ::-1], y[:, [0, 3, 2, 1]] * np.array([1, -1, 1, -1], np.float32)
-    if rng.random() < 0.5:  # transpose
-        x, y = x.transpose(0, 2, 1, 3), y[:, [1, 0, 3, 2]]
+    lr, ud, tr = (bool(rng.random() < 0.5) for _ in range(3))
+    x, y = dihedral(x, y, left_right=lr, up_down=ud, transpose=tr)
     n = len(x)
     gain = rng.uniform(0.7, 1.3, (n, 1, 1, 1)).astype(np.float32)
     bias = rng.uniform(-0.1, 0.1, (n, 1, 1, 1)).astype(np.float32)
