@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -43,6 +44,7 @@ async def test_replay_of_a_written_tlog_reproduces_the_attitude_stream(
                 await vehicle.stop()  # no traffic in flight when we look
                 await asyncio.sleep(0.1)
                 live = list(ap.attitude._samples)
+                dropped = ap.health.samples_out_of_order
     assert len(live) > 30
 
     sent = tmp_path / "sent.tlog"
@@ -60,15 +62,29 @@ async def test_replay_of_a_written_tlog_reproduces_the_attitude_stream(
         await transport.finished.wait()
         await asyncio.sleep(0.05)
         replayed = list(ap2.attitude._samples)
-    # Same samples, same order, bit for bit...
-    assert [s.q_body_to_ned for s in replayed] == [s.q_body_to_ned for s in live]
+    # Same samples, same order, bit for bit, except those the live link dropped and counted:
+    # on a loaded machine its first TIMESYNC round trip can move its clock mapping back past
+    # the newest sample (stamped from arrival times until then), and a sample older than the
+    # newest is refused (health.samples_out_of_order); the replay stamps every one from the
+    # recorded arrival times.
+    live_q = [s.q_body_to_ned for s in live]
+    replayed_q = [s.q_body_to_ned for s in replayed]
+    matched: list[tuple[Any, Any]] = []  # (replayed, live), live a subsequence of replayed
+    it = iter(replayed)
+    for sample in live:
+        for r in it:
+            if r.q_body_to_ned == sample.q_body_to_ned:
+                matched.append((r, sample))
+                break
+    assert len(matched) == len(live_q), "a live sample is not in the replay, in order"
+    assert 0 <= len(replayed_q) - len(live_q) <= dropped
     # ...at the same times within the mapping's error: the live link stamped them through
     # TIMESYNC round trips, the replay (whose TIMESYNC answers were meant for the recorded
     # run) through the recorded arrival times, both from the autopilot's own time_boot_ms.
     # (Before its first round trip the live link also stamped from arrival times, so the
     # first samples may differ by the jitter of a loaded machine.)
     offset = replayed[-1].t_s - live[-1].t_s
-    assert all(abs(r.t_s - offset - s.t_s) < 0.02 for r, s in zip(replayed, live, strict=True))
+    assert all(abs(r.t_s - offset - s.t_s) < 0.02 for r, s in matched)
     # What the app sent during the replay was recorded too, from our ids.
     sent_ids = Counter(frame_header(r.frame)[:2] for r in read_tlog(sent))  # type: ignore[index]
     assert sent_ids[(1, 191)] > 0
