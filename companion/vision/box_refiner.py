@@ -28,7 +28,6 @@ Errors are the detector's (`companion.vision.detector`): `ModelNotFoundError`,
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 from collections.abc import Mapping
@@ -47,6 +46,7 @@ from companion.vision.detector import (
     ModelNotFoundError,
     card_path_for,
     open_session,
+    read_card_json,
 )
 
 __all__ = [
@@ -120,14 +120,7 @@ class BoxRefinerCard:
     @classmethod
     def load(cls, path: Path | str) -> BoxRefinerCard:
         """Reads a card from a JSON file; `ModelNotFoundError` or `ModelCardError` if bad."""
-        p = Path(path)
-        if not p.is_file():
-            raise ModelNotFoundError(p, "box refiner card")
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ModelCardError(p, f"not readable JSON: {exc}") from exc
-        return cls.from_dict(data, p)
+        return cls.from_dict(read_card_json(path, "box refiner card"), Path(path))
 
 
 def _number(value: Any, key: str) -> float:
@@ -228,10 +221,8 @@ def copy_named_refiner(src_card: Path | str, dst_card: Path | str) -> Path | Non
     into the folder of `dst_card`, the detector's copy, which names it by file name; returns
     the copied model's path (None where the card names none)."""
     src, dst = Path(src_card), Path(dst_card)
-    try:
-        named = json.loads(src.read_text(encoding="utf-8")).get("box_refiner")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelCardError(src, f"not readable JSON: {exc}") from exc
+    data = read_card_json(src, "model card")
+    named = data.get("box_refiner") if isinstance(data, Mapping) else None
     name = named.get("model") if isinstance(named, Mapping) else None
     if not isinstance(name, str):
         return None

@@ -105,6 +105,7 @@ __all__ = [
     "nms",
     "open_session",
     "postprocess",
+    "read_card_json",
     "shipped_model_path",
 ]
 
@@ -270,14 +271,19 @@ class ModelCard:
     @classmethod
     def load(cls, path: Path | str) -> ModelCard:
         """Reads a card from a JSON file; `ModelNotFoundError` or `ModelCardError` if bad."""
-        p = Path(path)
-        if not p.is_file():
-            raise ModelNotFoundError(p, "model card")
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ModelCardError(p, f"not readable JSON: {exc}") from exc
-        return cls.from_dict(data, p)
+        return cls.from_dict(read_card_json(path, "model card"), Path(path))
+
+
+def read_card_json(path: Path | str, what: str) -> Any:
+    """The parsed JSON of a card; `ModelNotFoundError` (naming `what`) where the file is
+    missing, `ModelCardError` where it is not readable JSON."""
+    p = Path(path)
+    if not p.is_file():
+        raise ModelNotFoundError(p, what)
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelCardError(p, f"not readable JSON: {exc}") from exc
 
 
 def _str(value: Any, key: str) -> str:
