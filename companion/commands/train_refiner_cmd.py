@@ -115,12 +115,7 @@ def run(args: argparse.Namespace) -> int:
             real_crops_per_box=args.real_crops_per_box,
             detector=None if args.detector is None else str(args.detector),
         )
-        card = br.train_refiner(
-            config,
-            on_epoch=lambda epoch, loss: print(
-                f"epoch {epoch}/{config.epochs}: loss {loss:.4f}", file=sys.stderr, flush=True
-            ),
-        )
+        card = br.train_refiner(config)  # logs each epoch's loss
         if args.export is not None:
             src = args.out / "box-refiner.onnx"
             args.export.parent.mkdir(parents=True, exist_ok=True)
