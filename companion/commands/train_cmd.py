@@ -232,7 +232,7 @@ def _run(args: argparse.Namespace) -> int:
         PAD_FREE_FROM,
         Split,
     )
-    from companion.vision.training.synth import render_split, rendered_frames
+    from companion.vision.training.synth import render_frames
 
     if args.evaluate_only is not None:
         card = held_out(args, args.evaluate_only)
@@ -270,10 +270,7 @@ def _run(args: argparse.Namespace) -> int:
     for split, indices, name, dirs in jobs:
         if len(indices) == 0:
             continue
-        folder = args.synth_dir / name
-        for _ in render_split(split, indices, folder, workers=args.workers):
-            pass
-        dirs.append(str(rendered_frames(split, indices, folder)))
+        dirs.append(str(render_frames(split, indices, args.synth_dir / name, workers=args.workers)))
     if _onnx_rethreshold(args) or args.resize is not None:
         from companion.vision.training.evaluate import rethreshold_model
 

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from companion.vision.detector import DetectorError
     from companion.vision.training.splits import Split
-    from companion.vision.training.synth import render_split, rendered_frames
+    from companion.vision.training.synth import render_frames
 
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
     try:
@@ -95,9 +95,7 @@ def run(args: argparse.Namespace) -> int:
         for split, n, dirs in jobs:
             if n > 0:
                 folder = args.synth_dir / split
-                for _ in render_split(split, range(n), folder, workers=args.workers):
-                    pass
-                dirs.append(str(rendered_frames(split, range(n), folder)))
+                dirs.append(str(render_frames(split, range(n), folder, workers=args.workers)))
         config = br.RefinerConfig(
             train=tuple(train),
             val=tuple(val),

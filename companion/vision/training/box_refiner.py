@@ -369,11 +369,16 @@ def _size_bins() -> list[tuple[str, float, float]]:
     return [*bins, (f"{edges[-1]}+", float(edges[-1]), float("inf"))]
 
 
-def _ious(rows: Sequence[tuple[str, float, float, float]]) -> dict[str, float | int]:
+def _medians(rows: Sequence[tuple[str, float, float, float]]) -> tuple[float, float]:
+    """Median IoU of the detector's boxes and of the refined ones."""
+    return float(np.median([r[2] for r in rows])), float(np.median([r[3] for r in rows]))
+
+
+def _figures(n: int, medians: tuple[float, float]) -> dict[str, float | int]:
     return {
-        "boxes": len(rows),
-        "median_iou_detector": round(float(np.median([r[2] for r in rows])), 4),
-        "median_iou_refined": round(float(np.median([r[3] for r in rows])), 4),
+        "boxes": n,
+        "median_iou_detector": round(medians[0], 4),
+        "median_iou_refined": round(medians[1], 4),
     }
 
 
@@ -425,13 +430,14 @@ def validate_refiner(
     for key, lo, hi in _size_bins():
         sel = [r for r in rows if lo <= r[1] < hi]
         if sel:
-            by_bin[key] = _ious(sel)
-            edges.append(
-                (lo, float(np.median([r[2] for r in sel])), float(np.median([r[3] for r in sel])))
-            )
+            medians = _medians(sel)
+            by_bin[key] = _figures(len(sel), medians)
+            edges.append((lo, *medians))
     limit = box_side_limit(edges)
-    names = sorted({r[0] for r in rows})
-    by_source = {name: _ious([r for r in rows if r[0] == name]) for name in names}
+    by_source = {}
+    for name in sorted({r[0] for r in rows}):
+        sel = [r for r in rows if r[0] == name]
+        by_source[name] = _figures(len(sel), _medians(sel))
     card["max_box_side_px"] = limit
     card["validation"] = {
         "detector": str(det.model_path),

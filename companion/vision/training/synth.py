@@ -4,7 +4,7 @@ training spends its CPU on the network, not on the renderer."""
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -111,6 +111,15 @@ def render_split(
         return
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         yield from pool.imap_unordered(_render_one, jobs, chunksize=8)
+
+
+def render_frames(
+    split: Split, indices: Sequence[int], out_dir: Path | str, *, workers: int = 1
+) -> Path:
+    """`render_split` to the end, then `rendered_frames`: where a run finds those frames."""
+    for _ in render_split(split, indices, out_dir, workers=workers):
+        pass
+    return rendered_frames(split, indices, out_dir)
 
 
 def rendered_frames(split: Split, indices: Iterable[int], out_dir: Path | str) -> Path:
