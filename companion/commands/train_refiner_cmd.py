@@ -5,8 +5,14 @@ around each. It trains on jittered crops of every labelled pad in `--train` (YOL
 list files), in the synthetic training frames (`--synthetic N`, rendered into `--synth-dir`
 as `companion train` renders them) and in the real labelled images' train split under
 `--data-root`, and is validated on the detector's boxes of `--val`, the synthetic validation
-frames and the real val split, which set its `max_box_side_px`. Training needs the `[train]`
-extra (torch); a run of the shipped recipe takes some 25 minutes on 2 cores.
+frames and the real val split, which set its `max_box_side_px`.
+
+Unless `--no-verify`, it also learns to verify: the detector's candidates on every training
+frame, the pad-free ones (`--pad-free-train`, `--hard-negatives`) too, are crops of pads and of
+non-pads for a pad probability, which the detector folds into its scores. Then `--link` also
+chooses the detector's threshold again, on `--val` and the pad-free validation frames
+(`--pad-free-val`), as `companion train --rethreshold` does. Training needs the `[train]`
+extra (torch); a run of the shipped recipe takes some 40 minutes on 2 cores.
 
 Example (the shipped refiner)::
 
@@ -45,6 +51,25 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-real", action="store_true", help="do not use the real data sets")
     parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
     parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
+    parser.add_argument(
+        "--pad-free-train", type=int, default=1200, help="pad-free synthetic training frames"
+    )
+    parser.add_argument(
+        "--hard-negatives", type=int, default=1600, help="hard-negative training frames"
+    )
+    parser.add_argument(
+        "--pad-free-val", type=int, default=10000, help="pad-free synthetic validation frames"
+    )
+    parser.add_argument(
+        "--no-verify", action="store_true", help="train the offsets only, no pad probability"
+    )
+    parser.add_argument(
+        "--mine-score", type=float, default=0.3, help="lowest network score of a mined candidate"
+    )
+    parser.add_argument("--negative-crops", type=int, default=6, help="per false candidate")
+    parser.add_argument(
+        "--fp-per-1000", type=float, default=1.0, help="for the threshold chosen by --link"
+    )
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--epochs", type=int, default=10)
@@ -80,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion train-refiner needs the [train] extra: {exc}", file=sys.stderr)
         return 2
     from companion.vision.detector import DetectorError
-    from companion.vision.training.splits import Split
+    from companion.vision.training.evaluate import rethreshold_model
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
     from companion.vision.training.synth import render_frames
 
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
@@ -88,14 +114,20 @@ def run(args: argparse.Namespace) -> int:
         if args.link is not None and args.export is None:
             raise ValueError("--link needs --export (the refiner beside the detector)")
         train, val = [str(d) for d in args.train], [str(d) for d in args.val]
-        jobs: tuple[tuple[Split, int, list[str]], ...] = (
-            ("train", args.synthetic, train),
-            ("val", args.synthetic_val, val),
+        free = 0 if args.no_verify else args.pad_free_train
+        hard = 0 if args.no_verify else args.hard_negatives
+        jobs: tuple[tuple[Split, int, int, str, list[str]], ...] = (
+            ("train", 0, args.synthetic, "train", train),
+            ("train", PAD_FREE_FROM, free, "train_free", train),
+            ("train", HARD_NEGATIVE_FROM, hard, "train_hard", train),
+            ("val", 0, args.synthetic_val, "val", val),
+            ("val", PAD_FREE_FROM, args.pad_free_val, "val_free", val),
         )
-        for split, n, dirs in jobs:
+        for split, first, n, name, dirs in jobs:
             if n > 0:
-                folder = args.synth_dir / split
-                dirs.append(str(render_frames(split, range(n), folder, workers=args.workers)))
+                frames = range(first, first + n)
+                folder = args.synth_dir / name
+                dirs.append(str(render_frames(split, frames, folder, workers=args.workers)))
         config = br.RefinerConfig(
             train=tuple(train),
             val=tuple(val),
@@ -112,6 +144,9 @@ def run(args: argparse.Namespace) -> int:
             crops_per_box=args.crops_per_box,
             real_crops_per_box=args.real_crops_per_box,
             detector=None if args.detector is None else str(args.detector),
+            verify=not args.no_verify,
+            mine_score=args.mine_score,
+            negative_crops=args.negative_crops,
         )
         card = br.train_refiner(config)  # logs each epoch's loss
         if args.export is not None:
@@ -121,6 +156,11 @@ def run(args: argparse.Namespace) -> int:
             shutil.copyfile(src.with_suffix(".json"), args.export.with_suffix(".json"))
             if args.link is not None:
                 br.link_refiner(args.link, args.export)
+                if config.verify:  # its scores are new: the threshold is chosen again
+                    data_root = None if args.no_real else args.data_root
+                    rethreshold_model(
+                        args.link, val_dirs=val, data_root=data_root, fp_per_1000=args.fp_per_1000
+                    )
     except (ValueError, DetectorError) as exc:
         print(f"companion train-refiner: {exc}", file=sys.stderr)
         return 2

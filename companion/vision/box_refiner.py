@@ -6,7 +6,13 @@ from the source image itself (`context` times the box's longer side, resampled t
 `size_px` x `size_px`), and a network trained on exact synthetic labels and the real labelled
 images predicts how far each of the box's four edges is from the pad's, in units of the box's
 longer side. `HelipadDetector` runs it on its detections when its model card names one
-(`box_refiner` in the card; `refine_boxes=False` turns it off); scores are left as they are.
+(`box_refiner` in the card; `refine_boxes=False` turns it off).
+
+A refiner may also verify: a second output, the probability that the box holds a pad, trained
+on crops of the pads and of the detector's false candidates on pad-free training frames. Then
+the detector scores each candidate `verified_score(network score, probability)`, the geometric
+mean, and keeps those at its threshold: a candidate the network scores low but the verifier
+is sure of can pass, one it scores high on a pad-like texture is dropped.
 
 The contract with the exported refiner (format `companion-box-refiner/1`, a JSON card beside
 the ONNX file with the same stem):
@@ -15,9 +21,11 @@ the ONNX file with the same stem):
   (1/255): the crop of `crop_box`, padded with `input.pad` (114) where it leaves the image;
 - output `output.name`, float32 `Nx4`: the offsets `(dx1, dy1, dx2, dy2)` of the true box's
   edges from the given box's, divided by the given box's longer side;
+- `verifier` (optional; absent or null: it does not verify): `verifier.output` names a
+  float32 output `N` (or `Nx1`) of probabilities in [0, 1] that the box holds a pad;
 - `max_box_side_px`: boxes with a longer side above it (source pixels) are left as they are,
   where the refiner did worse than the detector on validation (absent or null: no limit; 0:
-  it refines no box).
+  it refines no box). The verifier scores every box.
 
 Boxes are in OpenCV's pixel convention (the centre of the top-left pixel is (0, 0)), as the
 synthetic labels are; refined boxes are clipped to `[-0.5, width - 0.5] x [-0.5, height - 0.5]`.
@@ -57,6 +65,7 @@ __all__ = [
     "copy_named_refiner",
     "crop_box",
     "edge_offsets",
+    "verified_score",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -80,6 +89,8 @@ class BoxRefinerCard:
     pad: int
     output_name: str
     max_box_side_px: float | None
+    verifier_output: str | None = None
+    """The output of pad probabilities (None: the refiner does not verify)."""
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -113,9 +124,21 @@ class BoxRefinerCard:
                 raise ValueError(f"input.pad: must be an integer 0..255, got {pad!r}")
             limit = data.get("max_box_side_px")
             max_side = None if limit is None else _non_negative(limit, "max_box_side_px")
+            verifier = data.get("verifier")
+            verifier_output = None
+            if verifier is not None:
+                if not isinstance(verifier, Mapping):
+                    raise ValueError("verifier: must be an object or null")
+                verifier_output = verifier.get("output")
+                if not isinstance(verifier_output, str) or not verifier_output:
+                    raise ValueError(
+                        f"verifier.output: must be a non-empty string, got {verifier_output!r}"
+                    )
+                if verifier_output == out_name:
+                    raise ValueError(f"verifier.output: must differ from output.name {out_name!r}")
         except ValueError as exc:
             raise ModelCardError(path, str(exc)) from exc
-        return cls(name, size, context, scale, pad, out_name, max_side, dict(data))
+        return cls(name, size, context, scale, pad, out_name, max_side, verifier_output, dict(data))
 
     @classmethod
     def load(cls, path: Path | str) -> BoxRefinerCard:
@@ -209,6 +232,13 @@ def apply_offsets(boxes: npt.ArrayLike, offsets: npt.ArrayLike) -> FloatArray:
     return np.asarray(b + o * _longer_sides(b)[:, None], dtype=np.float64)
 
 
+def verified_score(network_score: float, probability: float) -> float:
+    """A candidate's score where the refiner verifies: the geometric mean of the network's
+    score and the verifier's probability, both in [0, 1]. A detector at threshold t so needs
+    the network's candidates down to t**2 only."""
+    return math.sqrt(min(max(network_score, 0.0), 1.0) * min(max(probability, 0.0), 1.0))
+
+
 def crop_batch(image_bgr: UInt8Array, boxes: FloatArray, card: BoxRefinerCard) -> Float32Array:
     """The network input for `boxes` of one image: (N, 3, S, S) float32 RGB, scaled."""
     crops = np.stack([crop_box(image_bgr, b, card.size_px, card.context, card.pad) for b in boxes])
@@ -262,43 +292,76 @@ class BoxRefiner:
             isinstance(d, int) and d != e for d, e in zip(shape[1:], [3, s, s], strict=True)
         ):
             raise ModelLoadError(f"{path}: input shape {shape} is not Nx3x{s}x{s}")
-        if self.card.output_name not in {o.name for o in self._session.get_outputs()}:
-            raise ModelLoadError(f"{path}: no output {self.card.output_name!r}")
+        outputs = {o.name for o in self._session.get_outputs()}
+        self._outputs = [self.card.output_name]
+        if self.card.verifier_output is not None:
+            self._outputs.append(self.card.verifier_output)
+        missing = [o for o in self._outputs if o not in outputs]
+        if missing:
+            raise ModelLoadError(f"{path}: no output {missing[0]!r} (it has {sorted(outputs)})")
 
-    def offsets(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
-        """The network's edge offsets (N, 4) for `boxes` of a BGR uint8 image, every box."""
+    @property
+    def verifies(self) -> bool:
+        """Whether the refiner also gives each box a pad probability (its card's `verifier`)."""
+        return self.card.verifier_output is not None
+
+    def run(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """The network's edge offsets (N, 4) and pad probabilities (N,; NaN where the
+        refiner does not verify) for `boxes` of a BGR uint8 image, every box."""
         if self._session is None:
             raise RuntimeError("BoxRefiner is closed")
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         if not len(b):
-            return np.zeros((0, 4))
+            return np.zeros((0, 4)), np.zeros(0)
         blob = crop_batch(image_bgr, b, self.card)
         try:
-            (out,) = self._session.run([self.card.output_name], {self.card.input_name: blob})
+            out = self._session.run(self._outputs, {self.card.input_name: blob})
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise InferenceError(f"onnxruntime failed on the box refiner: {exc}") from exc
-        o = np.asarray(out, dtype=np.float64)
+        o = np.asarray(out[0], dtype=np.float64)
         if o.shape != (len(b), 4):
             raise InferenceError(f"box refiner output has shape {o.shape}, not ({len(b)}, 4)")
-        return o
+        if len(out) == 1:
+            return o, np.full(len(b), np.nan)
+        p = np.asarray(out[1], dtype=np.float64)
+        if p.shape not in ((len(b),), (len(b), 1)):
+            raise InferenceError(f"verifier output has shape {p.shape}, not ({len(b)},)")
+        p = p.reshape(-1)
+        if not np.all((p >= 0.0) & (p <= 1.0)):  # NaN fails too
+            raise InferenceError("verifier output is not a probability in [0, 1]")
+        return o, p
+
+    def offsets(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
+        """The network's edge offsets (N, 4) for `boxes` of a BGR uint8 image, every box."""
+        return self.run(image_bgr, boxes)[0]
 
     def refine(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
         """`boxes` (N, 4; source pixels) of a BGR uint8 image, tightened, clipped to the
         image; boxes longer than the card's `max_box_side_px` come back as they were."""
+        return self.refine_and_verify(image_bgr, boxes)[0]
+
+    def refine_and_verify(
+        self, image_bgr: UInt8Array, boxes: npt.ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """`refine`'s boxes and the pad probability of each given box (NaN where the
+        refiner does not verify), from one run of the network."""
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         out = b.copy()
+        if not len(b):
+            return out, np.zeros(0)
+        offsets, probs = self.run(image_bgr, b)
         limit = self.card.max_box_side_px
         todo = np.ones(len(b), bool) if limit is None else _longer_sides(b) <= limit
         if todo.any():
             h, w = image_bgr.shape[:2]
-            moved = apply_offsets(b[todo], self.offsets(image_bgr, b[todo]))
+            moved = apply_offsets(b[todo], offsets[todo])
             upper = np.array([w, h, w, h], dtype=np.float64) - 0.5
             moved = np.clip(moved, -0.5, upper)
             # a box the network collapsed (nothing in it forbids that) keeps the old one
             ok = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
             idx = np.flatnonzero(todo)
             out[idx[ok]] = moved[ok]
-        return out
+        return out, probs
 
     def close(self) -> None:
         """Releases the session; later calls raise `RuntimeError`."""

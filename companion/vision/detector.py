@@ -45,8 +45,11 @@ They are clipped to the image: `[-0.5, width - 0.5] x [-0.5, height - 0.5]` with
 
 Where the card names a box refiner (`box_refiner.model`, a file beside the card), `detect`
 tightens each detection's box with it (`companion.vision.box_refiner`: a small network on a crop
-of the source image around the box), its score left as it is; `refine_boxes=False` gives the
-network's boxes.
+of the source image around the box); `refine_boxes=False` gives the network's boxes. Where that
+refiner also verifies, a detection's score is `verified_score` of the network's score and the
+verifier's pad probability (their geometric mean), and the card's `operating_threshold` is for
+those scores; with `refine_boxes=False` the scores are the network's and the default threshold
+is `box_refiner.operating_threshold_unrefined`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -190,6 +193,10 @@ class ModelCard:
     box_refiner: str | None = None
     """The box refiner's ONNX file (`companion.vision.box_refiner`), relative to the card's
     folder; None: the model has none."""
+    unrefined_threshold: float | None = None
+    """`box_refiner.operating_threshold_unrefined`: the threshold for the network's own
+    scores, where the card's refiner verifies (its `operating_threshold` is then for the
+    verified scores) and `refine_boxes=False` turns it off; None: `operating_threshold`."""
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -242,15 +249,19 @@ class ModelCard:
                 raise ValueError("class_names: must be a non-empty list of strings")
             threshold = _unit(data.get("operating_threshold"), "operating_threshold")
             nms_iou = _unit(data.get("nms_iou", 0.45), "nms_iou")
-            refiner = data.get("box_refiner")
-            if refiner is not None:
-                if not isinstance(refiner, Mapping):
+            refiner_block = data.get("box_refiner")
+            refiner = unrefined = None
+            if refiner_block is not None:
+                if not isinstance(refiner_block, Mapping):
                     raise ValueError("box_refiner: must be an object or null")
-                refiner = refiner.get("model")
+                refiner = refiner_block.get("model")
                 if not isinstance(refiner, str) or not refiner or Path(refiner).is_absolute():
                     raise ValueError(
                         f"box_refiner.model: must be a relative file name, got {refiner!r}"
                     )
+                raw_unrefined = refiner_block.get("operating_threshold_unrefined")
+                if raw_unrefined is not None:
+                    unrefined = _unit(raw_unrefined, "box_refiner.operating_threshold_unrefined")
         except ValueError as exc:
             raise fail(str(exc)) from exc
         return cls(
@@ -265,6 +276,7 @@ class ModelCard:
             nms_iou=nms_iou,
             box_map=box_map,
             box_refiner=refiner,
+            unrefined_threshold=unrefined,
             raw=dict(data),
         )
 
@@ -704,9 +716,20 @@ class HelipadDetector:
         card_file = card_path_for(path) if card_path is None else Path(card_path)
         self.card = ModelCard.load(card_file)
         self.model_path = path
-        self.score_threshold = (
-            self.card.operating_threshold if score_threshold is None else score_threshold
-        )
+        self.box_refiner: BoxRefiner | None = None
+        if refine_boxes and self.card.box_refiner is not None:
+            # imported here: box_refiner imports this module's errors and session opener
+            from companion.vision.box_refiner import BoxRefiner
+
+            self.box_refiner = BoxRefiner(card_file.parent / self.card.box_refiner, threads=threads)
+        self.verifies = self.box_refiner is not None and self.box_refiner.verifies
+        """Whether scores are verified (see the module docstring)."""
+        if score_threshold is not None:
+            self.score_threshold = score_threshold
+        elif self.verifies or self.card.unrefined_threshold is None:
+            self.score_threshold = self.card.operating_threshold
+        else:
+            self.score_threshold = self.card.unrefined_threshold
         self.nms_iou = self.card.nms_iou if nms_iou is None else nms_iou
         if not 0.0 < self.score_threshold < 1.0:
             raise ValueError(f"score_threshold must be in (0, 1), got {self.score_threshold}")
@@ -723,12 +746,6 @@ class HelipadDetector:
         self.resize: Resize = resize
         self._session = self._open_session(path, threads)
         self._output_names = [h.name for h in self.card.heads]
-        self.box_refiner: BoxRefiner | None = None
-        if refine_boxes and self.card.box_refiner is not None:
-            # imported here: box_refiner imports this module's errors and session opener
-            from companion.vision.box_refiner import BoxRefiner
-
-            self.box_refiner = BoxRefiner(card_file.parent / self.card.box_refiner, threads=threads)
         self._state = _State.OPEN
 
     @classmethod
@@ -804,21 +821,32 @@ class HelipadDetector:
         pixels, clipped to it. Raises `InvalidImageError` for a bad image."""
         image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
         blob, box = self.preprocess(image)
+        thr = self.score_threshold
         dets = postprocess(
             self.run_raw(blob),
             self.card,
             box,
-            score_threshold=self.score_threshold,
+            # a verified score of at least thr needs a network score of at least thr**2
+            score_threshold=thr * thr if self.verifies else thr,
             nms_iou=self.nms_iou,
             max_detections=self.max_detections,
         )
         if self.box_refiner is None or not dets:
             return dets
-        boxes = self.box_refiner.refine(image, [d.bbox for d in dets])
-        return [
+        boxes, probs = self.box_refiner.refine_and_verify(image, [d.bbox for d in dets])
+        out = [
             dataclasses.replace(d, bbox=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))
             for d, b in zip(dets, boxes, strict=True)
         ]
+        if not self.verifies:
+            return out
+        from companion.vision.box_refiner import verified_score
+
+        scored = [
+            dataclasses.replace(d, score=verified_score(d.score, float(p)))
+            for d, p in zip(out, probs, strict=True)
+        ]
+        return sorted((d for d in scored if d.score >= thr), key=lambda d: -d.score)
 
     async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """`detect` in a worker thread, so that the event loop is never blocked."""

@@ -9,6 +9,15 @@ with them) and varies their gain and brightness; the loss is the smooth L1 of th
 times `OFFSET_GAIN` so that it sees numbers near 1. Seeded: the same data and seed give the
 same weights.
 
+With `verify` (the default) the network has a fifth output, the logit that the crop's box
+holds a pad, and trains on the detector's own candidates as well: its boxes (refine_boxes
+off, score >= `mine_score`) on every training frame, pad-free and hard-negative frames too.
+A candidate that overlaps a label (IoU >= 0.5) is a pad, cropped once, its offsets a target
+too; one that overlaps none (IoU < 0.3) is not, cropped `negative_crops` times around boxes
+jittered as above; those between are left out. The loss adds a binary cross-entropy whose
+pads and non-pads each weigh half in every batch. Exported, the logit goes through a sigmoid
+to the output `pad_probability`, named by the card's `verifier.output`.
+
 Validation runs a detector (by default the shipped one) on the validation frames, refines
 its best box where it overlaps the label (IoU >= 0.3), and sets the card's
 `max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
@@ -23,7 +32,7 @@ import json
 import logging
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -56,6 +65,7 @@ __all__ = [
     "dihedral",
     "export_refiner",
     "jittered_crops",
+    "mined_candidates",
     "train_refiner",
     "validate_refiner",
 ]
@@ -95,21 +105,57 @@ class RefinerConfig:
     real_crops_per_box: int = 40
     """Crops per box of the real images: few images, many crops."""
     detector: str | None = None
-    """The detector whose boxes validation refines (None: the shipped model)."""
+    """The detector whose candidates are mined and whose boxes validation refines (None: the
+    shipped model)."""
+    verify: bool = True
+    """Train the verifier output too (see the module docstring)."""
+    mine_score: float = 0.3
+    """The lowest network score of a mined candidate."""
+    negative_crops: int = 6
+    """Crops per false candidate."""
 
 
 @dataclass(frozen=True)
 class CropSet:
-    """Crops (N, S, S, 3) uint8 BGR and their offsets (N, 4) float32, with their sources."""
+    """Crops (N, S, S, 3) uint8 BGR, their offsets (N, 4) float32 (zeros where not a pad)
+    and whether each shows a pad (N,), with their sources."""
 
     crops: npt.NDArray[np.uint8]
     offsets: npt.NDArray[np.float32]
     counts: dict[str, dict[str, int]]
+    is_pad: npt.NDArray[np.bool_]
+
+    def __add__(self, other: CropSet) -> CropSet:
+        counts = dict(self.counts)
+        for k, v in other.counts.items():
+            counts[k] = {**counts.get(k, {}), **v}
+        return CropSet(
+            np.concatenate([self.crops, other.crops]),
+            np.concatenate([self.offsets, other.offsets]),
+            counts,
+            np.concatenate([self.is_pad, other.is_pad]),
+        )
 
 
-def build_refiner(width: int = 16, size_px: int = 64) -> nn.Sequential:
+def _crop_set(
+    crops: Sequence[npt.NDArray[np.uint8]],
+    offsets: Sequence[FloatArray],
+    is_pad: Sequence[bool],
+    counts: dict[str, dict[str, int]],
+    size_px: int,
+) -> CropSet:
+    return CropSet(
+        np.asarray(crops, dtype=np.uint8).reshape(-1, size_px, size_px, 3),
+        np.asarray(offsets, dtype=np.float32).reshape(-1, 4),
+        counts,
+        np.asarray(is_pad, dtype=bool).reshape(-1),
+    )
+
+
+def build_refiner(width: int = 16, size_px: int = 64, *, verify: bool = False) -> nn.Sequential:
     """The refiner: five 3x3 convolutions (batch norm, leaky ReLU), four 2x2 max pools,
-    two fully connected layers, four outputs. About 113k weights at width 16."""
+    two fully connected layers, four outputs (five with `verify`: the pad logit last). About
+    113k weights at width 16."""
     if size_px % 16:
         raise ValueError(f"size_px must be a multiple of 16, got {size_px}")
     w = width
@@ -131,7 +177,7 @@ def build_refiner(width: int = 16, size_px: int = 64) -> nn.Sequential:
         nn.Flatten(),
         nn.Linear(3 * w * cells, 2 * w),
         nn.LeakyReLU(0.1),
-        nn.Linear(2 * w, 4),
+        nn.Linear(2 * w, 5 if verify else 4),
     )
 
 
@@ -181,14 +227,8 @@ def jittered_crops(
     for name, pairs, real in sources:
         per = real_crops_per_box if real else crops_per_box
         n_images = n_boxes = 0
-        for image_path, label_path in pairs:
-            read = cv2.imread(str(image_path))
-            if read is None:
-                raise ValueError(f"{image_path}: not a readable image")
-            image = np.asarray(read, dtype=np.uint8)
-            h, w = image.shape[:2]
-            labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else None
-            if labels is None or not len(labels):
+        for image, labels in _labelled_images(pairs):
+            if not len(labels):
                 continue
             n_images += 1
             for label in labels:
@@ -198,11 +238,66 @@ def jittered_crops(
                     crops.append(crop_box(image, box, size_px, context))
                     offsets.append(edge_offsets(box, label)[0])
         counts[name] = {"images": n_images, "boxes": n_boxes, "crops": n_boxes * per}
-    return CropSet(
-        np.asarray(crops, dtype=np.uint8).reshape(-1, size_px, size_px, 3),
-        np.asarray(offsets, dtype=np.float32).reshape(-1, 4),
-        counts,
-    )
+    return _crop_set(crops, offsets, [True] * len(crops), counts, size_px)
+
+
+def _labelled_images(
+    pairs: Pairs,
+) -> Iterator[tuple[npt.NDArray[np.uint8], FloatArray]]:
+    """Each image (BGR uint8) of `pairs` with its labels in its pixels ((0, 4) where it has
+    no label file: pad-free)."""
+    for image_path, label_path in pairs:
+        read = cv2.imread(str(image_path))
+        if read is None:
+            raise ValueError(f"{image_path}: not a readable image")
+        image = np.asarray(read, dtype=np.uint8)
+        h, w = image.shape[:2]
+        labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else np.zeros((0, 4))
+        yield image, labels
+
+
+def mined_candidates(
+    sources: Sequence[tuple[str, Pairs, bool]],
+    detector: HelipadDetector,
+    *,
+    size_px: int,
+    context: float,
+    negative_crops: int,
+    rng: np.random.Generator,
+) -> CropSet:
+    """Crops of `detector`'s candidates on every image of `sources` (see the module
+    docstring): a true one (IoU >= 0.5 with a label) once, with its offsets; a false one (IoU
+    < 0.3 with every label) `negative_crops` times, jittered."""
+    crops: list[npt.NDArray[np.uint8]] = []
+    offsets: list[FloatArray] = []
+    is_pad: list[bool] = []
+    counts: dict[str, dict[str, int]] = {}
+    for name, pairs, _ in sources:
+        n_images = n_true = n_false = 0
+        for image, labels in _labelled_images(pairs):
+            n_images += 1
+            for d in detector.detect(image):
+                box = np.asarray(d.bbox, dtype=np.float64)
+                ious = box_iou(box, labels) if len(labels) else np.zeros(1)
+                best = int(np.argmax(ious))
+                if ious[best] >= 0.5:
+                    n_true += 1
+                    crops.append(crop_box(image, box, size_px, context))
+                    offsets.append(edge_offsets(box, labels[best])[0])
+                    is_pad.append(True)
+                elif ious[best] < 0.3:
+                    n_false += 1
+                    for _ in range(negative_crops):
+                        crops.append(crop_box(image, _jitter(rng, box), size_px, context))
+                        offsets.append(np.zeros(4))
+                        is_pad.append(False)
+        counts[name] = {
+            "candidate_images": n_images,
+            "true_candidates": n_true,
+            "false_candidates": n_false,
+            "candidate_crops": n_true + n_false * negative_crops,
+        }
+    return _crop_set(crops, offsets, is_pad, counts, size_px)
 
 
 def dihedral(
@@ -250,19 +345,39 @@ def train_refiner(
     torch.set_num_threads(config.threads)
     rng = np.random.default_rng(config.seed)
     started = time.monotonic()
+    sources = labelled_sources(config.train, config.data_root, "train")
     data = jittered_crops(
-        labelled_sources(config.train, config.data_root, "train"),
+        sources,
         size_px=config.size_px,
         context=config.context,
         crops_per_box=config.crops_per_box,
         rng=rng,
         real_crops_per_box=config.real_crops_per_box,
     )
-    n = len(data.crops)
-    if n == 0:
+    if len(data.crops) == 0:
         raise ValueError("no labelled boxes in the training folders")
+    if config.verify:
+        if not 0.0 < config.mine_score < 1.0:
+            raise ValueError(f"mine_score must be in (0, 1), got {config.mine_score}")
+        with HelipadDetector(
+            config.detector, score_threshold=config.mine_score, refine_boxes=False
+        ) as det:
+            data = data + mined_candidates(
+                sources,
+                det,
+                size_px=config.size_px,
+                context=config.context,
+                negative_crops=config.negative_crops,
+                rng=rng,
+            )
+        if data.is_pad.all():
+            raise ValueError(
+                "the detector has no false candidates on the training frames to verify "
+                "against: add pad-free frames, or train without the verifier"
+            )
+    n = len(data.crops)
     steps = max(1, n // config.batch)
-    net = build_refiner(config.width, config.size_px)
+    net = build_refiner(config.width, config.size_px, verify=config.verify)
     opt = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, config.lr, total_steps=config.epochs * steps, pct_start=0.1
@@ -276,7 +391,7 @@ def train_refiner(
             idx = order[step * config.batch : (step + 1) * config.batch]
             x, y = _augment(rng, data.crops[idx].astype(np.float32) / 255.0, data.offsets[idx])
             target = torch.from_numpy(np.ascontiguousarray(y)) * OFFSET_GAIN
-            loss = nn.functional.smooth_l1_loss(net(_to_input(x)), target, beta=0.1)
+            loss = _loss(net(_to_input(x)), target, torch.from_numpy(data.is_pad[idx]))
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
@@ -300,6 +415,17 @@ def train_refiner(
             "color": "RGB",
         },
         "output": {"name": "offsets", "units": "edge offsets / the box's longer side"},
+        "verifier": (
+            {
+                "output": "pad_probability",
+                "units": "probability that the box holds a pad",
+                "mine_score": config.mine_score,
+                "negative_crops": config.negative_crops,
+                "detector": config.detector or "the shipped model",
+            }
+            if config.verify
+            else None
+        ),
         "max_box_side_px": None,
         "training": {
             "config": asdict(config),
@@ -317,19 +443,40 @@ def train_refiner(
     return card
 
 
-class _Exported(nn.Module):
-    """The network with its output in offsets (not times OFFSET_GAIN)."""
+def _loss(out: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 of the pads' offsets; with a fifth output, plus the cross-entropy of the
+    pad logit, pads and non-pads each weighing half (either alone where the batch lacks
+    the other)."""
+    pads = is_pad.nonzero().flatten()
+    zero = out.sum() * 0.0  # keeps the graph where a batch holds no pad
+    box = nn.functional.smooth_l1_loss(out[pads, :4], target[pads], beta=0.1) if len(pads) else zero
+    if out.shape[1] == 4:
+        return box
+    bce = nn.functional.binary_cross_entropy_with_logits(
+        out[:, 4], is_pad.float(), reduction="none"
+    )
+    parts = [bce[m].mean() for m in (is_pad, ~is_pad) if bool(m.any())]
+    return box + sum(parts, zero) / len(parts)
 
-    def __init__(self, net: nn.Module) -> None:
+
+class _Exported(nn.Module):
+    """The network with its output in offsets (not times OFFSET_GAIN) and, where it
+    verifies, the pad probability."""
+
+    def __init__(self, net: nn.Sequential) -> None:
         super().__init__()
         self.net = net
+        last = net[-1]
+        self.verify = isinstance(last, nn.Linear) and last.out_features == 5
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out: torch.Tensor = self.net(x) / OFFSET_GAIN
-        return out
+    def forward(self, x: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        out: torch.Tensor = self.net(x)
+        if not self.verify:
+            return out / OFFSET_GAIN
+        return out[:, :4] / OFFSET_GAIN, torch.sigmoid(out[:, 4])
 
 
-def export_refiner(net: nn.Module, path: Path | str, card: dict[str, Any]) -> Path:
+def export_refiner(net: nn.Sequential, path: Path | str, card: dict[str, Any]) -> Path:
     """Writes `net` (eval mode) as ONNX (opset 17, dynamic batch) and `card` beside it;
     checks onnxruntime against torch on random crops first."""
     import onnxruntime as ort
@@ -339,6 +486,9 @@ def export_refiner(net: nn.Module, path: Path | str, card: dict[str, Any]) -> Pa
     size = int(card["input"]["size_px"])
     wrapped = _Exported(net).eval()
     example = torch.rand(3, 3, size, size, generator=torch.Generator().manual_seed(0))
+    names = [card["input"]["name"], card["output"]["name"]]
+    if card.get("verifier"):
+        names.append(card["verifier"]["output"])
     with warnings.catch_warnings():
         # torch's TorchScript exporter (dynamo=False, as export_onnx uses) is deprecated
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -346,18 +496,20 @@ def export_refiner(net: nn.Module, path: Path | str, card: dict[str, Any]) -> Pa
             wrapped,
             (example,),
             str(p),
-            input_names=[card["input"]["name"]],
-            output_names=[card["output"]["name"]],
-            dynamic_axes={card["input"]["name"]: {0: "n"}, card["output"]["name"]: {0: "n"}},
+            input_names=names[:1],
+            output_names=names[1:],
+            dynamic_axes={name: {0: "n"} for name in names},
             opset_version=17,
             dynamo=False,
         )
     session = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
-    (got,) = session.run(None, {card["input"]["name"]: example.numpy()})
+    got = session.run(names[1:], {names[0]: example.numpy()})
     with torch.no_grad():
-        want = wrapped(example).numpy()
-    if not np.allclose(got, want, atol=1e-4):
-        raise RuntimeError(f"{p}: onnxruntime differs from torch by {np.abs(got - want).max()}")
+        out = wrapped(example)
+    want = [t.numpy() for t in (out if isinstance(out, tuple) else (out,))]
+    for g, w in zip(got, want, strict=True):
+        if not np.allclose(g, w, atol=1e-4):
+            raise RuntimeError(f"{p}: onnxruntime differs from torch by {np.abs(g - w).max()}")
     write_card(card, p.with_suffix(".json"))
     return p
 
@@ -392,29 +544,69 @@ def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
     return None
 
 
+#: network scores at which validation counts the verifier's true and false candidates
+VERIFIER_SCORES = (0.5, 0.7, 0.8, 0.85, 0.9, 0.94)
+
+
+def _verifier_figures(
+    rows: Sequence[tuple[bool, float, float]], n_pads: int, n_pad_free: int, mine_score: float
+) -> dict[str, Any]:
+    """For candidates (true, network score, probability): at each score t of
+    `VERIFIER_SCORES`, the true and false candidates the network scores >= t, and those
+    whose verified score is >= t."""
+    from companion.vision.box_refiner import verified_score
+
+    by_score = {}
+    for t in VERIFIER_SCORES:
+        net = [r for r in rows if r[1] >= t]
+        ver = [r for r in rows if verified_score(r[1], r[2]) >= t]
+        by_score[f"{t:g}"] = {
+            "true_network": sum(r[0] for r in net),
+            "false_network": sum(not r[0] for r in net),
+            "true_verified": sum(r[0] for r in ver),
+            "false_verified": sum(not r[0] for r in ver),
+        }
+    return {
+        "rule": (
+            f"the detector's candidates at network score >= {mine_score:g}: true where IoU "
+            ">= 0.5 with a label, false where < 0.3 with every one; counted at each score t "
+            "by the network's score and by the verified one (geometric mean with the "
+            "verifier's probability)"
+        ),
+        "pads": n_pads,
+        "pad_free_images": n_pad_free,
+        "by_score": by_score,
+    }
+
+
 def validate_refiner(
     model: Path | str, val: Sequence[tuple[str, Pairs, bool]], *, detector: str | None = None
 ) -> dict[str, Any]:
     """Scores the refiner at `model` on the detector's best boxes of `val` (see
     `labelled_sources`), sets `max_box_side_px` in its card from them (see the module
-    docstring), writes the card and returns it."""
+    docstring), writes the card and returns it. A verifying refiner is also scored on the
+    detector's candidates of every frame of `val` (`verifier` in the card's validation)."""
     from companion.vision.box_refiner import BoxRefiner
 
     refiner = BoxRefiner(model)
+    mine_score = float((refiner.card.raw.get("verifier") or {}).get("mine_score", 0.3))
     det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False)
     rows: list[tuple[str, float, float, float]] = []  # source, side, IoU before, after
+    candidates: list[tuple[bool, float, float]] = []  # true, network score, probability
+    n_pads = n_pad_free = 0
     for name, pairs, _ in val:
-        for image_path, label_path in pairs:
-            read = cv2.imread(str(image_path))
-            if read is None or not label_path.is_file():
-                continue
-            image = np.asarray(read, dtype=np.uint8)
-            h, w = image.shape[:2]
-            labels = read_yolo_labels(label_path, w, h)
-            if not len(labels):
-                continue
+        for image, labels in _labelled_images(pairs):
             dets = det.detect(image)
-            if not dets:
+            n_pads += len(labels)
+            n_pad_free += not len(labels)
+            if refiner.verifies:
+                cands = [d for d in dets if d.score >= mine_score]
+                _, probs = refiner.run(image, [d.bbox for d in cands])
+                for d, prob in zip(cands, probs, strict=True):
+                    iou = float(box_iou(d.bbox, labels).max()) if len(labels) else 0.0
+                    if iou >= 0.5 or iou < 0.3:
+                        candidates.append((iou >= 0.5, d.score, float(prob)))
+            if not dets or not len(labels):
                 continue
             box = np.asarray(dets[0].bbox, dtype=np.float64)
             before = float(box_iou(box, labels).max())
@@ -440,7 +632,7 @@ def validate_refiner(
         by_source[name] = _figures(len(sel), _medians(sel))
     card["max_box_side_px"] = limit
     card["validation"] = {
-        "detector": str(det.model_path),
+        "detector": detector or "the shipped model",
         "rule": (
             "the detector's best box where it overlaps a label (IoU >= 0.3); boxes longer "
             "than the lower edge of the first size bin where the refined median IoU falls "
@@ -449,17 +641,27 @@ def validate_refiner(
         "by_size_px": by_bin,
         "by_source": by_source,
     }
+    if refiner.verifies:
+        card["validation"]["verifier"] = _verifier_figures(
+            candidates, n_pads, n_pad_free, mine_score
+        )
     write_card(card, Path(model).with_suffix(".json"))
     return card
 
 
 def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[str, Any]:
-    """Names the refiner (which must lie in the same folder) in the detector's card."""
+    """Names the refiner (which must lie in the same folder) in the detector's card. The
+    card's threshold goes back to the network's own (`operating_threshold_unrefined`, where
+    a verifying refiner was linked before): a verifying refiner needs it chosen again
+    (`evaluate.rethreshold_model`)."""
     det, ref = Path(detector_onnx), Path(refiner_onnx)
     if det.resolve().parent != ref.resolve().parent:
         raise ValueError(f"{ref} must lie in the folder of {det}")
     card_path = det.with_suffix(".json")
     card = json.loads(card_path.read_text(encoding="utf-8"))
+    old = card.get("box_refiner") or {}
+    if "operating_threshold_unrefined" in old:
+        card["operating_threshold"] = old["operating_threshold_unrefined"]
     card["box_refiner"] = {"model": ref.name}
     write_card(card, card_path)
     return dict(card)

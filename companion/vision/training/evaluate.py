@@ -145,31 +145,20 @@ def rethreshold_model(
     `data_root`. Rewrites the card beside the model: the threshold, the validation figures
     (the runtime's, at the new threshold, one entry per folder, `val/<name>`, and `real_val`,
     where training writes one pooled `synthetic_val`), the rule and its data; the held-out
-    figures, taken at the old threshold, are dropped. Returns the card; `DatasetError` when
-    there is nothing to score."""
+    figures, taken at the old threshold, are dropped. Where the card's box refiner verifies,
+    the threshold is for the verified scores, and the same rule on the network's own scores
+    (the refiner off) gives `box_refiner.operating_threshold_unrefined`. Returns the card;
+    `DatasetError` when there is nothing to score."""
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
-    runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
-    frames: list[tuple[str, bool]] = []
-    for d in val_dirs:
-        dets, truths = _run(model, dataset_pairs(d))
-        key = f"val/{dataset_name(d)}"
-        if key in runs:  # two folders of one name (mypad/val and runs/synth/val): both count
-            key = f"val/{d}"
-        runs[key] = (dets, truths)
-        frames += [(dataset_name(d), len(t) == 0) for t in truths]
-    real = real_images(data_root, "val") if data_root is not None else []
-    if real:
-        runs["real_val"] = _run(model, [(i.image, i.label) for i in real])
+    runs = _validation_runs(model, val_dirs, data_root)
     all_dets = [d for dets, _ in runs.values() for d in dets]
     all_truths = [t for _, truths in runs.values() for t in truths]
     if not all_dets:
         raise DatasetError(f"no validation images in {[str(d) for d in val_dirs]} nor real ones")
     threshold = choose_threshold(all_dets, all_truths, fp_per_1000=fp_per_1000)
     n_free = sum(len(t) == 0 for t in all_truths)
-    free_scores = [d[:, 4] for d, t in zip(all_dets, all_truths, strict=True) if len(t) == 0]
-    highest = np.sort(np.concatenate([*free_scores, np.zeros(0)]))[::-1][:10]
     previous = card.get("operating_threshold")
     card["operating_threshold"] = threshold
     metrics = card.setdefault("metrics", {})
@@ -180,12 +169,60 @@ def rethreshold_model(
         "fp_per_1000": fp_per_1000,
         "previous_threshold": previous,
         "val_dirs": [str(d) for d in val_dirs],
-        "real_val": bool(real),
+        "real_val": any(k == "real_val" for k in runs),
         # the margin the rule had: the highest-scoring boxes on the pad-free frames
-        "highest_pad_free_scores": [round(float(x), 4) for x in highest],
+        "highest_pad_free_scores": _highest_pad_free(all_dets, all_truths),
         "scored_by": "onnxruntime (HelipadDetector)",
         "code_commit": git_commit(),
     }
-    card.setdefault("datasets", {})["val"] = frame_counts(frames, len(real), val_dirs)
+    refiner = card.get("box_refiner")
+    if isinstance(refiner, dict):
+        refiner.pop("operating_threshold_unrefined", None)
+        if model.verifies:
+            with HelipadDetector(
+                onnx_path, score_threshold=0.001, max_detections=100, refine_boxes=False
+            ) as raw:
+                raw_runs = _validation_runs(raw, val_dirs, data_root)
+            raw_dets = [d for dets, _ in raw_runs.values() for d in dets]
+            unrefined = choose_threshold(raw_dets, all_truths, fp_per_1000=fp_per_1000)
+            refiner["operating_threshold_unrefined"] = unrefined
+            metrics["rethreshold"]["unrefined"] = {
+                "operating_threshold": unrefined,
+                "validation": {k: _summarise(*v, unrefined) for k, v in raw_runs.items()},
+                "highest_pad_free_scores": _highest_pad_free(raw_dets, all_truths),
+            }
+    folder_runs = [v for k, v in runs.items() if k != "real_val"]  # in the order of val_dirs
+    frames = [
+        (dataset_name(d), len(t) == 0)
+        for d, (_, truths) in zip(val_dirs, folder_runs, strict=True)
+        for t in truths
+    ]
+    n_real = len(runs["real_val"][1]) if "real_val" in runs else 0
+    card.setdefault("datasets", {})["val"] = frame_counts(frames, n_real, val_dirs)
     write_card(card, card_path)
     return card
+
+
+def _highest_pad_free(dets: Sequence[FloatArray], truths: Sequence[FloatArray]) -> list[float]:
+    """The ten highest scores on the pad-free frames."""
+    free = [d[:, 4] for d, t in zip(dets, truths, strict=True) if len(t) == 0]
+    highest = np.sort(np.concatenate([*free, np.zeros(0)]))[::-1][:10]
+    return [round(float(x), 4) for x in highest]
+
+
+def _validation_runs(
+    model: HelipadDetector, val_dirs: Sequence[Path | str], data_root: Path | str | None
+) -> dict[str, tuple[list[FloatArray], list[FloatArray]]]:
+    """The model's detections and the true boxes on each folder of `val_dirs` (`val/<name>`)
+    and on the real validation split (`real_val`)."""
+    runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
+    for d in val_dirs:
+        dets, truths = _run(model, dataset_pairs(d))
+        key = f"val/{dataset_name(d)}"
+        if key in runs:  # two folders of one name (mypad/val and runs/synth/val): both count
+            key = f"val/{d}"
+        runs[key] = (dets, truths)
+    real = real_images(data_root, "val") if data_root is not None else []
+    if real:
+        runs["real_val"] = _run(model, [(i.image, i.label) for i in real])
+    return runs
