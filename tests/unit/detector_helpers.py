@@ -1,5 +1,5 @@
 """Helpers for the detector tests: hand-made head tensors and a tiny ONNX model with constant
-outputs that follows the `companion-yolo/1` contract."""
+outputs that follows the `companion-yolo/1` contract, and a constant box refiner."""
 
 from __future__ import annotations
 
@@ -9,6 +9,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
+
+from companion.vision.box_refiner import REFINER_FORMAT
 
 INPUT_W = 64
 INPUT_H = 64
@@ -121,4 +124,76 @@ def write_constant_model(
     if box_map is not None:
         data["input"]["box_map"] = box_map
     (directory / f"{name}.json").write_text(json.dumps(data), encoding="utf-8")
+    return path
+
+
+#: the side of the constant box refiner's crops
+SIZE = 32
+
+
+def refiner_card(**edits: Any) -> dict[str, Any]:
+    data: dict[str, Any] = {
+        "format": REFINER_FORMAT,
+        "input": {"name": "crops", "size_px": SIZE, "context": 2.0, "scale": 1 / 255, "pad": 114},
+        "output": {"name": "offsets"},
+        "max_box_side_px": None,
+    }
+    data.update(edits)
+    return data
+
+
+def write_constant_refiner(
+    directory: Path,
+    offsets: tuple[float, float, float, float],
+    name: str = "box",
+    *,
+    probability: tuple[float, float] | None = None,
+    **edits: Any,
+) -> Path:
+    """`<name>.onnx`: every crop's offsets the constant `offsets` (plus 0 times the crop's
+    mean, so that the input is used), and its card `<name>.json`. With `probability` (k, c)
+    it verifies too: output `pad_probability` is k times the crop's mean (of its scaled
+    input, in [0, 1]) plus c."""
+    onnx = pytest.importorskip("onnx", reason="building a test model needs the onnx package")
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes = [
+        helper.make_node("ReduceMean", ["crops", "axes"], ["mean"], keepdims=1),
+        helper.make_node("Reshape", ["mean", "col"], ["mean_n1"]),
+        helper.make_node("Mul", ["mean_n1", "zero"], ["zeros_n1"]),
+        helper.make_node("Add", ["zeros_n1", "const"], ["offsets"]),
+    ]
+    inits = [
+        numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes"),
+        numpy_helper.from_array(np.array([-1, 1], np.int64), "col"),
+        numpy_helper.from_array(np.zeros((), np.float32), "zero"),
+        numpy_helper.from_array(np.array([offsets], np.float32), "const"),
+    ]
+    outputs = [helper.make_tensor_value_info("offsets", TensorProto.FLOAT, ["n", 4])]
+    if probability is not None:
+        nodes += [
+            helper.make_node("Reshape", ["mean", "flat"], ["mean_n"]),
+            helper.make_node("Mul", ["mean_n", "k"], ["k_mean"]),
+            helper.make_node("Add", ["k_mean", "c"], ["pad_probability"]),
+        ]
+        inits += [
+            numpy_helper.from_array(np.array([-1], np.int64), "flat"),
+            numpy_helper.from_array(np.array(probability[0], np.float32), "k"),
+            numpy_helper.from_array(np.array(probability[1], np.float32), "c"),
+        ]
+        outputs.append(helper.make_tensor_value_info("pad_probability", TensorProto.FLOAT, ["n"]))
+        edits = {"verifier": {"output": "pad_probability"}, **edits}
+    graph = helper.make_graph(
+        nodes,
+        "constant-offsets",
+        [helper.make_tensor_value_info("crops", TensorProto.FLOAT, ["n", 3, SIZE, SIZE])],
+        outputs,
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    path = directory / f"{name}.onnx"
+    onnx.save(model, str(path))
+    (directory / f"{name}.json").write_text(json.dumps(refiner_card(**edits)), encoding="utf-8")
     return path

@@ -15,23 +15,30 @@ import pytest
 
 from companion.vision import detector as det_mod
 from companion.vision.box_refiner import (
-    REFINER_FORMAT,
     BoxRefiner,
     BoxRefinerCard,
     apply_offsets,
+    crop_batch,
     crop_box,
     edge_offsets,
+    verified_score,
 )
 from companion.vision.detector import (
     HelipadDetector,
+    InferenceError,
     ModelCardError,
     ModelLoadError,
     ModelNotFoundError,
 )
 from companion.vision.metrics import box_iou
-from tests.unit.detector_helpers import empty_heads, place, write_constant_model
-
-SIZE = 32
+from tests.unit.detector_helpers import (
+    SIZE,
+    empty_heads,
+    place,
+    refiner_card,
+    write_constant_model,
+    write_constant_refiner,
+)
 
 
 def _square_image(box: tuple[float, float, float, float], shape: tuple[int, int]) -> np.ndarray:
@@ -91,53 +98,6 @@ def test_offsets_round_trip_in_units_of_the_longer_side() -> None:
     np.testing.assert_allclose(apply_offsets(boxes, off), targets)
 
 
-def _refiner_card(**edits: Any) -> dict[str, Any]:
-    data: dict[str, Any] = {
-        "format": REFINER_FORMAT,
-        "input": {"name": "crops", "size_px": SIZE, "context": 2.0, "scale": 1 / 255, "pad": 114},
-        "output": {"name": "offsets"},
-        "max_box_side_px": None,
-    }
-    data.update(edits)
-    return data
-
-
-def write_constant_refiner(
-    directory: Path, offsets: tuple[float, float, float, float], name: str = "box", **edits: Any
-) -> Path:
-    """`<name>.onnx`: every crop's offsets the constant `offsets` (plus 0 times the crop's
-    mean, so that the input is used), and its card `<name>.json`."""
-    onnx = pytest.importorskip("onnx", reason="building a test model needs the onnx package")
-    from onnx import TensorProto, helper, numpy_helper
-
-    nodes = [
-        helper.make_node("ReduceMean", ["crops", "axes"], ["mean"], keepdims=1),
-        helper.make_node("Reshape", ["mean", "col"], ["mean_n1"]),
-        helper.make_node("Mul", ["mean_n1", "zero"], ["zeros_n1"]),
-        helper.make_node("Add", ["zeros_n1", "const"], ["offsets"]),
-    ]
-    inits = [
-        numpy_helper.from_array(np.array([1, 2, 3], np.int64), "axes"),
-        numpy_helper.from_array(np.array([-1, 1], np.int64), "col"),
-        numpy_helper.from_array(np.zeros((), np.float32), "zero"),
-        numpy_helper.from_array(np.array([offsets], np.float32), "const"),
-    ]
-    graph = helper.make_graph(
-        nodes,
-        "constant-offsets",
-        [helper.make_tensor_value_info("crops", TensorProto.FLOAT, ["n", 3, SIZE, SIZE])],
-        [helper.make_tensor_value_info("offsets", TensorProto.FLOAT, ["n", 4])],
-        initializer=inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    path = directory / f"{name}.onnx"
-    onnx.save(model, str(path))
-    (directory / f"{name}.json").write_text(json.dumps(_refiner_card(**edits)), encoding="utf-8")
-    return path
-
-
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
@@ -148,11 +108,14 @@ def write_constant_refiner(
         ({"output": {}}, "output.name"),
         ({"max_box_side_px": -1}, "max_box_side_px"),
         ({"max_box_side_px": "big"}, "max_box_side_px"),
+        ({"verifier": "p"}, "verifier: must be an object"),
+        ({"verifier": {"output": ""}}, "verifier.output"),
+        ({"verifier": {"output": "offsets"}}, "must differ from output.name"),
     ],
 )
 def test_refiner_card_errors_name_the_key(edit: dict[str, Any], message: str) -> None:
     with pytest.raises(ModelCardError, match=message):
-        BoxRefinerCard.from_dict(_refiner_card(**edit))
+        BoxRefinerCard.from_dict(refiner_card(**edit))
 
 
 def test_refiner_applies_offsets_times_the_longer_side_and_clips(tmp_path: Path) -> None:
@@ -180,30 +143,70 @@ def test_refiner_model_errors(tmp_path: Path) -> None:
         BoxRefiner(tmp_path / "none.onnx")
     path = write_constant_refiner(tmp_path, (0, 0, 0, 0))
     (tmp_path / "box.json").write_text(
-        json.dumps(_refiner_card(input={"name": "crops", "size_px": 48, "context": 2.0})),
+        json.dumps(refiner_card(input={"name": "crops", "size_px": 48, "context": 2.0})),
         encoding="utf-8",
     )
     with pytest.raises(ModelLoadError, match="input shape"):
         BoxRefiner(path)
     (tmp_path / "box.json").write_text(
-        json.dumps(_refiner_card(output={"name": "boxes"})), encoding="utf-8"
+        json.dumps(refiner_card(output={"name": "boxes"})), encoding="utf-8"
     )
     with pytest.raises(ModelLoadError, match="boxes"):
         BoxRefiner(path)
 
 
+def test_a_verifying_refiner_gives_each_box_a_probability(tmp_path: Path) -> None:
+    path = write_constant_refiner(tmp_path, (0.0, 0.0, 0.0, 0.0), probability=(1.0, 0.0))
+    ref = BoxRefiner(path)
+    assert ref.verifies and ref.card.verifier_output == "pad_probability"
+    img = np.zeros((100, 200, 3), np.uint8)
+    img[:, 100:] = 255
+    boxes = [(20.0, 30.0, 40.0, 50.0), (150.0, 30.0, 170.0, 50.0), (90.0, 30.0, 110.0, 50.0)]
+    _, probs = ref.refine_and_verify(img, boxes)
+    np.testing.assert_allclose(probs, [0.0, 1.0, 0.5], atol=0.02)  # the crops' means
+    plain = BoxRefiner(write_constant_refiner(tmp_path, (0, 0, 0, 0), name="plain"))
+    assert not plain.verifies and np.isnan(plain.refine_and_verify(img, boxes)[1]).all()
+    assert ref.refine_and_verify(img, np.zeros((0, 4)))[1].shape == (0,)
+    bad = BoxRefiner(write_constant_refiner(tmp_path, (0, 0, 0, 0), "bad", probability=(0, 2)))
+    with pytest.raises(InferenceError, match="not a probability"):
+        bad.refine_and_verify(img, boxes)
+    (tmp_path / "plain.json").write_text(
+        json.dumps(refiner_card(verifier={"output": "pad_probability"})), encoding="utf-8"
+    )
+    with pytest.raises(ModelLoadError, match="pad_probability"):
+        BoxRefiner(tmp_path / "plain.onnx")
+
+
+def test_verified_scores_are_the_geometric_mean() -> None:
+    assert verified_score(0.64, 0.9) == pytest.approx(math.sqrt(0.576))
+    assert verified_score(1.2, -0.1) == 0.0  # clamped to [0, 1]
+    assert verified_score(0.81, 1.0) == pytest.approx(0.9)
+
+
 # --- the detector with a refiner -------------------------------------------------------------
 
 
-def _detector_with_refiner(tmp_path: Path, offsets: tuple[float, ...], **refiner: Any) -> Path:
+def _detector_with_refiner(
+    tmp_path: Path,
+    offsets: tuple[float, ...],
+    *,
+    second: float | None = None,
+    link: dict[str, Any] | None = None,
+    **refiner: Any,
+) -> Path:
+    """The constant detector of `test_rethreshold` (one box, (60, 22, 100, 42) in a 128x96
+    frame, scoring 0.95**2; with `second`, another at (28, 52, 52, 76) scoring it) and a
+    constant refiner `box.onnx` that its card names (`link`: more keys of that entry)."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    if second is not None:
+        place(heads, "head_s16", 0, 1, 2, (20.0, 40.0, 12.0, 12.0), math.sqrt(second))
     path = write_constant_model(tmp_path, heads)
     write_constant_refiner(tmp_path, offsets, **refiner)  # type: ignore[arg-type]
     data = json.loads(path.with_suffix(".json").read_text())
-    data["box_refiner"] = {"model": "box.onnx"}
+    data["box_refiner"] = {"model": "box.onnx", **(link or {})}
     path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
     return path
 
@@ -221,6 +224,70 @@ def test_the_detector_refines_its_boxes_where_its_card_names_a_refiner(tmp_path:
     # offsets in units of the box's longer side, 40 px
     np.testing.assert_allclose(found.bbox, (62.0, 22.0, 98.0, 46.0), atol=1e-3)
     assert found.score == plain.score
+
+
+def test_a_verifying_refiner_rescores_filters_and_reorders(tmp_path: Path) -> None:
+    """Scores are the geometric mean of the network's and the verifier's (here the crop's
+    mean brightness): a box the network scores under the threshold passes, where the
+    verifier is sure, and the order follows the verified scores."""
+    path = _detector_with_refiner(
+        tmp_path, (0, 0, 0, 0), second=0.5, probability=(1.0, 0.0), link={}
+    )
+    img = np.full((96, 128, 3), 20, np.uint8)
+    img[44:, :64] = 250  # bright around the second box, dark around the first
+    raw = HelipadDetector(path, score_threshold=0.3, refine_boxes=False)
+    first, second = raw.detect(img)
+    assert first.score == pytest.approx(0.9025, abs=1e-4) and second.score < 0.51
+    means = crop_batch(
+        img, np.array([first.bbox, second.bbox]), BoxRefiner(tmp_path / "box.onnx").card
+    )
+    p1, p2 = (float(m.mean()) for m in means)
+    assert p2 > 0.8 > 0.4 > p1
+    want = sorted(
+        [
+            (verified_score(first.score, p1), first.bbox),
+            (verified_score(second.score, p2), second.bbox),
+        ],
+        reverse=True,
+    )
+    det = HelipadDetector(path, score_threshold=0.3)
+    assert det.verifies
+    got = det.detect(img)
+    assert [d.bbox for d in got] == [b for _, b in want] == [second.bbox, first.bbox]
+    np.testing.assert_allclose([d.score for d in got], [s for s, _ in want], atol=1e-5)
+    # at 0.6: the second (network 0.5 < 0.6, verified 0.65) passes, the first does not
+    (only,) = HelipadDetector(path, score_threshold=0.6).detect(img)
+    assert only.bbox == second.bbox and only.score == pytest.approx(want[0][0], abs=1e-5)
+    assert verified_score(first.score, p1) < 0.6
+
+
+def test_the_threshold_for_the_network_alone_where_the_refiner_verifies(tmp_path: Path) -> None:
+    path = _detector_with_refiner(
+        tmp_path, (0, 0, 0, 0), probability=(0.0, 0.5), link={"operating_threshold_unrefined": 0.93}
+    )
+    assert HelipadDetector(path).score_threshold == 0.5  # the card's operating threshold
+    raw = HelipadDetector(path, refine_boxes=False)
+    assert raw.score_threshold == 0.93 and not raw.verifies
+    assert raw.detect(np.full((96, 128, 3), 90, np.uint8)) == []  # 0.9025 < 0.93
+    assert HelipadDetector(path, refine_boxes=False, score_threshold=0.2).score_threshold == 0.2
+    data = json.loads(path.with_suffix(".json").read_text())
+    data["box_refiner"]["operating_threshold_unrefined"] = 1.5
+    path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
+    with pytest.raises(ModelCardError, match="operating_threshold_unrefined"):
+        HelipadDetector(path)
+
+
+def test_linking_a_refiner_restores_the_networks_own_threshold(tmp_path: Path) -> None:
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import link_refiner
+
+    path = _detector_with_refiner(
+        tmp_path, (0, 0, 0, 0), probability=(0.0, 0.5), link={"operating_threshold_unrefined": 0.93}
+    )
+    write_constant_refiner(tmp_path, (0, 0, 0, 0), name="other")
+    card = link_refiner(path, tmp_path / "other.onnx")
+    assert card["operating_threshold"] == 0.93 and card["box_refiner"] == {"model": "other.onnx"}
+    assert HelipadDetector(path).score_threshold == 0.93
 
 
 def test_a_detector_card_naming_a_bad_refiner(tmp_path: Path) -> None:
@@ -298,10 +365,16 @@ def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path
 
     data = _tiny_folder(tmp_path / "data")
     cfg = RefinerConfig(
-        train=(str(data),), out_dir=str(tmp_path / "a"), epochs=2, batch=8, crops_per_box=8
+        train=(str(data),),
+        out_dir=str(tmp_path / "a"),
+        epochs=2,
+        batch=8,
+        crops_per_box=8,
+        verify=False,
     )
     card = train_refiner(cfg)
     assert card["training"]["crops"] == {"data": {"images": 3, "boxes": 3, "crops": 24}}
+    assert card["verifier"] is None
     assert len(card["training"]["loss_by_epoch"]) == 2
     ref = BoxRefiner(tmp_path / "a" / "box-refiner.onnx")
     img = cv2.imread(str(next((data / "images").glob("*.jpg"))))
@@ -314,6 +387,83 @@ def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path
     np.testing.assert_array_equal(
         ref.offsets(img, [(1, 2, 30, 40)]), ref_b.offsets(img, [(1, 2, 30, 40)])
     )
+
+
+def _pad_free_folder(root: Path, n: int) -> Path:
+    """`n` hard-negative training frames (pad-like decals, no pad), without label files."""
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM
+    from companion.vision.training.synth import synthetic_scene
+
+    (root / "images").mkdir(parents=True)
+    for i in range(n):
+        scene = synthetic_scene("train", HARD_NEGATIVE_FROM + i)
+        assert scene.bbox is None
+        cv2.imwrite(str(root / "images" / f"h{i}.jpg"), scene.image_bgr)
+    return root
+
+
+def test_a_seconds_long_training_run_of_a_verifying_refiner(tmp_path: Path) -> None:
+    """It mines the shipped detector's candidates (true ones on the labelled frames, false
+    ones on the pad-free ones too), exports the pad probability the runtime reads, and
+    validation counts the candidates it keeps."""
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    from companion.vision.training.box_refiner import RefinerConfig, train_refiner
+
+    data = _tiny_folder(tmp_path / "data")
+    free = _pad_free_folder(tmp_path / "free", 4)
+    cfg = RefinerConfig(
+        train=(str(data), str(free)),
+        val=(str(data), str(free)),
+        out_dir=str(tmp_path / "v"),
+        epochs=1,
+        batch=16,
+        crops_per_box=4,
+        mine_score=0.01,
+        negative_crops=2,
+    )
+    card = train_refiner(cfg)
+    counts = card["training"]["crops"]
+    assert counts["data"]["crops"] == 12 and counts["data"]["true_candidates"] >= 1
+    assert counts["free"]["candidate_images"] == 4 and counts["free"]["true_candidates"] == 0
+    n_false = counts["free"]["false_candidates"] + counts["data"]["false_candidates"]
+    assert n_false >= 1
+    assert counts["free"]["candidate_crops"] == 2 * counts["free"]["false_candidates"]
+    assert card["verifier"]["output"] == "pad_probability"
+    figures = card["validation"]["verifier"]
+    assert figures["pads"] == 3 and figures["pad_free_images"] == 4
+    by_score = figures["by_score"]
+    assert list(by_score) == ["0.5", "0.7", "0.8", "0.85", "0.9", "0.94"]
+    assert 3 >= by_score["0.5"]["true_network"] >= by_score["0.94"]["true_network"]
+    assert by_score["0.5"]["false_network"] >= by_score["0.94"]["false_network"]
+    ref = BoxRefiner(tmp_path / "v" / "box-refiner.onnx")
+    assert ref.verifies
+    img = cv2.imread(str(next((free / "images").glob("*.jpg"))))
+    _, probs = ref.refine_and_verify(img, [(100.0, 100.0, 160.0, 150.0), (0, 0, 30, 30)])
+    assert probs.shape == (2,) and ((probs >= 0) & (probs <= 1)).all()
+    # without false candidates to learn from, it refuses
+    with pytest.raises(ValueError, match="no false candidates"):
+        train_refiner(dataclasses.replace(cfg, train=(str(data),), mine_score=0.99))
+
+
+def test_the_verifier_loss_weighs_pads_and_non_pads_alike() -> None:
+    torch = pytest.importorskip("torch", reason="training needs the [train] extra")
+    from companion.vision.training.box_refiner import _loss
+
+    out = torch.tensor([[0.1, 0.0, 0.0, 0.0, 2.0], [0.0] * 4 + [-1.0], [0.0] * 4 + [0.5]])
+    target = torch.zeros(3, 4)
+    is_pad = torch.tensor([True, False, False])
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    want_box = torch.nn.functional.smooth_l1_loss(out[:1, :4], target[:1], beta=0.1)
+    want_cls = 0.5 * bce(out[:1, 4], torch.ones(1)) + 0.5 * bce(out[1:, 4], torch.zeros(2))
+    assert float(_loss(out, target, is_pad)) == pytest.approx(float(want_box + want_cls))
+    # a batch of one kind: that kind alone, and no offsets where there is no pad
+    none = torch.tensor([False, False, False])
+    assert float(_loss(out, target, none)) == pytest.approx(float(bce(out[:, 4], torch.zeros(3))))
+    grad = out.clone().requires_grad_()
+    _loss(grad, target, none).backward()
+    assert grad.grad is not None and (grad.grad[:, :4] == 0).all()
+    # four outputs: the offsets alone
+    assert float(_loss(out[:, :4], target, is_pad)) == pytest.approx(float(want_box))
 
 
 def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -> None:

@@ -15,7 +15,12 @@ import pytest
 
 from companion.cli import main
 from companion.vision.detector import HelipadDetector
-from tests.unit.detector_helpers import empty_heads, place, write_constant_model
+from tests.unit.detector_helpers import (
+    empty_heads,
+    place,
+    write_constant_model,
+    write_constant_refiner,
+)
 
 # For a 128x96 frame (letterboxed into the 64x64 input at scale 0.5, 8 px of padding above)
 # the model finds the same two boxes in every frame: this one, scoring 0.95**2 ...
@@ -83,6 +88,35 @@ def test_the_threshold_rises_above_the_pad_free_frames_false_positives(
         rethreshold_model(
             model, val_dirs=[_folder(tmp_path / "empty", 0, labelled=False)], data_root=None
         )
+
+
+def test_a_verifying_refiner_gets_both_thresholds(model: Path, tmp_path: Path) -> None:
+    """With a refiner that verifies every box at 0.64, the verified scores are 0.76 (the pad)
+    and 0.438 (the small box): the card's threshold goes above the pad-free frames' 0.76,
+    the one for the network alone above their 0.9025; a plain refiner drops the latter."""
+    from companion.vision.training.evaluate import rethreshold_model
+
+    write_constant_refiner(model.parent, (0, 0, 0, 0), probability=(0.0, 0.64))
+    card_path = model.with_suffix(".json")
+    data = json.loads(card_path.read_text())
+    data["box_refiner"] = {"model": "box.onnx"}
+    card_path.write_text(json.dumps(data), encoding="utf-8")
+    val = _folder(tmp_path / "val", 3, labelled=True)
+    site = _folder(tmp_path / "site", 2, labelled=False)
+    card = rethreshold_model(model, val_dirs=[val, site], data_root=None)
+    verified = math.sqrt(PAD_SCORE * 0.64)
+    assert card["operating_threshold"] == math.ceil((verified + 1e-4) * 1000) / 1000
+    unrefined = math.ceil((PAD_SCORE + 1e-4) * 1000) / 1000
+    assert card["box_refiner"] == {"model": "box.onnx", "operating_threshold_unrefined": unrefined}
+    raw = card["metrics"]["rethreshold"]["unrefined"]
+    assert raw["operating_threshold"] == unrefined
+    assert raw["highest_pad_free_scores"] == [0.9025, 0.9025, 0.3, 0.3]
+    assert card["metrics"]["rethreshold"]["highest_pad_free_scores"][0] == round(verified, 4)
+    assert HelipadDetector(model).score_threshold == card["operating_threshold"]
+    assert HelipadDetector(model, refine_boxes=False).score_threshold == unrefined
+    write_constant_refiner(model.parent, (0, 0, 0, 0))  # no longer verifies
+    card = rethreshold_model(model, val_dirs=[val, site], data_root=None)
+    assert card["box_refiner"] == {"model": "box.onnx"} and card["operating_threshold"] == unrefined
 
 
 def test_companion_train_rethresholds_a_model_without_training(
