@@ -31,9 +31,13 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   from the detector's); without it, where the model's card names a box refiner, the same
   model without it.
 - Box refiner (`companion.vision.box_refiner`, where the card names one): every figure above
-  is of the boxes as `detect()` returns them, refined; `real_test.without_box_refiner` and
-  `synthetic_test.without_box_refiner` give the network's own boxes on the same frames.
-  `--no-box-refiner` measures the network alone throughout.
+  is of the boxes and scores as `detect()` returns them, refined (and verified, where the
+  refiner verifies: the scores are then the geometric mean of the network's and the
+  verifier's, at the card's threshold for them); the `without_box_refiner` entries of
+  `real_test`, `synthetic_test`, `flight_2020_09_25` and `pad_free` give the network's own
+  boxes and scores on the same frames, at its own threshold
+  (`box_refiner.operating_threshold_unrefined`). `--no-box-refiner` measures the network alone
+  throughout.
 - `refinement`: on the synthetic test frames whose pad is wholly in view and whose top
   detection matches the label (IoU >= 0.5): the error of the camera -> pad vector in % of the
   true range, `localize(method="tangent")` on the detector's box against
@@ -145,10 +149,15 @@ def held_out_scene(index: int) -> Any:
 
 
 def synthetic(
-    det: HelipadDetector, floor: HelipadDetector, n: int, raw: HelipadDetector | None = None
+    det: HelipadDetector,
+    floor: HelipadDetector,
+    n: int,
+    raw: HelipadDetector | None = None,
+    raw_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """The synthetic test figures of `floor`'s detections (`det` gives the threshold); with
-    `raw` (the same network without its box refiner), its overall and by-size figures too."""
+    `raw` (the same network without its box refiner, at the floor score), its overall and
+    by-size figures too, at `raw_threshold` (its own operating threshold)."""
     per_image: list[tuple[Sequence[Detection], Boxes]] = []
     raw_images: list[tuple[Sequence[Detection], Boxes]] = []
     raw_by_size: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
@@ -194,9 +203,10 @@ def synthetic(
     }
     if raw is not None:
         out["without_box_refiner"] = {
-            "overall": _summary(raw_images, threshold),
+            "operating_threshold": raw_threshold,
+            "overall": _summary(raw_images, raw_threshold),
             "by_size_px": {
-                k: _summary(raw_by_size[k], threshold) for k in _SIZE_KEYS if k in raw_by_size
+                k: _summary(raw_by_size[k], raw_threshold) for k in _SIZE_KEYS if k in raw_by_size
             },
         }
     return out
@@ -280,7 +290,10 @@ def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def real(
-    det: HelipadDetector, floor: HelipadDetector, raw: HelipadDetector | None = None
+    det: HelipadDetector,
+    floor: HelipadDetector,
+    raw: HelipadDetector | None = None,
+    raw_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """As `synthetic`, on the real test split, overall and by source."""
     from companion.vision.training.splits import real_images
@@ -298,16 +311,21 @@ def real(
                 (d.detect(img), labels)
             )
 
-    def figures(by: dict[str, list[tuple[Sequence[Detection], Boxes]]]) -> dict[str, Any]:
+    def figures(
+        by: dict[str, list[tuple[Sequence[Detection], Boxes]]], threshold: float
+    ) -> dict[str, Any]:
         every = [x for v in by.values() for x in v]
         return {
-            "overall": _summary(every, det.score_threshold),
-            "by_source": {k: _summary(v, det.score_threshold) for k, v in sorted(by.items())},
+            "overall": _summary(every, threshold),
+            "by_source": {k: _summary(v, threshold) for k, v in sorted(by.items())},
         }
 
-    out = figures(per_source.get("with", {}))
+    out = figures(per_source.get("with", {}), det.score_threshold)
     if raw is not None:
-        out["without_box_refiner"] = figures(per_source.get("raw", {}))
+        out["without_box_refiner"] = {
+            "operating_threshold": raw_threshold,
+            **figures(per_source.get("raw", {}), raw_threshold),
+        }
     return out
 
 
@@ -574,9 +592,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["latency"] = latency(det, args.repeats, baseline)
     result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
     result["flight_2020_09_25"] = flight(det)
-    result["real_test"] = real(det, floor, raw_floor)
-    result["synthetic_test"] = synthetic(det, floor, args.synthetic, raw_floor)
+    raw_thr = det.score_threshold if raw is None else raw.score_threshold
+    result["real_test"] = real(det, floor, raw_floor, raw_thr)
+    result["synthetic_test"] = synthetic(det, floor, args.synthetic, raw_floor, raw_thr)
     result["pad_free"] = pad_free(det, args.pad_free)
+    if raw is not None:
+        result["flight_2020_09_25"]["without_box_refiner"] = flight(raw)
+        result["pad_free"]["without_box_refiner"] = pad_free(raw, args.pad_free)
     result["wall_time_s"] = time.perf_counter() - started
     text = json.dumps(_finite(result), indent=2, default=float)
     print(text)

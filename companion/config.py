@@ -161,7 +161,9 @@ class DetectorConfig(_Section):
     """ONNX model; its model card is the file beside it with the suffix `.json`. Unset means
     the model shipped in the package."""
     score_threshold: float | None = Field(None, gt=0, lt=1)
-    """Minimum score of a detection; unset means the model card's `operating_threshold`."""
+    """Minimum score of a detection; unset means the model card's `operating_threshold` (with
+    `refine_boxes` off and a verifying refiner, its `box_refiner.operating_threshold_unrefined`,
+    the threshold for the network's own scores)."""
     nms_iou: float | None = Field(None, gt=0, lt=1)
     """Non-maximum suppression: a box overlapping a better one by more than this IoU is
     dropped; unset means the model card's `nms_iou`."""
@@ -175,7 +177,8 @@ class DetectorConfig(_Section):
     better on the validation split)."""
     refine_boxes: bool = True
     """Tighten each detection's box with the box refiner its model card names
-    (`companion.vision.box_refiner`; the shipped model has one); false: the network's boxes."""
+    (`companion.vision.box_refiner`; the shipped model has one), and score it with the
+    refiner's verifier where it has one; false: the network's boxes and scores."""
 
     _resolve = field_validator("model_path")(_resolve_path)
 
