@@ -48,8 +48,9 @@ tightens each detection's box with it (`companion.vision.box_refiner`: a small n
 of the source image around the box); `refine_boxes=False` gives the network's boxes. Where that
 refiner also verifies, a detection's score is `verified_score` of the network's score and the
 verifier's pad probability (their geometric mean), and the card's `operating_threshold` is for
-those scores; with `refine_boxes=False` the scores are the network's and the default threshold
-is `box_refiner.operating_threshold_unrefined`.
+those scores (candidates the network scores under `MIN_VERIFIED_SCORE`, 0.001, are never
+verified, nor kept); with `refine_boxes=False` the scores are the network's and the default
+threshold is `box_refiner.operating_threshold_unrefined`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -92,6 +93,7 @@ __all__ = [
     "BOX_MAPS",
     "CARD_FORMAT",
     "DEFAULT_MAX_DETECTIONS",
+    "MIN_VERIFIED_SCORE",
     "Detection",
     "DetectorError",
     "HeadSpec",
@@ -119,6 +121,10 @@ UInt8Array = npt.NDArray[np.uint8]
 
 CARD_FORMAT = "companion-yolo/1"
 DEFAULT_MAX_DETECTIONS = 10
+#: where the box refiner verifies, candidates the network scores under this are not verified
+#: (nor kept): their verified scores would be under 0.032, and at a threshold of 0.001 (for
+#: an AP) verifying them all took 168 ms a frame against 24 ms for the network alone
+MIN_VERIFIED_SCORE = 0.001
 _MODEL_PACKAGE = "companion.vision"
 _MODEL_NAME = "models/helipad.onnx"
 # Candidates kept for NMS, highest scores first: bounds the post-processing time when a
@@ -827,7 +833,7 @@ class HelipadDetector:
             self.card,
             box,
             # a verified score of at least thr needs a network score of at least thr**2
-            score_threshold=thr * thr if self.verifies else thr,
+            score_threshold=max(thr * thr, min(thr, MIN_VERIFIED_SCORE)) if self.verifies else thr,
             nms_iou=self.nms_iou,
             max_detections=self.max_detections,
         )

@@ -261,6 +261,16 @@ def test_a_verifying_refiner_rescores_filters_and_reorders(tmp_path: Path) -> No
     assert verified_score(first.score, p1) < 0.6
 
 
+def test_candidates_under_the_floor_are_not_verified(tmp_path: Path) -> None:
+    """The second box scores 0.0009 and the verifier says 1: verified 0.03, over a threshold
+    of 0.01, but under `MIN_VERIFIED_SCORE` the network's candidates are not verified."""
+    path = _detector_with_refiner(tmp_path, (0, 0, 0, 0), second=0.0009, probability=(0.0, 1.0))
+    img = np.full((96, 128, 3), 90, np.uint8)
+    assert det_mod.MIN_VERIFIED_SCORE == 0.001
+    assert len(HelipadDetector(path, score_threshold=0.01).detect(img)) == 1
+    assert len(HelipadDetector(path, score_threshold=0.0008).detect(img)) == 2
+
+
 def test_the_threshold_for_the_network_alone_where_the_refiner_verifies(tmp_path: Path) -> None:
     path = _detector_with_refiner(
         tmp_path, (0, 0, 0, 0), probability=(0.0, 0.5), link={"operating_threshold_unrefined": 0.93}
@@ -575,3 +585,38 @@ def test_a_collapsed_refined_box_keeps_the_old_one_and_a_closed_refiner_refuses(
     ref.close()
     with pytest.raises(RuntimeError, match="closed"):
         ref.refine(img, [(10, 10, 40, 30)])
+
+
+def test_the_shipped_verifier_keeps_pads_and_drops_pad_like_decals() -> None:
+    """On synthetic validation frames (rendered here): pads the network finds keep a high
+    verified score, and the hard negatives' candidates (rings, H's, tags at the pad's size)
+    that the network scores high lose most of it."""
+    card = json.loads(det_mod.shipped_model_path().with_suffix(".json").read_text())
+    if "operating_threshold_unrefined" not in (card.get("box_refiner") or {}):
+        pytest.skip("the shipped model's refiner does not verify")
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM
+    from companion.vision.training.synth import synthetic_scene
+
+    raw = HelipadDetector(score_threshold=0.5, refine_boxes=False)
+    det = HelipadDetector(score_threshold=0.25)
+    assert det.verifies and not raw.verifies
+    pads, decals = [], []
+    index = 0
+    while len(pads) < 10:
+        index += 1
+        scene = synthetic_scene("val", index)
+        found = raw.detect(scene.image_bgr)
+        if scene.bbox is None or not found or box_iou(found[0].bbox, [scene.bbox]).max() < 0.5:
+            continue
+        best = det.detect(scene.image_bgr)
+        pads.append(best[0].score if best else 0.0)
+    index = HARD_NEGATIVE_FROM  # of the validation split: frames no training saw
+    while len(decals) < 10:
+        index += 1
+        scene = synthetic_scene("val", index)
+        found = raw.detect(scene.image_bgr)
+        if found:
+            best = det.detect(scene.image_bgr)
+            decals.append((found[0].score, best[0].score if best else 0.0))
+    assert np.median(pads) > 0.8, pads
+    assert np.median([v for _, v in decals]) < np.median([n for n, _ in decals]) - 0.2, decals
