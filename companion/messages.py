@@ -66,7 +66,8 @@ class Detection:
     """One helipad found by the detector in one frame.
 
     `bbox` is `(x1, y1, x2, y2)` in the input image's pixels (clipped to the image), `score`
-    the detector's confidence in [0, 1] (objectness times class probability), `class_id` and
+    the detector's confidence in [0, 1] (objectness times class probability; where the box
+    refiner verifies, the geometric mean of that and its pad probability), `class_id` and
     `label` the class. A detection is part of its frame's result and carries no time itself:
     the frame's capture time travels with the list it belongs to.
     """

@@ -502,6 +502,50 @@ def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:
     assert box_side_limit([]) is None
 
 
+def test_train_refiner_links_a_verifier_and_chooses_both_thresholds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The command as the shipped refiner was made: train, export beside a copy of the
+    shipped detector, link, and choose its thresholds again on the validation folders."""
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    import shutil
+
+    from companion.cli import main
+
+    data = _tiny_folder(tmp_path / "data")
+    free = _pad_free_folder(tmp_path / "free", 3)
+    models = tmp_path / "models"
+    models.mkdir()
+    shipped = det_mod.shipped_model_path()
+    for src in (shipped, shipped.with_suffix(".json")):
+        shutil.copyfile(src, models / src.name.replace("helipad", "det"))
+    card = json.loads((models / "det.json").read_text())
+    card.pop("box_refiner", None)  # the copy names no refiner yet
+    card["operating_threshold"] = 0.5
+    (models / "det.json").write_text(json.dumps(card), encoding="utf-8")
+    args = ["train-refiner", "--train", str(data), "--train", str(free), "--val", str(data)]
+    args += ["--val", str(free), "--no-real", "--synthetic", "0", "--synthetic-val", "0"]
+    args += ["--pad-free-train", "0", "--hard-negatives", "0", "--pad-free-val", "0"]
+    args += ["--epochs", "1", "--batch", "16", "--crops-per-box", "2", "--mine-score", "0.01"]
+    args += ["--out", str(tmp_path / "run"), "--export", str(models / "box.onnx")]
+    args += ["--link", str(models / "det.onnx"), "--synth-dir", str(tmp_path / "synth")]
+    assert main(args) == 0, capsys.readouterr().err
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["verifier"]["output"] == "pad_probability"
+    linked = json.loads((models / "det.json").read_text())
+    refiner = linked["box_refiner"]
+    assert refiner["model"] == "box.onnx"
+    rule = linked["metrics"]["rethreshold"]
+    assert rule["previous_threshold"] == 0.5
+    assert refiner["operating_threshold_unrefined"] == rule["unrefined"]["operating_threshold"]
+    assert set(linked["metrics"]["validation"]) == {"val/data", "val/free"}
+    det = HelipadDetector(models / "det.onnx")
+    assert det.verifies and det.score_threshold == linked["operating_threshold"]
+    raw = HelipadDetector(models / "det.onnx", refine_boxes=False)
+    assert raw.score_threshold == refiner["operating_threshold_unrefined"]
+    assert not (tmp_path / "synth").exists()  # nothing rendered
+
+
 def test_train_refiner_command_refuses_link_without_export(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
