@@ -226,13 +226,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from companion.vision.training.splits import (
-        CLOSE_PAD_FROM,
-        HARD_NEGATIVE_FROM,
-        PAD_FREE_FROM,
-        Split,
-    )
-    from companion.vision.training.synth import render_frames
+    from companion.vision.training.synth import render_series
 
     if args.evaluate_only is not None:
         card = held_out(args, args.evaluate_only)
@@ -240,18 +234,14 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     train_dirs = [str(d) for d in args.train]
     val_dirs = [str(d) for d in args.val]
-    free = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_train))
-    hard = range(HARD_NEGATIVE_FROM, HARD_NEGATIVE_FROM + max(0, args.hard_negatives))
-    close = range(CLOSE_PAD_FROM, CLOSE_PAD_FROM + max(0, args.close_pads))
-    free_val = range(PAD_FREE_FROM, PAD_FREE_FROM + max(0, args.pad_free_val))
-    jobs: tuple[tuple[Split, range, str, list[str]], ...] = (
-        ("train", range(args.synthetic), "train", train_dirs),
-        ("train", free, "train_free", train_dirs),
-        ("train", hard, "train_hard", train_dirs),
-        ("train", close, "train_close", train_dirs),
-        ("val", range(args.synthetic_val), "val", val_dirs),
-        ("val", free_val, "val_free", val_dirs),
-    )
+    counts = {
+        "train": args.synthetic,
+        "train_free": args.pad_free_train,
+        "train_hard": args.hard_negatives,
+        "train_close": args.close_pads,
+        "val": args.synthetic_val,
+        "val_free": args.pad_free_val,
+    }
     if args.resize is not None:
         if args.rethreshold is not None:
             raise ValueError("--resize and --rethreshold exclude each other")
@@ -261,16 +251,14 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError(f"{args.resize}: no such model, or no model card beside it (.json)")
         _check_size(args.resize, args.size)
     if args.rethreshold is not None or args.resize is not None:
-        jobs = tuple(job for job in jobs if job[0] == "val")
+        counts = {k: n for k, n in counts.items() if k.startswith("val")}
     if args.rethreshold is not None:
         if not args.rethreshold.exists():
             raise ValueError(f"{args.rethreshold}: no such run or model")
         if _onnx_rethreshold(args) and not args.rethreshold.with_suffix(".json").is_file():
             raise ValueError(f"{args.rethreshold}: no model card beside it (.json)")
-    for split, indices, name, dirs in jobs:
-        if len(indices) == 0:
-            continue
-        dirs.append(str(render_frames(split, indices, args.synth_dir / name, workers=args.workers)))
+    for name, where in render_series(args.synth_dir, counts, workers=args.workers).items():
+        (val_dirs if name.startswith("val") else train_dirs).append(str(where))
     if _onnx_rethreshold(args) or args.resize is not None:
         from companion.vision.training.evaluate import rethreshold_model
 

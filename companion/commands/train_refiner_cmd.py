@@ -106,28 +106,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from companion.vision.detector import DetectorError
     from companion.vision.training.evaluate import rethreshold_model
-    from companion.vision.training.splits import HARD_NEGATIVE_FROM, PAD_FREE_FROM, Split
-    from companion.vision.training.synth import render_frames
+    from companion.vision.training.synth import render_series
 
     logging.getLogger("companion.vision.training").setLevel(logging.INFO)
     try:
         if args.link is not None and args.export is None:
             raise ValueError("--link needs --export (the refiner beside the detector)")
         train, val = [str(d) for d in args.train], [str(d) for d in args.val]
-        free = 0 if args.no_verify else args.pad_free_train
-        hard = 0 if args.no_verify else args.hard_negatives
-        jobs: tuple[tuple[Split, int, int, str, list[str]], ...] = (
-            ("train", 0, args.synthetic, "train", train),
-            ("train", PAD_FREE_FROM, free, "train_free", train),
-            ("train", HARD_NEGATIVE_FROM, hard, "train_hard", train),
-            ("val", 0, args.synthetic_val, "val", val),
-            ("val", PAD_FREE_FROM, args.pad_free_val, "val_free", val),
-        )
-        for split, first, n, name, dirs in jobs:
-            if n > 0:
-                frames = range(first, first + n)
-                folder = args.synth_dir / name
-                dirs.append(str(render_frames(split, frames, folder, workers=args.workers)))
+        counts = {
+            "train": args.synthetic,
+            "train_free": 0 if args.no_verify else args.pad_free_train,
+            "train_hard": 0 if args.no_verify else args.hard_negatives,
+            "val": args.synthetic_val,
+            "val_free": args.pad_free_val,
+        }
+        for name, where in render_series(args.synth_dir, counts, workers=args.workers).items():
+            (val if name.startswith("val") else train).append(str(where))
         config = br.RefinerConfig(
             train=tuple(train),
             val=tuple(val),

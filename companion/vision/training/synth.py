@@ -4,7 +4,7 @@ training spends its CPU on the network, not on the renderer."""
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import cv2
@@ -17,6 +17,9 @@ from companion.sim.scene import (
 )
 from companion.vision.training.data import IMAGE_SUFFIXES
 from companion.vision.training.splits import (
+    CLOSE_PAD_FROM,
+    HARD_NEGATIVE_FROM,
+    PAD_FREE_FROM,
     Split,
     synthetic_is_close_pad,
     synthetic_is_hard_negative,
@@ -120,6 +123,33 @@ def render_frames(
     for _ in render_split(split, indices, out_dir, workers=workers):
         pass
     return rendered_frames(split, indices, out_dir)
+
+
+#: the synthetic series the training commands render, each into `<synth dir>/<name>`: its
+#: split and the index of its first frame
+SERIES: dict[str, tuple[Split, int]] = {
+    "train": ("train", 0),
+    "train_free": ("train", PAD_FREE_FROM),
+    "train_hard": ("train", HARD_NEGATIVE_FROM),
+    "train_close": ("train", CLOSE_PAD_FROM),
+    "val": ("val", 0),
+    "val_free": ("val", PAD_FREE_FROM),
+}
+
+
+def render_series(
+    synth_dir: Path | str, counts: Mapping[str, int], *, workers: int = 1
+) -> dict[str, Path]:
+    """`render_frames` of the first `counts[name]` frames of each named series of `SERIES`,
+    in the order of `counts`, into `synth_dir/name`; where a run finds each (series with no
+    frames asked for are left out)."""
+    out = {}
+    for name, n in counts.items():
+        if n > 0:
+            split, first = SERIES[name]
+            frames = range(first, first + n)
+            out[name] = render_frames(split, frames, Path(synth_dir) / name, workers=workers)
+    return out
 
 
 def rendered_frames(split: Split, indices: Iterable[int], out_dir: Path | str) -> Path:
