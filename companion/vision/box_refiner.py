@@ -55,6 +55,7 @@ from companion.vision.detector import (
     card_path_for,
     open_session,
     read_card_json,
+    verified_score,
 )
 
 __all__ = [
@@ -230,13 +231,6 @@ def apply_offsets(boxes: npt.ArrayLike, offsets: npt.ArrayLike) -> FloatArray:
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     o = np.asarray(offsets, dtype=np.float64).reshape(-1, 4)
     return np.asarray(b + o * _longer_sides(b)[:, None], dtype=np.float64)
-
-
-def verified_score(network_score: float, probability: float) -> float:
-    """A candidate's score where the refiner verifies: the geometric mean of the network's
-    score and the verifier's probability, both in [0, 1]. A detector at threshold t so needs
-    the network's candidates down to t**2 only."""
-    return math.sqrt(min(max(network_score, 0.0), 1.0) * min(max(probability, 0.0), 1.0))
 
 
 def crop_batch(image_bgr: UInt8Array, boxes: FloatArray, card: BoxRefinerCard) -> Float32Array:

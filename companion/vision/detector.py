@@ -112,6 +112,7 @@ __all__ = [
     "postprocess",
     "read_card_json",
     "shipped_model_path",
+    "verified_score",
 ]
 
 FloatArray = npt.NDArray[np.float64]
@@ -659,6 +660,13 @@ def postprocess(
 # --- the onnxruntime adapter ------------------------------------------------------------------
 
 
+def verified_score(network_score: float, probability: float) -> float:
+    """A candidate's score where the refiner verifies: the geometric mean of the network's
+    score and the verifier's probability, both in [0, 1]. A detector at threshold t so needs
+    the network's candidates down to t**2 only."""
+    return math.sqrt(min(max(network_score, 0.0), 1.0) * min(max(probability, 0.0), 1.0))
+
+
 def shipped_model_path() -> Path:
     """Where the model shipped in the package lives (it may not exist in a source checkout)."""
     return Path(str(resources.files(_MODEL_PACKAGE).joinpath(_MODEL_NAME)))
@@ -846,8 +854,6 @@ class HelipadDetector:
         ]
         if not self.verifies:
             return out
-        from companion.vision.box_refiner import verified_score
-
         scored = [
             dataclasses.replace(d, score=verified_score(d.score, float(p)))
             for d, p in zip(out, probs, strict=True)

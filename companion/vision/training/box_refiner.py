@@ -49,7 +49,7 @@ from companion.vision.box_refiner import (
     crop_box,
     edge_offsets,
 )
-from companion.vision.detector import HelipadDetector
+from companion.vision.detector import HelipadDetector, verified_score
 from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
@@ -554,8 +554,6 @@ def _verifier_figures(
     """For candidates (true, network score, probability): at each score t of
     `VERIFIER_SCORES`, the true and false candidates the network scores >= t, and those
     whose verified score is >= t."""
-    from companion.vision.box_refiner import verified_score
-
     by_score = {}
     for t in VERIFIER_SCORES:
         net = [r for r in rows if r[1] >= t]

@@ -169,7 +169,7 @@ def rethreshold_model(
         "fp_per_1000": fp_per_1000,
         "previous_threshold": previous,
         "val_dirs": [str(d) for d in val_dirs],
-        "real_val": any(k == "real_val" for k in runs),
+        "real_val": "real_val" in runs,
         # the margin the rule had: the highest-scoring boxes on the pad-free frames
         "highest_pad_free_scores": _highest_pad_free(all_dets, all_truths),
         "scored_by": "onnxruntime (HelipadDetector)",
