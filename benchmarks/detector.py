@@ -571,7 +571,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "model": str(det.box_refiner.model_path),
             **{
                 k: det.box_refiner.card.raw.get(k)
-                for k in ("max_box_side_px", "code_commit", "validation")
+                for k in ("max_box_side_px", "passes", "code_commit", "validation")
             },
             "training_crops": (det.box_refiner.card.raw.get("training") or {}).get("crops"),
         },

@@ -68,6 +68,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--negative-crops", type=int, default=6, help="per false candidate")
     parser.add_argument(
+        "--jitter-sigmas",
+        type=_sigmas,
+        default=None,
+        metavar="S,S,...",
+        help="jitter of the box edges, in box sides (one drawn per crop; default 0.03,0.06,0.1)",
+    )
+    parser.add_argument(
         "--fp-per-1000", type=float, default=1.0, help="for the threshold chosen by --link"
     )
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
@@ -95,6 +102,18 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="name the exported refiner in this detector's card (same folder as --export)",
     )
     parser.set_defaults(run=run)
+
+
+def _sigmas(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"not a comma-separated list of numbers: {text!r}"
+        ) from None
+    if not all(0.0 < v < 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"each sigma must be in (0, 1), got {text!r}")
+    return values
 
 
 def run(args: argparse.Namespace) -> int:
@@ -141,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
             verify=not args.no_verify,
             mine_score=args.mine_score,
             negative_crops=args.negative_crops,
+            **({} if args.jitter_sigmas is None else {"jitter_sigmas": args.jitter_sigmas}),
         )
         card = br.train_refiner(config)  # logs each epoch's loss
         if args.export is not None:

@@ -26,6 +26,11 @@ the ONNX file with the same stem):
 - `max_box_side_px`: boxes with a longer side above it (source pixels) are left as they are,
   where the refiner did worse than the detector on validation (absent or null: no limit; 0:
   it refines no box). The verifier scores every box.
+- `passes` (optional, 1 to 8, default 1): how many times a box is refined, each pass on a crop
+  around the box the last one gave (a box far off gives a crop off-centre, at the wrong
+  scale; the next crop is centred nearer the pad, at its scale); the probability is always
+  the given box's, from the first pass. Where the refiner verifies, the detector runs the
+  further passes only on the detections its threshold keeps.
 
 Boxes are in OpenCV's pixel convention (the centre of the top-left pixel is (0, 0)), as the
 synthetic labels are; refined boxes are clipped to `[-0.5, width - 0.5] x [-0.5, height - 0.5]`.
@@ -92,6 +97,8 @@ class BoxRefinerCard:
     max_box_side_px: float | None
     verifier_output: str | None = None
     """The output of pad probabilities (None: the refiner does not verify)."""
+    passes: int = 1
+    """How many times a box is refined: each pass crops around the box the last one gave."""
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
@@ -137,9 +144,23 @@ class BoxRefinerCard:
                     )
                 if verifier_output == out_name:
                     raise ValueError(f"verifier.output: must differ from output.name {out_name!r}")
+            passes = data.get("passes", 1)
+            if not isinstance(passes, int) or isinstance(passes, bool) or not 1 <= passes <= 8:
+                raise ValueError(f"passes: must be an integer 1..8, got {passes!r}")
         except ValueError as exc:
             raise ModelCardError(path, str(exc)) from exc
-        return cls(name, size, context, scale, pad, out_name, max_side, verifier_output, dict(data))
+        return cls(
+            name,
+            size,
+            context,
+            scale,
+            pad,
+            out_name,
+            max_side,
+            verifier_output,
+            passes,
+            dict(data),
+        )
 
     @classmethod
     def load(cls, path: Path | str) -> BoxRefinerCard:
@@ -329,31 +350,40 @@ class BoxRefiner:
         """The network's edge offsets (N, 4) for `boxes` of a BGR uint8 image, every box."""
         return self.run(image_bgr, boxes)[0]
 
-    def refine(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> FloatArray:
-        """`boxes` (N, 4; source pixels) of a BGR uint8 image, tightened, clipped to the
-        image; boxes longer than the card's `max_box_side_px` come back as they were."""
-        return self.refine_and_verify(image_bgr, boxes)[0]
+    def refine(
+        self, image_bgr: UInt8Array, boxes: npt.ArrayLike, *, passes: int | None = None
+    ) -> FloatArray:
+        """`boxes` (N, 4; source pixels) of a BGR uint8 image, tightened `passes` times (the
+        card's `passes` where None), clipped to the image; boxes longer than the card's
+        `max_box_side_px` come back as they were."""
+        return self.refine_and_verify(image_bgr, boxes, passes=passes)[0]
 
     def refine_and_verify(
-        self, image_bgr: UInt8Array, boxes: npt.ArrayLike
+        self, image_bgr: UInt8Array, boxes: npt.ArrayLike, *, passes: int | None = None
     ) -> tuple[FloatArray, FloatArray]:
         """`refine`'s boxes and the pad probability of each given box (NaN where the
-        refiner does not verify), from one run of the network."""
-        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-        out = b.copy()
-        if not len(b):
+        refiner does not verify): the probabilities and the first pass from one run of the
+        network, each further pass another run on the boxes it moves."""
+        n = self.card.passes if passes is None else passes
+        if n < 1:
+            raise ValueError(f"passes must be >= 1, got {n}")
+        out = np.asarray(boxes, dtype=np.float64).reshape(-1, 4).copy()
+        if not len(out):
             return out, np.zeros(0)
-        offsets, probs = self.run(image_bgr, b)
+        offsets, probs = self.run(image_bgr, out)  # the given boxes' probabilities
+        h, w = image_bgr.shape[:2]
+        upper = np.array([w, h, w, h], dtype=np.float64) - 0.5
         limit = self.card.max_box_side_px
-        todo = np.ones(len(b), bool) if limit is None else _longer_sides(b) <= limit
-        if todo.any():
-            h, w = image_bgr.shape[:2]
-            moved = apply_offsets(b[todo], offsets[todo])
-            upper = np.array([w, h, w, h], dtype=np.float64) - 0.5
-            moved = np.clip(moved, -0.5, upper)
+        for k in range(n):
+            idx = np.flatnonzero(
+                np.ones(len(out), bool) if limit is None else _longer_sides(out) <= limit
+            )
+            if not len(idx):
+                break
+            step = offsets[idx] if k == 0 else self.run(image_bgr, out[idx])[0]
+            moved = np.clip(apply_offsets(out[idx], step), -0.5, upper)
             # a box the network collapsed (nothing in it forbids that) keeps the old one
             ok = (moved[:, 2] > moved[:, 0]) & (moved[:, 3] > moved[:, 1])
-            idx = np.flatnonzero(todo)
             out[idx[ok]] = moved[ok]
         return out, probs
 

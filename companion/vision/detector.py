@@ -660,6 +660,15 @@ def postprocess(
 # --- the onnxruntime adapter ------------------------------------------------------------------
 
 
+def _with_box(d: Detection, box: npt.ArrayLike, score: float | None = None) -> Detection:
+    b = np.asarray(box, dtype=np.float64).reshape(4)
+    return dataclasses.replace(
+        d,
+        bbox=(float(b[0]), float(b[1]), float(b[2]), float(b[3])),
+        score=d.score if score is None else score,
+    )
+
+
 def verified_score(network_score: float, probability: float) -> float:
     """A candidate's score where the refiner verifies: the geometric mean of the network's
     score and the verifier's probability, both in [0, 1]. A detector at threshold t so needs
@@ -845,20 +854,23 @@ class HelipadDetector:
             nms_iou=self.nms_iou,
             max_detections=self.max_detections,
         )
-        if self.box_refiner is None or not dets:
+        refiner = self.box_refiner
+        if refiner is None or not dets:
             return dets
-        boxes, probs = self.box_refiner.refine_and_verify(image, [d.bbox for d in dets])
-        out = [
-            dataclasses.replace(d, bbox=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))
-            for d, b in zip(dets, boxes, strict=True)
-        ]
         if not self.verifies:
-            return out
+            boxes = refiner.refine(image, [d.bbox for d in dets])
+            return [_with_box(d, b) for d, b in zip(dets, boxes, strict=True)]
+        # one pass verifies every candidate; further passes refine only those kept
+        boxes, probs = refiner.refine_and_verify(image, [d.bbox for d in dets], passes=1)
         scored = [
-            dataclasses.replace(d, score=verified_score(d.score, float(p)))
-            for d, p in zip(out, probs, strict=True)
+            _with_box(d, b, verified_score(d.score, float(p)))
+            for d, b, p in zip(dets, boxes, probs, strict=True)
         ]
-        return sorted((d for d in scored if d.score >= thr), key=lambda d: -d.score)
+        kept = sorted((d for d in scored if d.score >= thr), key=lambda d: -d.score)
+        if refiner.card.passes > 1 and kept:
+            more = refiner.refine(image, [d.bbox for d in kept], passes=refiner.card.passes - 1)
+            kept = [_with_box(d, b) for d, b in zip(kept, more, strict=True)]
+        return kept
 
     async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """`detect` in a worker thread, so that the event loop is never blocked."""

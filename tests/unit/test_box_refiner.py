@@ -111,6 +111,10 @@ def test_offsets_round_trip_in_units_of_the_longer_side() -> None:
         ({"verifier": "p"}, "verifier: must be an object"),
         ({"verifier": {"output": ""}}, "verifier.output"),
         ({"verifier": {"output": "offsets"}}, "must differ from output.name"),
+        ({"passes": 0}, "passes"),
+        ({"passes": 2.0}, "passes"),
+        ({"passes": True}, "passes"),
+        ({"passes": 9}, "passes"),
     ],
 )
 def test_refiner_card_errors_name_the_key(edit: dict[str, Any], message: str) -> None:
@@ -136,6 +140,31 @@ def test_refiner_leaves_boxes_over_its_limit_as_they_are(tmp_path: Path) -> None
     np.testing.assert_allclose(got, [(13, 13, 43, 33), (10, 10, 41, 30)])
     none = write_constant_refiner(tmp_path, (0.1, 0.1, 0.1, 0.1), name="off", max_box_side_px=0)
     np.testing.assert_allclose(BoxRefiner(none).refine(img, [(10, 10, 40, 30)]), [(10, 10, 40, 30)])
+
+
+def test_each_pass_refines_the_box_the_last_one_gave(tmp_path: Path) -> None:
+    """Offsets of 0.1 of the longer side: 20 -> 22 -> 24.2 px wide boxes, the card's
+    `passes` the default; the probability is the given box's, and a box that outgrows the
+    limit stops there."""
+    path = write_constant_refiner(
+        tmp_path, (-0.05, -0.05, 0.05, 0.05), probability=(1.0, 0.0), passes=2
+    )
+    ref = BoxRefiner(path)
+    assert ref.card.passes == 2
+    img = np.zeros((200, 200, 3), np.uint8)
+    img[90:110, 90:110] = 255  # the given box white: a quarter of its crop (context 2)
+    box = (90.0, 90.0, 110.0, 110.0)
+    twice, (prob,) = ref.refine_and_verify(img, [box])
+    np.testing.assert_allclose(twice, [(87.9, 87.9, 112.1, 112.1)])
+    assert prob == pytest.approx(0.25, abs=0.01)  # the once-refined box's crop: 0.21
+    np.testing.assert_allclose(ref.refine(img, [box], passes=1), [(89.0, 89.0, 111.0, 111.0)])
+    np.testing.assert_allclose(ref.refine(img, [box], passes=3)[0, 2] - 100, 13.31, atol=1e-6)
+    with pytest.raises(ValueError, match="passes"):
+        ref.refine(img, [box], passes=0)
+    limited = write_constant_refiner(
+        tmp_path, (-0.05, -0.05, 0.05, 0.05), "limited", passes=3, max_box_side_px=21
+    )
+    np.testing.assert_allclose(BoxRefiner(limited).refine(img, [box]), [(89.0, 89.0, 111.0, 111.0)])
 
 
 def test_refiner_model_errors(tmp_path: Path) -> None:
@@ -259,6 +288,37 @@ def test_a_verifying_refiner_rescores_filters_and_reorders(tmp_path: Path) -> No
     (only,) = HelipadDetector(path, score_threshold=0.6).detect(img)
     assert only.bbox == second.bbox and only.score == pytest.approx(want[0][0], abs=1e-5)
     assert verified_score(first.score, p1) < 0.6
+
+
+def test_further_passes_refine_only_the_detections_kept(tmp_path: Path) -> None:
+    """Two passes: the first box (verified, kept) moves twice; the second, verified under
+    the threshold, is dropped after the one pass that verified it; the scores are those
+    of the first pass."""
+    path = _detector_with_refiner(
+        tmp_path,
+        (0.0, 0.0, 0.05, 0.0),
+        second=0.5,
+        probability=(0.0, 0.9),
+        link={},
+        passes=2,
+    )
+    img = np.full((96, 128, 3), 90, np.uint8)
+    calls: list[int] = []
+    # the second: a candidate (0.5 >= 0.7**2), verified sqrt(0.5 * 0.9) = 0.67 < 0.7
+    det = HelipadDetector(path, score_threshold=0.7)
+    assert det.box_refiner is not None
+    run = det.box_refiner.run
+
+    def counting(image: Any, boxes: Any) -> Any:
+        calls.append(len(np.asarray(boxes).reshape(-1, 4)))
+        return run(image, boxes)
+
+    det.box_refiner.run = counting  # type: ignore[method-assign]
+    (found,) = det.detect(img)
+    assert calls == [2, 1]  # both verified, the kept one refined again
+    # 40 px wide: x2 100 -> 102 -> 104.1
+    np.testing.assert_allclose(found.bbox, (60.0, 22.0, 104.1, 42.0), atol=1e-3)
+    assert found.score == pytest.approx(math.sqrt(0.9025 * 0.9), abs=1e-4)
 
 
 def test_candidates_under_the_floor_are_not_verified(tmp_path: Path) -> None:
@@ -490,6 +550,26 @@ def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -
     stats = card["validation"]["by_source"]["data"]
     assert stats["median_iou_refined"] < stats["median_iou_detector"]
     assert json.loads(path.with_suffix(".json").read_text())["max_box_side_px"] == 0.0
+    # with no box refined, every count of passes gives the same median: the fewest wins
+    by_passes = card["validation"]["median_iou_by_passes"]
+    assert set(by_passes) == {"1", "2", "3"} and len(set(by_passes.values())) == 1
+    assert card["passes"] == 1
+
+
+def test_passes_are_scored_as_the_runtime_makes_them() -> None:
+    """A chain of boxes, each pass's; a pass moves the box only while its side is within
+    the limit, and once stopped, it stays."""
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import _median_after
+
+    label = np.array([[0.0, 0.0, 10.0, 10.0]])
+    chain = [np.array(b, dtype=np.float64) for b in ([0, 0, 5, 5], [0, 0, 8, 8], [0, 0, 10, 10])]
+    chain.append(np.array([0.0, 0.0, 20.0, 20.0]))
+    assert _median_after([(chain, label)], 1, None) == pytest.approx(0.64)
+    assert _median_after([(chain, label)], 2, None) == pytest.approx(1.0)
+    assert _median_after([(chain, label)], 3, None) == pytest.approx(0.25)
+    assert _median_after([(chain, label)], 3, 9.0) == pytest.approx(1.0)  # 10 px: stops
+    assert _median_after([(chain, label)], 3, 6.0) == pytest.approx(0.64)
 
 
 def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:

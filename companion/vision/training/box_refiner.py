@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from companion.vision.box_refiner import (
+    MIN_SIDE_PX,
     REFINER_FORMAT,
     apply_offsets,
     crop_box,
@@ -113,6 +114,9 @@ class RefinerConfig:
     """The lowest network score of a mined candidate."""
     negative_crops: int = 6
     """Crops per false candidate."""
+    jitter_sigmas: tuple[float, ...] = JITTER_SIGMAS
+    """The jitter of each box edge, in units of the box's longer side: one of these drawn
+    per crop as the standard deviation."""
 
 
 @dataclass(frozen=True)
@@ -181,10 +185,12 @@ def build_refiner(width: int = 16, size_px: int = 64, *, verify: bool = False) -
     )
 
 
-def _jitter(rng: np.random.Generator, box: FloatArray) -> FloatArray:
+def _jitter(
+    rng: np.random.Generator, box: FloatArray, sigmas: Sequence[float] = JITTER_SIGMAS
+) -> FloatArray:
     side = max(box[2] - box[0], box[3] - box[1])
     for _ in range(10):
-        b = box + rng.normal(0.0, float(rng.choice(JITTER_SIGMAS)), 4) * side
+        b = box + rng.normal(0.0, float(rng.choice(sigmas)), 4) * side
         if b[2] - b[0] > 2.0 and b[3] - b[1] > 2.0:
             return np.asarray(b, dtype=np.float64)
     return box.copy()
@@ -219,6 +225,7 @@ def jittered_crops(
     crops_per_box: int,
     rng: np.random.Generator,
     real_crops_per_box: int = 40,
+    jitter_sigmas: Sequence[float] = JITTER_SIGMAS,
 ) -> CropSet:
     """The training crops of every labelled box of `sources` (see `labelled_sources`)."""
     crops: list[npt.NDArray[np.uint8]] = []
@@ -234,7 +241,7 @@ def jittered_crops(
             for label in labels:
                 n_boxes += 1
                 for _ in range(per):
-                    box = _jitter(rng, label)
+                    box = _jitter(rng, label, jitter_sigmas)
                     crops.append(crop_box(image, box, size_px, context))
                     offsets.append(edge_offsets(box, label)[0])
         counts[name] = {"images": n_images, "boxes": n_boxes, "crops": n_boxes * per}
@@ -264,6 +271,7 @@ def mined_candidates(
     context: float,
     negative_crops: int,
     rng: np.random.Generator,
+    jitter_sigmas: Sequence[float] = JITTER_SIGMAS,
 ) -> CropSet:
     """Crops of `detector`'s candidates on every image of `sources` (see the module
     docstring): a true one (IoU >= 0.5 with a label) once, with its offsets; a false one (IoU
@@ -288,7 +296,9 @@ def mined_candidates(
                 elif ious[best] < 0.3:
                     n_false += 1
                     for _ in range(negative_crops):
-                        crops.append(crop_box(image, _jitter(rng, box), size_px, context))
+                        crops.append(
+                            crop_box(image, _jitter(rng, box, jitter_sigmas), size_px, context)
+                        )
                         offsets.append(np.zeros(4))
                         is_pad.append(False)
         counts[name] = {
@@ -344,6 +354,8 @@ def train_refiner(
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     rng = np.random.default_rng(config.seed)
+    if not config.jitter_sigmas or not all(0.0 < v < 1.0 for v in config.jitter_sigmas):
+        raise ValueError(f"jitter_sigmas must be numbers in (0, 1), got {config.jitter_sigmas}")
     started = time.monotonic()
     sources = labelled_sources(config.train, config.data_root, "train")
     data = jittered_crops(
@@ -353,6 +365,7 @@ def train_refiner(
         crops_per_box=config.crops_per_box,
         rng=rng,
         real_crops_per_box=config.real_crops_per_box,
+        jitter_sigmas=config.jitter_sigmas,
     )
     if len(data.crops) == 0:
         raise ValueError("no labelled boxes in the training folders")
@@ -369,6 +382,7 @@ def train_refiner(
                 context=config.context,
                 negative_crops=config.negative_crops,
                 rng=rng,
+                jitter_sigmas=config.jitter_sigmas,
             )
         if data.is_pad.all():
             raise ValueError(
@@ -431,7 +445,7 @@ def train_refiner(
             "config": asdict(config),
             "crops": data.counts,
             "loss_by_epoch": history,
-            "jitter_sigmas": list(JITTER_SIGMAS),
+            "jitter_sigmas": list(config.jitter_sigmas),
             "train_seconds": round(time.monotonic() - started, 1),
         },
         "code_commit": git_commit(),
@@ -544,6 +558,30 @@ def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
     return None
 
 
+#: the most passes validation tries (see `BoxRefinerCard.passes`)
+MAX_PASSES = 3
+
+
+def _side(box: FloatArray) -> float:
+    """A box's longer side as the runtime's limit sees it."""
+    return max(float(box[2] - box[0]), float(box[3] - box[1]), MIN_SIDE_PX)
+
+
+def _median_after(
+    chains: Sequence[tuple[Sequence[FloatArray], FloatArray]], passes: int, limit: float | None
+) -> float:
+    """The median IoU of the boxes after `passes` passes as the runtime makes them: a pass
+    moves a box only while its longer side is within `limit`; `chains` holds each box and
+    the box after each pass, unlimited, with the labels."""
+    ious = []
+    for chain, labels in chains:
+        k = 0
+        while k < passes and (limit is None or _side(chain[k]) <= limit):
+            k += 1
+        ious.append(float(box_iou(chain[k], labels).max()))
+    return float(np.median(ious)) if ious else float("nan")
+
+
 #: network scores at which validation counts the verifier's true and false candidates
 VERIFIER_SCORES = (0.5, 0.7, 0.8, 0.85, 0.9, 0.94)
 
@@ -591,6 +629,7 @@ def validate_refiner(
     det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False)
     rows: list[tuple[str, float, float, float]] = []  # source, side, IoU before, after
     candidates: list[tuple[bool, float, float]] = []  # true, network score, probability
+    chains: list[tuple[list[FloatArray], FloatArray]] = []  # each pass's box, the labels
     n_pads = n_pad_free = 0
     for name, pairs, _ in val:
         for image, labels in _labelled_images(pairs):
@@ -610,8 +649,11 @@ def validate_refiner(
             before = float(box_iou(box, labels).max())
             if before < 0.3:
                 continue
-            refined = apply_offsets(box, refiner.offsets(image, box))
-            after = float(box_iou(refined[0], labels).max())
+            chain = [box]
+            for _ in range(MAX_PASSES):
+                chain.append(apply_offsets(chain[-1], refiner.offsets(image, chain[-1]))[0])
+            chains.append((chain, labels))
+            after = float(box_iou(chain[1], labels).max())
             # binned by the box's side, as the runtime's limit sees it
             rows.append((name, float(max(box[2] - box[0], box[3] - box[1])), before, after))
     card = dict(refiner.card.raw)
@@ -629,6 +671,11 @@ def validate_refiner(
         sel = [r for r in rows if r[0] == name]
         by_source[name] = _figures(len(sel), _medians(sel))
     card["max_box_side_px"] = limit
+    by_passes = {
+        str(k): round(_median_after(chains, k, limit), 4) for k in range(1, MAX_PASSES + 1)
+    }
+    # the fewest passes with the best median (a pass costs a run of the refiner)
+    card["passes"] = int(max(by_passes, key=lambda k: (by_passes[k], -int(k))))
     card["validation"] = {
         "detector": detector or "the shipped model",
         "rule": (
@@ -638,6 +685,7 @@ def validate_refiner(
         ),
         "by_size_px": by_bin,
         "by_source": by_source,
+        "median_iou_by_passes": by_passes,
     }
     if refiner.verifies:
         card["validation"]["verifier"] = _verifier_figures(
