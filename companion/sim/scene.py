@@ -220,10 +220,10 @@ def _floor(rng: np.random.Generator, gn: F32, ge: F32, rng_m: F32, kind: str) ->
     else:  # table: dark, worn
         base, amp_c, amp_f = _random_color(rng, 25, 70), 25.0, 10.0
     shade = amp_c * (tex - 0.5) + amp_f * (fine - 0.5) * fade[..., 0]
-    col = base.astype(np.float32)[None, None, :] + shade[..., None]
+    shaded = base.astype(np.float32)[None, None, :] + shade[..., None]
     if kind == "grass":
-        col[..., 1] += 15.0 * (fine - 0.5)
-    return col.astype(np.float32), kind in ("table", "concrete")
+        shaded[..., 1] += 15.0 * (fine - 0.5)
+    return shaded.astype(np.float32), kind in ("table", "concrete")
 
 
 def _star(cx: float, cy: float, r: float, rot: float = -np.pi / 2) -> npt.NDArray[np.int32]:
@@ -266,7 +266,7 @@ def _pad_texture(
     sh = 8  # sub-pixel bits for cv2 drawing
 
     def pts(a: npt.ArrayLike) -> npt.NDArray[np.int32]:
-        return np.round(np.asarray(a) * (1 << sh)).astype(np.int32)
+        return np.asarray(np.round(np.asarray(a) * (1 << sh)), dtype=np.int32)
 
     if design in ("octagon", "circle_h_sheet"):
         # the sheet: a rectangle around the pad, sometimes with a tag beside it
@@ -508,7 +508,9 @@ def _paste(
 def _wall(rng: np.random.Generator, h: int, w: int) -> F32:
     base = _random_color(rng, 60, 220).astype(np.float32)
     grad = np.linspace(rng.uniform(0.7, 1.0), rng.uniform(0.9, 1.2), h, dtype=np.float32)
-    return base[None, None, :] * grad[:, None, None] * np.ones((h, w, 1), np.float32)
+    return np.asarray(
+        base[None, None, :] * grad[:, None, None] * np.ones((h, w, 1), np.float32), np.float32
+    )
 
 
 def _clutter(rng: np.random.Generator, img: F32, keep_out: tuple[float, ...] | None) -> None:
