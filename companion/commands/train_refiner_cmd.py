@@ -12,11 +12,12 @@ frame, the pad-free ones (`--pad-free-train`, `--hard-negatives`) too, are crops
 non-pads for a pad probability, which the detector folds into its scores. Then `--link` also
 chooses the detector's threshold again, on `--val` and the pad-free validation frames
 (`--pad-free-val`), as `companion train --rethreshold` does. Training needs the `[train]`
-extra (torch); a run of the shipped recipe takes some 40 minutes on 2 cores.
+extra (torch); a run of the shipped recipe takes some 37 minutes on 2 cores, then about
+4 of validation and, with `--link`, 15 of choosing the thresholds.
 
 Example (the shipped refiner)::
 
-    companion train-refiner --out runs/box-refiner \\
+    companion train-refiner --out runs/box-refiner --pad-free-train 2400 \\
         --export companion/vision/models/helipad-box.onnx \\
         --link companion/vision/models/helipad.onnx
 """
@@ -64,15 +65,16 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--no-verify", action="store_true", help="train the offsets only, no pad probability"
     )
     parser.add_argument(
-        "--mine-score", type=float, default=0.3, help="lowest network score of a mined candidate"
+        "--mine-score", type=float, default=0.05, help="lowest network score of a mined candidate"
     )
-    parser.add_argument("--negative-crops", type=int, default=6, help="per false candidate")
+    parser.add_argument("--negative-crops", type=int, default=4, help="per false candidate")
     parser.add_argument(
         "--jitter-sigmas",
         type=_sigmas,
         default=None,
         metavar="S,S,...",
-        help="jitter of the box edges, in box sides (one drawn per crop; default 0.03,0.06,0.1)",
+        help="jitter of the box edges, in box sides (one drawn per crop; default "
+        "0.03,0.06,0.1,0.2)",
     )
     parser.add_argument(
         "--fp-per-1000", type=float, default=1.0, help="for the threshold chosen by --link"

@@ -1,13 +1,13 @@
 """Training the box refiner (`companion.vision.box_refiner`): data, network, loop, export.
 
 Each labelled pad of the training folders gives `crops_per_box` crops around boxes jittered
-from its label (each edge moved by a normal draw of sigma 0.03, 0.06 or 0.1 of the box's
-longer side, one sigma per crop: about the spread of the detector's own boxes, whose median
-IoU is 0.88), cut by the runtime's own `crop_box`; the target is the label's
-`edge_offsets` from the jittered box. Training flips and transposes the crops (the offsets
-with them) and varies their gain and brightness; the loss is the smooth L1 of the offsets,
-times `OFFSET_GAIN` so that it sees numbers near 1. Seeded: the same data and seed give the
-same weights.
+from its label (each edge moved by a normal draw of sigma 0.03, 0.06, 0.1 or 0.2 of the
+box's longer side, one sigma per crop: the spread of the detector's own boxes, whose median
+IoU is 0.88, and of its worst ones, on small pads), cut by the runtime's own `crop_box`;
+the target is the label's `edge_offsets` from the jittered box. Training flips and
+transposes the crops (the offsets with them) and varies their gain and brightness; the loss
+is the smooth L1 of the offsets, times `OFFSET_GAIN` so that it sees numbers near 1.
+Seeded: the same data and seed give the same weights.
 
 With `verify` (the default) the network has a fifth output, the logit that the crop's box
 holds a pad, and trains on the detector's own candidates as well: its boxes (refine_boxes
@@ -23,6 +23,8 @@ its best box where it overlaps the label (IoU >= 0.3), and sets the card's
 `max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
 the label's longer side) where the refined boxes' median IoU falls below the detector's are
 left as the detector gave them; 0 (refine none) where that is the first bin with boxes.
+Then it sets the card's `passes`: the count (1 to `MAX_PASSES`) whose refined boxes, each
+pass from the last one's box as the runtime makes them, have the highest median IoU.
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ FloatArray = npt.NDArray[np.float64]
 #: the network's outputs are the offsets times this (offsets are a few hundredths)
 OFFSET_GAIN = 10.0
 #: jitter of each box edge, in units of the box's longer side (one drawn per crop)
-JITTER_SIGMAS = (0.03, 0.06, 0.1)
+JITTER_SIGMAS = (0.03, 0.06, 0.1, 0.2)
 #: bins of the label's longer side (source pixels) for validation and `max_box_side_px`
 SIZE_BINS_PX = (16, 32, 64, 128, 256, 512)
 
@@ -110,9 +112,9 @@ class RefinerConfig:
     shipped model)."""
     verify: bool = True
     """Train the verifier output too (see the module docstring)."""
-    mine_score: float = 0.3
+    mine_score: float = 0.05
     """The lowest network score of a mined candidate."""
-    negative_crops: int = 6
+    negative_crops: int = 4
     """Crops per false candidate."""
     jitter_sigmas: tuple[float, ...] = JITTER_SIGMAS
     """The jitter of each box edge, in units of the box's longer side: one of these drawn
