@@ -15,7 +15,9 @@ chooses the detector's threshold again, on `--val` and the pad-free validation f
 extra (torch); a run of the shipped recipe takes some 37 minutes on 2 cores, then about
 4 of validation and, with `--link`, 15 of choosing the thresholds.
 
-Example (the shipped refiner)::
+Example (the shipped refiner's recipe, on the shipped detector's candidates; the shipped
+refiner itself was trained on those of the 384x288 detector before it, as the README's
+"Training the box refiner" shows)::
 
     companion train-refiner --out runs/box-refiner --pad-free-train 2400 \\
         --export companion/vision/models/helipad-box.onnx \\
