@@ -636,6 +636,31 @@ def test_train_refiner_command_refuses_link_without_export(
     assert "--link needs --export" in capsys.readouterr().err
 
 
+def test_train_refiner_command_defaults_are_the_configs(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # the command cannot read RefinerConfig before it knows torch is there, so it repeats
+    # the recipe's defaults: they must not drift apart
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    from companion.cli import build_parser
+    from companion.vision.training.box_refiner import JITTER_SIGMAS, RefinerConfig
+
+    args = build_parser().parse_args(["train-refiner"])
+    config = RefinerConfig(train=())
+    renamed = {"size": "size_px"}
+    for flag in (
+        "size", "context", "width", "epochs", "batch", "lr", "seed", "threads",
+        "crops_per_box", "real_crops_per_box", "mine_score", "negative_crops",
+    ):  # fmt: skip
+        assert getattr(args, flag) == getattr(config, renamed.get(flag, flag)), flag
+    assert args.out == Path(config.out_dir)
+    assert config.jitter_sigmas == JITTER_SIGMAS
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train-refiner", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "default " + ",".join(f"{s:g}" for s in JITTER_SIGMAS) in help_text
+
+
 def test_shipped_refiner_sits_beside_the_shipped_model() -> None:
     shipped = det_mod.shipped_model_path()
     card = json.loads(shipped.with_suffix(".json").read_text())
