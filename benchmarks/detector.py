@@ -131,11 +131,13 @@ _CACHE: Path | None = None
 def held_out_scene(index: int) -> Any:
     """Synthetic test frame `index` (rendered, or read from the --cache folder, where a
     previous run of this script stored it: rendering is most of this benchmark's time)."""
+    from companion.sim.scene import RENDERER_VERSION
     from companion.vision.training.synth import synthetic_scene
 
     if _CACHE is None:
         return synthetic_scene("test", index)
-    path = _CACHE / f"test_{index:06d}.pickle"
+    # the renderer's version in the name: a cache of an older renderer's frames is not read
+    path = _CACHE / f"test_r{RENDERER_VERSION}_{index:06d}.pickle"
     if path.is_file():
         with path.open("rb") as f:
             return pickle.load(f)

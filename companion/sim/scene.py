@@ -5,7 +5,9 @@ the level ground plane and sampling procedural textures there: the pad (with its
 the floor (tiles with reflections, concrete, asphalt, grass, gravel, a table top), decals that
 look a little like a pad (an H alone, a ring alone, an ArUco tag). Clutter, occluders, light,
 sensor noise, blur and JPEG artefacts are then applied in the image. The box and the outline
-come from projecting the pad's outer boundary through the same camera, so they are exact.
+come from projecting the pad's outer boundary through the same camera, so they are exact. An
+occluder covers at most about a fifth of the pad (`MAX_LENS_HIDDEN_FRACTION` for the dark blob
+of a finger over the lens), so that every labelled pad is in the image.
 
 Pad designs (the outer boundary is what the box is drawn around):
 
@@ -52,6 +54,12 @@ CONFUSING_DECAL_KINDS = ("h_sheet", "ring", "h_square", "tag", "disc", "square_r
 #: with `render_random_scene(decals_at_pad_scale=True)`, each decal's extent over the absent
 #: pad's diameter is drawn uniformly from this range
 PAD_SCALE_DECAL_RANGE = (0.6, 1.4)
+#: the most of a pad's pixels (by opacity) that the dark blob of a finger over a corner of the
+#: lens may hide; where it would hide more it is left out of the frame (until renderer 2 it
+#: could hide the whole pad, which was labelled all the same)
+MAX_LENS_HIDDEN_FRACTION = 0.2
+#: bumped with every change that draws a frame differently: stored frames carry it
+RENDERER_VERSION = 2
 
 
 class SceneError(RuntimeError):
@@ -590,7 +598,14 @@ def _reflections(rng: np.random.Generator, img: F32, mask: F32) -> None:
     img += (rng.uniform(20, 90) * layer * mask)[..., None]
 
 
-def _lighting(rng: np.random.Generator, img: F32) -> F32:
+def hidden_fraction(weight: F32, mask: F32) -> float:
+    """How much of `mask` (a pad's pixels, 0..1) an occluder of per-pixel `weight` (0..1, its
+    opacity) hides: 0 where none of it, 1 where all of it (0 for an empty mask)."""
+    total = float(mask.sum())
+    return float((weight * mask).sum()) / total if total > 0 else 0.0
+
+
+def _lighting(rng: np.random.Generator, img: F32, pad_mask: F32 | None = None) -> F32:
     h, w = img.shape[:2]
     gain = (
         float(np.exp(rng.uniform(np.log(0.25), np.log(1.4))))
@@ -635,7 +650,10 @@ def _lighting(rng: np.random.Generator, img: F32) -> F32:
         )
         blob = np.asarray(cv2.GaussianBlur(blob, (0, 0), rng.uniform(20, 60)), np.float32)
         dark = np.array([20, 25, 35], np.float32) + rng.normal(0, 5, 3).astype(np.float32)
-        out = out * (1 - blob[..., None]) + dark * blob[..., None]
+        # It may cover an edge of the pad, never more: a pad hidden under it would be labelled
+        # all the same (drawn or not, the draws are made, so every later one is unchanged).
+        if pad_mask is None or hidden_fraction(blob, pad_mask) <= MAX_LENS_HIDDEN_FRACTION:
+            out = out * (1 - blob[..., None]) + dark * blob[..., None]
     return np.asarray(out, np.float32)
 
 
@@ -854,8 +872,12 @@ def render_random_scene(
     _clutter(rng, canvas, bbox)
     if bbox is not None and rng.random() < 0.15:
         _occlude(rng, canvas, bbox)
+    pad_mask = None
+    if not pad_free:
+        pad_mask = np.zeros((h, w), np.float32)
+        cv2.fillPoly(pad_mask, [np.round(outline).astype(np.int32)], 1.0)
     before = float(canvas.mean())
-    canvas = _lighting(rng, canvas)
+    canvas = _lighting(rng, canvas, pad_mask)
     dimness = float(np.clip(1.0 - canvas.mean() / max(before, 1.0), 0.0, 1.0))
     image = _camera_effects(rng, canvas, dimness)
     return RenderedScene(

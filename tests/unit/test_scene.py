@@ -234,3 +234,40 @@ def test_the_close_pad_series_shows_a_pad_partly_out_of_view_in_every_frame() ->
         scene = synthetic_scene("train", i)
         assert scene.bbox is not None and scene.outline_px is not None
         assert not np.all(scene.camera.contains(scene.outline_px, 1.0))
+
+
+# Frames in which, until renderer 2, the dark blob of a finger over the lens hid the whole pad
+# (the image was the same with the pad or without it) while the label showed it.
+@pytest.mark.parametrize(("split", "index"), [("test", 13), ("test", 437), ("val", 254)])
+def test_a_finger_over_the_lens_never_hides_the_pad(
+    split: str, index: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import companion.sim.scene as scene_module
+    from companion.vision.training.synth import synthetic_scene
+
+    with_pad = synthetic_scene(split, index)  # type: ignore[arg-type]
+    texture = scene_module._pad_texture
+
+    def transparent(*args: object, **kwargs: object) -> tuple[np.ndarray, np.ndarray]:
+        tex, alpha = texture(*args, **kwargs)  # type: ignore[arg-type]  # the same draws
+        return tex, np.zeros_like(alpha)
+
+    monkeypatch.setattr(scene_module, "_pad_texture", transparent)
+    without = synthetic_scene(split, index)  # type: ignore[arg-type]
+    assert with_pad.bbox is not None
+    x1, y1, x2, y2 = (int(v) for v in with_pad.bbox)
+    diff = np.abs(with_pad.image_bgr.astype(float) - without.image_bgr.astype(float))
+    inside = diff[y1 : y2 + 1, x1 : x2 + 1].mean()
+    assert inside > diff.mean() + 10.0  # the pad is in the image where its box is
+
+
+def test_hidden_fraction_is_the_occluded_share_of_the_mask() -> None:
+    from companion.sim.scene import hidden_fraction
+
+    mask = np.zeros((4, 4), np.float32)
+    mask[:, :2] = 1.0
+    weight = np.zeros((4, 4), np.float32)
+    weight[:1, :] = 1.0  # over a quarter of the mask's pixels
+    weight[1:, 1:] = 0.5
+    assert hidden_fraction(weight, mask) == pytest.approx((2 + 3 * 0.5) / 8)
+    assert hidden_fraction(weight, np.zeros_like(mask)) == 0.0

@@ -601,6 +601,26 @@ def test_stored_synthetic_frames_are_kept_and_stale_ones_refused(tmp_path: Path)
     assert not (out / "labels" / "val_000003.txt").exists()
 
 
+def test_a_folder_drawn_by_another_renderer_is_refused(tmp_path: Path) -> None:
+    # a renderer change may draw only some frames differently, so the folder's stamp, not one
+    # frame compared, must tell
+    from companion.sim.scene import RENDERER_VERSION
+    from companion.vision.training.synth import STAMP_NAME, StaleFramesError, render_split
+
+    out = tmp_path / "val"
+    list(render_split("val", [0, 1], out))
+    stamp = out / STAMP_NAME
+    assert stamp.read_text().strip() == str(RENDERER_VERSION)
+    assert list(render_split("val", [0, 1, 2], out)) == [2]
+    stamp.write_text(f"{RENDERER_VERSION - 1}\n")
+    with pytest.raises(StaleFramesError, match=f"renderer {RENDERER_VERSION - 1}, this is"):
+        list(render_split("val", [3], out))  # frames other than the ones asked for count too
+    stamp.unlink()
+    with pytest.raises(StaleFramesError, match=f"before {STAMP_NAME} was written"):
+        list(render_split("val", [0], out))
+    assert not (out / "labels" / "val_000003.txt").exists()
+
+
 def test_a_run_takes_the_frames_it_asks_for_from_a_folder_holding_more(tmp_path: Path) -> None:
     from companion.vision.training.synth import render_split, rendered_frames
 

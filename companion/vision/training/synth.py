@@ -12,6 +12,7 @@ import cv2
 from companion.sim.scene import (
     CONFUSING_DECAL_KINDS,
     DECAL_KINDS,
+    RENDERER_VERSION,
     RenderedScene,
     render_random_scene,
 )
@@ -76,6 +77,23 @@ def _render_one(job: tuple[Split, int, str]) -> int:
     return index
 
 
+#: a folder's record of the renderer that drew its frames (`RENDERER_VERSION`)
+STAMP_NAME = "renderer.txt"
+
+
+def _check_stamp(root: Path) -> None:
+    """Refuses a folder of frames whose stamp does not name this renderer (a change may draw
+    only a few frames differently, which comparing one frame would not see)."""
+    stamp = root / STAMP_NAME
+    drawn_by = stamp.read_text().strip() if stamp.is_file() else None
+    if drawn_by != str(RENDERER_VERSION):
+        by = f"renderer {drawn_by}" if drawn_by else f"a renderer before {STAMP_NAME} was written"
+        raise StaleFramesError(
+            f"{root} holds frames drawn by {by}, this is renderer {RENDERER_VERSION}: "
+            "delete the folder to render it again"
+        )
+
+
 def _check_stored(split: Split, index: int, root: Path) -> None:
     """Renders stored frame `index` again and refuses the folder if it differs: frames from an
     older renderer would otherwise be trained on in silence."""
@@ -97,13 +115,18 @@ def render_split(
     split: Split, indices: Iterable[int], out_dir: Path | str, *, workers: int = 1
 ) -> Iterator[int]:
     """Renders frames `indices` of a split into `out_dir` (skipping those already there);
-    yields each index as it is done. The first frame already there is rendered again and
-    compared: `StaleFramesError` if the renderer has changed since."""
+    yields each index as it is done. A new folder gets the renderer's stamp; in one that holds
+    frames the stamp is checked and the first of them rendered again and compared:
+    `StaleFramesError` if the renderer has changed since."""
     root = Path(out_dir)
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "labels").mkdir(parents=True, exist_ok=True)
     wanted = list(indices)
     stored = [i for i in wanted if (root / "labels" / f"{_frame_name(split, i)}.txt").exists()]
+    if any((root / "labels").iterdir()):
+        _check_stamp(root)
+    else:
+        (root / STAMP_NAME).write_text(f"{RENDERER_VERSION}\n")
     if stored:
         _check_stored(split, stored[0], root)
     done = set(stored)
