@@ -45,7 +45,9 @@ They are clipped to the image: `[-0.5, width - 0.5] x [-0.5, height - 0.5]` with
 
 Where the card names a box refiner (`box_refiner.model`, a file beside the card), `detect`
 tightens each detection's box with it (`companion.vision.box_refiner`: a small network on a crop
-of the source image around the box); `refine_boxes=False` gives the network's boxes. Where that
+of the source image around the box), and of refined boxes that overlap by more than
+`REFINED_NMS_IOU` (copies of one pad) keeps the best; `refine_boxes=False` gives the
+network's boxes. Where that
 refiner also verifies, a detection's score is `verified_score` of the network's score and the
 verifier's pad probability (their geometric mean), and the card's `operating_threshold` is for
 those scores (candidates the network scores under `MIN_VERIFIED_SCORE`, 0.001, are never
@@ -94,6 +96,7 @@ __all__ = [
     "CARD_FORMAT",
     "DEFAULT_MAX_DETECTIONS",
     "MIN_VERIFIED_SCORE",
+    "REFINED_NMS_IOU",
     "Detection",
     "DetectorError",
     "HeadSpec",
@@ -126,6 +129,12 @@ DEFAULT_MAX_DETECTIONS = 10
 #: (nor kept): their verified scores would be under 0.032, and at a threshold of 0.001 (for
 #: an AP) verifying them all took 168 ms a frame against 24 ms for the network alone
 MIN_VERIFIED_SCORE = 0.001
+#: refined boxes overlapping more than this are one pad's, and only the higher-scoring one is
+#: kept: the refiner moves several of the network's candidates around a pad onto it, and the
+#: copies would be false positives (on the 400 synthetic validation frames the shipped
+#: pipeline's mAP@0.5 went 0.966 -> 0.967, and 0.972 -> 0.974 on renderer 2's; 0.6 to 0.75
+#: gave the same within 0.0005, 0.5 less)
+REFINED_NMS_IOU = 0.7
 _MODEL_PACKAGE = "companion.vision"
 _MODEL_NAME = "models/helipad.onnx"
 # Candidates kept for NMS, highest scores first: bounds the post-processing time when a
@@ -669,6 +678,14 @@ def _with_box(d: Detection, box: npt.ArrayLike, score: float | None = None) -> D
     )
 
 
+def _one_per_pad(dets: list[Detection]) -> list[Detection]:
+    """Refined detections, best first, without the copies of one pad (`REFINED_NMS_IOU`)."""
+    if len(dets) < 2:
+        return dets
+    keep = nms([d.bbox for d in dets], [d.score for d in dets], REFINED_NMS_IOU)
+    return [dets[int(i)] for i in keep]
+
+
 def verified_score(network_score: float, probability: float) -> float:
     """A candidate's score where the refiner verifies: the geometric mean of the network's
     score and the verifier's probability, both in [0, 1]. A detector at threshold t so needs
@@ -859,7 +876,7 @@ class HelipadDetector:
             return dets
         if not self.verifies:
             boxes = refiner.refine(image, [d.bbox for d in dets])
-            return [_with_box(d, b) for d, b in zip(dets, boxes, strict=True)]
+            return _one_per_pad([_with_box(d, b) for d, b in zip(dets, boxes, strict=True)])
         # one pass verifies every candidate; further passes refine only those kept
         boxes, probs = refiner.refine_and_verify(image, [d.bbox for d in dets], passes=1)
         scored = [
@@ -870,7 +887,7 @@ class HelipadDetector:
         if refiner.card.passes > 1 and kept:
             more = refiner.refine(image, [d.bbox for d in kept], passes=refiner.card.passes - 1)
             kept = [_with_box(d, b) for d, b in zip(kept, more, strict=True)]
-        return kept
+        return _one_per_pad(kept)
 
     async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """`detect` in a worker thread, so that the event loop is never blocked."""

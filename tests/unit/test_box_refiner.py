@@ -321,6 +321,33 @@ def test_further_passes_refine_only_the_detections_kept(tmp_path: Path) -> None:
     assert found.score == pytest.approx(math.sqrt(0.9025 * 0.9), abs=1e-4)
 
 
+@pytest.mark.parametrize("verifies", [False, True])
+def test_refined_boxes_of_one_pad_are_one_detection(tmp_path: Path, verifies: bool) -> None:
+    """Two candidates the refiner moves onto one pad: the better one is kept; boxes it leaves
+    apart both stay."""
+    extra: dict[str, Any] = {"probability": (0.0, 0.9), "link": {}} if verifies else {}
+    path = _detector_with_refiner(tmp_path, (0, 0, 0, 0), second=0.5, **extra)
+    img = np.full((96, 128, 3), 90, np.uint8)
+    det = HelipadDetector(path, score_threshold=0.3)
+    assert det.box_refiner is not None and det.verifies == verifies
+    first, second = det.detect(img)  # the constant refiner leaves them where they were
+    assert box_iou(np.array(first.bbox), np.array([second.bbox]))[0] == 0.0
+    onto = np.array([[61.0, 22.0, 100.0, 43.0], [60.0, 23.0, 99.0, 42.0]])  # IoU 0.9
+    assert box_iou(onto[0], onto[1:])[0] > det_mod.REFINED_NMS_IOU
+    if verifies:
+        run = det.box_refiner.refine_and_verify
+
+        def onto_one(image: Any, boxes: Any, passes: int = 1) -> Any:
+            _, probs = run(image, boxes, passes=passes)
+            return onto[: len(probs)], probs
+
+        det.box_refiner.refine_and_verify = onto_one  # type: ignore[method-assign]
+    else:
+        det.box_refiner.refine = lambda image, boxes, passes=1: onto[: len(boxes)]  # type: ignore[method-assign]
+    (only,) = det.detect(img)
+    assert only.bbox == tuple(onto[0]) and only.score == pytest.approx(first.score)
+
+
 def test_candidates_under_the_floor_are_not_verified(tmp_path: Path) -> None:
     """The second box scores 0.0009 and the verifier says 1: verified 0.03, over a threshold
     of 0.01, but under `MIN_VERIFIED_SCORE` the network's candidates are not verified."""
