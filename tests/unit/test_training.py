@@ -414,6 +414,9 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     }
     assert card["datasets"]["val"]["synthetic_pad_free"] == 1
     assert card["datasets"]["val"]["folders"] == ["data"]
+    from companion.sim.scene import RENDERER_VERSION
+
+    assert f"(renderer {RENDERER_VERSION})" in card["datasets"]["synthetic"]
     assert [o["name"] for o in card["outputs"]] == ["head_s8", "head_s4"]
     assert card["input"] == {
         "name": "images",

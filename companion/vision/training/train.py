@@ -30,7 +30,7 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
-from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE
+from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE, RENDERER_VERSION
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
 from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
 from companion.vision.training.data import (
@@ -765,7 +765,8 @@ def describe_datasets(
             "else train (companion/vision/training/splits.py)"
         ),
         "synthetic": (
-            "companion.sim.scene.render_random_scene with numpy.random.default_rng([seed, index]), "
+            f"companion.sim.scene.render_random_scene (renderer {RENDERER_VERSION}) with "
+            "numpy.random.default_rng([seed, index]), "
             f"seeds {SYNTH_SEEDS}; every {PAD_FREE_EVERY}th frame and every index >= "
             f"{PAD_FREE_FROM} pad-free, from {HARD_NEGATIVE_FROM} with only the pad-like decals "
             f"{list(CONFUSING_DECAL_KINDS)}, each {PAD_SCALE_DECAL_RANGE[0]:g}-"
