@@ -12,12 +12,12 @@ frame, the pad-free ones (`--pad-free-train`, `--hard-negatives`) too, are crops
 non-pads for a pad probability, which the detector folds into its scores. Then `--link` also
 chooses the detector's threshold again, on `--val` and the pad-free validation frames
 (`--pad-free-val`), as `companion train --rethreshold` does. Training needs the `[train]`
-extra (torch); a run of the shipped recipe takes some 37 minutes on 2 cores, then about
-4 of validation and, with `--link`, 15 of choosing the thresholds.
+extra (torch); a run of the shipped recipe takes some 37 minutes on 2 Skylake-SP cores (22 on
+2 AMD EPYC ones), then about 1 to 4 of validation and, with `--link`, 5 to 15 of choosing the
+thresholds.
 
-Example (the shipped refiner's recipe, on the shipped detector's candidates; the shipped
-refiner itself was trained on those of the 384x288 detector before it, as the README's
-"Training the box refiner" shows)::
+Example (the shipped refiner's recipe, on the shipped detector's candidates, as the shipped
+refiner was trained: the README's "Training the box refiner" gives the exact commands)::
 
     companion train-refiner --out runs/box-refiner --pad-free-train 2400 \\
         --export companion/vision/models/helipad-box.onnx \\
