@@ -178,7 +178,10 @@ async def test_replay_at_recorded_speed_takes_the_recorded_time(tmp_path: Path) 
     assert 0.45 <= elapsed < 2.0
     assert summary["autopilot"] == "px4"
     assert summary["attitude_samples"] == 26
-    assert summary["attitude_rate_hz"] == pytest.approx(50.0, rel=0.01)
+    # the samples are stamped by the wall clock on arrival: a scheduler's few milliseconds of
+    # lateness on a loaded machine move the rate by about 1 %, and an unpaced replay would
+    # give thousands of hertz
+    assert summary["attitude_rate_hz"] == pytest.approx(50.0, rel=0.05)
 
 
 @pytest.mark.skipif(
