@@ -47,12 +47,12 @@ Where the card names a box refiner (`box_refiner.model`, a file beside the card)
 tightens each detection's box with it (`companion.vision.box_refiner`: a small network on a crop
 of the source image around the box), and of refined boxes that overlap by more than
 `REFINED_NMS_IOU` (copies of one pad) keeps the best; `refine_boxes=False` gives the
-network's boxes. Where that
-refiner also verifies, a detection's score is `verified_score` of the network's score and the
-verifier's pad probability (their geometric mean), and the card's `operating_threshold` is for
-those scores (candidates the network scores under `MIN_VERIFIED_SCORE`, 0.001, are never
-verified, nor kept); with `refine_boxes=False` the scores are the network's and the default
-threshold is `box_refiner.operating_threshold_unrefined`.
+network's boxes. Where that refiner also verifies, a detection's score is `verified_score` of
+the network's score and the verifier's pad probability (their geometric mean), and the card's
+`operating_threshold` is for those scores (candidates the network scores under
+`MIN_VERIFIED_SCORE`, 0.001, are never verified, nor kept); with `refine_boxes=False` the
+scores are the network's and the default threshold is
+`box_refiner.operating_threshold_unrefined`.
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
