@@ -29,7 +29,9 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   and their ratio. With `--latency-baseline OTHER.onnx`, that model too, in the same loop
   (`latency.baseline`, with the number of passes over a frame where its detections differ
   from the detector's); without it, where the model's card names a box refiner, the same
-  model without it.
+  model without it. Every figure is at the letterbox resize `--resize` (default: the card's
+  `input.resize`, the one its thresholds were chosen at; `resize` in the JSON); the latency
+  of the same pipeline at each other resize is `latency_resize_<name>`.
 - Box refiner (`companion.vision.box_refiner`, where the card names one): every figure above
   is of the boxes and scores as `detect()` returns them, refined (and verified, where the
   refiner verifies: the scores are then the geometric mean of the network's and the
@@ -65,7 +67,7 @@ import numpy.typing as npt
 
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.messages import Detection
-from companion.vision.detector import HelipadDetector
+from companion.vision.detector import RESIZES, HelipadDetector
 from companion.vision.metrics import DetectionMetrics, box_iou, evaluate, yolo_labels_to_boxes
 from companion.vision.refine import RefineError, refine_outline
 
@@ -494,7 +496,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
     parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
     parser.add_argument(
-        "--resize", choices=("area", "linear"), default="linear", help="letterbox interpolation"
+        "--resize",
+        choices=RESIZES,
+        default=None,
+        help="letterbox resize (default: the model card's, which its thresholds were chosen at)",
     )
     parser.add_argument(
         "--latency-baseline",
@@ -534,12 +539,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     floor = HelipadDetector(
         args.model, threads=1, resize=args.resize, refine_boxes=refine, **floor_kw
     )
-    other = HelipadDetector(
-        args.model,
-        threads=1,
-        resize="linear" if args.resize == "area" else "area",
-        refine_boxes=refine,
-    )
+    others = [
+        HelipadDetector(args.model, threads=1, resize=r, refine_boxes=refine)
+        for r in RESIZES
+        if r != det.resize
+    ]
     # the same network without its box refiner, for the figures it changes
     raw, raw_floor = (
         (None, None)
@@ -592,7 +596,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else HelipadDetector(args.latency_baseline, threads=1, resize=args.resize)
     )
     result["latency"] = latency(det, args.repeats, baseline)
-    result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
+    for other in others:
+        result[f"latency_resize_{other.resize}"] = latency(other, args.repeats)
     result["flight_2020_09_25"] = flight(det)
     raw_thr = det.score_threshold if raw is None else raw.score_threshold
     result["real_test"] = real(det, floor, raw_floor, raw_thr)

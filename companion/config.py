@@ -171,10 +171,12 @@ class DetectorConfig(_Section):
     """At most this many detections per frame, best first."""
     threads: int = Field(1, ge=1, le=64)
     """onnxruntime intra-op threads (the graph runs sequentially, one inter-op thread)."""
-    resize: Literal["area", "linear"] = "linear"
-    """Letterbox interpolation: `linear` (cv2.INTER_LINEAR) or `area` (cv2.INTER_AREA, as
-    training resizes: several times slower when the scale is not a whole fraction, and no
-    better on the validation split)."""
+    resize: Literal["area", "area_fast", "linear"] | None = None
+    """Letterbox resize (`companion.vision.detector.letterbox`): `area_fast` (cv2.INTER_AREA
+    by the largest whole factor, then cv2.INTER_LINEAR), `area` (cv2.INTER_AREA throughout,
+    as training resizes: several times slower when the scale is not a whole fraction) or
+    `linear` (cv2.INTER_LINEAR); unset means the model card's `input.resize`, the resize
+    its thresholds were chosen at (`linear` for cards without it)."""
     refine_boxes: bool = True
     """Tighten each detection's box with the box refiner its model card names
     (`companion.vision.box_refiner`; the shipped model has one), and score it with the

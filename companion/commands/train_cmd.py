@@ -182,6 +182,14 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "again on the validation data, as --rethreshold does",
     )
     parser.add_argument(
+        "--letterbox-resize",
+        choices=("area", "area_fast", "linear"),
+        default=None,
+        help="with --rethreshold MODEL.onnx or --resize: the letterbox resize to choose the "
+        "threshold at, recorded in the card (input.resize) as the runtime's default; "
+        "default: the card's",
+    )
+    parser.add_argument(
         "--held-out",
         action="store_true",
         help="after training, score the exported model on the held-out data into its card",
@@ -242,6 +250,10 @@ def _run(args: argparse.Namespace) -> int:
         "val": args.synthetic_val,
         "val_free": args.pad_free_val,
     }
+    if args.letterbox_resize is not None and not (
+        _onnx_rethreshold(args) or args.resize is not None
+    ):
+        raise ValueError("--letterbox-resize needs --rethreshold MODEL.onnx or --resize")
     if args.resize is not None:
         if args.rethreshold is not None:
             raise ValueError("--resize and --rethreshold exclude each other")
@@ -277,6 +289,7 @@ def _run(args: argparse.Namespace) -> int:
             val_dirs=val_dirs,
             data_root=None if args.no_real else args.data_root,
             fp_per_1000=args.fp_per_1000,
+            resize=args.letterbox_resize,
         )
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0

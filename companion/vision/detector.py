@@ -16,9 +16,9 @@ The contract with the exported model (format `companion-yolo/1`), read from the 
 assumed:
 
 - input `card.input.name`, float32 `1x3xHxW`, RGB, values scaled by `scale` (1/255), the
-  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA` in training; bilinear
-  here by default, see `letterbox`), centred, padded with `letterbox_pad` (114) on every
-  channel;
+  image letterboxed: resized with its aspect kept (`cv2.INTER_AREA` in training; here the
+  card's `input.resize`, the resize its thresholds were chosen at, bilinear where it has
+  none: see `letterbox`), centred, padded with `letterbox_pad` (114) on every channel;
 - one output per head, `(1, A*(5+C), Hs, Ws)`, anchor-major, each anchor's channels
   `[tx, ty, tw, th, obj, cls_0 .. cls_{C-1}]`; decoded as YOLOv3 does, with Darknet's
   `scale_x_y` (the head's `xy_scale`, 1 when the card omits it):
@@ -141,11 +141,38 @@ _MODEL_NAME = "models/helipad.onnx"
 # badly thresholded model lights up every cell.
 _MAX_CANDIDATES = 1000
 
-Resize = Literal["area", "linear"]
+Resize = Literal["area", "area_fast", "linear"]
 BoxMap = Literal["pixel_centres", "scaled"]
 #: how boxes map into the letterboxed input (see the module docstring)
 BOX_MAPS: tuple[BoxMap, ...] = ("pixel_centres", "scaled")
 _INTERPOLATION = {"area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
+#: the letterbox's resizes (see `letterbox`)
+RESIZES: tuple[Resize, ...] = ("area", "area_fast", "linear")
+
+
+def _whole_factor(w: int, h: int, new_w: int, new_h: int) -> int:
+    """The largest whole k with w/k >= new_w and h/k >= new_h that divides both w and h (1
+    where none does): INTER_AREA by it takes OpenCV's fast path of k x k means."""
+    k = int(min(w / new_w, h / new_h))
+    while k > 1 and (w % k or h % k):
+        k -= 1
+    return max(k, 1)
+
+
+def resize_image(
+    image: npt.NDArray[Any], size: tuple[int, int], resize: Resize
+) -> npt.NDArray[Any]:
+    """`image` resized to `size` = (width, height) by the letterbox's `resize` (see
+    `letterbox`); pixel (x, y) maps to `((x + 0.5) * s - 0.5)` with each resize."""
+    if resize == "area_fast":
+        h, w = image.shape[:2]
+        k = _whole_factor(w, h, *size)
+        if k > 1:
+            image = cv2.resize(image, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        if image.shape[1] == size[0] and image.shape[0] == size[1]:
+            return image
+        return cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(image, size, interpolation=_INTERPOLATION[resize])
 
 
 class DetectorError(RuntimeError):
@@ -206,6 +233,9 @@ class ModelCard:
     operating_threshold: float
     nms_iou: float
     box_map: BoxMap = "scaled"
+    resize: Resize = "linear"
+    """`input.resize`: the letterbox resize the card's thresholds were chosen at (see
+    `letterbox`), the detector's default; "linear" for cards without the key."""
     box_refiner: str | None = None
     """The box refiner's ONNX file (`companion.vision.box_refiner`), relative to the card's
     folder; None: the model has none."""
@@ -249,6 +279,9 @@ class ModelCard:
             box_map = inp.get("box_map", "scaled")
             if box_map not in BOX_MAPS:
                 raise ValueError(f"input.box_map: must be one of {list(BOX_MAPS)}, got {box_map!r}")
+            resize = inp.get("resize", "linear")
+            if resize not in RESIZES:
+                raise ValueError(f"input.resize: must be one of {list(RESIZES)}, got {resize!r}")
             outputs = data.get("outputs")
             if not isinstance(outputs, Sequence) or isinstance(outputs, str) or not outputs:
                 raise ValueError("outputs: must be a non-empty list")
@@ -291,6 +324,7 @@ class ModelCard:
             operating_threshold=threshold,
             nms_iou=nms_iou,
             box_map=box_map,
+            resize=resize,
             box_refiner=refiner,
             unrefined_threshold=unrefined,
             raw=dict(data),
@@ -490,19 +524,22 @@ def letterbox(
 ) -> tuple[Float32Array, Letterbox]:
     """The network input for a BGR image: float32 (1, 3, H, W), RGB, times `scale`.
 
-    Resized with its aspect kept (`resize`: "linear", `cv2.INTER_LINEAR`, the default; or
-    "area", `cv2.INTER_AREA` as training resizes, several times slower at a non-integer
-    scale, for no measurable gain: on the validation split the shipped model's mAP@0.5 was
-    0.863 with "linear" and 0.864 with "area"), centred
-    (the left/top padding rounded down), padded with `pad_value`. `box_map`: how the returned
-    `Letterbox` maps boxes (see `Letterbox`).
+    Resized with its aspect kept (`resize`, `resize_image`: "linear", `cv2.INTER_LINEAR`,
+    the default here; "area", `cv2.INTER_AREA` as training resizes, several times slower at
+    a scale that is not a whole fraction; or "area_fast", `cv2.INTER_AREA` by the largest
+    whole factor that divides both sides, OpenCV's fast path of k x k means, then
+    `cv2.INTER_LINEAR` for the rest, faster than "linear" below half size), centred (the
+    left/top padding rounded down), padded with `pad_value`. `box_map`: how the returned
+    `Letterbox` maps boxes (see `Letterbox`). Bilinear at 0.45 (640x480 to 288x216) weighs
+    4 of the 5 x 5 source pixels under an output pixel, so most of a small pad's sensor noise
+    reaches the network; means average it away, as in training.
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]
     box = Letterbox.fit(w, h, input_width, input_height, box_map)
     new_w, new_h = box.resized_size_px
     if (new_w, new_h) != (w, h):
-        img = cv2.resize(img, (new_w, new_h), interpolation=_INTERPOLATION[resize])
+        img = resize_image(img, (new_w, new_h), resize)
     # Straight into the NCHW float tensor, channel by channel (BGR -> RGB), converted and
     # scaled in one pass: the same float32 values as converting and then scaling in place, in
     # a third of the time (0.5 against 1.4 ms at 384x288 on a 2.0 GHz Xeon), and a third of
@@ -733,8 +770,8 @@ class HelipadDetector:
     `model_path` unset loads the shipped model; the card is `card_path`, else the model's path
     with the suffix `.json`. `score_threshold` and `nms_iou` unset take the card's
     `operating_threshold` and `nms_iou`. `threads` sets onnxruntime's intra-op threads; the
-    graph runs sequentially on one inter-op thread. `resize` is the letterbox's interpolation
-    (see `letterbox`). Use it as a context manager or call
+    graph runs sequentially on one inter-op thread. `resize` is the letterbox's resize (see
+    `letterbox`); unset, the card's `input.resize`. Use it as a context manager or call
     `close()`; a closed detector refuses to run.
     """
 
@@ -747,7 +784,7 @@ class HelipadDetector:
         nms_iou: float | None = None,
         max_detections: int = DEFAULT_MAX_DETECTIONS,
         threads: int = 1,
-        resize: Resize = "linear",
+        resize: Resize | None = None,
         refine_boxes: bool = True,
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
@@ -779,8 +816,10 @@ class HelipadDetector:
             raise ValueError(f"max_detections must be >= 1, got {max_detections}")
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
-        if resize not in _INTERPOLATION:
-            raise ValueError(f"resize must be one of {sorted(_INTERPOLATION)}, got {resize!r}")
+        if resize is None:
+            resize = self.card.resize
+        if resize not in RESIZES:
+            raise ValueError(f"resize must be one of {list(RESIZES)}, got {resize!r}")
         self.max_detections = max_detections
         self.threads = threads
         self.resize: Resize = resize

@@ -28,6 +28,7 @@ from companion.vision.detector import (
     letterbox,
     nms,
     postprocess,
+    resize_image,
 )
 from companion.vision.metrics import box_iou
 from tests.conftest import SHARED_DATA
@@ -298,6 +299,7 @@ def test_card_reads_heads_from_the_card() -> None:
         (lambda d: d.update(operating_threshold=1.5), "operating_threshold"),
         (lambda d: d.pop("operating_threshold"), "operating_threshold"),
         (lambda d: d["input"].update(box_map="corners"), "input.box_map"),
+        (lambda d: d["input"].update(resize="cubic"), "input.resize"),
     ],
 )
 def test_card_errors_name_the_key(edit: Any, message: str) -> None:
@@ -454,6 +456,56 @@ def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
         x1, y1, x2, y2 = d.bbox
         assert -0.5 <= x1 < x2 <= 639.5 and -0.5 <= y1 < y2 <= 479.5 and 0.01 <= d.score <= 1
     assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
+
+
+def test_area_fast_samples_where_one_resize_would() -> None:
+    # A plane survives k x k means and bilinear interpolation unchanged, so each output pixel's
+    # value says where it sampled: ((i + 0.5) / s - 0.5), as one cv2.resize by s would.
+    ys, xs = np.mgrid[0:480, 0:640].astype(np.float32)
+    plane = 0.3 * xs + 0.2 * ys
+    out = resize_image(plane, (288, 216), "area_fast")
+    oy, ox = np.mgrid[0:216, 0:288].astype(np.float64)
+    s = 288 / 640
+    np.testing.assert_allclose(
+        out, 0.3 * ((ox + 0.5) / s - 0.5) + 0.2 * ((oy + 0.5) / s - 0.5), atol=1e-3
+    )
+    # a whole ratio is the means alone, to the bit
+    img = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(
+        resize_image(img, (320, 240), "area_fast"),
+        cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA),
+    )
+    # no whole factor divides 641: bilinear alone
+    odd = np.pad(img, ((0, 0), (0, 1), (0, 0)))
+    np.testing.assert_array_equal(
+        resize_image(odd, (288, 216), "area_fast"),
+        cv2.resize(odd, (288, 216), interpolation=cv2.INTER_LINEAR),
+    )
+
+
+def test_area_fast_averages_the_noise_away_as_area_does() -> None:
+    # why it exists: bilinear at 0.45 samples 4 pixels of 5 x 5, so a faint pad's sensor noise
+    # reaches the network almost whole; training resizes by area (means), and so does this
+    noise = np.random.default_rng(2).normal(128, 30, (480, 640)).clip(0, 255).astype(np.uint8)
+    std = {
+        r: float(resize_image(noise, (288, 216), r).std()) for r in ("area", "area_fast", "linear")
+    }
+    assert std["area_fast"] < 0.65 * std["linear"]
+    assert std["area_fast"] == pytest.approx(std["area"], rel=0.2)
+
+
+def test_the_cards_resize_is_the_default(tmp_path: Path) -> None:
+    heads = empty_heads()
+    path = write_constant_model(tmp_path, heads)
+    assert HelipadDetector(path).resize == "linear"  # cards without the key
+    data = json.loads(path.with_suffix(".json").read_text())
+    data["input"]["resize"] = "area_fast"
+    path.with_suffix(".json").write_text(json.dumps(data))
+    assert HelipadDetector(path).resize == "area_fast"
+    assert HelipadDetector.from_config(DetectorConfig(model_path=path)).resize == "area_fast"
+    assert HelipadDetector(path, resize="linear").resize == "linear"
+    cfg = DetectorConfig(model_path=path, resize="area")
+    assert HelipadDetector.from_config(cfg).resize == "area"
 
 
 def test_linear_resize_is_an_option() -> None:

@@ -139,6 +139,15 @@ def test_companion_train_rethresholds_a_model_without_training(
     missing = ["train", "--rethreshold", str(tmp_path / "nothing.onnx"), "--no-real"]
     assert main([*missing, "--synth-dir", str(tmp_path / "synth")]) == 2
     assert "nothing.onnx: no such run or model" in capsys.readouterr().err
+    # the resize the threshold is chosen at goes into the card, the runtime's default then
+    assert json.loads(out.with_suffix(".json").read_text())["input"]["resize"] == "linear"
+    assert main([*args, "--letterbox-resize", "area_fast"]) == 0
+    capsys.readouterr()
+    assert json.loads(out.with_suffix(".json").read_text())["input"]["resize"] == "area_fast"
+    assert HelipadDetector(out).resize == "area_fast"
+    run_dir = ["train", "--rethreshold", str(tmp_path), "--letterbox-resize", "area", "--no-real"]
+    assert main([*run_dir, "--synth-dir", str(tmp_path / "synth")]) == 2
+    assert "--letterbox-resize needs" in capsys.readouterr().err
 
 
 def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from companion.vision.detector import HelipadDetector
+from companion.vision.detector import HelipadDetector, Resize
 from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
 from companion.vision.training.data import (
     DatasetError,
@@ -137,6 +137,7 @@ def rethreshold_model(
     val_dirs: Sequence[Path | str],
     data_root: Path | str | None,
     fp_per_1000: float = 1.0,
+    resize: Resize | None = None,
 ) -> dict[str, Any]:
     """Chooses an exported model's operating threshold again with the runtime itself (no
     torch, no checkpoint: a shipped model will do), by `choose_threshold` on its detections in
@@ -145,13 +146,15 @@ def rethreshold_model(
     `data_root`. Rewrites the card beside the model: the threshold, the validation figures
     (the runtime's, at the new threshold, one entry per folder, `val/<name>`, and `real_val`,
     where training writes one pooled `synthetic_val`), the rule and its data; the held-out
-    figures, taken at the old threshold, are dropped. Where the card's box refiner verifies,
+    figures, taken at the old threshold, are dropped. The model runs at the letterbox
+    `resize` (unset: the card's), which the card then records as `input.resize`, the
+    runtime's default for it. Where the card's box refiner verifies,
     the threshold is for the verified scores, and the same rule on the network's own scores
     (the refiner off) gives `box_refiner.operating_threshold_unrefined`. Returns the card;
     `DatasetError` when there is nothing to score."""
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
-    model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
+    model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100, resize=resize)
     runs = _validation_runs(model, val_dirs, data_root)
     all_dets = [d for dets, _ in runs.values() for d in dets]
     all_truths = [t for _, truths in runs.values() for t in truths]
@@ -161,6 +164,7 @@ def rethreshold_model(
     n_free = sum(len(t) == 0 for t in all_truths)
     previous = card.get("operating_threshold")
     card["operating_threshold"] = threshold
+    card["input"]["resize"] = model.resize
     metrics = card.setdefault("metrics", {})
     metrics["validation"] = {k: _summarise(*v, threshold) for k, v in runs.items()}
     metrics.pop("held_out", None)
@@ -180,7 +184,11 @@ def rethreshold_model(
         refiner.pop("operating_threshold_unrefined", None)
         if model.verifies:
             with HelipadDetector(
-                onnx_path, score_threshold=0.001, max_detections=100, refine_boxes=False
+                onnx_path,
+                score_threshold=0.001,
+                max_detections=100,
+                resize=model.resize,
+                refine_boxes=False,
             ) as raw:
                 raw_runs = _validation_runs(raw, val_dirs, data_root)
             raw_dets = [d for dets, _ in raw_runs.values() for d in dets]
