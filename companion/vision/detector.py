@@ -530,9 +530,10 @@ def letterbox(
     whole factor that divides both sides, OpenCV's fast path of k x k means, then
     `cv2.INTER_LINEAR` for the rest, faster than "linear" below half size), centred (the
     left/top padding rounded down), padded with `pad_value`. `box_map`: how the returned
-    `Letterbox` maps boxes (see `Letterbox`). Bilinear at 0.45 (640x480 to 288x216) weighs
-    4 of the 5 x 5 source pixels under an output pixel, so most of a small pad's sensor noise
-    reaches the network; means average it away, as in training.
+    `Letterbox` maps boxes (see `Letterbox`). Bilinear at 0.45 (640x480 to 288x216) mixes
+    the 4 source pixels nearest each output pixel with uneven weights (one alone where the
+    output lands on it), so most of a small pad's sensor noise reaches the network; means
+    over the about 5 pixels under it average the noise down, as in training.
     """
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]

@@ -484,8 +484,8 @@ def test_area_fast_samples_where_one_resize_would() -> None:
 
 
 def test_area_fast_averages_the_noise_away_as_area_does() -> None:
-    # why it exists: bilinear at 0.45 samples 4 pixels of 5 x 5, so a faint pad's sensor noise
-    # reaches the network almost whole; training resizes by area (means), and so does this
+    # why it exists: bilinear at 0.45 mixes the 4 nearest pixels, unevenly, so most of a faint
+    # pad's sensor noise reaches the network; training resizes by area (means), as this does
     noise = np.random.default_rng(2).normal(128, 30, (480, 640)).clip(0, 255).astype(np.uint8)
     std = {
         r: float(resize_image(noise, (288, 216), r).std()) for r in ("area", "area_fast", "linear")
