@@ -183,6 +183,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--letterbox-resize",
+        # detector.RESIZES, repeated: importing the detector (onnxruntime, OpenCV) here would
+        # slow every command's start; a test keeps the two the same
         choices=("area", "area_fast", "linear"),
         default=None,
         help="with --rethreshold MODEL.onnx or --resize: the letterbox resize to choose the "

@@ -508,6 +508,21 @@ def test_the_cards_resize_is_the_default(tmp_path: Path) -> None:
     assert HelipadDetector.from_config(cfg).resize == "area"
 
 
+def test_the_resizes_are_named_alike_everywhere(capsys: pytest.CaptureFixture[str]) -> None:
+    # the config and the train command repeat the detector's list (see train_cmd)
+    import typing
+
+    from companion.cli import build_parser
+    from companion.vision.detector import RESIZES
+
+    field = DetectorConfig.model_fields["resize"].annotation
+    literal, _ = typing.get_args(field)
+    assert typing.get_args(literal) == RESIZES
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--help"])
+    assert "--letterbox-resize {" + ",".join(RESIZES) + "}" in capsys.readouterr().out
+
+
 def test_linear_resize_is_an_option() -> None:
     img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     area, lb = letterbox(img, 416, 416, resize="area")
