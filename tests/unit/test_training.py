@@ -395,6 +395,7 @@ def _tiny_train_config(cfg: Path, data: Path, **overrides: Any) -> Any:
 
 def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
+    from companion.vision.detector import HelipadDetector
     from companion.vision.training.train import load_checkpoint, train
 
     data = _yolo_folder(tmp_path / "data", 6)
@@ -426,7 +427,9 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
         "scale": 1 / 255,
         "letterbox_pad": 114,
         "box_map": "pixel_centres",  # trained with labels that move with their pixels
+        "resize": "area",  # the threshold was chosen on frames letterboxed as in training
     }
+    assert HelipadDetector(tmp_path / "run" / "model.onnx").resize == "area"
     # the ONNX graph computes what the checkpoint does
     model = load_checkpoint(tmp_path / "run" / "best.pt")
     x = np.random.default_rng(0).random((1, 3, 64, 64)).astype(np.float32)
@@ -535,6 +538,22 @@ def test_bf16_autocast_heads_are_close_to_float32() -> None:
         assert torch.equal(a, c)
         err = (a - b.float()).abs().max().item()
         assert 0 < err < 0.05 * a.abs().max().item()
+
+
+def test_model_card_records_a_known_resize_and_refuses_others() -> None:
+    from companion.vision.training.export import model_card
+
+    model = build_model("helipad-tiny-3l-xs.cfg", width=64, height=64)
+    card = model_card(model, cfg_name="helipad-tiny-3l-xs.cfg", operating_threshold=0.5)
+    assert "resize" not in card["input"]  # the runtime's default then: linear
+    card = model_card(
+        model, cfg_name="helipad-tiny-3l-xs.cfg", operating_threshold=0.5, resize="area_fast"
+    )
+    assert card["input"]["resize"] == "area_fast"
+    with pytest.raises(ValueError, match="resize must be one of"):
+        model_card(
+            model, cfg_name="helipad-tiny-3l-xs.cfg", operating_threshold=0.5, resize="cubic"
+        )
 
 
 def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Path) -> None:

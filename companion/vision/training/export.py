@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from companion.vision.box_refiner import copy_named_refiner
-from companion.vision.detector import BOX_MAPS
+from companion.vision.detector import BOX_MAPS, RESIZES
 from companion.vision.training.card import git_commit, load_card, write_card
 from companion.vision.training.graph import fuse_file, fused_convolutions, unphase_kernels
 from companion.vision.training.model import Darknet, build_model
@@ -272,14 +272,19 @@ def model_card(
     code_commit: str | None = None,
     onnx_path: Path | str | None = None,
     box_map: str = "pixel_centres",
+    resize: str | None = None,
 ) -> dict[str, Any]:
     """The model card (format `companion-yolo/1`) describing an exported network; with
     `onnx_path`, the graph's rewrites too (`graph.fused_conv_pools`: the convolutions fused
     with their pools). `box_map`: how the network's boxes map back to input pixels
     (`companion.vision.detector.BOX_MAPS`): "pixel_centres", as training maps its labels, or
-    a teacher's where the network learnt from one."""
+    a teacher's where the network learnt from one. `resize` (`companion.vision.detector.
+    RESIZES`): the letterbox resize `operating_threshold` was chosen at, written as
+    `input.resize`, the runtime's default for the model; unset, the card has none (`linear`)."""
     if box_map not in BOX_MAPS:
         raise ValueError(f"box_map must be one of {list(BOX_MAPS)}, got {box_map!r}")
+    if resize is not None and resize not in RESIZES:
+        raise ValueError(f"resize must be one of {list(RESIZES)}, got {resize!r}")
     card = {
         "format": CARD_FORMAT,
         "input": {
@@ -290,6 +295,7 @@ def model_card(
             "scale": 1.0 / 255.0,
             "letterbox_pad": 114,
             "box_map": box_map,
+            **({"resize": resize} if resize is not None else {}),
         },
         "outputs": [
             {

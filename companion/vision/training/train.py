@@ -662,6 +662,8 @@ def train(
         code_commit=commit,
         onnx_path=out / "model.onnx",
         box_map=box_map,
+        # the threshold was chosen on frames letterboxed as training letterboxes them
+        resize="area",
         datasets=describe_datasets(
             train=_counts(train_samples, real_train),
             val=_counts(val_synth, real_val, config.val_dirs),
