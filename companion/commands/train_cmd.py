@@ -44,6 +44,36 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _confidence(text: str) -> float | None:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if value == 0.0:
+        return None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), or 0, got {text!r}")
+    return value
+
+
+def add_fp_limit_arguments(parser: argparse.ArgumentParser, what: str = "the threshold") -> None:
+    """`--fp-per-1000` and `--fp-confidence`, the false-positive limit of `choose_threshold`
+    (`companion.vision.training.threshold`), for `train` and `train-refiner`."""
+    parser.add_argument(
+        "--fp-per-1000",
+        type=_non_negative,
+        default=1.0,
+        help=f"false positives per 1000 new pad-free frames {what} allows",
+    )
+    parser.add_argument(
+        "--fp-confidence",
+        type=_confidence,
+        default=0.95,
+        help="the confidence that the rate on new pad-free frames is within --fp-per-1000 "
+        "(0: an expected rate of at most that, the rule before 2026-12-22)",
+    )
+
+
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
     """Adds the `train` command."""
     parser = sub.add_parser(
@@ -106,12 +136,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         default=3000,
         help="pad-free synthetic validation frames, for the operating threshold",
     )
-    parser.add_argument(
-        "--fp-per-1000",
-        type=_non_negative,
-        default=1.0,
-        help="expected false positives per 1000 new pad-free frames the threshold allows",
-    )
+    add_fp_limit_arguments(parser)
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--time-limit-min", type=float, default=None, help="stop after this")
@@ -291,6 +316,7 @@ def _run(args: argparse.Namespace) -> int:
             val_dirs=val_dirs,
             data_root=None if args.no_real else args.data_root,
             fp_per_1000=args.fp_per_1000,
+            fp_confidence=args.fp_confidence,
             resize=args.letterbox_resize,
         )
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
@@ -304,6 +330,7 @@ def _run(args: argparse.Namespace) -> int:
             val_dirs=val_dirs,
             data_root=None if args.no_real else str(args.data_root),
             fp_per_1000=args.fp_per_1000,
+            fp_confidence=args.fp_confidence,
         )
         if args.export is not None:
             _export(args.rethreshold / "model.onnx", args.export)
@@ -324,6 +351,7 @@ def _run(args: argparse.Namespace) -> int:
         real_repeat=args.real_repeat,
         time_limit_s=None if args.time_limit_min is None else 60.0 * args.time_limit_min,
         fp_per_1000=args.fp_per_1000,
+        fp_confidence=args.fp_confidence,
         loss=LossWeights() if args.iou_ratio is None else LossWeights(iou_ratio=args.iou_ratio),
         init_from=None if args.init_from is None else str(args.init_from),
         distill_from=None if args.distill_from is None else str(args.distill_from),

@@ -34,6 +34,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from companion.commands.train_cmd import add_fp_limit_arguments
+
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
     """Adds the `train-refiner` command."""
@@ -78,9 +80,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="jitter of the box edges, in box sides (one drawn per crop; default "
         "0.03,0.06,0.1,0.2)",
     )
-    parser.add_argument(
-        "--fp-per-1000", type=float, default=1.0, help="for the threshold chosen by --link"
-    )
+    add_fp_limit_arguments(parser, "the threshold chosen by --link")
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
     parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
     parser.add_argument("--epochs", type=int, default=10)
@@ -177,7 +177,11 @@ def run(args: argparse.Namespace) -> int:
                 if config.verify:  # its scores are new: the threshold is chosen again
                     data_root = None if args.no_real else args.data_root
                     rethreshold_model(
-                        args.link, val_dirs=val, data_root=data_root, fp_per_1000=args.fp_per_1000
+                        args.link,
+                        val_dirs=val,
+                        data_root=data_root,
+                        fp_per_1000=args.fp_per_1000,
+                        fp_confidence=args.fp_confidence,
                     )
     except (ValueError, DetectorError) as exc:
         print(f"companion train-refiner: {exc}", file=sys.stderr)

@@ -150,6 +150,39 @@ def test_companion_train_rethresholds_a_model_without_training(
     assert "--letterbox-resize needs" in capsys.readouterr().err
 
 
+def test_the_false_positive_confidence_reaches_the_card(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    val = _folder(tmp_path / "val", 3, labelled=True)
+    site = _folder(tmp_path / "site", 2, labelled=False)
+    args = ["train", "--rethreshold", str(model), "--val", str(val), "--val", str(site)]
+    args += ["--no-real", "--synthetic-val", "0", "--pad-free-val", "0"]
+    args += ["--synth-dir", str(tmp_path / "synth")]
+    card_path = model.with_suffix(".json")
+    assert main(args) == 0
+    card = json.loads(card_path.read_text())
+    assert card["metrics"]["rethreshold"]["fp_confidence"] == 0.95
+    assert (
+        "with confidence 0.95: 0 of the false positives on the 2"
+        in (card["metrics"]["threshold_rule"])
+    )
+    assert main([*args, "--fp-confidence", "0.9", "--fp-per-1000", "2"]) == 0
+    card = json.loads(card_path.read_text())
+    assert (
+        card["metrics"]["rethreshold"]["fp_confidence"],
+        card["metrics"]["rethreshold"]["fp_per_1000"],
+    ) == (0.9, 2.0)
+    assert main([*args, "--fp-confidence", "0"]) == 0  # the expected-rate rule
+    card = json.loads(card_path.read_text())
+    assert card["metrics"]["rethreshold"]["fp_confidence"] is None
+    assert "at most 1 expected false positive(s)" in card["metrics"]["threshold_rule"]
+    capsys.readouterr()
+    for bad in ("1", "-0.5", "x"):
+        with pytest.raises(SystemExit):
+            main([*args, "--fp-confidence", bad])
+        assert "--fp-confidence: must be a number in (0, 1), or 0" in capsys.readouterr().err
+
+
 def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:
     from companion.vision.training.evaluate import rethreshold_model
 

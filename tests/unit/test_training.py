@@ -257,26 +257,73 @@ def test_threshold_keeps_false_positives_within_the_allowance() -> None:
     dets = [hit] * 10 + [np.array([[50, 50, 60, 60, s]]) for s in (0.9, 0.8, 0.7)]
     dets += [np.zeros((0, 5))] * 1997
     truths = [pad] * 10 + [np.zeros((0, 4))] * 2000
-    t = choose_threshold(dets, truths)
+    t = choose_threshold(dets, truths, confidence=None)
     assert t == 0.801  # on the card's 0.001 grid, strictly above the excluded 0.8
-    assert choose_threshold(dets, truths, fp_per_1000=0.5) == 0.901
-    assert choose_threshold(dets, truths, fp_per_1000=1.5) == 0.701
-    assert choose_threshold(dets, truths, fp_per_1000=2.0) == pytest.approx(0.21)  # F1-best
+    assert choose_threshold(dets, truths, fp_per_1000=0.5, confidence=None) == 0.901
+    assert choose_threshold(dets, truths, fp_per_1000=1.5, confidence=None) == 0.701
+    assert choose_threshold(dets, truths, fp_per_1000=2.0, confidence=None) == pytest.approx(0.21)
     # with fewer than 999 pad-free frames, 1 per 1000 lets none through
-    assert choose_threshold(dets[:11], truths[:11]) == 0.901
+    assert choose_threshold(dets[:11], truths[:11], confidence=None) == 0.901
+    # with 95 % confidence (the default), 2000 frames show 1 per 1000 with none let through
+    # only (1 - 0.999^2000 = 0.86 < 0.95), so none is; 2 per 1000: 1 - 0.998^2000 = 0.98
+    assert choose_threshold(dets, truths) == 0.901
+    assert choose_threshold(dets, truths, fp_per_1000=2.0) == 0.901
+    assert choose_threshold(dets, truths, fp_per_1000=3.0) == 0.801
     with pytest.raises(ValueError, match="fp_per_1000"):
         choose_threshold(dets, truths, fp_per_1000=-1.0)
+    with pytest.raises(ValueError, match="confidence"):
+        choose_threshold(dets, truths, confidence=1.0)
 
 
 def test_false_positives_allowed_follows_the_order_statistic() -> None:
     from companion.vision.training.threshold import false_positives_allowed, threshold_rule
 
     cases = {0: 0, 50: 0, 999: 0, 1050: 0, 1998: 0, 1999: 1, 2998: 1, 2999: 2}
-    assert {n: false_positives_allowed(1.0, n) for n in cases} == cases
-    assert false_positives_allowed(0.0, 3000) == 0
-    assert threshold_rule(1.0, 3000).endswith(
+    assert {n: false_positives_allowed(1.0, n, None) for n in cases} == cases
+    assert false_positives_allowed(0.0, 3000, None) == 0
+    assert threshold_rule(1.0, 3000, None).endswith(
         "for at most 1 expected false positive(s) per 1000 new pad-free frames: 2 of the false "
         "positives on the 3000 pad-free validation frames let through"
+    )
+
+
+def test_the_confident_allowance_is_the_beta_quantile_of_the_order_statistic() -> None:
+    from scipy.stats import beta, betabinom
+
+    from companion.vision.training.threshold import (
+        false_positives_allowed,
+        rate_confidence,
+        threshold_rule,
+    )
+
+    # above the k-th highest of n, a new frame's chance of passing is Beta(k, n + 1 - k):
+    # k = allowed + 1 is the largest k whose chance is within the rate with the confidence
+    for n, rate, conf in [
+        (3050, 1.0, 0.95),
+        (10050, 1.0, 0.95),
+        (10050, 1.0, 0.9),
+        (20000, 2.0, 0.99),
+    ]:
+        k = false_positives_allowed(rate, n, conf) + 1
+        assert beta(k, n + 1 - k).cdf(rate / 1000) >= conf > beta(k + 1, n - k).cdf(rate / 1000)
+    assert false_positives_allowed(1.0, 10050) == 4  # against 9 for the expected rate
+    assert false_positives_allowed(1.0, 2994) == 0  # 1 - 0.999^2994 < 0.95: not reached
+    assert rate_confidence(1.0, 2994, 0) == pytest.approx(1 - 0.999**2994)
+    assert rate_confidence(1.0, 3, 5) == 0.0  # more let through than there are frames
+    with pytest.raises(ValueError, match="confidence"):
+        false_positives_allowed(1.0, 100, 0.0)
+    # by simulation: the 5th highest of 10050 uniform scores as the threshold, a new frame
+    # passes it with chance 1 - u; that chance is within 1 / 1000 as often as said
+    rng = np.random.default_rng(0)
+    fifth = np.partition(rng.random((2000, 10050)), -5, axis=1)[:, -5]
+    assert np.mean(1 - fifth <= 0.001) == pytest.approx(rate_confidence(1.0, 10050, 4), abs=0.01)
+    # and 1000 new frames then count at most 1 false positive as often as the beta-binomial says
+    counts = rng.binomial(1000, 1 - fifth)
+    assert np.mean(counts <= 1) == pytest.approx(betabinom(1000, 5, 10047).cdf(1), abs=0.02)
+    assert threshold_rule(1.0, 10050).endswith(
+        "for at most 1 false positive(s) per 1000 new pad-free frames with confidence 0.95: 4 "
+        "of the false positives on the 10050 pad-free validation frames let through "
+        "(confidence 0.972)"
     )
 
 
@@ -471,7 +518,10 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert main(args) == 0
     assert json.loads((tmp_path / "run" / "model.json").read_text())["metrics"][
         "threshold_rule"
-    ].startswith("F1-best on the validation frames, raised for at most 0 expected false")
+    ].startswith(
+        "F1-best on the validation frames, raised for at most 0 false positive(s) per 1000 new "
+        "pad-free frames with confidence 0.95"
+    )
     assert not (tmp_path / "synth").exists()
     # a run can continue from a checkpoint, keeping its anchors; here in bfloat16 autocast
     again = dataclasses.replace(

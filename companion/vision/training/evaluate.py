@@ -28,7 +28,7 @@ from companion.vision.training.data import (
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
-from companion.vision.training.threshold import choose_threshold, threshold_rule
+from companion.vision.training.threshold import FP_CONFIDENCE, choose_threshold, threshold_rule
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -137,6 +137,7 @@ def rethreshold_model(
     val_dirs: Sequence[Path | str],
     data_root: Path | str | None,
     fp_per_1000: float = 1.0,
+    fp_confidence: float | None = FP_CONFIDENCE,
     resize: Resize | None = None,
 ) -> dict[str, Any]:
     """Chooses an exported model's operating threshold again with the runtime itself (no
@@ -160,7 +161,9 @@ def rethreshold_model(
     all_truths = [t for _, truths in runs.values() for t in truths]
     if not all_dets:
         raise DatasetError(f"no validation images in {[str(d) for d in val_dirs]} nor real ones")
-    threshold = choose_threshold(all_dets, all_truths, fp_per_1000=fp_per_1000)
+    threshold = choose_threshold(
+        all_dets, all_truths, fp_per_1000=fp_per_1000, confidence=fp_confidence
+    )
     n_free = sum(len(t) == 0 for t in all_truths)
     previous = card.get("operating_threshold")
     card["operating_threshold"] = threshold
@@ -168,9 +171,10 @@ def rethreshold_model(
     metrics = card.setdefault("metrics", {})
     metrics["validation"] = {k: _summarise(*v, threshold) for k, v in runs.items()}
     metrics.pop("held_out", None)
-    metrics["threshold_rule"] = threshold_rule(fp_per_1000, n_free)
+    metrics["threshold_rule"] = threshold_rule(fp_per_1000, n_free, fp_confidence)
     metrics["rethreshold"] = {
         "fp_per_1000": fp_per_1000,
+        "fp_confidence": fp_confidence,
         "previous_threshold": previous,
         "val_dirs": [str(d) for d in val_dirs],
         "real_val": "real_val" in runs,
@@ -192,7 +196,9 @@ def rethreshold_model(
             ) as raw:
                 raw_runs = _validation_runs(raw, val_dirs, data_root)
             raw_dets = [d for dets, _ in raw_runs.values() for d in dets]
-            unrefined = choose_threshold(raw_dets, all_truths, fp_per_1000=fp_per_1000)
+            unrefined = choose_threshold(
+                raw_dets, all_truths, fp_per_1000=fp_per_1000, confidence=fp_confidence
+            )
             refiner["operating_threshold_unrefined"] = unrefined
             metrics["rethreshold"]["unrefined"] = {
                 "operating_threshold": unrefined,

@@ -1,6 +1,7 @@
 """The operating threshold of a detector, from its detections on validation frames: F1-best,
-raised where needed for an expected false-positive rate on new pad-free frames (numpy only, so
-a runtime install can choose a shipped model's threshold again on its own frames).
+raised where needed so that the false-positive rate on new pad-free frames is, with a stated
+confidence, at most a given one (numpy and scipy, the runtime's own dependencies, so a runtime
+install can choose a shipped model's threshold again on its own frames).
 """
 
 from __future__ import annotations
@@ -10,17 +11,41 @@ from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
+from scipy.special import betainc
 
 from companion.vision.training.metrics import recall_and_false_positives
 
 FloatArray = npt.NDArray[np.float64]
 
+#: the default confidence that the rate on new pad-free frames is within the limit
+FP_CONFIDENCE = 0.95
 
-def false_positives_allowed(fp_per_1000: float, n_pad_free: int) -> int:
+
+def rate_confidence(fp_per_1000: float, n_pad_free: int, allowed: int) -> float:
+    """The probability that a new pad-free frame's chance of a false positive is at most
+    `fp_per_1000` / 1000 when the threshold lets `allowed` of the false positives on
+    `n_pad_free` validation frames through (see `choose_threshold`)."""
+    k = allowed + 1
+    if k > n_pad_free:
+        return 0.0
+    return float(betainc(k, n_pad_free + 1 - k, min(1.0, fp_per_1000 / 1000.0)))
+
+
+def false_positives_allowed(
+    fp_per_1000: float, n_pad_free: int, confidence: float | None = FP_CONFIDENCE
+) -> int:
     """How many false positives `choose_threshold` lets through on `n_pad_free` validation
-    frames for an expected `fp_per_1000` per 1000 new frames (see there)."""
-    k = math.floor(fp_per_1000 * (n_pad_free + 1) / 1000.0 + 1e-9)
-    return max(1, k) - 1
+    frames for at most `fp_per_1000` per 1000 new frames with probability `confidence`, or,
+    with `confidence=None`, for an expected `fp_per_1000` (see there)."""
+    if confidence is None:
+        k = math.floor(fp_per_1000 * (n_pad_free + 1) / 1000.0 + 1e-9)
+        return max(1, k) - 1
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    allowed = 0
+    while rate_confidence(fp_per_1000, n_pad_free, allowed + 1) >= confidence:
+        allowed += 1
+    return allowed
 
 
 def choose_threshold(
@@ -28,19 +53,24 @@ def choose_threshold(
     truths: Sequence[FloatArray],
     *,
     fp_per_1000: float = 1.0,
+    confidence: float | None = FP_CONFIDENCE,
 ) -> float:
     """The operating score threshold: the one maximising F1 on the validation frames, raised
-    where needed so that a new pad-free frame is expected to get at most `fp_per_1000` false
-    positives per 1000 frames.
+    where needed so that, with probability `confidence`, a new pad-free frame gets a false
+    positive at a rate of at most `fp_per_1000` per 1000 frames (`confidence=None`: an
+    expected rate of at most that, the rule before 2026-12-22).
 
     The n pad-free validation frames (those with no true box) bound that rate: for frames
-    drawn alike, a new one's highest false positive scores above the k-th highest of the n
-    with probability at most k/(n+1) (every box of those frames is pooled here, a little more
-    conservative than each frame's highest; NMS leaves about one box per object). So the
-    threshold goes above the k-th highest false-positive score, k = floor(fp_per_1000 *
-    (n+1) / 1000), at least 1 (then a bound of 1/(n+1) only: with fewer than 999 frames,
-    1 per 1000 cannot be shown). Allowing `fp_per_1000 * n / 1000` false positives on the
-    validation frames instead would expect about one more per n on new ones.
+    drawn alike, the chance p that a new one's highest false positive scores above the k-th
+    highest of the n is distributed as Beta(k, n+1-k) (the order statistics of exchangeable
+    scores; every box of those frames is pooled here, a little more conservative than each
+    frame's highest; NMS leaves about one box per object), with mean k/(n+1). So the threshold
+    goes above the k-th highest false-positive score, for the largest k with P(p <=
+    fp_per_1000 / 1000) >= confidence (at 1 per 1000 and 0.95: k = 5 of 10050 frames, 1 of
+    3050; no k reaches it under 2995 frames), or, with `confidence=None`, k = floor(fp_per_1000
+    * (n+1) / 1000) (k = 10 of 10050). At least 1: above the highest, where no k reaches the
+    confidence (`rate_confidence` says what it then is). Why a confidence: at an expected
+    1 per 1000, a count of 1000 new frames came to 2 or more about one time in four.
     On the card's 0.001 grid, at least 1e-4 above the score it excludes (the ONNX model's
     scores differ from torch's by less). Capped at 0.995: a model whose found pads score near
     1 may need more than 0.95."""
@@ -56,7 +86,7 @@ def choose_threshold(
         if f1 > best_f1 + 1e-9:
             best_t, best_f1 = float(t), f1
     free = [d for d, t in zip(detections, truths, strict=True) if len(t) == 0]
-    allowed = false_positives_allowed(fp_per_1000, len(free))
+    allowed = false_positives_allowed(fp_per_1000, len(free), confidence)
     fp_scores = np.sort(np.concatenate([d[:, 4] for d in free] + [np.zeros(0)]))[::-1]
     if len(fp_scores) > allowed:
         # above the (allowed + 1)-th highest false positive
@@ -64,11 +94,23 @@ def choose_threshold(
     return round(min(0.995, best_t), 3)
 
 
-def threshold_rule(fp_per_1000: float, n_pad_free: int) -> str:
+def threshold_rule(
+    fp_per_1000: float, n_pad_free: int, confidence: float | None = FP_CONFIDENCE
+) -> str:
     """The card's words for how `choose_threshold` chose its threshold."""
-    allowed = false_positives_allowed(fp_per_1000, n_pad_free)
+    allowed = false_positives_allowed(fp_per_1000, n_pad_free, confidence)
+    let_through = (
+        f"{allowed} of the false positives on the {n_pad_free} pad-free validation frames let "
+        "through"
+    )
+    if confidence is None:
+        return (
+            f"F1-best on the validation frames, raised for at most {fp_per_1000:g} expected "
+            f"false positive(s) per 1000 new pad-free frames: {let_through}"
+        )
+    reached = rate_confidence(fp_per_1000, n_pad_free, allowed)
     return (
-        f"F1-best on the validation frames, raised for at most {fp_per_1000:g} expected false "
-        f"positive(s) per 1000 new pad-free frames: {allowed} of the false positives on the "
-        f"{n_pad_free} pad-free validation frames let through"
+        f"F1-best on the validation frames, raised for at most {fp_per_1000:g} false "
+        f"positive(s) per 1000 new pad-free frames with confidence {confidence:g}: "
+        f"{let_through} (confidence {reached:.3f})"
     )

@@ -78,6 +78,7 @@ from companion.vision.training.splits import (
     real_images,
 )
 from companion.vision.training.threshold import (
+    FP_CONFIDENCE,
     choose_threshold,
     threshold_rule,
 )
@@ -118,8 +119,11 @@ class TrainConfig:
     ema_decay: float = 0.999
     time_limit_s: float | None = None
     fp_per_1000: float = 1.0
-    """Expected false positives per 1000 new pad-free frames the threshold allows (see
+    """False positives per 1000 new pad-free frames the threshold allows (see
     `choose_threshold`)."""
+    fp_confidence: float | None = FP_CONFIDENCE
+    """The confidence that the rate is within `fp_per_1000`; None: an expected rate of at
+    most that (see `choose_threshold`)."""
     precision: Precision = "fp32"
     """"fp32", or "bf16": the forward passes of training and of the per-epoch validation
     under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
@@ -151,6 +155,8 @@ class TrainConfig:
             raise ValueError("real_repeat must be >= 0 and patience >= 1")
         if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.fp_per_1000 >= 0):
             raise ValueError("lr must be > 0, ema_decay in [0, 1), fp_per_1000 >= 0")
+        if self.fp_confidence is not None and not 0 < self.fp_confidence < 1:
+            raise ValueError(f"fp_confidence must be in (0, 1), got {self.fp_confidence}")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
         if self.epoch_pad_free_val is not None and self.epoch_pad_free_val < 0:
@@ -626,12 +632,14 @@ def train(
 
     # ---- the best epoch, its threshold, export
     best = load_checkpoint(out / "best.pt")
-    threshold, validation, n_free = _threshold_and_metrics(best, sets, config.fp_per_1000)
+    threshold, validation, n_free = _threshold_and_metrics(
+        best, sets, config.fp_per_1000, config.fp_confidence
+    )
     seconds = time.monotonic() - t_start
     metrics_out: dict[str, Any] = {
         "validation": validation,
         "best_epoch": best_epoch,
-        "threshold_rule": threshold_rule(config.fp_per_1000, n_free),
+        "threshold_rule": threshold_rule(config.fp_per_1000, n_free, config.fp_confidence),
     }
     training_out: dict[str, Any] = {
         "epochs": epoch + 1,
@@ -684,14 +692,14 @@ def _check_model_file(path: Path, what: str) -> None:
 
 
 def _threshold_and_metrics(
-    model: Darknet, sets: Sequence[EvalSet], fp_per_1000: float
+    model: Darknet, sets: Sequence[EvalSet], fp_per_1000: float, fp_confidence: float | None
 ) -> tuple[float, dict[str, dict[str, float]], int]:
     """One pass of `model` over the validation sets: the operating threshold, each set's
     metrics, and how many pad-free frames the threshold was chosen on."""
     per_set = [predict(model, s.images) for s in sets]
     dets = [d for found in per_set for d in found]
     truths = [t for s in sets for t in s.truths]
-    threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000)
+    threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000, confidence=fp_confidence)
     metrics = {
         s.name: detection_metrics(found, s.truths) for s, found in zip(sets, per_set, strict=True)
     }
@@ -704,6 +712,7 @@ def rethreshold(
     val_dirs: Sequence[str],
     data_root: str | None,
     fp_per_1000: float = 1.0,
+    fp_confidence: float | None = FP_CONFIDENCE,
 ) -> dict[str, Any]:
     """Chooses the operating threshold of a finished run again (`choose_threshold` on the
     best epoch's detections), on the validation folders given and the real validation split,
@@ -721,13 +730,14 @@ def rethreshold(
     sets = [s for s in sets if s.images]
     if not sets:
         raise ValueError("no validation images")
-    threshold, validation, n_free = _threshold_and_metrics(best, sets, fp_per_1000)
+    threshold, validation, n_free = _threshold_and_metrics(best, sets, fp_per_1000, fp_confidence)
     card["operating_threshold"] = threshold
     card["metrics"]["validation"] = validation
     card["metrics"].pop("held_out", None)
-    card["metrics"]["threshold_rule"] = threshold_rule(fp_per_1000, n_free)
+    card["metrics"]["threshold_rule"] = threshold_rule(fp_per_1000, n_free, fp_confidence)
     card["metrics"]["rethreshold"] = {
         "fp_per_1000": fp_per_1000,
+        "fp_confidence": fp_confidence,
         "val_dirs": list(val_dirs),
         "real_val": data_root is not None,
         "code_commit": git_commit(),
