@@ -581,6 +581,7 @@ def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -
     by_passes = card["validation"]["median_iou_by_passes"]
     assert set(by_passes) == {"1", "2", "3"} and len(set(by_passes.values())) == 1
     assert card["passes"] == 1
+    assert card["validation"]["passes_rule"].startswith("from 1 pass, one more while it raises")
 
 
 def test_passes_are_scored_as_the_runtime_makes_them() -> None:
@@ -796,3 +797,22 @@ def test_the_shipped_verifier_keeps_pads_and_drops_pad_like_decals() -> None:
             decals.append((found[0].score, best[0].score if best else 0.0))
     assert np.median(pads) > 0.8, pads
     assert np.median([v for _, v in decals]) < np.median([n for n, _ in decals]) - 0.2, decals
+
+
+def test_a_further_pass_must_gain_enough() -> None:
+    """One more pass only where it raises the median IoU by at least the minimum gain; a
+    pass that gains less ends the count, even where a later one would gain more."""
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import MIN_PASS_GAIN, choose_passes
+
+    assert MIN_PASS_GAIN == 0.001
+    # the shipped refiner's validation (4d9db0a): the third pass gained 0.0001
+    assert choose_passes({"1": 0.9211, "2": 0.9226, "3": 0.9227}) == 2
+    assert choose_passes({"1": 0.9211, "2": 0.9226, "3": 0.9236}) == 3
+    assert choose_passes({"1": 0.9211, "2": 0.9215, "3": 0.9300}) == 1
+    assert choose_passes({"1": 0.90, "2": 0.89, "3": 0.88}) == 1
+    assert choose_passes({"1": 0.90, "2": 0.90, "3": 0.90}) == 1
+    assert choose_passes({"1": 0.90, "2": 0.91}, min_gain=0.02) == 1
+    assert choose_passes({"1": 0.90, "2": 0.901}) == 2  # exactly the gain
+    with pytest.raises(ValueError, match="1 pass"):
+        choose_passes({"2": 0.9})

@@ -23,8 +23,9 @@ its best box where it overlaps the label (IoU >= 0.3), and sets the card's
 `max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
 the label's longer side) where the refined boxes' median IoU falls below the detector's are
 left as the detector gave them; 0 (refine none) where that is the first bin with boxes.
-Then it sets the card's `passes`: the count (1 to `MAX_PASSES`) whose refined boxes, each
-pass from the last one's box as the runtime makes them, have the highest median IoU.
+Then it sets the card's `passes` (`choose_passes`): from 1 up to `MAX_PASSES`, each further
+pass from the last one's box as the runtime makes them, one more only where it raises the
+refined boxes' median IoU by at least `MIN_PASS_GAIN`.
 """
 
 from __future__ import annotations
@@ -562,6 +563,31 @@ def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
 
 #: the most passes validation tries (see `BoxRefinerCard.passes`)
 MAX_PASSES = 3
+#: the least gain in validation median IoU for which `choose_passes` takes one more pass: a
+#: pass costs a run of the refiner per detection kept (about 0.065 of the 384x288 pipeline's
+#: time per 640x480 frame, measured beside it), and the shipped refiner's third pass gained
+#: 0.0001 on 350 validation pads (0.9226 -> 0.9227), well within their noise
+MIN_PASS_GAIN = 0.001
+
+
+#: the card's words for how `choose_passes` chose its passes
+PASSES_RULE = f"from 1 pass, one more while it raises the median IoU by at least {MIN_PASS_GAIN:g}"
+
+
+def choose_passes(median_iou_by_passes: dict[str, float], min_gain: float = MIN_PASS_GAIN) -> int:
+    """The passes a refiner's card gets from its validation median IoU after 1, 2, ...
+    passes (keys "1", "2", ...): from 1 on, one more while that raises the median by at least
+    `min_gain`."""
+    if "1" not in median_iou_by_passes:
+        raise ValueError(f"no median IoU after 1 pass in {median_iou_by_passes}")
+    passes = 1
+    while (
+        str(passes + 1) in median_iou_by_passes
+        and median_iou_by_passes[str(passes + 1)] - median_iou_by_passes[str(passes)]
+        >= min_gain - 1e-12
+    ):
+        passes += 1
+    return passes
 
 
 def _side(box: FloatArray) -> float:
@@ -676,8 +702,7 @@ def validate_refiner(
     by_passes = {
         str(k): round(_median_after(chains, k, limit), 4) for k in range(1, MAX_PASSES + 1)
     }
-    # the fewest passes with the best median (a pass costs a run of the refiner)
-    card["passes"] = int(max(by_passes, key=lambda k: (by_passes[k], -int(k))))
+    card["passes"] = choose_passes(by_passes)
     card["validation"] = {
         "detector": detector or "the shipped model",
         "rule": (
@@ -688,6 +713,7 @@ def validate_refiner(
         "by_size_px": by_bin,
         "by_source": by_source,
         "median_iou_by_passes": by_passes,
+        "passes_rule": PASSES_RULE,
     }
     if refiner.verifies:
         card["validation"]["verifier"] = _verifier_figures(
