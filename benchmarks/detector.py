@@ -11,9 +11,11 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   (`map50`; one class, so mAP = AP), and at the operating threshold precision/recall, and the
   median IoU of each labelled frame's top detection with its label (0 where none); also that
   median for the top detection at any score (`median_top_iou_any_score`: box tightness apart
-  from the threshold). The same figures over the frames with a pad, by the pad's longer box
-  side in network-input pixels (`by_size_px`) and by whether the whole outline is in view
-  (`by_view`).
+  from the threshold), and the share of pads matched by some detection at any score
+  (`recall_any_score`: the ceiling of `map50` for these boxes, which no rescoring can pass;
+  `labels_never_matched` counts the rest). The same figures over the frames with a pad, by
+  the pad's longer box side in network-input pixels (`by_size_px`) and by whether the whole
+  outline is in view (`by_view`).
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
   figures, overall and per source.
 - `flight_2020_09_25`: the share of frames with at least one detection at the operating
@@ -120,6 +122,9 @@ def _summary(
     out["p10_top_iou"] = float(np.percentile(ious, 10)) if ious else float("nan")
     # The box quality apart from the threshold: the best-scoring box at any score.
     out["median_top_iou_any_score"] = float(np.median(any_score)) if any_score else float("nan")
+    # The mAP's ceiling: pads no detection matches at any score cannot be ranked in.
+    out["recall_any_score"] = full.recall
+    out["labels_never_matched"] = full.n_labels - full.true_positives
     return out
 
 

@@ -1,0 +1,55 @@
+"""The detector benchmark's per-set summary (`benchmarks/detector.py`), on hand-made
+detections: the figures at the threshold, at any score, and the mAP's ceiling."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from companion.messages import Detection
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _benchmark() -> ModuleType:
+    spec = importlib.util.spec_from_file_location(
+        "detector_benchmark", ROOT / "benchmarks" / "detector.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_summary_counts_the_pads_no_detection_matches() -> None:
+    summary = _benchmark()._summary
+    pad = np.array([[0.0, 0.0, 10.0, 10.0]])
+    per_image = [
+        # found at the threshold
+        ([Detection((0.0, 0.0, 10.0, 10.0), 0.9)], pad),
+        # found only under the threshold, behind a false box that scores higher
+        ([Detection((50.0, 50.0, 60.0, 60.0), 0.4), Detection((0.0, 0.0, 10.0, 9.0), 0.3)], pad),
+        # a box beside the pad (IoU 1/3): never matched
+        ([Detection((5.0, 0.0, 15.0, 10.0), 0.8)], pad),
+        # nothing at all
+        ([], pad),
+        # a pad-free frame with a false box
+        ([Detection((20.0, 20.0, 30.0, 30.0), 0.2)], np.zeros((0, 4))),
+    ]
+    out = summary(per_image, 0.5)
+    assert out["labels_never_matched"] == 2
+    assert out["recall_any_score"] == pytest.approx(0.5)
+    assert out["map50"] <= out["recall_any_score"]
+    # ranked: 0.9 TP, 0.8 FP, 0.4 FP, 0.3 TP, 0.2 FP -> precision 1 to recall 0.25, 0.5 to 0.5
+    assert out["map50"] == pytest.approx(0.25 * 1.0 + 0.25 * 0.5)
+    assert out["recall"] == pytest.approx(0.25)  # at the threshold
+    # the top box per labelled frame: at the threshold 1, 0 (under it), 1/3, 0; at any score
+    # 1, 0 (the false box is the top one), 1/3, 0
+    assert out["median_top_iou"] == pytest.approx(1 / 6)
+    assert out["median_top_iou_any_score"] == pytest.approx(1 / 6)
