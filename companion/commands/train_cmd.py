@@ -45,12 +45,12 @@ def _non_negative(text: str) -> float:
 
 
 def _confidence(text: str) -> float | None:
+    if text.strip() in ("0", "0.0"):
+        return None
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
-    if value == 0.0:
-        return None
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"must be a number in (0, 1), or 0, got {text!r}")
     return value

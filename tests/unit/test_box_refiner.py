@@ -577,7 +577,7 @@ def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -
     stats = card["validation"]["by_source"]["data"]
     assert stats["median_iou_refined"] < stats["median_iou_detector"]
     assert json.loads(path.with_suffix(".json").read_text())["max_box_side_px"] == 0.0
-    # with no box refined, every count of passes gives the same median: the fewest wins
+    # with no box refined, every count of passes gives the same median: no pass gains, so 1
     by_passes = card["validation"]["median_iou_by_passes"]
     assert set(by_passes) == {"1", "2", "3"} and len(set(by_passes.values())) == 1
     assert card["passes"] == 1
@@ -813,6 +813,9 @@ def test_a_further_pass_must_gain_enough() -> None:
     assert choose_passes({"1": 0.90, "2": 0.89, "3": 0.88}) == 1
     assert choose_passes({"1": 0.90, "2": 0.90, "3": 0.90}) == 1
     assert choose_passes({"1": 0.90, "2": 0.91}, min_gain=0.02) == 1
-    assert choose_passes({"1": 0.90, "2": 0.901}) == 2  # exactly the gain
+    # exactly the gain, which floating point puts a hair under it (0.00099999999999989)
+    assert choose_passes({"1": 0.812, "2": 0.813}) == 2
     with pytest.raises(ValueError, match="1 pass"):
         choose_passes({"2": 0.9})
+    with pytest.raises(ValueError, match="min_gain"):
+        choose_passes({"1": 0.9}, min_gain=-0.1)

@@ -8,6 +8,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -169,6 +170,10 @@ def test_the_false_positive_confidence_reaches_the_card(
     assert main([*args, "--fp-confidence", "0.9", "--fp-per-1000", "2"]) == 0
     card = json.loads(card_path.read_text())
     assert (
+        "at most 2 false positive(s) per 1000 new pad-free frames with confidence 0.9:"
+        in (card["metrics"]["threshold_rule"])
+    )
+    assert (
         card["metrics"]["rethreshold"]["fp_confidence"],
         card["metrics"]["rethreshold"]["fp_per_1000"],
     ) == (0.9, 2.0)
@@ -177,7 +182,7 @@ def test_the_false_positive_confidence_reaches_the_card(
     assert card["metrics"]["rethreshold"]["fp_confidence"] is None
     assert "at most 1 expected false positive(s)" in card["metrics"]["threshold_rule"]
     capsys.readouterr()
-    for bad in ("1", "-0.5", "x"):
+    for bad in ("1", "-0.5", "x", "1e-400", "-0"):
         with pytest.raises(SystemExit):
             main([*args, "--fp-confidence", bad])
         assert "--fp-confidence: must be a number in (0, 1), or 0" in capsys.readouterr().err
@@ -227,3 +232,33 @@ def test_rethresholding_a_model_does_not_import_torch(model: Path, tmp_path: Pat
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert json.loads(model.with_suffix(".json").read_text())["operating_threshold"] > PAD_SCORE
+
+
+def test_the_confidence_reaches_the_threshold_choice(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`rethreshold_model` hands its confidence to `choose_threshold` for both thresholds, and
+    refuses a bad one before it scores a frame."""
+    from companion.vision.training import evaluate
+
+    val = _folder(tmp_path / "val", 2, labelled=True)
+    seen: list[float | None] = []
+    choose = evaluate.choose_threshold
+
+    def spy(*args: Any, **kwargs: Any) -> float:
+        seen.append(kwargs["confidence"])
+        return choose(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "choose_threshold", spy)
+    evaluate.rethreshold_model(model, val_dirs=[val], data_root=None, fp_confidence=0.8)
+    assert seen == [0.8]  # this model's card names no refiner: one threshold
+    write_constant_refiner(model.parent, (0, 0, 0, 0), probability=(0.0, 0.64))
+    card_path = model.with_suffix(".json")
+    data = json.loads(card_path.read_text())
+    data["box_refiner"] = {"model": "box.onnx"}
+    card_path.write_text(json.dumps(data), encoding="utf-8")
+    evaluate.rethreshold_model(model, val_dirs=[val], data_root=None, fp_confidence=None)
+    assert seen == [0.8, None, None]  # the verified threshold and the network's own
+    monkeypatch.setattr(evaluate, "_validation_runs", lambda *a: pytest.fail("frames scored"))
+    with pytest.raises(ValueError, match="confidence"):
+        evaluate.rethreshold_model(model, val_dirs=[val], data_root=None, fp_confidence=1.5)

@@ -307,19 +307,27 @@ def test_the_confident_allowance_is_the_beta_quantile_of_the_order_statistic() -
         k = false_positives_allowed(rate, n, conf) + 1
         assert beta(k, n + 1 - k).cdf(rate / 1000) >= conf > beta(k + 1, n - k).cdf(rate / 1000)
     assert false_positives_allowed(1.0, 10050) == 4  # against 9 for the expected rate
-    assert false_positives_allowed(1.0, 2994) == 0  # 1 - 0.999^2994 < 0.95: not reached
+    # none let through reaches 0.95 from 2995 frames (1 - 0.999^n), one from 4742
     assert rate_confidence(1.0, 2994, 0) == pytest.approx(1 - 0.999**2994)
+    assert rate_confidence(1.0, 2994, 0) < 0.95 <= rate_confidence(1.0, 2995, 0)
+    assert false_positives_allowed(1.0, 4741) == 0 and false_positives_allowed(1.0, 4742) == 1
     assert rate_confidence(1.0, 3, 5) == 0.0  # more let through than there are frames
+    assert false_positives_allowed(1.0, 0) == 0 and false_positives_allowed(0.0, 10050) == 0
+    assert rate_confidence(0.0, 10050, 0) == 0.0  # a rate of 0 cannot be shown
     with pytest.raises(ValueError, match="confidence"):
         false_positives_allowed(1.0, 100, 0.0)
+    with pytest.raises(ValueError, match="fp_per_1000"):
+        false_positives_allowed(-1.0, 100)
     # by simulation: the 5th highest of 10050 uniform scores as the threshold, a new frame
     # passes it with chance 1 - u; that chance is within 1 / 1000 as often as said
     rng = np.random.default_rng(0)
-    fifth = np.partition(rng.random((2000, 10050)), -5, axis=1)[:, -5]
+    fifth = np.concatenate(
+        [np.partition(rng.random((200, 10050)), -5, axis=1)[:, -5] for _ in range(10)]
+    )
     assert np.mean(1 - fifth <= 0.001) == pytest.approx(rate_confidence(1.0, 10050, 4), abs=0.01)
     # and 1000 new frames then count at most 1 false positive as often as the beta-binomial says
     counts = rng.binomial(1000, 1 - fifth)
-    assert np.mean(counts <= 1) == pytest.approx(betabinom(1000, 5, 10047).cdf(1), abs=0.02)
+    assert np.mean(counts <= 1) == pytest.approx(betabinom(1000, 5, 10046).cdf(1), abs=0.02)
     assert threshold_rule(1.0, 10050).endswith(
         "for at most 1 false positive(s) per 1000 new pad-free frames with confidence 0.95: 4 "
         "of the false positives on the 10050 pad-free validation frames let through "

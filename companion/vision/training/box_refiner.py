@@ -566,7 +566,7 @@ MAX_PASSES = 3
 #: the least gain in validation median IoU for which `choose_passes` takes one more pass: a
 #: pass costs a run of the refiner per detection kept (about 0.065 of the 384x288 pipeline's
 #: time per 640x480 frame, measured beside it), and the shipped refiner's third pass gained
-#: 0.0001 on 350 validation pads (0.9226 -> 0.9227), well within their noise
+#: 0.0001 on 395 validation boxes (0.9226 -> 0.9227), well within their noise
 MIN_PASS_GAIN = 0.001
 
 
@@ -577,7 +577,9 @@ PASSES_RULE = f"from 1 pass, one more while it raises the median IoU by at least
 def choose_passes(median_iou_by_passes: dict[str, float], min_gain: float = MIN_PASS_GAIN) -> int:
     """The passes a refiner's card gets from its validation median IoU after 1, 2, ...
     passes (keys "1", "2", ...): from 1 on, one more while that raises the median by at least
-    `min_gain`."""
+    `min_gain` (>= 0)."""
+    if not min_gain >= 0.0:
+        raise ValueError(f"min_gain must be >= 0, got {min_gain}")
     if "1" not in median_iou_by_passes:
         raise ValueError(f"no median IoU after 1 pass in {median_iou_by_passes}")
     passes = 1

@@ -28,7 +28,12 @@ from companion.vision.training.data import (
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import real_images
-from companion.vision.training.threshold import FP_CONFIDENCE, choose_threshold, threshold_rule
+from companion.vision.training.threshold import (
+    FP_CONFIDENCE,
+    check_limit,
+    choose_threshold,
+    threshold_rule,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -153,6 +158,7 @@ def rethreshold_model(
     the threshold is for the verified scores, and the same rule on the network's own scores
     (the refiner off) gives `box_refiner.operating_threshold_unrefined`. Returns the card;
     `DatasetError` when there is nothing to score."""
+    check_limit(fp_per_1000, fp_confidence)  # before the long pass over the frames
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100, resize=resize)

@@ -21,6 +21,14 @@ FloatArray = npt.NDArray[np.float64]
 FP_CONFIDENCE = 0.95
 
 
+def check_limit(fp_per_1000: float, confidence: float | None) -> None:
+    """Raises ValueError unless `fp_per_1000` >= 0 and `confidence` is None or in (0, 1)."""
+    if not fp_per_1000 >= 0.0:
+        raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
+    if confidence is not None and not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+
+
 def rate_confidence(fp_per_1000: float, n_pad_free: int, allowed: int) -> float:
     """The probability that a new pad-free frame's chance of a false positive is at most
     `fp_per_1000` / 1000 when the threshold lets `allowed` of the false positives on
@@ -37,11 +45,10 @@ def false_positives_allowed(
     """How many false positives `choose_threshold` lets through on `n_pad_free` validation
     frames for at most `fp_per_1000` per 1000 new frames with probability `confidence`, or,
     with `confidence=None`, for an expected `fp_per_1000` (see there)."""
+    check_limit(fp_per_1000, confidence)
     if confidence is None:
         k = math.floor(fp_per_1000 * (n_pad_free + 1) / 1000.0 + 1e-9)
         return max(1, k) - 1
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     allowed = 0
     while rate_confidence(fp_per_1000, n_pad_free, allowed + 1) >= confidence:
         allowed += 1
@@ -74,8 +81,7 @@ def choose_threshold(
     On the card's 0.001 grid, at least 1e-4 above the score it excludes (the ONNX model's
     scores differ from torch's by less). Capped at 0.995: a model whose found pads score near
     1 may need more than 0.95."""
-    if not fp_per_1000 >= 0.0:
-        raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
+    check_limit(fp_per_1000, confidence)
     best_t, best_f1 = 0.5, -1.0
     for t in np.linspace(0.05, 0.95, 91):
         recall, _, _ = recall_and_false_positives(detections, truths, float(t))

@@ -79,6 +79,7 @@ from companion.vision.training.splits import (
 )
 from companion.vision.training.threshold import (
     FP_CONFIDENCE,
+    check_limit,
     choose_threshold,
     threshold_rule,
 )
@@ -153,10 +154,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {value}")
         if self.real_repeat < 0 or self.patience < 1:
             raise ValueError("real_repeat must be >= 0 and patience >= 1")
-        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.fp_per_1000 >= 0):
-            raise ValueError("lr must be > 0, ema_decay in [0, 1), fp_per_1000 >= 0")
-        if self.fp_confidence is not None and not 0 < self.fp_confidence < 1:
-            raise ValueError(f"fp_confidence must be in (0, 1), got {self.fp_confidence}")
+        if not (self.lr > 0 and 0 <= self.ema_decay < 1):
+            raise ValueError("lr must be > 0, ema_decay in [0, 1)")
+        check_limit(self.fp_per_1000, self.fp_confidence)
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise ValueError(f"time_limit_s must be > 0, got {self.time_limit_s}")
         if self.epoch_pad_free_val is not None and self.epoch_pad_free_val < 0:
@@ -719,6 +719,7 @@ def rethreshold(
     for example with a longer pad-free validation series than training had; rescores the
     validation sets and rewrites the run's `model.json` (dropping its held-out figures, which
     were taken at the old threshold) and `summary.json`. Returns the card."""
+    check_limit(fp_per_1000, fp_confidence)
     out = Path(run_dir)
     card_path = out / "model.json"
     card: dict[str, Any] = json.loads(card_path.read_text())
