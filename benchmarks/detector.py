@@ -15,7 +15,10 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   (`recall_any_score`: the ceiling of `map50` for these boxes, which no rescoring can pass;
   `labels_never_matched` counts the rest). The same figures over the frames with a pad, by
   the pad's longer box side in network-input pixels (`by_size_px`) and by whether the whole
-  outline is in view (`by_view`).
+  outline is in view (`by_view`). `ignoring_pads_under_px`: the `overall` figures with the
+  pads under 12 (and under 20) network-input pixels ignored, by COCO's rule for ignored
+  objects (`companion.vision.metrics`): those pads are not counted, nor are the detections
+  that match only them; every other frame and box counts as in `overall`.
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
   figures, overall and per source.
 - `flight_2020_09_25`: the share of frames with at least one detection at the operating
@@ -104,16 +107,22 @@ def _arrays(dets: Sequence[Detection], min_score: float = 0.0) -> tuple[Boxes, B
 
 
 def _summary(
-    per_image: list[tuple[Sequence[Detection], Boxes]], threshold: float
+    per_image: list[tuple[Sequence[Detection], Boxes]],
+    threshold: float,
+    ignore: list[npt.NDArray[np.bool_]] | None = None,
 ) -> dict[str, Any]:
-    """AP from every detection (floor score), the rest at the operating threshold."""
-    full = evaluate([(*_arrays(d), labels) for d, labels in per_image], 0.5)
-    at_op = evaluate([(*_arrays(d, threshold), labels) for d, labels in per_image], 0.5)
+    """AP from every detection (floor score), the rest at the operating threshold; `ignore`
+    (a flag per label of each image) leaves labels out by `evaluate`'s rule."""
+    full = evaluate([(*_arrays(d), labels) for d, labels in per_image], 0.5, ignore)
+    at_op = evaluate([(*_arrays(d, threshold), labels) for d, labels in per_image], 0.5, ignore)
     out = _metrics_dict(at_op)
     out["map50"] = full.ap
     del out["ap50"]
     ious, any_score = [], []
-    for dets, labels in per_image:
+    for k, (dets, labels) in enumerate(per_image):
+        if ignore is not None:
+            # (a frame holds one pad: where it is ignored, the frame has no top box to judge)
+            labels = labels[~ignore[k]]
         if len(labels):
             best = [d for d in dets if d.score >= threshold]
             ious.append(float(box_iou(best[0].bbox, labels).max()) if best else 0.0)
@@ -168,6 +177,7 @@ def synthetic(
     `raw` (the same network without its box refiner, at the floor score), its overall and
     by-size figures too, at `raw_threshold` (its own operating threshold)."""
     per_image: list[tuple[Sequence[Detection], Boxes]] = []
+    sides: list[float] = []  # each frame's pad's longer side in input pixels (inf: no pad)
     raw_images: list[tuple[Sequence[Detection], Boxes]] = []
     raw_by_size: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     by_design: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
@@ -184,12 +194,13 @@ def synthetic(
         if raw_dets is not None:
             raw_images.append((raw_dets, labels))
         by_design.setdefault(scene.pad_design, []).append((dets, labels))
+        h, w = scene.image_bgr.shape[:2]
+        x1, y1, x2, y2 = scene.bbox or (0.0, 0.0, np.inf, np.inf)
+        side = max(x2 - x1, y2 - y1) * min(in_w / w, in_h / h)
+        sides.append(side)
         if scene.bbox is None or scene.outline_px is None or scene.p_ned is None:
             continue
         cam = scene.camera
-        h, w = scene.image_bgr.shape[:2]
-        x1, y1, x2, y2 = scene.bbox
-        side = max(x2 - x1, y2 - y1) * min(in_w / w, in_h / h)
         by_size.setdefault(_size_bin(side), []).append((dets, labels))
         if raw_dets is not None:
             raw_by_size.setdefault(_size_bin(side), []).append((raw_dets, labels))
@@ -208,6 +219,17 @@ def synthetic(
         "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
         "by_size_px": {k: _summary(by_size[k], threshold) for k in _SIZE_KEYS if k in by_size},
         "by_view": {k: _summary(v, threshold) for k, v in sorted(by_view.items())},
+        "ignoring_pads_under_px": {
+            str(px): _summary(
+                per_image,
+                threshold,
+                [
+                    np.full(len(labels), side < px)
+                    for (_d, labels), side in zip(per_image, sides, strict=True)
+                ],
+            )
+            for px in _IGNORE_UNDER_PX
+        },
         "refinement": _refine_summary(refine_rows),
     }
     if raw is not None:
@@ -226,6 +248,10 @@ _SIZE_EDGES_PX = (12, 20, 40, 80, 160)
 _SIZE_KEYS = [
     f"{lo}-{hi}" for lo, hi in zip((0, *_SIZE_EDGES_PX[:-1]), _SIZE_EDGES_PX, strict=True)
 ] + [f"{_SIZE_EDGES_PX[-1]}+"]
+
+
+#: `synthetic_test.ignoring_pads_under_px`: the smallest bins' upper edges
+_IGNORE_UNDER_PX = _SIZE_EDGES_PX[:2]
 
 
 def _size_bin(side_px: float) -> str:

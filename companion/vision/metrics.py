@@ -14,6 +14,11 @@ Conventions, PASCAL VOC 2010+ / COCO style for one class:
   every image ranked by score together.
 - `median_top_iou`: per labelled image, the IoU between its label and the image's
   highest-scoring detection (the one the landing pipeline uses), 0 where there is none.
+- Ignored labels (`ignore`, COCO's rule for its "ignore" and crowd regions): a detection is
+  first matched to the other labels as above; one that matches none of them but overlaps an
+  ignored label by at least the threshold is neither a true nor a false positive and is left
+  out, and ignored labels are not counted. So a figure over the labels kept is what it would
+  be if the ignored objects were absent, with no detection of them counted against it.
 
 Exceptions::
 
@@ -81,9 +86,10 @@ def box_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
 class ImageMatch:
     """Detections of one image matched to its labels.
 
-    `order` sorts the detections by score, highest first; `true_positive[k]` and
-    `matched_label[k]` (-1 when unmatched) belong to detection `order[k]`, and `iou[k]` is its
-    IoU with the matched label (0 when unmatched).
+    `order` sorts the detections by score, highest first; `true_positive[k]`,
+    `matched_label[k]` (-1 when unmatched) and `ignored[k]` (it matched only an ignored label)
+    belong to detection `order[k]`, and `iou[k]` is its IoU with the matched label (0 when
+    unmatched). `n_labels` counts the labels not ignored.
     """
 
     order: IntArray
@@ -91,6 +97,7 @@ class ImageMatch:
     true_positive: BoolArray
     matched_label: IntArray
     iou: FloatArray
+    ignored: BoolArray
     n_labels: int
 
 
@@ -99,11 +106,17 @@ def match_detections(
     scores: npt.ArrayLike,
     labels: npt.ArrayLike,
     iou_threshold: float = 0.5,
+    ignore: npt.ArrayLike | None = None,
 ) -> ImageMatch:
-    """Greedy matching of one image's detections to its labels (see the module docstring)."""
+    """Greedy matching of one image's detections to its labels (see the module docstring);
+    `ignore`, one flag per label, marks the labels to ignore."""
     det = as_boxes(boxes)
     sc = np.asarray(scores, dtype=np.float64).reshape(-1)
     gt = as_boxes(labels)
+    skip = np.zeros(len(gt), dtype=bool) if ignore is None else np.asarray(ignore).reshape(-1)
+    if len(skip) != len(gt) or (len(skip) and skip.dtype != np.bool_):
+        raise MetricsError(f"ignore must be {len(gt)} booleans, one per label")
+    skip = skip.astype(bool)
     if len(sc) != len(det):
         raise MetricsError(f"{len(det)} boxes but {len(sc)} scores")
     if not np.all(np.isfinite(sc)):
@@ -116,23 +129,27 @@ def match_detections(
     tp = np.zeros(len(det), dtype=bool)
     matched = np.full(len(det), -1, dtype=np.int64)
     matched_iou = np.zeros(len(det), dtype=np.float64)
+    dropped = np.zeros(len(det), dtype=bool)
     for k in range(len(det)):
         if len(gt) == 0:
             break
-        candidates = np.where(taken, -1.0, ious[k])
+        candidates = np.where(taken | skip, -1.0, ious[k])
         j = int(np.argmax(candidates))
         if candidates[j] >= iou_threshold:
             taken[j] = True
             tp[k] = True
             matched[k] = j
             matched_iou[k] = candidates[j]
+        elif skip.any() and ious[k][skip].max() >= iou_threshold:
+            dropped[k] = True
     return ImageMatch(
         order=order,
         scores=sc[order],
         true_positive=tp,
         matched_label=matched,
         iou=matched_iou,
-        n_labels=len(gt),
+        ignored=dropped,
+        n_labels=int(len(gt) - skip.sum()),
     )
 
 
@@ -186,21 +203,32 @@ class DetectionMetrics:
 def evaluate(
     images: Sequence[tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike]],
     iou_threshold: float = 0.5,
+    ignore: Sequence[npt.ArrayLike] | None = None,
 ) -> DetectionMetrics:
-    """Evaluates `(boxes, scores, labels)` per image; see the module docstring."""
+    """Evaluates `(boxes, scores, labels)` per image; `ignore`, one array of flags per image
+    (one per label), marks labels to ignore. See the module docstring."""
+    if ignore is not None and len(ignore) != len(images):
+        raise MetricsError(f"{len(images)} images but {len(ignore)} arrays of ignore flags")
     all_scores: list[FloatArray] = []
     all_tp: list[BoolArray] = []
     top_ious: list[float] = []
     n_labels = 0
-    for boxes, scores, labels in images:
-        m = match_detections(boxes, scores, labels, iou_threshold)
-        all_scores.append(m.scores)
-        all_tp.append(m.true_positive)
+    for i, (boxes, scores, labels) in enumerate(images):
+        m = match_detections(
+            boxes, scores, labels, iou_threshold, None if ignore is None else ignore[i]
+        )
+        kept = ~m.ignored
+        all_scores.append(m.scores[kept])
+        all_tp.append(m.true_positive[kept])
         n_labels += m.n_labels
         if m.n_labels:
-            if len(m.order):
-                top = as_boxes(boxes)[m.order[0]]
-                top_ious.append(float(box_iou(top, labels).max()))
+            counted = m.order[kept]
+            gt = as_boxes(labels)
+            if ignore is not None:
+                gt = gt[~np.asarray(ignore[i], dtype=bool).reshape(-1)]
+            if len(counted):
+                top = as_boxes(boxes)[counted[0]]
+                top_ious.append(float(box_iou(top, gt).max()))
             else:
                 top_ious.append(0.0)
     scores_cat = np.concatenate(all_scores) if all_scores else np.zeros(0)

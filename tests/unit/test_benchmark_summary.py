@@ -53,3 +53,26 @@ def test_the_summary_counts_the_pads_no_detection_matches() -> None:
     # 1, 0 (the false box is the top one), 1/3, 0
     assert out["median_top_iou"] == pytest.approx(1 / 6)
     assert out["median_top_iou_any_score"] == pytest.approx(1 / 6)
+
+
+def test_the_summary_leaves_out_ignored_pads_and_only_the_boxes_on_them() -> None:
+    summary = _benchmark()._summary
+    pad = np.array([[0.0, 0.0, 10.0, 10.0]])
+    per_image = [
+        ([Detection((0.0, 0.0, 10.0, 10.0), 0.9)], pad),
+        # the pad ignored: its box (0.3) is left out, the false box (0.4) still counts
+        ([Detection((50.0, 50.0, 60.0, 60.0), 0.4), Detection((0.0, 0.0, 10.0, 9.0), 0.3)], pad),
+        # the pad ignored, the box beside it (IoU 1/3) matches nothing: still a false box
+        ([Detection((5.0, 0.0, 15.0, 10.0), 0.8)], pad),
+        ([], pad),
+        ([Detection((20.0, 20.0, 30.0, 30.0), 0.2)], np.zeros((0, 4))),
+    ]
+    flags = [np.array([f]) for f in (False, True, True, False)] + [np.zeros(0, bool)]
+    out = summary(per_image, 0.5, flags)
+    assert out["labels"] == 2 and out["labels_never_matched"] == 1
+    # ranked: 0.9 TP, 0.8 FP, 0.4 FP, 0.2 FP over 2 pads
+    assert out["map50"] == pytest.approx(0.5)
+    assert out["detections"] == 2 and out["false_positives"] == 1  # at the threshold
+    # the top boxes of the frames whose pad counts: 1 and 0 (none)
+    assert out["median_top_iou"] == pytest.approx(0.5)
+    assert summary(per_image, 0.5)["labels"] == 4

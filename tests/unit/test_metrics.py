@@ -106,3 +106,72 @@ def test_yolo_labels_to_boxes() -> None:
     np.testing.assert_allclose(boxes, [[240, 120, 400, 360]])
     assert ids.tolist() == [0]
     assert yolo_labels_to_boxes([], 10, 10)[0].shape == (0, 4)
+
+
+def test_an_ignored_label_absorbs_its_detections_and_is_not_counted() -> None:
+    kept, faint = [0, 0, 10, 10], [100, 100, 108, 108]
+    boxes = [[100, 100, 108, 109], [101, 100, 109, 108], [0, 0, 10, 11], [50, 50, 60, 60]]
+    scores = [0.9, 0.85, 0.8, 0.7]
+    m = match_detections(boxes, scores, [kept, faint], 0.5, ignore=[False, True])
+    assert m.n_labels == 1
+    assert m.ignored.tolist() == [True, True, False, False]
+    assert m.true_positive.tolist() == [False, False, True, False]
+    full = evaluate([(boxes, scores, [kept, faint])])
+    assert full.ap < 1.0 and full.n_labels == 2
+    part = evaluate([(boxes, scores, [kept, faint])], ignore=[[False, True]])
+    # the two boxes on the faint pad neither help nor hurt: the kept pad ranks first
+    assert part.ap == 1.0 and part.n_labels == 1
+    assert part.n_detections == 2 and part.false_positives == 1
+    assert part.median_top_iou == pytest.approx(1 / 1.1)
+
+
+def test_a_kept_label_is_matched_before_an_ignored_one() -> None:
+    kept, ignored = [0, 0, 10, 10], [0, 0, 10, 12]
+    m = match_detections([[0, 0, 10, 11]], [0.5], [kept, ignored], 0.5, ignore=[False, True])
+    assert m.true_positive.tolist() == [True] and not m.ignored.any()
+    # with the kept label taken, a second box on both is ignored, not a duplicate
+    m = match_detections(
+        [[0, 0, 10, 11], [0, 0, 10, 11.5]], [0.5, 0.4], [kept, ignored], 0.5, [False, True]
+    )
+    assert m.true_positive.tolist() == [True, False] and m.ignored.tolist() == [False, True]
+
+
+def test_ignoring_is_removing_the_object_and_what_only_it_explains() -> None:
+    # labels far apart (no box overlaps two): ignoring one is then deleting it and every
+    # box that overlaps it by the threshold
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        images, flags, removed = [], [], []
+        for _img in range(6):
+            n_gt = int(rng.integers(0, 3))
+            c = np.column_stack((100.0 * rng.permutation(3)[:n_gt] + 50, np.full(n_gt, 50.0)))
+            labels = np.column_stack((c - 10, c + 10))
+            near = labels[rng.integers(0, n_gt, 4)] if n_gt else np.zeros((0, 4))
+            stray = rng.uniform(0, 280, (2, 2))
+            boxes = np.vstack((near + rng.normal(0, 3, near.shape), np.hstack((stray, stray + 20))))
+            scores = rng.random(len(boxes))
+            skip = rng.random(n_gt) < 0.5
+            images.append((boxes, scores, labels))
+            flags.append(skip)
+            hits = (box_iou(boxes, labels[skip]) >= 0.5).any(axis=1)
+            removed.append((boxes[~hits], scores[~hits], labels[~skip]))
+        want = evaluate(removed)
+        got = evaluate(images, ignore=flags)
+        assert (got.n_labels, got.n_detections, got.true_positives) == (
+            want.n_labels,
+            want.n_detections,
+            want.true_positives,
+        )
+        if want.n_labels:
+            assert got.ap == pytest.approx(want.ap)
+            assert got.median_top_iou == pytest.approx(want.median_top_iou)
+
+
+def test_ignore_flags_must_fit_the_labels() -> None:
+    with pytest.raises(MetricsError):
+        match_detections([[0, 0, 1, 1]], [0.5], [[0, 0, 1, 1]], 0.5, ignore=[True, False])
+    with pytest.raises(MetricsError):
+        match_detections([[0, 0, 1, 1]], [0.5], [[0, 0, 1, 1]], 0.5, ignore=[1])
+    with pytest.raises(MetricsError):
+        evaluate([([[0, 0, 1, 1]], [0.5], [[0, 0, 1, 1]])], ignore=[])
+    assert match_detections([[0, 0, 1, 1]], [0.5], np.zeros((0, 4)), 0.5, []).n_labels == 0
