@@ -27,22 +27,23 @@ def _benchmark() -> ModuleType:
     return module
 
 
+PAD = np.array([[0.0, 0.0, 10.0, 10.0]])
+FRAMES = [
+    # found at the threshold
+    ([Detection((0.0, 0.0, 10.0, 10.0), 0.9)], PAD),
+    # found only under the threshold, behind a false box that scores higher
+    ([Detection((50.0, 50.0, 60.0, 60.0), 0.4), Detection((0.0, 0.0, 10.0, 9.0), 0.3)], PAD),
+    # a box beside the pad (IoU 1/3): never matched
+    ([Detection((5.0, 0.0, 15.0, 10.0), 0.8)], PAD),
+    # nothing at all
+    ([], PAD),
+    # a pad-free frame with a false box
+    ([Detection((20.0, 20.0, 30.0, 30.0), 0.2)], np.zeros((0, 4))),
+]
+
+
 def test_the_summary_counts_the_pads_no_detection_matches() -> None:
-    summary = _benchmark()._summary
-    pad = np.array([[0.0, 0.0, 10.0, 10.0]])
-    per_image = [
-        # found at the threshold
-        ([Detection((0.0, 0.0, 10.0, 10.0), 0.9)], pad),
-        # found only under the threshold, behind a false box that scores higher
-        ([Detection((50.0, 50.0, 60.0, 60.0), 0.4), Detection((0.0, 0.0, 10.0, 9.0), 0.3)], pad),
-        # a box beside the pad (IoU 1/3): never matched
-        ([Detection((5.0, 0.0, 15.0, 10.0), 0.8)], pad),
-        # nothing at all
-        ([], pad),
-        # a pad-free frame with a false box
-        ([Detection((20.0, 20.0, 30.0, 30.0), 0.2)], np.zeros((0, 4))),
-    ]
-    out = summary(per_image, 0.5)
+    out = _benchmark()._summary(FRAMES, 0.5)
     assert out["labels_never_matched"] == 2
     assert out["recall_any_score"] == pytest.approx(0.5)
     assert out["map50"] <= out["recall_any_score"]
@@ -57,22 +58,14 @@ def test_the_summary_counts_the_pads_no_detection_matches() -> None:
 
 def test_the_summary_leaves_out_ignored_pads_and_only_the_boxes_on_them() -> None:
     summary = _benchmark()._summary
-    pad = np.array([[0.0, 0.0, 10.0, 10.0]])
-    per_image = [
-        ([Detection((0.0, 0.0, 10.0, 10.0), 0.9)], pad),
-        # the pad ignored: its box (0.3) is left out, the false box (0.4) still counts
-        ([Detection((50.0, 50.0, 60.0, 60.0), 0.4), Detection((0.0, 0.0, 10.0, 9.0), 0.3)], pad),
-        # the pad ignored, the box beside it (IoU 1/3) matches nothing: still a false box
-        ([Detection((5.0, 0.0, 15.0, 10.0), 0.8)], pad),
-        ([], pad),
-        ([Detection((20.0, 20.0, 30.0, 30.0), 0.2)], np.zeros((0, 4))),
-    ]
+    # the second and third frames' pads ignored: the second's box on it (0.3) is left out,
+    # its false box (0.4) still counts, and so does the third's box beside its pad (IoU 1/3)
     flags = [np.array([f]) for f in (False, True, True, False)] + [np.zeros(0, bool)]
-    out = summary(per_image, 0.5, flags)
+    out = summary(FRAMES, 0.5, flags)
     assert out["labels"] == 2 and out["labels_never_matched"] == 1
     # ranked: 0.9 TP, 0.8 FP, 0.4 FP, 0.2 FP over 2 pads
     assert out["map50"] == pytest.approx(0.5)
     assert out["detections"] == 2 and out["false_positives"] == 1  # at the threshold
     # the top boxes of the frames whose pad counts: 1 and 0 (none)
     assert out["median_top_iou"] == pytest.approx(0.5)
-    assert summary(per_image, 0.5)["labels"] == 4
+    assert summary(FRAMES, 0.5)["labels"] == 4
