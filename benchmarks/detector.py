@@ -16,7 +16,7 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   `labels_never_matched` counts the rest). The same figures over the frames with a pad, by
   the pad's longer box side in network-input pixels (`by_size_px`) and by whether the whole
   outline is in view (`by_view`). `ignoring_pads_under_px`: the `overall` figures with the
-  pads under 12 (and under 20) network-input pixels ignored, by COCO's rule for ignored
+  pads under 12 (and under 20) network-input pixels ignored, as PASCAL VOC's "difficult"
   objects (`companion.vision.metrics`): those pads are not counted, nor are the detections
   that match only them; every other frame and box counts as in `overall`.
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same

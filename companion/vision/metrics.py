@@ -14,11 +14,13 @@ Conventions, PASCAL VOC 2010+ / COCO style for one class:
   every image ranked by score together.
 - `median_top_iou`: per labelled image, the IoU between its label and the image's
   highest-scoring detection (the one the landing pipeline uses), 0 where there is none.
-- Ignored labels (`ignore`, COCO's rule for its "ignore" and crowd regions): a detection is
-  first matched to the other labels as above; one that matches none of them but overlaps an
+- Ignored labels (`ignore`), as PASCAL VOC's "difficult" objects: a detection is first
+  matched to the other labels as above; one that matches none of them but overlaps an
   ignored label by at least the threshold is neither a true nor a false positive and is left
-  out, and ignored labels are not counted. So a figure over the labels kept is what it would
-  be if the ignored objects were absent, with no detection of them counted against it.
+  out (any number of them, as in VOC; COCO lets an ignored object absorb only one, and VOC
+  matches the best overlap first, counted or not), and ignored labels are not counted. So a
+  figure over the labels kept is what it would be if the ignored objects were absent, with no
+  detection of them counted against it.
 
 Exceptions::
 
