@@ -27,6 +27,9 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   These frames have no labels and are in no split; the model never saw them.
 - `pad_free`: detections at the operating threshold on pad-free synthetic test frames
   (indices 0, 8, 16, ...: the split's own pad-free frames), per 1000 frames.
+- Search pass (where the card names one, `search` in the JSON): each section counts the
+  frames where `detect()` ran it (`frames_searched`), and `latency.search` gives the share
+  of the timed frames where it ran and the times of those frames and of the others apart.
 - `latency`: per 640x480 frame (the flight frames, real), `detect()` end to end (letterbox,
   network, decode, NMS, the box refiner) on one thread (onnxruntime and OpenCV both set to
   one thread), and OpenCV ArUco marker detection (`cv2.aruco.ArucoDetector`, DICT_6X6_250,
@@ -56,6 +59,7 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pickle
 import platform
@@ -185,6 +189,7 @@ def synthetic(
     by_view: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     refine_rows: list[dict[str, Any]] = []
     in_w, in_h = det.input_size_px
+    searches = floor.searches
     for i in range(n):
         scene = held_out_scene(i)
         dets = floor.detect(scene.image_bgr)
@@ -215,6 +220,7 @@ def synthetic(
     threshold = det.score_threshold
     out = {
         "frames": n,
+        "frames_searched": floor.searches - searches,
         "overall": _summary(per_image, threshold),
         "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
         "by_size_px": {k: _summary(by_size[k], threshold) for k in _SIZE_KEYS if k in by_size},
@@ -389,6 +395,7 @@ def _flight_frames() -> list[Path]:
 
 
 def flight(det: HelipadDetector) -> dict[str, Any]:
+    searches = det.searches
     classes = _in_view()
     hits: dict[str, list[bool]] = {"whole": [], "borderline": [], "out": []}
     missed: list[str] = []
@@ -409,6 +416,7 @@ def flight(det: HelipadDetector) -> dict[str, Any]:
         "detection_rate_whole_or_borderline": float(np.mean(whole_or_border)),
         "frames_pad_cut_or_absent": len(hits["out"]),
         "frames_with_detection_pad_cut_or_absent": int(np.sum(hits["out"])),
+        "frames_searched": det.searches - searches,
     }
 
 
@@ -417,6 +425,7 @@ def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
 
     fps = 0
     frames_with_fp = 0
+    searches = det.searches
     for k in range(n):
         scene = held_out_scene(k * PAD_FREE_EVERY)
         assert scene.bbox is None
@@ -428,6 +437,7 @@ def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
         "false_positives": fps,
         "frames_with_false_positive": frames_with_fp,
         "false_positives_per_1000_frames": fps / n * 1000.0,
+        "frames_searched": det.searches - searches,
     }
 
 
@@ -451,6 +461,7 @@ def latency(
         if baseline is not None:
             baseline.detect(f)
     times: dict[str, list[float]] = {"det": [], "aruco": [], "base": []}
+    searched: list[bool] = []  # per timed frame: whether `det` ran its search pass
     tags = 0
     differ = 0  # frames where the baseline's detections are not the detector's, to the bit
     detectors = {"det": det} if baseline is None else {"det": det, "base": baseline}
@@ -463,11 +474,14 @@ def latency(
             found: dict[str, Any] = {}
             for name in order[shift:] + order[:shift]:
                 t0 = time.perf_counter()
+                searches = det.searches
                 if name == "aruco":
                     _corners, ids, _ = aruco.detectMarkers(f)
                 else:
                     found[name] = detectors[name].detect(f)
                 times[name].append((time.perf_counter() - t0) * 1000.0)
+                if name == "det":
+                    searched.append(det.searches > searches)
             tags += 0 if ids is None else len(ids)
             differ += baseline is not None and found["det"] != found["base"]
     t_det, t_aruco, t_base = times["det"], times["aruco"], times["base"]
@@ -484,6 +498,18 @@ def latency(
         "ratio_detector_to_aruco_median": med_det / med_aruco,
         "aruco_tags_found_per_frame": tags / len(t_aruco),
     }
+    if det.search is not None:
+        # the two costs apart: a frame where the first pass finds the pad, and one where the
+        # search pass runs too
+        first = [t for t, s in zip(t_det, searched, strict=True) if not s]
+        more = [t for t, s in zip(t_det, searched, strict=True) if s]
+        out["search"] = {
+            "share_of_frames_searched": len(more) / len(t_det),
+            "first_pass_only_median_ms": statistics.median(first) if first else None,
+            "first_pass_only_p90_ms": _pct(first, 90) if first else None,
+            "searched_median_ms": statistics.median(more) if more else None,
+            "searched_p90_ms": _pct(more, 90) if more else None,
+        }
     if baseline is not None:
         out["baseline"] = {
             "model": str(baseline.model_path),
@@ -619,6 +645,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         },
     }
     result["resize"] = det.resize
+    spec = det.search
+    result["search"] = None if spec is None else dataclasses.asdict(spec)
     # timed in the same loop: another model where asked for, else the network without its
     # box refiner, for what the refiner costs
     baseline = (

@@ -181,6 +181,10 @@ class DetectorConfig(_Section):
     """Tighten each detection's box with the box refiner its model card names
     (`companion.vision.box_refiner`; the shipped model has one), and score it with the
     refiner's verifier where it has one; false: the network's boxes and scores."""
+    search: bool = True
+    """Run the model card's search pass where it names one (and `refine_boxes` verifies): on
+    a frame where the first pass finds no pad, the network again at a larger input, for
+    small pads, at several times the cost; false: the first pass only, whatever the frame."""
 
     _resolve = field_validator("model_path")(_resolve_path)
 

@@ -23,7 +23,7 @@ import logging
 import shutil
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -32,6 +32,10 @@ def _size(text: str) -> tuple[int, int]:
         return int(w), int(h or w)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from exc
+
+
+def _search_size(text: str) -> tuple[int, int] | Literal["off"]:
+    return "off" if text.lower() == "off" else _size(text)
 
 
 def _non_negative(text: str) -> float:
@@ -217,6 +221,22 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "default: the card's",
     )
     parser.add_argument(
+        "--search",
+        type=_search_size,
+        default=None,
+        metavar="WxH|off",
+        help="with --rethreshold MODEL.onnx: give the model a search pass at this input size "
+        "(the same network, run on a frame where the first pass finds no pad; see the "
+        "detector) before the threshold is chosen again; off: remove it",
+    )
+    parser.add_argument(
+        "--search-trigger",
+        type=float,
+        default=None,
+        help="with --search WxH: the verified score under which the search pass runs "
+        "(default: the card's operating threshold before, the first pass's own)",
+    )
+    parser.add_argument(
         "--held-out",
         action="store_true",
         help="after training, score the exported model on the held-out data into its card",
@@ -289,6 +309,12 @@ def _run(args: argparse.Namespace) -> int:
         if not args.resize.is_file() or not args.resize.with_suffix(".json").is_file():
             raise ValueError(f"{args.resize}: no such model, or no model card beside it (.json)")
         _check_size(args.resize, args.size)
+    if (args.search is not None or args.search_trigger is not None) and not _onnx_rethreshold(args):
+        raise ValueError("--search and --search-trigger need --rethreshold MODEL.onnx")
+    if args.search_trigger is not None and not isinstance(args.search, tuple):
+        raise ValueError("--search-trigger needs --search WIDTHxHEIGHT")
+    if isinstance(args.search, tuple):
+        _check_size(args.rethreshold, args.search, "--search")
     if args.rethreshold is not None or args.resize is not None:
         counts = {k: n for k, n in counts.items() if k.startswith("val")}
     if args.rethreshold is not None:
@@ -311,6 +337,8 @@ def _run(args: argparse.Namespace) -> int:
         if args.export is not None and args.export.resolve() != model.resolve():
             _export(model, args.export)
             model = args.export
+        if args.search is not None:
+            _set_search(model, args.search, args.search_trigger)
         card = rethreshold_model(
             model,
             val_dirs=val_dirs,
@@ -371,7 +399,26 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_size(model: Path, size: tuple[int, int]) -> None:
+def _set_search(model: Path, size: tuple[int, int] | Literal["off"], trigger: float | None) -> None:
+    """Writes (or, with "off", removes) the search pass in the card beside `model`; the
+    trigger defaults to the card's operating threshold, the one chosen for the first pass."""
+    from companion.vision.detector import ModelCard
+    from companion.vision.training.card import load_card, write_card
+
+    path = model.with_suffix(".json")
+    card = load_card(path)
+    if size == "off":
+        card.pop("search", None)
+    else:
+        previous = card.get("search") or {}
+        if trigger is None:
+            trigger = previous.get("trigger_threshold", card.get("operating_threshold"))
+        card["search"] = {"width": size[0], "height": size[1], "trigger_threshold": trigger}
+    ModelCard.from_dict(card, path)  # a bad trigger is refused before the card is written
+    write_card(card, path)
+
+
+def _check_size(model: Path, size: tuple[int, int], flag: str = "--size") -> None:
     """Refuses, before any frame is rendered, a size the model's coarsest head cannot take."""
     from companion.vision.training.card import load_card
 
@@ -381,7 +428,7 @@ def _check_size(model: Path, size: tuple[int, int]) -> None:
         raise ValueError(f"{model.with_suffix('.json')}: not a model card ({exc})") from exc
     if min(size) <= 0 or size[0] % stride or size[1] % stride:
         raise ValueError(
-            f"--size {size[0]}x{size[1]}: must be a multiple of the model's largest stride {stride}"
+            f"{flag} {size[0]}x{size[1]}: must be a multiple of the model's largest stride {stride}"
         )
 
 

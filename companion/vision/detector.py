@@ -54,6 +54,14 @@ the network's score and the verifier's pad probability (their geometric mean), a
 scores are the network's and the default threshold is
 `box_refiner.operating_threshold_unrefined`.
 
+Where the card also names a search pass (`search`: an input size and a trigger threshold) and
+the refiner verifies, a frame whose candidates all verify under the trigger (no pad found)
+is searched again: the same network at the larger input (its graph resized in memory,
+`resized_graph`; the `onnx` package reads it), whose candidates are verified and kept with
+the first pass's. Small pads, a few pixels across in the first pass's input, are found so;
+a frame where the first pass finds the pad costs no more, one where it does not costs the
+second pass too (`searches` counts them; `search=False` turns it off).
+
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
 threads (onnxruntime's `run` is thread-safe).
@@ -108,12 +116,14 @@ __all__ = [
     "ModelCardError",
     "ModelLoadError",
     "ModelNotFoundError",
+    "SearchSpec",
     "decode_head",
     "letterbox",
     "nms",
     "open_session",
     "postprocess",
     "read_card_json",
+    "resized_graph",
     "shipped_model_path",
     "verified_score",
 ]
@@ -220,6 +230,17 @@ class HeadSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class SearchSpec:
+    """`search`: where a frame's first pass finds no detection scoring `trigger_threshold` or
+    more (verified scores), the same network runs again on it at this larger input, whose
+    candidates are verified and kept with the first pass's (see `HelipadDetector.detect`)."""
+
+    width_px: int
+    height_px: int
+    trigger_threshold: float
+
+
+@dataclass(frozen=True, slots=True)
 class ModelCard:
     """What the detector needs from a model card (`companion-yolo/1`); `raw` keeps it all."""
 
@@ -243,6 +264,8 @@ class ModelCard:
     """`box_refiner.operating_threshold_unrefined`: the threshold for the network's own
     scores, where the card's refiner verifies (its `operating_threshold` is then for the
     verified scores) and `refine_boxes=False` turns it off; None: `operating_threshold`."""
+    search: SearchSpec | None = None
+    """The search pass (`search`); None: the card names none."""
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -311,6 +334,7 @@ class ModelCard:
                 raw_unrefined = refiner_block.get("operating_threshold_unrefined")
                 if raw_unrefined is not None:
                     unrefined = _unit(raw_unrefined, "box_refiner.operating_threshold_unrefined")
+            search = _search(data.get("search"), max(h.stride for h in heads))
         except ValueError as exc:
             raise fail(str(exc)) from exc
         return cls(
@@ -327,6 +351,7 @@ class ModelCard:
             resize=resize,
             box_refiner=refiner,
             unrefined_threshold=unrefined,
+            search=search,
             raw=dict(data),
         )
 
@@ -376,6 +401,21 @@ def _unit(value: Any, key: str) -> float:
     if v >= 1:
         raise ValueError(f"{key}: must be in (0, 1), got {value!r}")
     return v
+
+
+def _search(value: Any, stride: int) -> SearchSpec | None:
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise ValueError("search: must be an object or null")
+    width = _posint(value.get("width"), "search.width")
+    height = _posint(value.get("height"), "search.height")
+    if width % stride or height % stride:
+        raise ValueError(
+            f"search: {width}x{height} must be a multiple of the largest stride, {stride}"
+        )
+    trigger = _unit(value.get("trigger_threshold"), "search.trigger_threshold")
+    return SearchSpec(width_px=width, height_px=height, trigger_threshold=trigger)
 
 
 def _head(value: Any, key: str) -> HeadSpec:
@@ -741,9 +781,34 @@ def card_path_for(model_path: Path) -> Path:
     return model_path.with_suffix(".json")
 
 
-def open_session(path: Path, threads: int) -> Any:
-    """An onnxruntime CPU session for `path`: `threads` intra-op threads, sequential
-    execution, every graph optimisation; `ModelLoadError` where onnxruntime refuses it."""
+def resized_graph(path: Path, input_name: str, width: int, height: int) -> bytes:
+    """The ONNX model at `path` with its input `input_name` made 1x3x`height`x`width`, the
+    shapes of its outputs and intermediate values left to onnxruntime to infer: the same
+    graph and weights, for a convolutional network, which runs at any multiple of its
+    strides. `ModelLoadError` where the file is not a readable ONNX model or has no such
+    input; a graph whose operators fix a size shows as outputs of the wrong shape (which
+    `HelipadDetector` checks)."""
+    import onnx
+
+    try:
+        model = onnx.load(str(path))
+    except Exception as exc:  # onnx raises protobuf's and its own untyped errors
+        raise ModelLoadError(f"{path}: not a readable ONNX model: {exc}") from exc
+    inputs = [i for i in model.graph.input if i.name == input_name]
+    if not inputs or len(inputs[0].type.tensor_type.shape.dim) != 4:
+        raise ModelLoadError(f"{path}: no 4-d input {input_name!r}")
+    dims = inputs[0].type.tensor_type.shape.dim
+    dims[2].dim_value, dims[3].dim_value = height, width
+    for output in model.graph.output:
+        output.type.tensor_type.ClearField("shape")
+    del model.graph.value_info[:]
+    return bytes(model.SerializeToString())
+
+
+def open_session(path: Path, threads: int, graph: bytes | None = None) -> Any:
+    """An onnxruntime CPU session for `path` (or for `graph`, a serialised model, `path`
+    then naming it in errors): `threads` intra-op threads, sequential execution, every graph
+    optimisation; `ModelLoadError` where onnxruntime refuses it."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -754,7 +819,9 @@ def open_session(path: Path, threads: int) -> Any:
     options.log_severity_level = 3
     try:
         return ort.InferenceSession(
-            str(path), sess_options=options, providers=["CPUExecutionProvider"]
+            str(path) if graph is None else graph,
+            sess_options=options,
+            providers=["CPUExecutionProvider"],
         )
     except Exception as exc:  # onnxruntime raises its own untyped errors
         raise ModelLoadError(f"{path}: onnxruntime cannot load it: {exc}") from exc
@@ -772,8 +839,12 @@ class HelipadDetector:
     with the suffix `.json`. `score_threshold` and `nms_iou` unset take the card's
     `operating_threshold` and `nms_iou`. `threads` sets onnxruntime's intra-op threads; the
     graph runs sequentially on one inter-op thread. `resize` is the letterbox's resize (see
-    `letterbox`); unset, the card's `input.resize`. Use it as a context manager or call
-    `close()`; a closed detector refuses to run.
+    `letterbox`); unset, the card's `input.resize`. `input_size_px` (width, height) runs the
+    network at another input size than the card's (`resized_graph`: the same weights; the
+    `onnx` package reads the graph), where the card's thresholds, chosen at its own size, do
+    not hold. `search` runs the card's search pass (`ModelCard.search`) where it names one and
+    the refiner verifies (see `detect`). Use it as a context manager or call `close()`; a
+    closed detector refuses to run.
     """
 
     def __init__(
@@ -787,12 +858,28 @@ class HelipadDetector:
         threads: int = 1,
         resize: Resize | None = None,
         refine_boxes: bool = True,
+        input_size_px: tuple[int, int] | None = None,
+        search: bool = True,
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
         if not path.is_file():
             raise ModelNotFoundError(path, "ONNX model")
         card_file = card_path_for(path) if card_path is None else Path(card_path)
         self.card = ModelCard.load(card_file)
+        graph = None
+        if input_size_px is not None and input_size_px != (
+            self.card.input_width_px,
+            self.card.input_height_px,
+        ):
+            width, height = input_size_px
+            stride = max(h.stride for h in self.card.heads)
+            if min(width, height) <= 0 or width % stride or height % stride:
+                raise ValueError(
+                    f"input_size_px must be positive multiples of the stride {stride}, "
+                    f"got {input_size_px}"
+                )
+            graph = resized_graph(path, self.card.input_name, width, height)
+            self.card = dataclasses.replace(self.card, input_width_px=width, input_height_px=height)
         self.model_path = path
         self.box_refiner: BoxRefiner | None = None
         if refine_boxes and self.card.box_refiner is not None:
@@ -824,9 +911,27 @@ class HelipadDetector:
         self.max_detections = max_detections
         self.threads = threads
         self.resize: Resize = resize
-        self._session = self._open_session(path, threads)
+        self._session = self._open_session(path, threads, graph)
         self._output_names = [h.name for h in self.card.heads]
         self._state = _State.OPEN
+        if graph is not None:
+            self._check_output_shapes()
+        self.searches = 0
+        """How many `detect` calls have run the search pass."""
+        self._searcher: HelipadDetector | None = None
+        spec = self.card.search
+        if search and spec is not None and self.verifies and graph is None:
+            self._searcher = HelipadDetector(
+                path,
+                card_path=card_file,
+                nms_iou=self.nms_iou,
+                max_detections=max_detections,
+                threads=threads,
+                resize=resize,
+                refine_boxes=False,
+                input_size_px=(spec.width_px, spec.height_px),
+                search=False,
+            )
 
     @classmethod
     def from_config(cls, config: DetectorConfig) -> HelipadDetector:
@@ -839,10 +944,33 @@ class HelipadDetector:
             threads=config.threads,
             resize=config.resize,
             refine_boxes=config.refine_boxes,
+            search=config.search,
         )
 
-    def _open_session(self, path: Path, threads: int) -> Any:
-        session = open_session(path, threads)
+    @property
+    def search(self) -> SearchSpec | None:
+        """The search pass `detect` runs (`ModelCard.search`), or None where it runs none."""
+        return None if self._searcher is None else self.card.search
+
+    def _check_output_shapes(self) -> None:
+        """Runs the network once on a blank input: each head's grid must be the input's
+        size over its stride (a graph that fixes a size gives another, or fails)."""
+        w, h = self.input_size_px
+        try:
+            outputs = self.run_raw(np.zeros((1, 3, h, w), np.float32))
+        except InferenceError as exc:
+            raise ModelLoadError(f"{self.model_path}: it does not run at {w}x{h}: {exc}") from exc
+        for head in self.card.heads:
+            depth = len(head.anchors_px) * (5 + self.card.n_classes)
+            want = (1, depth, h // head.stride, w // head.stride)
+            if outputs[head.name].shape != want:
+                raise ModelLoadError(
+                    f"{self.model_path}: at {w}x{h} the output {head.name!r} is "
+                    f"{outputs[head.name].shape}, not {want}: the graph fixes its size"
+                )
+
+    def _open_session(self, path: Path, threads: int, graph: bytes | None = None) -> Any:
+        session = open_session(path, threads, graph)
         card = self.card
         inputs = {i.name: i for i in session.get_inputs()}
         if card.input_name not in inputs:
@@ -898,36 +1026,64 @@ class HelipadDetector:
 
     def detect(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """Helipads in a BGR (or grayscale, BGRA) uint8 image, best first, boxes in its
-        pixels, clipped to it. Raises `InvalidImageError` for a bad image."""
+        pixels, clipped to it. Raises `InvalidImageError` for a bad image.
+
+        Where the refiner verifies, every candidate is verified, and where no verified score
+        reaches the search pass's `trigger_threshold` (`ModelCard.search`), the network runs
+        again at the search pass's larger input and its candidates are verified too; the
+        refined boxes of both, copies of one pad dropped, are kept from the threshold."""
         image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
-        blob, box = self.preprocess(image)
         thr = self.score_threshold
-        dets = postprocess(
-            self.run_raw(blob),
-            self.card,
-            box,
-            # a verified score of at least thr needs a network score of at least thr**2
-            score_threshold=max(thr * thr, min(thr, MIN_VERIFIED_SCORE)) if self.verifies else thr,
-            nms_iou=self.nms_iou,
-            max_detections=self.max_detections,
-        )
         refiner = self.box_refiner
-        if refiner is None or not dets:
-            return dets
-        if not self.verifies:
+        if refiner is None or not self.verifies:
+            dets = self._candidates(image, thr)
+            if refiner is None or not dets:
+                return dets
             boxes = refiner.refine(image, [d.bbox for d in dets])
             return _one_per_pad([_with_box(d, b) for d, b in zip(dets, boxes, strict=True)])
-        # one pass verifies every candidate; further passes refine only those kept
-        boxes, probs = refiner.refine_and_verify(image, [d.bbox for d in dets], passes=1)
-        scored = [
-            _with_box(d, b, verified_score(d.score, float(p)))
-            for d, b, p in zip(dets, boxes, probs, strict=True)
-        ]
-        kept = sorted((d for d in scored if d.score >= thr), key=lambda d: -d.score)
+        # a verified score of at least t needs a network score of at least t**2
+        floor = max(thr * thr, min(thr, MIN_VERIFIED_SCORE))
+        search, searcher = self.card.search, self._searcher
+        # at any threshold (an AP's, the operating one) the trigger sees the same candidates
+        first_floor = floor if search is None else min(floor, search.trigger_threshold**2)
+        first = self._verified(image, self._candidates(image, first_floor))
+        scored = [d for d in first if d.score >= thr]
+        if (
+            search is not None
+            and searcher is not None
+            and not any(d.score >= search.trigger_threshold for d in first)
+        ):
+            self.searches += 1
+            found = self._verified(image, searcher._candidates(image, floor))
+            scored += [d for d in found if d.score >= thr]
+        kept = sorted(scored, key=lambda d: -d.score)[: self.max_detections]
         if refiner.card.passes > 1 and kept:
             more = refiner.refine(image, [d.bbox for d in kept], passes=refiner.card.passes - 1)
             kept = [_with_box(d, b) for d, b in zip(kept, more, strict=True)]
         return _one_per_pad(kept)
+
+    def _candidates(self, image: UInt8Array, score_threshold: float) -> list[Detection]:
+        """The network's candidates scoring `score_threshold` or more, after NMS."""
+        blob, box = self.preprocess(image)
+        return postprocess(
+            self.run_raw(blob),
+            self.card,
+            box,
+            score_threshold=score_threshold,
+            nms_iou=self.nms_iou,
+            max_detections=self.max_detections,
+        )
+
+    def _verified(self, image: UInt8Array, dets: list[Detection]) -> list[Detection]:
+        """`dets` refined once, each scored `verified_score` of its score and the
+        verifier's probability."""
+        if not dets or self.box_refiner is None:
+            return dets
+        boxes, probs = self.box_refiner.refine_and_verify(image, [d.bbox for d in dets], passes=1)
+        return [
+            _with_box(d, b, verified_score(d.score, float(p)))
+            for d, b, p in zip(dets, boxes, probs, strict=True)
+        ]
 
     async def detect_async(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         """`detect` in a worker thread, so that the event loop is never blocked."""
@@ -939,6 +1095,8 @@ class HelipadDetector:
         self._session = None
         if self.box_refiner is not None:
             self.box_refiner.close()
+        if self._searcher is not None:
+            self._searcher.close()
 
     def __enter__(self) -> HelipadDetector:
         return self

@@ -819,3 +819,39 @@ def test_a_further_pass_must_gain_enough() -> None:
         choose_passes({"2": 0.9})
     with pytest.raises(ValueError, match="min_gain"):
         choose_passes({"1": 0.9}, min_gain=-0.1)
+
+
+def test_mining_takes_the_candidates_of_every_detector_given(tmp_path: Path) -> None:
+    """The verifier's candidates where the detector has a search pass: those of the model at
+    its own size and at the search pass's, each detector's counted."""
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
+    from companion.vision.training.box_refiner import mined_candidates
+
+    path = _detector_with_refiner(tmp_path / "m", (0, 0, 0, 0), second=0.5)
+    folder = tmp_path / "data"
+    (folder / "images").mkdir(parents=True)
+    (folder / "labels").mkdir()
+    cv2.imwrite(str(folder / "images" / "a.png"), np.full((96, 128, 3), 90, np.uint8))
+    # the first box, (60, 22, 100, 42), is the pad; the second, (28, 52, 52, 76), is not
+    (folder / "labels" / "a.txt").write_text("0 0.625 0.33333 0.3125 0.20833\n")
+    sources = [("data", [(folder / "images" / "a.png", folder / "labels" / "a.txt")], False)]
+    det = HelipadDetector(path, score_threshold=0.1, refine_boxes=False)
+
+    def mine(detectors: Any) -> Any:
+        kw = {"size_px": SIZE, "context": 2.0, "negative_crops": 3}
+        return mined_candidates(sources, detectors, rng=np.random.default_rng(0), **kw)
+
+    one, two = mine(det), mine([det, det])
+    assert one.counts["data"] == {
+        "candidate_images": 1,
+        "true_candidates": 1,
+        "false_candidates": 1,
+        "candidate_crops": 4,
+    }
+    assert two.counts["data"] == {
+        **one.counts["data"],
+        "true_candidates": 2,
+        "false_candidates": 2,
+        "candidate_crops": 8,
+    }
+    assert len(two.crops) == 8 and int(two.is_pad.sum()) == 2

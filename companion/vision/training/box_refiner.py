@@ -268,7 +268,7 @@ def _labelled_images(
 
 def mined_candidates(
     sources: Sequence[tuple[str, Pairs, bool]],
-    detector: HelipadDetector,
+    detector: HelipadDetector | Sequence[HelipadDetector],
     *,
     size_px: int,
     context: float,
@@ -278,7 +278,9 @@ def mined_candidates(
 ) -> CropSet:
     """Crops of `detector`'s candidates on every image of `sources` (see the module
     docstring): a true one (IoU >= 0.5 with a label) once, with its offsets; a false one (IoU
-    < 0.3 with every label) `negative_crops` times, jittered."""
+    < 0.3 with every label) `negative_crops` times, jittered. Several detectors (a model at
+    its own input size and at its search pass's): the candidates of each."""
+    detectors = [detector] if isinstance(detector, HelipadDetector) else list(detector)
     crops: list[npt.NDArray[np.uint8]] = []
     offsets: list[FloatArray] = []
     is_pad: list[bool] = []
@@ -287,7 +289,7 @@ def mined_candidates(
         n_images = n_true = n_false = 0
         for image, labels in _labelled_images(pairs):
             n_images += 1
-            for d in detector.detect(image):
+            for d in (d for det in detectors for d in det.detect(image)):
                 box = np.asarray(d.bbox, dtype=np.float64)
                 ious = box_iou(box, labels) if len(labels) else np.zeros(1)
                 best = int(np.argmax(ious))
@@ -372,21 +374,37 @@ def train_refiner(
     )
     if len(data.crops) == 0:
         raise ValueError("no labelled boxes in the training folders")
+    search = None
     if config.verify:
         if not 0.0 < config.mine_score < 1.0:
             raise ValueError(f"mine_score must be in (0, 1), got {config.mine_score}")
-        with HelipadDetector(
-            config.detector, score_threshold=config.mine_score, refine_boxes=False
-        ) as det:
+        miners = [
+            HelipadDetector(config.detector, score_threshold=config.mine_score, refine_boxes=False)
+        ]
+        search = miners[0].card.search
+        if search is not None:
+            # the search pass's candidates too, which the verifier scores where it runs
+            miners.append(
+                HelipadDetector(
+                    config.detector,
+                    score_threshold=config.mine_score,
+                    refine_boxes=False,
+                    input_size_px=(search.width_px, search.height_px),
+                )
+            )
+        try:
             data = data + mined_candidates(
                 sources,
-                det,
+                miners,
                 size_px=config.size_px,
                 context=config.context,
                 negative_crops=config.negative_crops,
                 rng=rng,
                 jitter_sigmas=config.jitter_sigmas,
             )
+        finally:
+            for miner in miners:
+                miner.close()
         if data.is_pad.all():
             raise ValueError(
                 "the detector has no false candidates on the training frames to verify "
@@ -439,6 +457,7 @@ def train_refiner(
                 "mine_score": config.mine_score,
                 "negative_crops": config.negative_crops,
                 "detector": config.detector or "the shipped model",
+                "search_size_px": None if search is None else [search.width_px, search.height_px],
             }
             if config.verify
             else None
