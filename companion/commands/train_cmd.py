@@ -237,6 +237,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "(default: the card's operating threshold before, the first pass's own)",
     )
     parser.add_argument(
+        "--search-score-scale",
+        type=float,
+        default=None,
+        help="with --search WxH: the factor, in (0, 1], on the search pass's verified scores "
+        "(default: the card's, else 1)",
+    )
+    parser.add_argument(
         "--held-out",
         action="store_true",
         help="after training, score the exported model on the held-out data into its card",
@@ -311,8 +318,10 @@ def _run(args: argparse.Namespace) -> int:
         _check_size(args.resize, args.size)
     if (args.search is not None or args.search_trigger is not None) and not _onnx_rethreshold(args):
         raise ValueError("--search and --search-trigger need --rethreshold MODEL.onnx")
-    if args.search_trigger is not None and not isinstance(args.search, tuple):
-        raise ValueError("--search-trigger needs --search WIDTHxHEIGHT")
+    if (args.search_trigger, args.search_score_scale) != (None, None) and not isinstance(
+        args.search, tuple
+    ):
+        raise ValueError("--search-trigger and --search-score-scale need --search WIDTHxHEIGHT")
     if isinstance(args.search, tuple):
         _check_size(args.rethreshold, args.search, "--search")
     if args.rethreshold is not None or args.resize is not None:
@@ -338,7 +347,7 @@ def _run(args: argparse.Namespace) -> int:
             _export(model, args.export)
             model = args.export
         if args.search is not None:
-            _set_search(model, args.search, args.search_trigger)
+            _set_search(model, args.search, args.search_trigger, args.search_score_scale)
         card = rethreshold_model(
             model,
             val_dirs=val_dirs,
@@ -399,9 +408,15 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _set_search(model: Path, size: tuple[int, int] | Literal["off"], trigger: float | None) -> None:
+def _set_search(
+    model: Path,
+    size: tuple[int, int] | Literal["off"],
+    trigger: float | None,
+    score_scale: float | None = None,
+) -> None:
     """Writes (or, with "off", removes) the search pass in the card beside `model`; the
-    trigger defaults to the card's operating threshold, the one chosen for the first pass."""
+    trigger defaults to the card's search trigger, else its operating threshold (the one
+    chosen for the first pass), the score scale to the card's, else 1."""
     from companion.vision.detector import ModelCard
     from companion.vision.training.card import load_card, write_card
 
@@ -413,7 +428,14 @@ def _set_search(model: Path, size: tuple[int, int] | Literal["off"], trigger: fl
         previous = card.get("search") or {}
         if trigger is None:
             trigger = previous.get("trigger_threshold", card.get("operating_threshold"))
-        card["search"] = {"width": size[0], "height": size[1], "trigger_threshold": trigger}
+        if score_scale is None:
+            score_scale = previous.get("score_scale", 1.0)
+        card["search"] = {
+            "width": size[0],
+            "height": size[1],
+            "trigger_threshold": trigger,
+            "score_scale": score_scale,
+        }
     ModelCard.from_dict(card, path)  # a bad trigger is refused before the card is written
     write_card(card, path)
 

@@ -57,10 +57,11 @@ scores are the network's and the default threshold is
 Where the card also names a search pass (`search`: an input size and a trigger threshold) and
 the refiner verifies, a frame whose candidates all verify under the trigger (no pad found)
 is searched again: the same network at the larger input (its graph resized in memory,
-`resized_graph`; the `onnx` package reads it), whose candidates are verified and kept with
-the first pass's. Small pads, a few pixels across in the first pass's input, are found so;
-a frame where the first pass finds the pad costs no more, one where it does not costs the
-second pass too (`searches` counts them; `search=False` turns it off).
+`resized_graph`; the `onnx` package reads it), whose candidates are verified, their scores
+multiplied by the card's `score_scale`, and kept with the first pass's. Small pads, a few
+pixels across in the first pass's input, are found so; a frame where the first pass finds
+the pad costs no more, one where it does not costs the second pass too (`searches` counts
+them; `search=False` turns it off).
 
 Blocking: `detect` runs the network in the calling thread; `detect_async` runs it in a worker
 thread so that the event loop only routes frames. One session may be used from several
@@ -238,6 +239,10 @@ class SearchSpec:
     width_px: int
     height_px: int
     trigger_threshold: float
+    score_scale: float = 1.0
+    """The search pass's verified scores are multiplied by this (`score_scale`, in (0, 1]):
+    its candidates, on frames where the first pass found nothing, can so be held to a higher
+    bar than the first pass's at the one threshold."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -415,7 +420,12 @@ def _search(value: Any, stride: int) -> SearchSpec | None:
             f"search: {width}x{height} must be a multiple of the largest stride, {stride}"
         )
     trigger = _unit(value.get("trigger_threshold"), "search.trigger_threshold")
-    return SearchSpec(width_px=width, height_px=height, trigger_threshold=trigger)
+    scale = _posfloat(value.get("score_scale", 1.0), "search.score_scale")
+    if scale > 1:
+        raise ValueError(f"search.score_scale: must be in (0, 1], got {scale!r}")
+    return SearchSpec(
+        width_px=width, height_px=height, trigger_threshold=trigger, score_scale=scale
+    )
 
 
 def _head(value: Any, key: str) -> HeadSpec:
@@ -1030,8 +1040,9 @@ class HelipadDetector:
 
         Where the refiner verifies, every candidate is verified, and where no verified score
         reaches the search pass's `trigger_threshold` (`ModelCard.search`), the network runs
-        again at the search pass's larger input and its candidates are verified too; the
-        refined boxes of both, copies of one pad dropped, are kept from the threshold."""
+        again at the search pass's larger input and its candidates are verified too (their
+        scores times its `score_scale`); the refined boxes of both, copies of one pad
+        dropped, are kept from the threshold."""
         image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
         thr = self.score_threshold
         refiner = self.box_refiner
@@ -1054,7 +1065,11 @@ class HelipadDetector:
             and not any(d.score >= search.trigger_threshold for d in first)
         ):
             self.searches += 1
-            found = self._verified(image, searcher._candidates(image, floor))
+            # a scaled score of at least t needs a network score of at least (t / scale)**2
+            scale = search.score_scale
+            search_floor = max(floor, min(1.0, thr / scale) ** 2)
+            found = self._verified(image, searcher._candidates(image, search_floor))
+            found = [dataclasses.replace(d, score=d.score * scale) for d in found]
             scored += [d for d in found if d.score >= thr]
         kept = sorted(scored, key=lambda d: -d.score)[: self.max_detections]
         if refiner.card.passes > 1 and kept:

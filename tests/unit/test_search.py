@@ -32,6 +32,7 @@ SEARCH = {"width": 512, "height": 384, "trigger_threshold": 0.705}
 
 def _shipped_with_search(tmp_path: Path, **search: Any) -> Path:
     """A copy of the shipped model and refiner whose card names a search pass."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     for name in ("helipad.onnx", "helipad-box.onnx", "helipad-box.json"):
         shutil.copy(SHIPPED.with_name(name), tmp_path / name)
     data = json.loads(SHIPPED.with_suffix(".json").read_text(encoding="utf-8"))
@@ -53,7 +54,9 @@ def test_a_cards_search_block_is_read() -> None:
     data = card()
     assert ModelCard.from_dict(data).search is None
     data["search"] = {"width": 128, "height": 96, "trigger_threshold": 0.6}
-    assert ModelCard.from_dict(data).search == SearchSpec(128, 96, 0.6)
+    assert ModelCard.from_dict(data).search == SearchSpec(128, 96, 0.6, 1.0)
+    data["search"]["score_scale"] = 0.9
+    assert ModelCard.from_dict(data).search == SearchSpec(128, 96, 0.6, 0.9)
 
 
 @pytest.mark.parametrize(
@@ -65,6 +68,8 @@ def test_a_cards_search_block_is_read() -> None:
         ({"width": 100, "height": 96, "trigger_threshold": 0.5}, "largest stride, 32"),
         ({"width": 128, "height": 96}, "search.trigger_threshold"),
         ({"width": 128, "height": 96, "trigger_threshold": 1.0}, "search.trigger_threshold"),
+        ({"width": 128, "height": 96, "trigger_threshold": 0.5, "score_scale": 0}, "score_scale"),
+        ({"width": 128, "height": 96, "trigger_threshold": 0.5, "score_scale": 1.2}, "score_sc"),
     ],
 )
 def test_a_bad_search_block_names_its_key(search: Any, message: str) -> None:
@@ -156,11 +161,14 @@ def test_the_search_pass_runs_only_where_the_first_pass_finds_no_pad(tmp_path: P
     assert always.searches == 1
 
 
-def test_an_ap_floor_and_the_operating_threshold_search_the_same_frames(tmp_path: Path) -> None:
+@pytest.mark.parametrize("scale", [1.0, 0.9])
+def test_an_ap_floor_and_the_operating_threshold_search_the_same_frames(
+    tmp_path: Path, scale: float
+) -> None:
     """The detector at a floor (for an AP) searches where the operating one does, and its
     detections from the operating threshold up are the operating detector's: the AP is of
-    the detector that runs."""
-    path = _shipped_with_search(tmp_path)
+    the detector that runs (with the search pass's scores scaled too)."""
+    path = _shipped_with_search(tmp_path, score_scale=scale)
     det = HelipadDetector(path)
     floor = HelipadDetector(path, score_threshold=0.001, max_detections=100)
     high = HelipadDetector(path, score_threshold=0.9)  # over the trigger
@@ -186,6 +194,23 @@ def test_the_search_setting(tmp_path: Path) -> None:
     assert HelipadDetector(path, refine_boxes=False).search is None
 
 
+def test_the_search_pass_scores_are_scaled(tmp_path: Path) -> None:
+    image = _scene(173).image_bgr
+    floor = {"score_threshold": 0.001, "max_detections": 100}
+    full = HelipadDetector(_shipped_with_search(tmp_path / "a"), **floor).detect(image)
+    half = HelipadDetector(_shipped_with_search(tmp_path / "b", score_scale=0.5), **floor)
+    got = half.detect(image)
+    assert half.searches == 1 and len(got) == len(full) > 1
+    first_pass = HelipadDetector(_shipped_with_search(tmp_path / "c"), search=False, **floor)
+    plain = {d.bbox: d.score for d in first_pass.detect(image)}
+    for d in full:  # each a first-pass detection, kept as it was, or a search one, halved
+        match = [g for g in got if g.bbox == d.bbox]
+        assert len(match) == 1
+        want = d.score if plain.get(d.bbox) == d.score else d.score * 0.5
+        assert match[0].score == pytest.approx(want, abs=1e-6)
+    assert any(plain.get(d.bbox) != d.score for d in full)
+
+
 # --- companion train --search ---------------------------------------------------------------
 
 
@@ -208,15 +233,19 @@ def test_companion_train_gives_a_model_a_search_pass(tmp_path: Path) -> None:
 
     before = read()["operating_threshold"]
     assert main([*args, "--search", "128x96"]) == 0
-    assert read()["search"] == {"width": 128, "height": 96, "trigger_threshold": before}
-    assert main([*args, "--search", "160x128"]) == 0  # the trigger stays
-    assert read()["search"] == {"width": 160, "height": 128, "trigger_threshold": before}
+    block = {"width": 128, "height": 96, "trigger_threshold": before, "score_scale": 1.0}
+    assert read()["search"] == block
+    assert main([*args, "--search", "160x128", "--search-score-scale", "0.9"]) == 0
+    block.update(width=160, height=128, score_scale=0.9)  # the trigger stays
+    assert read()["search"] == block
     assert main([*args, "--search", "160x128", "--search-trigger", "0.8"]) == 0
-    assert read()["search"]["trigger_threshold"] == 0.8
+    assert read()["search"] == {**block, "trigger_threshold": 0.8}  # the scale stays
     assert main([*args, "--search", "100x96"]) == 2  # not a multiple of 32
     assert main([*args, "--search", "160x128", "--search-trigger", "1.5"]) == 2
     assert read()["search"]["trigger_threshold"] == 0.8  # nothing written
     assert main([*args, "--search-trigger", "0.8"]) == 2
+    assert main([*args, "--search-score-scale", "0.8"]) == 2
+    assert main([*args, "--search", "160x128", "--search-score-scale", "1.5"]) == 2
     assert main(["train", "--search", "128x96", *common]) == 2  # no --rethreshold MODEL.onnx
     assert main([*args, "--search", "off"]) == 0
     assert "search" not in read()
