@@ -15,7 +15,7 @@ from tests.unit.detector_helpers import empty_heads, place, write_constant_model
 
 @pytest.fixture
 def model(tmp_path: Path) -> Path:
-    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     # 128x96 images into 64x64: a box (60, 22, 100, 62) in image pixels.
     place(heads, "head_s16", 1, 2, 1, (40.0, 29.0, 20.0, 20.0), 0.95)

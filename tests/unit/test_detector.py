@@ -328,7 +328,7 @@ def test_missing_and_malformed_files(tmp_path: Path) -> None:
 
 @pytest.fixture
 def constant_model(tmp_path: Path) -> Path:
-    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
     place(heads, "head_s8", 0, 1, 1, (12.0, 12.0, 6.0, 5.0), math.sqrt(0.3))  # below threshold
@@ -353,7 +353,7 @@ def test_session_end_to_end(constant_model: Path) -> None:
 
 
 def test_a_card_with_pixel_centres_maps_boxes_with_their_pixels(tmp_path: Path) -> None:
-    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
     path = write_constant_model(tmp_path, heads, box_map="pixel_centres")

@@ -32,7 +32,7 @@ PAD_SCORE = 0.95**2
 
 @pytest.fixture()
 def model(tmp_path: Path) -> Path:
-    pytest.importorskip("onnx", reason="building a test model needs the onnx package ([train])")
+    pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
     place(heads, "head_s8", 0, 1, 1, (12.0, 12.0, 6.0, 5.0), math.sqrt(0.3))
