@@ -1054,7 +1054,7 @@ class HelipadDetector:
             return _one_per_pad([_with_box(d, b) for d, b in zip(dets, boxes, strict=True)])
         # a verified score of at least t needs a network score of at least t**2
         floor = max(thr * thr, min(thr, MIN_VERIFIED_SCORE))
-        search, searcher = self.card.search, self._searcher
+        search, searcher = self.search, self._searcher  # None, None where it runs none
         # at any threshold (an AP's, the operating one) the trigger sees the same candidates
         first_floor = floor if search is None else min(floor, search.trigger_threshold**2)
         first = self._verified(image, self._candidates(image, first_floor))
