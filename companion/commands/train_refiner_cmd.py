@@ -9,7 +9,8 @@ frames and the real val split, which set its `max_box_side_px`.
 
 Unless `--no-verify`, it also learns to verify: the detector's candidates on every training
 frame, the pad-free ones (`--pad-free-train`, `--hard-negatives`) too, are crops of pads and of
-non-pads for a pad probability, which the detector folds into its scores. Then `--link` also
+non-pads for a pad probability, which the detector folds into its scores (where the detector's
+card names a search pass, the candidates of its network at that input size too). Then `--link` also
 chooses the detector's threshold again, on `--val` and the pad-free validation frames
 (`--pad-free-val`), as `companion train --rethreshold` does. Training needs the `[train]`
 extra (torch); a run of the shipped recipe takes some 37 minutes on 2 Skylake-SP cores (22 on
