@@ -522,6 +522,21 @@ def latency(
     return out
 
 
+def _members(card: dict[str, Any]) -> list[dict[str, Any]] | None:
+    """An ensemble refiner's members (`ensemble.merge_refiners`): each one's file, passes,
+    box limit and training crops; None for a single refiner."""
+    ensemble = card.get("ensemble")
+    if not ensemble:
+        return None
+    return [
+        {
+            **{k: m.get(k) for k in ("model", "sha256", "passes", "max_box_side_px")},
+            "training_crops": (m.get("training") or {}).get("crops"),
+        }
+        for m in ensemble["members"]
+    ]
+
+
 def _git(*args: str) -> str | None:
     import subprocess
 
@@ -637,6 +652,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for k in ("max_box_side_px", "passes", "code_commit", "validation")
             },
             "training_crops": (det.box_refiner.card.raw.get("training") or {}).get("crops"),
+            "ensemble": _members(det.box_refiner.card.raw),
         },
         "machine": {
             "python": sys.version.split()[0],

@@ -17,6 +17,12 @@ extra (torch); a run of the shipped recipe takes some 37 minutes on 2 Skylake-SP
 2 AMD EPYC ones), then about 1 to 4 of validation and, with `--link`, 5 to 15 of choosing the
 thresholds.
 
+`--merge A.onnx --merge B.onnx` trains nothing: it merges trained refiners into one that
+averages their offsets and pad probabilities (`companion.vision.training.ensemble`; the
+shipped refiner is such an ensemble), validates it and exports and links it as above.
+`--max-passes` caps the passes validation gives the card (a pass of an ensemble runs every
+member).
+
 Example (the shipped refiner's recipe, on the shipped detector's candidates, as the shipped
 refiner was trained: the README's "Training the box refiner" gives the exact commands)::
 
@@ -95,7 +101,22 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--crops-per-box", type=int, default=6, help="per synthetic pad")
     parser.add_argument("--real-crops-per-box", type=int, default=40, help="per real pad")
     parser.add_argument(
+        "--max-passes",
+        type=int,
+        default=3,
+        help="the most passes validation may give the card (each a refiner run per frame)",
+    )
+    parser.add_argument(
         "--detector", type=Path, default=None, help="the detector validated (default: shipped)"
+    )
+    parser.add_argument(
+        "--merge",
+        action="append",
+        type=Path,
+        default=[],
+        metavar="REFINER_ONNX",
+        help="train nothing: merge these trained refiners (two or more) into one that "
+        "averages them, validated and exported as a trained one",
     )
     parser.add_argument("--out", type=Path, default=Path("runs/box-refiner"), help="run folder")
     parser.add_argument("--export", type=Path, default=None, help="copy the model (and card) here")
@@ -137,10 +158,15 @@ def run(args: argparse.Namespace) -> int:
         if args.link is not None and args.export is None:
             raise ValueError("--link needs --export (the refiner beside the detector)")
         train, val = [str(d) for d in args.train], [str(d) for d in args.val]
+        merging = bool(args.merge)
+        if merging and args.no_verify:
+            raise ValueError("--merge takes verifying refiners: drop --no-verify")
+        if merging and len(args.merge) < 2:  # before any frame is rendered
+            raise ValueError(f"--merge needs two refiners or more, got {len(args.merge)}")
         counts = {
-            "train": args.synthetic,
-            "train_free": 0 if args.no_verify else args.pad_free_train,
-            "train_hard": 0 if args.no_verify else args.hard_negatives,
+            "train": 0 if merging else args.synthetic,
+            "train_free": 0 if args.no_verify or merging else args.pad_free_train,
+            "train_hard": 0 if args.no_verify or merging else args.hard_negatives,
             "val": args.synthetic_val,
             "val_free": args.pad_free_val,
         }
@@ -165,9 +191,11 @@ def run(args: argparse.Namespace) -> int:
             verify=not args.no_verify,
             mine_score=args.mine_score,
             negative_crops=args.negative_crops,
+            max_passes=args.max_passes,
             **({} if args.jitter_sigmas is None else {"jitter_sigmas": args.jitter_sigmas}),
         )
-        card = br.train_refiner(config)  # logs each epoch's loss
+        # training logs each epoch's loss
+        card = _merge(args.merge, config) if merging else br.train_refiner(config)
         if args.export is not None:
             src = args.out / "box-refiner.onnx"
             args.export.parent.mkdir(parents=True, exist_ok=True)
@@ -189,3 +217,15 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(json.dumps(card, indent=2))
     return 0
+
+
+def _merge(members: list[Path], config: Any) -> dict[str, Any]:
+    """`ensemble.merge_refiners` of `members` into the run folder, validated there as
+    `train_refiner` validates what it trains (its `passes` and `max_box_side_px`)."""
+    from companion.vision.training import box_refiner as br
+    from companion.vision.training.ensemble import merge_refiners
+
+    path = Path(config.out_dir) / "box-refiner.onnx"
+    merge_refiners(members, path)
+    val = br.labelled_sources(config.val, config.data_root, "val")
+    return br.validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)

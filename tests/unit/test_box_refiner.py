@@ -678,7 +678,7 @@ def test_train_refiner_command_defaults_are_the_configs(
     renamed = {"size": "size_px"}
     for flag in (
         "size", "context", "width", "epochs", "batch", "lr", "seed", "threads",
-        "crops_per_box", "real_crops_per_box", "mine_score", "negative_crops",
+        "crops_per_box", "real_crops_per_box", "mine_score", "negative_crops", "max_passes",
     ):  # fmt: skip
         assert getattr(args, flag) == getattr(config, renamed.get(flag, flag)), flag
     assert args.out == Path(config.out_dir)

@@ -83,6 +83,8 @@ OFFSET_GAIN = 10.0
 JITTER_SIGMAS = (0.03, 0.06, 0.1, 0.2)
 #: bins of the label's longer side (source pixels) for validation and `max_box_side_px`
 SIZE_BINS_PX = (16, 32, 64, 128, 256, 512)
+#: the most passes validation tries (see `BoxRefinerCard.passes`)
+MAX_PASSES = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +122,14 @@ class RefinerConfig:
     jitter_sigmas: tuple[float, ...] = JITTER_SIGMAS
     """The jitter of each box edge, in units of the box's longer side: one of these drawn
     per crop as the standard deviation."""
+    max_passes: int = MAX_PASSES
+    """The most passes validation may give the card (each costs the detector one more run
+    of the refiner per frame); all `MAX_PASSES` are scored either way."""
+
+    def __post_init__(self) -> None:
+        # checked before hours of training, not after them at validation
+        if not 1 <= self.max_passes <= MAX_PASSES:
+            raise ValueError(f"max_passes must be 1..{MAX_PASSES}, got {self.max_passes}")
 
 
 @dataclass(frozen=True)
@@ -475,7 +485,7 @@ def train_refiner(
     path = export_refiner(net, out / "box-refiner.onnx", card)
     val = labelled_sources(config.val, config.data_root, "val")
     if val:
-        card = validate_refiner(path, val, detector=config.detector)
+        card = validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)
     return card
 
 
@@ -580,8 +590,6 @@ def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
     return None
 
 
-#: the most passes validation tries (see `BoxRefinerCard.passes`)
-MAX_PASSES = 3
 #: the least gain in validation median IoU for which `choose_passes` takes one more pass: a
 #: pass costs a run of the refiner per detection kept (about 0.065 of the 384x288 pipeline's
 #: time per 640x480 frame, measured beside it), and the shipped refiner's third pass gained
@@ -665,13 +673,21 @@ def _verifier_figures(
 
 
 def validate_refiner(
-    model: Path | str, val: Sequence[tuple[str, Pairs, bool]], *, detector: str | None = None
+    model: Path | str,
+    val: Sequence[tuple[str, Pairs, bool]],
+    *,
+    detector: str | None = None,
+    max_passes: int = MAX_PASSES,
 ) -> dict[str, Any]:
     """Scores the refiner at `model` on the detector's best boxes of `val` (see
-    `labelled_sources`), sets `max_box_side_px` in its card from them (see the module
-    docstring), writes the card and returns it. A verifying refiner is also scored on the
-    detector's candidates of every frame of `val` (`verifier` in the card's validation)."""
+    `labelled_sources`), sets `max_box_side_px` and `passes` (at most `max_passes`) in its
+    card from them (see the module docstring), writes the card and returns it. A verifying
+    refiner is also scored on the detector's candidates of every frame of `val` (`verifier`
+    in the card's validation)."""
     from companion.vision.box_refiner import BoxRefiner
+
+    if not 1 <= max_passes <= MAX_PASSES:
+        raise ValueError(f"max_passes must be 1..{MAX_PASSES}, got {max_passes}")
 
     refiner = BoxRefiner(model)
     mine_score = float((refiner.card.raw.get("verifier") or {}).get("mine_score", 0.3))
@@ -723,7 +739,7 @@ def validate_refiner(
     by_passes = {
         str(k): round(_median_after(chains, k, limit), 4) for k in range(1, MAX_PASSES + 1)
     }
-    card["passes"] = choose_passes(by_passes)
+    card["passes"] = min(choose_passes(by_passes), max_passes)
     card["validation"] = {
         "detector": detector or "the shipped model",
         "rule": (
@@ -734,7 +750,8 @@ def validate_refiner(
         "by_size_px": by_bin,
         "by_source": by_source,
         "median_iou_by_passes": by_passes,
-        "passes_rule": PASSES_RULE,
+        "passes_rule": PASSES_RULE
+        + ("" if max_passes == MAX_PASSES else f", at most {max_passes}"),
     }
     if refiner.verifies:
         card["validation"]["verifier"] = _verifier_figures(
