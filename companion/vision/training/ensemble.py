@@ -86,7 +86,7 @@ def merge_refiners(
                 raise EnsembleError(f"{p}: its card's `{key}` differs from {paths[0]}'s")
     in_name = cards[0]["input"]["name"]
     out_names = [cards[0]["output"]["name"], cards[0]["verifier"]["output"]]
-    graphs = []
+    graphs: list[onnx.ModelProto] = []
     for k, p in enumerate(paths):
         model = onnx.load(str(p))
         names = [o.name for o in model.graph.output]
