@@ -23,8 +23,9 @@ shipped refiner is such an ensemble), validates it and exports and links it as a
 `--max-passes` caps the passes validation gives the card (a pass of an ensemble runs every
 member).
 
-Example (the shipped refiner's recipe, on the shipped detector's candidates, as the shipped
-refiner was trained: the README's "Training the box refiner" gives the exact commands)::
+Example (the training recipe of the shipped ensemble's first member, on the shipped
+detector's candidates: the README's "Training the box refiner" gives the exact commands of
+both members and of the merge)::
 
     companion train-refiner --out runs/box-refiner --pad-free-train 2400 \\
         --export companion/vision/models/helipad-box.onnx \\
