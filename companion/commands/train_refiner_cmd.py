@@ -227,6 +227,4 @@ def _merge(members: list[Path], config: Any) -> dict[str, Any]:
     from companion.vision.training.ensemble import merge_refiners
 
     path = Path(config.out_dir) / "box-refiner.onnx"
-    merge_refiners(members, path)
-    val = br.labelled_sources(config.val, config.data_root, "val")
-    return br.validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)
+    return br.validate_run(path, config, merge_refiners(members, path))

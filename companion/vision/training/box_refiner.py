@@ -72,6 +72,7 @@ __all__ = [
     "mined_candidates",
     "train_refiner",
     "validate_refiner",
+    "validate_run",
 ]
 
 log = logging.getLogger(__name__)
@@ -483,10 +484,17 @@ def train_refiner(
         "code_commit": git_commit(),
     }
     path = export_refiner(net, out / "box-refiner.onnx", card)
+    return validate_run(path, config, card)
+
+
+def validate_run(path: Path, config: RefinerConfig, card: dict[str, Any]) -> dict[str, Any]:
+    """`validate_refiner` of the refiner at `path` (whose card is `card`) on the run's
+    validation sources (`config.val` and the real val split), with its detector and
+    `max_passes`; `card` as it is where there are none."""
     val = labelled_sources(config.val, config.data_root, "val")
-    if val:
-        card = validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)
-    return card
+    if not val:
+        return card
+    return validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)
 
 
 def _loss(out: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,6 @@ import onnx
 from onnx import TensorProto, compose, helper, numpy_helper
 
 from companion.vision.box_refiner import BoxRefinerCard
-from companion.vision.detector import read_card_json
 from companion.vision.training.card import git_commit, write_card
 
 __all__ = ["ENSEMBLE_RULE", "EnsembleError", "merge_refiners"]
@@ -72,9 +71,8 @@ def merge_refiners(
     paths = [Path(m) for m in members]
     if len(paths) < 2:
         raise EnsembleError(f"an ensemble needs two refiners or more, got {len(paths)}")
-    cards = [read_card_json(p.with_suffix(".json"), "box refiner card") for p in paths]
+    cards = [BoxRefinerCard.load(p.with_suffix(".json")).raw for p in paths]  # each valid
     for p, raw in zip(paths, cards, strict=True):
-        BoxRefinerCard.from_dict(raw, p.with_suffix(".json"))  # each a valid card
         if not raw.get("verifier"):
             raise EnsembleError(f"{p}: does not verify (no `verifier` in its card)")
         shared = [(k, raw[k], cards[0][k]) for k in _SHARED_KEYS]
