@@ -102,6 +102,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--crops-per-box", type=int, default=6, help="per synthetic pad")
     parser.add_argument("--real-crops-per-box", type=int, default=40, help="per real pad")
     parser.add_argument(
+        "--crop-norm",
+        action="store_true",
+        help="scale each crop to zero mean and unit deviation inside the network, so that "
+        "faint pads reach it with the contrast of clear ones",
+    )
+    parser.add_argument(
         "--max-passes",
         type=int,
         default=3,
@@ -193,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
             mine_score=args.mine_score,
             negative_crops=args.negative_crops,
             max_passes=args.max_passes,
+            crop_norm=args.crop_norm,
             **({} if args.jitter_sigmas is None else {"jitter_sigmas": args.jitter_sigmas}),
         )
         # training logs each epoch's loss

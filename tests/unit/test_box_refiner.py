@@ -486,6 +486,40 @@ def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path
     )
 
 
+@pytest.mark.parametrize("crop_norm", [True, False])
+def test_crop_norm_makes_the_exported_refiner_blind_to_exposure(
+    tmp_path: Path, crop_norm: bool
+) -> None:
+    """A frame and the same frame dimmed (gain 0.5) and lifted, through the runtime: with
+    `CropNorm` first, a network linear in its input gives both the same outputs, without
+    it not; a flat crop (no deviation at all) stays finite."""
+    torch = pytest.importorskip("torch", reason="building the network needs the [train] extra")
+    from torch import nn
+
+    from companion.vision.training.box_refiner import CropNorm, build_refiner, export_refiner
+
+    assert isinstance(build_refiner(8, SIZE, crop_norm=crop_norm)[0], CropNorm) == crop_norm
+    torch.manual_seed(0)
+    linear = nn.Linear(3 * SIZE * SIZE, 5)  # every pixel counts, as no trained net's would
+    net = nn.Sequential(*([CropNorm()] if crop_norm else []), nn.Flatten(), linear).eval()
+    path = export_refiner(
+        net, tmp_path / "r.onnx", refiner_card(verifier={"output": "pad_probability"})
+    )
+    ref = BoxRefiner(path)
+    rng = np.random.default_rng(0)
+    coarse = rng.integers(40, 215, (20, 26, 3), dtype=np.uint8)  # kept by the crops' shrinking
+    img = cv2.resize(coarse, (260, 200), interpolation=cv2.INTER_NEAREST)
+    dim = np.round(img.astype(np.float64) * 0.5 + 30).astype(np.uint8)
+    boxes = [(60.0, 50.0, 120.0, 110.0), (140.0, 70.0, 180.0, 100.0)]  # crops inside the frame
+    (a_off, a_p), (b_off, b_p) = ref.run(img, boxes), ref.run(dim, boxes)
+    gap = max(np.abs(a_off - b_off).max(), np.abs(a_p - b_p).max())
+    # what is left with it: the floor (0.02 of the scale) and whole grey levels; 3 % of the
+    # outputs here with it, 30 % without
+    assert (gap < 0.1 * np.abs(a_off).max()) == crop_norm
+    flat_off, flat_p = ref.run(np.full((200, 260, 3), 128, np.uint8), boxes)
+    assert np.isfinite(flat_off).all() and np.isfinite(flat_p).all()
+
+
 def _pad_free_folder(root: Path, n: int) -> Path:
     """`n` hard-negative training frames (pad-like decals, no pad), without label files."""
     from companion.vision.training.splits import HARD_NEGATIVE_FROM
@@ -679,6 +713,7 @@ def test_train_refiner_command_defaults_are_the_configs(
     for flag in (
         "size", "context", "width", "epochs", "batch", "lr", "seed", "threads",
         "crops_per_box", "real_crops_per_box", "mine_score", "negative_crops", "max_passes",
+        "crop_norm",
     ):  # fmt: skip
         assert getattr(args, flag) == getattr(config, renamed.get(flag, flag)), flag
     assert args.out == Path(config.out_dir)

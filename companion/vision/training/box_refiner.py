@@ -62,6 +62,7 @@ from companion.vision.training.splits import Split, real_images
 __all__ = [
     "OFFSET_GAIN",
     "SIZE_BINS_PX",
+    "CropNorm",
     "CropSet",
     "RefinerConfig",
     "box_side_limit",
@@ -86,6 +87,8 @@ JITTER_SIGMAS = (0.03, 0.06, 0.1, 0.2)
 SIZE_BINS_PX = (16, 32, 64, 128, 256, 512)
 #: the most passes validation tries (see `BoxRefinerCard.passes`)
 MAX_PASSES = 3
+#: `CropNorm`'s floor on a crop's deviation, in the input's 0..1 scale (5 grey levels of 255)
+CROP_NORM_FLOOR = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,6 +129,9 @@ class RefinerConfig:
     max_passes: int = MAX_PASSES
     """The most passes validation may give the card (each costs the detector one more run
     of the refiner per frame); all `MAX_PASSES` are scored either way."""
+    crop_norm: bool = False
+    """Each crop scaled to zero mean and unit deviation inside the network (`CropNorm`), so
+    that a faint pad's crop reaches the first layer with the contrast of a clear one."""
 
     def __post_init__(self) -> None:
         # checked before hours of training, not after them at validation
@@ -170,10 +176,29 @@ def _crop_set(
     )
 
 
-def build_refiner(width: int = 16, size_px: int = 64, *, verify: bool = False) -> nn.Sequential:
+class CropNorm(nn.Module):
+    """Each crop minus its mean, over the square root of its variance plus `floor`
+    squared (all channels together, so colours keep their ratios): a crop whose pixels
+    vary by less than `floor` (in the input's 0..1 scale) is scaled by at most 1 / `floor`,
+    which bounds how far sensor noise on a flat floor is blown up."""
+
+    def __init__(self, floor: float = CROP_NORM_FLOOR) -> None:
+        super().__init__()
+        self.floor2 = float(floor) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        centred = x - mean
+        var = (centred * centred).mean(dim=(1, 2, 3), keepdim=True)
+        return centred / torch.sqrt(var + self.floor2)
+
+
+def build_refiner(
+    width: int = 16, size_px: int = 64, *, verify: bool = False, crop_norm: bool = False
+) -> nn.Sequential:
     """The refiner: five 3x3 convolutions (batch norm, leaky ReLU), four 2x2 max pools,
     two fully connected layers, four outputs (five with `verify`: the pad logit last). About
-    113k weights at width 16."""
+    113k weights at width 16. With `crop_norm`, `CropNorm` first (no weights)."""
     if size_px % 16:
         raise ValueError(f"size_px must be a multiple of 16, got {size_px}")
     w = width
@@ -183,6 +208,7 @@ def build_refiner(width: int = 16, size_px: int = 64, *, verify: bool = False) -
 
     cells = (size_px // 16) ** 2
     return nn.Sequential(
+        *([CropNorm()] if crop_norm else []),
         *conv(3, w),
         nn.MaxPool2d(2),
         *conv(w, 2 * w),
@@ -423,7 +449,9 @@ def train_refiner(
             )
     n = len(data.crops)
     steps = max(1, n // config.batch)
-    net = build_refiner(config.width, config.size_px, verify=config.verify)
+    net = build_refiner(
+        config.width, config.size_px, verify=config.verify, crop_norm=config.crop_norm
+    )
     opt = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, config.lr, total_steps=config.epochs * steps, pct_start=0.1
