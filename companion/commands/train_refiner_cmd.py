@@ -40,9 +40,12 @@ import logging
 import shutil
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from companion.commands.train_cmd import add_fp_limit_arguments
+
+if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a command runs
+    from companion.vision.training.box_refiner import RefinerConfig
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -227,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _merge(members: list[Path], config: Any) -> dict[str, Any]:
+def _merge(members: list[Path], config: RefinerConfig) -> dict[str, Any]:
     """`ensemble.merge_refiners` of `members` into the run folder, validated there as
     `train_refiner` validates what it trains (its `passes` and `max_box_side_px`)."""
     from companion.vision.training import box_refiner as br

@@ -91,6 +91,11 @@ MAX_PASSES = 3
 CROP_NORM_FLOOR = 0.02
 
 
+def _check_max_passes(max_passes: int) -> None:
+    if not 1 <= max_passes <= MAX_PASSES:
+        raise ValueError(f"max_passes must be 1..{MAX_PASSES}, got {max_passes}")
+
+
 @dataclass(frozen=True, slots=True)
 class RefinerConfig:
     """A box refiner's training run."""
@@ -135,8 +140,7 @@ class RefinerConfig:
 
     def __post_init__(self) -> None:
         # checked before hours of training, not after them at validation
-        if not 1 <= self.max_passes <= MAX_PASSES:
-            raise ValueError(f"max_passes must be 1..{MAX_PASSES}, got {self.max_passes}")
+        _check_max_passes(self.max_passes)
 
 
 @dataclass(frozen=True)
@@ -722,8 +726,7 @@ def validate_refiner(
     in the card's validation)."""
     from companion.vision.box_refiner import BoxRefiner
 
-    if not 1 <= max_passes <= MAX_PASSES:
-        raise ValueError(f"max_passes must be 1..{MAX_PASSES}, got {max_passes}")
+    _check_max_passes(max_passes)
 
     refiner = BoxRefiner(model)
     mine_score = float((refiner.card.raw.get("verifier") or {}).get("mine_score", 0.3))
