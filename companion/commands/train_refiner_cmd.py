@@ -23,11 +23,12 @@ shipped refiner is such an ensemble), validates it and exports and links it as a
 `--max-passes` caps the passes validation gives the card (a pass of an ensemble runs every
 member).
 
-Example (the training recipe of the shipped ensemble's first member, on the shipped
-detector's candidates: the README's "Training the box refiner" gives the exact commands of
-both members and of the merge)::
+Example (the training recipe of the shipped ensemble's members; on the shipped detector,
+whose card names a search pass, it mines both passes' candidates as the second member did: the
+README's "Training the box refiner" gives the exact commands of both members and of the
+merge)::
 
-    companion train-refiner --out runs/box-refiner --pad-free-train 2400 \\
+    companion train-refiner --out runs/box-refiner --pad-free-train 9600 \\
         --export companion/vision/models/helipad-box.onnx \\
         --link companion/vision/models/helipad.onnx
 """
