@@ -13,12 +13,16 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   median for the top detection at any score (`median_top_iou_any_score`: box tightness apart
   from the threshold), and the share of pads matched by some detection at any score
   (`recall_any_score`: the ceiling of `map50` for these boxes, which no rescoring can pass;
-  `labels_never_matched` counts the rest). The same figures over the frames with a pad, by
-  the pad's longer box side in network-input pixels (`by_size_px`) and by whether the whole
-  outline is in view (`by_view`). `ignoring_pads_under_px`: the `overall` figures with the
-  pads under 12 (and under 20) network-input pixels ignored, as PASCAL VOC's "difficult"
-  objects (`companion.vision.metrics`): those pads are not counted, nor are the detections
-  that match only them; every other frame and box counts as in `overall`.
+  `labels_never_matched` counts the rest). `map50_interval` (overall only): a 95 % percentile
+  bootstrap interval of `map50` over the frames (1000 draws, seeded;
+  `companion.vision.metrics.ap_interval`), and the draws' standard deviation: how far
+  another set of as many frames from the same renderer could move it. The same figures over
+  the frames with a pad, by the pad's longer box side in network-input pixels (`by_size_px`)
+  and by whether the whole outline is in view (`by_view`). `ignoring_pads_under_px`: the
+  `overall` figures with the pads under 12 (and under 20) network-input pixels ignored, as
+  PASCAL VOC's "difficult" objects (`companion.vision.metrics`): those pads are not counted,
+  nor are the detections that match only them; every other frame and box counts as in
+  `overall`.
 - `real_test`: the real images of the **test** split (`real_images(data, "test")`): the same
   figures, overall and per source.
 - `flight_2020_09_25`: the share of frames with at least one detection at the operating
@@ -77,7 +81,13 @@ import numpy.typing as npt
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.messages import Detection
 from companion.vision.detector import RESIZES, HelipadDetector
-from companion.vision.metrics import DetectionMetrics, box_iou, evaluate, yolo_labels_to_boxes
+from companion.vision.metrics import (
+    DetectionMetrics,
+    ap_interval,
+    box_iou,
+    evaluate,
+    yolo_labels_to_boxes,
+)
 from companion.vision.refine import RefineError, refine_outline
 
 REPO = Path(__file__).resolve().parent.parent
@@ -86,6 +96,8 @@ FLIGHT = "helipad-yolo/flight-2020-09-25"
 IN_VIEW = Path(__file__).resolve().parent / "flight-2020-09-25-pad-in-view.txt"
 # Detections down to this score enter the AP (the precision-recall curve needs them).
 AP_FLOOR = 0.001
+# Draws of the bootstrap interval of the overall mAPs (`map50_interval`).
+INTERVAL_RESAMPLES = 1000
 
 Boxes = npt.NDArray[np.float64]
 
@@ -114,14 +126,27 @@ def _summary(
     per_image: list[tuple[Sequence[Detection], Boxes]],
     threshold: float,
     ignore: list[npt.NDArray[np.bool_]] | None = None,
+    *,
+    interval: bool = False,
 ) -> dict[str, Any]:
     """AP from every detection (floor score), the rest at the operating threshold; `ignore`
-    (a flag per label of each image) leaves labels out by `evaluate`'s rule."""
-    full = evaluate([(*_arrays(d), labels) for d, labels in per_image], 0.5, ignore)
+    (a flag per label of each image) leaves labels out by `evaluate`'s rule. With
+    `interval`, the AP's bootstrap interval over the frames too (`map50_interval`)."""
+    every = [(*_arrays(d), labels) for d, labels in per_image]
+    full = evaluate(every, 0.5, ignore)
     at_op = evaluate([(*_arrays(d, threshold), labels) for d, labels in per_image], 0.5, ignore)
     out = _metrics_dict(at_op)
     out["map50"] = full.ap
     del out["ap50"]
+    if interval:
+        ci = ap_interval(every, 0.5, ignore, resamples=INTERVAL_RESAMPLES)
+        out["map50_interval"] = {
+            "confidence": ci.confidence,
+            "low": ci.low,
+            "high": ci.high,
+            "std": ci.std,
+            "resamples": ci.resamples,
+        }
     ious, any_score = [], []
     for k, (dets, labels) in enumerate(per_image):
         if ignore is not None:
@@ -221,7 +246,7 @@ def synthetic(
     out = {
         "frames": n,
         "frames_searched": floor.searches - searches,
-        "overall": _summary(per_image, threshold),
+        "overall": _summary(per_image, threshold, interval=True),
         "by_design": {k: _summary(v, threshold) for k, v in sorted(by_design.items())},
         "by_size_px": {k: _summary(by_size[k], threshold) for k in _SIZE_KEYS if k in by_size},
         "by_view": {k: _summary(v, threshold) for k, v in sorted(by_view.items())},
@@ -357,7 +382,7 @@ def real(
     ) -> dict[str, Any]:
         every = [x for v in by.values() for x in v]
         return {
-            "overall": _summary(every, threshold),
+            "overall": _summary(every, threshold, interval=True),
             "by_source": {k: _summary(v, threshold) for k, v in sorted(by.items())},
         }
 

@@ -14,6 +14,8 @@ Conventions, PASCAL VOC 2010+ / COCO style for one class:
   every image ranked by score together.
 - `median_top_iou`: per labelled image, the IoU between its label and the image's
   highest-scoring detection (the one the landing pipeline uses), 0 where there is none.
+- `ap_interval`: a percentile bootstrap over whole images of that AP, for how far another
+  draw of as many images could move it.
 - Ignored labels (`ignore`), as PASCAL VOC's "difficult" objects: a detection is first
   matched to the other labels as above; one that matches none of them but overlaps an
   ignored label by at least the threshold is neither a true nor a false positive and is left
@@ -248,6 +250,78 @@ def evaluate(
         true_positives=n_tp,
         false_positives=n_det - n_tp,
         median_top_iou=float(np.median(top_ious)) if top_ious else float("nan"),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class APInterval:
+    """A percentile bootstrap interval of the AP over images: the images resampled with
+    replacement `resamples` times, each draw's AP computed as `evaluate` does.
+
+    `ap` is the AP of the images as given; `low` and `high` bound the central `confidence`
+    share of the draws' APs, `std` is their standard deviation (draws with no label left out).
+    """
+
+    ap: float
+    low: float
+    high: float
+    std: float
+    confidence: float
+    resamples: int
+
+
+def ap_interval(
+    images: Sequence[tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike]],
+    iou_threshold: float = 0.5,
+    ignore: Sequence[npt.ArrayLike] | None = None,
+    *,
+    resamples: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> APInterval:
+    """How far the AP of `images` (as `evaluate`'s) could move with another draw of as many
+    images from the same source: a seeded percentile bootstrap over whole images (one
+    image's detections and labels stay together, since they are matched together)."""
+    if resamples < 1:
+        raise MetricsError(f"resamples must be at least 1, got {resamples}")
+    if not 0.0 < confidence < 1.0:
+        raise MetricsError(f"confidence must be in (0, 1), got {confidence}")
+    if ignore is not None and len(ignore) != len(images):
+        raise MetricsError(f"{len(images)} images but {len(ignore)} arrays of ignore flags")
+    # Match once: a resampled image keeps its matches, so each draw only re-ranks.
+    scores, hits, labels = [], [], []
+    for i, (boxes, sc, gt) in enumerate(images):
+        m = match_detections(boxes, sc, gt, iou_threshold, None if ignore is None else ignore[i])
+        scores.append(m.scores[~m.ignored])
+        hits.append(m.true_positive[~m.ignored])
+        labels.append(m.n_labels)
+
+    def ap_of(idx: Sequence[int]) -> float:
+        if not len(idx):
+            return float("nan")
+        return average_precision(
+            np.concatenate([scores[k] for k in idx]),
+            np.concatenate([hits[k] for k in idx]),
+            int(sum(labels[k] for k in idx)),
+        )
+
+    rng = np.random.default_rng(seed)
+    n = len(images)
+    draws = np.array([ap_of(rng.integers(0, n, n).tolist()) for _ in range(resamples if n else 0)])
+    draws = draws[np.isfinite(draws)]
+    tail = (1.0 - confidence) / 2.0 * 100.0
+    low, high = (
+        (float(np.percentile(draws, tail)), float(np.percentile(draws, 100.0 - tail)))
+        if len(draws)
+        else (float("nan"), float("nan"))
+    )
+    return APInterval(
+        ap=ap_of(range(n)),
+        low=low,
+        high=high,
+        std=float(np.std(draws)) if len(draws) else float("nan"),
+        confidence=confidence,
+        resamples=resamples,
     )
 
 

@@ -69,3 +69,13 @@ def test_the_summary_leaves_out_ignored_pads_and_only_the_boxes_on_them() -> Non
     # the top boxes of the frames whose pad counts: 1 and 0 (none)
     assert out["median_top_iou"] == pytest.approx(0.5)
     assert summary(FRAMES, 0.5)["labels"] == 4
+
+
+def test_the_overall_summary_gives_the_maps_bootstrap_interval() -> None:
+    bench = _benchmark()
+    assert "map50_interval" not in bench._summary(FRAMES, 0.5)
+    out = bench._summary(FRAMES * 4, 0.5, interval=True)
+    ci = out["map50_interval"]
+    assert ci["confidence"] == 0.95 and ci["resamples"] == bench.INTERVAL_RESAMPLES
+    assert 0.0 <= ci["low"] < out["map50"] < ci["high"] <= 1.0
+    assert ci["std"] > 0.0

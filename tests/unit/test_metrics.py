@@ -7,6 +7,7 @@ import pytest
 
 from companion.vision.metrics import (
     MetricsError,
+    ap_interval,
     average_precision,
     box_iou,
     evaluate,
@@ -175,3 +176,66 @@ def test_ignore_flags_must_fit_the_labels() -> None:
     with pytest.raises(MetricsError):
         evaluate([([[0, 0, 1, 1]], [0.5], [[0, 0, 1, 1]])], ignore=[])
     assert match_detections([[0, 0, 1, 1]], [0.5], np.zeros((0, 4)), 0.5, []).n_labels == 0
+
+
+def _random_frames(
+    rng: np.random.Generator, n: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """`n` frames of one pad (one in five pad-free), each with 0 to 3 detections: near the pad
+    (matched or a duplicate), beside it, or far away, at random scores."""
+    frames = []
+    for k in range(n):
+        labels = np.zeros((0, 4)) if k % 5 == 0 else np.array([[10.0, 10.0, 30.0, 30.0]])
+        boxes = []
+        for _ in range(int(rng.integers(0, 4))):
+            dx = rng.choice([0.0, 1.0, 12.0, 80.0])
+            boxes.append([10.0 + dx, 10.0, 30.0 + dx, 30.0])
+        frames.append((np.array(boxes).reshape(-1, 4), rng.uniform(0.0, 1.0, len(boxes)), labels))
+    return frames
+
+
+def test_the_ap_interval_is_the_bootstrap_of_evaluate() -> None:
+    # Matching each frame once and re-ranking must give what evaluating every resampled set
+    # of frames from scratch gives, draw by draw (the same seeded draws).
+    frames = _random_frames(np.random.default_rng(1), 60)
+    ci = ap_interval(frames, resamples=200, confidence=0.9, seed=7)
+    assert ci.ap == evaluate(frames).ap
+    rng = np.random.default_rng(7)
+    draws = [evaluate([frames[i] for i in rng.integers(0, 60, 60)]).ap for _ in range(200)]
+    assert ci.low == pytest.approx(np.percentile(draws, 5.0), abs=1e-12)
+    assert ci.high == pytest.approx(np.percentile(draws, 95.0), abs=1e-12)
+    assert ci.std == pytest.approx(np.std(draws), abs=1e-12)
+    assert (ci.confidence, ci.resamples) == (0.9, 200)
+    assert ci.low < ci.ap < ci.high  # a mixed set: draws on both sides
+
+
+def test_the_ap_interval_keeps_evaluates_ignored_labels() -> None:
+    frames = _random_frames(np.random.default_rng(2), 40)
+    ignore = [np.full(len(labels), k % 3 == 0) for k, (_b, _s, labels) in enumerate(frames)]
+    ci = ap_interval(frames, ignore=ignore, resamples=50)
+    assert ci.ap == evaluate(frames, ignore=ignore).ap
+    assert ci.ap != evaluate(frames).ap
+
+
+def test_the_ap_interval_of_a_perfect_detector_is_one_and_narrows_with_more_frames() -> None:
+    perfect = [
+        (labels, np.ones(len(labels)), labels)
+        for _b, _s, labels in _random_frames(np.random.default_rng(3), 30)
+    ]
+    ci = ap_interval(perfect, resamples=100)
+    assert (ci.ap, ci.low, ci.high, ci.std) == pytest.approx((1.0, 1.0, 1.0, 0.0), abs=1e-12)
+    few = _random_frames(np.random.default_rng(4), 40)
+    many = few * 25
+    assert ap_interval(many, resamples=200).std < 0.5 * ap_interval(few, resamples=200).std
+
+
+def test_the_ap_interval_rejects_bad_arguments() -> None:
+    frames = _random_frames(np.random.default_rng(5), 5)
+    with pytest.raises(MetricsError):
+        ap_interval(frames, resamples=0)
+    with pytest.raises(MetricsError):
+        ap_interval(frames, confidence=1.0)
+    with pytest.raises(MetricsError):
+        ap_interval(frames, ignore=[np.zeros(1, bool)])
+    empty = ap_interval([], resamples=10)
+    assert np.isnan(empty.ap) and np.isnan(empty.low) and np.isnan(empty.std)
