@@ -508,6 +508,10 @@ class TcpTransport:
             self._writer = self._reader = None
 
 
+#: how long a serial write waits for room in a full output buffer before it gives a frame up
+SERIAL_WRITE_WAIT_S = 0.02
+
+
 class SerialTransport:
     """A serial device (raw mode, termios) read in a worker thread."""
 
@@ -520,6 +524,10 @@ class SerialTransport:
         self._stop = threading.Event()
         self._thread_done: asyncio.Future[None] | None = None
         self._write_lock = threading.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._send_failed = False
+        self.send_errors = 0  # writes the device refused (it is gone)
+        self.send_dropped = 0  # frames given up on a full output buffer
 
     @property
     def datagram_boundaries(self) -> bool:
@@ -538,14 +546,20 @@ class SerialTransport:
             raise TransportError(self.description, f"unsupported baud rate {self.baud}")
         try:
             fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise TransportError(self.description, str(exc)) from exc
+        try:
             tty.setraw(fd)
             attrs = termios.tcgetattr(fd)
             attrs[4] = attrs[5] = speed
             termios.tcsetattr(fd, termios.TCSANOW, attrs)
         except (OSError, termios.error) as exc:
+            os.close(fd)  # else every failed reopen would leak a descriptor
             raise TransportError(self.description, str(exc)) from exc
         self._fd = fd
         loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._send_failed = False
         self._stop.clear()
         self._thread_done = loop.run_in_executor(None, self._read_loop, loop, fd)
 
@@ -559,10 +573,14 @@ class SerialTransport:
             except OSError as exc:
                 loop.call_soon_threadsafe(self._inbox.put, ConnectionError(str(exc)))
                 return
-            if data:
+            if not data:
+                # readable with nothing to read: the device hung up (a USB adapter unplugged,
+                # the flight controller rebooting); the reader reopens it
                 loop.call_soon_threadsafe(
-                    self._inbox.put, Datagram(data, None, self._clock.now_s())
+                    self._inbox.put, ConnectionError(f"{self.device}: the device hung up")
                 )
+                return
+            loop.call_soon_threadsafe(self._inbox.put, Datagram(data, None, self._clock.now_s()))
 
     async def recv(self) -> Datagram:
         return await self._inbox.get()
@@ -571,10 +589,31 @@ class SerialTransport:
         return None
 
     def send(self, data: bytes) -> None:
-        if self._fd is None:
+        fd = self._fd
+        if fd is None:
             return
-        with self._write_lock, contextlib.suppress(BlockingIOError, InterruptedError):
-            os.write(self._fd, data)
+        with self._write_lock:
+            view = memoryview(data)
+            try:
+                while view:
+                    try:
+                        view = view[os.write(fd, view) :]
+                    except (BlockingIOError, InterruptedError):
+                        # the output buffer is full: wait a little, then give the frame up
+                        # (best effort, as over UDP) rather than block the event loop
+                        _, writable, _ = select.select([], [fd], [], SERIAL_WRITE_WAIT_S)
+                        if not writable:
+                            self.send_dropped += 1
+                            return
+            except OSError as exc:
+                # the device is gone (EIO after a hang-up): the reader reopens it; a sender
+                # (the heartbeat, a landing target) must not fail for it
+                self.send_errors += 1
+                if self._loop is not None and not self._send_failed:
+                    self._send_failed = True  # one reopen for the lot, not one per frame
+                    self._loop.call_soon_threadsafe(
+                        self._inbox.put, ConnectionError(f"{self.device}: write failed: {exc}")
+                    )
 
     async def close(self) -> None:
         self._stop.set()
@@ -691,6 +730,7 @@ class LinkStats:
     bad_data: dict[str, int] = field(default_factory=dict)
     unknown_ids: int = 0
     parser_errors: int = 0
+    record_errors: int = 0
 
 
 class Subscription:
@@ -737,7 +777,9 @@ class MavlinkConnection:
     set, is the only autopilot we accept; otherwise the first autopilot heartbeat wins.
     `signing_key` enables MAVLink 2 signing: outgoing frames are signed; incoming unsigned or
     wrongly signed frames are dropped and counted. `recorder`, when set, is called with every
-    frame received and sent (`recorder(frame_bytes, t_s)`), for telemetry logs.
+    frame received (each valid frame on its own, however the transport cut the bytes) and sent
+    (`recorder(frame_bytes, t_s)`), for telemetry logs; an exception from it is counted
+    (`stats.record_errors`) and logged, and the link goes on.
     """
 
     def __init__(
@@ -873,8 +915,18 @@ class MavlinkConnection:
         frame = self.codec.encode(msg)
         self.transport.send(frame)
         self.stats.sent += 1
-        if self._recorder is not None:
-            self._recorder(frame, self.clock.now_s())
+        self._record(frame, self.clock.now_s())
+
+    def _record(self, frame: bytes, t_s: float) -> None:
+        if self._recorder is None:
+            return
+        try:
+            self._recorder(frame, t_s)
+        except Exception as exc:  # a log that fails (a full SD card) must not stop the link
+            self.stats.record_errors += 1
+            self._limited.warning(
+                "record", t_s, "telemetry log: the frame was not written: %s", exc
+            )
 
     @property
     def target(self) -> tuple[int, int]:
@@ -990,8 +1042,6 @@ class MavlinkConnection:
     def handle_datagram(self, datagram: Datagram) -> None:
         """Decodes and routes one chunk of received bytes. Never raises for bad input."""
         self.stats.bytes += len(datagram.data)
-        if self._recorder is not None:
-            self._recorder(datagram.data, datagram.t_rx_s)
         before_bad = sum(self.codec.stats.bad_data.values())
         messages = self.codec.decode(datagram.data)
         if self.transport.datagram_boundaries:
@@ -999,6 +1049,9 @@ class MavlinkConnection:
         self._sync_codec_stats(before_bad, datagram.t_rx_s)
         self.stats.queue_dropped = self.transport.dropped
         for msg in messages:
+            # one record per frame, as a .tlog holds them (a TCP or serial read holds several
+            # frames, or part of one)
+            self._record(bytes(msg.get_msgbuf()), datagram.t_rx_s)
             try:
                 self._route(msg, datagram)
             except Exception:  # a malformed but decodable message must not kill the reader

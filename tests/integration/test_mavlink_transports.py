@@ -1,14 +1,30 @@
-"""TCP (with the peer dropping the connection and coming back) and serial (on a pty)."""
+"""TCP (with the peer dropping the connection and coming back) and serial (on a pty, and
+hanging up as a USB adapter does); telemetry logs written from a byte stream."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import os
+import threading
 import tty
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
-from companion.link.mavlink import LinkState, MavlinkCodec, MavlinkConnection, dialect
+import pytest
+
+from companion.link import mavlink
+from companion.link.mavlink import (
+    LinkState,
+    MavlinkCodec,
+    MavlinkConnection,
+    SerialTransport,
+    TransportError,
+    dialect,
+)
+from companion.link.tlog import TlogWriter, read_tlog
 
 HEARTBEAT = dialect.MAVLink_heartbeat_message(
     dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
@@ -72,3 +88,153 @@ async def test_serial_link_on_a_pty() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+class _HangingUpOs:
+    """`os` as the serial transport sees it, but for a hang-up: what the kernel does when a
+    USB serial adapter is pulled or the flight controller behind it reboots (reads find the
+    device readable and return nothing, writes fail with EIO), until `back` is set."""
+
+    def __init__(self) -> None:
+        self.hung = threading.Event()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(os, name)
+
+    def read(self, fd: int, n: int) -> bytes:
+        return b"" if self.hung.is_set() else os.read(fd, n)
+
+    def write(self, fd: int, data: Any) -> int:
+        if self.hung.is_set():
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return os.write(fd, data)
+
+
+async def test_serial_link_reopens_the_device_after_it_hangs_up(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    fake_os = _HangingUpOs()
+    monkeypatch.setattr(mavlink, "os", fake_os)
+    master, slave = os.openpty()
+    tty.setraw(master)
+    codec = MavlinkCodec(1, 1)
+    os.set_blocking(master, False)
+
+    def drain() -> None:
+        with contextlib.suppress(BlockingIOError):
+            while os.read(master, 4096):
+                pass
+
+    try:
+        url = f"{os.ttyname(slave)},115200"
+        async with MavlinkConnection(url, heartbeat_interval_s=0.05) as link:
+            os.write(master, codec.encode(HEARTBEAT))
+            await link.wait_connected(3.0)
+            transport = link.transport
+            assert isinstance(transport, SerialTransport)
+            fake_os.hung.set()
+            # our heartbeats now fail to go out: the link must not fail with them
+            await _until(lambda: transport.send_errors >= 1 and link.stats.reconnects >= 1)
+            # and the device reads as readable with nothing in it: a hang-up, not silence
+            errors = link.stats.transport_errors
+            os.write(master, b"\x00")
+            await _until(lambda: link.stats.transport_errors > errors)
+            fake_os.hung.clear()  # the device is back
+            drain()
+            n = link.stats.messages
+
+            async def heartbeats() -> None:
+                while True:
+                    os.write(master, codec.encode(HEARTBEAT))
+                    await asyncio.sleep(0.05)
+
+            feeding = asyncio.create_task(heartbeats())
+            try:
+                # reopened with its back-off (at most 5 s), it reads the autopilot again
+                await _until(lambda: link.stats.messages >= n + 3, timeout_s=10.0)
+            finally:
+                feeding.cancel()
+            assert link.state is LinkState.CONNECTED
+            drain()
+            # and our heartbeats go out again
+            await _until(lambda: _readable(master) and len(os.read(master, 4096)) > 0)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def _readable(fd: int) -> bool:
+    import select
+
+    return bool(select.select([fd], [], [], 0.2)[0])
+
+
+async def test_a_serial_device_that_is_no_tty_is_refused_without_leaking_it(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "not-a-tty"
+    path.write_bytes(b"")
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(5):
+        with pytest.raises(TransportError):
+            await SerialTransport(str(path), 115200, clock=mavlink.MonotonicClock()).open()
+    assert len(os.listdir("/proc/self/fd")) == before
+
+
+async def test_a_telemetry_log_of_a_byte_stream_holds_one_frame_a_record(
+    tmp_path: Path,
+) -> None:
+    codec = MavlinkCodec(1, 1)
+    frames = [codec.encode(HEARTBEAT) for _ in range(6)]
+    stream = b"".join(frames)
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        # several frames in one write, then one cut in two: chunks are not frames
+        writer.write(stream[: len(frames[0]) * 3 + 5])
+        await writer.drain()
+        await asyncio.sleep(0.1)
+        writer.write(stream[len(frames[0]) * 3 + 5 :])
+        await writer.drain()
+        with contextlib.suppress(ConnectionError):
+            await reader.read()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    log = tmp_path / "link.tlog"
+    with TlogWriter(log) as writer:
+        async with (
+            server,
+            MavlinkConnection(
+                f"tcp:127.0.0.1:{port}", recorder=writer.record, send_heartbeat=False
+            ) as link,
+        ):
+            await _until(lambda: link.stats.messages == 6)
+    records = list(read_tlog(log, strict=True))
+    assert [r.frame for r in records] == frames
+
+
+async def test_a_failing_telemetry_log_does_not_stop_the_link() -> None:
+    codec = MavlinkCodec(1, 1)
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        with contextlib.suppress(ConnectionError):
+            while not writer.is_closing():
+                writer.write(codec.encode(HEARTBEAT))
+                await writer.drain()
+                await asyncio.sleep(0.02)
+
+    def full_card(frame: bytes, t_s: float) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    async with (
+        server,
+        MavlinkConnection(
+            f"tcp:127.0.0.1:{port}", recorder=full_card, heartbeat_interval_s=0.05
+        ) as link,
+    ):
+        await link.wait_connected(3.0)
+        await _until(lambda: link.stats.messages > 5 and link.stats.heartbeats_sent > 2)
+        assert link.stats.record_errors >= link.stats.messages
+        assert link.state is LinkState.CONNECTED
