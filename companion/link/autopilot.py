@@ -717,10 +717,9 @@ class MavlinkAutopilot(AutopilotBackend):
     async def _streams(self) -> None:
         while True:
             await self.link.wait_connected()
-            self._streams_requested.clear()
-            await self._request_streams()
-            self._streams_requested.set()
-            # Ask again after every reconnect (a rebooted autopilot forgets the intervals).
+            # Ask again after every reconnect (a rebooted autopilot forgets the intervals),
+            # a loss while asking included: so listen before asking (the requests take
+            # seconds where the autopilot does not answer).
             lost = asyncio.Event()
 
             def on_change(state: LinkState, lost: asyncio.Event = lost) -> None:
@@ -728,8 +727,13 @@ class MavlinkAutopilot(AutopilotBackend):
                     lost.set()
 
             self.link.on_state_change(on_change)
-            await lost.wait()
-            self.link.remove_state_listener(on_change)
+            try:
+                self._streams_requested.clear()
+                await self._request_streams()
+                self._streams_requested.set()
+                await lost.wait()
+            finally:
+                self.link.remove_state_listener(on_change)
 
     async def _set_interval(self, msg_id: int, rate_hz: float) -> bool:
         name = dialect.mavlink_map[msg_id].msgname if msg_id in dialect.mavlink_map else msg_id

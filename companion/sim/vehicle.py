@@ -437,6 +437,12 @@ class SimVehicle:
         self.port = self.address[1]
         self._task = asyncio.create_task(self._run(), name="sim-vehicle")
 
+    def reboot(self) -> None:
+        """Reboots now, as MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN does when disarmed: silent for
+        `reboot_s`, then booted afresh (the default stream intervals: what it was asked for
+        is forgotten)."""
+        self._rebooting_until = self.clock.now_s() + self.reboot_s
+
     async def stop(self) -> None:
         """Closes the socket and stops the task (the vehicle has gone away)."""
         task, self._task = self._task, None
@@ -762,7 +768,7 @@ class SimVehicle:
             else:
                 result = dialect.MAV_RESULT_ACCEPTED
                 self._ack(msg, cmd, result)
-                self._rebooting_until = now + self.reboot_s
+                self.reboot()
                 return
         self._ack(msg, cmd, result)
 

@@ -287,3 +287,36 @@ async def test_vehicle_lands_on_the_pad_from_the_targets_it_is_sent(
                 continue
         assert np.linalg.norm(vehicle.model.p[:2] - pad[:2]) < 0.1
         await _until(lambda: not vehicle.armed)  # disarms on touchdown, as autopilots do
+
+
+async def test_streams_are_asked_for_again_after_a_reboot_while_they_were_asked_for(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The autopilot reboots (and forgets the intervals) just as the companion finishes
+    # asking for them: the requests that it answered are void, and the link must ask again.
+    # (a heartbeat timeout well over the gaps of the default streams, so that nothing but
+    # the reboot makes the link lost)
+    async with _vehicle(Flavour.ARDUPILOT, reboot_s=2.0) as vehicle:
+        conn = MavlinkConnection(vehicle.url, heartbeat_timeout_s=1.2)
+        ap = MavlinkAutopilot(conn)
+        asking = ap._request_streams
+        calls = 0
+
+        async def asking_through_a_reboot() -> None:
+            nonlocal calls
+            calls += 1
+            await asking()
+            if calls == 1:
+                vehicle.reboot()
+                await _until(lambda: conn.state is LinkState.LOST, 5.0)
+                await _until(lambda: conn.state is LinkState.CONNECTED, 5.0)
+
+        monkeypatch.setattr(ap, "_request_streams", asking_through_a_reboot)
+        async with ap:
+            await _until(lambda: calls == 2)
+            await ap.wait_ready(5.0)
+            assert vehicle.boots == 1
+            await asyncio.sleep(0.2)
+            n0 = ap.health.attitude_samples
+            await asyncio.sleep(0.5)
+            assert ap.health.attitude_samples - n0 >= 18  # ~25 at 50 Hz; none without asking
