@@ -152,15 +152,22 @@ def run_check(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
 
+    from companion.link.mavlink import TransportError
+
     def confirm(question: str) -> bool:
         return True if args.yes else _ask(question)
 
-    return asyncio.run(
-        check(
-            config.autopilot,
-            configure=args.configure,
-            confirm=confirm,
-            latency_s=args.latency_s,
-            timeout_s=args.timeout_s,
+    try:
+        return asyncio.run(
+            check(
+                config.autopilot,
+                configure=args.configure,
+                confirm=confirm,
+                latency_s=args.latency_s,
+                timeout_s=args.timeout_s,
+            )
         )
-    )
+    except TransportError as exc:
+        # a port another program holds (a ground station on 14550), a device not there
+        print(f"companion autopilot check: {exc}", file=sys.stderr)
+        return 2

@@ -6,8 +6,8 @@ orientation (magnetometer hard and soft iron); then it saves the calibration fil
 `attitude.mpu9250.calibration_file` names. Each step waits for Enter on stdin, so it can also
 be driven by a script (`yes '' | head -n 8 | companion imu calibrate ...`: eight steps).
 
-`stream` prints the fused attitude, body rates and Fusion's flags at `--print-hz`, then a
-summary of the source's health.
+`stream` prints the fused attitude, body rates and Fusion's flags at `--print-hz`, then (at
+`--seconds`, or at the first Ctrl-C) a summary of the source's health.
 
 With `--emulate` both run against the emulated MPU9250 + AK8963 on simulated time (as fast
 as the computer goes): `calibrate` moves the emulated board itself at each step, and
@@ -22,8 +22,9 @@ import asyncio
 import contextlib
 import json
 import math
+import signal
 import sys
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -318,6 +319,29 @@ def _rpy_deg(rotation: Rotation) -> tuple[float, float, float]:
     return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
+@contextlib.asynccontextmanager
+async def _first_ctrl_c_stops() -> AsyncIterator[asyncio.Event]:
+    """An event that the first Ctrl-C (SIGINT) sets, so that a stream run "until Ctrl-C"
+    ends with its summary; a second Ctrl-C interrupts as usual (a stalled source)."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+
+    def on_sigint() -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    try:
+        loop.add_signal_handler(signal.SIGINT, on_sigint)
+    except (NotImplementedError, RuntimeError, ValueError):  # not the main thread, or Windows
+        yield stop
+        return
+    try:
+        yield stop
+    finally:
+        loop.remove_signal_handler(signal.SIGINT)
+
+
 async def _stream(
     args: argparse.Namespace, rig: Rig, calibration: ImuCalibration | None, seconds: float | None
 ) -> dict[str, Any]:
@@ -330,12 +354,16 @@ async def _stream(
     max_err = np.zeros(3)
     compared = 0
     fused = 0
-    async with source, contextlib.aclosing(source.outputs()) as outputs:
+    async with (
+        source,
+        contextlib.aclosing(source.outputs()) as outputs,
+        _first_ctrl_c_stops() as stop,
+    ):
         async for out in outputs:
             t = out.attitude.t_s
             if t0 is None:
                 t0 = t
-            if seconds is not None and t - t0 >= seconds:
+            if stop.is_set() or (seconds is not None and t - t0 >= seconds):
                 break
             fused += 1
             err = None

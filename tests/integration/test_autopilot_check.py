@@ -92,3 +92,17 @@ async def test_no_autopilot() -> None:
     settings = AutopilotConfig(url="udpin:127.0.0.1:0")
     assert await check(settings, out=out, timeout_s=0.3) == 2
     assert "no autopilot heard" in out.getvalue()
+
+
+def test_a_port_another_program_holds_is_said_plainly(capsys: pytest.CaptureFixture[str]) -> None:
+    import socket
+
+    from companion.cli import main
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ground_station:
+        ground_station.bind(("127.0.0.1", 0))
+        port = ground_station.getsockname()[1]
+        status = main(["autopilot", "check", "--set", f'autopilot.url="udpin:127.0.0.1:{port}"'])
+    assert status == 2
+    err = capsys.readouterr().err
+    assert f"cannot open 'udpin:127.0.0.1:{port}'" in err and "Traceback" not in err

@@ -161,3 +161,27 @@ def test_calibrate_without_the_magnetometer_skips_its_step(
     cal = load_calibration(out)
     assert np.array_equal(cal.mag_soft_iron_board, np.eye(3))
     assert np.array_equal(cal.mag_hard_iron_board_ut, np.zeros(3))
+
+
+def test_stream_until_ctrl_c_ends_with_its_summary() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "companion", "imu", "stream", "--emulate", "--seconds", "1e9"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline()  # streaming: the handler is in place
+        assert "roll" in first, first
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "summary: fused_samples" in out
+    assert "Traceback" not in err
