@@ -15,7 +15,7 @@ import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import (
     BaseModel,
@@ -383,7 +383,9 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
     """Loads and validates the configuration.
 
     `path` is a TOML file (unset: the built-in defaults); `overrides` are `dotted.key=value`
-    strings applied on top. Raises `ConfigError` naming the file or `--set`, the key and why.
+    strings applied on top. A relative file path (`PATH_KEYS`) is read against the file's
+    folder where the file sets it, against the working directory where an override does.
+    Raises `ConfigError` naming the file or `--set`, the key and why.
     """
     source = str(path) if path is not None else "(defaults)"
     data: dict[str, Any] = {}
@@ -403,6 +405,9 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
     override_keys: set[str] = set()
     for text in overrides:
         key, value = parse_override(text)
+        if key in PATH_KEYS and isinstance(value, str) and value:
+            # typed on a command line: relative to where it was typed, not to the file
+            value = str(Path(value).expanduser().absolute())
         _apply_override(data, key, value)
         override_keys.add(key)
     try:
@@ -420,6 +425,23 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
                 reason = "unknown setting"
             problems.append(ConfigProblem("--set" if from_override else source, key, reason))
         raise ConfigError(problems) from None
+
+
+def _path_keys(model: type[BaseModel], prefix: str = "") -> frozenset[str]:
+    keys: set[str] = set()
+    for name, field in model.model_fields.items():
+        kinds = get_args(field.annotation) or (field.annotation,)
+        if Path in kinds:
+            keys.add(prefix + name)
+        for kind in kinds:
+            if isinstance(kind, type) and issubclass(kind, BaseModel):
+                keys |= _path_keys(kind, f"{prefix}{name}.")
+    return frozenset(keys)
+
+
+#: the dotted keys of the settings that name a file: relative, they are read against the
+#: configuration file's folder (in a file) or the working directory (given with `--set`)
+PATH_KEYS = _path_keys(Config)
 
 
 def config_as_dict(config: Config) -> Mapping[str, Any]:

@@ -305,7 +305,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(f"companion imu calibrate: {exc}", file=sys.stderr)
         return 1
     print(f"calibration written to {out}")
-    if args.out is not None and mpu.calibration_file != out:
+    if args.out is not None and (
+        mpu.calibration_file is None or mpu.calibration_file.resolve() != Path(out).resolve()
+    ):
         print(f"use it with: --set attitude.mpu9250.calibration_file='\"{out}\"'")
     return 0
 

@@ -127,6 +127,23 @@ def test_calibration_file_relative_to_the_config(tmp_path: Path, paper_camera: C
     assert "none.yaml: no such calibration file" in str(info.value)
 
 
+def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # What a shell user means: `--config cfg/rig.toml --set ...calibration_file=imu.json`
+    # names ./imu.json, where `companion imu calibrate --out imu.json` wrote it.
+    (tmp_path / "cfg").mkdir()
+    rig = tmp_path / "cfg" / "rig.toml"
+    rig.write_text("[attitude.mpu9250]\ncalibration_file = 'in-cfg.json'\n")
+    monkeypatch.chdir(tmp_path)
+    from_file = load_config(rig)
+    assert from_file.attitude.mpu9250.calibration_file == tmp_path / "cfg" / "in-cfg.json"
+    typed = load_config(rig, ['attitude.mpu9250.calibration_file="imu.json"'])
+    assert typed.attitude.mpu9250.calibration_file == tmp_path / "imu.json"
+    key = load_config(None, ["autopilot.signing_key_file=keys/link.key"])
+    assert key.autopilot.signing_key_file == tmp_path / "keys" / "link.key"
+
+
 def test_default_mounting_is_the_reference() -> None:
     mounting = Config().camera.mounting.camera_mounting()
     assert mounting.cam_to_body.approx_equal(CAM_DOWN_TO_BODY)
