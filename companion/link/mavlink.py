@@ -956,7 +956,7 @@ class MavlinkConnection:
                     async with asyncio.timeout(timeout_s):
                         while True:
                             ack = (await sub.get()).msg
-                            if ack.command == command:
+                            if ack.command == command and self._acks_us(ack):
                                 break
                 except TimeoutError:
                     continue
@@ -968,6 +968,13 @@ class MavlinkConnection:
             raise CommandTimeout(command, tries)
         finally:
             sub.close()
+
+    def _acks_us(self, ack: Message) -> bool:
+        # Behind a router (MAVProxy --out, mavlink-router) the acks to a ground station's
+        # commands reach us too; 0 is a MAVLink 1 ack's (no target fields) or an old firmware's.
+        system = int(getattr(ack, "target_system", 0))
+        component = int(getattr(ack, "target_component", 0))
+        return system in (0, self.system_id) and component in (0, self.component_id)
 
     # ---- tasks
 

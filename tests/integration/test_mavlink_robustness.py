@@ -155,3 +155,29 @@ def test_signing_key_file_forms(tmp_path: Path) -> None:
     assert load_signing_key(hexed) == KEY
     assert len(load_signing_key(phrase)) == 32
     assert load_signing_key(phrase) != KEY
+
+
+async def test_a_ground_stations_command_ack_is_not_taken_for_ours() -> None:
+    # Behind a router the autopilot's acks to a ground station's commands reach us too: a
+    # refusal of the same command, for system 255, must not answer ours.
+    autopilot = MavlinkCodec(1, 1)
+    async with MavlinkConnection("udpin:127.0.0.1:0") as link:
+        port = link.transport.local_address[1]  # type: ignore[attr-defined]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.setblocking(False)
+            loop = asyncio.get_running_loop()
+            hb = dialect.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)
+            await loop.sock_sendto(sock, autopilot.encode(hb), ("127.0.0.1", port))
+            await link.wait_connected(3.0)
+            cmd = dialect.MAV_CMD_SET_MESSAGE_INTERVAL
+            asking = asyncio.create_task(link.command_long(cmd, (30.0, 1e4), timeout_s=2.0))
+            data = await loop.sock_recv(sock, 4096)
+            while not any(m.get_type() == "COMMAND_LONG" for m in MavlinkCodec(9, 9).decode(data)):
+                data = await loop.sock_recv(sock, 4096)
+            for result, system, component in [
+                (dialect.MAV_RESULT_DENIED, 255, 190),  # the ground station's
+                (dialect.MAV_RESULT_ACCEPTED, 1, 191),  # ours
+            ]:
+                ack = dialect.MAVLink_command_ack_message(cmd, result, 0, 0, system, component)
+                await loop.sock_sendto(sock, autopilot.encode(ack), ("127.0.0.1", port))
+            assert await asking == dialect.MAV_RESULT_ACCEPTED

@@ -188,15 +188,21 @@ async def test_a_telemetry_log_of_a_byte_stream_holds_one_frame_a_record(
     frames = [codec.encode(HEARTBEAT) for _ in range(6)]
     stream = b"".join(frames)
 
+    served: list[asyncio.Task[None]] = []
+
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        # several frames in one write, then one cut in two: chunks are not frames
-        writer.write(stream[: len(frames[0]) * 3 + 5])
-        await writer.drain()
-        await asyncio.sleep(0.1)
-        writer.write(stream[len(frames[0]) * 3 + 5 :])
-        await writer.drain()
-        with contextlib.suppress(ConnectionError):
-            await reader.read()
+        served.append(asyncio.current_task())  # type: ignore[arg-type]
+        try:
+            # several frames in one write, then one cut in two: chunks are not frames
+            writer.write(stream[: len(frames[0]) * 3 + 5])
+            await writer.drain()
+            await asyncio.sleep(0.1)
+            writer.write(stream[len(frames[0]) * 3 + 5 :])
+            await writer.drain()
+            with contextlib.suppress(ConnectionError):
+                await reader.read()
+        finally:
+            writer.close()
 
     server = await asyncio.start_server(serve, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
@@ -209,6 +215,7 @@ async def test_a_telemetry_log_of_a_byte_stream_holds_one_frame_a_record(
             ) as link,
         ):
             await _until(lambda: link.stats.messages == 6)
+        await asyncio.wait_for(asyncio.gather(*served), 3.0)  # the peer sees the link close
     records = list(read_tlog(log, strict=True))
     assert [r.frame for r in records] == frames
 
@@ -216,7 +223,10 @@ async def test_a_telemetry_log_of_a_byte_stream_holds_one_frame_a_record(
 async def test_a_failing_telemetry_log_does_not_stop_the_link() -> None:
     codec = MavlinkCodec(1, 1)
 
+    writers: list[asyncio.StreamWriter] = []
+
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writers.append(writer)
         with contextlib.suppress(ConnectionError):
             while not writer.is_closing():
                 writer.write(codec.encode(HEARTBEAT))
@@ -238,3 +248,5 @@ async def test_a_failing_telemetry_log_does_not_stop_the_link() -> None:
         await _until(lambda: link.stats.messages > 5 and link.stats.heartbeats_sent > 2)
         assert link.stats.record_errors >= link.stats.messages
         assert link.state is LinkState.CONNECTED
+        for w in writers:
+            w.close()
