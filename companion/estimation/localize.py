@@ -20,7 +20,9 @@ Methods (`localize(..., method=...)` and `localize_outline`):
   squares. With lens distortion a straight box edge is not a straight line in the ideal
   image; the plane is taken through the edge's tangent point and the local direction of the
   undistorted edge there, and the tangent points are refined from the solution (exact at
-  convergence). Edges on the image border carry no information and are dropped.
+  convergence). Edges on the image border carry no information and are dropped, and so is
+  an edge whose tangent point (on the solved circle) lies outside the image: there the box's
+  edge is where the border cuts the outline, not a tangent.
 - `outline`: points of the pad's outline are undistorted and fitted with a conic; the cone
   through it cut by a plane of the known normal is a circle whose centre and radius, scaled
   to the pad's radius, give the pad centre.
@@ -446,25 +448,25 @@ def _solve_tangent(
     n_cam = np.asarray(cam_to_ned.inv().apply(_DOWN), dtype=np.float64)
     centre_xy = camera.undistort_points([((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)])[0]
     inside = np.array([centre_xy[0], centre_xy[1], 1.0])
-    points = _initial_tangent_points(box, edges)
-    normals, rays = _edge_planes(points, edges, camera, inside)
-    if np.any(cam_to_ned.apply(rays)[:, 2] <= _HORIZON_EPS):
-        raise HorizonError("a box edge's ray is at or above the horizon")
-    centre, residual = _tangent_lstsq(normals, n_cam, radius)
-    # Without distortion the edge planes are exact at once; with it, re-find where the
-    # solved circle touches each edge and solve again until those points settle.
-    for _ in range(_TANGENT_MAX_ITER if camera.has_distortion else 0):
-        if centre[2] <= 0:
+    # An edge clear of the border is a tangent of the pad only where the pad touches it in
+    # view: with more than half the pad cut off, the box's top and bottom are where the
+    # border cuts the outline, and solving with them is wrong by up to half the range. So
+    # drop each edge whose solved tangent point lies outside the image, and solve again.
+    while True:
+        centre, residual, points, normals = _tangent_centre(
+            box, camera, cam_to_ned, edges, n_cam, radius, inside
+        )
+        touch = _tangent_points(centre, n_cam, radius, edges, box, camera)
+        in_view = np.ones(len(edges), dtype=bool) if touch is None else camera.contains(touch)
+        cut = [e for e, seen in zip(edges, in_view, strict=True) if not seen]
+        if not cut:
             break
-        new_points = _tangent_points(centre, n_cam, radius, edges, box, camera)
-        if new_points is None:
-            break
-        moved = float(np.max(np.abs(new_points - points)))
-        points = new_points
-        normals, _ = _edge_planes(points, edges, camera, inside)
-        centre, residual = _tangent_lstsq(normals, n_cam, radius)
-        if moved < _TANGENT_TOL_PX:
-            break
+        edges = [e for e in edges if e not in cut]
+        if len(edges) < 3:
+            raise InvalidInputError(
+                f"the pad touches its box's {' and '.join(cut)} edge outside the image (more "
+                "than half of it cut off): too few tangents in view for the tangent method"
+            )
 
     # Covariance: move each used edge by a small step with its tangent point, re-solve.
     # Only the moved edge's plane changes, so all moved planes come from one call.
@@ -488,6 +490,39 @@ def _solve_tangent(
         method="tangent",
         edges_used=tuple(edges),
     )
+
+
+def _tangent_centre(
+    box: FloatArray,
+    camera: CameraModel,
+    cam_to_ned: Rotation,
+    edges: Sequence[Edge],
+    n_cam: FloatArray,
+    radius: float,
+    inside: FloatArray,
+) -> tuple[FloatArray, float, FloatArray, FloatArray]:
+    """The pad's centre (camera axes) tangent to `edges` of `box`, with the residual, the
+    tangent points and the normals of the edge planes it was solved from."""
+    points = _initial_tangent_points(box, edges)
+    normals, rays = _edge_planes(points, edges, camera, inside)
+    if np.any(cam_to_ned.apply(rays)[:, 2] <= _HORIZON_EPS):
+        raise HorizonError("a box edge's ray is at or above the horizon")
+    centre, residual = _tangent_lstsq(normals, n_cam, radius)
+    # Without distortion the edge planes are exact at once; with it, re-find where the
+    # solved circle touches each edge and solve again until those points settle.
+    for _ in range(_TANGENT_MAX_ITER if camera.has_distortion else 0):
+        if centre[2] <= 0:
+            break
+        new_points = _tangent_points(centre, n_cam, radius, edges, box, camera)
+        if new_points is None:
+            break
+        moved = float(np.max(np.abs(new_points - points)))
+        points = new_points
+        normals, _ = _edge_planes(points, edges, camera, inside)
+        centre, residual = _tangent_lstsq(normals, n_cam, radius)
+        if moved < _TANGENT_TOL_PX:
+            break
+    return centre, residual, points, normals
 
 
 def _outline_centres(

@@ -197,6 +197,45 @@ def test_tangent_drops_edges_on_the_image_border(paper_camera: CameraModel) -> N
     assert solved >= 10
 
 
+def test_tangent_refuses_a_pad_cut_past_its_tangent_points(paper_camera: CameraModel) -> None:
+    # Past half the pad out of view, the box's top and bottom are where the border cuts the
+    # outline, not tangents: a fix from them was off by up to half the range, and said so
+    # with a small sigma. Now: refused, or (barely past half) still within 1 %.
+    rng = np.random.default_rng(6)
+    refused = accurate = 0
+    for _ in range(400):
+        view = random_view(rng, paper_camera, PAD_M, height_m=(1.0, 8.0))
+        cut = rng.uniform(0.55, 0.85)  # of the box's width, past the left border
+        shift_px = view.bbox[0] + cut * (view.bbox[2] - view.bbox[0])
+        depth = view.cam_to_ned.inv().apply(view.p_ned)[2]
+        shift_cam = np.array([-shift_px * depth / paper_camera.fx, 0.0, 0.0])
+        p_ned = view.p_ned + view.cam_to_ned.apply(shift_cam)
+        p_ned = p_ned * (view.p_ned[2] / p_ned[2])
+        try:
+            outline = pad_outline_px(paper_camera, view.cam_to_ned, p_ned, PAD_M)
+        except ValueError:
+            continue
+        inside = paper_camera.contains(outline)
+        top, bottom = np.argmin(outline[:, 1]), np.argmax(outline[:, 1])
+        if inside[top] or inside[bottom] or inside.sum() < 20 or outline[:, 0].max() > 639:
+            continue
+        _, y1, x2, y2 = bounding_box(outline[inside])
+        if y1 < 3 or y2 > paper_camera.height - 3:
+            continue
+        box = (0.0, y1, x2, y2)
+        try:
+            fix = localize(
+                box, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M
+            )
+        except InvalidInputError as exc:
+            assert "outside the image" in str(exc)
+            refused += 1
+            continue
+        assert np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned) < 0.01
+        accurate += 1
+    assert refused >= 20, (refused, accurate)
+
+
 def test_covariance_matches_monte_carlo(paper_camera: CameraModel) -> None:
     rng = np.random.default_rng(3)
     view = random_view(rng, paper_camera, PAD_M, height_m=(5.0, 5.0), max_tilt_deg=20.0)
