@@ -207,9 +207,19 @@ class MavsdkAutopilot(AutopilotBackend):
         self._start_task(self._attitude(), name="mavsdk-attitude")
         self._start_task(self._position(), name="mavsdk-position")
         self._start_task(self._statustext(), name="mavsdk-statustext")
+        # Watch the link before asking for the streams: a reboot while they are asked for
+        # (seconds where the autopilot does not answer) must make us ask again.
+        changes: asyncio.Queue[bool] = asyncio.Queue()
+
+        async def watch() -> None:
+            async for connected in system.is_connected_state():
+                changes.put_nowait(bool(connected))
+
+        self._start_task(watch(), name="mavsdk-link-state")
         await self._request_streams()
         self._ready.set()
-        async for connected in system.is_connected_state():
+        while True:
+            connected = await changes.get()
             if connected and self.state is not LinkState.CONNECTED:
                 log.info("autopilot link back (MAVSDK)")
                 self._set_state(LinkState.CONNECTED)

@@ -320,3 +320,30 @@ async def test_streams_are_asked_for_again_after_a_reboot_while_they_were_asked_
             n0 = ap.health.attitude_samples
             await asyncio.sleep(0.5)
             assert ap.health.attitude_samples - n0 >= 18  # ~25 at 50 Hz; none without asking
+
+
+async def test_mavsdk_asks_for_the_streams_again_after_a_reboot_while_it_asked(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # As above, over MAVSDK, whose own heartbeat timeout (about 3 s) decides the loss.
+    async with _vehicle(Flavour.ARDUPILOT, reboot_s=4.5) as vehicle:
+        ap = MavsdkAutopilot(vehicle.url)
+        asking = ap._request_streams
+        calls = 0
+
+        async def asking_through_a_reboot() -> None:
+            nonlocal calls
+            calls += 1
+            await asking()
+            if calls == 1:
+                vehicle.reboot()
+                await asyncio.sleep(3.6)  # lost by now; back about 1 s later
+
+        monkeypatch.setattr(ap, "_request_streams", asking_through_a_reboot)
+        async with ap:
+            await _until(lambda: calls == 2, 15.0)
+            await asyncio.sleep(1.0)
+            n0 = ap.health.attitude_samples
+            await asyncio.sleep(0.5)
+            assert vehicle.boots == 1
+            assert ap.health.attitude_samples - n0 >= 18  # ~25 at 50 Hz; none without asking
