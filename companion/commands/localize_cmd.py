@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -75,6 +76,8 @@ def _attitude(record: Mapping[str, Any]) -> Rotation:
             roll, pitch, yaw = (float(record.get(k, 0.0)) for k in keys)
         except (TypeError, ValueError) as exc:
             raise RecordError(f"roll_deg/pitch_deg/yaw_deg must be numbers: {exc}") from exc
+        if not all(math.isfinite(a) for a in (roll, pitch, yaw)):
+            raise RecordError("roll_deg/pitch_deg/yaw_deg must be finite")
         return rotation_from_euler_zyx(*np.radians([yaw, pitch, roll]))
     raise RecordError("needs q_body_to_ned [w, x, y, z] or roll_deg/pitch_deg/yaw_deg")
 

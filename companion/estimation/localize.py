@@ -169,8 +169,17 @@ def localize_outline(
     rays_ned = cam_to_ned.apply(np.column_stack((xy, np.ones(len(xy)))))
     if np.any(rays_ned[:, 2] <= _HORIZON_EPS):
         raise HorizonError("an outline point's ray is at or above the horizon")
-    centres, mismatch = _outline_centres(xy[None], n_cam, radius)
+    if float(np.ptp(pts, axis=0).min()) < _MIN_OUTLINE_SPAN_PX:
+        raise InvalidInputError(
+            f"outline points span under {_MIN_OUTLINE_SPAN_PX:g} px on an axis: not an outline"
+        )
+    try:
+        centres, mismatch = _outline_centres(xy[None], n_cam, radius)
+    except np.linalg.LinAlgError as exc:
+        raise InvalidInputError(f"no conic fits the outline points: {exc}") from exc
     c_cam = centres[0]
+    if not np.all(np.isfinite(c_cam)):
+        raise InvalidInputError("no conic fits the outline points (degenerate, e.g. collinear)")
 
     # Jacobian on an even subsample, scaled to the whole outline: the fit averages the noise
     # of all N points, so its variance shrinks as M/N.
@@ -305,6 +314,9 @@ def _solve_paper(
     p_ned = np.array([(x1 + x2) / 2.0, (y1 + y2) / 2.0, h])
     return p_ned, float(np.linalg.norm(result.fun))
 
+
+#: outline points spanning less than this on either axis are no pad's outline
+_MIN_OUTLINE_SPAN_PX = 2.0
 
 _EDGE_DIR = {
     "left": (0.0, 1.0),

@@ -93,6 +93,28 @@ def test_localize_jsonl_keeps_one_line_per_record(
     assert out[5]["line"] == 6 and "not JSON" in str(out[5]["reason"])
 
 
+def test_localize_jsonl_survives_records_no_solver_can_take(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # One bad record is one {"ok": false} line; the records after it are still solved.
+    good = {"id": "good", "bbox": [280.0, 200.0, 340.0, 260.0], "roll_deg": 0}
+    records = [
+        {"id": "nan roll", "bbox": [280, 200, 340, 260], "roll_deg": float("nan")},
+        {"id": "huge pitch", "bbox": [280, 200, 340, 260], "pitch_deg": 1e400},
+        {"id": "inf box", "bbox": [280, 200, float("inf"), 260], "roll_deg": 0},
+        {"id": "one point", "outline": [[300.0, 200.0]] * 6, "roll_deg": 0},
+        {"id": "a line", "outline": [[300.0 + k, 200.0] for k in range(8)], "roll_deg": 0},
+        good,
+    ]
+    path = tmp_path / "bad.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    assert main(["localize", "--input", str(path)]) == 1
+    out = _lines(capsys.readouterr().out)
+    assert [o["id"] for o in out] == [r["id"] for r in records]
+    assert [o["ok"] for o in out] == [False] * 5 + [True]
+    assert {o["error"] for o in out[:5]} <= {"RecordError", "InvalidInputError"}
+
+
 def test_localize_missing_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["localize", "--input", str(tmp_path / "none.jsonl")]) == 2
     assert "cannot read" in capsys.readouterr().err
