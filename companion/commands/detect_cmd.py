@@ -57,6 +57,25 @@ def list_images(path: Path) -> list[Path]:
     return [path]
 
 
+def copy_names(images: list[Path]) -> dict[Path, str]:
+    """The file name of each image's annotated copy: `STEM.jpg`, or `STEM_SUFFIX.jpg` where
+    two images share a stem (`b.jpg`, `b.png`), so that no copy replaces another."""
+    stems: dict[str, int] = {}
+    for path in images:
+        stems[path.stem] = stems.get(path.stem, 0) + 1
+    names: dict[Path, str] = {}
+    taken: set[str] = set()
+    for path in images:
+        base = path.stem if stems[path.stem] == 1 else f"{path.stem}_{path.suffix.lstrip('.')}"
+        name, k = f"{base}.jpg", 1
+        while name in taken:
+            k += 1
+            name = f"{base}_{k}.jpg"
+        taken.add(name)
+        names[path] = name
+    return names
+
+
 def _annotate(
     image: npt.NDArray[Any], records: list[dict[str, Any]], outlines: list[Any]
 ) -> npt.NDArray[Any]:
@@ -99,11 +118,21 @@ def run(args: argparse.Namespace) -> int:
     if not args.path.exists():
         print(f"companion detect: {args.path}: no such file or folder", file=sys.stderr)
         return 2
+    images = list_images(args.path)
+    names = copy_names(images)
     if args.out is not None:
+        folder = args.path if args.path.is_dir() else args.path.parent
+        if args.out.resolve() == folder.resolve():
+            print(
+                f"companion detect: --out {args.out} is the images' own folder: the annotated "
+                "copies would replace them; give another folder",
+                file=sys.stderr,
+            )
+            return 2
         args.out.mkdir(parents=True, exist_ok=True)
     failed = 0
     with detector:
-        for path in list_images(args.path):
+        for path in images:
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
                 failed += 1
@@ -143,5 +172,8 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
             if args.out is not None:
-                cv2.imwrite(str(args.out / f"{path.stem}.jpg"), _annotate(image, records, outlines))
+                copy = args.out / names[path]
+                if not cv2.imwrite(str(copy), _annotate(image, records, outlines)):
+                    failed += 1
+                    print(f"companion detect: could not write {copy}", file=sys.stderr)
     return 1 if failed else 0

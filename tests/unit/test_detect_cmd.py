@@ -77,3 +77,26 @@ def test_detect_missing_input(
 ) -> None:
     assert main(["detect", str(tmp_path / "nothing"), "--model", str(model)]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_detect_never_writes_over_the_images(
+    model: Path, images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = {p.name: p.read_bytes() for p in images.iterdir()}
+    status = main(["detect", str(images), "--model", str(model), "--out", str(images)])
+    assert status == 2
+    assert "own folder" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in images.iterdir()} == before
+    # a single image, --out its folder: the same
+    status = main(["detect", str(images / "b.jpg"), "--model", str(model), "--out", str(images)])
+    assert status == 2
+    assert {p.name: p.read_bytes() for p in images.iterdir()} == before
+
+
+def test_detect_gives_images_that_share_a_stem_their_own_copies(
+    model: Path, images: Path, tmp_path: Path
+) -> None:
+    cv2.imwrite(str(images / "b.png"), np.zeros((96, 128, 3), np.uint8))
+    out_dir = tmp_path / "annotated"
+    assert main(["detect", str(images), "--model", str(model), "--out", str(out_dir)]) == 0
+    assert sorted(p.name for p in out_dir.iterdir()) == ["a.jpg", "b_jpg.jpg", "b_png.jpg"]
