@@ -71,6 +71,8 @@ async def replay(
             return {
                 "tlog": str(path),
                 "frames": transport.delivered,
+                # corrupt stretches of the log passed over (not frames: bytes between them)
+                "skipped_bytes": transport.read_stats.skipped_bytes,
                 "autopilot": None if flavour is None else flavour.value,
                 "vehicle": None
                 if conn.vehicle is None

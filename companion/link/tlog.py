@@ -64,22 +64,62 @@ def frame_length(head: bytes) -> int | None:
     return None
 
 
-def read_tlog(path: Path | str, *, strict: bool = False) -> Iterator[TlogRecord]:
-    """The records of a .tlog. A record that does not start a MAVLink frame, or a truncated
-    last record, ends the log (raises `TlogError` instead when `strict`)."""
+@dataclass(slots=True)
+class TlogReadStats:
+    """What `read_tlog` passed over: bytes that started no record, and how many runs of them."""
+
+    skipped_bytes: int = 0
+    skips: int = 0
+
+
+#: a record found by resynchronising must be stamped within this of the last good one
+_RESYNC_WINDOW_US = 24 * 3600 * 1_000_000
+
+
+def _record_at(data: bytes, i: int) -> tuple[int, int] | None:
+    """(timestamp, frame length) of a whole record starting at `i`, or None."""
+    if i + _STAMP.size + 3 > len(data):
+        return None
+    n = frame_length(data[i + 8 : i + 11])
+    if n is None or i + 8 + n > len(data):
+        return None
+    return int(_STAMP.unpack_from(data, i)[0]), n
+
+
+def read_tlog(
+    path: Path | str, *, strict: bool = False, stats: TlogReadStats | None = None
+) -> Iterator[TlogRecord]:
+    """The records of a .tlog. Where a record does not start a MAVLink frame (a corrupt
+    byte), reading goes on at the next place where a record does, stamped within a day of
+    the last good one, and the bytes between (a truncated last record's too) are counted in
+    `stats`. With `strict`, `TlogError` instead."""
     path = Path(path)
     data = path.read_bytes()
     i = 0
+    last_us: int | None = None
     while i + _STAMP.size + 3 <= len(data):
-        (t_us,) = _STAMP.unpack_from(data, i)
-        head = data[i + 8 : i + 11]
-        n = frame_length(head)
-        if n is None or i + 8 + n > len(data):
+        found = _record_at(data, i)
+        if found is None:
+            n = frame_length(data[i + 8 : i + 11])
             if strict:
                 reason = "not a MAVLink frame" if n is None else "truncated frame"
                 raise TlogError(path, i, reason)
-            return
-        yield TlogRecord(int(t_us), data[i + 8 : i + 8 + n])
+            j = i + 1
+            while (nxt := _record_at(data, j)) is None or (
+                last_us is not None and abs(nxt[0] - last_us) > _RESYNC_WINDOW_US
+            ):
+                j += 1
+                if j + _STAMP.size + 3 > len(data):
+                    j = len(data)  # no record after it: the rest is passed over
+                    break
+            if stats is not None:
+                stats.skipped_bytes += j - i
+                stats.skips += 1
+            i = j
+            continue
+        t_us, n = found
+        last_us = t_us
+        yield TlogRecord(t_us, data[i + 8 : i + 8 + n])
         i += 8 + n
     if strict and i != len(data):
         raise TlogError(path, i, "trailing bytes")
@@ -152,6 +192,7 @@ class ReplayTransport:
         self.sent = sent
         self.finished = asyncio.Event()
         self.delivered = 0
+        self.read_stats = TlogReadStats()  # the log's corrupt stretches, passed over
         self._records: Iterator[TlogRecord] | None = None
         self._t0_unix_us: int | None = None
         self._t0_clock_s = 0.0
@@ -165,7 +206,7 @@ class ReplayTransport:
         return 0
 
     async def open(self) -> None:
-        self._records = read_tlog(self.path)
+        self._records = read_tlog(self.path, stats=self.read_stats)
         self._t0_clock_s = self.clock.now_s()
 
     def _log_time_s(self, record: TlogRecord) -> float:

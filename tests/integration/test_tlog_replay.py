@@ -8,13 +8,14 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from companion.commands.replay_cmd import replay
 from companion.config import AutopilotConfig
 from companion.link.autopilot import MavlinkAutopilot
 from companion.link.mavlink import Flavour, MavlinkCodec, MavlinkConnection, frame_header
-from companion.link.tlog import TlogError, TlogWriter, read_tlog
+from companion.link.tlog import TlogError, TlogReadStats, TlogWriter, read_tlog
 from companion.sim.vehicle import ModelSettings, SimVehicle
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
@@ -106,8 +107,37 @@ def test_tlog_round_trip_and_errors(tmp_path: Path) -> None:
     assert [r.frame for r in records] == frames
     assert records[1].t_unix_us - records[0].t_unix_us == 20_000
     path.write_bytes(path.read_bytes()[:-3])
-    assert len(list(read_tlog(path))) == 4  # a truncated last record ends the log
+    stats = TlogReadStats()
+    assert len(list(read_tlog(path, stats=stats))) == 4  # a truncated last record ends the log
+    assert stats.skipped_bytes == 8 + len(frames[4]) - 3
     with pytest.raises(TlogError, match="truncated"):
+        list(read_tlog(path, strict=True))
+
+
+def test_a_corrupt_record_is_passed_over_not_the_end_of_the_log(tmp_path: Path) -> None:
+    # A flipped byte in a flight's log must not silently end its replay there.
+    codec = MavlinkCodec(1, 1)
+    from companion.link.mavlink import dialect
+
+    frames = [
+        codec.encode(dialect.MAVLink_attitude_message(i, 0.0, 0.0, 0.01 * i, 0, 0, 0))
+        for i in range(500)
+    ]
+    path = tmp_path / "flight.tlog"
+    with TlogWriter(path) as w:
+        for i, f in enumerate(frames):
+            w.write(f, 1_700_000_000_000_000 + i * 20_000)
+    data = bytearray(path.read_bytes())
+    starts = np.cumsum([0] + [8 + len(f) for f in frames])
+    bad = (10, 11, 300)  # two records in a row, then one more
+    for k in bad:
+        data[starts[k] + 8] = 0x00  # its start byte
+    path.write_bytes(bytes(data))
+    stats = TlogReadStats()
+    records = list(read_tlog(path, stats=stats))
+    assert [r.frame for r in records] == [f for k, f in enumerate(frames) if k not in bad]
+    assert (stats.skipped_bytes, stats.skips) == (sum(8 + len(frames[k]) for k in bad), 2)
+    with pytest.raises(TlogError, match="not a MAVLink frame"):
         list(read_tlog(path, strict=True))
 
 
