@@ -116,14 +116,20 @@ def run(args: argparse.Namespace) -> int:
     header = f"{'method':<9} {'solved':>6} {'median %':>9} {'p90 %':>7} {'max %':>7}"
     print(f"{header}  (error, % of range)")
     for name, stats in summary["methods"].items():
+        median, p90 = stats["median_error_pct_of_range"], stats["p90_error_pct_of_range"]
+        worst = stats["max_error_pct_of_range"]
         print(
-            f"{name:<9} {stats['solved']:>6} {stats['median_error_pct_of_range']:>9.3f} "
-            f"{stats['p90_error_pct_of_range']:>7.3f} {stats['max_error_pct_of_range']:>7.3f}"
+            f"{name:<9} {stats['solved']:>6} {_cell(median, 9)} {_cell(p90, 7)} {_cell(worst, 7)}"
         )
     print("paper/corners assume the box corners lie a pad diameter apart (the paper's choice);")
     print("tangent and outline use the pad's round outline and the attitude.")
     return 0
 
 
-def _pct(values: list[float], q: float) -> float:
-    return float("nan") if not values else round(100.0 * float(np.percentile(values, q)), 4)
+def _pct(values: list[float], q: float) -> float | None:
+    # None (JSON null) where a method never solved: JSON has no NaN
+    return None if not values else round(100.0 * float(np.percentile(values, q)), 4)
+
+
+def _cell(value: float | None, width: int) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:>{width}.3f}"

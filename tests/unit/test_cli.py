@@ -134,6 +134,17 @@ def test_demo_shows_the_papers_scale_error_and_our_fix(capsys: pytest.CaptureFix
     )
 
 
+def test_demo_json_stays_json_when_no_method_solves(capsys: pytest.CaptureFixture[str]) -> None:
+    # 10 cm over a 1 m pad: never in view, so no error figures (null, not NaN: JSON has none)
+    args = ["demo", "--frames", "3", "--start-height-m", "0.1", "--end-height-m", "0.1"]
+    assert main([*args, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out, parse_constant=pytest.fail)
+    assert summary["frames_with_pad_in_view"] == 0
+    assert all(m["median_error_pct_of_range"] is None for m in summary["methods"].values())
+    assert main(args) == 0
+    assert "tangent        0         -" in capsys.readouterr().out
+
+
 def test_logging_settings_are_applied(capsys: pytest.CaptureFixture[str]) -> None:
     import logging
 
