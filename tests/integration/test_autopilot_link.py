@@ -290,15 +290,20 @@ async def test_vehicle_lands_on_the_pad_from_the_targets_it_is_sent(
 
 
 async def test_streams_are_asked_for_again_after_a_reboot_while_they_were_asked_for(
-    monkeypatch: pytest.MonkeyPatch,
+    backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # The autopilot reboots (and forgets the intervals) just as the companion finishes
     # asking for them: the requests that it answered are void, and the link must ask again.
-    # (a heartbeat timeout well over the gaps of the default streams, so that nothing but
-    # the reboot makes the link lost)
-    async with _vehicle(Flavour.ARDUPILOT, reboot_s=2.0) as vehicle:
-        conn = MavlinkConnection(vehicle.url, heartbeat_timeout_s=1.2)
-        ap = MavlinkAutopilot(conn)
+    # pymavlink: a heartbeat timeout well over the gaps of the default streams, so that
+    # nothing but the reboot makes the link lost; MAVSDK: its own timeout (about 3 s).
+    reboot_s = 2.0 if backend == "pymavlink" else 4.5
+    async with _vehicle(Flavour.ARDUPILOT, reboot_s=reboot_s) as vehicle:
+        ap: AnyAutopilot
+        if backend == "pymavlink":
+            conn = MavlinkConnection(vehicle.url, heartbeat_timeout_s=1.2)
+            ap = MavlinkAutopilot(conn)
+        else:
+            ap = MavsdkAutopilot(vehicle.url)
         asking = ap._request_streams
         calls = 0
 
@@ -308,42 +313,18 @@ async def test_streams_are_asked_for_again_after_a_reboot_while_they_were_asked_
             await asking()
             if calls == 1:
                 vehicle.reboot()
-                await _until(lambda: conn.state is LinkState.LOST, 5.0)
-                await _until(lambda: conn.state is LinkState.CONNECTED, 5.0)
-
-        monkeypatch.setattr(ap, "_request_streams", asking_through_a_reboot)
-        async with ap:
-            await _until(lambda: calls == 2)
-            await ap.wait_ready(5.0)
-            assert vehicle.boots == 1
-            await asyncio.sleep(0.2)
-            n0 = ap.health.attitude_samples
-            await asyncio.sleep(0.5)
-            assert ap.health.attitude_samples - n0 >= 18  # ~25 at 50 Hz; none without asking
-
-
-async def test_mavsdk_asks_for_the_streams_again_after_a_reboot_while_it_asked(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    # As above, over MAVSDK, whose own heartbeat timeout (about 3 s) decides the loss.
-    async with _vehicle(Flavour.ARDUPILOT, reboot_s=4.5) as vehicle:
-        ap = MavsdkAutopilot(vehicle.url)
-        asking = ap._request_streams
-        calls = 0
-
-        async def asking_through_a_reboot() -> None:
-            nonlocal calls
-            calls += 1
-            await asking()
-            if calls == 1:
-                vehicle.reboot()
-                await asyncio.sleep(3.6)  # lost by now; back about 1 s later
+                if backend == "pymavlink":
+                    await _until(lambda: conn.state is LinkState.LOST, 5.0)
+                    await _until(lambda: conn.state is LinkState.CONNECTED, 5.0)
+                else:
+                    await asyncio.sleep(3.6)  # lost by now; back about 1 s later
 
         monkeypatch.setattr(ap, "_request_streams", asking_through_a_reboot)
         async with ap:
             await _until(lambda: calls == 2, 15.0)
-            await asyncio.sleep(1.0)
+            await ap.wait_ready(5.0)
+            await asyncio.sleep(1.0 if backend == "mavsdk" else 0.2)
+            assert vehicle.boots == 1
             n0 = ap.health.attitude_samples
             await asyncio.sleep(0.5)
-            assert vehicle.boots == 1
             assert ap.health.attitude_samples - n0 >= 18  # ~25 at 50 Hz; none without asking

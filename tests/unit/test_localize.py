@@ -168,22 +168,33 @@ def test_paper_height_ratio_at_other_attitudes(paper_camera: CameraModel) -> Non
     assert spreads[0.0][2] - spreads[0.0][0] < spreads[35.0][2] - spreads[35.0][0]
 
 
+def _slid_left(
+    view: PadView, camera: CameraModel, cut: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pad slid left at its height until `cut` of its box's width is past the left
+    border, as a detector clips a pad cut by it: its position and outline, or None where
+    the outline cannot be drawn."""
+    shift_px = view.bbox[0] + cut * (view.bbox[2] - view.bbox[0])
+    depth = view.cam_to_ned.inv().apply(view.p_ned)[2]
+    shift_cam = np.array([-shift_px * depth / camera.fx, 0.0, 0.0])
+    p_ned = view.p_ned + view.cam_to_ned.apply(shift_cam)
+    p_ned = p_ned * (view.p_ned[2] / p_ned[2])
+    try:
+        return p_ned, pad_outline_px(camera, view.cam_to_ned, p_ned, PAD_M)
+    except ValueError:
+        return None
+
+
 def test_tangent_drops_edges_on_the_image_border(paper_camera: CameraModel) -> None:
     rng = np.random.default_rng(5)
     solved = 0
     for _ in range(400):
         view = random_view(rng, paper_camera, PAD_M, height_m=(1.0, 8.0))
-        # Slide the pad left until part of it leaves the image, keeping its top and bottom
-        # extremes inside, as a detector clips a pad cut by the left border.
-        shift_px = view.bbox[0] + 0.3 * (view.bbox[2] - view.bbox[0])
-        depth = view.cam_to_ned.inv().apply(view.p_ned)[2]
-        shift_cam = np.array([-shift_px * depth / paper_camera.fx, 0.0, 0.0])
-        p_ned = view.p_ned + view.cam_to_ned.apply(shift_cam)
-        p_ned = p_ned * (view.p_ned[2] / p_ned[2])
-        try:
-            outline = pad_outline_px(paper_camera, view.cam_to_ned, p_ned, PAD_M)
-        except ValueError:
+        # part of it out of view, its top and bottom extremes inside
+        slid = _slid_left(view, paper_camera, 0.3)
+        if slid is None:
             continue
+        p_ned, outline = slid
         inside = paper_camera.contains(outline)
         top, bottom = np.argmin(outline[:, 1]), np.argmax(outline[:, 1])
         if inside.all() or not (inside[top] and inside[bottom]) or outline[:, 0].max() > 639:
@@ -205,16 +216,10 @@ def test_tangent_refuses_a_pad_cut_past_its_tangent_points(paper_camera: CameraM
     refused = accurate = 0
     for _ in range(400):
         view = random_view(rng, paper_camera, PAD_M, height_m=(1.0, 8.0))
-        cut = rng.uniform(0.55, 0.85)  # of the box's width, past the left border
-        shift_px = view.bbox[0] + cut * (view.bbox[2] - view.bbox[0])
-        depth = view.cam_to_ned.inv().apply(view.p_ned)[2]
-        shift_cam = np.array([-shift_px * depth / paper_camera.fx, 0.0, 0.0])
-        p_ned = view.p_ned + view.cam_to_ned.apply(shift_cam)
-        p_ned = p_ned * (view.p_ned[2] / p_ned[2])
-        try:
-            outline = pad_outline_px(paper_camera, view.cam_to_ned, p_ned, PAD_M)
-        except ValueError:
+        slid = _slid_left(view, paper_camera, rng.uniform(0.55, 0.85))
+        if slid is None:
             continue
+        p_ned, outline = slid
         inside = paper_camera.contains(outline)
         top, bottom = np.argmin(outline[:, 1]), np.argmax(outline[:, 1])
         if inside[top] or inside[bottom] or inside.sum() < 20 or outline[:, 0].max() > 639:
