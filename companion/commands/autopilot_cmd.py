@@ -152,6 +152,7 @@ def run_check(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
 
+    from companion.link.autopilot import AutopilotError
     from companion.link.mavlink import TransportError
 
     def confirm(question: str) -> bool:
@@ -167,7 +168,8 @@ def run_check(args: argparse.Namespace) -> int:
                 timeout_s=args.timeout_s,
             )
         )
-    except TransportError as exc:
-        # a port another program holds (a ground station on 14550), a device not there
+    except (TransportError, AutopilotError) as exc:
+        # a port another program holds (a ground station on 14550), a device not there, or
+        # settings the chosen backend cannot keep (check's own failures are reported inside)
         print(f"companion autopilot check: {exc}", file=sys.stderr)
         return 2

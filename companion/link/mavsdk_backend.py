@@ -121,6 +121,11 @@ class MavsdkAutopilot(AutopilotBackend):
         """An autopilot for the `[autopilot]` settings (not yet entered)."""
         if config.signing_key_file is not None:
             raise AutopilotError("MAVLink signing is supported by the pymavlink backend only")
+        if config.target_system is not None:
+            # MAVSDK takes the first autopilot it hears: a setting it cannot keep is an error
+            raise AutopilotError(
+                "autopilot.target_system is supported by the pymavlink backend only"
+            )
         return cls(
             config.url,
             baud=config.baud,

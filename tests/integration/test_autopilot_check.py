@@ -106,3 +106,19 @@ def test_a_port_another_program_holds_is_said_plainly(capsys: pytest.CaptureFixt
     assert status == 2
     err = capsys.readouterr().err
     assert f"cannot open 'udpin:127.0.0.1:{port}'" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "setting",
+    ["autopilot.target_system=3", 'autopilot.signing_key_file="/nonexistent.key"'],
+    ids=["target_system", "signing"],
+)
+def test_a_setting_the_mavsdk_backend_cannot_keep_is_said_plainly(
+    setting: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from companion.cli import main
+
+    args = ["autopilot", "check", "--set", "autopilot.backend=mavsdk", "--set", setting]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "pymavlink backend only" in err and "Traceback" not in err
