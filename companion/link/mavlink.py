@@ -1056,9 +1056,10 @@ class MavlinkConnection:
         self._sync_codec_stats(before_bad, datagram.t_rx_s)
         self.stats.queue_dropped = self.transport.dropped
         for msg in messages:
-            # one record per frame, as a .tlog holds them (a TCP or serial read holds several
-            # frames, or part of one)
-            self._record(bytes(msg.get_msgbuf()), datagram.t_rx_s)
+            if self._recorder is not None:
+                # one record per frame, as a .tlog holds them (a TCP or serial read holds
+                # several frames, or part of one)
+                self._record(bytes(msg.get_msgbuf()), datagram.t_rx_s)
             try:
                 self._route(msg, datagram)
             except Exception:  # a malformed but decodable message must not kill the reader
