@@ -58,8 +58,10 @@ PAD_SCALE_DECAL_RANGE = (0.6, 1.4)
 #: lens may hide; where it would hide more it is left out of the frame (until renderer 2 it
 #: could hide the whole pad, which was labelled all the same)
 MAX_LENS_HIDDEN_FRACTION = 0.2
-#: bumped with every change that draws a frame differently: stored frames carry it
-RENDERER_VERSION = 2
+#: bumped with every change that draws a frame differently: stored frames carry it (3: the
+#: pad drawn where its label is, not half a texel south-east of it; a box cut by the frame's
+#: edge clipped to the image's extent, -0.5 .. w - 0.5, not to the last pixel's centre)
+RENDERER_VERSION = 3
 
 
 class SceneError(RuntimeError):
@@ -266,7 +268,9 @@ def _pad_texture(
     """The pad (and its sheet) as an (n, n) BGR texture with alpha, covering a square of
     `extent_m` centred on the pad, north up."""
     px = n / extent_m  # texels per metre
-    c = n / 2.0
+    # cv2 draws with texel centres at whole coordinates, so the texture's middle, where
+    # `_paste` puts the pad's centre, is (n - 1) / 2 (n / 2 drew the pad half a texel off)
+    c = (n - 1) / 2.0
     r = diameter_m / 2 * px
     img = np.zeros((n, n, 3), np.uint8)
     alpha = np.zeros((n, n), np.uint8)
@@ -412,7 +416,7 @@ def _decal_texture(
     alpha = np.zeros((n, n), np.float32)
     paper = np.clip(rng.uniform(190, 250) + rng.normal(0, 6, 3), 0, 255).tolist()
     ink = np.clip(rng.uniform(10, 90) + rng.normal(0, 10, 3), 0, 255).tolist()
-    c = n / 2
+    c = (n - 1) / 2  # the texture's middle (see `_pad_texture`)
     size_m = float(rng.uniform(0.15, 1.5))
     if kind == "h_sheet":
         img[:] = paper
@@ -867,7 +871,9 @@ def render_random_scene(
         n_tex = int(np.clip(2.5 * size_px * extent / diameter, 96, 1400))
         tex, alpha = _pad_texture(rng, des, n_tex, extent, diameter)
         _paste(canvas, gn, ge, ground, tex, alpha, (0.0, 0.0), extent)
-        bbox = (max(x1, 0.0), max(y1, 0.0), min(x2, float(w - 1)), min(y2, float(h - 1)))
+        # clipped to the image's extent: its first pixel's centre is 0, so it spans -0.5 ..
+        # w - 0.5 (as `read_yolo_labels` and the detector clip)
+        bbox = (max(x1, -0.5), max(y1, -0.5), min(x2, w - 0.5), min(y2, h - 0.5))
 
     _clutter(rng, canvas, bbox)
     if bbox is not None and rng.random() < 0.15:

@@ -29,11 +29,40 @@ def test_box_is_the_projected_outline(design: str) -> None:
         assert scene.bbox is not None and scene.outline_px is not None and scene.p_ned is not None
         x1, y1, x2, y2 = scene.bbox
         o = scene.outline_px
-        assert x1 == pytest.approx(max(o[:, 0].min(), 0.0))
-        assert y1 == pytest.approx(max(o[:, 1].min(), 0.0))
-        assert x2 == pytest.approx(min(o[:, 0].max(), 319.0))
-        assert y2 == pytest.approx(min(o[:, 1].max(), 239.0))
+        # clipped to the image's extent: pixel centres are whole, so it spans -0.5 .. w - 0.5
+        assert x1 == pytest.approx(max(o[:, 0].min(), -0.5))
+        assert y1 == pytest.approx(max(o[:, 1].min(), -0.5))
+        assert x2 == pytest.approx(min(o[:, 0].max(), 319.5))
+        assert y2 == pytest.approx(min(o[:, 1].max(), 239.5))
         assert x2 - x1 > 5 and y2 - y1 > 5
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_the_pad_is_drawn_where_its_label_puts_it(design: str) -> None:
+    # until renderer 3 the pad's texture was drawn about its texel n / 2 but pasted about
+    # (n - 1) / 2: the pad sat 0.18 to 0.43 px south-east of its label
+    from scipy.spatial.transform import Rotation
+
+    from companion.sim.scene import _ground_coords, _pad_texture, _paste
+
+    cam = CameraModel(fx=500.0, fy=500.0, cx=319.5, cy=239.5, width=640, height=480)
+    # a nadir view, north up: camera x east, y south, z down
+    cam_to_ned = Rotation.from_matrix(np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float))
+    ys, xs = np.mgrid[0:480, 0:640]
+    # the sizes `render_random_scene` gives: 2.5 texels to the pad's pixel, 96 to 1400 texels
+    for height_m, n in ((2.5, 1400), (12.0, 625), (100.0, 96)):
+        diameter = 2.0
+        extent = diameter * 3.0
+        _, alpha = _pad_texture(np.random.default_rng(1), design, n, extent, diameter)
+        gn, ge, ground, _ = _ground_coords(cam, cam_to_ned, np.array([0.0, 0.0, height_m]))
+        canvas = np.zeros((480, 640, 3), np.float32)
+        blank = np.zeros((n, n, 3), np.uint8)
+        a = _paste(canvas, gn, ge, ground, blank, alpha, (0.0, 0.0), extent)
+        # the drawings are symmetric about the texture's middle (the octagon's tag sheet, on
+        # the west, is absent with this seed) but for cv2's anti-aliased fill, which puts the
+        # octagon's sheet 0.035 texels north
+        centre = ((a * xs).sum() / a.sum(), (a * ys).sum() / a.sum())
+        assert centre == pytest.approx((319.5, 239.5), abs=0.05), (height_m, n)
 
 
 def test_round_outline_matches_pad_geometry() -> None:
@@ -197,7 +226,8 @@ def test_partial_forces_the_pad_partly_out_of_view_without_moving_the_draws() ->
         assert forced.outline_px is not None and forced.bbox is not None
         assert not np.all(SMALL.contains(forced.outline_px, 1.0))
         x1, y1, x2, y2 = forced.bbox  # clipped to the frame, and at least 12 px of it seen
-        assert 0 <= x1 < x2 <= 319 and 0 <= y1 < y2 <= 239
+        assert -0.5 <= x1 < x2 <= 319.5 and -0.5 <= y1 < y2 <= 239.5
+        assert -0.5 in (x1, y1) or x2 == 319.5 or y2 == 239.5  # cut at the image's extent
         assert min(x2 - x1, y2 - y1) >= 12
         whole = render_random_scene(np.random.default_rng(seed), SMALL, partial=False)
         assert whole.outline_px is not None and np.all(SMALL.contains(whole.outline_px, 1.0))

@@ -15,6 +15,7 @@ import pytest
 
 from companion.cli import main
 from companion.config import DetectorConfig
+from companion.messages import Detection
 from companion.vision import detector as det_mod
 from companion.vision.detector import (
     HelipadDetector,
@@ -196,19 +197,29 @@ def test_the_search_setting(tmp_path: Path) -> None:
 
 def test_the_search_pass_scores_are_scaled(tmp_path: Path) -> None:
     image = _scene(173).image_bgr
-    floor = {"score_threshold": 0.001, "max_detections": 100}
+    # a floor no halved score falls under (at 0.001 a search box at 0.0015 was lost)
+    floor = {"score_threshold": 1e-9, "max_detections": 100}
     full = HelipadDetector(_shipped_with_search(tmp_path / "a"), **floor).detect(image)
     half = HelipadDetector(_shipped_with_search(tmp_path / "b", score_scale=0.5), **floor)
     got = half.detect(image)
-    assert half.searches == 1 and len(got) == len(full) > 1
+    assert half.searches == 1 and len(got) > 1
     first_pass = HelipadDetector(_shipped_with_search(tmp_path / "c"), search=False, **floor)
-    plain = {d.bbox: d.score for d in first_pass.detect(image)}
-    for d in full:  # each a first-pass detection, kept as it was, or a search one, halved
-        match = [g for g in got if g.bbox == d.bbox]
-        assert len(match) == 1
-        want = d.score if plain.get(d.bbox) == d.score else d.score * 0.5
-        assert match[0].score == pytest.approx(want, abs=1e-6)
-    assert any(plain.get(d.bbox) != d.score for d in full)
+    plain = first_pass.detect(image)
+
+    def among(d: Detection, dets: list[Detection], scale: float | None = None) -> bool:
+        return any(
+            p.bbox == d.bbox
+            and (scale is None or d.score == pytest.approx(p.score * scale, rel=1e-3))
+            for p in dets
+        )
+
+    # each box is one of the first pass's as it was or a search box halved (which of them
+    # the NMS of the two passes' boxes keeps may change: a box a halved search box no longer
+    # beats can keep another out)
+    assert all(among(g, full, 1.0) or among(g, plain, 1.0) or among(g, full, 0.5) for g in got)
+    assert all(among(g, plain, 1.0) for g in got if among(g, plain))  # first-pass ones kept
+    assert among(got[0], full, 0.5) and not among(got[0], plain)  # the pad, searched
+    assert sum(among(g, full, 0.5) for g in got) > 1
 
 
 # --- companion train --search ---------------------------------------------------------------
