@@ -80,6 +80,7 @@ import numpy.typing as npt
 
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.messages import Detection
+from companion.sim.scene import RENDERER_VERSION
 from companion.vision.detector import RESIZES, HelipadDetector, card_path_for
 from companion.vision.metrics import (
     DetectionMetrics,
@@ -176,7 +177,6 @@ _CACHE: Path | None = None
 def held_out_scene(index: int) -> Any:
     """Synthetic test frame `index` (rendered, or read from the --cache folder, where a
     previous run of this script stored it: rendering is most of this benchmark's time)."""
-    from companion.sim.scene import RENDERER_VERSION
     from companion.vision.training.synth import synthetic_scene
 
     if _CACHE is None:
@@ -362,35 +362,40 @@ def real(
     raw_threshold: float = 0.5,
 ) -> dict[str, Any]:
     """As `synthetic`, on the real test split, overall and by source."""
-    from companion.vision.training.splits import real_images
+    from companion.vision.training.splits import beside_training, real_images
 
     items = real_images(DATA, "test")
+    near = beside_training(DATA)
     runs = {"with": floor} if raw is None else {"with": floor, "raw": raw}
     per_source: dict[str, dict[str, list[tuple[Sequence[Detection], Boxes]]]] = {}
+    apart: dict[str, list[tuple[Sequence[Detection], Boxes]]] = {}
     for item in items:
         img = _read(item.image)
         h, w = img.shape[:2]
         rows = np.loadtxt(item.label, ndmin=2)
         labels, _ = yolo_labels_to_boxes(rows, w, h)
         for name, d in runs.items():
-            per_source.setdefault(name, {}).setdefault(item.source, []).append(
-                (d.detect(img), labels)
-            )
+            scored = (d.detect(img), labels)
+            per_source.setdefault(name, {}).setdefault(item.source, []).append(scored)
+            if item.image not in near:
+                apart.setdefault(name, []).append(scored)
 
     def figures(
-        by: dict[str, list[tuple[Sequence[Detection], Boxes]]], threshold: float
+        by: dict[str, list[tuple[Sequence[Detection], Boxes]]], threshold: float, name: str
     ) -> dict[str, Any]:
         every = [x for v in by.values() for x in v]
         return {
             "overall": _summary(every, threshold, interval=True),
             "by_source": {k: _summary(v, threshold) for k, v in sorted(by.items())},
+            # the test frames with no training frame next to them (splits.beside_training)
+            "apart_from_training": _summary(apart.get(name, []), threshold),
         }
 
-    out = figures(per_source.get("with", {}), det.score_threshold)
+    out = figures(per_source.get("with", {}), det.score_threshold, "with")
     if raw is not None:
         out["without_box_refiner"] = {
             "operating_threshold": raw_threshold,
-            **figures(per_source.get("raw", {}), raw_threshold),
+            **figures(per_source.get("raw", {}), raw_threshold, "raw"),
         }
     return out
 
@@ -712,6 +717,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     raw_thr = det.score_threshold if raw is None else raw.score_threshold
     result["real_test"] = real(det, floor, raw_floor, raw_thr)
     result["synthetic_test"] = synthetic(det, floor, args.synthetic, raw_floor, raw_thr)
+    # the frames, and so every synthetic figure, are those of this renderer
+    result["synthetic_test"]["renderer"] = RENDERER_VERSION
     result["pad_free"] = pad_free(det, args.pad_free)
     if raw is not None:
         result["flight_2020_09_25"]["without_box_refiner"] = flight(raw)

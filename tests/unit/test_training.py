@@ -433,6 +433,37 @@ def test_real_split_is_fixed_and_disjoint() -> None:
     assert sum(len(p) for p in parts.values()) == 324
 
 
+def test_held_out_frames_beside_a_training_frame_are_named(tmp_path: Path) -> None:
+    from companion.vision.training.splits import beside_training
+
+    # session v0_: frames 0-7 train, 8-15 test, 16-23 val
+    assert [split_of("yolo-mark-helipad", f"v0_{8 * b:08d}") for b in range(3)] == [
+        "train",
+        "test",
+        "val",
+    ]
+
+    def session(root: Path, frames: range, missing: int | None = None) -> dict[int, Path]:
+        source = root / "yolo-mark-helipad"
+        for sub in ("images", "labels"):
+            (source / sub).mkdir(parents=True)
+        out = {}
+        for k in frames:
+            if k != missing:
+                (source / "labels" / f"v0_{k:08d}.txt").write_text("0 0.5 0.5 0.1 0.1\n")
+                out[k] = source / "images" / f"v0_{k:08d}.jpg"
+                out[k].write_bytes(b"")
+        return out
+
+    # the test frame after the last training one (not the val frame after the last test one)
+    v0 = session(tmp_path / "a", range(24))
+    assert beside_training(tmp_path / "a") == {v0[8]}
+    # nor where the training frame before it is missing
+    session(tmp_path / "b", range(24), missing=7)
+    assert beside_training(tmp_path / "b") == set()
+    assert beside_training(tmp_path / "absent") == set()
+
+
 def _yolo_folder(root: Path, n: int, seed: int = 0) -> Path:
     import cv2
 

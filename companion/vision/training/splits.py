@@ -100,6 +100,27 @@ def real_images(data_root: Path | str, split: Split) -> list[LabelledImage]:
     return out
 
 
+def beside_training(data_root: Path | str) -> set[Path]:
+    """The real images that have a training frame next to them: the frame numbered one less or
+    one more in the same session, across a block border (about one test frame in six). Such
+    neighbours are alike (the pad moved a little), so the held-out figures are given without
+    them too."""
+    training = {(i.source, i.image.stem) for i in real_images(data_root, "train")}
+    out: set[Path] = set()
+    held: tuple[Split, ...] = ("val", "test")
+    for split in held:
+        for item in real_images(data_root, split):
+            m = _FRAME.match(item.image.stem)
+            if m is None:
+                continue
+            digits, index = m.group("index"), int(m.group("index"))
+            for k in (index - 1, index + 1):
+                stem = f"{m.group('session')}{k:0{len(digits)}d}"
+                if (item.source, stem) in training:
+                    out.add(item.image)
+    return out
+
+
 def synthetic_rng(split: Split, index: int) -> np.random.Generator:
     """The generator of synthetic frame `index` of a split."""
     return np.random.default_rng([SYNTH_SEEDS[split], index])
