@@ -120,6 +120,14 @@ class TimeSync:
     rejects outliers by their residual (median absolute deviation), and fits the drift once
     the window spans `min_drift_span_s`.
 
+    The defaults follow a simulator's clock as well as an autopilot's crystal: SITL's time
+    runs at the simulation's pace, not the wall's (the recorded PX4 SITL run, 6.7 % slow,
+    varying by 2 % over seconds; ArduPilot's 0.15 %), so the drift may reach
+    `max_drift_ppm` = 10 % and the window is short enough (10 s) for a line to follow a
+    rate that wanders. Fed that run's 802 exchanges, the mapping is 22 ms off (median),
+    where a 1000 ppm bound and a 30 s window left it 258 ms off, with 5 false restarts; on
+    a crystal's clock the two settings map alike.
+
     Until a round trip arrives, `add_one_way` observations (a remote stamp and the local
     arrival time of the message that carried it) bound the offset from one side: the
     least-delayed message gives the tightest bound, which is used as the estimate.
@@ -130,11 +138,11 @@ class TimeSync:
     def __init__(
         self,
         *,
-        window_s: float = 30.0,
+        window_s: float = 10.0,
         max_samples: int = 300,
         best_fraction: float = 0.5,
         min_drift_span_s: float = 2.0,
-        max_drift_ppm: float = 1000.0,
+        max_drift_ppm: float = 100_000.0,
         jump_s: float = 0.5,
     ) -> None:
         if not 0 < best_fraction <= 1:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from companion.clock import BOOT_MS_WRAP_S, BootTime, TimeSync, TimeSyncUnavailable
+from tests.conftest import SHARED_DATA
 
 
 def _exchange(
@@ -73,6 +74,54 @@ def test_drift_is_measured_over_a_long_window() -> None:
     sync = TimeSync()
     _exchange(sync, rng, offset_s=5.0, drift_ppm=50.0, jitter_s=0.001, duration_s=30.0)
     assert sync.drift_ppm == pytest.approx(50.0, abs=15.0)
+
+
+def test_a_simulators_clock_is_followed() -> None:
+    # SITL's time runs at the simulation's pace: the recorded PX4 SITL run was 6.7 % slow of
+    # the wall clock, varying by 2 % over seconds. With the drift bound of 1000 ppm and the 30 s
+    # window of before, the mapping was 0.27 s off (median) here.
+    rng = np.random.default_rng(4)
+    sync = TimeSync()
+    remote, errors = 100.0, []
+    for k in range(900):  # 5 Hz for 3 minutes
+        t = 0.2 * k
+        remote += 0.2 * (1.0 - 0.067 + 0.02 * np.sin(2 * np.pi * t / 60.0))
+        up, down = 0.001 + rng.exponential(0.002), 0.001 + rng.exponential(0.002)
+        if k > 100:
+            errors.append(abs(sync.to_local(remote) - (t + up)))
+        sync.add_round_trip(t, remote, t + up + down)
+    assert np.median(errors) < 0.02 and max(errors) < 0.05
+    assert sync.resets == 0  # a clock that runs slow is not taken for a restart
+
+
+@pytest.mark.skipif(
+    not (SHARED_DATA / "px4" / "precland_companion.tlog").is_file(),
+    reason="../shared/data/px4 absent",
+)
+def test_the_recorded_px4_sitl_clock_is_followed() -> None:
+    # PX4 asked, the companion answered: PX4's time at its request against the companion's
+    # at the answer, fed as round trips as long as the recorded answer delay, both ways
+    from companion.link.mavlink import MavlinkCodec
+    from companion.link.tlog import read_tlog
+
+    codec, asked, pairs = MavlinkCodec(250, 250), {}, []
+    for rec in read_tlog(SHARED_DATA / "px4" / "precland_companion.tlog"):
+        for m in codec.decode(rec.frame):
+            if m.get_type() != "TIMESYNC":
+                continue
+            if m.get_srcComponent() == 1:
+                asked[m.ts1] = rec.t_unix_s
+            elif m.ts1 in asked:
+                pairs.append((m.ts1 * 1e-9, rec.t_unix_s, rec.t_unix_s - asked[m.ts1] + 5e-5))
+        codec.reset()
+    assert len(pairs) > 500
+    sync, errors = TimeSync(), []
+    for k, (remote, local, delay) in enumerate(pairs):
+        if k > 50:
+            errors.append(abs(sync.to_local(remote) - local))
+        sync.add_round_trip(local - delay, remote, local + delay)
+    # 0.26 s with the bound and window before
+    assert np.median(errors) < 0.04 and sync.resets == 0
 
 
 def test_unavailable_before_any_observation() -> None:
