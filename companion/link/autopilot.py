@@ -46,9 +46,9 @@ import contextlib
 import logging
 import math
 import struct
-from collections.abc import Coroutine, Iterable, Sequence
+from collections.abc import Awaitable, Callable, Coroutine, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -79,6 +79,7 @@ from companion.link.mavlink import (
 from companion.messages import AttitudeSample, PositionSample
 
 log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -217,6 +218,12 @@ _INT_PARAM_TYPES = frozenset(
         dialect.MAV_PARAM_TYPE_UINT32,
     }
 )
+
+STREAM_STALL_S = 1.0
+"""Attitude silent this long (or five of its intervals, where longer) with the link up means
+the autopilot has stopped the stream: it is asked for again, then after twice as long, up to
+eight times as long, until samples come (a request lost on a lossy link, a reboot too short
+to lose the link, another component turning the stream off)."""
 
 MAX_TARGET_AGE_S = 0.5
 """The oldest fix sent, behind the newest attitude sample (ArduPilot's PLND_LAG tops at
@@ -519,6 +526,9 @@ class AutopilotHealth:
     position_samples: int = 0
     samples_out_of_order: int = 0
     stream_requests: dict[str, str] = field(default_factory=dict)
+    streams_asked_again: int = 0
+    """Times the streams were asked for again because attitude stopped with the link up
+    (`STREAM_STALL_S`); not counting the requests after a loss or a reboot seen."""
     statustexts: list[str] = field(default_factory=list)
 
 
@@ -607,6 +617,34 @@ class AutopilotBackend(abc.ABC):
     @property
     @abc.abstractmethod
     def link_state(self) -> LinkState: ...
+
+    # ---- streams
+
+    @abc.abstractmethod
+    async def _request_streams(self) -> None:
+        """Asks the autopilot for the attitude and position streams (and records the answers
+        in `health.stream_requests`)."""
+
+    async def _watching_streams(self, wait: Callable[[], Awaitable[_T]]) -> _T:
+        """`await wait()` (the link lost, a reboot seen), meanwhile asking for the streams
+        again while attitude has stopped with the link up (`STREAM_STALL_S`)."""
+        stall_s = max(STREAM_STALL_S, 5.0 / self.attitude_rate_hz)
+        seen, misses = self.health.attitude_samples, 0
+        while True:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(stall_s * 2 ** min(misses, 3)):
+                    return await wait()
+            if self.health.attitude_samples != seen or self.link_state is not LinkState.CONNECTED:
+                misses = 0
+            else:
+                misses += 1
+                self.health.streams_asked_again += 1
+                (self._log.warning if misses == 1 else self._log.info)(
+                    "no attitude for %.1f s with the link up: asking for the streams again",
+                    stall_s * 2 ** min(misses - 1, 3),
+                )
+                await self._request_streams()
+            seen = self.health.attitude_samples
 
     # ---- tasks
 
@@ -846,7 +884,7 @@ class MavlinkAutopilot(AutopilotBackend):
                 self._streams_requested.clear()
                 await self._request_streams()
                 self._streams_requested.set()
-                await lost.wait()
+                await self._watching_streams(lost.wait)
             finally:
                 self.link.remove_state_listener(on_change)
                 self.link.remove_reboot_listener(lost.set)

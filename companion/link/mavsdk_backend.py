@@ -269,7 +269,9 @@ class MavsdkAutopilot(AutopilotBackend):
         await self._request_streams()
         self._ready.set()
         while True:
-            connected = await changes.get()
+            # a reboot shorter than MAVSDK's link timeout loses no connection, but the
+            # autopilot forgot the intervals: attitude stops, and is asked for again
+            connected = await self._watching_streams(changes.get)
             if connected and self.state is not LinkState.CONNECTED:
                 log.info("autopilot link back (MAVSDK)")
                 self._set_state(LinkState.CONNECTED)

@@ -424,6 +424,40 @@ async def test_streams_are_asked_for_again_after_a_reboot_too_short_to_lose_the_
             assert conn.stats.link_losses == 0
 
 
+async def test_streams_are_asked_for_again_when_attitude_stops_with_the_link_up(
+    backend: str,
+) -> None:
+    # The autopilot stops streaming with the link up (another component turned the streams
+    # off; a request lost on a lossy link does the same): attitude stopped for good.
+    vehicle = _vehicle(Flavour.ARDUPILOT)
+    async with _linked(vehicle, backend, heartbeat_timeout_s=3.0) as (vehicle, ap):
+        await _until(lambda: ap.health.attitude_samples > 10)
+        vehicle.intervals_s.clear()
+        await asyncio.sleep(0.3)  # what was on its way has come
+        n0 = ap.health.attitude_samples
+        await _until(lambda: ap.health.attitude_samples > n0 + 20, 5.0)
+        assert ap.health.streams_asked_again == 1
+        assert ap.link_state is LinkState.CONNECTED and vehicle.boots == 0
+        await asyncio.sleep(1.5)
+        assert ap.health.streams_asked_again == 1  # not again while samples come
+
+
+async def test_mavsdk_streams_come_back_after_a_reboot_too_short_to_lose_the_link() -> None:
+    # MAVSDK's link stays up through a 0.5 s reboot, and it shows no boot time but the
+    # attitude's, which had stopped: attitude stopped for good
+    async with (
+        _vehicle(Flavour.ARDUPILOT, reboot_s=0.5) as vehicle,
+        MavsdkAutopilot(vehicle.url) as ap,
+    ):
+        await ap.wait_ready(5.0)
+        await _until(lambda: ap.health.attitude_samples > 10)
+        vehicle.reboot()
+        await _until(lambda: vehicle.boots == 1)
+        n0 = ap.health.attitude_samples
+        await _until(lambda: ap.health.attitude_samples > n0 + 20)
+        assert ap.link_state is LinkState.CONNECTED and ap.health.streams_asked_again >= 1
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
