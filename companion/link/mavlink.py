@@ -649,6 +649,7 @@ class SerialTransport:
         self._clock = clock
         self._inbox = _Inbox(queue_size)
         self._fd: int | None = None
+        self._wake: tuple[int, int] | None = None  # a pipe whose byte ends the read thread's wait
         self._stop = threading.Event()
         self._thread_done: asyncio.Future[None] | None = None
         self._write_lock = threading.Lock()
@@ -692,13 +693,18 @@ class SerialTransport:
         self._failed = False
         self._pending = memoryview(b"")
         self._stop.clear()
-        self._thread_done = loop.run_in_executor(None, self._read_loop, loop, fd, self._opening)
+        self._wake = os.pipe()
+        os.set_blocking(self._wake[1], False)
+        self._thread_done = loop.run_in_executor(
+            None, self._read_loop, loop, fd, self._wake[0], self._opening
+        )
 
-    def _read_loop(self, loop: asyncio.AbstractEventLoop, fd: int, opening: int) -> None:
+    def _read_loop(self, loop: asyncio.AbstractEventLoop, fd: int, wake: int, opening: int) -> None:
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([fd], [], [], 0.2)
-                if not ready:
+                # `close` writes to `wake`: it need not wait out a timeout for the thread
+                ready, _, _ = select.select([fd, wake], [], [], 1.0)
+                if wake in ready or not ready:
                     continue
                 data = os.read(fd, 4096)
             except OSError as exc:
@@ -780,10 +786,17 @@ class SerialTransport:
         cancellations arrive meanwhile (the first is raised after): the thread reads the
         descriptor, which must not be closed, or its number reused, under it."""
         self._stop.set()
+        wake, self._wake = self._wake, None
+        if wake is not None:
+            with contextlib.suppress(OSError):  # full: a byte is already there
+                os.write(wake[1], b"\0")
         cancelled: asyncio.CancelledError | None = None
         reading, self._thread_done = self._thread_done, None
         if reading is not None:
             cancelled = await wait_out(reading)
+        if wake is not None:
+            for end in wake:
+                os.close(end)
         if self._fd is not None:
             if self._loop is not None:
                 self._loop.remove_writer(self._fd)

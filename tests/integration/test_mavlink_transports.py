@@ -10,6 +10,7 @@ import contextlib
 import errno
 import os
 import threading
+import time
 import tty
 from collections.abc import Callable
 from pathlib import Path
@@ -89,6 +90,27 @@ async def test_serial_link_on_a_pty() -> None:
             await asyncio.sleep(0.05)
             out = os.read(master, 4096)
             assert MavlinkCodec(9, 9).decode(out)[0].get_type() == "HEARTBEAT"
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_closing_a_serial_device_does_not_wait_for_the_read_threads_timeout() -> None:
+    # The read thread waited on the device in steps of 0.2 s and saw the close only at the
+    # end of one: 0.15 s here, closed 0.05 s into a wait; every reopen after a failed write
+    # paid it too. A byte on a pipe now ends the wait, and the pipe is closed with the device.
+    master, slave = os.openpty()
+    tty.setraw(master)
+    try:
+        before = _open_fds()
+        for _ in range(3):
+            transport = SerialTransport(os.ttyname(slave), 115200, clock=mavlink.MonotonicClock())
+            await transport.open()
+            await asyncio.sleep(0.05)
+            t0 = time.monotonic()
+            await transport.close()
+            assert time.monotonic() - t0 < 0.1
+        assert _open_fds() == before
     finally:
         os.close(master)
         os.close(slave)
