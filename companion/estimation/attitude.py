@@ -5,7 +5,9 @@ the attitude at time t" by spherical interpolation between the two samples aroun
 never extrapolates and never answers "the latest": a time outside the buffer, or inside a gap
 longer than `max_gap_s`, is an error that says which. `PositionBuffer` does the same for the
 vehicle's EKF position (LOCAL_POSITION_NED), interpolating linearly. Both share
-`TimedBuffer`, which holds samples in time order and finds the two around a time.
+`TimedBuffer`, which holds samples in time order and finds the two around a time. A sample
+that is not finite (or, for attitude, whose quaternion is not unit to within 1 %) is refused
+with a `ValueError` when pushed.
 
 Exceptions::
 
@@ -34,8 +36,15 @@ from companion.messages import AttitudeSample, PositionSample
 
 FloatArray = npt.NDArray[np.float64]
 
+# How far from 1 an attitude quaternion's norm may be. Float32 MAVLink quaternions are unit
+# to about 1e-7 (the recorded PX4 SITL run: 1.5e-7 at most); a norm off by more than this is
+# not rounding.
+_MAX_QUATERNION_NORM_ERROR = 1e-2
+
 
 def _range_reason(t_s: float, first_s: float | None, last_s: float | None) -> str:
+    if np.isnan(t_s):
+        return "the time is NaN"
     if first_s is None or last_s is None:
         return "the buffer is empty"
     if t_s < first_s:
@@ -155,7 +164,8 @@ class TimedBuffer(Generic[S, V]):
 
     def push(self, sample: S) -> None:
         """Adds a sample. Times must not go back; a sample at the same time replaces the
-        previous one (autopilots repeat stamps when a message is resent)."""
+        previous one (autopilots repeat stamps when a message is resent). A bad sample (see
+        the module docstring) is a `ValueError` and leaves the buffer as it was."""
         self._check_finite(sample)
         if self._times and sample.t_s < self._times[-1]:
             raise OutOfOrderSample(
@@ -202,8 +212,16 @@ class AttitudeBuffer(TimedBuffer[AttitudeSample, Rotation]):
     _gap = AttitudeGap
 
     def _check_finite(self, sample: AttitudeSample) -> None:
-        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(sample.q_body_to_ned)):
+        q = np.asarray(sample.q_body_to_ned, dtype=np.float64)
+        if q.shape != (4,):
+            raise ValueError(f"quaternion must be (w, x, y, z): {sample}")
+        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(q)):
             raise ValueError(f"sample is not finite: {sample}")
+        # Refused here, not normalised: a zero quaternion would fail every lookup beside it,
+        # and a tiny one (an uninitialised estimator's noise) is an arbitrary attitude.
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > _MAX_QUATERNION_NORM_ERROR:
+            raise ValueError(f"quaternion is not unit (norm {norm:.6g}): {sample}")
 
     def _value(self, sample: AttitudeSample) -> Rotation:
         return sample.rotation

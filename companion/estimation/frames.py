@@ -19,6 +19,13 @@ the newest x (intrinsic rotations, scipy's "ZYX"), so that
 Camera mounting: the reference orientation is the camera looking straight down with the top
 of the image toward the nose. Then camera x (image right) is body +y, camera y (image down)
 is body -x, camera z (optical axis) is body +z: a +90 degree turn about body z.
+
+The paper's code (helipad-yolo, `optim/localize.py`) has the same camera and body axes but
+writes the rotations the other way round, as matrices that take a vector's coordinates in the
+first-named frame to the second: its `Rbc`, "a -90 degree rotation about the vertical", is
+body -> camera, `CAM_DOWN_TO_BODY.inv()`; its `Rib` (the transposed matrix of Z-Y-X yaw,
+pitch, roll) is NED -> body, `body_to_ned.inv()`; so its `Ric = Rbc @ Rib` is
+`cam_to_ned.inv().as_matrix()`.
 """
 
 from __future__ import annotations

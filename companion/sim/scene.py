@@ -740,7 +740,7 @@ def _random_pose(
             outline = project_ground_points(camera, cam_to_ned, p_ned, boundary)
         except ProjectionError:
             continue
-        inside = camera.contains(outline, 1.0)
+        inside = _kept_in_view(camera, outline)
         if not partial:
             if not np.all(inside):
                 continue
@@ -754,6 +754,17 @@ def _random_pose(
                 continue
         return cam_to_ned, np.asarray(p_ned, np.float64), outline
     raise SceneError(f"no pose for a {design} pad after {max_tries} tries")
+
+
+def _kept_in_view(camera: CameraModel, points_px: FloatArray) -> npt.NDArray[np.bool_]:
+    """The pose sampler's test of a point in view: 1 px inside 0 .. width (and height). It
+    decides only which random poses are kept, not a label, and is left as it was when
+    `CameraModel.contains` measured from 0 and width (before it took the image's extent,
+    -0.5 .. width - 0.5), so that every seeded frame, the held-out ones too, is drawn the same."""
+    x, y = points_px[:, 0], points_px[:, 1]
+    return np.asarray(
+        (x >= 1.0) & (x <= camera.width - 1.0) & (y >= 1.0) & (y <= camera.height - 1.0)
+    )
 
 
 def render_random_scene(

@@ -1,13 +1,17 @@
 """The pinhole camera with OpenCV's distortion model.
 
 Pixel coordinates are continuous, OpenCV's convention: the centre of the top-left pixel is
-(0, 0), x grows to the right and y downwards. Camera axes are OpenCV's: x right in the image,
+(0, 0), x grows to the right and y downwards, so a `width` x `height` image spans
+-0.5 .. width - 0.5 and -0.5 .. height - 0.5. Camera axes are OpenCV's: x right in the image,
 y down in the image, z along the optical axis.
 
 Exceptions::
 
     CalibrationError (ValueError)   a calibration file is missing, unreadable or malformed
-    ProjectionError (ValueError)    a ray that does not reach the image plane (z <= 0)
+    ProjectionError (ValueError)    a ray that does not reach the image plane (z <= 0, or not
+                                    finite)
+
+Points and rays of the wrong shape, and pixels that are not finite, are a plain `ValueError`.
 """
 
 from __future__ import annotations
@@ -28,6 +32,17 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 300, 1e-
 # A camera matrix's skew, relative to fx, that the model (which has none) may drop: it moves
 # a pixel by at most about half this times fx (under 0.3 px at 640x480).
 _MAX_SKEW = 1e-3
+
+
+def _rows(values: npt.ArrayLike, n: int, what: str) -> FloatArray:
+    """`values` as float rows of `n` (one row, (N, n), or OpenCV's (N, 1, n)); any other
+    shape is an error, not rows cut across."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros((0, n))
+    if arr.ndim == 0 or arr.shape[-1] != n:
+        raise ValueError(f"{what} must have shape (N, {n}), got {arr.shape}")
+    return arr.reshape(-1, n)
 
 
 class CalibrationError(ValueError):
@@ -80,7 +95,9 @@ class CameraModel:
 
     def undistort_points(self, points_px: npt.ArrayLike) -> FloatArray:
         """Raw (distorted) pixels, shape (N, 2), to ideal normalised coordinates (x/z, y/z)."""
-        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        pts = _rows(points_px, 2, "pixels")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("pixels must be finite (NaN or infinity has no ray)")
         if not self.has_distortion:
             return np.column_stack(
                 ((pts[:, 0] - self.cx) / self.fx, (pts[:, 1] - self.cy) / self.fy)
@@ -102,9 +119,12 @@ class CameraModel:
     def ray_to_pixel(self, rays: npt.ArrayLike) -> FloatArray:
         """Rays (or points) in camera axes, shape (N, 3), to raw pixels, shape (N, 2).
 
-        Raises `ProjectionError` for a ray with z <= 0 (behind or beside the camera).
+        Raises `ProjectionError` for a ray with z <= 0 (behind or beside the camera) or one
+        that is not finite.
         """
-        pts = np.asarray(rays, dtype=np.float64).reshape(-1, 3)
+        pts = _rows(rays, 3, "rays")
+        if not np.all(np.isfinite(pts)):
+            raise ProjectionError("ray is not finite: it has no pixel")
         if np.any(pts[:, 2] <= 0):
             raise ProjectionError("ray has z <= 0: it does not reach the image plane")
         if not self.has_distortion:
@@ -117,13 +137,16 @@ class CameraModel:
         return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
     def contains(self, points_px: npt.ArrayLike, margin_px: float = 0.0) -> npt.NDArray[np.bool_]:
-        """Which pixels lie inside the image, `margin_px` from its border."""
-        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        """Which pixels lie inside the image, `margin_px` from its border: the image's extent
+        is -0.5 .. width - 0.5 (and -0.5 .. height - 0.5), the outer edges of its border
+        pixels, as the pixel centres sit at whole coordinates."""
+        pts = _rows(points_px, 2, "pixels")
+        lo = margin_px - 0.5
         return np.asarray(
-            (pts[:, 0] >= margin_px)
-            & (pts[:, 0] <= self.width - margin_px)
-            & (pts[:, 1] >= margin_px)
-            & (pts[:, 1] <= self.height - margin_px)
+            (pts[:, 0] >= lo)
+            & (pts[:, 0] <= self.width - 0.5 - margin_px)
+            & (pts[:, 1] >= lo)
+            & (pts[:, 1] <= self.height - 0.5 - margin_px)
         )
 
     @classmethod
@@ -207,7 +230,15 @@ class CameraModel:
                 for name in names:
                     node = fs.getNode(name)
                     if not node.empty():
-                        return np.asarray(node.mat(), dtype=np.float64)
+                        # OpenCV asserts (cv2.error) on a node that is not a matrix: a plain
+                        # list, or ROS camera_info's rows/cols/data map without `dt`.
+                        try:
+                            return np.asarray(node.mat(), dtype=np.float64)
+                        except cv2.error:
+                            raise CalibrationError(
+                                f"{file}: {name} is not an OpenCV matrix (!!opencv-matrix "
+                                "with rows, cols, dt and data, as cv2.FileStorage writes it)"
+                            ) from None
                 return None
 
             matrix = first_mat("camera_matrix", "K", "cameraMatrix")

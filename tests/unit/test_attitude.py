@@ -96,3 +96,51 @@ def test_bad_settings() -> None:
         AttitudeBuffer(capacity=1)
     with pytest.raises(ValueError):
         AttitudeBuffer(max_gap_s=0.0)
+
+
+@pytest.mark.parametrize(
+    "q",
+    [
+        (0.0, 0.0, 0.0, 0.0),  # was buffered; every lookup beside it then raised scipy's error
+        (1e-6, 1e-6, 0.0, 0.0),  # was buffered as a 90 degree roll
+        (0.5, 0.0, 0.0, 0.0),
+        (1.0, 0.0, 0.0),
+    ],
+)
+def test_a_quaternion_that_is_not_unit_is_refused_when_pushed(q: tuple[float, ...]) -> None:
+    buf = _filled(np.array([0.0, 0.02]), Rotation.from_euler("z", [[0.0], [0.2]]))
+    with pytest.raises(ValueError):
+        buf.push(AttitudeSample(0.04, q))  # type: ignore[arg-type]
+    assert len(buf) == 2
+    assert buf.at(0.01).approx_equal(Rotation.from_euler("z", 0.1), atol=1e-12)
+    # float32 rounding, as MAVLink carries quaternions, is not refused
+    q32 = np.float32(quaternion_wxyz(Rotation.from_euler("ZYX", [2.0, 0.1, -0.2])))
+    buf.push(AttitudeSample(0.04, tuple(float(v) for v in q32)))  # type: ignore[arg-type]
+    assert len(buf) == 3
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_interpolation_takes_the_short_way_across_a_sign_flip_and_yaw_wrap(flip: bool) -> None:
+    # 179 -> -179 degrees of yaw: 2 degrees apart through +-180, whichever sign each
+    # quaternion comes with.
+    r0 = Rotation.from_euler("ZYX", [179.0, 2.0, 1.0], degrees=True)
+    r1 = Rotation.from_euler("ZYX", [-179.0, 2.0, 1.0], degrees=True)
+    q0 = np.array(quaternion_wxyz(r0))
+    q1 = np.array(quaternion_wxyz(r1)) * (-1.0 if flip else 1.0)
+    buf = AttitudeBuffer()
+    buf.push(AttitudeSample(0.0, tuple(q0)))  # type: ignore[arg-type]
+    buf.push(AttitudeSample(0.01, tuple(q1)))  # type: ignore[arg-type]
+    expected = Slerp([0.0, 0.01], Rotation.concatenate([r0, r1]))
+    for t in np.linspace(0.0, 0.01, 21):
+        got = buf.at(float(t))
+        assert got.approx_equal(expected([t])[0], atol=1e-12)
+        assert np.degrees((r0.inv() * got).magnitude()) <= 2.0 + 1e-9
+    yaw = np.degrees(buf.at(0.005).as_euler("ZYX")[0])
+    assert abs(abs(yaw) - 180.0) < 1e-9
+
+
+def test_a_nan_time_is_out_of_range_and_says_so() -> None:
+    # It said "nan s after the newest sample".
+    buf = _filled(np.array([1.0, 1.01]), Rotation.random(2, rng=3))
+    with pytest.raises(AttitudeOutOfRange, match="the time is NaN"):
+        buf.at(float("nan"))

@@ -17,7 +17,8 @@ from companion.vision.camera import (
     load_calibration,
 )
 
-pixels = st.tuples(st.floats(0.0, 640.0), st.floats(0.0, 480.0))
+# The whole 640x480 image: pixel centres at whole coordinates, so it spans -0.5 .. 639.5.
+pixels = st.tuples(st.floats(-0.5, 639.5), st.floats(-0.5, 479.5))
 
 
 @given(px=st.lists(pixels, min_size=1, max_size=20))
@@ -155,3 +156,61 @@ def test_a_camera_matrix_that_is_not_opencvs_is_refused(
     # A common scale is the same camera.
     scaled = CameraModel.from_matrix(2.0 * k, paper_camera.dist, width=640, height=480)
     assert scaled == paper_camera
+
+
+def test_contains_spans_the_outer_edges_of_the_border_pixels(paper_camera: CameraModel) -> None:
+    # Pixel centres at whole coordinates: a 640x480 image spans -0.5 .. 639.5, -0.5 .. 479.5
+    # (the extent localize and the detector's boxes use). It took 0 .. 640 before: a point
+    # inside the first column was out, one past the last column in.
+    inside = [[-0.5, 100.0], [-0.25, 100.0], [639.5, 100.0], [100.0, -0.4], [100.0, 479.5]]
+    outside = [[-0.6, 100.0], [639.9, 100.0], [640.0, 480.0], [100.0, 479.9], [np.nan, 1.0]]
+    assert paper_camera.contains(inside).all()
+    assert not paper_camera.contains(outside).any()
+    # A margin is measured from those edges.
+    assert paper_camera.contains([[0.5, 100.0], [638.5, 100.0], [100.0, 478.5]], 1.0).all()
+    assert not paper_camera.contains([[0.4, 100.0], [638.6, 100.0], [100.0, 478.6]], 1.0).any()
+
+
+def test_points_and_rays_that_have_no_image_are_refused(paper_camera: CameraModel) -> None:
+    # Each of these came back as NaN pixels or rays, or as rows cut across the input.
+    for ray in ([0.0, 0.0, np.nan], [np.inf, 0.0, 1.0], [0.0, np.nan, 1.0]):
+        with pytest.raises(ProjectionError, match="not finite"):
+            paper_camera.ray_to_pixel([ray])
+    with pytest.raises(ValueError, match="finite"):
+        paper_camera.undistort_points([[np.nan, 10.0]])
+    with pytest.raises(ValueError, match="finite"):
+        paper_camera.pixel_to_ray([[10.0, np.inf]])
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        paper_camera.ray_to_pixel([[100.0, 200.0], [300.0, 400.0], [1.0, 1.0]])
+    with pytest.raises(ValueError, match=r"shape \(N, 2\)"):
+        paper_camera.pixel_to_ray([[0.1, 0.2, 1.0], [0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"shape \(N, 2\)"):
+        paper_camera.contains([1.0, 2.0, 3.0, 4.0])
+    # One point, OpenCV's (N, 1, 2) and no points at all still work.
+    one = paper_camera.undistort_points([320.0, 240.0])
+    np.testing.assert_allclose(paper_camera.undistort_points([[[320.0, 240.0]]]), one)
+    assert paper_camera.undistort_points(np.zeros((0, 2))).shape == (0, 2)
+    assert paper_camera.ray_to_pixel(np.zeros((0, 3))).shape == (0, 2)
+
+
+@pytest.mark.parametrize(
+    "matrix",
+    [
+        # ROS camera_info's layout: a map of rows, cols and data without OpenCV's `dt`
+        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0, 320, 0, 500, 240, 0, 0, 1]\n",
+        "camera_matrix: [500.0, 0, 320, 0, 500, 240, 0, 0, 1]\n",
+        "camera_matrix: 500.0\n",
+    ],
+)
+def test_a_calibration_node_that_is_not_an_opencv_matrix(tmp_path: Path, matrix: str) -> None:
+    # OpenCV asserts on these (cv2.error); it escaped from the loader, and from
+    # `companion config check`, as a traceback.
+    path = tmp_path / "calib.yaml"
+    path.write_text(
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+        + matrix
+        + "distortion_coefficients: !!opencv-matrix\n"
+        "  rows: 1\n  cols: 5\n  dt: d\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
+    )
+    with pytest.raises(CalibrationError, match="camera_matrix is not an OpenCV matrix"):
+        CameraModel.from_opencv_yaml(path)

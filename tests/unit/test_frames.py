@@ -142,3 +142,16 @@ def test_local_frd_is_ned_turned_by_yaw_only() -> None:
         # With no roll or pitch, local FRD and body FRD agree.
         body = rotation_from_euler_zyx(yaw, 0.0, 0.0)
         np.testing.assert_allclose(ned_to_body_frd(v, body), expected, atol=1e-12)
+
+
+def test_the_papers_matrices_are_ours_inverted() -> None:
+    # The authors' optim/localize.py: Rbc = R_ZYX(-90, 0, 0) (body -> camera),
+    # Rib = R_ZYX(yaw, pitch, roll).T (NED -> body), Ric = Rbc @ Rib (NED -> camera).
+    rbc = Rotation.from_euler("ZYX", [-90.0, 0.0, 0.0], degrees=True).as_matrix()
+    np.testing.assert_allclose(rbc, CAM_DOWN_TO_BODY.inv().as_matrix(), atol=1e-15)
+    rng = np.random.default_rng(5)
+    for yaw, pitch, roll in rng.uniform([-np.pi, -1.5, -np.pi], [np.pi, 1.5, np.pi], (200, 3)):
+        rib = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix().T
+        ric = rbc @ rib
+        cam_to_ned = CameraMounting().cam_to_ned(rotation_from_euler_zyx(yaw, pitch, roll))
+        np.testing.assert_allclose(ric, cam_to_ned.inv().as_matrix(), atol=1e-12)

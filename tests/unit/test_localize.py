@@ -237,7 +237,7 @@ def test_tangent_refuses_a_pad_cut_past_its_tangent_points(paper_camera: CameraM
         _, y1, x2, y2 = bounding_box(outline[inside])
         if y1 < 3 or y2 > paper_camera.height - 3:
             continue
-        box = (0.0, y1, x2, y2)
+        box = (-0.5, y1, x2, y2)  # cut at the image's left edge
         try:
             fix = localize(
                 box, camera=paper_camera, cam_to_ned=view.cam_to_ned, pad_diameter_m=PAD_M
