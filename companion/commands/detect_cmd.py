@@ -51,9 +51,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 
 
 def list_images(path: Path) -> list[Path]:
-    """The image itself, or the images of a folder in name order."""
+    """The image itself, or the images of a folder in name order (its sub-folders left
+    out, whatever their names)."""
     if path.is_dir():
-        return sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        return sorted(
+            p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir()
+        )
     return [path]
 
 

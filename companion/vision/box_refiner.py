@@ -202,7 +202,10 @@ def crop_box(
     The map is `u = s * (x - cx) + (size_px - 1) / 2` with `s = size_px / side`, pixel
     centres to pixel centres, so the box's centre lands on the crop's. Where the crop shrinks
     the image more than twice, its region is first halved with `cv2.INTER_AREA` (2x2 means)
-    until it does not, so that the bilinear resampling does not alias."""
+    until it does not, so that the bilinear resampling does not alias. That region is cut
+    to whole blocks of 2**n pixels on its right and bottom, so where it reaches the image's
+    last columns or rows, up to 2**n - 1 of them are padded too (as in training, which cuts
+    its crops with this function)."""
     b = np.asarray(box, dtype=np.float64).reshape(4)
     cx, cy = (b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0
     side = float(_longer_sides(b[None])[0]) * context
@@ -332,10 +335,13 @@ class BoxRefiner:
 
     def run(self, image_bgr: UInt8Array, boxes: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """The network's edge offsets (N, 4) and pad probabilities (N,; NaN where the
-        refiner does not verify) for `boxes` of a BGR uint8 image, every box."""
+        refiner does not verify) for `boxes` of a BGR uint8 image, every box; `ValueError`
+        for a box that is not finite."""
         if self._session is None:
             raise RuntimeError("BoxRefiner is closed")
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        if not np.all(np.isfinite(b)):
+            raise ValueError(f"boxes must be finite, got {b[~np.isfinite(b).all(axis=1)][0]}")
         if not len(b):
             return np.zeros((0, 4)), np.zeros(0)
         blob = crop_batch(image_bgr, b, self.card)
@@ -365,7 +371,7 @@ class BoxRefiner:
     ) -> FloatArray:
         """`boxes` (N, 4; source pixels) of a BGR uint8 image, tightened `passes` times (the
         card's `passes` where None), clipped to the image; boxes longer than the card's
-        `max_box_side_px` come back as they were."""
+        `max_box_side_px` come back as they were. `ValueError` for a box that is not finite."""
         return self.refine_and_verify(image_bgr, boxes, passes=passes)[0]
 
     def refine_and_verify(

@@ -49,8 +49,9 @@ of the source image around the box), and of refined boxes that overlap by more t
 `REFINED_NMS_IOU` (copies of one pad) keeps the best; `refine_boxes=False` gives the
 network's boxes. Where that refiner also verifies, a detection's score is `verified_score` of
 the network's score and the verifier's pad probability (their geometric mean), and the card's
-`operating_threshold` is for those scores (candidates the network scores under
-`MIN_VERIFIED_SCORE`, 0.001, are never verified, nor kept); with `refine_boxes=False` the
+`operating_threshold` is for those scores (the network's candidates are verified down to
+the square of the threshold, never under `MIN_VERIFIED_SCORE`, 0.001, unless the threshold
+itself is lower: then down to the threshold); with `refine_boxes=False` the
 scores are the network's and the default threshold is
 `box_refiner.operating_threshold_unrefined`.
 
@@ -137,8 +138,9 @@ UInt8Array = npt.NDArray[np.uint8]
 CARD_FORMAT = "companion-yolo/1"
 DEFAULT_MAX_DETECTIONS = 10
 #: where the box refiner verifies, candidates the network scores under this are not verified
-#: (nor kept): their verified scores would be under 0.032, and at a threshold of 0.001 (for
-#: an AP) verifying them all took 168 ms a frame against 24 ms for the network alone
+#: (nor kept) unless the threshold is lower still (then those under the threshold are not):
+#: their verified scores would be under 0.032, and at a threshold of 0.001 (for an AP)
+#: verifying them all took 168 ms a frame against 24 ms for the network alone
 MIN_VERIFIED_SCORE = 0.001
 #: refined boxes overlapping more than this are one pad's, and only the higher-scoring one is
 #: kept: the refiner moves several of the network's candidates around a pad onto it, and the
@@ -174,7 +176,10 @@ def resize_image(
     image: npt.NDArray[Any], size: tuple[int, int], resize: Resize
 ) -> npt.NDArray[Any]:
     """`image` resized to `size` = (width, height) by the letterbox's `resize` (see
-    `letterbox`); pixel (x, y) maps to `((x + 0.5) * s - 0.5)` with each resize."""
+    `letterbox`); pixel (x, y) maps to `((x + 0.5) * s - 0.5)` with each resize.
+    `ValueError` for a resize not in `RESIZES`."""
+    if resize not in RESIZES:
+        raise ValueError(f"resize must be one of {list(RESIZES)}, got {resize!r}")
     if resize == "area_fast":
         h, w = image.shape[:2]
         k = _whole_factor(w, h, *size)
@@ -374,7 +379,8 @@ def read_card_json(path: Path | str, what: str) -> Any:
         raise ModelNotFoundError(p, what)
     try:
         return json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        # RecursionError: JSON nested deeper than Python's recursion limit
         raise ModelCardError(p, f"not readable JSON: {exc}") from exc
 
 
@@ -493,7 +499,10 @@ class Letterbox:
         input_height: int,
         box_map: BoxMap = "scaled",
     ) -> Letterbox:
-        """The letterbox of a `width` x `height` image into `input_width` x `input_height`."""
+        """The letterbox of a `width` x `height` image into `input_width` x `input_height`;
+        `ValueError` for a `box_map` not in `BOX_MAPS`."""
+        if box_map not in BOX_MAPS:
+            raise ValueError(f"box_map must be one of {list(BOX_MAPS)}, got {box_map!r}")
         if min(width, height, input_width, input_height) <= 0:
             raise InvalidImageError(
                 f"cannot letterbox {width}x{height} into {input_width}x{input_height}"
@@ -585,8 +594,11 @@ def letterbox(
     `Letterbox` maps boxes (see `Letterbox`). Bilinear at 0.45 (640x480 to 288x216) mixes
     the 4 source pixels nearest each output pixel with uneven weights (one alone where the
     output lands on it), so most of a small pad's sensor noise reaches the network; means
-    over the about 5 pixels under it average the noise down, as in training.
+    over the about 5 pixels under it average the noise down, as in training. Raises
+    `InvalidImageError` for a bad image, `ValueError` for an unknown `resize` or `box_map`.
     """
+    if resize not in RESIZES:  # here too: an image of the resized size is not resized
+        raise ValueError(f"resize must be one of {list(RESIZES)}, got {resize!r}")
     img: npt.NDArray[Any] = _as_bgr(image_bgr)
     h, w = img.shape[:2]
     box = Letterbox.fit(w, h, input_width, input_height, box_map)
@@ -1045,11 +1057,13 @@ class HelipadDetector:
         """Helipads in a BGR (or grayscale, BGRA) uint8 image, best first, boxes in its
         pixels, clipped to it. Raises `InvalidImageError` for a bad image.
 
-        Where the refiner verifies, every candidate is verified, and where no verified score
-        reaches the search pass's `trigger_threshold` (`ModelCard.search`), the network runs
-        again at the search pass's larger input and its candidates are verified too (their
-        scores times its `score_scale`); the refined boxes of both, copies of one pad
-        dropped, are kept from the threshold."""
+        Where the refiner verifies, every candidate is verified (the network's best
+        `max_detections`, and never fewer than `DEFAULT_MAX_DETECTIONS`, after NMS: the
+        verifier reorders them), and where no verified score reaches the search pass's
+        `trigger_threshold` (`ModelCard.search`), the network runs again at the search
+        pass's larger input and its candidates are verified too (their scores times its
+        `score_scale`); the refined boxes of both, copies of one pad dropped, are kept from
+        the threshold."""
         image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
         thr = self.score_threshold
         refiner = self.box_refiner
@@ -1064,7 +1078,10 @@ class HelipadDetector:
         search, searcher = self.search, self._searcher  # None, None where it runs none
         # at any threshold (an AP's, the operating one) the trigger sees the same candidates
         first_floor = floor if search is None else min(floor, search.trigger_threshold**2)
-        first = self._verified(image, self._candidates(image, first_floor))
+        # and at any `max_detections` the verifier (and the trigger) sees the same candidates:
+        # it reorders them, so the best verified one need not be the network's best
+        pool = max(self.max_detections, DEFAULT_MAX_DETECTIONS)
+        first = self._verified(image, self._candidates(image, first_floor, pool))
         scored = [d for d in first if d.score >= thr]
         if (
             search is not None
@@ -1075,17 +1092,22 @@ class HelipadDetector:
             # a scaled score of at least t needs a network score of at least (t / scale)**2
             scale = search.score_scale
             search_floor = max(floor, min(1.0, thr / scale) ** 2)
-            found = self._verified(image, searcher._candidates(image, search_floor))
+            found = self._verified(image, searcher._candidates(image, search_floor, pool))
             found = [dataclasses.replace(d, score=d.score * scale) for d in found]
             scored += [d for d in found if d.score >= thr]
-        kept = sorted(scored, key=lambda d: -d.score)[: self.max_detections]
+        # the copies of one pad dropped before the count is cut, so that they do not take
+        # the places of other detections (what a cut list kept comes first all the same)
+        kept = _one_per_pad(sorted(scored, key=lambda d: -d.score))[: self.max_detections]
         if refiner.card.passes > 1 and kept:
             more = refiner.refine(image, [d.bbox for d in kept], passes=refiner.card.passes - 1)
-            kept = [_with_box(d, b) for d, b in zip(kept, more, strict=True)]
-        return _one_per_pad(kept)
+            kept = _one_per_pad([_with_box(d, b) for d, b in zip(kept, more, strict=True)])
+        return kept
 
-    def _candidates(self, image: UInt8Array, score_threshold: float) -> list[Detection]:
-        """The network's candidates scoring `score_threshold` or more, after NMS."""
+    def _candidates(
+        self, image: UInt8Array, score_threshold: float, keep: int | None = None
+    ) -> list[Detection]:
+        """The network's candidates scoring `score_threshold` or more, after NMS, at most
+        `keep` (`max_detections` where None)."""
         blob, box = self.preprocess(image)
         return postprocess(
             self.run_raw(blob),
@@ -1093,7 +1115,7 @@ class HelipadDetector:
             box,
             score_threshold=score_threshold,
             nms_iou=self.nms_iou,
-            max_detections=self.max_detections,
+            max_detections=self.max_detections if keep is None else keep,
         )
 
     def _verified(self, image: UInt8Array, dets: list[Detection]) -> list[Detection]:

@@ -11,7 +11,8 @@ Conventions, PASCAL VOC 2010+ / COCO style for one class:
   positive); otherwise it is a false positive. A label matches at most one detection.
 - Average precision is the area under the precision-recall curve with precision made
   monotonic (the "all points" interpolation, not the 11-point one), over every detection of
-  every image ranked by score together.
+  every image ranked by score together; detections of equal score are one point of the
+  curve, so that the AP does not depend on the order of the images or of their detections.
 - `median_top_iou`: per labelled image, the IoU between its label and the image's
   highest-scoring detection (the one the landing pipeline uses), 0 where there is none.
 - `ap_interval`: a percentile bootstrap over whole images of that AP, for how far another
@@ -46,9 +47,18 @@ class MetricsError(ValueError):
     """Boxes or scores of the wrong shape, or not finite."""
 
 
+def _numbers(values: npt.ArrayLike, what: str) -> FloatArray:
+    """`values` as a float array; `MetricsError` (naming `what`) where numpy cannot make
+    one (ragged rows, text)."""
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MetricsError(f"{what} must be numbers of one shape: {exc}") from exc
+
+
 def as_boxes(boxes: npt.ArrayLike) -> FloatArray:
     """Boxes as a float array of shape (N, 4); raises `MetricsError` otherwise."""
-    arr = np.asarray(boxes, dtype=np.float64)
+    arr = _numbers(boxes, "boxes")
     if arr.size == 0:
         return np.zeros((0, 4), dtype=np.float64)
     if arr.ndim == 1 and arr.shape[0] == 4:
@@ -161,7 +171,9 @@ def average_precision(scores: npt.ArrayLike, true_positive: npt.ArrayLike, n_lab
     """Area under the monotonic precision-recall curve ("all points" interpolation).
 
     `scores` and `true_positive` cover every detection of every image; `n_labels` counts all
-    labels. With no labels the AP is undefined and this returns NaN.
+    labels (`MetricsError` where fewer than the true positives). Detections of equal score
+    are one point of the curve (as a threshold sees them), so the AP does not depend on
+    their order. With no labels the AP is undefined and this returns NaN.
     """
     sc = np.asarray(scores, dtype=np.float64).reshape(-1)
     tp = np.asarray(true_positive, dtype=bool).reshape(-1)
@@ -169,12 +181,18 @@ def average_precision(scores: npt.ArrayLike, true_positive: npt.ArrayLike, n_lab
         raise MetricsError(f"{len(sc)} scores but {len(tp)} true-positive flags")
     if n_labels <= 0:
         return float("nan")
+    if tp.sum() > n_labels:
+        raise MetricsError(f"{int(tp.sum())} true positives but {n_labels} labels")
     if len(sc) == 0:
         return 0.0
     order = np.argsort(-sc, kind="stable")
     hits = tp[order].astype(np.float64)
-    cum_tp = np.cumsum(hits)
-    cum_fp = np.cumsum(1.0 - hits)
+    # one point of the curve per distinct score, after the last detection of each run of
+    # equal scores: a threshold keeps all of them or none, whatever order they came in
+    ranked = sc[order]
+    last = np.append(ranked[1:] != ranked[:-1], True)
+    cum_tp = np.cumsum(hits)[last]
+    cum_fp = np.cumsum(1.0 - hits)[last]
     recall = cum_tp / n_labels
     precision = cum_tp / (cum_tp + cum_fp)
     r = np.concatenate(([0.0], recall, [recall[-1]]))
@@ -331,11 +349,19 @@ def yolo_labels_to_boxes(
     """YOLO label rows `class cx cy w h` (normalised) to pixel boxes (N, 4) and class ids.
 
     Pixel boxes use the image's edges as 0 and `width`/`height` (the YOLO convention).
+    `rows` is (N, 5), or one row (5,); another shape, or a class that is not a whole number
+    from 0, raises `MetricsError`.
     """
-    arr = np.asarray(rows, dtype=np.float64)
+    arr = _numbers(rows, "YOLO label rows")
     if arr.size == 0:
         return np.zeros((0, 4)), np.zeros(0, dtype=np.int64)
-    arr = arr.reshape(-1, 5)
+    if arr.ndim == 1:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != 5:
+        raise MetricsError(f"YOLO label rows must be `class cx cy w h`, (N, 5), got {arr.shape}")
+    ids = arr[:, 0]
+    if not np.all((ids >= 0) & (ids == np.floor(ids))):  # NaN fails too
+        raise MetricsError(f"YOLO label rows: classes must be whole numbers from 0, got {ids}")
     cx, cy, w, h = arr[:, 1] * width, arr[:, 2] * height, arr[:, 3] * width, arr[:, 4] * height
     boxes = np.column_stack((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
     return as_boxes(boxes), arr[:, 0].astype(np.int64)

@@ -1020,3 +1020,67 @@ def test_mining_takes_the_candidates_of_every_detector_given(tmp_path: Path) -> 
         "candidate_crops": 8,
     }
     assert len(two.crops) == 8 and int(two.is_pad.sum()) == 2
+
+
+@pytest.mark.parametrize(
+    "box", [(math.nan, 10.0, 40.0, 30.0), (10.0, 10.0, math.inf, 30.0), (-math.inf, 0, 5, 5)]
+)
+def test_the_refiner_refuses_boxes_that_are_not_finite(tmp_path: Path, box: Any) -> None:
+    """A NaN box came back NaN with a pad probability (0.07 from the shipped refiner), an
+    infinite one raised ZeroDivisionError from the crop."""
+    ref = BoxRefiner(write_constant_refiner(tmp_path, (0, 0, 0, 0), probability=(0.0, 0.5)))
+    img = np.zeros((100, 100, 3), np.uint8)
+    for call in (ref.refine, ref.refine_and_verify, ref.offsets, ref.run):
+        with pytest.raises(ValueError, match="finite"):
+            call(img, [(10.0, 10.0, 40.0, 30.0), box])
+    np.testing.assert_allclose(ref.refine(img, [(10.0, 10.0, 40.0, 30.0)]), [(10, 10, 40, 30)])
+
+
+def test_the_verifier_sees_the_same_candidates_whatever_max_detections(tmp_path: Path) -> None:
+    """`max_detections` bounds the detections returned, not the network's candidates the
+    verifier sees: at 1 only the network's best was verified, so a frame whose best verified
+    detection was the network's second gave the worse one (0.43 against 0.67) or, at a
+    threshold between the two, none at all."""
+    path = _detector_with_refiner(
+        tmp_path, (0, 0, 0, 0), second=0.5, probability=(1.0, 0.0), link={}
+    )
+    img = np.full((96, 128, 3), 20, np.uint8)
+    img[44:, :64] = 250  # bright around the second box, dark around the first
+    best, other = HelipadDetector(path, score_threshold=0.3).detect(img)
+    assert best.score > 0.65 > 0.45 > other.score
+    assert HelipadDetector(path, score_threshold=0.3, max_detections=1).detect(img) == [best]
+    assert HelipadDetector(path, score_threshold=0.65, max_detections=1).detect(img) == [best]
+
+
+def test_copies_of_one_pad_do_not_take_the_places_of_other_detections(tmp_path: Path) -> None:
+    """`max_detections` counts the detections left once the copies of one pad are dropped:
+    the list was cut first, so at 2 two copies of one pad took both places and one detection
+    came back where another, apart from it, passed the threshold too (3 of 130 real frames
+    at the AP floor with the shipped model). What it kept then comes first now too."""
+    path = _detector_with_refiner(
+        tmp_path, (0, 0, 0, 0), second=0.5, probability=(0.0, 0.9), link={}
+    )
+    heads = empty_heads()
+    place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
+    place(heads, "head_s16", 0, 1, 2, (20.0, 40.0, 12.0, 12.0), math.sqrt(0.5))
+    place(heads, "head_s16", 0, 3, 2, (56.0, 40.0, 10.0, 10.0), math.sqrt(0.4))
+    card_data = json.loads(path.with_suffix(".json").read_text())
+    path = write_constant_model(tmp_path, heads, name="three")
+    path.with_suffix(".json").write_text(json.dumps(card_data), encoding="utf-8")
+    # the refiner moves the first two onto one pad (IoU 0.9), the third stays apart
+    onto = np.array([[61.0, 22.0, 100.0, 43.0], [60.0, 23.0, 99.0, 42.0], [102, 54, 122, 74]])
+    img = np.full((96, 128, 3), 90, np.uint8)
+    got = {}
+    for limit in (2, 10):
+        det = HelipadDetector(path, score_threshold=0.3, max_detections=limit)
+        assert det.box_refiner is not None
+        run = det.box_refiner.refine_and_verify
+
+        def onto_pads(image: Any, boxes: Any, passes: int = 1, run: Any = run) -> Any:
+            _, probs = run(image, boxes, passes=passes)
+            return onto[: len(probs)], probs
+
+        det.box_refiner.refine_and_verify = onto_pads  # type: ignore[method-assign,assignment]
+        got[limit] = det.detect(img)
+    assert [d.bbox for d in got[10]] == [tuple(onto[0]), tuple(onto[2])]
+    assert got[2] == got[10]

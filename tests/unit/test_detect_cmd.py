@@ -116,3 +116,21 @@ def test_detect_gives_images_that_share_a_stem_their_own_copies(
     out_dir = tmp_path / "annotated"
     assert main(["detect", str(images), "--model", str(model), "--out", str(out_dir)]) == 0
     assert sorted(p.name for p in out_dir.iterdir()) == ["a.jpg", "b_jpg.jpg", "b_png.jpg"]
+
+
+def test_detect_reads_only_files_of_a_folder(
+    model: Path, images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A sub-folder named like an image is no image: it was listed, read as an unreadable
+    image ("ok": false, status 1), and a folder holding only such a sub-folder was not
+    refused as a folder with no images."""
+    (images / "more.jpg").mkdir()
+    assert main(["detect", str(images), "--model", str(model)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [Path(r["image"]).name for r in lines] == ["a.png", "b.jpg"]
+    assert all(r["ok"] for r in lines)
+    only = tmp_path / "only"
+    (only / "x.png").mkdir(parents=True)
+    assert main(["detect", str(only), "--model", str(model)]) == 2
+    captured = capsys.readouterr()
+    assert "no images" in captured.err and captured.out == ""

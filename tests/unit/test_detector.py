@@ -325,6 +325,19 @@ def test_missing_and_malformed_files(tmp_path: Path) -> None:
         HelipadDetector(tmp_path / "m.onnx")
 
 
+def test_a_card_nested_too_deep_is_a_card_error(tmp_path: Path) -> None:
+    """JSON nested deeper than Python's recursion limit raised RecursionError, not the typed
+    `ModelCardError` of every other unreadable card."""
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000, encoding="utf-8")
+    with pytest.raises(ModelCardError, match="not readable JSON"):
+        ModelCard.load(path)
+    from companion.vision.box_refiner import BoxRefinerCard
+
+    with pytest.raises(ModelCardError, match="not readable JSON"):
+        BoxRefinerCard.load(path)
+
+
 # --- the session end to end -----------------------------------------------------------------
 
 
@@ -547,3 +560,23 @@ def test_linear_resize_is_an_option() -> None:
     assert lb == lb2 and area.shape == linear.shape
     assert not np.array_equal(area, linear)
     assert DetectorConfig(resize="linear").resize == "linear"
+
+
+@pytest.mark.parametrize("kwargs", [{"box_map": "Scaled"}, {"box_map": "pixel-centres"}])
+def test_the_letterbox_refuses_a_box_map_it_does_not_know(kwargs: dict[str, Any]) -> None:
+    """An unknown box map was taken as "pixel_centres": boxes 0.6 px off at 640x480, and
+    clipped to -0.5 where "scaled" clips to 0."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    with pytest.raises(ValueError, match="box_map"):
+        letterbox(img, 288, 224, **kwargs)
+    with pytest.raises(ValueError, match="box_map"):
+        Letterbox.fit(640, 480, 288, 224, **kwargs)
+
+
+def test_the_letterbox_refuses_a_resize_it_does_not_know() -> None:
+    """An unknown resize raised a bare KeyError."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    with pytest.raises(ValueError, match="resize"):
+        letterbox(img, 288, 224, resize="cubic")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="resize"):
+        resize_image(img, (288, 216), "nearest")  # type: ignore[arg-type]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -239,3 +241,62 @@ def test_the_ap_interval_rejects_bad_arguments() -> None:
         ap_interval(frames, ignore=[np.zeros(1, bool)])
     empty = ap_interval([], resamples=10)
     assert np.isnan(empty.ap) and np.isnan(empty.low) and np.isnan(empty.std)
+
+
+def test_tied_scores_are_one_point_of_the_curve() -> None:
+    """Detections of one score enter the precision-recall curve together, so the AP does not
+    hang on the order they come in (a hit and a false box tied at 0.9 gave 1.0 in one order
+    and 0.5 in the other; `evaluate` so gave another mAP for the same frames listed in
+    another order)."""
+    assert average_precision([0.9, 0.9], [True, False], 1) == pytest.approx(0.5)
+    assert average_precision([0.9, 0.9], [False, True], 1) == pytest.approx(0.5)
+    # 4 labels; 0.9 TP, (TP, FP) tied at 0.8, 0.7 FP, 0.6 TP: the points (R, P) are
+    # (1/4, 1), (1/2, 2/3), (1/2, 1/2), (3/4, 3/5), whatever the order of the tied pair
+    # (the pair's own order gave 0.65 as TP, FP and 0.567 as FP, TP)
+    want = 0.25 * 1.0 + 0.25 * 2 / 3 + 0.25 * 0.6
+    for tied in ([True, False], [False, True]):
+        tp = [True, *tied, False, True]
+        assert average_precision([0.9, 0.8, 0.8, 0.7, 0.6], tp, 4) == pytest.approx(want)
+    hit = ([(0, 0, 10, 10)], [0.8], [(0, 0, 10, 10)])
+    false = ([(50, 50, 60, 60)], [0.8], np.zeros((0, 4)))
+    assert evaluate([hit, false]).ap == pytest.approx(0.5)
+    assert evaluate([false, hit]).ap == pytest.approx(0.5)
+    assert ap_interval([hit, false], resamples=20).ap == pytest.approx(0.5)
+    assert ap_interval([false, hit], resamples=20).ap == pytest.approx(0.5)
+    # scores without ties: the curve as before, one point per detection
+    assert average_precision([0.9, 0.8, 0.7, 0.6], [True, False, True, False], 3) == (
+        pytest.approx(1 / 3 + 1 / 3 * 2 / 3)
+    )
+
+
+@pytest.mark.parametrize(
+    "rows",
+    [
+        [[0, 0.5, 0.5, 0.2, 0.2, 0.9]] * 5,  # a sixth column (a score): 30 values, 6 "boxes"
+        [[0, 0.5, 0.5, 0.2, 0.2, 0.9]] * 2,
+        [[0, 0.5, 0.5, 0.2]],
+        [[0.9, 0.5, 0.5, 0.2, 0.2]],  # not a class id
+        [[-1, 0.5, 0.5, 0.2, 0.2]],
+        [[0, 0.5, 0.5, 0.2, 0.2], [0, 0.5, 0.5]],  # ragged
+        "0 0.5 0.5 0.2 0.2",
+    ],
+)
+def test_yolo_rows_of_another_shape_are_refused(rows: Any) -> None:
+    """Rows must be `class cx cy w h`: 5 rows of 6 values were read as 6 boxes of 5 (silently
+    wrong boxes), and other shapes raised numpy's ValueError, not `MetricsError`."""
+    with pytest.raises(MetricsError, match="YOLO label rows"):
+        yolo_labels_to_boxes(rows, 640, 480)
+
+
+def test_boxes_that_are_not_numbers_raise_metrics_error() -> None:
+    bad: Any
+    for bad in ([[0, 0, 1, 1], [0, 0, 1]], "abc", [["a", 0, 1, 1]]):
+        with pytest.raises(MetricsError, match="boxes"):
+            box_iou(bad, [[0, 0, 1, 1]])
+
+
+def test_more_hits_than_labels_is_refused() -> None:
+    """Two true positives of one label gave an AP of 2.0."""
+    with pytest.raises(MetricsError, match="true positives"):
+        average_precision([0.9, 0.8], [True, True], 1)
+    assert average_precision([0.9, 0.8], [True, False], 1) == pytest.approx(1.0)
