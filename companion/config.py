@@ -16,7 +16,7 @@ import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, get_args, get_origin
 
 from pydantic import (
     BaseModel,
@@ -28,6 +28,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 from companion.estimation.frames import CameraMounting
 from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
@@ -56,10 +57,43 @@ class ConfigError(ValueError):
         super().__init__("\n".join(str(p) for p in self.problems))
 
 
+def _numeric(annotation: Any) -> bool:
+    """Whether a setting of this type is a number or numbers (`float | None`, `Literal[0, 1]`,
+    `tuple[float, float, float]`); `bool` is not one."""
+    if annotation in (int, float):
+        return True
+    args = get_args(annotation)
+    if get_origin(annotation) is Literal:
+        return bool(args) and all(type(a) is int for a in args)
+    return any(_numeric(a) for a in args)
+
+
+def _takes_path(annotation: Any) -> bool:
+    return annotation is Path or Path in get_args(annotation)
+
+
 class _Section(BaseModel):
     # NaN and infinity are never a setting: they would pass every range check (NaN compares
     # false) and come out as fixes of NaN metres
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_stand_ins(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic's lax mode reads true as 1 (a 1 m pad, a 1 px wide image) and "" as the
+        # path "." (a folder, found wrong only when the file is opened): neither is a setting
+        assert info.field_name is not None
+        annotation = cls.model_fields[info.field_name].annotation
+        if _numeric(annotation) and (
+            isinstance(value, bool)
+            or (isinstance(value, list | tuple) and any(isinstance(v, bool) for v in value))
+        ):
+            raise PydanticCustomError(
+                "bool_is_no_number", "Input should be a number, not true/false"
+            )
+        if _takes_path(annotation) and value == "":
+            raise PydanticCustomError("empty_path", "Input should be a file path, not empty")
+        return value
 
 
 def _resolve_path(value: Path | None, info: ValidationInfo) -> Path | None:

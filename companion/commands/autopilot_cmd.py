@@ -12,7 +12,8 @@ and, as ArduPilot makes its precision-landing backend only at boot, offers a reb
 PLND_TYPE, PLND_LAG, PLND_ORIENT), only while the vehicle is disarmed. PX4 needs no reboot
 (none of its PLD_* is reboot_required).
 
-Exit status: 0 all good, 1 something wrong (or left wrong), 2 no autopilot answered.
+Exit status: 0 all good, 1 something wrong (or left wrong), 2 no autopilot answered (or the
+link could not be opened, or was lost during the check).
 """
 
 from __future__ import annotations
@@ -23,7 +24,12 @@ import sys
 from collections.abc import Callable
 from typing import Any, TextIO
 
+from companion.commands.argtypes import finite, positive_float
 from companion.config import AutopilotConfig
+
+#: the largest `--latency-s`: far past any pipeline (the service sends no fix older than
+#: 0.5 s), and a bound that keeps PLD_BTOUT's suggestion a number
+MAX_LATENCY_S = 10.0
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -41,12 +47,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     check.add_argument("--yes", action="store_true", help="with --configure: do not ask")
     check.add_argument(
         "--latency-s",
-        type=float,
+        type=finite(0.0, MAX_LATENCY_S, above=True),
         metavar="S",
         help="measured capture-to-send latency, for PLND_LAG (ArduPilot) / PLD_BTOUT (PX4)",
     )
     check.add_argument(
-        "--timeout-s", type=float, default=10.0, metavar="S", help="wait this long for it"
+        "--timeout-s", type=positive_float, default=10.0, metavar="S", help="wait this long for it"
     )
     check.set_defaults(run=run_check)
 
@@ -77,7 +83,7 @@ async def check(
         autopilot_from_config,
         check_precland_params,
     )
-    from companion.link.mavlink import Flavour, LinkError
+    from companion.link.mavlink import Flavour, LinkError, LinkState
 
     def say(text: str) -> None:
         print(text, file=out, flush=True)
@@ -112,6 +118,14 @@ async def check(
                 say("  time sync: no TIMESYNC answers; stamping from arrival times")
         names = ARDUPILOT_PRECLAND_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PRECLAND_PARAMS
         params = await ap.read_params(names)
+        unanswered = sum(v is None for v in params.values())
+        if unanswered and ap.link_state is not LinkState.CONNECTED:
+            # not "this firmware may lack it": the autopilot went away while it was asked
+            say(
+                f"the autopilot link was lost during the check ({unanswered} of {len(names)} "
+                "parameters unanswered): check the connection and run the check again"
+            )
+            return 2
         findings = check_precland_params(flavour, params, measured_latency_s=latency_s)
         for f in findings:
             value = "unanswered" if f.value is None else f"{f.value:g}"
@@ -155,10 +169,14 @@ def run_check(args: argparse.Namespace) -> int:
     """`companion autopilot check`."""
     from companion.cli import config_from_args
 
+    if args.yes and not args.configure:
+        # it would be silently ignored: a check alone changes nothing
+        print("companion autopilot check: --yes goes with --configure", file=sys.stderr)
+        return 2
     config = config_from_args(args)
 
     from companion.link.autopilot import AutopilotError
-    from companion.link.mavlink import TransportError
+    from companion.link.mavlink import ConnectionUrlError, TransportError
 
     def confirm(question: str) -> bool:
         return True if args.yes else _ask(question)
@@ -173,8 +191,9 @@ def run_check(args: argparse.Namespace) -> int:
                 timeout_s=args.timeout_s,
             )
         )
-    except (TransportError, AutopilotError) as exc:
-        # a port another program holds (a ground station on 14550), a device not there, or
-        # settings the chosen backend cannot keep (check's own failures are reported inside)
+    except (TransportError, ConnectionUrlError, AutopilotError) as exc:
+        # a port another program holds (a ground station on 14550), a device not there, a
+        # connection string that names no link (autopilot.url), or settings the chosen
+        # backend cannot keep (check's own failures are reported inside)
         print(f"companion autopilot check: {exc}", file=sys.stderr)
         return 2

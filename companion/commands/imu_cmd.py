@@ -441,7 +441,8 @@ async def _stream(
     if rig.emulated is not None:
         summary["settle_s"] = args.settle_s
         summary["compared_samples"] = compared
-        summary["max_error_rpy_deg"] = [round(float(e), 3) for e in max_err]
+        # none compared (the stream ended before --settle-s): no figure, not a perfect 0
+        summary["max_error_rpy_deg"] = [round(float(e), 3) for e in max_err] if compared else None
     return summary
 
 

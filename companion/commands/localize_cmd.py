@@ -6,7 +6,9 @@ Input records (one JSON object per line)::
     {"bbox": [...], "roll_deg": 2.0, "pitch_deg": -1.5, "yaw_deg": 90.0, "method": "paper"}
     {"outline": [[x, y], ...], "q_body_to_ned": [...]}          # method "outline"
 
-Each record gives one output line: the fix (`ok: true`) or why it failed (`ok: false`).
+A record gives its attitude one way (q_body_to_ned, or any of roll_deg/pitch_deg/yaw_deg, the
+others 0) and has no keys but these (id is echoed). Each record gives one output line: the
+fix (`ok: true`) or why it failed (`ok: false`).
 """
 
 from __future__ import annotations
@@ -65,14 +67,43 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.set_defaults(run=run)
 
 
+#: the keys a record may have; any other is refused, not ignored (a misspelt "yaw" would
+#: leave the yaw at 0 and give a fix turned by the yaw the record meant)
+RECORD_KEYS = (
+    "id",
+    "bbox",
+    "outline",
+    "q_body_to_ned",
+    "roll_deg",
+    "pitch_deg",
+    "yaw_deg",
+    "method",
+)
+EULER_KEYS = ("roll_deg", "pitch_deg", "yaw_deg")
+
+
+def _has_bool(value: Any) -> bool:
+    # JSON true/false would pass float() as 1/0
+    if isinstance(value, list | tuple):
+        return any(_has_bool(v) for v in value)
+    return isinstance(value, bool)
+
+
 def _attitude(record: Mapping[str, Any]) -> Rotation:
+    keys = EULER_KEYS
     if "q_body_to_ned" in record:
+        if any(k in record for k in keys):
+            # as --quaternion with --euler-deg: one of the two would be silently ignored
+            raise RecordError("give q_body_to_ned or roll_deg/pitch_deg/yaw_deg, not both")
+        if _has_bool(record["q_body_to_ned"]):
+            raise RecordError("q_body_to_ned must be numbers, not true/false")
         try:
             return rotation_from_quaternion_wxyz(record["q_body_to_ned"])
         except (TypeError, ValueError) as exc:
             raise RecordError(f"q_body_to_ned: {exc}") from exc
-    keys = ("roll_deg", "pitch_deg", "yaw_deg")
     if any(k in record for k in keys):
+        if any(_has_bool(record.get(k)) for k in keys):
+            raise RecordError("roll_deg/pitch_deg/yaw_deg must be numbers, not true/false")
         try:
             roll, pitch, yaw = (float(record.get(k, 0.0)) for k in keys)
         except (TypeError, ValueError) as exc:
@@ -84,6 +115,8 @@ def _attitude(record: Mapping[str, Any]) -> Rotation:
 
 
 def _numbers(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray[Any, Any]:
+    if _has_bool(value):
+        raise RecordError(f"{name} must be numbers, not true/false")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -141,6 +174,11 @@ def solve_record(
     method: str | None = None,
 ) -> dict[str, Any]:
     """Solves one record; returns the output record (raises `RecordError` if malformed)."""
+    unknown = [k for k in record if k not in RECORD_KEYS]
+    if unknown:
+        raise RecordError(
+            f"unknown key(s) {', '.join(map(repr, unknown))}; a record has {', '.join(RECORD_KEYS)}"
+        )
     body_to_ned = _attitude(record)
     cam_to_ned = mounting.cam_to_ned(body_to_ned)
     loc = config.localization

@@ -247,3 +247,47 @@ def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
 def test_default_mounting_is_the_reference() -> None:
     mounting = Config().camera.mounting.camera_mounting()
     assert mounting.cam_to_body.approx_equal(CAM_DOWN_TO_BODY)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("pad.diameter_m=true", "pad.diameter_m"),  # pydantic's lax mode: a 1 m pad
+        ("camera.width=true", "camera.width"),  # a 1 px wide image
+        ("telemetry.qos=true", "telemetry.qos"),  # Literal[0, 1, 2]: true == 1
+        ("camera.mounting.offset_m=[true, 0, 0]", "camera.mounting.offset_m"),
+        ("localization.paper_corner_distance_m=false", "localization.paper_corner_distance_m"),
+    ],
+)
+def test_true_or_false_is_no_number(text: str, key: str) -> None:
+    with pytest.raises(ConfigError, match="not true/false") as info:
+        load_config(None, [text])
+    assert _problems(info) == [("--set", key)]
+
+
+def test_true_or_false_is_still_a_switch(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("[detector]\nrefine_boxes = false\n[telemetry]\nenabled = false\n")
+    cfg = load_config(path)
+    assert cfg.detector.refine_boxes is False and cfg.telemetry.enabled is False
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "detector.model_path",
+        "attitude.mpu9250.calibration_file",
+        "autopilot.signing_key_file",
+        "camera.calibration_file",
+    ],
+)
+def test_an_empty_path_is_no_file(tmp_path: Path, key: str) -> None:
+    # "" would be the path ".": the configuration's folder, found wrong only when opened
+    section, _, name = key.rpartition(".")
+    path = tmp_path / "c.toml"
+    path.write_text(f'[{section}]\n{name} = ""\n')
+    with pytest.raises(ConfigError, match="not empty") as info:
+        load_config(path)
+    assert _problems(info) == [(str(path), key)]
+    with pytest.raises(ConfigError, match="not empty"):
+        load_config(None, [f'{key}=""'])
