@@ -60,8 +60,8 @@ async def replay(
             flavour=settings.flavour,
             attitude_rate_hz=settings.attitude_rate_hz,
             position_rate_hz=settings.position_rate_hz,
-            request_retries=1,
-            request_timeout_s=0.05,
+            # a recording answers no request: asked, every stream would be reported refused
+            ask_streams=False,
             buffer_capacity=1_000_000,
         )
         async with ap:

@@ -774,7 +774,11 @@ class MavlinkAutopilot(AutopilotBackend):
         max_gap_s: float = 0.1,
         request_retries: int = 3,
         request_timeout_s: float = 0.5,
+        ask_streams: bool = True,
     ) -> None:
+        """`ask_streams=False`: the streams are never asked for (nor watched): for a replayed
+        log, which cannot answer (every request would be reported refused, with advice to
+        change the autopilot's stream rates)."""
         super().__init__(
             flavour=flavour,
             attitude_rate_hz=attitude_rate_hz,
@@ -787,6 +791,7 @@ class MavlinkAutopilot(AutopilotBackend):
         self.link = connection
         self.request_retries = request_retries
         self.request_timeout_s = request_timeout_s
+        self.ask_streams = ask_streams
         self._have_quaternion = False
         self._streams_requested = asyncio.Event()
         self._param_types: dict[str, int] = {}
@@ -828,7 +833,10 @@ class MavlinkAutopilot(AutopilotBackend):
             )
             await self._open_tasks()
             self._start_task(self._consume(), name="autopilot-samples")
-            self._start_task(self._streams(), name="autopilot-streams")
+            if self.ask_streams:
+                self._start_task(self._streams(), name="autopilot-streams")
+            else:
+                self._streams_requested.set()
         except BaseException:
             await self.link.__aexit__(None, None, None)
             raise

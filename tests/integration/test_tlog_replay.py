@@ -181,6 +181,25 @@ async def test_replays_the_real_px4_companion_log() -> None:
     assert summary["link"]["unknown_ids"] > 0  # newer messages than our dialect: counted
 
 
+@pytest.mark.skipif(
+    not (DATA / "px4" / "precland_companion.tlog").is_file(), reason="../shared/data/px4 absent"
+)
+async def test_a_replay_asks_the_recording_for_no_stream(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # A recording answers no request: every stream was reported refused, with advice to set
+    # the autopilot's stream rates
+    sent = tmp_path / "sent.tlog"
+    summary = await replay(
+        DATA / "px4" / "precland_companion.tlog", AutopilotConfig(), fast=True, out=sent
+    )
+    assert summary["attitude_samples"] >= 3900 and summary["sent_frames"] > 0
+    codec = MavlinkCodec(1, 1)
+    types = Counter(m.get_type() for rec in read_tlog(sent) for m in codec.decode(rec.frame))
+    assert types["HEARTBEAT"] > 0 and types["COMMAND_LONG"] == 0
+    assert not [r for r in caplog.records if "refused" in r.getMessage()]
+
+
 async def test_replay_at_recorded_speed_takes_the_recorded_time(tmp_path: Path) -> None:
     import time
 
