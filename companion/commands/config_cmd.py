@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Any
 
 from companion.config import config_as_dict, load_config
@@ -24,8 +25,18 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
 
 def run_check(args: argparse.Namespace) -> int:
     """Validates; prints the effective configuration (JSON) or raises `ConfigError`."""
+    import sys
+
     from companion.cli import configure_logging
 
+    if args.file is not None and args.config is not None and Path(args.file) != args.config:
+        # one of the two would be checked and the other silently not
+        print(
+            f"companion config check: FILE ({args.file}) and --config ({args.config}) name "
+            "two files: give one",
+            file=sys.stderr,
+        )
+        return 2
     path = args.file if args.file is not None else args.config
     config = load_config(path, args.overrides)
     configure_logging(config.logging)

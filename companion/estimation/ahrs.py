@@ -178,6 +178,12 @@ _CALIBRATION_KEYS = {
 }
 
 
+def _holds_bool(value: Any) -> bool:
+    if isinstance(value, list):
+        return any(_holds_bool(v) for v in value)
+    return isinstance(value, bool)
+
+
 def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuCalibration:
     """An `ImuCalibration` from `to_json_dict` data; raises `CalibrationFileError`."""
     if not isinstance(data, dict):
@@ -196,6 +202,9 @@ def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuC
         if key not in data:
             raise CalibrationFileError(source, key, "missing")
         try:
+            # JSON true/false would pass as 1 and 0 (a gyro bias of 1 rad/s)
+            if _holds_bool(data[key]):
+                raise TypeError("true/false")
             arr = np.asarray(data[key], dtype=np.float64)
         except (TypeError, ValueError):
             raise CalibrationFileError(source, key, "must be numbers") from None

@@ -160,6 +160,8 @@ def test_calibration_file_round_trip(tmp_path: Path) -> None:
         (lambda d: d.pop("accel_scale_board"), "accel_scale_board"),
         (lambda d: d.update(mag_soft_iron_board=[1, 2, 3]), "mag_soft_iron_board"),
         (lambda d: d.update(gyro_bias_board_rad_s=["a", 0, 0]), "gyro_bias_board_rad_s"),
+        # JSON true was read as 1 rad/s
+        (lambda d: d.update(gyro_bias_board_rad_s=[True, 0, 0]), "gyro_bias_board_rad_s"),
         (lambda d: d.update(version=99), "version"),
         (lambda d: d.update(colour="red"), "colour"),
     ],

@@ -37,6 +37,16 @@ def test_config_check_prints_the_effective_config(capsys: pytest.CaptureFixture[
     assert cfg["logging"]["level"] == "DEBUG"
 
 
+def test_config_check_takes_one_file(capsys: pytest.CaptureFixture[str]) -> None:
+    # FILE and --config naming two files: --config was silently not checked
+    paper = REPO / "config" / "paper-prototype.toml"
+    default = REPO / "config" / "default.toml"
+    assert main(["config", "check", str(paper), "--config", str(default)]) == 2
+    assert "two files" in capsys.readouterr().err
+    assert main(["config", "check", str(paper), "--config", str(paper)]) == 0
+    assert json.loads(capsys.readouterr().out)["pad"]["diameter_m"] == 0.362
+
+
 def test_config_check_reports_bad_settings(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
