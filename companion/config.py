@@ -136,7 +136,9 @@ class CameraConfig(_Section):
     When `calibration_file` is set (OpenCV YAML as written by `cv2.FileStorage`, or a folder
     holding `cam_mat.npy` and `dist.npy`), its values replace fx, fy, cx, cy and dist, and
     its image size replaces width and height where the file has one (a YAML file; a folder
-    keeps the width and height set here), in the validated settings themselves.
+    keeps the width and height set here, which must be the size it was made at: a principal
+    point outside the middle half of that image is refused), in the validated settings
+    themselves.
     """
 
     width: int = Field(PAPER_CAMERA.width, gt=0)

@@ -300,9 +300,21 @@ PAPER_CAMERA = CameraModel(
 def load_calibration(path: Path | str, *, width: int, height: int) -> CameraModel:
     """Loads an OpenCV YAML/XML file, or a folder holding `cam_mat.npy` and `dist.npy`.
 
-    `width` and `height` are used where the source has no image size (the `.npy` pair).
+    `width` and `height` are used where the source has no image size (the `.npy` pair);
+    there a principal point outside the middle half of that image is a `CalibrationError`:
+    the pair was made at another size (the paper's 640x480 pair read at 1280x960 put it at
+    x = 306 of 1280, and every ray off by the scale).
     """
     p = Path(path)
     if p.is_dir():
-        return CameraModel.from_npy(p / "cam_mat.npy", p / "dist.npy", width=width, height=height)
+        camera = CameraModel.from_npy(p / "cam_mat.npy", p / "dist.npy", width=width, height=height)
+        if abs(camera.cx - (width - 1) / 2) > width / 4 or abs(camera.cy - (height - 1) / 2) > (
+            height / 4
+        ):
+            raise CalibrationError(
+                f"{p}: the principal point ({camera.cx:.1f}, {camera.cy:.1f}) is far from the "
+                f"middle of a {width}x{height} image: the calibration was made at another "
+                "image size (the .npy pair holds none: set camera.width and camera.height to it)"
+            )
+        return camera
     return CameraModel.from_opencv_yaml(p)

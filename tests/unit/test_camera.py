@@ -137,6 +137,17 @@ def test_the_paper_calibration_files(shared_data: Path, paper_camera: CameraMode
     assert cam.dist == pytest.approx(paper_camera.dist, abs=5e-4)
 
 
+def test_a_calibration_pair_read_at_another_image_size_is_refused(
+    shared_data: Path,
+) -> None:
+    # the .npy pair holds no image size: the paper's 640x480 pair read at 1280x960 kept its
+    # intrinsics (principal point x = 306 of 1280: every ray off by the scale)
+    folder = shared_data / "helipad-yolo" / "camera"
+    with pytest.raises(CalibrationError, match="another image size"):
+        load_calibration(folder, width=1280, height=960)
+    assert load_calibration(folder, width=640, height=480).width == 640
+
+
 def test_a_camera_matrix_that_is_not_opencvs_is_refused(
     paper_camera: CameraModel, tmp_path: Path
 ) -> None:

@@ -213,8 +213,12 @@ def test_a_calibration_file_is_the_effective_camera(tmp_path: Path) -> None:
     folder.mkdir()
     np.save(folder / "cam_mat.npy", wide.matrix)
     np.save(folder / "dist.npy", wide.dist_coeffs)
-    camera = load_config(None, [f"camera.calibration_file='{folder}'", "camera.width=1000"]).camera
-    assert (camera.width, camera.height, camera.fx, camera.dist) == (1000, 480, 800, wide.dist)
+    sized = [f"camera.calibration_file='{folder}'", "camera.width=1280", "camera.height=720"]
+    camera = load_config(None, sized).camera
+    assert (camera.width, camera.height, camera.fx, camera.dist) == (1280, 720, 800, wide.dist)
+    # and one that cannot be its size is refused (its principal point far off the middle)
+    with pytest.raises(ConfigError, match="another image size"):
+        load_config(None, [f"camera.calibration_file='{folder}'", "camera.width=2560"])
 
 
 @pytest.mark.parametrize(
