@@ -12,7 +12,7 @@ import os
 import threading
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -71,11 +71,23 @@ async def test_tcp_link_reconnects_after_the_peer_drops_it() -> None:
             w.close()
 
 
-async def test_serial_link_on_a_pty() -> None:
+@contextlib.contextmanager
+def _pty(raw: bool = True) -> Iterator[tuple[int, int]]:
+    """A pseudo-terminal (master, slave), the master raw where asked: a serial device and
+    the autopilot's end of its line; both closed after."""
     master, slave = os.openpty()
-    tty.setraw(master)
-    codec = MavlinkCodec(1, 1)
     try:
+        if raw:
+            tty.setraw(master)
+        yield master, slave
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_serial_link_on_a_pty() -> None:
+    with _pty() as (master, slave):
+        codec = MavlinkCodec(1, 1)
         url = f"{os.ttyname(slave)},115200"
         async with MavlinkConnection(url) as link:
             for _ in range(3):
@@ -90,18 +102,13 @@ async def test_serial_link_on_a_pty() -> None:
             await asyncio.sleep(0.05)
             out = os.read(master, 4096)
             assert MavlinkCodec(9, 9).decode(out)[0].get_type() == "HEARTBEAT"
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 async def test_closing_a_serial_device_does_not_wait_for_the_read_threads_timeout() -> None:
     # The read thread waited on the device in steps of 0.2 s and saw the close only at the
     # end of one: 0.15 s here, closed 0.05 s into a wait; every reopen after a failed write
     # paid it too. A byte on a pipe now ends the wait, and the pipe is closed with the device.
-    master, slave = os.openpty()
-    tty.setraw(master)
-    try:
+    with _pty() as (_master, slave):
         before = _open_fds()
         for _ in range(3):
             transport = SerialTransport(os.ttyname(slave), 115200, clock=mavlink.MonotonicClock())
@@ -111,9 +118,6 @@ async def test_closing_a_serial_device_does_not_wait_for_the_read_threads_timeou
             await transport.close()
             assert time.monotonic() - t0 < 0.1
         assert _open_fds() == before
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 class _HangingUpOs:
@@ -141,17 +145,15 @@ async def test_serial_link_reopens_the_device_after_it_hangs_up(
 ) -> None:
     fake_os = _HangingUpOs()
     monkeypatch.setattr(mavlink, "os", fake_os)
-    master, slave = os.openpty()
-    tty.setraw(master)
-    codec = MavlinkCodec(1, 1)
-    os.set_blocking(master, False)
+    with _pty() as (master, slave):
+        codec = MavlinkCodec(1, 1)
+        os.set_blocking(master, False)
 
-    def drain() -> None:
-        with contextlib.suppress(BlockingIOError):
-            while os.read(master, 4096):
-                pass
+        def drain() -> None:
+            with contextlib.suppress(BlockingIOError):
+                while os.read(master, 4096):
+                    pass
 
-    try:
         url = f"{os.ttyname(slave)},115200"
         async with MavlinkConnection(url, heartbeat_interval_s=0.05) as link:
             os.write(master, codec.encode(HEARTBEAT))
@@ -184,9 +186,6 @@ async def test_serial_link_reopens_the_device_after_it_hangs_up(
             drain()
             # and our heartbeats go out again
             await _until(lambda: _readable(master) and len(os.read(master, 4096)) > 0)
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 def _readable(fd: int) -> bool:
@@ -298,9 +297,7 @@ async def test_a_full_serial_line_drops_whole_frames_without_blocking_the_loop()
     # that stopped reading): frames must be dropped and counted, never waited for on the
     # event loop (the transport used to wait 20 ms per frame), and never cut: every frame
     # that was taken arrives whole once the line drains.
-    master, slave = os.openpty()
-    tty.setraw(master)
-    try:
+    with _pty() as (master, slave):
         async with MavlinkConnection(
             f"{os.ttyname(slave)},115200", send_heartbeat=False, timesync_interval_s=0.0
         ) as link:
@@ -327,9 +324,6 @@ async def test_a_full_serial_line_drops_whole_frames_without_blocking_the_loop()
             assert len(messages) == link.stats.sent
             assert {m.get_type() for m in messages} == {"LANDING_TARGET"}
             assert decoder.stats.bad_data == {}
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 async def test_a_tcp_peer_that_stops_reading_gets_no_backlog_of_old_frames() -> None:
@@ -403,35 +397,33 @@ async def test_a_second_cancellation_while_leaving_still_closes_the_serial_devic
     # the device open.
     held = _HeldSelect()
     monkeypatch.setattr(mavlink, "select", held)
-    master, slave = os.openpty()
-    try:
-        before = _open_fds()
-        link = MavlinkConnection(f"{os.ttyname(slave)},115200")
-        entered = asyncio.Event()
+    with _pty(raw=False) as (_master, slave):
+        try:
+            before = _open_fds()
+            link = MavlinkConnection(f"{os.ttyname(slave)},115200")
+            entered = asyncio.Event()
 
-        async def run() -> None:
-            async with link:
-                entered.set()
-                await asyncio.sleep(30)
+            async def run() -> None:
+                async with link:
+                    entered.set()
+                    await asyncio.sleep(30)
 
-        task = asyncio.create_task(run())
-        await entered.wait()
-        transport = link.transport
-        assert isinstance(transport, SerialTransport)
-        held.hold.set()
-        task.cancel()
-        await _until(transport._stop.is_set)  # closing, the read thread still held
-        task.cancel()
-        await asyncio.sleep(0.05)
-        held.release.set()
-        with pytest.raises(asyncio.CancelledError):
-            await task
-        assert transport._fd is None
-        assert _open_fds() == before
-    finally:
-        held.release.set()
-        os.close(master)
-        os.close(slave)
+            task = asyncio.create_task(run())
+            await entered.wait()
+            transport = link.transport
+            assert isinstance(transport, SerialTransport)
+            held.hold.set()
+            task.cancel()
+            await _until(transport._stop.is_set)  # closing, the read thread still held
+            task.cancel()
+            await asyncio.sleep(0.05)
+            held.release.set()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            assert transport._fd is None
+            assert _open_fds() == before
+        finally:
+            held.release.set()
 
 
 async def test_leaving_the_link_while_it_reopens_a_serial_device(
@@ -444,27 +436,24 @@ async def test_leaving_the_link_while_it_reopens_a_serial_device(
     monkeypatch.setattr(mavlink, "os", fake_os)
     held = _HeldSelect()
     monkeypatch.setattr(mavlink, "select", held)
-    master, slave = os.openpty()
-    tty.setraw(master)
-    try:
-        before = _open_fds()
-        link = MavlinkConnection(f"{os.ttyname(slave)},115200", heartbeat_interval_s=0.05)
-        async with link:
-            os.write(master, MavlinkCodec(1, 1).encode(HEARTBEAT))
-            await link.wait_connected(3.0)
-            transport = link.transport
-            assert isinstance(transport, SerialTransport)
-            held.hold.set()
-            fake_os.hung.set()  # the next heartbeat's write fails: the reader reopens
-            await _until(transport._stop.is_set)
-            assert transport._fd is not None  # the reader is in close(), the thread held
-            asyncio.get_running_loop().call_later(0.05, held.release.set)
-        assert transport._fd is None
-        assert _open_fds() == before
-    finally:
-        held.release.set()
-        os.close(master)
-        os.close(slave)
+    with _pty() as (master, slave):
+        try:
+            before = _open_fds()
+            link = MavlinkConnection(f"{os.ttyname(slave)},115200", heartbeat_interval_s=0.05)
+            async with link:
+                os.write(master, MavlinkCodec(1, 1).encode(HEARTBEAT))
+                await link.wait_connected(3.0)
+                transport = link.transport
+                assert isinstance(transport, SerialTransport)
+                held.hold.set()
+                fake_os.hung.set()  # the next heartbeat's write fails: the reader reopens
+                await _until(transport._stop.is_set)
+                assert transport._fd is not None  # the reader is in close(), the thread held
+                asyncio.get_running_loop().call_later(0.05, held.release.set)
+            assert transport._fd is None
+            assert _open_fds() == before
+        finally:
+            held.release.set()
 
 
 async def test_a_hang_up_seen_by_both_reads_and_writes_reopens_the_device_once(
@@ -475,10 +464,8 @@ async def test_a_hang_up_seen_by_both_reads_and_writes_reopens_the_device_once(
     # back-off).
     fake_os = _HangingUpOs()
     monkeypatch.setattr(mavlink, "os", fake_os)
-    master, slave = os.openpty()
-    tty.setraw(master)
-    codec = MavlinkCodec(1, 1)
-    try:
+    with _pty() as (master, slave):
+        codec = MavlinkCodec(1, 1)
         async with MavlinkConnection(
             f"{os.ttyname(slave)},115200", heartbeat_interval_s=0.05
         ) as link:
@@ -495,9 +482,6 @@ async def test_a_hang_up_seen_by_both_reads_and_writes_reopens_the_device_once(
             await asyncio.sleep(0.6)  # a second reopen would have come by now
             assert link.stats.reconnects == 1
             assert link.stats.transport_errors == 1
-    finally:
-        os.close(master)
-        os.close(slave)
 
 
 async def test_a_connection_is_entered_once() -> None:
