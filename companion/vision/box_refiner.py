@@ -202,10 +202,10 @@ def crop_box(
     The map is `u = s * (x - cx) + (size_px - 1) / 2` with `s = size_px / side`, pixel
     centres to pixel centres, so the box's centre lands on the crop's. Where the crop shrinks
     the image more than twice, its region is first halved with `cv2.INTER_AREA` (2x2 means)
-    until it does not, so that the bilinear resampling does not alias. That region is cut
-    to whole blocks of 2**n pixels on its right and bottom, so where it reaches the image's
-    last columns or rows, up to 2**n - 1 of them are padded too (as in training, which cuts
-    its crops with this function)."""
+    until it does not, so that the bilinear resampling does not alias. That region is made
+    whole blocks of 2**n pixels by padding it with `pad` past the image's right and bottom
+    edges, so every image pixel the crop spans is in it (training cuts its crops with this
+    function too)."""
     b = np.asarray(box, dtype=np.float64).reshape(4)
     cx, cy = (b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0
     side = float(_longer_sides(b[None])[0]) * context
@@ -220,11 +220,19 @@ def crop_box(
         h, w = image_bgr.shape[:2]
         x0 = max(0, math.floor(cx - side / 2) - k)
         y0 = max(0, math.floor(cy - side / 2) - k)
-        x1 = min(w, math.ceil(cx + side / 2) + k)
-        y1 = min(h, math.ceil(cy + side / 2) + k)
-        x1, y1 = x0 + (x1 - x0) // k * k, y0 + (y1 - y0) // k * k  # whole blocks only
-        if x1 > x0 and y1 > y0:
-            src = image_bgr[y0:y1, x0:x1]
+        x1 = math.ceil(cx + side / 2) + k
+        y1 = math.ceil(cy + side / 2) + k
+        x1, y1 = x0 + -(x0 - x1) // k * k, y0 + -(y0 - y1) // k * k  # whole blocks
+        if min(x1, w) > x0 and min(y1, h) > y0:
+            # the part of the last block past the image's edge is filled with `pad`, as the
+            # warp fills what lies outside (cutting to whole blocks inside the image lost up
+            # to k - 1 of its last columns and rows)
+            right, bottom = max(0, x1 - w), max(0, y1 - h)
+            src = image_bgr[y0 : y1 - bottom, x0 : x1 - right]
+            if right or bottom:
+                src = cv2.copyMakeBorder(
+                    src, 0, bottom, 0, right, cv2.BORDER_CONSTANT, value=(pad, pad, pad)
+                )
             for _ in range(n):
                 half = (src.shape[1] // 2, src.shape[0] // 2)
                 src = cv2.resize(src, half, interpolation=cv2.INTER_AREA)

@@ -90,6 +90,20 @@ def test_crop_pads_outside_the_image() -> None:
     assert (far == 114).all()
 
 
+@pytest.mark.parametrize("shift", [0, 1, 2, 3, 5])
+def test_a_shrunk_crop_at_the_right_and_bottom_edges_keeps_the_image_last_pixels(
+    shift: int,
+) -> None:
+    # a 200 px box in the bottom-right corner shrinks 400 -> 64 (through 4x4 means): the crop
+    # must be that of the image with `pad` beyond its edges; cutting the region to whole
+    # blocks inside the image put `pad` over up to 3 of its last columns and rows
+    img = np.random.default_rng(shift).integers(0, 256, (481, 643, 3), dtype=np.uint8)
+    box = (443 - shift, 281 - shift, 643 - shift, 481 - shift)
+    padded = np.full((600, 800, 3), 114, np.uint8)
+    padded[:481, :643] = img
+    np.testing.assert_array_equal(crop_box(img, box, SIZE, 2.0), crop_box(padded, box, SIZE, 2.0))
+
+
 def test_offsets_round_trip_in_units_of_the_longer_side() -> None:
     boxes = np.array([[10.0, 20.0, 50.0, 40.0], [0.0, 0.0, 1.0, 1.0]])
     targets = np.array([[12.0, 18.0, 49.0, 44.0], [0.5, 0.0, 2.0, 1.5]])
