@@ -133,7 +133,8 @@ class CameraConfig(_Section):
     """The downward camera: intrinsics, distortion and mounting.
 
     The defaults are a Raspberry Pi Camera V2 at 640x480 as calibrated on the paper's rig.
-    When `calibration_file` is set (OpenCV YAML as written by `cv2.FileStorage`, or a folder
+    When `calibration_file` is set (OpenCV YAML as written by `cv2.FileStorage`, a ROS
+    camera_info YAML file, or a folder
     holding `cam_mat.npy` and `dist.npy`), its values replace fx, fy, cx, cy and dist, and
     its image size replaces width and height where the file has one (a YAML file; a folder
     keeps the width and height set here, which must be the size it was made at: a principal

@@ -207,10 +207,14 @@ class CameraModel:
 
     @classmethod
     def from_opencv_yaml(cls, path: Path | str) -> CameraModel:
-        """Reads a calibration written by `cv2.FileStorage` (as OpenCV's calibration sample does).
+        """Reads a calibration written by `cv2.FileStorage` (as OpenCV's calibration sample
+        does), or a ROS camera_info YAML file (as ROS's `camera_calibration` writes it).
 
         Keys: `camera_matrix` (or `K`), `distortion_coefficients` (or `dist_coeffs`, `D`),
-        `image_width` and `image_height`.
+        `image_width` and `image_height`; in ROS's layout each matrix is a map of `rows`,
+        `cols` and `data`, and `distortion_model` must be `plumb_bob` or
+        `rational_polynomial` (its k4..k6 zero). ROS's `rectification_matrix` and
+        `projection_matrix` are for rectified stereo images and are not read.
         """
         file = Path(path)
         if not file.is_file():
@@ -229,17 +233,31 @@ class CameraModel:
             def first_mat(*names: str) -> FloatArray | None:
                 for name in names:
                     node = fs.getNode(name)
-                    if not node.empty():
-                        # OpenCV asserts (cv2.error) on a node that is not a matrix: a plain
-                        # list, or ROS camera_info's rows/cols/data map without `dt`.
-                        try:
-                            return np.asarray(node.mat(), dtype=np.float64)
-                        except cv2.error:
-                            raise CalibrationError(
-                                f"{file}: {name} is not an OpenCV matrix (!!opencv-matrix "
-                                "with rows, cols, dt and data, as cv2.FileStorage writes it)"
-                            ) from None
+                    if node.empty():
+                        continue
+                    keys = set(node.keys()) if node.isMap() else set()
+                    if keys >= {"rows", "cols", "data"} and "dt" not in keys:  # ROS's layout
+                        return _ros_matrix(node, f"{file}: {name}")
+                    # OpenCV asserts (cv2.error) on a node that is not a matrix: a plain
+                    # list, a number.
+                    try:
+                        return np.asarray(node.mat(), dtype=np.float64)
+                    except cv2.error:
+                        raise CalibrationError(
+                            f"{file}: {name} is not a matrix (OpenCV's !!opencv-matrix with "
+                            "rows, cols, dt and data, or ROS camera_info's rows, cols and data)"
+                        ) from None
                 return None
+
+            model = fs.getNode("distortion_model")
+            if not model.empty():
+                kind = model.string() if model.isString() else ""
+                if kind not in _ROS_DISTORTION_MODELS:
+                    raise CalibrationError(
+                        f"{file}: distortion_model {kind or model.real()!r} is not supported "
+                        f"(only {' and '.join(_ROS_DISTORTION_MODELS)}: OpenCV's k1, k2, p1, "
+                        "p2, k3; a fisheye lens's equidistant model is another projection)"
+                    )
 
             matrix = first_mat("camera_matrix", "K", "cameraMatrix")
             dist = first_mat("distortion_coefficients", "dist_coeffs", "D", "distCoeffs")
@@ -282,6 +300,25 @@ class CameraModel:
             fs.write("distortion_coefficients", self.dist_coeffs.reshape(1, 5))
         finally:
             fs.release()
+
+
+#: ROS camera_info's distortion models that are OpenCV's polynomial one (sensor_msgs'
+#: distortion_models.h); "equidistant" is the fisheye projection, another model
+_ROS_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
+
+
+def _ros_matrix(node: cv2.FileNode, where: str) -> FloatArray:
+    """A ROS camera_info matrix node (`rows`, `cols`, `data`: a flat list, row by row)."""
+    rows, cols, data = (node.getNode(k) for k in ("rows", "cols", "data"))
+    if not (rows.isInt() and cols.isInt() and data.isSeq()):
+        raise CalibrationError(f"{where}: rows and cols must be integers and data a list")
+    values = [data.at(i) for i in range(data.size())]
+    if not all(v.isReal() or v.isInt() for v in values):
+        raise CalibrationError(f"{where}: data holds something that is not a number")
+    r, c = int(rows.real()), int(cols.real())
+    if r < 1 or c < 1 or len(values) != r * c:
+        raise CalibrationError(f"{where}: {len(values)} values for {r} rows and {c} cols")
+    return np.array([v.real() for v in values], dtype=np.float64).reshape(r, c)
 
 
 #: The Raspberry Pi Camera V2 at 640x480 as calibrated on the paper's rig (the authors'

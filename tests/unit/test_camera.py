@@ -207,8 +207,6 @@ def test_points_and_rays_that_have_no_image_are_refused(paper_camera: CameraMode
 @pytest.mark.parametrize(
     "matrix",
     [
-        # ROS camera_info's layout: a map of rows, cols and data without OpenCV's `dt`
-        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0, 320, 0, 500, 240, 0, 0, 1]\n",
         "camera_matrix: [500.0, 0, 320, 0, 500, 240, 0, 0, 1]\n",
         "camera_matrix: 500.0\n",
     ],
@@ -223,5 +221,55 @@ def test_a_calibration_node_that_is_not_an_opencv_matrix(tmp_path: Path, matrix:
         + "distortion_coefficients: !!opencv-matrix\n"
         "  rows: 1\n  cols: 5\n  dt: d\n  data: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
     )
-    with pytest.raises(CalibrationError, match="camera_matrix is not an OpenCV matrix"):
+    with pytest.raises(CalibrationError, match="camera_matrix is not a matrix"):
         CameraModel.from_opencv_yaml(path)
+
+
+def _ros_camera_info(camera: CameraModel, model: str = "plumb_bob", dist: str = "") -> str:
+    # the layout ROS's camera_calibration writes (ost.yaml): no %YAML header, no `dt`
+    k = ", ".join(f"{float(v)!r}" for v in camera.matrix.ravel())
+    d = dist or ", ".join(f"{v!r}" for v in camera.dist)
+    n = d.count(",") + 1
+    return (
+        f"image_width: {camera.width}\nimage_height: {camera.height}\n"
+        "camera_name: downward\n"
+        f"camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{k}]\n"
+        f"distortion_model: {model}\n"
+        f"distortion_coefficients:\n  rows: 1\n  cols: {n}\n  data: [{d}]\n"
+        "rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+        "projection_matrix:\n  rows: 3\n  cols: 4\n"
+        "  data: [400.0, 0, 300, 0, 0, 400, 200, 0, 0, 0, 1, 0]\n"
+    )
+
+
+def test_a_ros_camera_info_file_is_read_as_the_same_camera(
+    paper_camera: CameraModel, tmp_path: Path
+) -> None:
+    path = tmp_path / "ost.yaml"
+    path.write_text(_ros_camera_info(paper_camera))
+    assert load_calibration(path, width=1, height=1) == paper_camera
+    # rational_polynomial is OpenCV's 8 coefficients: read where k4..k6 are zero
+    eight = ", ".join(f"{v!r}" for v in (*paper_camera.dist, 0.0, 0.0, 0.0))
+    path.write_text(_ros_camera_info(paper_camera, "rational_polynomial", eight))
+    assert load_calibration(path, width=1, height=1) == paper_camera
+
+
+@pytest.mark.parametrize(
+    ("model", "dist", "match"),
+    [
+        ("equidistant", "0.1, 0.01, 0.0, 0.0", "equidistant.* not supported"),
+        ("rational_polynomial", "0.1, 0.01, 0, 0, 0.2, 0.05, 0, 0", "rational"),
+        ("plumb_bob", "0.1, 0.01, 0.0, 0.0, 0.0, 0.0", "6 values for 1 rows and 5 cols"),
+        ("plumb_bob", "0.1, 0.01, zero, 0.0, 0.0", "not a number"),
+    ],
+)
+def test_a_ros_camera_info_this_camera_model_cannot_follow_is_refused(
+    paper_camera: CameraModel, tmp_path: Path, model: str, dist: str, match: str
+) -> None:
+    path = tmp_path / "ost.yaml"
+    text = _ros_camera_info(paper_camera, model, dist)
+    if "6 values" in match:  # the data longer than rows x cols say
+        text = text.replace("cols: 6", "cols: 5")
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=match):
+        load_calibration(path, width=640, height=480)
