@@ -201,6 +201,16 @@ class CameraConfig(_Section):
                 raise ValueError(str(exc)) from exc
         return path
 
+    @model_validator(mode="after")
+    def _no_fold(self) -> CameraConfig:
+        # A calibration that folds back inside the image gives wrong rays near its corners
+        # (a file's is refused as it is read; these are the settings as given).
+        try:
+            self.camera_model().check_no_fold()
+        except CalibrationError as exc:
+            raise ValueError(f"dist: {exc}") from None
+        return self
+
     def camera_model(self) -> CameraModel:
         """The `CameraModel` these settings describe (with `calibration_file` set, its values,
         which validation put in these settings)."""

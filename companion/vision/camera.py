@@ -16,6 +16,7 @@ Points and rays of the wrong shape, and pixels that are not finite, are a plain 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +76,40 @@ class CameraModel:
             raise ValueError(f"image size must be positive ({self.width}x{self.height})")
         if len(self.dist) != 5:
             raise ValueError(f"dist must be (k1, k2, p1, p2, k3), got {self.dist}")
+
+    def check_no_fold(self) -> None:
+        """Raises `CalibrationError` where the distortion folds back inside the image
+        (`distortion_fold_px`): a calibration fitted without targets near the corners, whose
+        rays there are wrong. Calibration files and settings are checked; models built in
+        code (the renderer's random lenses) are not."""
+        fold = self.distortion_fold_px()
+        if fold is not None:
+            raise CalibrationError(
+                f"the distortion (k1, k2, k3 = {self.dist[0]:g}, {self.dist[1]:g}, "
+                f"{self.dist[4]:g}) folds back {fold:.0f} px from the principal point, inside "
+                f"the {self.width}x{self.height} image: pixels past it have two rays or none. "
+                "The fit was not constrained there: calibrate again with the target in the "
+                "image's corners"
+            )
+
+    def distortion_fold_px(self) -> float | None:
+        """Where the radial distortion stops growing with the angle off the axis (its
+        distorted radius, in pixels along x, from the principal point) if that lies inside
+        the image, else None. Past such a fold, rays farther out come back nearer the centre,
+        so undistorting a pixel there has no unique answer."""
+        k1, k2, _, _, k3 = self.dist
+        # d/dr of r (1 + k1 r^2 + k2 r^4 + k3 r^6), in s = r^2: 1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3
+        coeffs = np.trim_zeros(np.array([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]), "f")
+        roots = np.roots(coeffs) if len(coeffs) > 1 else np.zeros(0)
+        s = [float(r.real) for r in roots if abs(r.imag) <= 1e-12 * abs(r) and r.real > 0]
+        if not s:
+            return None
+        r = math.sqrt(min(s))
+        r_fold = r * (1.0 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+        xs = (np.array([-0.5, self.width - 0.5]) - self.cx) / self.fx
+        ys = (np.array([-0.5, self.height - 0.5]) - self.cy) / self.fy
+        r_corner = float(np.max(np.hypot(xs[:, None], ys[None, :])))
+        return r_fold * self.fx if r_fold < r_corner else None
 
     @property
     def matrix(self) -> FloatArray:
@@ -153,7 +188,8 @@ class CameraModel:
     def from_matrix(
         cls, matrix: npt.ArrayLike, dist: npt.ArrayLike, *, width: int, height: int
     ) -> CameraModel:
-        """From a 3x3 camera matrix and OpenCV distortion (4, 5 or more coefficients).
+        """From a 3x3 camera matrix and OpenCV distortion (4, 5 or more coefficients);
+        distortion that folds back inside the image is refused (`check_no_fold`).
 
         The matrix must be OpenCV's `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]` (up to a common
         scale): a transposed one (MATLAB's `IntrinsicMatrix` layout) or one with a skew this
@@ -193,7 +229,7 @@ class CameraModel:
         d5 = np.zeros(5)
         d5[: min(5, d.size)] = d[:5]
         try:
-            return cls(
+            camera = cls(
                 fx=float(k[0, 0]),
                 fy=float(k[1, 1]),
                 cx=float(k[0, 2]),
@@ -204,6 +240,8 @@ class CameraModel:
             )
         except ValueError as exc:
             raise CalibrationError(str(exc)) from exc
+        camera.check_no_fold()
+        return camera
 
     @classmethod
     def from_opencv_yaml(cls, path: Path | str) -> CameraModel:

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from companion.config import ConfigError, load_config
 from companion.vision.camera import (
     CalibrationError,
     CameraModel,
@@ -273,3 +274,27 @@ def test_a_ros_camera_info_this_camera_model_cannot_follow_is_refused(
     path.write_text(text)
     with pytest.raises(CalibrationError, match=match):
         load_calibration(path, width=640, height=480)
+
+
+def test_a_distortion_that_folds_back_inside_the_image_is_refused(tmp_path: Path) -> None:
+    # A strong negative k3 fitted on targets that never reached the corners: the distorted
+    # radius peaks before the corner, so the corner pixel has no ray that projects back to it
+    # (undistorting it returned a ray that lands 100+ px away) and pixels short of it two.
+    folding = (-0.4, 0.1, 0.0, 0.0, -0.2)
+    k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    raw = CameraModel(fx=500, fy=500, cx=320, cy=240, width=640, height=480, dist=folding)
+    corner = np.array([[639.5, 479.5]])
+    back = raw.ray_to_pixel(raw.pixel_to_ray(corner))
+    assert np.linalg.norm(back - corner) > 10.0
+    assert raw.distortion_fold_px() == pytest.approx(293, abs=1)
+    with pytest.raises(CalibrationError, match="folds back 293 px"):
+        CameraModel.from_matrix(k, folding, width=640, height=480)
+    # the middle of the same sensor (the fold past its corners) and a mild barrel are fine
+    middle = np.array([[500.0, 0, 160], [0, 500, 120], [0, 0, 1]])
+    small = CameraModel.from_matrix(middle, folding, width=320, height=240)
+    assert small.distortion_fold_px() is None
+    mild = CameraModel.from_matrix(k, (-0.1, 0.01, 0.0, 0.0, 0.0), width=640, height=480)
+    np.testing.assert_allclose(mild.ray_to_pixel(mild.pixel_to_ray(corner)), corner, atol=1e-6)
+    # settings given directly are checked too, against the key
+    with pytest.raises(ConfigError, match=r"dist: the distortion .* folds back"):
+        load_config(overrides=["camera.dist=[-0.4, 0.1, 0, 0, -0.2]"])
