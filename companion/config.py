@@ -31,6 +31,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from companion.estimation.frames import CameraMounting
+from companion.link.endpoint import EndpointError, parse_endpoint
 from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
 
 Vector3 = tuple[float, float, float]
@@ -405,6 +406,15 @@ class AutopilotConfig(_Section):
     target_num: int = Field(0, ge=0, le=255)
 
     _resolve = field_validator("signing_key_file")(_resolve_path)
+
+    @model_validator(mode="after")
+    def _url_names_an_endpoint(self) -> AutopilotConfig:
+        # checked here, where `config check` sees it (it was only when the link opened)
+        try:
+            parse_endpoint(self.url, baud=self.baud)
+        except EndpointError as exc:
+            raise ValueError(f"url: {exc}") from None
+        return self
 
     @model_validator(mode="after")
     def _backend_keeps_every_setting(self) -> AutopilotConfig:

@@ -55,6 +55,7 @@ from typing import Any, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from companion.clock import BootTime, Clock, MonotonicClock, TimeSync
+from companion.link.endpoint import Endpoint, EndpointError, parse_endpoint
 from companion.link.worker import wait_out
 
 __all__ = [
@@ -120,13 +121,8 @@ class LinkError(Exception):
     """Base of every error raised by the MAVLink link."""
 
 
-class ConnectionUrlError(LinkError, ValueError):
-    """The connection string cannot be understood."""
-
-    def __init__(self, url: str, reason: str) -> None:
-        self.url = url
-        self.reason = reason
-        super().__init__(f"bad connection string {url!r}: {reason}")
+class ConnectionUrlError(LinkError, EndpointError):
+    """The connection string cannot be understood (`link.endpoint`)."""
 
 
 class TransportError(LinkError, OSError):
@@ -810,39 +806,25 @@ class SerialTransport:
             reading.result()  # what the read loop does not catch
 
 
-def _host_port(url: str, rest: str) -> tuple[str, int]:
-    host, sep, port_text = rest.rpartition(":")
-    if not sep or not host:
-        raise ConnectionUrlError(url, "expected HOST:PORT")
+def endpoint_of(url: str, baud: int = 921600) -> Endpoint:
+    """`parse_endpoint`, its error a `ConnectionUrlError` (a `LinkError`)."""
     try:
-        port = int(port_text)
-    except ValueError:
-        raise ConnectionUrlError(url, f"port {port_text!r} is not a number") from None
-    if not 0 <= port <= 65535:
-        raise ConnectionUrlError(url, f"port {port} out of range")
-    return host, port
+        return parse_endpoint(url, baud=baud)
+    except EndpointError as exc:
+        raise ConnectionUrlError(url, exc.reason) from None
 
 
 def open_transport(url: str, *, baud: int = 921600, clock: Clock | None = None) -> Transport:
     """The transport a pymavlink-style connection string names (not yet opened):
     `udpin:HOST:PORT`, `udpout:HOST:PORT` (also `udp:` = udpin), `tcp:HOST:PORT`, or a serial
-    device path (`/dev/ttyAMA0`, optionally `/dev/ttyAMA0,57600`)."""
+    device path (`/dev/ttyAMA0`, optionally `/dev/ttyAMA0,57600`); see `link.endpoint`."""
     clock = clock or MonotonicClock()
-    scheme, sep, rest = url.partition(":")
-    if sep and scheme in ("udpin", "udp", "udpout", "tcp"):
-        host, port = _host_port(url, rest)
-        if scheme == "tcp":
-            return TcpTransport(host, port, clock=clock)
-        return UdpTransport(host, port, server=scheme != "udpout", clock=clock)
-    if url.startswith("/") or url.upper().startswith("COM"):
-        device, _, baud_text = url.partition(",")
-        if baud_text:
-            try:
-                baud = int(baud_text)
-            except ValueError:
-                raise ConnectionUrlError(url, f"baud {baud_text!r} is not a number") from None
-        return SerialTransport(device, baud, clock=clock)
-    raise ConnectionUrlError(url, "expected udpin:, udpout:, tcp: or a serial device path")
+    end = endpoint_of(url, baud)
+    if end.kind == "tcp":
+        return TcpTransport(end.host, end.port, clock=clock)
+    if end.kind == "serial":
+        return SerialTransport(end.device, end.baud, clock=clock)
+    return UdpTransport(end.host, end.port, server=end.kind == "udpin", clock=clock)
 
 
 # --------------------------------------------------------------------------- connection

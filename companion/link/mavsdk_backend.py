@@ -49,12 +49,12 @@ from companion.link.autopilot import (
     TargetObservation,
 )
 from companion.link.mavlink import (
-    ConnectionUrlError,
     Flavour,
     LinkClosed,
     LinkNotReady,
     LinkState,
     dialect,
+    endpoint_of,
 )
 from companion.link.worker import wait_out
 from companion.messages import AttitudeSample, PositionSample
@@ -64,17 +64,11 @@ log = logging.getLogger(__name__)
 
 def mavsdk_url(url: str, baud: int = 921600) -> str:
     """Our connection string in MAVSDK's form (udpin://, udpout://, tcpout://, serial://)."""
-    scheme, sep, rest = url.partition(":")
-    if sep and scheme in ("udpin", "udp"):
-        return f"udpin://{rest}"
-    if sep and scheme == "udpout":
-        return f"udpout://{rest}"
-    if sep and scheme == "tcp":
-        return f"tcpout://{rest}"
-    if url.startswith("/"):
-        device, _, baud_text = url.partition(",")
-        return f"serial://{device}:{baud_text or baud}"
-    raise ConnectionUrlError(url, "expected udpin:, udpout:, tcp: or a serial device path")
+    end = endpoint_of(url, baud)
+    if end.kind == "serial":
+        return f"serial://{end.device}:{end.baud}"
+    scheme = "tcpout" if end.kind == "tcp" else end.kind
+    return f"{scheme}://{end.host}:{end.port}"
 
 
 class MavsdkAutopilot(AutopilotBackend):

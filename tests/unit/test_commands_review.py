@@ -96,7 +96,7 @@ def test_autopilot_check_bad_connection_string_is_one_line(
     args = ["autopilot", "check", "--timeout-s", "1", "--set", "autopilot.url=garbage"]
     assert main([*args, "--set", f"autopilot.backend={backend}"]) == 2
     err = capsys.readouterr().err
-    assert "companion autopilot check: bad connection string 'garbage'" in err
+    assert "url: bad connection string 'garbage'" in err  # refused with the settings
     assert "Traceback" not in err
 
 
