@@ -345,7 +345,8 @@ class BoxRefiner:
         """The network's edge offsets (N, 4) and pad probabilities (N,; NaN where the
         refiner does not verify) for `boxes` of a BGR uint8 image, every box; `ValueError`
         for a box that is not finite."""
-        if self._session is None:
+        session = self._session  # a `close()` from another thread lets this call finish
+        if session is None:
             raise RuntimeError("BoxRefiner is closed")
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         if not np.all(np.isfinite(b)):
@@ -354,7 +355,7 @@ class BoxRefiner:
             return np.zeros((0, 4)), np.zeros(0)
         blob = crop_batch(image_bgr, b, self.card)
         try:
-            out = self._session.run(self._outputs, {self.card.input_name: blob})
+            out = session.run(self._outputs, {self.card.input_name: blob})
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise InferenceError(f"onnxruntime failed on the box refiner: {exc}") from exc
         o = np.asarray(out[0], dtype=np.float64)

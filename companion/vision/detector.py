@@ -1042,10 +1042,11 @@ class HelipadDetector:
 
     def run_raw(self, blob: Float32Array) -> dict[str, Float32Array]:
         """Runs the network on a prepared input; the raw head outputs by name."""
-        if self._state is not _State.OPEN:
+        session = self._session  # a `close()` from another thread lets this call finish
+        if self._state is not _State.OPEN or session is None:
             raise RuntimeError("HelipadDetector is closed")
         try:
-            values = self._session.run(self._output_names, {self.card.input_name: blob})
+            values = session.run(self._output_names, {self.card.input_name: blob})
         except Exception as exc:  # onnxruntime raises its own untyped errors
             raise InferenceError(f"onnxruntime failed: {exc}") from exc
         return {

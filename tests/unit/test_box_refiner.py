@@ -943,6 +943,28 @@ def test_a_collapsed_refined_box_keeps_the_old_one_and_a_closed_refiner_refuses(
         ref.refine(img, [(10, 10, 40, 30)])
 
 
+def test_a_close_from_another_thread_lets_a_running_refine_finish(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # `close()` while a frame was being cropped (the detector's worker thread) dropped the
+    # session under the call: "onnxruntime failed on the box refiner: 'NoneType' object
+    # has no attribute 'run'", an InferenceError as if the model were broken
+    import companion.vision.box_refiner as box_refiner_mod
+
+    ref = BoxRefiner(write_constant_refiner(tmp_path, (0.0, 0.0, 0.0, 0.0)))
+    cut = box_refiner_mod.crop_batch
+
+    def closing_crop_batch(*args: Any, **kwargs: Any) -> Any:
+        ref.close()  # as the other thread does, between the check and the run
+        return cut(*args, **kwargs)
+
+    monkeypatch.setattr(box_refiner_mod, "crop_batch", closing_crop_batch)
+    img = np.zeros((100, 100, 3), np.uint8)
+    np.testing.assert_allclose(ref.refine(img, [(10, 10, 40, 30)]), [(10, 10, 40, 30)])
+    with pytest.raises(RuntimeError, match="BoxRefiner is closed"):
+        ref.refine(img, [(10, 10, 40, 30)])
+
+
 def test_the_shipped_verifier_keeps_pads_and_drops_pad_like_decals() -> None:
     """On synthetic validation frames (rendered here): pads the network finds keep a high
     verified score, and the hard negatives' candidates (rings, H's, tags at the pad's size)
