@@ -220,9 +220,13 @@ def crop_box(
         h, w = image_bgr.shape[:2]
         x0 = max(0, math.floor(cx - side / 2) - k)
         y0 = max(0, math.floor(cy - side / 2) - k)
-        x1 = math.ceil(cx + side / 2) + k
-        y1 = math.ceil(cy + side / 2) + k
-        x1, y1 = x0 + -(x0 - x1) // k * k, y0 + -(y0 - y1) // k * k  # whole blocks
+        # whole blocks from (x0, y0); the margin of k covers what the floor cuts off
+        x1 = x0 + (math.ceil(cx + side / 2) + k - x0) // k * k
+        y1 = y0 + (math.ceil(cy + side / 2) + k - y0) // k * k
+        # past the image only the block across its edge is needed: the warp gives `pad`
+        # beyond the region as well (a huge box would otherwise pad a huge region)
+        x1 = min(x1, x0 + -((x0 - w) // k) * k)
+        y1 = min(y1, y0 + -((y0 - h) // k) * k)
         if min(x1, w) > x0 and min(y1, h) > y0:
             # the part of the last block past the image's edge is filled with `pad`, as the
             # warp fills what lies outside (cutting to whole blocks inside the image lost up

@@ -94,14 +94,39 @@ def test_crop_pads_outside_the_image() -> None:
 def test_a_shrunk_crop_at_the_right_and_bottom_edges_keeps_the_image_last_pixels(
     shift: int,
 ) -> None:
-    # a 200 px box in the bottom-right corner shrinks 400 -> 64 (through 4x4 means): the crop
-    # must be that of the image with `pad` beyond its edges; cutting the region to whole
-    # blocks inside the image put `pad` over up to 3 of its last columns and rows
+    # a 200 px box in the bottom-right corner shrinks 400 -> 32 (through 8x8 means first):
+    # the crop must be that of the image with `pad` beyond its edges; cutting the region to
+    # whole blocks inside the image put `pad` over up to 7 of its last columns and rows
     img = np.random.default_rng(shift).integers(0, 256, (481, 643, 3), dtype=np.uint8)
     box = (443 - shift, 281 - shift, 643 - shift, 481 - shift)
     padded = np.full((600, 800, 3), 114, np.uint8)
     padded[:481, :643] = img
     np.testing.assert_array_equal(crop_box(img, box, SIZE, 2.0), crop_box(padded, box, SIZE, 2.0))
+
+
+def test_a_huge_box_pads_no_more_than_one_block_past_the_image(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # any finite box reaches the refiner: (-2000, -2000, 2640, 2480) padded a 4.6k x 4.5k
+    # region (23 ms), (0, 0, 1e5, 1e5) would have asked for some 69 GB
+    built: list[tuple[int, ...]] = []
+    make_border = cv2.copyMakeBorder
+
+    def recording(src: Any, *args: Any, **kwargs: Any) -> Any:
+        out = make_border(src, *args, **kwargs)
+        built.append(out.shape)
+        return out
+
+    img = np.random.default_rng(0).integers(0, 256, (481, 643, 3), dtype=np.uint8)
+    padded = np.full((5000, 5000, 3), 114, np.uint8)
+    padded[:481, :643] = img
+    large = (-2000.0, -2000.0, 2640.0, 2480.0)
+    want = crop_box(padded, large, SIZE, 2.0)  # from an image that really is that large
+    monkeypatch.setattr(cv2, "copyMakeBorder", recording)
+    np.testing.assert_array_equal(crop_box(img, large, SIZE, 2.0), want)
+    assert crop_box(img, (0.0, 0.0, 1e5, 1e5), SIZE, 2.0).shape == (SIZE, SIZE, 3)
+    k_max = 2 ** math.floor(math.log2(2.0 * 1e5 / SIZE))
+    assert built and all(h <= 481 + k_max and w <= 643 + k_max for h, w, _ in built)
 
 
 def test_offsets_round_trip_in_units_of_the_longer_side() -> None:
