@@ -411,9 +411,12 @@ class AutopilotConfig(_Section):
     def _url_names_an_endpoint(self) -> AutopilotConfig:
         # checked here, where `config check` sees it (it was only when the link opened)
         try:
-            parse_endpoint(self.url, baud=self.baud)
+            end = parse_endpoint(self.url, baud=self.baud)
         except EndpointError as exc:
             raise ValueError(f"url: {exc}") from None
+        if self.backend == "mavsdk" and ":" in end.host:
+            # as companion.link.mavsdk_backend.mavsdk_url refuses it
+            raise ValueError(f"url: {self.url!r}: the MAVSDK backend takes IPv4 hosts only")
         return self
 
     @model_validator(mode="after")

@@ -3,12 +3,14 @@ configuration can check it where `companion config check` sees it, not only when
 opens.
 
 Forms (pymavlink's): `udpin:HOST:PORT` (listen; `udp:` is the same), `udpout:HOST:PORT` (send
-to), `tcp:HOST:PORT` (connect to), or a serial device path (`/dev/ttyAMA0`, `COM3`),
-optionally with its baud rate after a comma (`/dev/ttyAMA0,57600`).
+to), `tcp:HOST:PORT` (connect to; an IPv6 host in brackets, `tcp:[::1]:5760`), or a serial
+device (`/dev/ttyAMA0`, `COM3`), optionally with its baud rate after a comma
+(`/dev/ttyAMA0,57600`). UDP hosts are IPv4 (the UDP transport's sockets are).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Literal
 
@@ -35,6 +37,8 @@ class Endpoint:
     baud: int = 0
 
 
+#: a Windows serial port: COM3, or \\.\COM12 (ports past 9)
+_WINDOWS_PORT = re.compile(r"(\\\\\.\\)?COM[0-9]+", re.IGNORECASE)
 _KINDS: dict[str, EndpointKind] = {
     "udpin": "udpin",
     "udp": "udpin",
@@ -43,16 +47,29 @@ _KINDS: dict[str, EndpointKind] = {
 }
 
 
-def _host_port(url: str, rest: str) -> tuple[str, int]:
+def _host_port(url: str, kind: EndpointKind, rest: str) -> tuple[str, int]:
     host, sep, port_text = rest.rpartition(":")
     if not sep or not host:
         raise EndpointError(url, "expected HOST:PORT")
-    try:
-        port = int(port_text)
-    except ValueError:
-        raise EndpointError(url, f"port {port_text!r} is not a number") from None
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]  # an IPv6 address, as in URLs
+        if kind != "tcp":
+            raise EndpointError(url, "UDP links take IPv4 hosts only (tcp: takes IPv6)")
+        if ":" not in host:
+            raise EndpointError(url, f"[{host}] is not an IPv6 address")
+    elif ":" in host or "[" in host or "]" in host:
+        raise EndpointError(
+            url, f"host {host!r} has a ':' (an IPv6 host goes in brackets: tcp:[::1]:5760)"
+        )
+    if not host:
+        raise EndpointError(url, "expected HOST:PORT")
+    if not (port_text.isascii() and port_text.isdigit()):
+        raise EndpointError(url, f"port {port_text!r} is not a number")
+    port = int(port_text)
     if not 0 <= port <= 65535:
         raise EndpointError(url, f"port {port} out of range")
+    if port == 0 and kind != "udpin":
+        raise EndpointError(url, "port 0 names no peer (only udpin: may bind any free port)")
     return host, port
 
 
@@ -61,15 +78,15 @@ def parse_endpoint(url: str, *, baud: int = 921600) -> Endpoint:
     `EndpointError` for anything else."""
     scheme, sep, rest = url.partition(":")
     if sep and scheme in _KINDS:
-        host, port = _host_port(url, rest)
-        return Endpoint(_KINDS[scheme], host=host, port=port)
-    if url.startswith("/") or url.upper().startswith("COM"):
-        device, _, baud_text = url.partition(",")
+        kind = _KINDS[scheme]
+        host, port = _host_port(url, kind, rest)
+        return Endpoint(kind, host=host, port=port)
+    device, _, baud_text = url.partition(",")
+    if url.startswith("/") or _WINDOWS_PORT.fullmatch(device):
         if baud_text:
-            try:
-                baud = int(baud_text)
-            except ValueError:
-                raise EndpointError(url, f"baud {baud_text!r} is not a number") from None
+            if not (baud_text.isascii() and baud_text.isdigit()):
+                raise EndpointError(url, f"baud {baud_text!r} is not a number")
+            baud = int(baud_text)
         if baud <= 0:
             raise EndpointError(url, f"baud {baud} is not positive")
         return Endpoint("serial", device=device, baud=baud)

@@ -49,6 +49,7 @@ from companion.link.autopilot import (
     TargetObservation,
 )
 from companion.link.mavlink import (
+    ConnectionUrlError,
     Flavour,
     LinkClosed,
     LinkNotReady,
@@ -62,11 +63,18 @@ from companion.messages import AttitudeSample, PositionSample
 log = logging.getLogger(__name__)
 
 
+#: why an IPv6 host is refused with backend = "mavsdk" (its connection strings split the
+#: host from the port at a colon; brackets are not documented)
+MAVSDK_IPV4_ONLY = "the MAVSDK backend takes IPv4 hosts only (backend = pymavlink takes IPv6)"
+
+
 def mavsdk_url(url: str, baud: int = 921600) -> str:
     """Our connection string in MAVSDK's form (udpin://, udpout://, tcpout://, serial://)."""
     end = endpoint_of(url, baud)
     if end.kind == "serial":
         return f"serial://{end.device}:{end.baud}"
+    if ":" in end.host:
+        raise ConnectionUrlError(url, MAVSDK_IPV4_ONLY)
     scheme = "tcpout" if end.kind == "tcp" else end.kind
     return f"{scheme}://{end.host}:{end.port}"
 

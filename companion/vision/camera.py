@@ -289,10 +289,10 @@ class CameraModel:
 
             model = fs.getNode("distortion_model")
             if not model.empty():
-                kind = model.string() if model.isString() else ""
-                if kind not in _ROS_DISTORTION_MODELS:
+                kind = repr(model.string()) if model.isString() else "that is not a name"
+                if kind.strip("'") not in _ROS_DISTORTION_MODELS:
                     raise CalibrationError(
-                        f"{file}: distortion_model {kind or model.real()!r} is not supported "
+                        f"{file}: distortion_model {kind} is not supported "
                         f"(only {' and '.join(_ROS_DISTORTION_MODELS)}: OpenCV's k1, k2, p1, "
                         "p2, k3; a fisheye lens's equidistant model is another projection)"
                     )

@@ -259,7 +259,9 @@ def test_a_ros_camera_info_file_is_read_as_the_same_camera(
     ("model", "dist", "match"),
     [
         ("equidistant", "0.1, 0.01, 0.0, 0.0", "equidistant.* not supported"),
-        ("rational_polynomial", "0.1, 0.01, 0, 0, 0.2, 0.05, 0, 0", "rational"),
+        ("rational_polynomial", "0.1, 0.01, 0, 0, 0.2, 0.05, 0, 0", "rational/prism terms"),
+        ("''", "0.1, 0.01, 0.0, 0.0, 0.0", "distortion_model '' is not supported"),
+        ("[a, b]", "0.1, 0.01, 0.0, 0.0, 0.0", "distortion_model that is not a name"),
         ("plumb_bob", "0.1, 0.01, 0.0, 0.0, 0.0, 0.0", "6 values for 1 rows and 5 cols"),
         ("plumb_bob", "0.1, 0.01, zero, 0.0, 0.0", "not a number"),
     ],

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import re
+import socket
+
 import pytest
 
 from companion.config import ConfigError, load_config
@@ -14,11 +18,15 @@ def test_each_form_names_its_endpoint() -> None:
     assert parse_endpoint("udpin:0.0.0.0:14550") == Endpoint("udpin", "0.0.0.0", 14550)
     assert parse_endpoint("udp:127.0.0.1:14550") == Endpoint("udpin", "127.0.0.1", 14550)
     assert parse_endpoint("udpout:127.0.0.1:14555") == Endpoint("udpout", "127.0.0.1", 14555)
-    assert parse_endpoint("tcp:[::1]:5760").port == 5760
+    assert parse_endpoint("tcp:[::1]:5760") == Endpoint("tcp", "::1", 5760)
+    assert parse_endpoint("udpin:0.0.0.0:0").port == 0  # bind any free port
     serial = Endpoint("serial", device="/dev/ttyAMA0", baud=57600)
     assert parse_endpoint("/dev/ttyAMA0,57600") == serial
     assert parse_endpoint("/dev/ttyAMA0", baud=57600) == serial
     assert parse_endpoint("COM3").device == "COM3"
+    assert parse_endpoint("\\\\.\\COM12,57600") == Endpoint(
+        "serial", device="\\\\.\\COM12", baud=57600
+    )
 
 
 @pytest.mark.parametrize(
@@ -30,19 +38,30 @@ def test_each_form_names_its_endpoint() -> None:
         ("/dev/ttyAMA0,fast", "baud 'fast' is not a number"),
         ("/dev/ttyAMA0,0", "baud 0 is not positive"),
         ("carrier-pigeon", "expected udpin:, udpout:, tcp: or a serial device path"),
+        # these passed, and the link could not open them: a host with its brackets, an IPv6
+        # host on the IPv4 UDP sockets, a stray colon taken into the host, port 0 as a peer,
+        # a sign in the port, a host name taken for a Windows serial port
+        ("udpin:[::]:14550", "UDP links take IPv4 hosts only (tcp: takes IPv6)"),
+        ("udpin:::1:14550", "host '::1' has a ':' (an IPv6 host goes in brackets"),
+        ("udpin:127.0.0.1:14550:9", "host '127.0.0.1:14550' has a ':'"),
+        ("tcp:[localhost]:5760", "[localhost] is not an IPv6 address"),
+        ("udpout:127.0.0.1:0", "port 0 names no peer"),
+        ("tcp:127.0.0.1:+5760", "port '+5760' is not a number"),
+        ("/dev/ttyAMA0,+57600", "baud '+57600' is not a number"),
+        ("Command:5760", "expected udpin:, udpout:, tcp: or a serial device path"),
     ],
 )
 def test_a_string_that_names_no_endpoint_is_refused_everywhere(url: str, reason: str) -> None:
     with pytest.raises(EndpointError) as caught:
         parse_endpoint(url)
-    assert caught.value.reason == reason
+    assert caught.value.reason.startswith(reason)
     # the link and the MAVSDK backend parse it the same way, with the link's error
     for parse in (open_transport, mavsdk_url):
-        with pytest.raises(ConnectionUrlError, match=reason):
+        with pytest.raises(ConnectionUrlError, match=re.escape(reason)):
             parse(url)
     # and the settings refuse it, against the key: `config check` passed "udpin:14550"
     # and the service learnt of it only when the link opened
-    with pytest.raises(ConfigError, match=f"url: bad connection string {url!r}"):
+    with pytest.raises(ConfigError, match=re.escape(f"url: bad connection string {url!r}")):
         load_config(overrides=[f'autopilot.url="{url}"'])
 
 
@@ -53,3 +72,37 @@ def test_mavsdk_gets_each_endpoint_in_its_own_form() -> None:
     assert mavsdk_url("tcp:127.0.0.1:5760") == "tcpout://127.0.0.1:5760"
     assert mavsdk_url("/dev/ttyACM0", 115200) == "serial:///dev/ttyACM0:115200"
     assert mavsdk_url("/dev/ttyACM0,57600", 115200) == "serial:///dev/ttyACM0:57600"
+
+
+def test_an_ipv6_tcp_host_connects_and_mavsdk_refuses_it() -> None:
+    async def connect() -> bytes:
+        got: asyncio.Queue[bytes] = asyncio.Queue()
+
+        async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            await got.put(await reader.read(3))
+            writer.close()
+
+        server = await asyncio.start_server(serve, "::1", 0)
+        port = server.sockets[0].getsockname()[1]
+        async with server:
+            t = open_transport(f"tcp:[::1]:{port}")  # "[::1]" was the host, unresolvable
+            await t.open()
+            try:
+                assert t.send(b"abc")
+                return await asyncio.wait_for(got.get(), 5.0)
+            finally:
+                await t.close()
+
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6 here")
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    assert asyncio.run(connect()) == b"abc"
+    with pytest.raises(ConnectionUrlError, match="MAVSDK backend takes IPv4 hosts only"):
+        mavsdk_url("tcp:[::1]:5760")
+    with pytest.raises(ConfigError, match="MAVSDK backend takes IPv4 hosts only"):
+        load_config(overrides=['autopilot.url="tcp:[::1]:5760"', "autopilot.backend=mavsdk"])
+    assert load_config(overrides=['autopilot.url="tcp:[::1]:5760"']).autopilot.url
