@@ -85,6 +85,7 @@ import dataclasses
 import enum
 import json
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -938,6 +939,8 @@ class HelipadDetector:
         self._session = self._open_session(path, threads, graph)
         self._output_names = [h.name for h in self.card.heads]
         self._state = _State.OPEN
+        self._calls = 0  # `detect` calls under way, which `close()` waits for
+        self._idle = threading.Condition()
         # the card's heads (strides, anchors, classes) against what the graph computes: a
         # card that does not match its model would otherwise give wrong boxes, silently
         self._check_output_shapes(card_file, resized=graph is not None)
@@ -1064,7 +1067,22 @@ class HelipadDetector:
         `trigger_threshold` (`ModelCard.search`), the network runs again at the search
         pass's larger input and its candidates are verified too (their scores times its
         `score_scale`); the refined boxes of both, copies of one pad dropped, are kept from
-        the threshold."""
+        the threshold.
+
+        A `close()` from another thread waits for the calls under way to finish; a call
+        after it raises `RuntimeError`."""
+        with self._idle:
+            if self._state is not _State.OPEN:
+                raise RuntimeError("HelipadDetector is closed")
+            self._calls += 1
+        try:
+            return self._detect(image_bgr)
+        finally:
+            with self._idle:
+                self._calls -= 1
+                self._idle.notify_all()
+
+    def _detect(self, image_bgr: npt.ArrayLike) -> list[Detection]:
         image = _as_bgr(image_bgr)  # once: the letterbox and the refiner's crops read it
         thr = self.score_threshold
         refiner = self.box_refiner
@@ -1135,8 +1153,13 @@ class HelipadDetector:
         return await asyncio.to_thread(self.detect, image_bgr)
 
     def close(self) -> None:
-        """Releases the session; later calls to `detect` raise `RuntimeError`."""
-        self._state = _State.CLOSED
+        """Releases the session once the `detect` calls under way (other threads') have
+        finished; later calls to `detect` raise `RuntimeError`."""
+        with self._idle:
+            self._state = _State.CLOSED
+            # releasing the refiner or the search pass under a running call failed it
+            # part-way ("BoxRefiner is closed" after the network had run)
+            self._idle.wait_for(lambda: self._calls == 0)
         self._session = None
         if self.box_refiner is not None:
             self.box_refiner.close()

@@ -287,6 +287,44 @@ def _detector_with_refiner(
     return path
 
 
+def test_a_close_from_another_thread_waits_for_the_detect_under_way(tmp_path: Path) -> None:
+    # close() released the refiner (and the search pass) under a running detect, which then
+    # failed part-way: "BoxRefiner is closed" after the network had run
+    import threading
+
+    det = HelipadDetector(_detector_with_refiner(tmp_path, (0.05, 0.0, -0.05, 0.1)))
+    img = np.full((96, 128, 3), 90, np.uint8)
+    want = det.detect(img)
+    ran, go = threading.Event(), threading.Event()
+    network = det.run_raw
+
+    def pausing(blob: Any) -> Any:
+        out = network(blob)
+        ran.set()  # the network has run; the refiner is still to come
+        assert go.wait(10.0)
+        return out
+
+    det.run_raw = pausing  # type: ignore[method-assign]
+    got: list[Any] = []
+    worker = threading.Thread(target=lambda: got.append(det.detect(img)))
+    worker.start()
+    assert ran.wait(10.0)
+    closer = threading.Thread(target=det.close)
+    closer.start()
+    closer.join(0.3)
+    assert closer.is_alive()  # waiting for the call under way
+    with pytest.raises(RuntimeError, match="HelipadDetector is closed"):
+        det.detect(img)  # a new call is refused at once
+    go.set()
+    worker.join(10.0)
+    closer.join(10.0)
+    assert not worker.is_alive() and not closer.is_alive()
+    assert got == [want]
+    assert det.closed and det.box_refiner is not None
+    with pytest.raises(RuntimeError, match="BoxRefiner is closed"):
+        det.box_refiner.run(img, [(0.0, 0.0, 10.0, 10.0)])
+
+
 def test_the_detector_refines_its_boxes_where_its_card_names_a_refiner(tmp_path: Path) -> None:
     path = _detector_with_refiner(tmp_path, (0.05, 0.0, -0.05, 0.1))
     img = np.full((96, 128, 3), 90, np.uint8)
