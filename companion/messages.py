@@ -1,11 +1,11 @@
 """Typed, frozen messages that flow between the stages (see DESIGN.md, "Data flow").
 
 Times are seconds on the companion's monotonic clock. Samples (`AttitudeSample`,
-`PositionSample`) carry their measurement time; a `Detection` or `TargetFix` is part of one
-frame's result and carries no time itself: the frame's capture time travels with it (as
-`TargetObservation.t_capture_s` on the way to the autopilot). Quaternions are scalar-first
-(w, x, y, z). Vectors are numpy arrays of shape (3,), covariances (3, 3), in the frame their
-name gives.
+`PositionSample`, `RangeSample`) carry their measurement time; a `Detection` or `TargetFix`
+is part of one frame's result and carries no time itself: the frame's capture time travels
+with it (as `TargetObservation.t_capture_s` on the way to the autopilot). Quaternions are
+scalar-first (w, x, y, z). Vectors are numpy arrays of shape (3,), covariances (3, 3), in the
+frame their name gives.
 """
 
 from __future__ import annotations
@@ -39,6 +39,22 @@ class PositionSample:
     t_s: float
     p_ned_m: tuple[float, float, float]
     v_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class RangeSample:
+    """A rangefinder's reading at time `t_s` (MAVLink DISTANCE_SENSOR): `distance_m` along the
+    sensor's axis, which `orientation` gives (MAV_SENSOR_ORIENTATION; 25, PITCH_270, looks
+    down), inside the sensor's `min_distance_m` .. `max_distance_m`; `variance_m2` None where
+    the sensor gives none."""
+
+    t_s: float
+    distance_m: float
+    min_distance_m: float
+    max_distance_m: float
+    orientation: int
+    sensor_id: int = 0
+    variance_m2: float | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -82,6 +82,10 @@ async def replay(
                 "attitude_samples": len(attitude),
                 "attitude_rate_hz": round((len(attitude) - 1) / duration, 2) if duration else None,
                 "position_samples": len(ap.position),
+                # a rangefinder looking down: its readings, those out of its range, the last
+                "range_samples": ap.health.range_samples,
+                "ranges_out_of_range": ap.health.ranges_out_of_range,
+                "range_m": None if ap.range is None else ap.range.distance_m,
                 "statustexts": ap.health.statustexts[-10:],
                 "link": {
                     "messages": conn.stats.messages,

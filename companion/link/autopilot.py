@@ -9,7 +9,8 @@ what the two share is `AutopilotBackend`). It:
   where the vehicle has one), retrying and warning plainly when the autopilot refuses;
 - puts each attitude and position sample into an `AttitudeBuffer` / `PositionBuffer` at the
   time the autopilot measured it, on the companion clock (its `time_boot_ms` mapped through
-  TIMESYNC), never at its arrival time;
+  TIMESYNC), never at its arrival time, and keeps the latest reading of a rangefinder that
+  looks down as `range`, stamped alike;
 - encodes LANDING_TARGET the way each autopilot reads it (DESIGN.md, "LANDING_TARGET, as the
   autopilots actually read it"):
 
@@ -46,7 +47,7 @@ import contextlib
 import logging
 import math
 import struct
-from collections.abc import Awaitable, Callable, Coroutine, Iterable, Sequence
+from collections.abc import Awaitable, Callable, Coroutine, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, Protocol, TypeVar
 
@@ -76,12 +77,40 @@ from companion.link.mavlink import (
     dialect,
     load_signing_key,
 )
-from companion.messages import AttitudeSample, PositionSample
+from companion.messages import AttitudeSample, PositionSample, RangeSample
 
 log = logging.getLogger(__name__)
 _T = TypeVar("_T")
 
 FloatArray = npt.NDArray[np.float64]
+
+
+#: DISTANCE_SENSOR's rate asked for (where the vehicle has a rangefinder)
+RANGE_RATE_HZ = 10.0
+#: MAV_SENSOR_ROTATION_PITCH_270: the orientation of a rangefinder that looks down
+RANGE_LOOKS_DOWN = int(dialect.MAV_SENSOR_ROTATION_PITCH_270)
+
+
+def range_sample(t_s: float, fields: Mapping[str, Any]) -> RangeSample | None:
+    """One DISTANCE_SENSOR reading (its fields by their MAVLink names: distances in cm, the
+    covariance in cm^2) measured at `t_s`; None where it is no measurement: outside the
+    sensor's own min..max (how rangefinders report "nothing in range"), or its
+    `signal_quality` 1 (invalid). A covariance of 0 or 255 is unknown (the message's two
+    conventions over the years)."""
+    lo, hi = float(fields["min_distance"]) / 100.0, float(fields["max_distance"]) / 100.0
+    distance = float(fields["current_distance"]) / 100.0
+    if not lo <= distance <= hi or int(fields.get("signal_quality", 0)) == 1:
+        return None
+    cov = int(fields.get("covariance", 0))
+    return RangeSample(
+        t_s,
+        distance,
+        lo,
+        hi,
+        int(fields["orientation"]),
+        int(fields.get("id", 0)),
+        None if cov in (0, 255) else cov * 1e-4,
+    )
 
 
 class AutopilotError(LinkError):
@@ -524,6 +553,10 @@ class AutopilotHealth:
     targets_not_sent: dict[str, int] = field(default_factory=dict)
     attitude_samples: int = 0
     position_samples: int = 0
+    range_samples: int = 0
+    """DISTANCE_SENSOR readings of a rangefinder that looks down, kept as `range`."""
+    ranges_out_of_range: int = 0
+    """DISTANCE_SENSOR messages of it that held no measurement (`range_sample`)."""
     samples_out_of_order: int = 0
     stream_requests: dict[str, str] = field(default_factory=dict)
     streams_asked_again: int = 0
@@ -537,6 +570,7 @@ class Autopilot(Protocol):
 
     attitude: AttitudeBuffer
     position: PositionBuffer
+    range: RangeSample | None
     health: AutopilotHealth
 
     @property
@@ -595,6 +629,9 @@ class AutopilotBackend(abc.ABC):
         self.target_num = target_num
         self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
         self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
+        self.range: RangeSample | None = None
+        """The latest reading of a rangefinder that looks down (DISTANCE_SENSOR, orientation
+        `RANGE_LOOKS_DOWN`), where the vehicle has one; None before."""
         self.health = AutopilotHealth()
         self.max_target_age_s = MAX_TARGET_AGE_S
         """A fix captured longer than this before the newest attitude sample is not sent."""
@@ -689,6 +726,22 @@ class AutopilotBackend(abc.ABC):
         """Buffers and counts one position sample (as `_add_attitude`)."""
         if self._push(self.position, sample):
             self.health.position_samples += 1
+
+    def _add_range(self, t_s: float, fields: Mapping[str, Any]) -> None:
+        """Keeps one DISTANCE_SENSOR reading as `range` where its rangefinder looks down and
+        it holds a measurement no older than the one kept (counted either way)."""
+        if int(fields["orientation"]) != RANGE_LOOKS_DOWN:
+            return  # an obstacle sensor looking forward or up is not the height
+        sample = range_sample(t_s, fields)
+        if sample is None:
+            self.health.ranges_out_of_range += 1
+        elif (
+            self.range is None or sample.t_s >= self.range.t_s or sample.t_s < self.range.t_s - 1.0
+        ):
+            self.range = sample  # (much older: the autopilot rebooted)
+            self.health.range_samples += 1
+        else:
+            self.health.samples_out_of_order += 1
 
     def _add_statustext(self, text: str) -> None:
         self.health.statustexts.append(text)
@@ -828,7 +881,13 @@ class MavlinkAutopilot(AutopilotBackend):
         await self.link.__aenter__()
         try:
             self._samples = self.link.subscribe(
-                ["ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "STATUSTEXT"],
+                [
+                    "ATTITUDE",
+                    "ATTITUDE_QUATERNION",
+                    "LOCAL_POSITION_NED",
+                    "DISTANCE_SENSOR",
+                    "STATUSTEXT",
+                ],
                 maxsize=1024,
             )
             await self._open_tasks()
@@ -941,7 +1000,7 @@ class MavlinkAutopilot(AutopilotBackend):
                 self.position_rate_hz,
                 ": PX4 targets need it" if self.flavour is Flavour.PX4 else "",
             )
-        if not await self._set_interval(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10.0):
+        if not await self._set_interval(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR, RANGE_RATE_HZ):
             log.info("no DISTANCE_SENSOR stream (no rangefinder, or refused)")
 
     # ---- samples
@@ -973,6 +1032,8 @@ class MavlinkAutopilot(AutopilotBackend):
                 (float(msg.vx), float(msg.vy), float(msg.vz)),
             )
             self._add_position(sample)
+        elif kind == "DISTANCE_SENSOR":
+            self._add_range(self._stamp(msg.time_boot_ms), msg.to_dict())
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self._add_statustext(text)

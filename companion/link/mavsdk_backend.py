@@ -42,6 +42,7 @@ from typing import Any, ClassVar, Literal
 from companion.clock import BootTime, Clock, MonotonicClock, TimeSync, TimeSyncUnavailable
 from companion.config import AutopilotConfig
 from companion.link.autopilot import (
+    RANGE_RATE_HZ,
     AutopilotBackend,
     AutopilotError,
     LandingTargetFields,
@@ -259,6 +260,7 @@ class MavsdkAutopilot(AutopilotBackend):
         self._start_task(self._attitude(), name="mavsdk-attitude")
         self._start_task(self._position(), name="mavsdk-position")
         self._start_task(self._statustext(), name="mavsdk-statustext")
+        self._start_task(self._distance(), name="mavsdk-distance")
         # Watch the link before asking for the streams: a reboot while they are asked for
         # (seconds where the autopilot does not answer) must make us ask again.
         changes: asyncio.Queue[bool] = asyncio.Queue()
@@ -313,6 +315,13 @@ class MavsdkAutopilot(AutopilotBackend):
                 log.warning("the autopilot refused %s at %g Hz: %s", name, rate, exc)
             else:
                 self.health.stream_requests[name] = f"{rate:g} Hz"
+        try:  # where the vehicle has a rangefinder
+            await self._telemetry.set_rate_distance_sensor(RANGE_RATE_HZ)
+        except TelemetryError as exc:
+            self.health.stream_requests["DISTANCE_SENSOR"] = f"refused ({exc.result.name})"
+            log.info("no DISTANCE_SENSOR stream (no rangefinder, or refused)")
+        else:
+            self.health.stream_requests["DISTANCE_SENSOR"] = f"{RANGE_RATE_HZ:g} Hz"
 
     async def _attitude(self) -> None:
         async for q in self._telemetry.subscribe_attitude_quaternion():
@@ -337,6 +346,16 @@ class MavsdkAutopilot(AutopilotBackend):
             )
             with contextlib.suppress(ValueError):
                 self._add_position(sample)
+
+    async def _distance(self) -> None:
+        # the raw message, for its time_boot_ms (MAVSDK's distance_sensor telemetry has none)
+        async for message in self._direct.subscribe_message("DISTANCE_SENSOR"):
+            try:
+                fields = json.loads(message.fields_json)
+                t_s = self.timesync.to_local(self.boot_time.seconds(int(fields["time_boot_ms"])))
+                self._add_range(t_s, fields)
+            except (ValueError, KeyError, TypeError, TimeSyncUnavailable) as exc:
+                log.debug("DISTANCE_SENSOR dropped: %s", exc)
 
     async def _statustext(self) -> None:
         async for message in self._direct.subscribe_message("STATUSTEXT"):

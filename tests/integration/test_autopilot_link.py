@@ -17,6 +17,7 @@ import pytest
 
 from companion.clock import BOOT_MS_WRAP_S
 from companion.link.autopilot import (
+    RANGE_LOOKS_DOWN,
     MavlinkAutopilot,
     TargetNotSent,
     TargetObservation,
@@ -97,6 +98,23 @@ async def test_finds_vehicle_and_gets_attitude_at_the_asked_rate(
             assert ap.link.vehicle is not None
             assert (ap.link.vehicle.system_id, ap.link.vehicle.component_id) == (1, 1)
             assert ap.health.stream_requests["DISTANCE_SENSOR"].startswith("refused")
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_a_rangefinder_looking_down_is_read(flavour: Flavour, backend: str) -> None:
+    # DISTANCE_SENSOR was asked for at 10 Hz and never read
+    async with _linked(_vehicle(flavour, rangefinder=True), backend) as (_, ap):
+        assert ap.health.stream_requests["DISTANCE_SENSOR"] == "10 Hz"
+        await _until(lambda: ap.health.range_samples >= 5)
+        reading = ap.range
+        assert reading is not None and reading.orientation == RANGE_LOOKS_DOWN
+        # the simulated vehicle holds 5 m; its rangefinder reads the height over the tilt
+        assert reading.distance_m == pytest.approx(5.0, abs=0.1)
+        assert (reading.min_distance_m, reading.max_distance_m) == (0.2, 40.0)
+        assert reading.variance_m2 is None  # the sensor gives none
+        # stamped at its time_boot_ms on our clock, as the attitude is
+        assert abs(reading.t_s - time.monotonic()) < 0.5
+        assert ap.health.ranges_out_of_range == 0
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)

@@ -179,6 +179,42 @@ async def test_replays_the_real_px4_companion_log() -> None:
     # system not yet identified as the autopilot)
     assert 2350 <= summary["position_samples"] <= 2404
     assert summary["link"]["unknown_ids"] > 0  # newer messages than our dialect: counted
+    # its simulated rangefinder looks down at 10 Hz: 802 in the log, less those before the
+    # first HEARTBEAT; PX4 reads 0 cm on the ground, inside its 0-100 m
+    assert 780 <= summary["range_samples"] <= 802
+    assert summary["ranges_out_of_range"] == 0
+
+
+@pytest.mark.skipif(
+    not (DATA / "px4" / "precland_companion.tlog").is_file(), reason="../shared/data/px4 absent"
+)
+async def test_the_recorded_px4_rangefinder_follows_its_ekf_height() -> None:
+    from companion.clock import ManualClock
+    from companion.link.tlog import ReplayTransport
+
+    class Recording(MavlinkAutopilot):
+        def _add_range(self, t_s: float, fields: Any) -> None:
+            super()._add_range(t_s, fields)
+            if self.range is not None and (not seen or seen[-1] is not self.range):
+                seen.append(self.range)
+
+    seen: list[Any] = []
+    clock = ManualClock()
+    transport = ReplayTransport(DATA / "px4" / "precland_companion.tlog", fast=True, clock=clock)
+    conn = MavlinkConnection("replay", transport=transport, clock=clock)
+    async with Recording(conn, ask_streams=False, buffer_capacity=1_000_000) as ap:
+        await transport.finished.wait()
+        await asyncio.sleep(0.05)
+        pairs = np.array([(r.distance_m, -ap.position.at(r.t_s)[2]) for r in seen[10:]])
+    # stamped on the same clock as the EKF's positions: the reading follows the height
+    # through the climb, hover at 2.8 m and landing, less a constant (the EKF's origin sits
+    # 0.46 m under the ground here); measured: the rest under 0.24 m, 0.17 m at the 95th
+    # percentile (the simulated sensor's noise and the vehicle's tilt)
+    airborne = pairs[:, 1] > 1.0
+    assert airborne.sum() > 500 and pairs[:, 0].max() > 2.0
+    gap = pairs[airborne, 0] - pairs[airborne, 1]
+    assert np.median(gap) == pytest.approx(-0.46, abs=0.1)
+    assert np.percentile(np.abs(gap - np.median(gap)), 95) < 0.3
 
 
 @pytest.mark.skipif(
