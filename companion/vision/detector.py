@@ -81,6 +81,7 @@ Exceptions::
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import enum
 import json
@@ -939,7 +940,8 @@ class HelipadDetector:
         self._session = self._open_session(path, threads, graph)
         self._output_names = [h.name for h in self.card.heads]
         self._state = _State.OPEN
-        self._calls = 0  # `detect` calls under way, which `close()` waits for
+        # `detect` calls under way by thread, which `close()` waits for (but its own thread's)
+        self._calls: collections.Counter[int] = collections.Counter()
         self._idle = threading.Condition()
         # the card's heads (strides, anchors, classes) against what the graph computes: a
         # card that does not match its model would otherwise give wrong boxes, silently
@@ -1045,8 +1047,8 @@ class HelipadDetector:
 
     def run_raw(self, blob: Float32Array) -> dict[str, Float32Array]:
         """Runs the network on a prepared input; the raw head outputs by name."""
-        session = self._session  # a `close()` from another thread lets this call finish
-        if self._state is not _State.OPEN or session is None:
+        session = self._session  # `close()` drops it once the calls under way are done
+        if session is None:
             raise RuntimeError("HelipadDetector is closed")
         try:
             values = session.run(self._output_names, {self.card.input_name: blob})
@@ -1071,15 +1073,18 @@ class HelipadDetector:
 
         A `close()` from another thread waits for the calls under way to finish; a call
         after it raises `RuntimeError`."""
+        me = threading.get_ident()
         with self._idle:
             if self._state is not _State.OPEN:
                 raise RuntimeError("HelipadDetector is closed")
-            self._calls += 1
+            self._calls[me] += 1
         try:
             return self._detect(image_bgr)
         finally:
             with self._idle:
-                self._calls -= 1
+                self._calls[me] -= 1
+                if not self._calls[me]:
+                    del self._calls[me]
                 self._idle.notify_all()
 
     def _detect(self, image_bgr: npt.ArrayLike) -> list[Detection]:
@@ -1153,13 +1158,17 @@ class HelipadDetector:
         return await asyncio.to_thread(self.detect, image_bgr)
 
     def close(self) -> None:
-        """Releases the session once the `detect` calls under way (other threads') have
-        finished; later calls to `detect` raise `RuntimeError`."""
+        """Releases the session once the `detect` calls under way in other threads have
+        finished (it blocks for as long: a frame's detect takes milliseconds; from the event
+        loop, a `detect_async` call under way is waited for too); later calls to `detect`
+        raise `RuntimeError`."""
+        me = threading.get_ident()
         with self._idle:
-            self._state = _State.CLOSED
-            # releasing the refiner or the search pass under a running call failed it
-            # part-way ("BoxRefiner is closed" after the network had run)
-            self._idle.wait_for(lambda: self._calls == 0)
+            self._state = _State.CLOSED  # no new call starts
+            # releasing the sessions under a running call failed it part-way ("BoxRefiner
+            # is closed" after the network had run); a call on this thread (close() from a
+            # signal handler, say) cannot finish while we wait, so it is not waited for
+            self._idle.wait_for(lambda: not self._calls.keys() - {me})
         self._session = None
         if self.box_refiner is not None:
             self.box_refiner.close()

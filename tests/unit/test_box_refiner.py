@@ -289,26 +289,26 @@ def _detector_with_refiner(
 
 def test_a_close_from_another_thread_waits_for_the_detect_under_way(tmp_path: Path) -> None:
     # close() released the refiner (and the search pass) under a running detect, which then
-    # failed part-way: "BoxRefiner is closed" after the network had run
+    # failed part-way: "BoxRefiner is closed" after the network had run; and a call still
+    # letterboxing when close() came failed at the network ("HelipadDetector is closed")
     import threading
 
     det = HelipadDetector(_detector_with_refiner(tmp_path, (0.05, 0.0, -0.05, 0.1)))
     img = np.full((96, 128, 3), 90, np.uint8)
     want = det.detect(img)
-    ran, go = threading.Event(), threading.Event()
-    network = det.run_raw
+    entered, go = threading.Event(), threading.Event()
+    letterbox = det.preprocess
 
-    def pausing(blob: Any) -> Any:
-        out = network(blob)
-        ran.set()  # the network has run; the refiner is still to come
+    def pausing(image: Any) -> Any:
+        entered.set()  # letterboxing: the network and the refiner are still to come
         assert go.wait(10.0)
-        return out
+        return letterbox(image)
 
-    det.run_raw = pausing  # type: ignore[method-assign]
+    det.preprocess = pausing  # type: ignore[method-assign]
     got: list[Any] = []
     worker = threading.Thread(target=lambda: got.append(det.detect(img)))
     worker.start()
-    assert ran.wait(10.0)
+    assert entered.wait(10.0)
     closer = threading.Thread(target=det.close)
     closer.start()
     closer.join(0.3)
@@ -323,6 +323,36 @@ def test_a_close_from_another_thread_waits_for_the_detect_under_way(tmp_path: Pa
     assert det.closed and det.box_refiner is not None
     with pytest.raises(RuntimeError, match="BoxRefiner is closed"):
         det.box_refiner.run(img, [(0.0, 0.0, 10.0, 10.0)])
+
+
+def test_a_close_inside_a_detect_on_its_own_thread_does_not_wait_for_it(
+    tmp_path: Path,
+) -> None:
+    # a signal handler runs on the main thread, inside whatever call it interrupted: close()
+    # waited there for the call it was part of, for ever
+    import threading
+
+    det = HelipadDetector(_detector_with_refiner(tmp_path, (0.0, 0.0, 0.0, 0.0)))
+    letterbox = det.preprocess
+
+    def closing(image: Any) -> Any:
+        det.close()
+        return letterbox(image)
+
+    det.preprocess = closing  # type: ignore[method-assign]
+    done: list[BaseException] = []
+
+    def call() -> None:
+        try:
+            det.detect(np.full((96, 128, 3), 90, np.uint8))
+        except RuntimeError as exc:  # the call it interrupted ends: the detector is closed
+            done.append(exc)
+
+    worker = threading.Thread(target=call, daemon=True)
+    worker.start()
+    worker.join(10.0)
+    assert not worker.is_alive(), "close() inside a detect waited for itself"
+    assert det.closed and [str(e) for e in done] == ["HelipadDetector is closed"]
 
 
 def test_the_detector_refines_its_boxes_where_its_card_names_a_refiner(tmp_path: Path) -> None:
