@@ -46,7 +46,8 @@ class RangeSample:
     """A rangefinder's reading at time `t_s` (MAVLink DISTANCE_SENSOR): `distance_m` along the
     sensor's axis, which `orientation` gives (MAV_SENSOR_ORIENTATION; 25, PITCH_270, looks
     down), inside the sensor's `min_distance_m` .. `max_distance_m`; `variance_m2` None where
-    the sensor gives none."""
+    the sensor gives none (0 or 255 cm^2 in the message: PX4 clamps larger variances to
+    255, so None may also mean a sigma of 16 cm or more)."""
 
     t_s: float
     distance_m: float

@@ -10,7 +10,7 @@ what the two share is `AutopilotBackend`). It:
 - puts each attitude and position sample into an `AttitudeBuffer` / `PositionBuffer` at the
   time the autopilot measured it, on the companion clock (its `time_boot_ms` mapped through
   TIMESYNC), never at its arrival time, and keeps the latest reading of a rangefinder that
-  looks down as `range`, stamped alike;
+  looks down as `range`, stamped at its `time_boot_ms` alike (ArduPilot's: when it is sent);
 - encodes LANDING_TARGET the way each autopilot reads it (DESIGN.md, "LANDING_TARGET, as the
   autopilots actually read it"):
 
@@ -554,9 +554,13 @@ class AutopilotHealth:
     attitude_samples: int = 0
     position_samples: int = 0
     range_samples: int = 0
-    """DISTANCE_SENSOR readings of a rangefinder that looks down, kept as `range`."""
+    """DISTANCE_SENSOR readings of the rangefinder that looks down, kept as `range`."""
     ranges_out_of_range: int = 0
     """DISTANCE_SENSOR messages of it that held no measurement (`range_sample`)."""
+    ranges_out_of_order: int = 0
+    """Readings of it older than the one kept (not kept)."""
+    ranges_other_sensors: int = 0
+    """Readings of other rangefinders that look down (only the first sensor id heard is kept)."""
     samples_out_of_order: int = 0
     stream_requests: dict[str, str] = field(default_factory=dict)
     streams_asked_again: int = 0
@@ -630,8 +634,12 @@ class AutopilotBackend(abc.ABC):
         self.attitude = AttitudeBuffer(buffer_capacity, max_gap_s)
         self.position = PositionBuffer(buffer_capacity, max_gap_s * 2)
         self.range: RangeSample | None = None
-        """The latest reading of a rangefinder that looks down (DISTANCE_SENSOR, orientation
-        `RANGE_LOOKS_DOWN`), where the vehicle has one; None before."""
+        """The latest reading of the rangefinder that looks down (DISTANCE_SENSOR, orientation
+        `RANGE_LOOKS_DOWN`; the first sensor id heard), where the vehicle has one; None
+        before. Stamped at its `time_boot_ms` on our clock: PX4 sets that to the measurement's
+        time, ArduPilot to the time it sends the message (up to a sensor and a stream period
+        later)."""
+        self._range_sensor: int | None = None
         self.health = AutopilotHealth()
         self.max_target_age_s = MAX_TARGET_AGE_S
         """A fix captured longer than this before the newest attitude sample is not sent."""
@@ -728,20 +736,26 @@ class AutopilotBackend(abc.ABC):
             self.health.position_samples += 1
 
     def _add_range(self, t_s: float, fields: Mapping[str, Any]) -> None:
-        """Keeps one DISTANCE_SENSOR reading as `range` where its rangefinder looks down and
-        it holds a measurement no older than the one kept (counted either way)."""
+        """Keeps one DISTANCE_SENSOR reading as `range` where it is of the rangefinder that
+        looks down (the first such sensor id heard) and holds a measurement no older than
+        the one kept; counts it either way."""
         if int(fields["orientation"]) != RANGE_LOOKS_DOWN:
             return  # an obstacle sensor looking forward or up is not the height
+        sensor = int(fields.get("id", 0))
+        if self._range_sensor is None:
+            self._range_sensor = sensor
+        elif sensor != self._range_sensor:
+            self.health.ranges_other_sensors += 1
+            return
         sample = range_sample(t_s, fields)
         if sample is None:
             self.health.ranges_out_of_range += 1
-        elif (
-            self.range is None or sample.t_s >= self.range.t_s or sample.t_s < self.range.t_s - 1.0
-        ):
-            self.range = sample  # (much older: the autopilot rebooted)
-            self.health.range_samples += 1
+        elif self.range is not None and sample.t_s < self.range.t_s:
+            # (a reboot cannot do this: the clock mapping starts again from our time)
+            self.health.ranges_out_of_order += 1
         else:
-            self.health.samples_out_of_order += 1
+            self.range = sample
+            self.health.range_samples += 1
 
     def _add_statustext(self, text: str) -> None:
         self.health.statustexts.append(text)

@@ -1363,7 +1363,7 @@ class MavlinkConnection:
         rx = Received(msg, datagram.t_rx_s)
         if kind == "TIMESYNC":
             self._on_timesync(msg, datagram.t_rx_s)
-        elif kind in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+        elif kind in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "DISTANCE_SENSOR"):
             self._observe_boot_time(msg.time_boot_ms, datagram.t_rx_s)
         for sub in list(self._subscribers):
             if not sub._offer(rx):

@@ -350,10 +350,18 @@ class MavsdkAutopilot(AutopilotBackend):
     async def _distance(self) -> None:
         # the raw message, for its time_boot_ms (MAVSDK's distance_sensor telemetry has none)
         async for message in self._direct.subscribe_message("DISTANCE_SENSOR"):
+            if message.component_id != dialect.MAV_COMP_ID_AUTOPILOT1:
+                # another component's (its own boot clock), as the pymavlink link drops them
+                log.debug("DISTANCE_SENSOR of component %d dropped", message.component_id)
+                continue
             try:
                 fields = json.loads(message.fields_json)
-                t_s = self.timesync.to_local(self.boot_time.seconds(int(fields["time_boot_ms"])))
-                self._add_range(t_s, fields)
+                # the same clock as the attitude's, a reboot seen from it too
+                t_remote_s, rebooted = self.boot_time.observe(int(fields["time_boot_ms"]))
+                if rebooted:
+                    self.timesync.reset()
+                self.timesync.add_one_way(t_remote_s, self.clock.now_s())
+                self._add_range(self.timesync.to_local(t_remote_s), fields)
             except (ValueError, KeyError, TypeError, TimeSyncUnavailable) as exc:
                 log.debug("DISTANCE_SENSOR dropped: %s", exc)
 

@@ -103,7 +103,8 @@ async def test_finds_vehicle_and_gets_attitude_at_the_asked_rate(
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
 async def test_a_rangefinder_looking_down_is_read(flavour: Flavour, backend: str) -> None:
     # DISTANCE_SENSOR was asked for at 10 Hz and never read
-    async with _linked(_vehicle(flavour, rangefinder=True), backend) as (_, ap):
+    vehicle = _vehicle(flavour, rangefinder=True, clock_offset_s=123.456)
+    async with _linked(vehicle, backend) as (_, ap):
         assert ap.health.stream_requests["DISTANCE_SENSOR"] == "10 Hz"
         await _until(lambda: ap.health.range_samples >= 5)
         reading = ap.range
@@ -112,9 +113,13 @@ async def test_a_rangefinder_looking_down_is_read(flavour: Flavour, backend: str
         assert reading.distance_m == pytest.approx(5.0, abs=0.1)
         assert (reading.min_distance_m, reading.max_distance_m) == (0.2, 40.0)
         assert reading.variance_m2 is None  # the sensor gives none
-        # stamped at its time_boot_ms on our clock, as the attitude is
-        assert abs(reading.t_s - time.monotonic()) < 0.5
-        assert ap.health.ranges_out_of_range == 0
+        # stamped from its time_boot_ms (the autopilot's clock, 123 s off ours) mapped onto
+        # our clock as the attitude is: at the time the vehicle sent it, by its own record
+        # (tolerances as for the attitude: MAVSDK's mapping is arrival-based)
+        tolerance_s = 0.001 if backend == "pymavlink" else 0.010
+        sent_s = np.array(vehicle.stamped_s[dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR])
+        assert np.min(np.abs(sent_s - reading.t_s)) < tolerance_s + 0.001
+        assert ap.health.ranges_out_of_range == 0 and ap.health.ranges_out_of_order == 0
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)

@@ -40,7 +40,7 @@ def test_a_message_that_holds_no_measurement_is_none(over: dict[str, Any]) -> No
     assert range_sample(0.0, _fields(**over)) is None
 
 
-def test_the_backend_keeps_the_latest_downward_reading() -> None:
+def test_the_backend_keeps_the_latest_reading_of_its_downward_rangefinder() -> None:
     ap = MavlinkAutopilot(MavlinkConnection("udpin:127.0.0.1:0"))
     ap._add_range(1.0, _fields())
     assert ap.range is not None and ap.range.distance_m == 5.23
@@ -50,10 +50,15 @@ def test_the_backend_keeps_the_latest_downward_reading() -> None:
     # out of range: counted, the last reading kept (its time says how old it is)
     ap._add_range(1.2, _fields(current_distance=0))
     assert ap.range.t_s == 1.0 and ap.health.ranges_out_of_range == 1
-    # an older reading is out of order; one much older means the autopilot rebooted
-    ap._add_range(0.9, _fields(current_distance=300))
-    assert ap.range.distance_m == 5.23 and ap.health.samples_out_of_order == 1
+    # a second downward sensor: counted apart, not merged into the first one's readings
+    ap._add_range(1.25, _fields(id=1, current_distance=700))
+    assert ap.range.distance_m == 5.23 and ap.health.ranges_other_sensors == 1
+    # an older reading, however much older, is out of order: counted apart from the
+    # attitude's and position's (after a reboot the clock mapping starts again from our time,
+    # so a new boot's readings are not older)
+    for t_s in (0.9, 0.1):
+        ap._add_range(t_s, _fields(current_distance=300))
+    assert ap.range.distance_m == 5.23 and ap.health.ranges_out_of_order == 2
+    assert ap.health.samples_out_of_order == 0
     ap._add_range(1.3, _fields(current_distance=300))
-    assert ap.range.distance_m == 3.0
-    ap._add_range(0.1, _fields(current_distance=100))
-    assert ap.range.distance_m == 1.0 and ap.health.range_samples == 3
+    assert ap.range.distance_m == 3.0 and ap.health.range_samples == 2
