@@ -31,7 +31,7 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from companion.estimation.frames import CameraMounting
-from companion.link.endpoint import EndpointError, parse_endpoint
+from companion.link.endpoint import EndpointError, mavsdk_problem, parse_endpoint
 from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
 
 Vector3 = tuple[float, float, float]
@@ -414,9 +414,9 @@ class AutopilotConfig(_Section):
             end = parse_endpoint(self.url, baud=self.baud)
         except EndpointError as exc:
             raise ValueError(f"url: {exc}") from None
-        if self.backend == "mavsdk" and ":" in end.host:
-            # as companion.link.mavsdk_backend.mavsdk_url refuses it
-            raise ValueError(f"url: {self.url!r}: the MAVSDK backend takes IPv4 hosts only")
+        problem = mavsdk_problem(end) if self.backend == "mavsdk" else None
+        if problem is not None:  # as mavsdk_backend.mavsdk_url refuses it
+            raise ValueError(f"url: {self.url!r}: {problem}")
         return self
 
     @model_validator(mode="after")

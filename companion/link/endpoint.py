@@ -10,6 +10,7 @@ device (`/dev/ttyAMA0`, `COM3`), optionally with its baud rate after a comma
 
 from __future__ import annotations
 
+import ipaddress
 import re
 from dataclasses import dataclass
 from typing import Literal
@@ -55,8 +56,10 @@ def _host_port(url: str, kind: EndpointKind, rest: str) -> tuple[str, int]:
         host = host[1:-1]  # an IPv6 address, as in URLs
         if kind != "tcp":
             raise EndpointError(url, "UDP links take IPv4 hosts only (tcp: takes IPv6)")
-        if ":" not in host:
-            raise EndpointError(url, f"[{host}] is not an IPv6 address")
+        try:
+            ipaddress.IPv6Address(host.split("%")[0])  # (a zone index, %eth0, is allowed)
+        except ValueError:
+            raise EndpointError(url, f"[{host}] is not an IPv6 address") from None
     elif ":" in host or "[" in host or "]" in host:
         raise EndpointError(
             url, f"host {host!r} has a ':' (an IPv6 host goes in brackets: tcp:[::1]:5760)"
@@ -91,3 +94,27 @@ def parse_endpoint(url: str, *, baud: int = 921600) -> Endpoint:
             raise EndpointError(url, f"baud {baud} is not positive")
         return Endpoint("serial", device=device, baud=baud)
     raise EndpointError(url, "expected udpin:, udpout:, tcp: or a serial device path")
+
+
+def mavsdk_problem(end: Endpoint) -> str | None:
+    """Why MAVSDK's own connection-string parser would refuse `end` (which ours takes), or
+    None: it splits a host from its port and a serial device from its baud at the first ':'
+    (so no IPv6 host, no ':' in a device path, as Raspberry Pi /dev/serial/by-path names
+    have), takes no port 0 and does not send to 0.0.0.0, and takes serial devices that start
+    with '/' or are COM and a number."""
+    if end.kind == "serial":
+        if ":" in end.device:
+            return (
+                f"the MAVSDK backend cannot take a device path with a ':' ({end.device}): "
+                "use its /dev/serial/by-id/ name or the /dev/tty device"
+            )
+        if not (end.device.startswith("/") or re.fullmatch(r"COM[0-9]+", end.device)):
+            return f"the MAVSDK backend takes /dev/... or COMn serial devices, not {end.device}"
+        return None
+    if ":" in end.host:
+        return "the MAVSDK backend takes IPv4 hosts only (backend = pymavlink takes IPv6)"
+    if end.port == 0:
+        return "the MAVSDK backend takes no port 0"
+    if end.kind != "udpin" and end.host == "0.0.0.0":
+        return "the MAVSDK backend cannot send to 0.0.0.0: name the peer's address"
+    return None

@@ -49,6 +49,7 @@ from companion.link.autopilot import (
     ParamError,
     TargetObservation,
 )
+from companion.link.endpoint import mavsdk_problem
 from companion.link.mavlink import (
     ConnectionUrlError,
     Flavour,
@@ -64,18 +65,14 @@ from companion.messages import AttitudeSample, PositionSample
 log = logging.getLogger(__name__)
 
 
-#: why an IPv6 host is refused with backend = "mavsdk" (its connection strings split the
-#: host from the port at a colon; brackets are not documented)
-MAVSDK_IPV4_ONLY = "the MAVSDK backend takes IPv4 hosts only (backend = pymavlink takes IPv6)"
-
-
 def mavsdk_url(url: str, baud: int = 921600) -> str:
     """Our connection string in MAVSDK's form (udpin://, udpout://, tcpout://, serial://)."""
     end = endpoint_of(url, baud)
+    problem = mavsdk_problem(end)
+    if problem is not None:
+        raise ConnectionUrlError(url, problem)
     if end.kind == "serial":
         return f"serial://{end.device}:{end.baud}"
-    if ":" in end.host:
-        raise ConnectionUrlError(url, MAVSDK_IPV4_ONLY)
     scheme = "tcpout" if end.kind == "tcp" else end.kind
     return f"{scheme}://{end.host}:{end.port}"
 
@@ -315,13 +312,22 @@ class MavsdkAutopilot(AutopilotBackend):
                 log.warning("the autopilot refused %s at %g Hz: %s", name, rate, exc)
             else:
                 self.health.stream_requests[name] = f"{rate:g} Hz"
-        try:  # where the vehicle has a rangefinder
-            await self._telemetry.set_rate_distance_sensor(RANGE_RATE_HZ)
-        except TelemetryError as exc:
-            self.health.stream_requests["DISTANCE_SENSOR"] = f"refused ({exc.result.name})"
-            log.info("no DISTANCE_SENSOR stream (no rangefinder, or refused)")
-        else:
-            self.health.stream_requests["DISTANCE_SENSOR"] = f"{RANGE_RATE_HZ:g} Hz"
+        # where the vehicle has a rangefinder. Not MAVSDK's set_rate_distance_sensor: asked
+        # while the autopilot went away it never returned (its worker thread then held up the
+        # event loop's shutdown for good), and a third waited-for request put off noticing
+        # the link's return. The interval goes out through the sender; its answer is not read.
+        interval = {
+            "target_system": 1,
+            "target_component": 1,
+            "command": dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            "confirmation": 0,
+            "param1": float(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR),
+            "param2": 1e6 / RANGE_RATE_HZ,
+            **{f"param{i}": 0.0 for i in range(3, 8)},
+        }
+        with contextlib.suppress(LinkClosed):  # closing meanwhile
+            self.send_raw("COMMAND_LONG", interval)
+            self.health.stream_requests["DISTANCE_SENSOR"] = f"asked at {RANGE_RATE_HZ:g} Hz"
 
     async def _attitude(self) -> None:
         async for q in self._telemetry.subscribe_attitude_quaternion():

@@ -105,7 +105,9 @@ async def test_a_rangefinder_looking_down_is_read(flavour: Flavour, backend: str
     # DISTANCE_SENSOR was asked for at 10 Hz and never read
     vehicle = _vehicle(flavour, rangefinder=True, clock_offset_s=123.456)
     async with _linked(vehicle, backend) as (_, ap):
-        assert ap.health.stream_requests["DISTANCE_SENSOR"] == "10 Hz"
+        # (MAVSDK: asked through mavlink_direct, the answer not read)
+        asked = "10 Hz" if backend == "pymavlink" else "asked at 10 Hz"
+        assert ap.health.stream_requests["DISTANCE_SENSOR"] == asked
         await _until(lambda: ap.health.range_samples >= 5)
         reading = ap.range
         assert reading is not None and reading.orientation == RANGE_LOOKS_DOWN

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import re
 import socket
 
@@ -45,6 +46,7 @@ def test_each_form_names_its_endpoint() -> None:
         ("udpin:::1:14550", "host '::1' has a ':' (an IPv6 host goes in brackets"),
         ("udpin:127.0.0.1:14550:9", "host '127.0.0.1:14550' has a ':'"),
         ("tcp:[localhost]:5760", "[localhost] is not an IPv6 address"),
+        ("tcp:[a:b]:5760", "[a:b] is not an IPv6 address"),
         ("udpout:127.0.0.1:0", "port 0 names no peer"),
         ("tcp:127.0.0.1:+5760", "port '+5760' is not a number"),
         ("/dev/ttyAMA0,+57600", "baud '+57600' is not a number"),
@@ -106,3 +108,27 @@ def test_an_ipv6_tcp_host_connects_and_mavsdk_refuses_it() -> None:
     with pytest.raises(ConfigError, match="MAVSDK backend takes IPv4 hosts only"):
         load_config(overrides=['autopilot.url="tcp:[::1]:5760"', "autopilot.backend=mavsdk"])
     assert load_config(overrides=['autopilot.url="tcp:[::1]:5760"']).autopilot.url
+
+
+@pytest.mark.parametrize(
+    ("url", "reason"),
+    [
+        # MAVSDK's own parser refuses these (ours takes them, for the pymavlink backend); they
+        # passed `config check` with backend = "mavsdk" and failed when MAVSDK opened them
+        ("udpin:0.0.0.0:0", "takes no port 0"),
+        ("udpout:0.0.0.0:14550", "cannot send to 0.0.0.0"),
+        ("com3", "takes /dev/... or COMn serial devices"),
+        ("\\\\.\\COM12,57600", "takes /dev/... or COMn serial devices"),
+        (
+            "/dev/serial/by-path/platform-fd500000.pcie-pci-0000:01:00.0-usb-0:1.3:1.0-port0",
+            "cannot take a device path with a ':'",
+        ),
+    ],
+)
+def test_what_mavsdk_cannot_open_is_refused_with_its_backend(url: str, reason: str) -> None:
+    assert parse_endpoint(url)  # a connection string the pymavlink backend opens
+    with pytest.raises(ConnectionUrlError, match=re.escape(reason)):
+        mavsdk_url(url)
+    with pytest.raises(ConfigError, match=re.escape(reason)):
+        load_config(overrides=[f"autopilot.url={json.dumps(url)}", "autopilot.backend=mavsdk"])
+    assert load_config(overrides=[f"autopilot.url={json.dumps(url)}"]).autopilot.url == url
