@@ -64,8 +64,6 @@ def _host_port(url: str, kind: EndpointKind, rest: str) -> tuple[str, int]:
         raise EndpointError(
             url, f"host {host!r} has a ':' (an IPv6 host goes in brackets: tcp:[::1]:5760)"
         )
-    if not host:
-        raise EndpointError(url, "expected HOST:PORT")
     if not (port_text.isascii() and port_text.isdigit()):
         raise EndpointError(url, f"port {port_text!r} is not a number")
     port = int(port_text)

@@ -65,6 +65,19 @@ from companion.messages import AttitudeSample, PositionSample
 log = logging.getLogger(__name__)
 
 
+def _command_long(command: int, *params: float) -> dict[str, Any]:
+    """COMMAND_LONG's fields for the autopilot (system 1, component 1), params 1..7 (the
+    rest 0), for mavlink_direct."""
+    values = [*params, *[0.0] * (7 - len(params))]
+    return {
+        "target_system": 1,
+        "target_component": 1,
+        "command": command,
+        "confirmation": 0,
+        **{f"param{i}": float(v) for i, v in enumerate(values, start=1)},
+    }
+
+
 def mavsdk_url(url: str, baud: int = 921600) -> str:
     """Our connection string in MAVSDK's form (udpin://, udpout://, tcpout://, serial://)."""
     end = endpoint_of(url, baud)
@@ -316,27 +329,28 @@ class MavsdkAutopilot(AutopilotBackend):
         # while the autopilot went away it never returned (its worker thread then held up the
         # event loop's shutdown for good), and a third waited-for request put off noticing
         # the link's return. The interval goes out through the sender; its answer is not read.
-        interval = {
-            "target_system": 1,
-            "target_component": 1,
-            "command": dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
-            "confirmation": 0,
-            "param1": float(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR),
-            "param2": 1e6 / RANGE_RATE_HZ,
-            **{f"param{i}": 0.0 for i in range(3, 8)},
-        }
+        interval = _command_long(
+            dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            float(dialect.MAVLINK_MSG_ID_DISTANCE_SENSOR),
+            1e6 / RANGE_RATE_HZ,
+        )
         with contextlib.suppress(LinkClosed):  # closing meanwhile
             self.send_raw("COMMAND_LONG", interval)
             self.health.stream_requests["DISTANCE_SENSOR"] = f"asked at {RANGE_RATE_HZ:g} Hz"
 
+    def _stamp(self, time_boot_ms: int) -> float:
+        """Our time of the autopilot's `time_boot_ms` (a reboot seen from it resets the
+        mapping; each message is a one-way sample of it, at its arrival)."""
+        t_remote_s, rebooted = self.boot_time.observe(time_boot_ms)
+        if rebooted:
+            self.timesync.reset()
+        self.timesync.add_one_way(t_remote_s, self.clock.now_s())
+        return self.timesync.to_local(t_remote_s)
+
     async def _attitude(self) -> None:
         async for q in self._telemetry.subscribe_attitude_quaternion():
-            t_remote_s, rebooted = self.boot_time.observe(q.timestamp_us // 1000)
-            if rebooted:
-                self.timesync.reset()
-            self.timesync.add_one_way(t_remote_s, self.clock.now_s())
             sample = AttitudeSample(
-                self.timesync.to_local(t_remote_s),
+                self._stamp(q.timestamp_us // 1000),
                 (float(q.w), float(q.x), float(q.y), float(q.z)),
             )
             with contextlib.suppress(ValueError):
@@ -362,12 +376,7 @@ class MavsdkAutopilot(AutopilotBackend):
                 continue
             try:
                 fields = json.loads(message.fields_json)
-                # the same clock as the attitude's, a reboot seen from it too
-                t_remote_s, rebooted = self.boot_time.observe(int(fields["time_boot_ms"]))
-                if rebooted:
-                    self.timesync.reset()
-                self.timesync.add_one_way(t_remote_s, self.clock.now_s())
-                self._add_range(self.timesync.to_local(t_remote_s), fields)
+                self._add_range(self._stamp(int(fields["time_boot_ms"])), fields)
             except (ValueError, KeyError, TypeError, TimeSyncUnavailable) as exc:
                 log.debug("DISTANCE_SENSOR dropped: %s", exc)
 
@@ -491,14 +500,7 @@ class MavsdkAutopilot(AutopilotBackend):
         armed = await self._telemetry.armed()
         if armed:
             raise AutopilotError("refusing to reboot the autopilot: it is armed")
-        fields = {
-            "target_system": 1,
-            "target_component": 1,
-            "command": dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
-            "confirmation": 0,
-            "param1": 1.0,
-            **{f"param{i}": 0.0 for i in range(2, 8)},
-        }
+        fields = _command_long(dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)
         try:
             ack = await self._direct.send_command(self._message("COMMAND_LONG", fields))
         except MavlinkDirectError as exc:

@@ -289,10 +289,11 @@ class CameraModel:
 
             model = fs.getNode("distortion_model")
             if not model.empty():
-                kind = repr(model.string()) if model.isString() else "that is not a name"
-                if kind.strip("'") not in _ROS_DISTORTION_MODELS:
+                name = model.string() if model.isString() else None
+                if name not in _ROS_DISTORTION_MODELS:
+                    shown = "that is not a name" if name is None else repr(name)
                     raise CalibrationError(
-                        f"{file}: distortion_model {kind} is not supported "
+                        f"{file}: distortion_model {shown} is not supported "
                         f"(only {' and '.join(_ROS_DISTORTION_MODELS)}: OpenCV's k1, k2, p1, "
                         "p2, k3; a fisheye lens's equidistant model is another projection)"
                     )
