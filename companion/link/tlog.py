@@ -170,8 +170,9 @@ class TlogWriter:
 class ReplayTransport:
     """A `Transport` that plays a .tlog into a `MavlinkConnection`.
 
-    `fast=False`: each frame is delivered when its recorded offset from the first record
-    has elapsed on the real clock (recorded speed). `fast=True`: frames go as fast as the
+    `fast=False`: the first frame is delivered when first asked for, and each other one
+    when its recorded offset from the first has elapsed on the real clock since (recorded
+    speed). `fast=True`: frames go as fast as the
     connection takes them, and `clock` (a `ManualClock`, which the connection must also use)
     is moved to each record's time, seconds since the log's first record. `sent`, when set,
     receives every frame the application sends, stamped in the log's own time base; a frame
@@ -216,7 +217,10 @@ class ReplayTransport:
 
     def _log_time_s(self, record: TlogRecord) -> float:
         if self._t0_unix_us is None:
+            # the first record goes at once and anchors the rest: anchored at open(), a
+            # consumer that started late got every record due meanwhile in one burst
             self._t0_unix_us = record.t_unix_us
+            self._t0_clock_s = self.clock.now_s()
         return (record.t_unix_us - self._t0_unix_us) * 1e-6
 
     async def recv(self) -> Datagram:

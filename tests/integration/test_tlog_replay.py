@@ -331,3 +331,23 @@ async def test_a_replay_goes_on_when_what_it_sends_cannot_be_logged(tmp_path: Pa
     assert transport.delivered == 20
     assert transport.sent_errors >= 1
     assert conn.stats.sent >= 1  # sent, though not logged
+
+
+async def test_a_late_first_read_delays_the_replay_not_bunches_it(tmp_path: Path) -> None:
+    # The records keep their recorded spacing from the first one delivered: a connection
+    # that reads its first frame 0.2 s after opening (a loaded machine) once got the first
+    # ten records of a 50 Hz stream at the same instant
+    from companion.link.tlog import ReplayTransport
+
+    codec = MavlinkCodec(1, 1)
+    hb = dialect.MAVLink_heartbeat_message(2, dialect.MAV_AUTOPILOT_PX4, 0, 0, 4, 3)
+    path = tmp_path / "late.tlog"
+    with TlogWriter(path) as w:
+        for i in range(3):
+            w.write(codec.encode(hb), 1_700_000_000_000_000 + 20_000 * i)
+    transport = ReplayTransport(path)
+    await transport.open()
+    await asyncio.sleep(0.2)
+    stamps = [(await transport.recv()).t_rx_s for _ in range(3)]
+    await transport.close()
+    assert stamps[2] - stamps[0] >= 0.039
