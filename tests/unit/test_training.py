@@ -288,6 +288,40 @@ def test_threshold_keeps_false_positives_within_the_allowance() -> None:
         choose_threshold(dets, truths, confidence=1.0)
 
 
+def test_a_threshold_at_its_cap_says_the_limit_is_not_met(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # pad-free frames with 20 boxes scored over the cap: the threshold stops at 0.995 and
+    # lets them through, which the log and the card's rule say (the rule once claimed the
+    # limit held, from the count of frames alone)
+    from companion.vision.training.threshold import (
+        THRESHOLD_CAP,
+        choose_threshold,
+        pad_free_false_positives,
+        threshold_rule,
+    )
+
+    dets = [np.array([[0, 0, 10, 10, 0.99]])] + [np.array([[0, 0, 10, 10, 0.999]])] * 20
+    dets += [np.zeros((0, 5))] * 3000
+    truths = [np.array([[0, 0, 10, 10.0]])] + [np.zeros((0, 4))] * 3020
+    t = choose_threshold(dets, truths)
+    assert t == THRESHOLD_CAP
+    assert "20 of the false positives on the 3020 pad-free" in caplog.text
+    through = pad_free_false_positives(dets, truths, t)
+    assert through == 20
+    rule = threshold_rule(1.0, 3020, let_through=through)
+    assert "20 of the false positives on the 3020 pad-free validation frames let through" in rule
+    assert "where the rule allows 0: NOT MET" in rule and "(confidence 0.000)" in rule
+    # within the rule: the count given is the count said, nothing more
+    caplog.clear()
+    dets[1:21] = [np.zeros((0, 5))] * 20
+    t = choose_threshold(dets, truths)
+    assert not caplog.text and pad_free_false_positives(dets, truths, t) == 0
+    assert "NOT MET" not in threshold_rule(1.0, 3020, let_through=0)
+    with pytest.raises(ValueError, match="finite"):
+        choose_threshold(dets, truths, fp_per_1000=float("inf"), confidence=0.5)
+
+
 def test_false_positives_allowed_follows_the_order_statistic() -> None:
     from companion.vision.training.threshold import false_positives_allowed, threshold_rule
 

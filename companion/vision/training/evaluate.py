@@ -34,6 +34,7 @@ from companion.vision.training.threshold import (
     check_limit,
     choose_threshold,
     confidence_shortfall,
+    pad_free_false_positives,
     threshold_rule,
 )
 
@@ -184,7 +185,8 @@ def rethreshold_model(
     metrics = card.setdefault("metrics", {})
     metrics["validation"] = {k: _summarise(*v, threshold) for k, v in runs.items()}
     metrics.pop("held_out", None)
-    metrics["threshold_rule"] = threshold_rule(fp_per_1000, n_free, fp_confidence)
+    through = pad_free_false_positives(all_dets, all_truths, threshold)
+    metrics["threshold_rule"] = threshold_rule(fp_per_1000, n_free, fp_confidence, through)
     metrics["rethreshold"] = {
         "fp_per_1000": fp_per_1000,
         "fp_confidence": fp_confidence,

@@ -6,6 +6,7 @@ install can choose a shipped model's threshold again on its own frames).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 
@@ -17,14 +18,20 @@ from companion.vision.training.metrics import recall_and_false_positives
 
 FloatArray = npt.NDArray[np.float64]
 
+log = logging.getLogger(__name__)
+
+#: the highest threshold `choose_threshold` gives
+THRESHOLD_CAP = 0.995
+
 #: the default confidence that the rate on new pad-free frames is within the limit
 FP_CONFIDENCE = 0.95
 
 
 def check_limit(fp_per_1000: float, confidence: float | None) -> None:
-    """Raises ValueError unless `fp_per_1000` >= 0 and `confidence` is None or in (0, 1)."""
-    if not fp_per_1000 >= 0.0:
-        raise ValueError(f"fp_per_1000 must be >= 0, got {fp_per_1000}")
+    """Raises ValueError unless `fp_per_1000` is finite and >= 0 and `confidence` is None or
+    in (0, 1)."""
+    if not (fp_per_1000 >= 0.0 and math.isfinite(fp_per_1000)):
+        raise ValueError(f"fp_per_1000 must be finite and >= 0, got {fp_per_1000}")
     if confidence is not None and not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
 
@@ -79,8 +86,9 @@ def choose_threshold(
     confidence (`rate_confidence` says what it then is). Why a confidence: at an expected
     1 per 1000, a count of 1000 new frames came to 2 or more about one time in four.
     On the card's 0.001 grid, at least 1e-4 above the score it excludes (the ONNX model's
-    scores differ from torch's by less). Capped at 0.995: a model whose found pads score near
-    1 may need more than 0.95."""
+    scores differ from torch's by less). Capped at `THRESHOLD_CAP` (0.995): a model whose
+    found pads score near 1 may need more than 0.95; where more false positives than the rule
+    allows score above the cap, a warning says so (and `threshold_rule`, given the count)."""
     check_limit(fp_per_1000, confidence)
     best_t, best_f1 = 0.5, -1.0
     for t in np.linspace(0.05, 0.95, 91):
@@ -97,7 +105,32 @@ def choose_threshold(
     if len(fp_scores) > allowed:
         # above the (allowed + 1)-th highest false positive
         best_t = max(best_t, math.ceil((float(fp_scores[allowed]) + 1e-4) * 1000.0) / 1000.0)
-    return round(min(0.995, best_t), 3)
+    threshold = round(min(THRESHOLD_CAP, best_t), 3)
+    through = int((fp_scores >= threshold).sum())
+    if through > allowed:
+        log.warning(
+            "the threshold is capped at %g, and %d of the false positives on the %d pad-free "
+            "validation frames score above it, where the rule lets %d through: the model "
+            "scores something on them as surely as a pad, and the false-positive limit is not "
+            "met (see the card's threshold_rule)",
+            THRESHOLD_CAP,
+            through,
+            len(free),
+            allowed,
+        )
+    return threshold
+
+
+def pad_free_false_positives(
+    detections: Sequence[FloatArray], truths: Sequence[FloatArray], threshold: float
+) -> int:
+    """How many boxes on the pad-free frames (those with no true box) score `threshold` or
+    more: the false positives a threshold lets through, as `choose_threshold` counts them."""
+    return sum(
+        int((d[:, 4] >= threshold).sum())
+        for d, t in zip(detections, truths, strict=True)
+        if len(t) == 0
+    )
 
 
 def confidence_shortfall(
@@ -126,22 +159,34 @@ def confidence_shortfall(
 
 
 def threshold_rule(
-    fp_per_1000: float, n_pad_free: int, confidence: float | None = FP_CONFIDENCE
+    fp_per_1000: float,
+    n_pad_free: int,
+    confidence: float | None = FP_CONFIDENCE,
+    let_through: int | None = None,
 ) -> str:
-    """The card's words for how `choose_threshold` chose its threshold."""
+    """The card's words for how `choose_threshold` chose its threshold; `let_through`, the
+    false positives its threshold lets through on the pad-free frames
+    (`pad_free_false_positives`), where known: more than the rule allows (the threshold at
+    its cap) is said, with the confidence they leave."""
     allowed = false_positives_allowed(fp_per_1000, n_pad_free, confidence)
-    let_through = (
-        f"{allowed} of the false positives on the {n_pad_free} pad-free validation frames let "
+    through = allowed if let_through is None else let_through
+    let_through_words = (
+        f"{through} of the false positives on the {n_pad_free} pad-free validation frames let "
         "through"
     )
+    if through > allowed:
+        let_through_words += (
+            f", where the rule allows {allowed}: NOT MET, the threshold at its cap of "
+            f"{THRESHOLD_CAP:g}"
+        )
     if confidence is None:
         return (
             f"F1-best on the validation frames, raised for at most {fp_per_1000:g} expected "
-            f"false positive(s) per 1000 new pad-free frames: {let_through}"
+            f"false positive(s) per 1000 new pad-free frames: {let_through_words}"
         )
-    reached = rate_confidence(fp_per_1000, n_pad_free, allowed)
+    reached = rate_confidence(fp_per_1000, n_pad_free, through)
     return (
         f"F1-best on the validation frames, raised for at most {fp_per_1000:g} false "
         f"positive(s) per 1000 new pad-free frames with confidence {confidence:g}: "
-        f"{let_through} (confidence {reached:.3f})"
+        f"{let_through_words} (confidence {reached:.3f})"
     )

@@ -86,6 +86,7 @@ from companion.vision.training.threshold import (
     check_limit,
     choose_threshold,
     confidence_shortfall,
+    pad_free_false_positives,
     threshold_rule,
 )
 
@@ -667,14 +668,16 @@ def train(
 
     # ---- the best epoch, its threshold, export
     best = load_checkpoint(out / "best.pt")
-    threshold, validation, n_free = _threshold_and_metrics(
+    threshold, validation, n_free, let_through = _threshold_and_metrics(
         best, sets, config.fp_per_1000, config.fp_confidence
     )
     seconds = time.monotonic() - t_start
     metrics_out: dict[str, Any] = {
         "validation": validation,
         "best_epoch": best_epoch,
-        "threshold_rule": threshold_rule(config.fp_per_1000, n_free, config.fp_confidence),
+        "threshold_rule": threshold_rule(
+            config.fp_per_1000, n_free, config.fp_confidence, let_through
+        ),
     }
     training_out: dict[str, Any] = {
         "epochs": epoch + 1,
@@ -742,9 +745,10 @@ def check_run_dir(run_dir: Path | str) -> None:
 
 def _threshold_and_metrics(
     model: Darknet, sets: Sequence[EvalSet], fp_per_1000: float, fp_confidence: float | None
-) -> tuple[float, dict[str, dict[str, float]], int]:
+) -> tuple[float, dict[str, dict[str, float]], int, int]:
     """One pass of `model` over the validation sets: the operating threshold, each set's
-    metrics, and how many pad-free frames the threshold was chosen on."""
+    metrics, how many pad-free frames the threshold was chosen on, and how many false
+    positives on them it lets through."""
     per_set = [predict(model, s.images) for s in sets]
     dets = [d for found in per_set for d in found]
     truths = [t for s in sets for t in s.truths]
@@ -756,7 +760,7 @@ def _threshold_and_metrics(
     metrics = {
         s.name: detection_metrics(found, s.truths) for s, found in zip(sets, per_set, strict=True)
     }
-    return threshold, metrics, n_free
+    return threshold, metrics, n_free, pad_free_false_positives(dets, truths, threshold)
 
 
 def rethreshold(
@@ -785,11 +789,15 @@ def rethreshold(
     sets = [s for s in sets if s.images]
     if not sets:
         raise ValueError("no validation images")
-    threshold, validation, n_free = _threshold_and_metrics(best, sets, fp_per_1000, fp_confidence)
+    threshold, validation, n_free, let_through = _threshold_and_metrics(
+        best, sets, fp_per_1000, fp_confidence
+    )
     card["operating_threshold"] = threshold
     card["metrics"]["validation"] = validation
     card["metrics"].pop("held_out", None)
-    card["metrics"]["threshold_rule"] = threshold_rule(fp_per_1000, n_free, fp_confidence)
+    card["metrics"]["threshold_rule"] = threshold_rule(
+        fp_per_1000, n_free, fp_confidence, let_through
+    )
     card["metrics"]["rethreshold"] = {
         "fp_per_1000": fp_per_1000,
         "fp_confidence": fp_confidence,
