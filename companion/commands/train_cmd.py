@@ -357,19 +357,20 @@ def check_inputs(flag: str, paths: Sequence[Path | str]) -> None:
 
 def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: Path) -> None:
     """Refuses a `--train` (`split` "train") or `--val` ("val") folder or list file that holds
-    a frame of another split: a real labelled frame of one of the sources under `data_root`
-    (split by `splits.split_of`, whatever `--no-real` says) or a synthetic frame that `companion
-    train` rendered (`synth.stored_split`). Above all the held-out test frames, which nothing
-    may train or select on: given as `--train ../shared/data/yolo-mark-helipad`, or
-    `--val runs/synth/test`, they were read like any other frames."""
+    a frame of another split: a real labelled frame of one of the sources (under `data_root`,
+    or anywhere its folder's path ends as a source's does: `splits.real_source_of`; split by
+    `splits.split_of`, whatever `--no-real` says) or a synthetic frame that `companion train`
+    rendered (`synth.stored_split`). Above all the held-out test frames, which nothing may train or
+    select on: given as `--train ../shared/data/yolo-mark-helipad`, or `--val runs/synth/test`,
+    they were read like any other frames (and a real source was known only under `data_root`,
+    relative to the working directory, so from another folder, with `--no-real`, it was not)."""
     from companion.vision.training.data import dataset_pairs
-    from companion.vision.training.splits import REAL_SOURCES, split_of
+    from companion.vision.training.splits import real_source_of, split_of
     from companion.vision.training.synth import stored_split
 
-    real = {(data_root / s / "images").resolve(): s for s in REAL_SOURCES}
     for given in paths:
         for image, _ in dataset_pairs(given):
-            source = real.get(image.parent.resolve())
+            source = real_source_of(image.parent, data_root)
             other = split_of(source, image.stem) if source is not None else stored_split(image)
             if other is not None and other != split:
                 what = f"a real {source}" if source is not None else "a synthetic"

@@ -1117,6 +1117,12 @@ def test_train_commands_refuse_frames_of_another_split(
         assert main([*base, flag, str(folder)]) == 2
         err = capsys.readouterr().err
         assert f"{flag} {folder}: {message}" in err, err
+    # a real source is known by its folder's path too, wherever --data-root points: with
+    # --no-real run from another folder (a relative default root that is not there) the test
+    # frames were once trained on
+    elsewhere = [*base[:-1], str(tmp_path / "elsewhere"), "--no-real"]
+    assert main([*elsewhere, "--train", str(source)]) == 2
+    assert "a real yolo-mark-helipad frame of the test split (held out" in capsys.readouterr().err
     # nor is a threshold chosen on them
     from companion.vision.training.export import tiny_test_model
 

@@ -28,7 +28,7 @@ from companion.vision.training.data import (
     read_yolo_labels,
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
-from companion.vision.training.splits import real_images
+from companion.vision.training.splits import HELD_OUT_FLIGHT, real_images
 from companion.vision.training.threshold import (
     FP_CONFIDENCE,
     check_limit,
@@ -111,7 +111,7 @@ def evaluate_held_out(
         for source in sorted({i.source for i in test}):
             pairs = [(i.image, i.label) for i in test if i.source == source]
             result[f"real_test/{source}"] = _score(model, pairs, thr)
-        flight = sorted((Path(data_root) / "helipad-yolo" / "flight-2020-09-25").glob("*.jpg"))
+        flight = sorted((Path(data_root) / HELD_OUT_FLIGHT).glob("*.jpg"))
         if flight:
             hits = sum(
                 int(len(d) > 0 and d[0, 4] >= thr)

@@ -51,6 +51,24 @@ CLOSE_PAD_FROM = 3_000_000
 
 #: the real labelled sources, relative to the data root (`../shared/data`)
 REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
+#: the real flight whose frames the benchmark's detection rate reads (unlabelled: in no split,
+#: held out whole), relative to the data root
+HELD_OUT_FLIGHT = "helipad-yolo/flight-2020-09-25"
+
+
+def real_source_of(folder: Path, data_root: Path | None = None) -> str | None:
+    """The real labelled source (`REAL_SOURCES`) whose images `folder` holds, or None: the
+    source's `images` folder under `data_root`, or any folder whose path ends as one does
+    (`.../yolo-mark-helipad/images`), so that the data is known wherever it is given from."""
+    resolved = folder.resolve()
+    for source in REAL_SOURCES:
+        if data_root is not None and resolved == (data_root / source / "images").resolve():
+            return source
+        tail = (*source.split("/"), "images")
+        if resolved.parts[-len(tail) :] == tail:
+            return source
+    return None
+
 
 _FRAME = re.compile(r"^(?P<session>.*?)(?P<index>\d+)$")
 
