@@ -585,6 +585,12 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+NO_VALIDATION = (
+    "no validation frames to choose the best epoch and the threshold on: give a labelled "
+    "--val folder, --synthetic-val N or the real data (no --no-real)"
+)
+
+
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     """The run's `TrainConfig`, its folders still to come: its settings, its cfg at its
     size and the model it starts from are checked here, before any frame is rendered."""
@@ -616,6 +622,9 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         epoch_pad_free_val=args.epoch_pad_free_val,
         data_root=None if args.no_real else str(args.data_root),
     )
+    if not args.val and args.synthetic_val == 0 and args.no_real:
+        # the best epoch and the threshold were chosen on training frames, without a word
+        raise ValueError(NO_VALIDATION)
     build_model(read_cfg(config.cfg)[1], width=config.width, height=config.height)
     for flag, start_from in (
         ("--init-from", args.init_from),

@@ -1213,6 +1213,19 @@ def test_train_command_refuses_unusable_paths_before_rendering(
     assert not (tmp_path / "run").exists() and not (tmp_path / "afile" / "run").exists()
 
 
+def test_train_command_refuses_a_run_with_no_validation_frames(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # with no --val, no --synthetic-val and --no-real, the best epoch and the threshold were
+    # chosen on the first training frames, exit status 0
+    from companion.cli import main
+
+    args = [*_tiny_train_args(tmp_path), "--out", str(tmp_path / "run"), "--synthetic-val", "0"]
+    assert main(args) == 2
+    assert "no validation frames to choose the best epoch" in capsys.readouterr().err
+    assert not (tmp_path / "synth").exists() and not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize(
     ("option", "value", "message"),
     [

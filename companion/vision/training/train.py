@@ -443,7 +443,12 @@ def train(
         if s.images
     ]
     if not sets:
-        sets = [_eval_set("train_subset", samples[: min(64, len(samples))], size)]
+        # once the first training frames stood in: the best epoch and the threshold chosen
+        # on frames trained on, without a word
+        raise ValueError(
+            "no validation frames to choose the best epoch and the threshold on: give "
+            "val_dirs or the real data"
+        )
     if not any(len(t) for s in sets for t in s.truths):
         # no mAP to choose the best epoch by (nor recall for the threshold): refused now, not
         # after the whole run with no best checkpoint
