@@ -526,6 +526,52 @@ def _tiny_train_config(cfg: Path, data: Path, **overrides: Any) -> Any:
     return TrainConfig(cfg=str(cfg), **(settings | overrides))
 
 
+def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The clock of --time-limit-min started before the data was read: loading that took 60 %
+    # of the limit put the first step at 60 % of the cosine, past the warm-up
+    import types
+
+    import torch
+
+    from companion.vision.training import train as train_module
+
+    data = _yolo_folder(tmp_path / "data", 6)
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+
+    def clock(*readings: float) -> None:
+        it = iter(readings)
+        fake = types.SimpleNamespace(monotonic=lambda: next(it))
+        monkeypatch.setattr(train_module, "time", fake)
+
+    # the run's start, then, the loading having taken 600 s of the 1000, a second a reading
+    clock(0.0, *np.arange(600.0, 700.0))
+    # 6 frames, batch 3: 2 steps an epoch; 3 epochs, 1 of warm-up
+    config = _tiny_train_config(cfg_file, data, epochs=3, batch=3, lr=0.01, time_limit_s=1000.0)
+    lrs: list[float] = []
+    step = torch.optim.AdamW.step
+
+    def spy(self: torch.optim.AdamW, *args: Any, **kwargs: Any) -> Any:
+        lrs.append(self.param_groups[0]["lr"] / self.param_groups[0]["lr_ratio"])
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", spy)
+    train_module.train(config, tmp_path / "run", progress=False)
+    # the warm-up's two steps as without a limit, then the cosine from its start (the time
+    # left at the first step is far from spent)
+    assert len(lrs) == 6 and lrs[:3] == pytest.approx([0.005, 0.01, 0.01])
+    assert lrs[2] > lrs[3] > lrs[4] > lrs[5]
+    # a limit that passes before the first step: refused, nothing exported (the untrained
+    # network was, exit status 0)
+    clock(0.0, *np.arange(10.0, 100.0))
+    config = _tiny_train_config(cfg_file, data, time_limit_s=5.0)
+    with pytest.raises(ValueError, match="passed before the first training step"):
+        train_module.train(config, tmp_path / "run2", progress=False)
+    assert not (tmp_path / "run2" / "model.onnx").exists()
+
+
 def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
     from companion.vision.detector import HelipadDetector
@@ -984,7 +1030,10 @@ def test_batches_augmented_by_a_worker_process_are_the_ones_made_in_the_training
         batches[3]
 
 
-def test_a_run_is_the_same_with_and_without_loader_workers(tmp_path: Path) -> None:
+def test_a_run_is_the_same_with_and_without_loader_workers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from companion.vision.training import train as train_module
     from companion.vision.training.train import load_checkpoint, train
 
     data = _yolo_folder(tmp_path / "data", 6)
@@ -999,8 +1048,13 @@ def test_a_run_is_the_same_with_and_without_loader_workers(tmp_path: Path) -> No
         assert torch.equal(w, weights[1][name]), name
     # a time limit ends the epoch with batches still to come: their worker does not outlive it
     import multiprocessing
+    import types
 
-    config = _tiny_train_config(cfg_file, data, epochs=3, batch=2, time_limit_s=1e-3)
+    readings = iter([0.0, 1.0, *np.arange(100.0, 200.0)])  # the limit passes after one step
+    monkeypatch.setattr(
+        train_module, "time", types.SimpleNamespace(monotonic=lambda: next(readings))
+    )
+    config = _tiny_train_config(cfg_file, data, epochs=3, batch=2, time_limit_s=10.0)
     alive: list[int] = []
     summary = train(
         config,

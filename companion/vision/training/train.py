@@ -578,6 +578,7 @@ def train(
     history.write_text("")
     best_fit, best_epoch, stale, step = -1.0, -1, 0, 0
     stopped = "epochs"
+    t_steps: float | None = None  # when the first step began
     epoch = 0
     for epoch in range(config.epochs):
         model.train()
@@ -596,13 +597,19 @@ def train(
             x, t = next(batches)
             sched_step = step
             if config.time_limit_s is not None:
-                # with a time budget, the cosine follows whichever is further along: steps
-                # or time, so that a slow machine still ends the run annealed
-                used = (time.monotonic() - t_start) / config.time_limit_s
-                sched_step = max(step, int(used * total_steps))
-                if used >= 1.0:
+                now = time.monotonic()
+                if t_steps is None:
+                    t_steps = now
+                if now - t_start >= config.time_limit_s:  # the limit is the whole run's
                     stopped = "time limit"
                     break
+                # with a time budget, the cosine follows whichever is further along: steps
+                # or the time left for them at the first step, so that a slow machine still
+                # ends the run annealed; not the warm-up, which the loading's minutes once
+                # cut short or skipped (the clock started before the data was read)
+                if step >= warmup:
+                    left_s = config.time_limit_s - (t_steps - t_start)
+                    sched_step = max(step, int((now - t_steps) / left_s * total_steps))
             for g in opt.param_groups:
                 g["lr"] = (
                     config.lr
@@ -632,6 +639,12 @@ def train(
             )
         bar.close()
         del batches  # a time limit leaves batches unread: their workers stop now
+        if step == 0 and config.time_limit_s is not None:
+            # the network as initialised was validated, exported and given a threshold
+            raise ValueError(
+                f"the time limit ({config.time_limit_s:g} s) passed before the first "
+                "training step (loading the data took it): nothing trained, nothing exported"
+            )
         with _autocast(config.precision):
             metrics = evaluate(ema.model, epoch_sets)
         fit = fitness(metrics)
