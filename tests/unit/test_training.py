@@ -173,6 +173,23 @@ def test_cfg_errors() -> None:
         build_model(TINY_CFG.replace("filters=12", "filters=10", 1))
     with pytest.raises(CfgError, match="multiple"):
         build_model(TINY_CFG, width=60)
+    # each once a traceback (IndexError, ZeroDivisionError), a mask silently wrapping round,
+    # or a network that built and failed at its first forward pass, after the rendering; a
+    # stock Darknet cfg's 80 classes trained, and the runtime refused the model
+    for old, new, message in (
+        ("mask=2,3", "mask=2,4", "mask refers past the anchors"),
+        ("mask=2,3", "mask=-1,3", "mask refers past the anchors"),
+        ("size=2\nstride=2", "size=2\nstride=0", r"\[maxpool\] stride=0 must be >= 1"),
+        ("size=3\nstride=1", "size=3\nstride=0", r"\[convolutional\] stride=0 must be >= 1"),
+        ("filters=4\nsize=3", "filters=4\nsize=0", r"\[convolutional\] size=0 must be >= 1"),
+        ("filters=4\n", "filters=0\n", r"\[convolutional\] filters=0 must be >= 1"),
+        ("[upsample]\nstride=2", "[upsample]\nstride=0", r"\[upsample\] stride=0 must be"),
+        ("height=64\n", "height=64\nchannels=1\n", r"channels=1: the frames have 3"),
+        ("classes=1", "classes=80", "classes=80: companion detects one class"),
+    ):
+        assert old in TINY_CFG, old
+        with pytest.raises(CfgError, match=message):
+            build_model(TINY_CFG.replace(old, new, 1))
 
 
 def test_groups_make_a_depthwise_convolution() -> None:

@@ -38,15 +38,22 @@ class Section:
     options: dict[str, str] = field(default_factory=dict)
     line: int = 0
 
-    def get_int(self, key: str, default: int | None = None) -> int:
+    def get_int(self, key: str, default: int | None = None, *, minimum: int | None = None) -> int:
+        """The option `key` as an int (`default` where absent; None: it must be given), at
+        least `minimum` where that is set."""
         if key not in self.options:
             if default is None:
                 raise CfgError(f"line {self.line}: [{self.type}] needs {key}=")
-            return default
-        try:
-            return int(self.options[key])
-        except ValueError as exc:
-            raise CfgError(f"line {self.line}: {key}={self.options[key]!r} is not an int") from exc
+            value = default
+        else:
+            try:
+                value = int(self.options[key])
+            except ValueError as exc:
+                bad = self.options[key]
+                raise CfgError(f"line {self.line}: {key}={bad!r} is not an int") from exc
+        if minimum is not None and value < minimum:
+            raise CfgError(f"line {self.line}: [{self.type}] {key}={value} must be >= {minimum}")
+        return value
 
     def get_ints(self, key: str) -> list[int]:
         try:
@@ -195,6 +202,9 @@ class Darknet(nn.Module):
         self.width = net.get_int("width", 416)
         self.height = net.get_int("height", 416)
         channels = net.get_int("channels", 3)
+        if channels != 3:
+            # the network reads colour frames: another depth failed at the first forward pass
+            raise CfgError(f"line {net.line}: [net] channels={channels}: the frames have 3")
         self.layers = nn.ModuleList()
         out_channels: list[int] = []
         strides: list[int] = []
@@ -210,9 +220,14 @@ class Darknet(nn.Module):
 
             module: nn.Module
             if sec.type == "convolutional":
-                filters, size = sec.get_int("filters"), sec.get_int("size", 1)
-                conv_stride = sec.get_int("stride", 1)
-                pad = (size - 1) // 2 if sec.get_int("pad", 0) else sec.get_int("padding", 0)
+                filters = sec.get_int("filters", minimum=1)
+                size = sec.get_int("size", 1, minimum=1)
+                conv_stride = sec.get_int("stride", 1, minimum=1)
+                pad = (
+                    (size - 1) // 2
+                    if sec.get_int("pad", 0)
+                    else sec.get_int("padding", 0, minimum=0)
+                )
                 bn = bool(sec.get_int("batch_normalize", 0))
                 groups = sec.get_int("groups", 1)
                 if groups < 1 or ch % groups or filters % groups:
@@ -232,14 +247,15 @@ class Darknet(nn.Module):
                     seq.add_module("act", act)
                 module, ch, stride = seq, filters, stride * conv_stride
             elif sec.type == "maxpool":
-                size, pool_stride = sec.get_int("size", 2), sec.get_int("stride", 2)
+                size = sec.get_int("size", 2, minimum=1)
+                pool_stride = sec.get_int("stride", 2, minimum=1)
                 if pool_stride == 1:
                     module = _MaxPoolS1(size)
                 else:
                     module = nn.MaxPool2d(size, pool_stride, (size - 1) // 2)
                 stride *= pool_stride
             elif sec.type == "upsample":
-                factor = sec.get_int("stride", 2)
+                factor = sec.get_int("stride", 2, minimum=1)
                 module = nn.Upsample(scale_factor=factor, mode="nearest")
                 if stride % factor:
                     raise CfgError(f"line {sec.line}: upsample below stride 1")
@@ -261,9 +277,14 @@ class Darknet(nn.Module):
                 anchors = sec.get_floats("anchors")
                 mask = sec.get_ints("mask") or list(range(len(anchors) // 2))
                 classes = sec.get_int("classes", 1)
-                pairs = [(anchors[2 * m], anchors[2 * m + 1]) for m in mask]
-                if len(anchors) % 2 or any(2 * m + 1 >= len(anchors) for m in mask):
+                if classes != 1:
+                    # a stock Darknet cfg says 80: it trained, and the runtime refused the model
+                    raise CfgError(
+                        f"line {sec.line}: classes={classes}: companion detects one class, helipad"
+                    )
+                if len(anchors) % 2 or any(not 0 <= 2 * m + 1 < len(anchors) for m in mask):
                     raise CfgError(f"line {sec.line}: mask refers past the anchors")
+                pairs = [(anchors[2 * m], anchors[2 * m + 1]) for m in mask]
                 if ch != len(mask) * (5 + classes):
                     need = len(mask) * (5 + classes)
                     raise CfgError(
