@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -968,6 +969,28 @@ def test_companion_train_uses_the_synthetic_frames_asked_for_not_all_those_store
         assert card["datasets"]["train"]["synthetic_by_folder"]["train"]["frames"] == n
         assert card["datasets"]["val"]["synthetic_by_folder"]["val"]["frames"] == n
         assert card["datasets"]["val"]["folders"] == ["val"]
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("0 0.5 0.5 abc 0.2", "labels.txt:2: not five numbers: '0 0.5 0.5 abc 0.2'"),
+        ("0 0.5 0.5 -0.2 0.2", "labels.txt:2: a box needs finite numbers, w, h > 0"),
+        ("0 nan 0.5 0.2 0.2", "labels.txt:2: a box needs finite numbers"),
+        ("0 0.5 0.5 0.2 0", "labels.txt:2: a box needs finite numbers"),
+    ],
+)
+def test_a_bad_label_names_its_file_and_line(tmp_path: Path, line: str, message: str) -> None:
+    # they were a bare "could not convert string to float", or boxes inverted or NaN that
+    # validation could never match
+    from companion.vision.training.data import read_yolo_labels
+
+    path = tmp_path / "labels.txt"
+    path.write_text(f"0 0.5 0.5 0.2 0.2\n{line}\n")
+    with pytest.raises(DatasetError, match=re.escape(message)):
+        read_yolo_labels(path, 64, 48)
+    path.write_text("0 0.5 0.5 0.2 0.2\n")
+    np.testing.assert_allclose(read_yolo_labels(path, 64, 48), [[25.6, 19.2, 38.4, 28.8]])
 
 
 def test_a_list_file_names_images_of_a_yolo_folder(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ pixel off its pad, and every resize a fraction of one.)
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,7 +63,13 @@ def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
             continue
         if len(parts) != 5:
             raise DatasetError(f"{path}:{number}: expected 'class cx cy w h', got {line!r}")
-        _, cx, cy, w, h = (float(p) for p in parts)
+        try:
+            _, cx, cy, w, h = (float(p) for p in parts)
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: not five numbers: {line!r}") from None
+        if not all(math.isfinite(v) for v in (cx, cy, w, h)) or w <= 0.0 or h <= 0.0:
+            # a NaN or inverted box could never be matched: validation's recall fell, unsaid
+            raise DatasetError(f"{path}:{number}: a box needs finite numbers, w, h > 0: {line!r}")
         rows.append(
             [
                 (cx - w / 2) * width,
