@@ -590,6 +590,24 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     assert not (tmp_path / "run2" / "model.onnx").exists()
 
 
+def test_boxes_of_too_few_sizes_keep_the_cfg_anchors(tmp_path: Path) -> None:
+    # 16 boxes of one size are enough by count for k-means on 4 anchors but not by sizes:
+    # the run failed after loading ("need at least 4 distinct box sizes, got 16 boxes")
+    from companion.vision.training.train import train
+
+    data = _yolo_folder(tmp_path / "data", 2)
+    image, label = (data / "images" / "1.jpg").read_bytes(), (data / "labels" / "1.txt").read_text()
+    for i in range(2, 18):
+        (data / "images" / f"{i}.jpg").write_bytes(image)
+        (data / "labels" / f"{i}.txt").write_text(label)
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    summary = train(_tiny_train_config(cfg_file, data, epochs=1), tmp_path / "run", progress=False)
+    assert summary["training"]["anchors"] == (
+        "the cfg's: 17 training boxes of 1 distinct sizes, k-means takes 4 or more"
+    )
+
+
 def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
     from companion.vision.detector import HelipadDetector

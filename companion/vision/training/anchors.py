@@ -27,7 +27,8 @@ def kmeans_anchors(
     boxes = np.asarray(wh, dtype=np.float64).reshape(-1, 2)
     boxes = boxes[(boxes > 0).all(axis=1)]
     if len(np.unique(boxes, axis=0)) < k:
-        raise ValueError(f"need at least {k} distinct box sizes, got {len(boxes)} boxes")
+        distinct = len(np.unique(boxes, axis=0))
+        raise ValueError(f"need at least {k} distinct box sizes, got {distinct}")
     rng = np.random.default_rng(seed)
     centroids = boxes[[int(rng.integers(len(boxes)))]]
     while len(centroids) < k:

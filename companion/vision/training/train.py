@@ -467,6 +467,7 @@ def train(
         or [np.zeros((0, 2))]
     )
     n_anchors = sum(len(h.anchors) for h in model.heads)
+    distinct_sizes = len(np.unique(wh[(wh > 0).all(axis=1)], axis=0))  # k-means needs n_anchors
     frozen_bn = False
     distiller: Distiller | None = None
     new_layers: set[int] = set()
@@ -525,7 +526,7 @@ def train(
             layer_map.trunk,
             sorted(new_layers),
         )
-    elif len(wh) >= 4 * n_anchors:
+    elif len(wh) >= 4 * n_anchors and distinct_sizes >= n_anchors:
         anchors = kmeans_anchors(wh, n_anchors, seed=config.seed)
         model.set_anchors([(float(a), float(b)) for a, b in anchors])
         best_iou = mean_best_iou(wh, anchors)
@@ -539,6 +540,9 @@ def train(
         anchors_from = (
             f"the cfg's: {len(wh)} training boxes, k-means takes {4 * n_anchors} or more "
             "(4 per anchor)"
+            if len(wh) < 4 * n_anchors
+            else f"the cfg's: {len(wh)} training boxes of {distinct_sizes} distinct sizes, "
+            f"k-means takes {n_anchors} or more"
         )
         log.warning("anchors: %s", anchors_from)
     # Channels-last (NHWC) is oneDNN's own layout on the CPU: about a fifth less time a
