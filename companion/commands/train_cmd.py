@@ -497,6 +497,11 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError("--search-trigger and --search-score-scale need --search WIDTHxHEIGHT")
     if isinstance(args.search, tuple):
         _check_size(args.rethreshold, args.search, "--search")
+    # the card refused them, after the validation frames were rendered
+    if args.search_trigger is not None and not 0.0 < args.search_trigger < 1.0:
+        raise ValueError(f"--search-trigger {args.search_trigger:g}: must be in (0, 1)")
+    if args.search_score_scale is not None and not 0.0 < args.search_score_scale <= 1.0:
+        raise ValueError(f"--search-score-scale {args.search_score_scale:g}: must be in (0, 1]")
     if args.rethreshold is not None or args.resize is not None:
         counts = {k: n for k, n in counts.items() if k.startswith("val")}
     if args.rethreshold is not None:
@@ -520,6 +525,7 @@ def _run(args: argparse.Namespace) -> int:
         train=config is not None,
     )
     if config is not None:
+        check_val_labels(args)
         check_folder(args.out, "--out")
     if args.export is not None:
         if config is not None:
@@ -625,14 +631,71 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     if not args.val and args.synthetic_val == 0 and args.no_real:
         # the best epoch and the threshold were chosen on training frames, without a word
         raise ValueError(NO_VALIDATION)
-    build_model(read_cfg(config.cfg)[1], width=config.width, height=config.height)
+    student = build_model(read_cfg(config.cfg)[1], width=config.width, height=config.height)
     for flag, start_from in (
         ("--init-from", args.init_from),
         ("--distill-from", args.distill_from),
     ):
         if start_from is not None:
             check_model_file(start_from, flag)
+            # both were refused only after the frames were rendered and loaded
+            trained_at = _input_size(start_from)
+            if trained_at != (width, height):
+                raise ValueError(
+                    f"{flag} {start_from}: its input is {trained_at[0]}x{trained_at[1]}, the "
+                    f"run's {width}x{height} (give --size {trained_at[0]}x{trained_at[1]})"
+                )
+    if args.distill_from is not None:
+        from companion.vision.training.card import load_card
+
+        card = load_card(args.distill_from.with_suffix(".json"))
+        teacher = [(int(o["stride"]), len(o["anchors_px"])) for o in card["outputs"]]
+        heads = [(h.stride, len(h.anchors)) for h in student.heads]
+        if teacher != heads:
+            raise ValueError(
+                f"--distill-from {args.distill_from}: its heads (stride, anchors) {teacher} are "
+                f"not those of --cfg {config.cfg}, {heads}"
+            )
     return config
+
+
+def check_val_labels(args: argparse.Namespace) -> None:
+    """Refuses a training run whose only validation frames, its `--val` folders, label no
+    pad (no mAP to choose the best epoch by): as training refuses it, but before the frames
+    are rendered and loaded."""
+    from companion.vision.training.data import dataset_pairs
+
+    if args.synthetic_val or not args.no_real:
+        return
+    for folder in args.val:
+        for _, label in dataset_pairs(folder):
+            if label.is_file() and label.read_text().split():
+                return
+    raise ValueError(
+        "the --val frames have no labelled pad: give a labelled --val folder (pad-free "
+        "frames are welcome beside it), --synthetic-val N or the real data"
+    )
+
+
+def _input_size(model: Path) -> tuple[int, int]:
+    """The input size of an exported model (its card's) or of a checkpoint."""
+    if model.suffix.lower() == ".onnx":
+        from companion.vision.training.card import load_card
+
+        card = load_card(model.with_suffix(".json"))  # CardError names the file
+        try:
+            return int(card["input"]["width"]), int(card["input"]["height"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{model.with_suffix('.json')}: not a model card ({exc})") from exc
+    import pickle
+
+    import torch
+
+    try:
+        saved = torch.load(str(model), map_location="cpu", weights_only=False)
+        return int(saved["width"]), int(saved["height"])
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{model}: not a training checkpoint ({exc})") from exc
 
 
 def _set_search(

@@ -225,7 +225,9 @@ def test_the_search_pass_scores_are_scaled(tmp_path: Path) -> None:
 # --- companion train --search ---------------------------------------------------------------
 
 
-def test_companion_train_gives_a_model_a_search_pass(tmp_path: Path) -> None:
+def test_companion_train_gives_a_model_a_search_pass(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     pytest.importorskip("onnx", reason="building a test model needs the onnx package")
     heads = empty_heads()
     place(heads, "head_s16", 1, 2, 1, (40.0, 24.0, 20.0, 10.0), 0.95)
@@ -254,6 +256,10 @@ def test_companion_train_gives_a_model_a_search_pass(tmp_path: Path) -> None:
     assert main([*args, "--search", "100x96"]) == 2  # not a multiple of 32
     assert main([*args, "--search", "160x128", "--search-trigger", "1.5"]) == 2
     assert read()["search"]["trigger_threshold"] == 0.8  # nothing written
+    # refused before any validation frame is rendered (the card refused them, after)
+    assert "--search-trigger 1.5: must be in (0, 1)" in capsys.readouterr().err
+    assert main([*args, "--search", "160x128", "--search-score-scale", "0"]) == 2
+    assert "--search-score-scale 0: must be in (0, 1]" in capsys.readouterr().err
     assert main([*args, "--search-trigger", "0.8"]) == 2
     assert main([*args, "--search-score-scale", "0.8"]) == 2
     assert main([*args, "--search", "160x128", "--search-score-scale", "1.5"]) == 2

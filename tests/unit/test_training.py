@@ -1137,7 +1137,7 @@ def _labelled_and_pad_free(tmp_path: Path, n: int) -> tuple[Path, Path, Path]:
 
 
 def test_validation_frames_without_a_labelled_pad_are_refused_before_training(
-    tmp_path: Path,
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from companion.vision.training.train import train
 
@@ -1146,6 +1146,13 @@ def test_validation_frames_without_a_labelled_pad_are_refused_before_training(
     with pytest.raises(ValueError, match="the 1 validation frames have no labelled pad"):
         train(config, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "history.jsonl").exists()
+    # the command refuses it before anything is rendered
+    from companion.cli import main
+
+    args = [*_tiny_train_args(tmp_path), "--synthetic-val", "0", "--val", str(free)]
+    assert main([*args, "--out", str(tmp_path / "run2")]) == 2
+    assert "the --val frames have no labelled pad" in capsys.readouterr().err
+    assert not (tmp_path / "synth").exists()
 
 
 def test_a_pad_free_validation_set_beside_a_labelled_one_leaves_the_choice_to_that_one(
@@ -1412,6 +1419,23 @@ def test_train_command_refuses_missing_inputs_before_rendering(
     assert f"--train {tmp_path / 'nope'}: no such folder or list file" in capsys.readouterr().err
     assert main([*base, "--init-from", str(tmp_path / "none.pt")]) == 2
     assert f"--init-from {tmp_path / 'none.pt'}: no such file" in capsys.readouterr().err
+    # a model of another input size or other heads: refused after the rendering and loading
+    from companion.vision.training.export import tiny_test_model
+
+    model, _ = tiny_test_model(tmp_path / "model")  # 320x320, three heads
+    for flag in ("--init-from", "--distill-from"):
+        assert main([*base, flag, str(model)]) == 2
+        assert f"{flag} {model}: its input is 320x320, the run's 64x64 (give --size 320x320)" in (
+            capsys.readouterr().err
+        )
+    at_320 = [*base, "--size", "320x320", "--distill-from", str(model)]
+    assert main(at_320) == 2
+    assert "its heads (stride, anchors) [(32, 2), (16, 2), (8, 2)] are not those of --cfg" in (
+        capsys.readouterr().err
+    )
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert main([*base, "--init-from", str(tmp_path / "bad.pt")]) == 2
+    assert f"{tmp_path / 'bad.pt'}: not a training checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "synth").exists() and not (tmp_path / "run").exists()
 
 
