@@ -766,7 +766,7 @@ def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
     from companion.vision.training.splits import PAD_FREE_FROM
     from companion.vision.training.synth import render_split, rendered_frames
 
-    dirs: dict[str, Path] = {}
+    dirs: dict[str, list[Path]] = {}
     for name, indices in (
         ("test", range(args.synthetic_test)),
         ("test_free", range(PAD_FREE_FROM, PAD_FREE_FROM + args.pad_free_test)),
@@ -774,16 +774,16 @@ def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
         folder = args.synth_dir / name
         for _ in render_split("test", indices, folder, workers=args.workers):
             pass
-        dirs[name] = rendered_frames("test", indices, folder) if len(indices) else folder
-    test_dir, free_dir = dirs["test"], dirs["test_free"]
+        # none asked for, none scored (the whole folder was, whatever an earlier run left)
+        dirs[name] = [rendered_frames("test", indices, folder)] if len(indices) else []
     card_path = onnx_path.with_suffix(".json")
     card = load_card(card_path)
     card.setdefault("metrics", {})["held_out"] = evaluate_held_out(
         onnx_path,
         card,
         data_root=None if args.no_real else args.data_root,
-        synthetic_dirs=[test_dir],
-        pad_free_dirs=[free_dir],
+        synthetic_dirs=dirs["test"],
+        pad_free_dirs=dirs["test_free"],
     )
     write_card(card, card_path)
     return card

@@ -311,6 +311,21 @@ def test_evaluate_only_checks_the_model_and_its_card_before_rendering(
     assert not (tmp_path / "synth").exists()
 
 
+def test_held_out_scores_only_the_synthetic_test_frames_asked_for(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # --pad-free-test 0 scored the whole test_free folder, whatever an earlier run had left
+    common = ["--no-real", "--synthetic-test", "1", "--workers", "1"]
+    common += ["--synth-dir", str(tmp_path / "synth")]
+    assert main(["train", "--evaluate-only", str(model), *common, "--pad-free-test", "1"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["synthetic_pad_free/test_free"]["images"] == 1
+    assert main(["train", "--evaluate-only", str(model), *common, "--pad-free-test", "0"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert "synthetic_pad_free/test_free" not in again
+    assert again["synthetic_test/test"]["images"] == 1
+
+
 def test_a_card_that_is_not_a_json_object_is_named() -> None:
     from companion.vision.training.card import CardError, load_card
 
