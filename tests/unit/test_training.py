@@ -1011,6 +1011,35 @@ def test_a_bad_label_names_its_file_and_line(tmp_path: Path, line: str, message:
     np.testing.assert_allclose(read_yolo_labels(path, 64, 48), [[25.6, 19.2, 38.4, 28.8]])
 
 
+def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None:
+    # mypad/train beside runs/synth/train: the card and the refiner's crop counts merged them
+    # under "train" (the refiner's counted only the last)
+    from companion.vision.training.box_refiner import jittered_crops, labelled_sources
+    from companion.vision.training.data import dataset_names
+    from companion.vision.training.train import train
+
+    first = _yolo_folder(tmp_path / "a" / "data", 2)
+    second = _yolo_folder(tmp_path / "b" / "data", 3, seed=1)
+    assert dataset_names([first, second, first]) == ["data", str(second), str(first)]
+    sources = labelled_sources([str(first), str(second)], None, "train")
+    crops = jittered_crops(
+        sources, size_px=16, context=2.0, crops_per_box=2, rng=np.random.default_rng(0)
+    )
+    assert crops.counts == {
+        "data": {"images": 1, "boxes": 1, "crops": 2},
+        str(second): {"images": 2, "boxes": 2, "crops": 4},
+    }
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    config = _tiny_train_config(cfg_file, first, epochs=1, train_dirs=(str(first), str(second)))
+    train(config, tmp_path / "run", progress=False)
+    card = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert card["datasets"]["train"]["synthetic_by_folder"] == {
+        "data": {"frames": 2, "pad_free": 1},
+        str(second): {"frames": 3, "pad_free": 1},
+    }
+
+
 def test_a_list_file_names_images_of_a_yolo_folder(tmp_path: Path) -> None:
     data = _yolo_folder(tmp_path / "data", 3)
     pairs = dataset_pairs(data)

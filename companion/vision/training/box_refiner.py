@@ -268,10 +268,11 @@ def labelled_sources(
 ) -> list[tuple[str, Pairs, bool]]:
     """(name, image and label pairs, real) of each folder and, under `data_root`, of each
     real source's `split`."""
-    from companion.vision.training.data import dataset_name
+    from companion.vision.training.data import dataset_names
 
     out: list[tuple[str, Pairs, bool]] = [
-        (dataset_name(f), dataset_pairs(f), False) for f in folders
+        (name, dataset_pairs(f), False)
+        for f, name in zip(folders, dataset_names(folders), strict=True)
     ]
     if data_root is not None:
         images = real_images(data_root, split)

@@ -11,7 +11,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from companion.vision.training.data import dataset_name
+from companion.vision.training.data import dataset_names
 
 
 def git_commit(repo: Path | None = None) -> str:
@@ -79,5 +79,5 @@ def frame_counts(
         "synthetic_pad_free": sum(b for _, b in by_folder.values()),
         "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
         "real": n_real,
-        **({"folders": [dataset_name(d) for d in folders]} if folders else {}),
+        **({"folders": dataset_names(folders)} if folders else {}),
     }

@@ -17,7 +17,7 @@ pixel off its pad, and every resize a fraction of one.)
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,6 +124,17 @@ def dataset_name(root: Path | str) -> str:
     `companion train` writes them)."""
     base = Path(root)
     return base.parent.name if base.is_file() else base.name
+
+
+def dataset_names(roots: Sequence[Path | str]) -> list[str]:
+    """`dataset_name` of each of `roots`, but where a name is taken by an earlier one
+    (`mypad/train` beside `runs/synth/train`), the root's path as given: so that the card
+    counts each folder on its own (they were counted as one)."""
+    names: list[str] = []
+    for root in roots:
+        name = dataset_name(root)
+        names.append(str(root) if name in names else name)
+    return names
 
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:

@@ -24,6 +24,7 @@ from companion.vision.training.card import frame_counts, git_commit, load_card, 
 from companion.vision.training.data import (
     DatasetError,
     dataset_name,
+    dataset_names,
     dataset_pairs,
     read_yolo_labels,
 )
@@ -222,8 +223,8 @@ def rethreshold_model(
             }
     folder_runs = [v for k, v in runs.items() if k != "real_val"]  # in the order of val_dirs
     frames = [
-        (dataset_name(d), len(t) == 0)
-        for d, (_, truths) in zip(val_dirs, folder_runs, strict=True)
+        (name, len(t) == 0)
+        for name, (_, truths) in zip(dataset_names(val_dirs), folder_runs, strict=True)
         for t in truths
     ]
     n_real = len(runs["real_val"][1]) if "real_val" in runs else 0
@@ -245,12 +246,9 @@ def _validation_runs(
     """The model's detections and the true boxes on each folder of `val_dirs` (`val/<name>`)
     and on the real validation split (`real_val`)."""
     runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
-    for d in val_dirs:
-        dets, truths = _run(model, dataset_pairs(d))
-        key = f"val/{dataset_name(d)}"
-        if key in runs:  # two folders of one name (mypad/val and runs/synth/val): both count
-            key = f"val/{d}"
-        runs[key] = (dets, truths)
+    # two folders of one name (mypad/val and runs/synth/val): both count (dataset_names)
+    for d, name in zip(val_dirs, dataset_names(val_dirs), strict=True):
+        runs[f"val/{name}"] = _run(model, dataset_pairs(d))
     real = real_images(data_root, "val") if data_root is not None else []
     if real:
         runs["real_val"] = _run(model, [(i.image, i.label) for i in real])

@@ -41,7 +41,7 @@ from companion.vision.training.data import (
     Augment,
     Sample,
     augment,
-    dataset_name,
+    dataset_names,
     dataset_pairs,
     letterbox,
     load_samples,
@@ -375,8 +375,8 @@ def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
 
 def _load_dirs(dirs: Sequence[str], size: tuple[int, int]) -> list[Sample]:
     out: list[Sample] = []
-    for d in dirs:
-        out.extend(load_samples(dataset_pairs(d), size, dataset_name(d)))
+    for d, name in zip(dirs, dataset_names(dirs), strict=True):
+        out.extend(load_samples(dataset_pairs(d), size, name))
     return out
 
 
