@@ -127,7 +127,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="the most passes validation may give the card (each a refiner run per frame)",
     )
     parser.add_argument(
-        "--detector", type=Path, default=None, help="the detector validated (default: shipped)"
+        "--detector",
+        type=Path,
+        default=None,
+        help="the detector whose candidates are mined and validated (default: the --link one, "
+        "else the shipped one)",
     )
     parser.add_argument(
         "--merge",
@@ -181,6 +185,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.link is not None and args.export is None:
             raise ValueError("--link needs --export (the refiner beside the detector)")
+        if args.detector is None and args.link is not None:
+            # the network the refiner goes beside: its candidates, not the shipped one's, are
+            # the ones it will verify (mined and validated on the shipped network's, a
+            # verifier then linked to another knew none of its false ones)
+            args.detector = args.link
         train, val = [str(d) for d in args.train], [str(d) for d in args.val]
         merging = bool(args.merge)
         if merging and args.no_verify:

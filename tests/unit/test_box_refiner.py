@@ -789,6 +789,8 @@ def test_train_refiner_links_a_verifier_and_chooses_both_thresholds(
     assert main(args) == 0, capsys.readouterr().err
     printed = json.loads(capsys.readouterr().out)
     assert printed["verifier"]["output"] == "pad_probability"
+    # mined on the candidates of the network it is linked to (it was the shipped one's)
+    assert printed["verifier"]["detector"] == str(models / "det.onnx")
     linked = json.loads((models / "det.json").read_text())
     refiner = linked["box_refiner"]
     assert refiner["model"] == "box.onnx"
