@@ -577,6 +577,12 @@ def train(
     steps_per_epoch = _steps_per_epoch(len(samples), config.batch)
     total_steps = steps_per_epoch * config.epochs
     warmup = max(1, int(config.warmup_epochs * steps_per_epoch))
+    if warmup >= total_steps and total_steps > 1:
+        log.warning(
+            "the warm-up (%g epochs) is the whole run (%d): the learning rate never decays",
+            config.warmup_epochs,
+            config.epochs,
+        )
 
     history = out / "history.jsonl"
     history.write_text("")
