@@ -590,7 +590,9 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     assert not (tmp_path / "run2" / "model.onnx").exists()
 
 
-def test_boxes_of_too_few_sizes_keep_the_cfg_anchors(tmp_path: Path) -> None:
+def test_boxes_of_too_few_sizes_keep_the_cfg_anchors(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     # 16 boxes of one size are enough by count for k-means on 4 anchors but not by sizes:
     # the run failed after loading ("need at least 4 distinct box sizes, got 16 boxes")
     from companion.vision.training.train import train
@@ -606,6 +608,8 @@ def test_boxes_of_too_few_sizes_keep_the_cfg_anchors(tmp_path: Path) -> None:
     assert summary["training"]["anchors"] == (
         "the cfg's: 17 training boxes of 1 distinct sizes, k-means takes 4 or more"
     )
+    # one epoch with the default one-epoch warm-up: said, since the rate never decays
+    assert "the warm-up (1 epochs) is the whole run (1)" in caplog.text
 
 
 def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
