@@ -58,16 +58,6 @@ def _search_size(text: str) -> tuple[int, int] | Literal["off"]:
     return "off" if text.lower() == "off" else _size(text)
 
 
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value >= 0.0:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
-    return value
-
-
 def _confidence(text: str) -> float | None:
     if text.strip() in ("0", "0.0"):
         return None
@@ -85,9 +75,10 @@ def add_fp_limit_arguments(parser: argparse.ArgumentParser, what: str = "the thr
     (`companion.vision.training.threshold`), for `train` and `train-refiner`."""
     parser.add_argument(
         "--fp-per-1000",
-        type=_non_negative,
+        # finite: infinity passed here and failed after the whole run (1000 allows every one)
+        type=non_negative_float,
         default=1.0,
-        help=f"false positives per 1000 new pad-free frames {what} allows",
+        help=f"false positives per 1000 new pad-free frames {what} allows (1000: any number)",
     )
     parser.add_argument(
         "--fp-confidence",
@@ -648,8 +639,12 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     if args.distill_from is not None:
         from companion.vision.training.card import load_card
 
-        card = load_card(args.distill_from.with_suffix(".json"))
-        teacher = [(int(o["stride"]), len(o["anchors_px"])) for o in card["outputs"]]
+        card_path = args.distill_from.with_suffix(".json")
+        card = load_card(card_path)  # CardError names the file
+        try:
+            teacher = [(int(o["stride"]), len(o["anchors_px"])) for o in card["outputs"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{card_path}: not a model card (its outputs: {exc!r})") from exc
         heads = [(h.stride, len(h.anchors)) for h in student.heads]
         if teacher != heads:
             raise ValueError(

@@ -266,7 +266,9 @@ def _check_paths(args: argparse.Namespace, *, renders: bool) -> None:
 
     check_data(args, renders=renders, train=not args.merge)
     if args.detector is not None:
-        check_detector(args.detector, "--detector")
+        # the --link model where --detector was not given: named as the user gave it
+        flag = "--link" if args.detector is args.link else "--detector"
+        check_detector(args.detector, flag)
     for member in args.merge:
         if not member.is_file():
             raise PathError("--merge", member, "no such refiner")

@@ -813,6 +813,10 @@ def test_train_refiner_command_refuses_link_without_export(
 
     assert main(["train-refiner", "--link", "x.onnx", "--synthetic", "0"]) == 2
     assert "--link needs --export" in capsys.readouterr().err
+    # a missing --link model is named as given, though it is the --detector too by default
+    args = ["train-refiner", "--link", "x.onnx", "--export", "x-box.onnx", "--synthetic", "0"]
+    assert main([*args, "--no-real"]) == 2
+    assert "--link x.onnx: no such model" in capsys.readouterr().err
 
 
 def _tiny_refiner_args(tmp_path: Path) -> list[str]:

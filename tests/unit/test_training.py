@@ -564,8 +564,9 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
         fake = types.SimpleNamespace(monotonic=lambda: next(it))
         monkeypatch.setattr(train_module, "time", fake)
 
-    # the run's start, then, the loading having taken 600 s of the 1000, a second a reading
-    clock(0.0, *np.arange(600.0, 700.0))
+    # the run's start; the first step 600 s on (the loading: 600 s of the 1000), a second a
+    # reading after; then, at the third step, 90 % of the 400 s left spent
+    clock(0.0, 600.0, 601.0, 602.0, *np.arange(960.0, 1000.0))
     # 6 frames, batch 3: 2 steps an epoch; 3 epochs, 1 of warm-up
     config = _tiny_train_config(cfg_file, data, epochs=3, batch=3, lr=0.01, time_limit_s=1000.0)
     lrs: list[float] = []
@@ -577,10 +578,11 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
 
     monkeypatch.setattr(torch.optim.AdamW, "step", spy)
     train_module.train(config, tmp_path / "run", progress=False)
-    # the warm-up's two steps as without a limit, then the cosine from its start (the time
-    # left at the first step is far from spent)
-    assert len(lrs) == 6 and lrs[:3] == pytest.approx([0.005, 0.01, 0.01])
-    assert lrs[2] > lrs[3] > lrs[4] > lrs[5]
+    # the warm-up's two steps as without a limit (the time left at the first step far from
+    # spent), then the cosine where the clock has it: 90 % of the time, step 5 of 6
+    expected = 0.01 * train_module._lr_factor(5, 6, 2, config.final_lr_ratio)
+    assert len(lrs) == 6 and lrs[:3] == pytest.approx([0.005, 0.01, expected])
+    assert expected < 0.002
     # a limit that passes before the first step: refused, nothing exported (the untrained
     # network was, exit status 0)
     clock(0.0, *np.arange(10.0, 100.0))
@@ -1024,13 +1026,14 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
 
     first = _yolo_folder(tmp_path / "a" / "data", 2)
     second = _yolo_folder(tmp_path / "b" / "data", 3, seed=1)
-    assert dataset_names([first, second, first]) == ["data", str(second), str(first)]
+    assert dataset_names([first, second]) == [str(first), str(second)]
+    assert dataset_names([first, tmp_path]) == ["data", tmp_path.name]
     sources = labelled_sources([str(first), str(second)], None, "train")
     crops = jittered_crops(
         sources, size_px=16, context=2.0, crops_per_box=2, rng=np.random.default_rng(0)
     )
     assert crops.counts == {
-        "data": {"images": 1, "boxes": 1, "crops": 2},
+        str(first): {"images": 1, "boxes": 1, "crops": 2},
         str(second): {"images": 2, "boxes": 2, "crops": 4},
     }
     cfg_file = tmp_path / "tiny.cfg"
@@ -1039,7 +1042,7 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
     train(config, tmp_path / "run", progress=False)
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     assert card["datasets"]["train"]["synthetic_by_folder"] == {
-        "data": {"frames": 2, "pad_free": 1},
+        str(first): {"frames": 2, "pad_free": 1},
         str(second): {"frames": 3, "pad_free": 1},
     }
 
@@ -1464,6 +1467,13 @@ def test_train_command_refuses_missing_inputs_before_rendering(
     at_320 = [*base, "--size", "320x320", "--distill-from", str(model)]
     assert main(at_320) == 2
     assert "its heads (stride, anchors) [(32, 2), (16, 2), (8, 2)] are not those of --cfg" in (
+        capsys.readouterr().err
+    )
+    card = json.loads(model.with_suffix(".json").read_text())
+    del card["outputs"]
+    model.with_suffix(".json").write_text(json.dumps(card))
+    assert main(at_320) == 2
+    assert "model.json: not a model card (its outputs: KeyError('outputs'))" in (
         capsys.readouterr().err
     )
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")

@@ -127,14 +127,11 @@ def dataset_name(root: Path | str) -> str:
 
 
 def dataset_names(roots: Sequence[Path | str]) -> list[str]:
-    """`dataset_name` of each of `roots`, but where a name is taken by an earlier one
-    (`mypad/train` beside `runs/synth/train`), the root's path as given: so that the card
-    counts each folder on its own (they were counted as one)."""
-    names: list[str] = []
-    for root in roots:
-        name = dataset_name(root)
-        names.append(str(root) if name in names else name)
-    return names
+    """`dataset_name` of each of `roots`, but where two have one name (`mypad/train` beside
+    `runs/synth/train`), each such root's path as given: so that the card counts each folder
+    on its own (they were counted as one), whichever comes first."""
+    names = [dataset_name(root) for root in roots]
+    return [str(root) if names.count(n) > 1 else n for root, n in zip(roots, names, strict=True)]
 
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:

@@ -218,6 +218,12 @@ def rethreshold_model(
             refiner["operating_threshold_unrefined"] = unrefined
             metrics["rethreshold"]["unrefined"] = {
                 "operating_threshold": unrefined,
+                "threshold_rule": threshold_rule(
+                    fp_per_1000,
+                    n_free,
+                    fp_confidence,
+                    pad_free_false_positives(raw_dets, all_truths, unrefined),
+                ),
                 "validation": {k: _summarise(*v, unrefined) for k, v in raw_runs.items()},
                 "highest_pad_free_scores": _highest_pad_free(raw_dets, all_truths),
             }

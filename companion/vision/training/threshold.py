@@ -112,7 +112,7 @@ def choose_threshold(
             "the threshold is capped at %g, and %d of the false positives on the %d pad-free "
             "validation frames score above it, where the rule lets %d through: the model "
             "scores something on them as surely as a pad, and the false-positive limit is not "
-            "met (see the card's threshold_rule)",
+            "met",
             THRESHOLD_CAP,
             through,
             len(free),

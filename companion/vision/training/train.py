@@ -613,13 +613,12 @@ def train(
                 if now - t_start >= config.time_limit_s:  # the limit is the whole run's
                     stopped = "time limit"
                     break
-                # with a time budget, the cosine follows whichever is further along: steps
+                # with a time budget, the schedule follows whichever is further along: steps
                 # or the time left for them at the first step, so that a slow machine still
-                # ends the run annealed; not the warm-up, which the loading's minutes once
-                # cut short or skipped (the clock started before the data was read)
-                if step >= warmup:
-                    left_s = config.time_limit_s - (t_steps - t_start)
-                    sched_step = max(step, int((now - t_steps) / left_s * total_steps))
+                # ends the run annealed (from the first step: the clock once started before
+                # the data was read, and the loading's minutes cut the warm-up short)
+                left_s = config.time_limit_s - (t_steps - t_start)
+                sched_step = max(step, int((now - t_steps) / left_s * total_steps))
             for g in opt.param_groups:
                 g["lr"] = (
                     config.lr
