@@ -1390,6 +1390,8 @@ def test_train_command_refuses_a_run_with_no_validation_frames(
         ("--time-limit-min", "0", "must be a finite number > 0, got '0'"),
         ("--warmup-epochs", "nan", "must be a finite number >= 0, got 'nan'"),
         ("--seed", "-1", "must be an integer >= 0, got '-1'"),
+        # refused after the whole run (train-refiner --link) or the rendering (--rethreshold)
+        ("--fp-per-1000", "inf", "must be a finite number >= 0, got 'inf'"),
     ],
 )
 def test_train_command_options_name_themselves_when_refused(
