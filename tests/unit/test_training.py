@@ -544,13 +544,21 @@ def _tiny_train_config(cfg: Path, data: Path, **overrides: Any) -> Any:
     return TrainConfig(cfg=str(cfg), **(settings | overrides))
 
 
+def _fake_clock(monkeypatch: pytest.MonkeyPatch, *readings: float) -> None:
+    """The training loop's `time.monotonic` gives `readings`, one a call."""
+    import types
+
+    from companion.vision.training import train as train_module
+
+    it = iter(readings)
+    monkeypatch.setattr(train_module, "time", types.SimpleNamespace(monotonic=lambda: next(it)))
+
+
 def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # The clock of --time-limit-min started before the data was read: loading that took 60 %
     # of the limit put the first step at 60 % of the cosine, past the warm-up
-    import types
-
     import torch
 
     from companion.vision.training import train as train_module
@@ -559,14 +567,9 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
 
-    def clock(*readings: float) -> None:
-        it = iter(readings)
-        fake = types.SimpleNamespace(monotonic=lambda: next(it))
-        monkeypatch.setattr(train_module, "time", fake)
-
     # the run's start; the first step 600 s on (the loading: 600 s of the 1000), a second a
     # reading after; then, at the third step, 90 % of the 400 s left spent
-    clock(0.0, 600.0, 601.0, 602.0, *np.arange(960.0, 1000.0))
+    _fake_clock(monkeypatch, 0.0, 600.0, 601.0, 602.0, *np.arange(960.0, 1000.0))
     # 6 frames, batch 3: 2 steps an epoch; 3 epochs, 1 of warm-up
     config = _tiny_train_config(cfg_file, data, epochs=3, batch=3, lr=0.01, time_limit_s=1000.0)
     lrs: list[float] = []
@@ -585,7 +588,7 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     assert expected < 0.002
     # a limit that passes before the first step: refused, nothing exported (the untrained
     # network was, exit status 0)
-    clock(0.0, *np.arange(10.0, 100.0))
+    _fake_clock(monkeypatch, 0.0, *np.arange(10.0, 100.0))
     config = _tiny_train_config(cfg_file, data, time_limit_s=5.0)
     with pytest.raises(ValueError, match="passed before the first training step"):
         train_module.train(config, tmp_path / "run2", progress=False)
@@ -1127,7 +1130,6 @@ def test_batches_augmented_by_a_worker_process_are_the_ones_made_in_the_training
 def test_a_run_is_the_same_with_and_without_loader_workers(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from companion.vision.training import train as train_module
     from companion.vision.training.train import load_checkpoint, train
 
     data = _yolo_folder(tmp_path / "data", 6)
@@ -1142,12 +1144,8 @@ def test_a_run_is_the_same_with_and_without_loader_workers(
         assert torch.equal(w, weights[1][name]), name
     # a time limit ends the epoch with batches still to come: their worker does not outlive it
     import multiprocessing
-    import types
 
-    readings = iter([0.0, 1.0, *np.arange(100.0, 200.0)])  # the limit passes after one step
-    monkeypatch.setattr(
-        train_module, "time", types.SimpleNamespace(monotonic=lambda: next(readings))
-    )
+    _fake_clock(monkeypatch, 0.0, 1.0, *np.arange(100.0, 200.0))  # the limit passes after a step
     config = _tiny_train_config(cfg_file, data, epochs=3, batch=2, time_limit_s=10.0)
     alive: list[int] = []
     summary = train(
