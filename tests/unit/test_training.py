@@ -1580,7 +1580,17 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
     moved = next(m for m in best.modules() if isinstance(m, torch.nn.Conv2d)).weight
     first = next(m for m in got.modules() if isinstance(m, torch.nn.Conv2d)).weight
     assert not torch.allclose(moved, first)
-    assert json.loads((tmp_path / "run" / "model.json").read_text())["cfg"] == "tiny.cfg"
+    run_card = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert run_card["cfg"] == "tiny.cfg" and run_card["cfg_text"] == TINY_CFG
+    # its card holds its cfg: imported, resized, continued from with no cfg file at hand
+    # (the card's "tiny.cfg" was looked up in the working folder and the shipped cfgs)
+    from companion.vision.training.export import resize_onnx
+
+    cfg_file.unlink()
+    assert import_onnx(tmp_path / "run" / "model.onnx").anchors == net.anchors
+    resize_onnx(tmp_path / "run" / "model.onnx", tmp_path / "r.onnx", 96, 64)
+    assert import_onnx(tmp_path / "r.onnx").width == 96
+    cfg_file.write_text(TINY_CFG)
     # continuing from that run's checkpoint keeps them frozen
     again = dataclasses.replace(config, init_from=str(tmp_path / "run" / "best.pt"))
     summary = train(again, tmp_path / "run2", progress=False)

@@ -30,7 +30,7 @@ from companion.vision.box_refiner import copy_named_refiner
 from companion.vision.detector import BOX_MAPS, RESIZES
 from companion.vision.training.card import git_commit, load_card, write_card
 from companion.vision.training.graph import fuse_file, fused_convolutions, unphase_kernels
-from companion.vision.training.model import Darknet, build_model
+from companion.vision.training.model import Darknet, build_model, read_cfg
 
 OPSET = 17
 CARD_FORMAT = "companion-yolo/1"
@@ -128,7 +128,7 @@ def import_onnx(path: Path | str, *, cfg: str | Path | None = None) -> Darknet:
         anchors = [tuple(map(float, a)) for o in card["outputs"] for a in o["anchors_px"]]
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{onnx_path.with_suffix('.json')}: not a model card ({exc})") from exc
-    name = cfg if cfg is not None else onnx_cfg(onnx_path)
+    name = cfg if cfg is not None else onnx_cfg(onnx_path)[1]
     model = build_model(name, width=size[0], height=size[1])
     model.set_anchors([(a[0], a[1]) for a in anchors])
     if [a for h in model.heads for a in h.anchors] != anchors:
@@ -203,7 +203,7 @@ def resize_onnx(
     src_path, out = Path(src), Path(dst)
     source = import_onnx(src_path, cfg=cfg)
     card = load_card(src_path.with_suffix(".json"))
-    name = cfg if cfg is not None else onnx_cfg(src_path)
+    name = cfg if cfg is not None else onnx_cfg(src_path)[1]
     net = build_model(name, width=width, height=height)
     net.set_anchors([a for head in source.heads for a in head.anchors])
     net.load_state_dict(source.state_dict())
@@ -235,13 +235,17 @@ def resize_onnx(
     return card
 
 
-def onnx_cfg(path: Path | str) -> str:
-    """The cfg name an exported model's card gives (`ValueError` where it gives none)."""
+def onnx_cfg(path: Path | str) -> tuple[str, str]:
+    """(name, text) of the cfg an exported model's card gives: its `cfg_text` where it holds
+    one, else the shipped cfg its `cfg` names (`ValueError` where it names none)."""
     card_path = Path(path).with_suffix(".json")
-    name = load_card(card_path).get("cfg")
+    card = load_card(card_path)
+    name, text = card.get("cfg"), card.get("cfg_text")
     if not isinstance(name, str) or not name:
         raise ValueError(f"{card_path}: the card names no cfg")
-    return name
+    if isinstance(text, str) and text.strip():
+        return name, text if text.endswith("\n") else text + "\n"
+    return read_cfg(name)
 
 
 def _check_against_graph(model: Darknet, onnx_path: Path) -> None:
@@ -279,8 +283,11 @@ def model_card(
     onnx_path: Path | str | None = None,
     box_map: str = "pixel_centres",
     resize: str | None = None,
+    cfg_text: str | None = None,
 ) -> dict[str, Any]:
-    """The model card (format `companion-yolo/1`) describing an exported network; with
+    """The model card (format `companion-yolo/1`) describing an exported network (`cfg_text`,
+    where given, the network's cfg, written as `cfg_text`: a cfg of your own is known by its
+    file name only, which another folder does not find); with
     `onnx_path`, the graph's rewrites too (`graph.fused_conv_pools`: the convolutions fused
     with their pools). `box_map`: how the network's boxes map back to input pixels
     (`companion.vision.detector.BOX_MAPS`): "pixel_centres", as training maps its labels, or
@@ -316,6 +323,7 @@ def model_card(
         "operating_threshold": operating_threshold,
         "nms_iou": nms_iou,
         "cfg": cfg_name,
+        **({"cfg_text": cfg_text} if cfg_text is not None else {}),
         "datasets": datasets or {},
         "metrics": metrics or {},
         "training": training or {},

@@ -478,8 +478,8 @@ def train(
         init = Path(config.init_from)
         if init.suffix.lower() == ".onnx":
             # its batch norms are folded into the convolutions: trained frozen (import_onnx)
-            cfg_name, cfg_text = read_cfg(
-                config.cfg if Path(config.cfg).is_file() else onnx_cfg(init)
+            cfg_name, cfg_text = (
+                read_cfg(config.cfg) if Path(config.cfg).is_file() else onnx_cfg(init)
             )
             start = import_onnx(init, cfg=cfg_text)
             frozen_bn = True
@@ -730,6 +730,7 @@ def train(
     card = model_card(
         best,
         cfg_name=cfg_name,
+        cfg_text=cfg_text,
         operating_threshold=threshold,
         metrics=metrics_out,
         training=training_out,
