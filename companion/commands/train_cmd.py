@@ -387,17 +387,18 @@ def check_real_data(data_root: Path) -> None:
             )
 
 
-def check_detector(path: Path, flag: str) -> None:
+def check_detector(path: Path, flag: str, *, refiner: bool = True) -> None:
     """Opens an exported model and its card as the runtime will, and closes it again: a
     missing, unreadable or mismatched one (`DetectorError`, naming the file) is refused
-    before any frame is rendered."""
+    before any frame is rendered. `refiner=False`: the network alone, not the box refiner its
+    card names (for a model whose refiner is to be replaced, or is not used)."""
     from companion.vision.detector import HelipadDetector
 
     if not path.is_file():
         raise PathError(flag, path, "no such model")
     if not path.with_suffix(".json").is_file():
         raise PathError(flag, path, f"no model card beside it ({path.with_suffix('.json')})")
-    HelipadDetector(path).close()
+    HelipadDetector(path, refine_boxes=refiner).close()
 
 
 def check_data(

@@ -268,7 +268,8 @@ def _check_paths(args: argparse.Namespace, *, renders: bool) -> None:
     if args.detector is not None:
         # the --link model where --detector was not given: named as the user gave it
         flag = "--link" if args.detector is args.link else "--detector"
-        check_detector(args.detector, flag)
+        # its candidates are mined and validated with its refiner off
+        check_detector(args.detector, flag, refiner=False)
     for member in args.merge:
         if not member.is_file():
             raise PathError("--merge", member, "no such refiner")
@@ -279,7 +280,9 @@ def _check_paths(args: argparse.Namespace, *, renders: bool) -> None:
     not_over = {args.out / "box-refiner.onnx": "the refiner the --out run writes"}
     not_over[args.out / "box-refiner.json"] = "the card the --out run writes"
     if args.link is not None:
-        check_detector(args.link, "--link")
+        # the refiner its card names is the one being replaced: a copy of the shipped model
+        # without it (the README's recipe) was refused, "box refiner ONNX model not found"
+        check_detector(args.link, "--link", refiner=False)
         if args.link.resolve().parent != args.export.resolve().parent:
             raise PathError(
                 "--export", args.export, f"must lie in the folder of --link {args.link}"

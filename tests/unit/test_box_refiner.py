@@ -777,8 +777,10 @@ def test_train_refiner_links_a_verifier_and_chooses_both_thresholds(
     for src in (shipped, shipped.with_suffix(".json")):
         shutil.copyfile(src, models / src.name.replace("helipad", "det"))
     card = json.loads((models / "det.json").read_text())
-    card.pop("box_refiner", None)  # the copy names no refiner yet
-    card["operating_threshold"] = 0.5
+    # the copy names a refiner not beside it (as the README's recipe copies the shipped model:
+    # refused, "box refiner ONNX model not found", though the link replaces it)
+    # the network's own threshold, which linking goes back to before choosing both again
+    card["box_refiner"] = {"model": "det-box.onnx", "operating_threshold_unrefined": 0.5}
     (models / "det.json").write_text(json.dumps(card), encoding="utf-8")
     args = ["train-refiner", "--train", str(data), "--train", str(free), "--val", str(data)]
     args += ["--val", str(free), "--no-real", "--synthetic", "0", "--synthetic-val", "0"]
