@@ -534,6 +534,13 @@ def _yolo_folder(root: Path, n: int, seed: int = 0) -> Path:
     return root
 
 
+def _six_frames_and_tiny_cfg(tmp_path: Path) -> tuple[Path, Path]:
+    """A YOLO folder of six rendered frames (the first pad-free) and the tiny cfg's file."""
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    return _yolo_folder(tmp_path / "data", 6), cfg_file
+
+
 def _tiny_train_config(cfg: Path, data: Path, **overrides: Any) -> Any:
     """A seconds-long training configuration: 64x64 inputs, one thread, `data` to train and
     validate on."""
@@ -563,9 +570,7 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
 
     from companion.vision.training import train as train_module
 
-    data = _yolo_folder(tmp_path / "data", 6)
-    cfg_file = tmp_path / "tiny.cfg"
-    cfg_file.write_text(TINY_CFG)
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
 
     # the run's start; the first step 600 s on (the loading: 600 s of the 1000), a second a
     # reading after; then, at the third step, 90 % of the 400 s left spent
@@ -622,9 +627,7 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     from companion.vision.detector import HelipadDetector
     from companion.vision.training.train import load_checkpoint, train
 
-    data = _yolo_folder(tmp_path / "data", 6)
-    cfg_file = tmp_path / "tiny.cfg"
-    cfg_file.write_text(TINY_CFG)
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
     config = _tiny_train_config(cfg_file, data, epochs=2)
     summary = train(config, tmp_path / "run", progress=False)
     assert summary["training"]["epochs"] == 2
@@ -774,9 +777,7 @@ def test_the_best_epoch_is_kept_and_flat_epochs_stop_the_run(
     without a better one stop the run ("early stop")."""
     import companion.vision.training.train as train_mod
 
-    data = _yolo_folder(tmp_path / "data", 6)
-    cfg_file = tmp_path / "tiny.cfg"
-    cfg_file.write_text(TINY_CFG)
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
     per_epoch = iter([0.2, 0.6, 0.5, 0.4, 0.9])  # mAP@0.5:0.95 the validation "finds"
     monkeypatch.setattr(
         train_mod,
@@ -1102,9 +1103,7 @@ def test_batches_augmented_by_a_worker_process_are_the_ones_made_in_the_training
 
     from companion.vision.training.train import TrainBatches, _loader
 
-    data = _yolo_folder(tmp_path / "data", 6)
-    cfg_file = tmp_path / "tiny.cfg"
-    cfg_file.write_text(TINY_CFG)
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
     # frames large enough for OpenCV to warp them on its thread pool, in both processes
     config = _tiny_train_config(cfg_file, data, batch=2, width=640, height=480)
     samples = load_samples(dataset_pairs(data), (640, 480), "data")
@@ -1132,9 +1131,7 @@ def test_a_run_is_the_same_with_and_without_loader_workers(
 ) -> None:
     from companion.vision.training.train import load_checkpoint, train
 
-    data = _yolo_folder(tmp_path / "data", 6)
-    cfg_file = tmp_path / "tiny.cfg"
-    cfg_file.write_text(TINY_CFG)
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
     weights = []
     for workers in (0, 1):
         config = _tiny_train_config(cfg_file, data, epochs=1, batch=2, loader_workers=workers)
