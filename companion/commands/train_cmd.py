@@ -356,13 +356,17 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
     they were read like any other frames (and a real source was known only under `data_root`,
     relative to the working directory, so from another folder, with `--no-real`, it was not)."""
     from companion.vision.training.data import dataset_pairs
-    from companion.vision.training.splits import real_source_of, split_of
+    from companion.vision.training.splits import real_frame_of, real_source_of, split_of
     from companion.vision.training.synth import stored_split
 
     for given in paths:
         for image, _ in dataset_pairs(given):
             source = real_source_of(image.parent, data_root)
             other = split_of(source, image.stem) if source is not None else stored_split(image)
+            if source is None and other is None and (copy := real_frame_of(image)) is not None:
+                # a copy of a real frame, known by its bytes (a renamed copy of the data was
+                # taken for frames of one's own)
+                other, source = copy[0], f"{copy[1].rsplit('/', 1)[0]} (a copy of {copy[1]})"
             if other is not None and other != split:
                 what = f"a real {source}" if source is not None else "a synthetic"
                 raise PathError(

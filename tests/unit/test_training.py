@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -1051,6 +1052,19 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
     }
 
 
+@pytest.mark.skipif(not (DATA / "yolo-mark-helipad").is_dir(), reason="../shared/data absent")
+def test_the_shipped_digests_of_the_real_frames_are_those_of_the_data(tmp_path: Path) -> None:
+    # the list the held-out guard knows a renamed copy of the data by: every real labelled
+    # frame, with the split the fixed rule gives it
+    from importlib import resources
+
+    from companion.vision.training.splits import REAL_FRAME_DIGESTS, write_real_frame_digests
+
+    assert write_real_frame_digests(DATA, tmp_path / "now.sha256") == 324
+    shipped = resources.files("companion.vision.training").joinpath(REAL_FRAME_DIGESTS)
+    assert (tmp_path / "now.sha256").read_text() == shipped.read_text()
+
+
 def test_a_list_file_names_images_of_a_yolo_folder(tmp_path: Path) -> None:
     data = _yolo_folder(tmp_path / "data", 3)
     pairs = dataset_pairs(data)
@@ -1215,7 +1229,7 @@ def test_a_pad_free_validation_set_beside_a_labelled_one_leaves_the_choice_to_th
 
 
 def test_train_commands_refuse_frames_of_another_split(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A `--train` or `--val` folder holding held-out frames (the real test split of a source
     under `--data-root`, the synthetic test frames `--held-out` renders) or frames of the
@@ -1273,6 +1287,21 @@ def test_train_commands_refuse_frames_of_another_split(
     elsewhere = [*base[:-1], str(tmp_path / "elsewhere"), "--no-real"]
     assert main([*elsewhere, "--train", str(source)]) == 2
     assert "a real yolo-mark-helipad frame of the test split (held out" in capsys.readouterr().err
+    # and a copy of a real frame by its bytes, renamed, anywhere (the shipped list of the real
+    # frames' digests, patched here to know this image as a test frame)
+    from companion.vision.training import splits
+
+    copy = tmp_path / "mine"
+    frame(copy, "pad")
+    digest = hashlib.sha256((copy / "images" / "pad.jpg").read_bytes()).hexdigest()
+    known = {digest: ("test", "yolo-mark-helipad/s_00000008.jpg")}
+    monkeypatch.setattr(splits, "_real_frame_digests", lambda: known)
+    assert main([*elsewhere, "--train", str(copy)]) == 2
+    assert (
+        "holds pad.jpg, a real yolo-mark-helipad (a copy of yolo-mark-helipad/s_00000008.jpg) "
+        "frame of the test split (held out"
+    ) in capsys.readouterr().err
+    monkeypatch.undo()
     # nor is a threshold chosen on them
     from companion.vision.training.export import tiny_test_model
 

@@ -20,11 +20,13 @@ in every frame).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 
@@ -54,6 +56,43 @@ REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
 #: the real flight whose frames the benchmark's detection rate reads (unlabelled: in no split,
 #: held out whole), relative to the data root
 HELD_OUT_FLIGHT = "helipad-yolo/flight-2020-09-25"
+
+
+#: every real labelled frame's SHA-256, its split and where it lies, a line each (package
+#: data, written by `write_real_frame_digests`): a copy of the data, renamed, is known by it
+REAL_FRAME_DIGESTS = "real_frames.sha256"
+
+
+@functools.cache
+def _real_frame_digests() -> dict[str, tuple[str, str]]:
+    text = resources.files("companion.vision.training").joinpath(REAL_FRAME_DIGESTS).read_text()
+    out: dict[str, tuple[str, str]] = {}
+    for line in text.splitlines():
+        if line.strip() and not line.startswith("#"):
+            digest, split, where = line.split()
+            out[digest] = (split, where)
+    return out
+
+
+def real_frame_of(image: Path) -> tuple[Split, str] | None:
+    """(split, source/file name) of the real labelled frame whose bytes `image` holds,
+    wherever it lies and whatever it is called; None for any other image."""
+    found = _real_frame_digests().get(hashlib.sha256(image.read_bytes()).hexdigest())
+    return None if found is None else (cast("Split", found[0]), found[1])
+
+
+def write_real_frame_digests(data_root: Path | str, path: Path | str) -> int:
+    """Writes the `REAL_FRAME_DIGESTS` list of the real labelled frames under `data_root` to
+    `path`; returns how many (run again only if the data or the split rule changes)."""
+    lines = [
+        f"{hashlib.sha256(item.image.read_bytes()).hexdigest()} {split} "
+        f"{item.source}/{item.image.name}"
+        for split in ("train", "val", "test")
+        for item in real_images(data_root, split)
+    ]
+    header = "# sha256 split source/file: companion.vision.training.splits.REAL_FRAME_DIGESTS\n"
+    Path(path).write_text(header + "\n".join(sorted(lines)) + "\n")
+    return len(lines)
 
 
 def real_source_of(folder: Path, data_root: Path | None = None) -> str | None:
