@@ -350,23 +350,31 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
     """Refuses a `--train` (`split` "train") or `--val` ("val") folder or list file that holds
     a frame of another split: a real labelled frame of one of the sources (under `data_root`,
     or anywhere its folder's path ends as a source's does: `splits.real_source_of`; split by
-    `splits.split_of`, whatever `--no-real` says) or a synthetic frame that `companion train`
-    rendered (`synth.stored_split`). Above all the held-out test frames, which nothing may train or
-    select on: given as `--train ../shared/data/yolo-mark-helipad`, or `--val runs/synth/test`,
-    they were read like any other frames (and a real source was known only under `data_root`,
-    relative to the working directory, so from another folder, with `--no-real`, it was not)."""
+    `splits.split_of`, whatever `--no-real` says; or a byte-identical copy of one, or of a
+    frame of the held-out flight, by its SHA-256: `splits.real_frame_of`) or a synthetic frame
+    that `companion train` rendered (`synth.stored_split`). Above all the held-out test
+    frames, which nothing may train or select on: given as `--train
+    ../shared/data/yolo-mark-helipad`, or `--val runs/synth/test`, they were read like any
+    other frames (and a real source was known only under `data_root`, relative to the working
+    directory, so from another folder, with `--no-real`, it was not)."""
     from companion.vision.training.data import dataset_pairs
     from companion.vision.training.splits import real_frame_of, real_source_of, split_of
     from companion.vision.training.synth import stored_split
 
     for given in paths:
         for image, _ in dataset_pairs(given):
+            copy = real_frame_of(image)
             source = real_source_of(image.parent, data_root)
-            other = split_of(source, image.stem) if source is not None else stored_split(image)
-            if source is None and other is None and (copy := real_frame_of(image)) is not None:
-                # a copy of a real frame, known by its bytes (a renamed copy of the data was
-                # taken for frames of one's own)
-                other, source = copy[0], f"{copy[1].rsplit('/', 1)[0]} (a copy of {copy[1]})"
+            if copy is not None and (source is None or copy[1] != f"{source}/{image.name}"):
+                # a copy of a real frame (or of the held-out flight's), known by its bytes
+                # whatever it is called and wherever it lies (a renamed copy of the data was
+                # taken for frames of one's own, or split by its new name)
+                other: str | None = copy[0]
+                source = f"{copy[1].rsplit('/', 1)[0]} (a copy of {copy[1]})"
+            elif source is not None:
+                other = split_of(source, image.stem)
+            else:
+                other = stored_split(image)
             if other is not None and other != split:
                 what = f"a real {source}" if source is not None else "a synthetic"
                 raise PathError(
@@ -402,7 +410,12 @@ def check_detector(path: Path, flag: str, *, refiner: bool = True) -> None:
         raise PathError(flag, path, "no such model")
     if not path.with_suffix(".json").is_file():
         raise PathError(flag, path, f"no model card beside it ({path.with_suffix('.json')})")
-    HelipadDetector(path, refine_boxes=refiner).close()
+    with HelipadDetector(path, refine_boxes=refiner) as model:
+        search = model.card.search
+    if not refiner and search is not None:
+        # the search pass's network, which a verifying model builds and this one does not
+        size = (search.width_px, search.height_px)
+        HelipadDetector(path, refine_boxes=False, input_size_px=size).close()
 
 
 def check_data(

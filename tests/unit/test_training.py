@@ -1060,7 +1060,9 @@ def test_the_shipped_digests_of_the_real_frames_are_those_of_the_data(tmp_path: 
 
     from companion.vision.training.splits import REAL_FRAME_DIGESTS, write_real_frame_digests
 
-    assert write_real_frame_digests(DATA, tmp_path / "now.sha256") == 324
+    assert write_real_frame_digests(DATA, tmp_path / "now.sha256") == 324 + 180  # and the flight
+    with pytest.raises(ValueError, match="not the data folder"):
+        write_real_frame_digests(tmp_path, tmp_path / "none.sha256")
     shipped = resources.files("companion.vision.training").joinpath(REAL_FRAME_DIGESTS)
     assert (tmp_path / "now.sha256").read_text() == shipped.read_text()
 
@@ -1287,20 +1289,34 @@ def test_train_commands_refuse_frames_of_another_split(
     elsewhere = [*base[:-1], str(tmp_path / "elsewhere"), "--no-real"]
     assert main([*elsewhere, "--train", str(source)]) == 2
     assert "a real yolo-mark-helipad frame of the test split (held out" in capsys.readouterr().err
-    # and a copy of a real frame by its bytes, renamed, anywhere (the shipped list of the real
-    # frames' digests, patched here to know this image as a test frame)
+    # and a copy of a real frame by its bytes, wherever it lies and whatever it is called:
+    # in a folder of one's own, in one named as a source's under a name of the train split,
+    # named as a rendered frame beside a renderer's stamp (the shipped list of the real
+    # frames' digests patched here to know this image as a held-out one)
     from companion.vision.training import splits
 
-    copy = tmp_path / "mine"
-    frame(copy, "pad")
-    digest = hashlib.sha256((copy / "images" / "pad.jpg").read_bytes()).hexdigest()
-    known = {digest: ("test", "yolo-mark-helipad/s_00000008.jpg")}
+    train_name = names["train"]
+    copies = [(tmp_path / "mine", "pad"), (tmp_path / "x" / "yolo-mark-helipad", train_name)]
+    copies.append((tmp_path / "stamped", "train_000001"))
+    for folder, stem in copies:
+        frame(folder, stem)
+    (tmp_path / "stamped" / STAMP_NAME).write_text("3\n")
+    pad = (tmp_path / "mine" / "images" / "pad.jpg").read_bytes()
+    known = {(len(pad), hashlib.sha256(pad).hexdigest()): ("test", "yolo-mark-helipad/s_8.jpg")}
     monkeypatch.setattr(splits, "_real_frame_digests", lambda: known)
-    assert main([*elsewhere, "--train", str(copy)]) == 2
-    assert (
-        "holds pad.jpg, a real yolo-mark-helipad (a copy of yolo-mark-helipad/s_00000008.jpg) "
-        "frame of the test split (held out"
-    ) in capsys.readouterr().err
+    monkeypatch.setattr(splits, "_real_frame_sizes", lambda: frozenset({len(pad)}))
+    for folder, stem in copies:
+        assert main([*elsewhere, "--train", str(folder)]) == 2
+        assert (
+            f"holds {stem}.jpg, a real yolo-mark-helipad (a copy of yolo-mark-helipad/s_8.jpg) "
+            "frame of the test split (held out"
+        ) in capsys.readouterr().err
+    # the held-out flight's frames are in the list too, as test (pad-free in a --val folder)
+    known[next(iter(known))] = ("test", "helipad-yolo/flight-2020-09-25/image0001_1.jpg")
+    assert main([*elsewhere, "--val", str(tmp_path / "mine")]) == 2
+    assert "(a copy of helipad-yolo/flight-2020-09-25/image0001_1.jpg) frame of the test" in (
+        capsys.readouterr().err
+    )
     monkeypatch.undo()
     # nor is a threshold chosen on them
     from companion.vision.training.export import tiny_test_model

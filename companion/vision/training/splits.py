@@ -58,39 +58,65 @@ REAL_SOURCES = ("helipad-yolo/train", "yolo-mark-helipad")
 HELD_OUT_FLIGHT = "helipad-yolo/flight-2020-09-25"
 
 
-#: every real labelled frame's SHA-256, its split and where it lies, a line each (package
-#: data, written by `write_real_frame_digests`): a copy of the data, renamed, is known by it
+#: every real labelled frame's SHA-256, size in bytes, split and where it lies, and those of
+#: the held-out flight (as test), a line each (package data, written by
+#: `write_real_frame_digests`): a byte-identical copy of the data, renamed, is known by it
 REAL_FRAME_DIGESTS = "real_frames.sha256"
 
 
 @functools.cache
-def _real_frame_digests() -> dict[str, tuple[str, str]]:
+def _real_frame_digests() -> dict[tuple[int, str], tuple[str, str]]:
+    """(size, digest) -> (split, source/file name)."""
     text = resources.files("companion.vision.training").joinpath(REAL_FRAME_DIGESTS).read_text()
-    out: dict[str, tuple[str, str]] = {}
+    out: dict[tuple[int, str], tuple[str, str]] = {}
     for line in text.splitlines():
         if line.strip() and not line.startswith("#"):
-            digest, split, where = line.split()
-            out[digest] = (split, where)
+            digest, size, split, where = line.split()
+            out[(int(size), digest)] = (split, where)
     return out
 
 
+@functools.cache
+def _real_frame_sizes() -> frozenset[int]:
+    return frozenset(size for size, _ in _real_frame_digests())
+
+
 def real_frame_of(image: Path) -> tuple[Split, str] | None:
-    """(split, source/file name) of the real labelled frame whose bytes `image` holds,
-    wherever it lies and whatever it is called; None for any other image."""
-    found = _real_frame_digests().get(hashlib.sha256(image.read_bytes()).hexdigest())
+    """(split, source/file name) of the real frame, labelled or of the held-out flight,
+    whose bytes `image` holds, byte for byte, wherever it lies and whatever it is called;
+    None for any other image (only an image of a real frame's size is read)."""
+    size = image.stat().st_size
+    if size not in _real_frame_sizes():
+        return None
+    found = _real_frame_digests().get((size, hashlib.sha256(image.read_bytes()).hexdigest()))
     return None if found is None else (cast("Split", found[0]), found[1])
 
 
 def write_real_frame_digests(data_root: Path | str, path: Path | str) -> int:
-    """Writes the `REAL_FRAME_DIGESTS` list of the real labelled frames under `data_root` to
-    `path`; returns how many (run again only if the data or the split rule changes)."""
-    lines = [
-        f"{hashlib.sha256(item.image.read_bytes()).hexdigest()} {split} "
-        f"{item.source}/{item.image.name}"
+    """Writes the `REAL_FRAME_DIGESTS` list of the real frames under `data_root` (the
+    labelled sources' and the held-out flight's) to `path`; returns how many (run again only
+    if the data or the split rule changes). `ValueError` where it finds none of them."""
+    root = Path(data_root)
+    frames = [
+        (item.image, split, f"{item.source}/{item.image.name}")
         for split in ("train", "val", "test")
-        for item in real_images(data_root, split)
+        for item in real_images(root, split)
     ]
-    header = "# sha256 split source/file: companion.vision.training.splits.REAL_FRAME_DIGESTS\n"
+    frames += [
+        (image, "test", f"{HELD_OUT_FLIGHT}/{image.name}")
+        for image in sorted((root / HELD_OUT_FLIGHT).glob("*.jpg"))
+    ]
+    if not frames or not any(where.startswith(HELD_OUT_FLIGHT) for *_, where in frames):
+        raise ValueError(f"{root}: not the data folder (no real frames, or no held-out flight)")
+    lines = [
+        f"{hashlib.sha256(image.read_bytes()).hexdigest()} {image.stat().st_size} {split} {where}"
+        for image, split, where in frames
+    ]
+    if len({line.split()[0] for line in lines}) != len(lines):
+        raise ValueError(f"{root}: two real frames with the same bytes")
+    header = (
+        "# sha256 bytes split source/file: companion.vision.training.splits.REAL_FRAME_DIGESTS\n"
+    )
     Path(path).write_text(header + "\n".join(sorted(lines)) + "\n")
     return len(lines)
 
