@@ -361,10 +361,13 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
     from companion.vision.training.splits import real_frame_of, real_source_of, split_of
     from companion.vision.training.synth import stored_split
 
+    sources: dict[Path, str | None] = {}  # a folder's source, resolved once, not per image
     for given in paths:
         for image, _ in dataset_pairs(given):
             copy = real_frame_of(image)
-            source = real_source_of(image.parent, data_root)
+            if image.parent not in sources:
+                sources[image.parent] = real_source_of(image.parent, data_root)
+            source = sources[image.parent]
             if copy is not None and (source is None or copy[1] != f"{source}/{image.name}"):
                 # a copy of a real frame (or of the held-out flight's), known by its bytes
                 # whatever it is called and wherever it lies (a renamed copy of the data was
