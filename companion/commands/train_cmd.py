@@ -189,8 +189,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="score only the first N pad-free validation frames each epoch (all of them for "
-        "the final threshold and metrics; default: all each epoch)",
+        help="score only the first N pad-free frames of each validation set each epoch (all "
+        "of them for the final threshold and metrics; default: all each epoch)",
     )
     parser.add_argument(
         "--precision",

@@ -69,9 +69,9 @@ def test_the_threshold_rises_above_the_pad_free_frames_false_positives(
     assert card["metrics"]["rethreshold"]["previous_threshold"] == 0.5
     assert card["metrics"]["rethreshold"]["highest_pad_free_scores"] == [0.9025, 0.9025, 0.3, 0.3]
     assert "0 of the false positives on the 2 pad-free" in card["metrics"]["threshold_rule"]
-    assert card["datasets"]["val"]["synthetic_by_folder"] == {
-        "val": {"frames": 3, "pad_free": 0},
-        "site": {"frames": 2, "pad_free": 2},
+    assert card["datasets"]["val"]["by_folder"] == {
+        "val": {"frames": 3, "pad_free": 0, "rendered": False},
+        "site": {"frames": 2, "pad_free": 2, "rendered": False},
     }
     validation = card["metrics"]["validation"]
     assert validation["val/site"]["false_positives_at_threshold"] == 0
@@ -197,7 +197,7 @@ def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:
     assert "on the 2 pad-free validation frames" in card["metrics"]["threshold_rule"]
     assert card["operating_threshold"] > PAD_SCORE
     assert set(card["metrics"]["validation"]) == {f"val/{a}", f"val/{b}"}  # each by its path
-    assert card["datasets"]["val"]["synthetic"] == 5
+    assert card["datasets"]["val"]["own"] == 5 and card["datasets"]["val"]["synthetic"] == 0
 
 
 def test_bad_models_are_refused_before_anything_is_rendered(

@@ -634,14 +634,16 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert summary["training"]["epochs"] == 2
     history = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
     assert len(history) == 2
-    assert set(json.loads(history[0])["val"]) == {"synthetic_val"}
-    assert "map50_95" in json.loads(history[0])["val"]["synthetic_val"]
+    # a folder of frames not rendered by the renderer is your own, not synthetic
+    assert set(json.loads(history[0])["val"]) == {"own_val"}
+    assert "map50_95" in json.loads(history[0])["val"]["own_val"]
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     assert card["format"] == "companion-yolo/1"
-    assert card["datasets"]["train"]["synthetic_by_folder"] == {
-        "data": {"frames": 6, "pad_free": 1}
+    assert card["datasets"]["train"]["by_folder"] == {
+        "data": {"frames": 6, "pad_free": 1, "rendered": False}
     }
-    assert card["datasets"]["val"]["synthetic_pad_free"] == 1
+    assert card["datasets"]["train"]["own"] == 6 and card["datasets"]["train"]["synthetic"] == 0
+    assert card["datasets"]["val"]["own_pad_free"] == 1
     assert card["datasets"]["val"]["folders"] == ["data"]
     from companion.sim.scene import RENDERER_VERSION
 
@@ -687,11 +689,11 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert again_card == json.loads((tmp_path / "run" / "model.json").read_text())
     assert 0.05 <= again_card["operating_threshold"] <= 0.995
     assert "on the 1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
-    assert again_card["datasets"]["val"]["synthetic_pad_free"] == 1
-    assert again_card["datasets"]["val"]["synthetic_by_folder"] == {
-        "data": {"frames": 6, "pad_free": 1}
+    assert again_card["datasets"]["val"]["own_pad_free"] == 1
+    assert again_card["datasets"]["val"]["by_folder"] == {
+        "data": {"frames": 6, "pad_free": 1, "rendered": False}
     }
-    assert set(again_card["metrics"]["validation"]) == {"synthetic_val"}
+    assert set(again_card["metrics"]["validation"]) == {"own_val"}
     # the same from the command line, rendering nothing
     from companion.cli import main
 
@@ -734,7 +736,7 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     assert summary2["training"]["config"]["precision"] == "bf16"
     # the epoch scored the 5 frames with a pad only, the threshold all 6
     record = json.loads((tmp_path / "run2" / "history.jsonl").read_text())
-    assert record["val_frames"] == {"synthetic_val": 5}
+    assert record["val_frames"] == {"own_val": 5}
     assert "on the 1 pad-free validation frames" in summary2["metrics"]["threshold_rule"]
     assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])
 
@@ -792,7 +794,7 @@ def test_the_best_epoch_is_kept_and_flat_epochs_stop_the_run(
     history = [
         json.loads(line) for line in (tmp_path / "run" / "history.jsonl").read_text().splitlines()
     ]
-    assert [h["val"]["synthetic_val"]["map50_95"] for h in history] == [0.2, 0.6, 0.5, 0.4]
+    assert [h["val"]["own_val"]["map50_95"] for h in history] == [0.2, 0.6, 0.5, 0.4]
     best = torch.load(tmp_path / "run" / "best.pt", map_location="cpu", weights_only=False)
     assert best["epoch"] == 2
 
@@ -995,9 +997,74 @@ def test_companion_train_uses_the_synthetic_frames_asked_for_not_all_those_store
     # the second run asked for fewer than the first left in the folders
     assert len(list((tmp_path / "synth" / "val" / "images").iterdir())) == 3
     for card, n in zip(cards, (3, 2), strict=True):
-        assert card["datasets"]["train"]["synthetic_by_folder"]["train"]["frames"] == n
-        assert card["datasets"]["val"]["synthetic_by_folder"]["val"]["frames"] == n
+        assert card["datasets"]["train"]["by_folder"]["train"] == {
+            "frames": n,
+            "pad_free": 1,  # frame 0 of a series is pad-free
+            "rendered": True,
+        }
+        assert card["datasets"]["train"]["synthetic"] == n and card["datasets"]["train"]["own"] == 0
+        assert card["datasets"]["val"]["by_folder"]["val"]["frames"] == n
+        assert card["datasets"]["val"]["synthetic"] == n
         assert card["datasets"]["val"]["folders"] == ["val"]
+
+
+def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The card called every `--train`/`--val` folder synthetic, your photos included, and
+    training pooled your validation frames into `synthetic_val`."""
+    from companion.cli import main
+
+    cfg_file = tmp_path / "tiny.cfg"
+    cfg_file.write_text(TINY_CFG)
+    own_train = _yolo_folder(tmp_path / "mypad" / "train", 3)
+    own_val = _yolo_folder(tmp_path / "mypad" / "val", 4, seed=1)
+    args = ["train", "--cfg", str(cfg_file), "--size", "64x64", "--epochs", "1"]
+    args += ["--batch", "1", "--threads", "1", "--no-real", "--no-progress"]
+    args += ["--train", str(own_train), "--val", str(own_val)]
+    args += ["--synthetic", "2", "--pad-free-train", "0", "--hard-negatives", "0"]
+    args += ["--synthetic-val", "2", "--pad-free-val", "0"]
+    args += ["--synth-dir", str(tmp_path / "synth"), "--out", str(tmp_path / "run")]
+    assert main(args) == 0
+    card = json.loads((tmp_path / "run" / "model.json").read_text())
+    train, val = card["datasets"]["train"], card["datasets"]["val"]
+    # both named "train" (and "val"): each goes by its path, the rendered one a list file
+    (own_key,) = [k for k in train["by_folder"] if k == str(own_train)]
+    (synth_key,) = [k for k in train["by_folder"] if k != own_key]
+    assert train["by_folder"][own_key] == {"frames": 3, "pad_free": 1, "rendered": False}
+    assert train["by_folder"][synth_key] == {"frames": 2, "pad_free": 1, "rendered": True}
+    assert (train["synthetic"], train["own"], train["own_pad_free"]) == (2, 3, 1)
+    assert (val["synthetic"], val["synthetic_pad_free"], val["own"], val["own_pad_free"]) == (
+        2,
+        1,
+        4,
+        1,
+    )
+    history = json.loads((tmp_path / "run" / "history.jsonl").read_text())
+    assert history["val_frames"] == {"synthetic_val": 2, "own_val": 4}
+    assert set(card["metrics"]["validation"]) == {"synthetic_val", "own_val"}
+    assert "data: 2 synthetic + 3 own + 0 real (x5) train, 2 synthetic + 4 own + 0 real val" in (
+        capsys.readouterr().err
+    )
+
+
+def test_a_folder_is_rendered_only_where_every_frame_is_a_stored_one(tmp_path: Path) -> None:
+    import shutil
+
+    from companion.vision.training.synth import render_frames, rendered_folders
+
+    stored = render_frames("val", [0, 1], tmp_path / "synth" / "val")
+    copy = tmp_path / "copy"  # the frames without the renderer's stamp: not known as rendered
+    shutil.copytree(stored, copy)
+    (copy / "renderer.txt").unlink()
+    own = _yolo_folder(tmp_path / "own", 2)
+    mixed = tmp_path / "mixed.txt"
+    mixed.write_text(f"{stored / 'images' / 'val_000000.jpg'}\n{own / 'images' / '1.jpg'}\n")
+    listing = tmp_path / "synth" / "val" / "one.txt"
+    listing.write_text("images/val_000001.jpg\n")
+    # the folder and the list in it share a name: each goes by its path (`dataset_names`)
+    assert rendered_folders([stored, copy, own, mixed, listing]) == {str(stored), str(listing)}
+    assert rendered_folders([]) == frozenset()
 
 
 @pytest.mark.parametrize(
@@ -1046,9 +1113,9 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
     config = _tiny_train_config(cfg_file, first, epochs=1, train_dirs=(str(first), str(second)))
     train(config, tmp_path / "run", progress=False)
     card = json.loads((tmp_path / "run" / "model.json").read_text())
-    assert card["datasets"]["train"]["synthetic_by_folder"] == {
-        str(first): {"frames": 2, "pad_free": 1},
-        str(second): {"frames": 3, "pad_free": 1},
+    assert card["datasets"]["train"]["by_folder"] == {
+        str(first): {"frames": 2, "pad_free": 1, "rendered": False},
+        str(second): {"frames": 3, "pad_free": 1, "rendered": False},
     }
 
 
@@ -1219,7 +1286,7 @@ def test_a_pad_free_validation_set_beside_a_labelled_one_leaves_the_choice_to_th
     config = dataclasses.replace(config, data_root=str(tmp_path))
     summary = train_mod.train(config, tmp_path / "run", progress=False)
     assert summary["metrics"]["best_epoch"] in (1, 2)
-    assert set(summary["metrics"]["validation"]) == {"synthetic_val", "real_val"}
+    assert set(summary["metrics"]["validation"]) == {"own_val", "real_val"}
     assert (tmp_path / "run" / "best.pt").is_file()
     # the fitness averages the sets with pads only
     assert train_mod.fitness(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import subprocess
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -65,19 +65,34 @@ def write_card(card: dict[str, Any], path: Path | str) -> Path:
 
 
 def frame_counts(
-    frames: Iterable[tuple[str, bool]], n_real: int, folders: Sequence[Path | str] = ()
+    frames: Iterable[tuple[str, bool]],
+    n_real: int,
+    folders: Sequence[Path | str] = (),
+    rendered: Collection[str] = frozenset(),
 ) -> dict[str, Any]:
-    """Frame counts for a model card from (folder, pad-free) per frame: in all, pad-free, by
-    folder (its frames, pad-free ones), the real images; with `folders`, their names too."""
+    """Frame counts for a model card from (folder, pad-free) per frame of the folders given
+    (`--train`, `--val`, the rendered series): those of the folders named in `rendered`
+    (`synth.rendered_folders`) as `synthetic`, the others as `own` (your own frames), each
+    with its pad-free ones; by folder (its frames, pad-free ones, whether rendered); the real
+    images; with `folders`, their names too."""
     by_folder: dict[str, list[int]] = {}
     for folder, pad_free in frames:
         n = by_folder.setdefault(folder, [0, 0])
         n[0] += 1
         n[1] += pad_free
+
+    def total(synthetic: bool, column: int) -> int:
+        return sum(n[column] for k, n in by_folder.items() if (k in rendered) == synthetic)
+
     return {
-        "synthetic": sum(a for a, _ in by_folder.values()),
-        "synthetic_pad_free": sum(b for _, b in by_folder.values()),
-        "synthetic_by_folder": {k: {"frames": a, "pad_free": b} for k, (a, b) in by_folder.items()},
+        "synthetic": total(True, 0),
+        "synthetic_pad_free": total(True, 1),
+        "own": total(False, 0),
+        "own_pad_free": total(False, 1),
+        "by_folder": {
+            k: {"frames": a, "pad_free": b, "rendered": k in rendered}
+            for k, (a, b) in by_folder.items()
+        },
         "real": n_real,
         **({"folders": dataset_names(folders)} if folders else {}),
     }

@@ -30,6 +30,7 @@ from companion.vision.training.data import (
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.splits import HELD_OUT_FLIGHT, real_images
+from companion.vision.training.synth import rendered_folders
 from companion.vision.training.threshold import (
     FP_CONFIDENCE,
     check_limit,
@@ -157,8 +158,9 @@ def rethreshold_model(
     footage of your own site without the pad is enough) and in the real validation split under
     `data_root`. Rewrites the card beside the model: the threshold, the validation figures
     (the runtime's, at the new threshold, one entry per folder, `val/<name>`, and `real_val`,
-    where training writes one pooled `synthetic_val`), the rule and its data; the held-out
-    figures, taken at the old threshold, are dropped. The model runs at the letterbox
+    where training pools the rendered folders' frames as `synthetic_val` and your own as
+    `own_val`), the rule and its data; the held-out figures, taken at the old threshold, are
+    dropped. The model runs at the letterbox
     `resize` (unset: the card's), which the card then records as `input.resize`, the
     runtime's default for it. Where the card's box refiner verifies,
     the threshold is for the verified scores, and the same rule on the network's own scores
@@ -234,7 +236,9 @@ def rethreshold_model(
         for t in truths
     ]
     n_real = len(runs["real_val"][1]) if "real_val" in runs else 0
-    card.setdefault("datasets", {})["val"] = frame_counts(frames, n_real, val_dirs)
+    card.setdefault("datasets", {})["val"] = frame_counts(
+        frames, n_real, val_dirs, rendered_folders(val_dirs)
+    )
     write_card(card, card_path)
     return card
 

@@ -18,7 +18,7 @@ from companion.sim.scene import (
     RenderedScene,
     render_random_scene,
 )
-from companion.vision.training.data import IMAGE_SUFFIXES
+from companion.vision.training.data import IMAGE_SUFFIXES, dataset_names, dataset_pairs
 from companion.vision.training.splits import (
     CLOSE_PAD_FROM,
     HARD_NEGATIVE_FROM,
@@ -92,6 +92,18 @@ def stored_split(image: Path) -> Split | None:
     if found is None or not (image.parent.parent / STAMP_NAME).is_file():
         return None
     return cast("Split", found.group("split"))
+
+
+def rendered_folders(roots: Sequence[Path | str]) -> frozenset[str]:
+    """The names (`data.dataset_names`) of those of `roots` (YOLO folders or list files) whose
+    every image is a frame `render_split` stored (`stored_split`): the synthetic ones. The
+    others hold frames of your own (a folder mixing both counts as your own), and the model
+    card says so: it called every folder given synthetic, your photos included."""
+    return frozenset(
+        name
+        for root, name in zip(roots, dataset_names(roots), strict=True)
+        if all(stored_split(image) is not None for image, _ in dataset_pairs(root))
+    )
 
 
 def _check_stamp(root: Path) -> None:

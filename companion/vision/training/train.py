@@ -81,6 +81,7 @@ from companion.vision.training.splits import (
     Split,
     real_images,
 )
+from companion.vision.training.synth import rendered_folders
 from companion.vision.training.threshold import (
     FP_CONFIDENCE,
     check_limit,
@@ -323,6 +324,24 @@ def predict(
     return out
 
 
+def _val_sets(
+    folder_samples: Sequence[Sample],
+    real: Sequence[Sample],
+    rendered: frozenset[str],
+    size: tuple[int, int],
+) -> list[EvalSet]:
+    """The validation sets that have frames: those of the rendered `--val` folders (`rendered`,
+    `synth.rendered_folders`) as `synthetic_val`, those of the others (your own) as `own_val`,
+    the real validation split as `real_val`. Each counts once in the best epoch's `fitness`;
+    your own frames were pooled into `synthetic_val` and named synthetic."""
+    sets = (
+        _eval_set("synthetic_val", [s for s in folder_samples if s.source in rendered], size),
+        _eval_set("own_val", [s for s in folder_samples if s.source not in rendered], size),
+        _eval_set("real_val", real, size),
+    )
+    return [s for s in sets if s.images]
+
+
 def with_pad_free(s: EvalSet, n: int | None) -> EvalSet:
     """`s` with only its first `n` pad-free frames (every frame with a pad kept); None: all."""
     if n is None:
@@ -426,22 +445,21 @@ def train(
     samples = train_samples + real_train * config.real_repeat
     if not samples:
         raise ValueError("no training images")
+    rendered_train = rendered_folders(config.train_dirs)
+    rendered_val = rendered_folders(config.val_dirs)
+    n_synth_train = sum(s.source in rendered_train for s in train_samples)
+    n_synth_val = sum(s.source in rendered_val for s in val_synth)
     log.info(
-        "data: %d synthetic + %d real (x%d) train, %d synthetic + %d real val",
-        len(train_samples),
+        "data: %d synthetic + %d own + %d real (x%d) train, %d synthetic + %d own + %d real val",
+        n_synth_train,
+        len(train_samples) - n_synth_train,
         len(real_train),
         config.real_repeat,
-        len(val_synth),
+        n_synth_val,
+        len(val_synth) - n_synth_val,
         len(real_val),
     )
-    sets = [
-        s
-        for s in (
-            _eval_set("synthetic_val", val_synth, size),
-            _eval_set("real_val", real_val, size),
-        )
-        if s.images
-    ]
+    sets = _val_sets(val_synth, real_val, rendered_val, size)
     if not sets:
         # once the first training frames stood in: the best epoch and the threshold chosen
         # on frames trained on, without a word
@@ -740,8 +758,8 @@ def train(
         # the threshold was chosen on frames letterboxed as training letterboxes them
         resize="area",
         datasets=describe_datasets(
-            train=_counts(train_samples, real_train),
-            val=_counts(val_synth, real_val, config.val_dirs),
+            train=_counts(train_samples, real_train, rendered=rendered_train),
+            val=_counts(val_synth, real_val, config.val_dirs, rendered_val),
             real_repeat=config.real_repeat,
             sources=sorted({s.source for s in train_samples + real_train}),
         ),
@@ -813,8 +831,8 @@ def rethreshold(
     size = (best.width, best.height)
     val_synth = _load_dirs(val_dirs, size)
     real_val = _real_samples(data_root, "val", size) if data_root is not None else []
-    sets = [_eval_set("synthetic_val", val_synth, size), _eval_set("real_val", real_val, size)]
-    sets = [s for s in sets if s.images]
+    rendered = rendered_folders(val_dirs)
+    sets = _val_sets(val_synth, real_val, rendered, size)
     if not sets:
         raise ValueError("no validation images")
     threshold, validation, n_free, let_through = _threshold_and_metrics(
@@ -833,7 +851,7 @@ def rethreshold(
         "real_val": data_root is not None,
         "code_commit": git_commit(),
     }
-    card["datasets"]["val"] = _counts(val_synth, real_val, val_dirs)
+    card["datasets"]["val"] = _counts(val_synth, real_val, val_dirs, rendered)
     write_card(card, card_path)
     summary_path = out / "summary.json"
     if summary_path.is_file():
@@ -845,9 +863,14 @@ def rethreshold(
 
 
 def _counts(
-    synthetic: Sequence[Sample], real: Sequence[Sample], folders: Sequence[str] = ()
+    folder_samples: Sequence[Sample],
+    real: Sequence[Sample],
+    folders: Sequence[str] = (),
+    rendered: frozenset[str] = frozenset(),
 ) -> dict[str, Any]:
-    return frame_counts(((s.source, len(s.boxes) == 0) for s in synthetic), len(real), folders)
+    return frame_counts(
+        ((s.source, len(s.boxes) == 0) for s in folder_samples), len(real), folders, rendered
+    )
 
 
 def describe_datasets(
