@@ -30,7 +30,14 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   `benchmarks/flight-2020-09-25-pad-in-view.txt` (and, separately, whole + borderline).
   These frames have no labels and are in no split; the model never saw them.
 - `pad_free`: detections at the operating threshold on pad-free synthetic test frames
-  (indices 0, 8, 16, ...: the split's own pad-free frames), per 1000 frames.
+  (indices 0, 8, 16, ...: the split's own pad-free frames), per 1000 frames, and the one-sided
+  95 % Clopper-Pearson upper bound of the share of frames with a false positive, per 1000
+  (`frames_with_false_positive_per_1000_upper_95`: 0 false frames in 1000 bound it only under
+  3 per 1000; 2995 frames are needed to bound it under 1). `pad_free_hard`: the same on the
+  test split's hard negatives (indices from 2,000,000: pad-free frames whose only decals are
+  pad-like, H sheets, rings, H's on squares, ArUco tags, discs and square outlines, at the
+  pad's sizes and the first where the pad would have been), harder than the issue's
+  pad-free frames; the threshold is chosen on plain pad-free validation frames.
 - Search pass (where the card names one, `search` in the JSON): each section counts the
   frames where `detect()` ran it (`frames_searched`), and `latency.search` gives the share
   of the timed frames where it ran and the times of those frames and of the others apart.
@@ -450,23 +457,51 @@ def flight(det: HelipadDetector) -> dict[str, Any]:
     }
 
 
-def pad_free(det: HelipadDetector, n: int) -> dict[str, Any]:
+def pad_free_indices(n: int) -> list[int]:
+    """The first `n` of the test split's own pad-free frames (0, 8, 16, ...)."""
     from companion.vision.training.splits import PAD_FREE_EVERY
 
+    return [k * PAD_FREE_EVERY for k in range(n)]
+
+
+def hard_negative_indices(n: int) -> list[int]:
+    """The first `n` of the test split's hard negatives."""
+    from companion.vision.training.splits import HARD_NEGATIVE_FROM
+
+    return list(range(HARD_NEGATIVE_FROM, HARD_NEGATIVE_FROM + n))
+
+
+def upper_95_per_1000(k: int, n: int) -> float:
+    """The one-sided 95 % Clopper-Pearson upper bound of a rate seen `k` times in `n` trials,
+    per 1000 (1000 where there are no trials)."""
+    from scipy.stats import beta
+
+    if n == 0:
+        return 1000.0
+    return 1000.0 if k >= n else float(beta.ppf(0.95, k + 1, n - k)) * 1000.0
+
+
+def pad_free(det: HelipadDetector, indices: Sequence[int]) -> dict[str, Any]:
+    """Detections at the operating threshold on the pad-free test frames `indices`; the frames
+    where any came, with their scores."""
     fps = 0
-    frames_with_fp = 0
+    with_fp: dict[int, list[float]] = {}
     searches = det.searches
-    for k in range(n):
-        scene = held_out_scene(k * PAD_FREE_EVERY)
+    for index in indices:
+        scene = held_out_scene(index)
         assert scene.bbox is None
-        found = len(det.detect(scene.image_bgr))
-        fps += found
-        frames_with_fp += found > 0
+        found = det.detect(scene.image_bgr)
+        fps += len(found)
+        if found:
+            with_fp[index] = [round(d.score, 4) for d in found]
+    n = len(indices)
     return {
         "frames": n,
         "false_positives": fps,
-        "frames_with_false_positive": frames_with_fp,
-        "false_positives_per_1000_frames": fps / n * 1000.0,
+        "frames_with_false_positive": len(with_fp),
+        "false_positives_per_1000_frames": fps / n * 1000.0 if n else float("nan"),
+        "frames_with_false_positive_per_1000_upper_95": upper_95_per_1000(len(with_fp), n),
+        "false_positive_scores_by_frame": {str(k): v for k, v in with_fp.items()},
         "frames_searched": det.searches - searches,
     }
 
@@ -604,6 +639,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
     parser.add_argument("--synthetic", type=int, default=600, help="synthetic test frames")
     parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
+    parser.add_argument(
+        "--pad-free-hard", type=int, default=1000, help="hard-negative pad-free test frames"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
     parser.add_argument(
         "--resize",
@@ -633,10 +671,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     global _CACHE
     _CACHE = args.cache
     if args.render_only:
-        from companion.vision.training.splits import PAD_FREE_EVERY
-
         wanted = sorted(
-            {*range(args.synthetic), *(k * PAD_FREE_EVERY for k in range(args.pad_free))}
+            {
+                *range(args.synthetic),
+                *pad_free_indices(args.pad_free),
+                *hard_negative_indices(args.pad_free_hard),
+            }
         )
         for i in wanted:
             held_out_scene(i)
@@ -719,10 +759,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["synthetic_test"] = synthetic(det, floor, args.synthetic, raw_floor, raw_thr)
     # the frames, and so every synthetic figure, are those of this renderer
     result["synthetic_test"]["renderer"] = RENDERER_VERSION
-    result["pad_free"] = pad_free(det, args.pad_free)
+    free, hard = pad_free_indices(args.pad_free), hard_negative_indices(args.pad_free_hard)
+    result["pad_free"] = pad_free(det, free)
+    result["pad_free_hard"] = pad_free(det, hard)
     if raw is not None:
         result["flight_2020_09_25"]["without_box_refiner"] = flight(raw)
-        result["pad_free"]["without_box_refiner"] = pad_free(raw, args.pad_free)
+        result["pad_free"]["without_box_refiner"] = pad_free(raw, free)
+        result["pad_free_hard"]["without_box_refiner"] = pad_free(raw, hard)
     result["wall_time_s"] = time.perf_counter() - started
     text = json.dumps(_finite(result), indent=2, default=float)
     print(text)

@@ -89,3 +89,30 @@ def test_the_model_commit_covers_every_file_the_pipeline_reads() -> None:
     with HelipadDetector() as det:
         names = sorted(p.name for p in _benchmark()._model_files(det))
     assert names == ["helipad-box.json", "helipad-box.onnx", "helipad.json", "helipad.onnx"]
+
+
+def test_the_pad_free_rate_bound_is_clopper_pearsons() -> None:
+    bench = _benchmark()
+    # no false frame in n: 1 - 0.05 ** (1 / n)
+    assert bench.upper_95_per_1000(0, 1000) == pytest.approx((1 - 0.05 ** (1 / 1000)) * 1000)
+    assert bench.upper_95_per_1000(0, 2995) < 1.0 < bench.upper_95_per_1000(0, 2990)
+    # one in 300: the binomial's chance of at most one at the bound is 5 %
+    from scipy.stats import binom
+
+    bound = bench.upper_95_per_1000(1, 300) / 1000
+    assert binom.cdf(1, 300, bound) == pytest.approx(0.05)
+    assert bench.upper_95_per_1000(3, 3) == 1000.0
+    assert bench.upper_95_per_1000(0, 0) == 1000.0
+
+
+def test_the_pad_free_sets_are_the_test_splits_pad_free_frames_and_hard_negatives() -> None:
+    from companion.vision.training.splits import (
+        synthetic_is_hard_negative,
+        synthetic_is_pad_free,
+    )
+
+    bench = _benchmark()
+    free, hard = bench.pad_free_indices(1000), bench.hard_negative_indices(1000)
+    assert len(set(free)) == len(set(hard)) == 1000 and not set(free) & set(hard)
+    assert all(synthetic_is_pad_free(i) and not synthetic_is_hard_negative(i) for i in free)
+    assert all(synthetic_is_pad_free(i) and synthetic_is_hard_negative(i) for i in hard)
