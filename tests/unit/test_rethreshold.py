@@ -188,6 +188,31 @@ def test_the_false_positive_confidence_reaches_the_card(
         assert "--fp-confidence: must be a number in (0, 1), or 0" in capsys.readouterr().err
 
 
+def test_a_rendered_folder_is_synthetic_and_a_folder_given_twice_counts_once(
+    model: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A folder given twice (a --val folder that is also the rendered one) failed after the
+    whole pass (zip() argument 2 is shorter than argument 1), and wrote no card."""
+    from companion.vision.training.evaluate import rethreshold_model
+    from companion.vision.training.synth import STAMP_NAME
+
+    own = _folder(tmp_path / "mine", 3, labelled=True)
+    stored = _folder(tmp_path / "synth" / "val", 2, labelled=False)
+    for i, image in enumerate(sorted((stored / "images").iterdir())):
+        image.rename(image.with_name(f"val_{i:06d}.jpg"))  # as render_split names its frames
+    (stored / STAMP_NAME).write_text("3\n")
+    card = rethreshold_model(model, val_dirs=[own, stored, own], data_root=None)
+    assert "given twice" in caplog.text
+    assert card["datasets"]["val"]["by_folder"] == {
+        "mine": {"frames": 3, "pad_free": 0, "rendered": False},
+        "val": {"frames": 2, "pad_free": 2, "rendered": True},
+    }
+    assert card["datasets"]["val"]["synthetic_pad_free"] == 2
+    assert card["datasets"]["val"]["own"] == 3
+    assert set(card["metrics"]["validation"]) == {"val/mine", "val/val"}
+    assert card["metrics"]["rethreshold"]["val_dirs"] == [str(own), str(stored)]
+
+
 def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:
     from companion.vision.training.evaluate import rethreshold_model
 

@@ -694,6 +694,17 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
         "data": {"frames": 6, "pad_free": 1, "rendered": False}
     }
     assert set(again_card["metrics"]["validation"]) == {"own_val"}
+    # beside rendered frames (labelled: frames 1 and 2), each kind is its own set
+    from companion.vision.training.synth import render_frames
+
+    rendered = render_frames("val", [1, 2], tmp_path / "synth_val" / "val")
+    mixed_card = rethreshold(tmp_path / "run", val_dirs=[str(data), str(rendered)], data_root=None)
+    assert set(mixed_card["metrics"]["validation"]) == {"own_val", "synthetic_val"}
+    assert mixed_card["datasets"]["val"]["by_folder"]["val"]["rendered"] is True
+    assert (mixed_card["datasets"]["val"]["synthetic"], mixed_card["datasets"]["val"]["own"]) == (
+        2,
+        6,
+    )
     # the same from the command line, rendering nothing
     from companion.cli import main
 
@@ -1023,7 +1034,7 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
     args += ["--batch", "1", "--threads", "1", "--no-real", "--no-progress"]
     args += ["--train", str(own_train), "--val", str(own_val)]
     args += ["--synthetic", "2", "--pad-free-train", "0", "--hard-negatives", "0"]
-    args += ["--synthetic-val", "2", "--pad-free-val", "0"]
+    args += ["--synthetic-val", "2", "--pad-free-val", "0", "--epoch-pad-free-val", "0"]
     args += ["--synth-dir", str(tmp_path / "synth"), "--out", str(tmp_path / "run")]
     assert main(args) == 0
     card = json.loads((tmp_path / "run" / "model.json").read_text())
@@ -1041,7 +1052,8 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
         1,
     )
     history = json.loads((tmp_path / "run" / "history.jsonl").read_text())
-    assert history["val_frames"] == {"synthetic_val": 2, "own_val": 4}
+    # each set's pad-free frames left out each epoch (frame 0 of each), scored at the end
+    assert history["val_frames"] == {"synthetic_val": 1, "own_val": 3}
     assert set(card["metrics"]["validation"]) == {"synthetic_val", "own_val"}
     assert "data: 2 synthetic + 3 own + 0 real (x5) train, 2 synthetic + 4 own + 0 real val" in (
         capsys.readouterr().err
@@ -1062,9 +1074,58 @@ def test_a_folder_is_rendered_only_where_every_frame_is_a_stored_one(tmp_path: P
     mixed.write_text(f"{stored / 'images' / 'val_000000.jpg'}\n{own / 'images' / '1.jpg'}\n")
     listing = tmp_path / "synth" / "val" / "one.txt"
     listing.write_text("images/val_000001.jpg\n")
+    foreign = tmp_path / "foreign"  # stamped, but one image not named as a stored frame
+    shutil.copytree(stored, foreign)
+    (foreign / "images" / "val_000001.jpg").rename(foreign / "images" / "IMG_1.jpg")
+    (foreign / "labels" / "val_000001.txt").rename(foreign / "labels" / "IMG_1.txt")
+    empty = tmp_path / "empty"
+    (empty / "images").mkdir(parents=True)
+    (empty / "renderer.txt").write_text("3\n")
     # the folder and the list in it share a name: each goes by its path (`dataset_names`)
-    assert rendered_folders([stored, copy, own, mixed, listing]) == {str(stored), str(listing)}
+    assert rendered_folders([stored, copy, own, mixed, listing, foreign, empty]) == {
+        str(stored),
+        str(listing),
+    }
     assert rendered_folders([]) == frozenset()
+
+
+def test_a_folder_set_without_a_labelled_pad_is_one_set_with_the_other() -> None:
+    """Footage of your site without the pad beside rendered frames: its set had no mAP, so
+    its false positives no longer lowered the mAP that chooses the best epoch."""
+    from companion.vision.training.data import Sample
+    from companion.vision.training.train import _val_sets
+
+    image = np.zeros((64, 64, 3), np.uint8)
+    mine = Sample(image, np.array([[10.0, 10.0, 30.0, 30.0]]), "mine")
+    site = Sample(image, np.zeros((0, 4)), "site")
+    synth = Sample(image, np.array([[5.0, 5.0, 20.0, 20.0]]), "val")
+    synth_free = Sample(image, np.zeros((0, 4)), "val_free")
+    rendered = frozenset({"val", "val_free"})
+
+    def sets(folders: list[Sample], real: tuple[Sample, ...] = ()) -> dict[str, int]:
+        return {s.name: len(s.images) for s in _val_sets(folders, real, rendered, (64, 64))}
+
+    assert sets([mine, synth, synth_free]) == {"synthetic_val": 2, "own_val": 1}
+    assert sets([site, synth, synth_free]) == {"val": 3}
+    assert sets([mine, synth_free]) == {"val": 2}
+    assert sets([synth, synth_free], (mine,)) == {"synthetic_val": 2, "real_val": 1}
+    # beside the real split alone a pad-free folder stays a set of its own (threshold only)
+    assert sets([site], (mine,)) == {"own_val": 1, "real_val": 1}
+
+
+def test_a_folder_given_twice_is_read_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companion.vision.training.data import distinct_roots
+
+    folder = _yolo_folder(tmp_path / "data", 2)
+    other = _yolo_folder(tmp_path / "other", 2)
+    monkeypatch.chdir(tmp_path)
+    assert distinct_roots([str(folder), "data", other, "./data/"], "--val") == [
+        str(folder),
+        other,
+    ]
+    assert caplog.text.count("given twice") == 2
 
 
 @pytest.mark.parametrize(

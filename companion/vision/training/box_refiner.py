@@ -268,11 +268,11 @@ def labelled_sources(
 ) -> list[tuple[str, Pairs, bool]]:
     """(name, image and label pairs, real) of each folder and, under `data_root`, of each
     real source's `split`."""
-    from companion.vision.training.data import dataset_names
+    from companion.vision.training.data import dataset_names, distinct_roots
 
+    roots = distinct_roots(folders)
     out: list[tuple[str, Pairs, bool]] = [
-        (name, dataset_pairs(f), False)
-        for f, name in zip(folders, dataset_names(folders), strict=True)
+        (name, dataset_pairs(f), False) for f, name in zip(roots, dataset_names(roots), strict=True)
     ]
     if data_root is not None:
         images = real_images(data_root, split)

@@ -68,7 +68,8 @@ def frame_counts(
     frames: Iterable[tuple[str, bool]],
     n_real: int,
     folders: Sequence[Path | str] = (),
-    rendered: Collection[str] = frozenset(),
+    *,
+    rendered: Collection[str],
 ) -> dict[str, Any]:
     """Frame counts for a model card from (folder, pad-free) per frame of the folders given
     (`--train`, `--val`, the rendered series): those of the folders named in `rendered`

@@ -16,6 +16,7 @@ pixel off its pad, and every resize a fraction of one.)
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
+
+log = logging.getLogger(__name__)
 
 PAD_VALUE = 114
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
@@ -124,6 +127,22 @@ def dataset_name(root: Path | str) -> str:
     `companion train` writes them)."""
     base = Path(root)
     return base.parent.name if base.is_file() else base.name
+
+
+def distinct_roots(roots: Sequence[Path | str], what: str = "folder") -> list[Path | str]:
+    """`roots` with each path that resolves to one already given left out, with a warning (a
+    `--val` folder that is also the rendered `--synthetic-val` one): its frames were read
+    twice, counted once under one name, and `rethreshold_model` failed after its whole pass."""
+    seen: set[Path] = set()
+    out: list[Path | str] = []
+    for root in roots:
+        resolved = Path(root).resolve()
+        if resolved in seen:
+            log.warning("%s %s given twice: its frames are read once", what, root)
+            continue
+        seen.add(resolved)
+        out.append(root)
+    return out
 
 
 def dataset_names(roots: Sequence[Path | str]) -> list[str]:

@@ -26,6 +26,7 @@ from companion.vision.training.data import (
     dataset_name,
     dataset_names,
     dataset_pairs,
+    distinct_roots,
     read_yolo_labels,
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
@@ -170,6 +171,7 @@ def rethreshold_model(
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100, resize=resize)
+    val_dirs = distinct_roots(val_dirs, "--val")
     runs = _validation_runs(model, val_dirs, data_root)
     all_dets = [d for dets, _ in runs.values() for d in dets]
     all_truths = [t for _, truths in runs.values() for t in truths]
@@ -237,7 +239,7 @@ def rethreshold_model(
     ]
     n_real = len(runs["real_val"][1]) if "real_val" in runs else 0
     card.setdefault("datasets", {})["val"] = frame_counts(
-        frames, n_real, val_dirs, rendered_folders(val_dirs)
+        frames, n_real, val_dirs, rendered=rendered_folders(val_dirs)
     )
     write_card(card, card_path)
     return card

@@ -99,11 +99,12 @@ def rendered_folders(roots: Sequence[Path | str]) -> frozenset[str]:
     every image is a frame `render_split` stored (`stored_split`): the synthetic ones. The
     others hold frames of your own (a folder mixing both counts as your own), and the model
     card says so: it called every folder given synthetic, your photos included."""
-    return frozenset(
-        name
-        for root, name in zip(roots, dataset_names(roots), strict=True)
-        if all(stored_split(image) is not None for image, _ in dataset_pairs(root))
-    )
+    rendered = set()
+    for root, name in zip(roots, dataset_names(roots), strict=True):
+        images = [image for image, _ in dataset_pairs(root)]
+        if images and all(stored_split(image) is not None for image in images):
+            rendered.add(name)
+    return frozenset(rendered)
 
 
 def _check_stamp(root: Path) -> None:

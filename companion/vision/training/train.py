@@ -43,6 +43,7 @@ from companion.vision.training.data import (
     augment,
     dataset_names,
     dataset_pairs,
+    distinct_roots,
     letterbox,
     load_samples,
     scale_boxes,
@@ -138,8 +139,8 @@ class TrainConfig:
     and metrics are float32, as the exported model runs). About 2.4 times faster a step
     where the CPU has bfloat16 units (AVX512-BF16 / AMX), slower where it has not."""
     epoch_pad_free_val: int | None = None
-    """How many of the pad-free validation frames (the first ones) the per-epoch validation
-    scores; None: all. The final threshold and metrics always use all of them. Pad-free
+    """How many of each validation set's pad-free frames (the first ones) the per-epoch
+    validation scores; None: all. The final threshold and metrics always use all of them. Pad-free
     frames are most of the validation time (3000 of 3458 frames in the shipped recipe)."""
     init_from: str | None = None
     distill_from: str | None = None
@@ -330,16 +331,22 @@ def _val_sets(
     rendered: frozenset[str],
     size: tuple[int, int],
 ) -> list[EvalSet]:
-    """The validation sets that have frames: those of the rendered `--val` folders (`rendered`,
-    `synth.rendered_folders`) as `synthetic_val`, those of the others (your own) as `own_val`,
-    the real validation split as `real_val`. Each counts once in the best epoch's `fitness`;
-    your own frames were pooled into `synthetic_val` and named synthetic."""
-    sets = (
-        _eval_set("synthetic_val", [s for s in folder_samples if s.source in rendered], size),
-        _eval_set("own_val", [s for s in folder_samples if s.source not in rendered], size),
-        _eval_set("real_val", real, size),
-    )
-    return [s for s in sets if s.images]
+    """The validation sets that have frames: the rendered validation folders' frames
+    (`rendered`, `synth.rendered_folders`: `--synthetic-val`, `--pad-free-val` and any `--val`
+    folder of stored frames) as `synthetic_val`, your own folders' as `own_val`, the real
+    validation split as `real_val`. Each set with a labelled pad counts once in the best
+    epoch's `fitness`. Where one of the two folder sets has frames but no labelled pad (footage
+    of your site without the pad beside rendered frames, or rendered pad-free frames beside
+    your labelled ones), both are one set, `val`: a set without a pad has no mAP and would
+    count for the threshold alone, its false positives no longer lowering the mAP the best
+    epoch is chosen by. (Your own frames were pooled into `synthetic_val` and named so.)"""
+    synthetic = [s for s in folder_samples if s.source in rendered]
+    own = [s for s in folder_samples if s.source not in rendered]
+    if synthetic and own and not all(any(len(s.boxes) for s in part) for part in (synthetic, own)):
+        folder_sets = [_eval_set("val", list(folder_samples), size)]
+    else:
+        folder_sets = [_eval_set("synthetic_val", synthetic, size), _eval_set("own_val", own, size)]
+    return [s for s in (*folder_sets, _eval_set("real_val", real, size)) if s.images]
 
 
 def with_pad_free(s: EvalSet, n: int | None) -> EvalSet:
@@ -435,8 +442,10 @@ def train(
         log.warning("this CPU has no bfloat16 units: precision bf16 will be slower than fp32")
 
     # ---- data
-    train_samples = _load_dirs(config.train_dirs, size)
-    val_synth = _load_dirs(config.val_dirs, size)
+    train_dirs = [str(d) for d in distinct_roots(config.train_dirs, "--train")]
+    val_dirs = [str(d) for d in distinct_roots(config.val_dirs, "--val")]
+    train_samples = _load_dirs(train_dirs, size)
+    val_folders = _load_dirs(val_dirs, size)
     real_train: list[Sample] = []
     real_val: list[Sample] = []
     if config.data_root is not None:
@@ -445,10 +454,10 @@ def train(
     samples = train_samples + real_train * config.real_repeat
     if not samples:
         raise ValueError("no training images")
-    rendered_train = rendered_folders(config.train_dirs)
-    rendered_val = rendered_folders(config.val_dirs)
+    rendered_train = rendered_folders(train_dirs)
+    rendered_val = rendered_folders(val_dirs)
     n_synth_train = sum(s.source in rendered_train for s in train_samples)
-    n_synth_val = sum(s.source in rendered_val for s in val_synth)
+    n_synth_val = sum(s.source in rendered_val for s in val_folders)
     log.info(
         "data: %d synthetic + %d own + %d real (x%d) train, %d synthetic + %d own + %d real val",
         n_synth_train,
@@ -456,10 +465,10 @@ def train(
         len(real_train),
         config.real_repeat,
         n_synth_val,
-        len(val_synth) - n_synth_val,
+        len(val_folders) - n_synth_val,
         len(real_val),
     )
-    sets = _val_sets(val_synth, real_val, rendered_val, size)
+    sets = _val_sets(val_folders, real_val, rendered_val, size)
     if not sets:
         # once the first training frames stood in: the best epoch and the threshold chosen
         # on frames trained on, without a word
@@ -759,7 +768,7 @@ def train(
         resize="area",
         datasets=describe_datasets(
             train=_counts(train_samples, real_train, rendered=rendered_train),
-            val=_counts(val_synth, real_val, config.val_dirs, rendered_val),
+            val=_counts(val_folders, real_val, val_dirs, rendered=rendered_val),
             real_repeat=config.real_repeat,
             sources=sorted({s.source for s in train_samples + real_train}),
         ),
@@ -829,10 +838,11 @@ def rethreshold(
     card = load_card(card_path)
     best = load_checkpoint(out / "best.pt")
     size = (best.width, best.height)
-    val_synth = _load_dirs(val_dirs, size)
+    val_dirs = [str(d) for d in distinct_roots(val_dirs, "--val")]
+    val_folders = _load_dirs(val_dirs, size)
     real_val = _real_samples(data_root, "val", size) if data_root is not None else []
     rendered = rendered_folders(val_dirs)
-    sets = _val_sets(val_synth, real_val, rendered, size)
+    sets = _val_sets(val_folders, real_val, rendered, size)
     if not sets:
         raise ValueError("no validation images")
     threshold, validation, n_free, let_through = _threshold_and_metrics(
@@ -851,7 +861,7 @@ def rethreshold(
         "real_val": data_root is not None,
         "code_commit": git_commit(),
     }
-    card["datasets"]["val"] = _counts(val_synth, real_val, val_dirs, rendered)
+    card["datasets"]["val"] = _counts(val_folders, real_val, val_dirs, rendered=rendered)
     write_card(card, card_path)
     summary_path = out / "summary.json"
     if summary_path.is_file():
@@ -866,10 +876,14 @@ def _counts(
     folder_samples: Sequence[Sample],
     real: Sequence[Sample],
     folders: Sequence[str] = (),
-    rendered: frozenset[str] = frozenset(),
+    *,
+    rendered: frozenset[str],
 ) -> dict[str, Any]:
     return frame_counts(
-        ((s.source, len(s.boxes) == 0) for s in folder_samples), len(real), folders, rendered
+        ((s.source, len(s.boxes) == 0) for s in folder_samples),
+        len(real),
+        folders,
+        rendered=rendered,
     )
 
 
