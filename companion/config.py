@@ -240,6 +240,11 @@ class PadConfig(_Section):
 
     diameter_m: float = Field(1.0, gt=0, le=50)
     """Outer diameter of the pad's round outline (the circle the detector boxes), metres."""
+    shape: Literal["auto", "circle", "octagon"] = "auto"
+    """The pad's outline: "circle" (a ring, a sheet with a circle), "octagon" (the paper's
+    pad; `diameter_m` is then its circumscribed circle's, corner to corner), or "auto" (an
+    octagon recognised by its outline, which misses small or blurred ones). Read by outline
+    refinement (`companion.vision.refine.pad_shape_options`)."""
     aruco: ArucoConfig | None = None
 
 

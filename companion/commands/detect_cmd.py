@@ -6,9 +6,11 @@ One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
 
 With `--refine` each detection also gets its refined outline's `outline` summary (quality,
-ellipse, point count) or `outline_error`. With `--out DIR` an annotated copy of each image is
-written there (boxes, scores, refined outlines). An unreadable image gives `"ok": false` and
-the exit status 1; a missing model or bad settings, status 2.
+ellipse, point count, `polygon_sides`: 8 where the outline is an octagon's) or `outline_error`;
+the settings' `pad.shape` says whether the pad is round or an octagon (default: recognised).
+With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
+outlines). An unreadable image gives `"ok": false` and the exit status 1; a missing model or
+bad settings, status 2.
 """
 
 from __future__ import annotations
@@ -99,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     """Detects in every image; prints one JSON line each."""
     from companion.cli import config_from_args
     from companion.vision.detector import DetectorError, HelipadDetector
-    from companion.vision.refine import RefineError, refine_outline
+    from companion.vision.refine import RefineError, pad_shape_options, refine_outline
 
     config = config_from_args(args)
     settings = config.detector
@@ -144,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+    shape_options = pad_shape_options(config.pad.shape)
     failed = 0
     with detector:
         for path in images:
@@ -164,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
                 outline = None
                 if args.refine:
                     try:
-                        outline = refine_outline(image, d.bbox)
+                        outline = refine_outline(image, d.bbox, **shape_options)
                         e = outline.ellipse
                         rec["outline"] = {
                             "quality": round(outline.quality, 3),
@@ -173,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
                             "centre_px": [round(v, 2) for v in e.centre_px],
                             "semi_axes_px": [round(v, 2) for v in e.semi_axes_px],
                             "angle_deg": round(e.angle_deg, 2),
+                            "polygon_sides": outline.polygon_sides,
                         }
                     except RefineError as exc:
                         rec["outline_error"] = exc.reason

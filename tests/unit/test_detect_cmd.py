@@ -53,6 +53,28 @@ def test_detect_folder_json_and_annotated_images(
     assert cv2.imread(str(out_dir / "a.jpg")).shape == (96, 128, 3)
 
 
+def test_detect_reads_the_pad_shape_from_the_settings(
+    model: Path, images: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def outline(*settings: str) -> dict[str, object]:
+        args = ["detect", str(images / "a.png"), "--model", str(model), "--refine"]
+        assert main([*args, *(a for kv in settings for a in ("--set", kv))]) == 0
+        found: dict[str, object] = json.loads(capsys.readouterr().out)["detections"][0]["outline"]
+        return found
+
+    round_pad = outline()
+    assert round_pad["polygon_sides"] is None
+    np.testing.assert_allclose(round_pad["semi_axes_px"], [20.5, 20.5], atol=0.3)
+    # told it is an octagon, the drawn disc is taken for its sides, whose mean radius is
+    # 0.9485 of the corners'
+    octagon = outline("pad.shape=octagon")
+    assert octagon["polygon_sides"] == 8
+    np.testing.assert_allclose(
+        octagon["semi_axes_px"], np.array(round_pad["semi_axes_px"]) / 0.9485, rtol=0.005
+    )
+    assert outline("pad.shape=circle")["polygon_sides"] is None
+
+
 def test_detect_threshold_and_unreadable_image(
     model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -180,6 +180,74 @@ def test_an_octagon_is_recognised_and_moved_onto_its_circumscribed_ellipse(
     assert plain.polygon_sides is None
 
 
+def test_an_octagon_known_from_the_settings_is_circumscribed_where_it_is_not_recognised(
+    paper_camera: CameraModel,
+) -> None:
+    # Cut by the left border: seen only three quarters round, too little to recognise it
+    # (a circle through its sides: 5 % of range off); known, its corners are placed.
+    from companion.vision.refine import pad_shape_options
+
+    body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
+    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
+    p_ned = cam_to_ned.apply([-0.6, 0.1, 1.4])
+    corners = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 8)
+    img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
+    box = np.clip(bounding_box(corners), -0.5, [639.5, 479.5, 639.5, 479.5])
+
+    def error(outline: refine_module.Outline) -> float:
+        fix = localize_outline(
+            outline.points_px, camera=paper_camera, cam_to_ned=cam_to_ned, pad_diameter_m=0.362
+        )
+        return float(np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned))
+
+    auto = refine_outline(img, box, **pad_shape_options("auto"))
+    known = refine_outline(img, box, **pad_shape_options("octagon"))
+    assert auto.coverage < 0.8 and auto.polygon_sides is None and error(auto) > 0.03
+    assert known.polygon_sides == 8 and error(known) < 0.01
+    assert refine_outline(img, box, **pad_shape_options("circle")).polygon_sides is None
+
+
+@pytest.mark.parametrize("index", [613, 982])
+def test_a_blurred_rendered_octagon_known_from_the_settings_is_circumscribed(index: int) -> None:
+    # Two synthetic validation frames whose octagon, seen whole, is not recognised (its
+    # harmonic lost in the blur and noise): a circle through its sides' mean radius.
+    from companion.vision.refine import pad_shape_options
+    from companion.vision.training.synth import synthetic_scene
+
+    scene = synthetic_scene("val", index)
+    assert scene.pad_design == "octagon" and scene.bbox is not None and scene.p_ned is not None
+
+    def error(outline: refine_module.Outline) -> float:
+        fix = localize_outline(
+            outline.points_px,
+            camera=scene.camera,
+            cam_to_ned=scene.cam_to_ned,
+            pad_diameter_m=scene.pad_diameter_m,
+        )
+        return float(np.linalg.norm(fix.p_ned - scene.p_ned) / np.linalg.norm(scene.p_ned))
+
+    auto = refine_outline(scene.image_bgr, scene.bbox)
+    known = refine_outline(scene.image_bgr, scene.bbox, **pad_shape_options("octagon"))
+    assert auto.polygon_sides is None and auto.coverage == 1.0 and error(auto) > 0.06
+    assert known.polygon_sides == 8 and error(known) < 0.02
+
+
+def test_pad_shapes_are_the_settings_ones_and_bad_ones_are_refused() -> None:
+    from typing import get_args
+
+    from companion.config import PadConfig
+    from companion.vision.refine import PAD_SHAPES, pad_shape_options
+
+    assert get_args(PadConfig.model_fields["shape"].annotation) == PAD_SHAPES
+    assert pad_shape_options("auto") == {}
+    with pytest.raises(ValueError, match="pad shape"):
+        pad_shape_options("hexagon")  # type: ignore[arg-type]
+    img = _draw((320, 240), _ellipse_points(TRUE), inside=50, outside=210)
+    for bad in (2, 8.0, True):
+        with pytest.raises(ValueError, match="known_sides"):
+            refine_outline(img, _box(TRUE), known_sides=bad)  # type: ignore[arg-type]
+
+
 def test_a_circle_is_not_taken_for_a_polygon() -> None:
     img = _draw((320, 240), _ellipse_points(TRUE), inside=50, outside=210, noise=3.0)
     assert refine_outline(img, _box(TRUE)).polygon_sides is None
