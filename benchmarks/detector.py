@@ -65,6 +65,9 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   `localize_outline` on `refine_outline(image, box)`; medians over the frames where each
   succeeded, over the frames where both did, and for the pipeline "outline where refinement
   succeeds, else tangent". The tangent solve on the exact label box is given as a reference.
+  `refinement.known_shape`: the same with the pad's shape known (`pad.shape`: "octagon" for
+  the paper's pad, "circle" for the other two designs; `refine.pad_shape_options`), where
+  the rest recognise an octagon by its outline ("auto", the default).
 """
 
 from __future__ import annotations
@@ -96,7 +99,7 @@ from companion.vision.metrics import (
     evaluate,
     yolo_labels_to_boxes,
 )
-from companion.vision.refine import RefineError, refine_outline
+from companion.vision.refine import PadShape, RefineError, pad_shape_options, refine_outline
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = REPO.parent / "shared" / "data"
@@ -323,6 +326,13 @@ def _refine_case(scene: Any, top: Detection) -> dict[str, Any]:
     except (RefineError, LocalizationError):
         row["refine_ms"] = (time.perf_counter() - t0) * 1000.0
         row["outline"] = None
+    # the same with the pad's shape known, as `pad.shape` in the settings gives it
+    shape: PadShape = "octagon" if scene.pad_design == "octagon" else "circle"
+    try:
+        known = refine_outline(scene.image_bgr, top.bbox, **pad_shape_options(shape))
+        row["outline_known_shape"] = err(localize_outline(known.points_px, **common).p_ned)
+    except (RefineError, LocalizationError):
+        row["outline_known_shape"] = None
     return row
 
 
@@ -355,10 +365,15 @@ def _refine_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
     designs = sorted({r["design"] for r in rows})
     times = [r["refine_ms"] for r in rows]
+    known = [{**r, "outline": r["outline_known_shape"]} for r in rows]
     return {
         **block(rows),
         "median_refine_ms": _pct(times, 50),
         "by_design": {d: block([r for r in rows if r["design"] == d]) for d in designs},
+        "known_shape": {
+            **block(known),
+            "by_design": {d: block([r for r in known if r["design"] == d]) for d in designs},
+        },
     }
 
 
