@@ -239,7 +239,8 @@ class PadConfig(_Section):
     """The landing pad. Measure yours: the metric scale of every fix comes from this size."""
 
     diameter_m: float = Field(1.0, gt=0, le=50)
-    """Outer diameter of the pad's round outline (the circle the detector boxes), metres."""
+    """Outer diameter of the pad's outline, metres: a round pad's across, an octagon's corner
+    to corner (its circumscribed circle's)."""
     shape: Literal["auto", "circle", "octagon"] = "auto"
     """The pad's outline: "circle" (a ring, a sheet with a circle), "octagon" (the paper's
     pad; `diameter_m` is then its circumscribed circle's, corner to corner), or "auto" (an

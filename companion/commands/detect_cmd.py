@@ -6,8 +6,9 @@ One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
 
 With `--refine` each detection also gets its refined outline's `outline` summary (quality,
-ellipse, point count, `polygon_sides`: 8 where the outline is an octagon's) or `outline_error`;
-the settings' `pad.shape` says whether the pad is round or an octagon (default: recognised).
+ellipse, point count, `polygon_sides`: 8 where the outline is taken for an octagon's, and
+`polygon_recognised`: whether its outline showed it) or `outline_error`; the settings'
+`pad.shape` says whether the pad is round or an octagon (default: recognised by its outline).
 With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
 outlines). An unreadable image gives `"ok": false` and the exit status 1; a missing model or
 bad settings, status 2.
@@ -177,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
                             "semi_axes_px": [round(v, 2) for v in e.semi_axes_px],
                             "angle_deg": round(e.angle_deg, 2),
                             "polygon_sides": outline.polygon_sides,
+                            "polygon_recognised": outline.polygon_recognised,
                         }
                     except RefineError as exc:
                         rec["outline_error"] = exc.reason

@@ -54,6 +54,7 @@ Exceptions::
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -157,8 +158,13 @@ class Outline:
     polarity: int
     """+1: the image brightens outward across the outline; -1: it darkens."""
     polygon_sides: int | None = None
-    """Set when the outline was recognised as a regular polygon of this many sides; the
-    points then lie on its circumscribed ellipse (see the module docstring)."""
+    """Set when the outline was taken for a regular polygon of this many sides, recognised
+    by its harmonic or known (`known_sides`); the points and the ellipse are then those of
+    its circumscribed ellipse (see the module docstring), while `quality`, `rms_px`,
+    `coverage`, `inlier_fraction` and `box_iou` stay those of the fit before the move."""
+    polygon_recognised: bool = False
+    """Whether the outline's harmonic recognised the polygon (with `known_sides`, whether it
+    would have, seen nearly all round: False where the polygon was only assumed)."""
 
 
 def _check_box(bbox: Sequence[float] | FloatArray, width: int, height: int) -> FloatArray:
@@ -408,12 +414,13 @@ def _polygon_harmonic(sides: int) -> float:
 
 def _circumscribe(
     ellipse: Ellipse, points: FloatArray, sides: int, *, known: bool = False
-) -> tuple[FloatArray, Ellipse] | None:
+) -> tuple[FloatArray, Ellipse, bool] | None:
     """If the points' radius about the ellipse (in its own normalised frame) carries the
     `sides`-fold harmonic of a regular polygon, the points moved radially onto the polygon's
-    circumscribed ellipse, and that ellipse; else None. With `known` (the pad is known to be
-    that polygon) they are moved whatever the harmonic, and where the outline is seen only
-    in part (the harmonic's fit then ill-posed) by their mean radius alone."""
+    circumscribed ellipse, that ellipse and True; else None. With `known` (the pad is known to
+    be that polygon) they are moved whatever the harmonic, and the flag says whether it would
+    have recognised the polygon (also from an outline seen only in part, where the fit of the
+    mean radius and the harmonic stays well posed)."""
     t = math.radians(ellipse.angle_deg)
     cos_t, sin_t = math.cos(t), math.sin(t)
     d = points - np.asarray(ellipse.centre_px)
@@ -433,15 +440,13 @@ def _circumscribe(
     # down to 40 % of it.
     expected = _polygon_harmonic(sides) / _polygon_mean_radius(sides)
     ratio = amplitude / mean
-    if known:
-        if _coverage(ellipse, points) < _POLYGON_MIN_COVERAGE:
-            mean = float(np.mean(rho))
-    elif not (amplitude > 6.0 * se and 0.4 * expected <= ratio <= 1.6 * expected):
+    recognised = amplitude > 6.0 * se and 0.4 * expected <= ratio <= 1.6 * expected
+    if not (recognised or known):
         return None
     k = mean / _polygon_mean_radius(sides)
     scale = k / rho
     moved = np.asarray(ellipse.centre_px) + d * scale[:, None]
-    return moved, Ellipse(ellipse.centre_px, (a * k, b * k), ellipse.angle_deg)
+    return moved, Ellipse(ellipse.centre_px, (a * k, b * k), ellipse.angle_deg), recognised
 
 
 def _edge_error(
@@ -541,8 +546,16 @@ def refine_outline(
       `polygon_sides` is then not read.
     - `seed`: fixes RANSAC.
     """
-    if known_sides is not None and not (isinstance(known_sides, int) and known_sides >= 3):
-        raise ValueError(f"known_sides must be an int >= 3 or None, got {known_sides!r}")
+    if known_sides is not None:
+        bad = ValueError(f"known_sides must be an integer >= 3 or None, got {known_sides!r}")
+        if isinstance(known_sides, bool):
+            raise bad
+        try:
+            known_sides = operator.index(known_sides)  # an int or a numpy integer, not 8.0
+        except TypeError:
+            raise bad from None
+        if known_sides < 3:
+            raise bad
     arr = np.asarray(image)
     if arr.ndim == 3:
         arr = arr[..., 0] if arr.shape[2] == 1 else cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2GRAY)
@@ -662,19 +675,22 @@ def refine_outline(
             f"inliers {fraction:.2f}, box IoU {agree:.2f})"
         )
     sides = None
+    recognised = False
     if known_sides is not None:
         moved = _circumscribe(ellipse, points, known_sides, known=True)
         assert moved is not None  # known: always moved
         points, ellipse, sides = moved[0], moved[1], known_sides
+        recognised = moved[2] and coverage >= _POLYGON_MIN_COVERAGE
     elif coverage >= _POLYGON_MIN_COVERAGE:
         for n in polygon_sides:
             moved = _circumscribe(ellipse, points, n)
             if moved is not None:
-                points, ellipse, sides = moved[0], moved[1], n
+                points, ellipse, sides, recognised = moved[0], moved[1], n, True
                 break
     return Outline(
         points_px=np.asarray(points, dtype=np.float64),
         polygon_sides=sides,
+        polygon_recognised=recognised,
         ellipse=ellipse,
         quality=float(quality),
         rms_px=float(np.sqrt(np.mean(dist[inliers] ** 2))),

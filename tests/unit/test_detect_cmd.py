@@ -68,7 +68,7 @@ def test_detect_reads_the_pad_shape_from_the_settings(
     # told it is an octagon, the drawn disc is taken for its sides, whose mean radius is
     # 0.9485 of the corners'
     octagon = outline("pad.shape=octagon")
-    assert octagon["polygon_sides"] == 8
+    assert octagon["polygon_sides"] == 8 and octagon["polygon_recognised"] is False
     np.testing.assert_allclose(
         octagon["semi_axes_px"], np.array(round_pad["semi_axes_px"]) / 0.9485, rtol=0.005
     )

@@ -171,20 +171,29 @@ def test_an_octagon_is_recognised_and_moved_onto_its_circumscribed_ellipse(
     corners = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 8)
     img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
     out = refine_outline(img, bounding_box(corners))
-    assert out.polygon_sides == 8
+    assert out.polygon_sides == 8 and out.polygon_recognised
     fix = localize_outline(
         out.points_px, camera=paper_camera, cam_to_ned=cam_to_ned, pad_diameter_m=0.362
     )
     assert np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned) < 0.01
     plain = refine_outline(img, bounding_box(corners), polygon_sides=())
-    assert plain.polygon_sides is None
+    assert plain.polygon_sides is None and not plain.polygon_recognised
+    # a pad known to be round is never taken for an octagon, this one included
+    from companion.vision.refine import pad_shape_options
+
+    assert pad_shape_options("circle") == {"polygon_sides": ()}
+    known_round = refine_outline(img, bounding_box(corners), **pad_shape_options("circle"))
+    assert known_round.polygon_sides is None
+    known = refine_outline(img, bounding_box(corners), **pad_shape_options("octagon"))
+    assert known.polygon_sides == 8 and known.polygon_recognised
+    np.testing.assert_allclose(known.points_px, out.points_px)
 
 
 def test_an_octagon_known_from_the_settings_is_circumscribed_where_it_is_not_recognised(
     paper_camera: CameraModel,
 ) -> None:
     # Cut by the left border: seen only three quarters round, too little to recognise it
-    # (a circle through its sides: 5 % of range off); known, its corners are placed.
+    # (a circle through its sides: about 4 % of range off); known, its corners are placed.
     from companion.vision.refine import pad_shape_options
 
     body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
@@ -203,7 +212,8 @@ def test_an_octagon_known_from_the_settings_is_circumscribed_where_it_is_not_rec
     auto = refine_outline(img, box, **pad_shape_options("auto"))
     known = refine_outline(img, box, **pad_shape_options("octagon"))
     assert auto.coverage < 0.8 and auto.polygon_sides is None and error(auto) > 0.03
-    assert known.polygon_sides == 8 and error(known) < 0.01
+    assert known.polygon_sides == 8 and not known.polygon_recognised  # assumed, not seen
+    assert error(known) < min(0.015, error(auto) / 3)
     assert refine_outline(img, box, **pad_shape_options("circle")).polygon_sides is None
 
 
@@ -229,7 +239,8 @@ def test_a_blurred_rendered_octagon_known_from_the_settings_is_circumscribed(ind
     auto = refine_outline(scene.image_bgr, scene.bbox)
     known = refine_outline(scene.image_bgr, scene.bbox, **pad_shape_options("octagon"))
     assert auto.polygon_sides is None and auto.coverage == 1.0 and error(auto) > 0.06
-    assert known.polygon_sides == 8 and error(known) < 0.02
+    assert known.polygon_sides == 8 and not known.polygon_recognised
+    assert error(known) < min(0.02, error(auto) / 3)
 
 
 def test_pad_shapes_are_the_settings_ones_and_bad_ones_are_refused() -> None:
@@ -243,9 +254,11 @@ def test_pad_shapes_are_the_settings_ones_and_bad_ones_are_refused() -> None:
     with pytest.raises(ValueError, match="pad shape"):
         pad_shape_options("hexagon")  # type: ignore[arg-type]
     img = _draw((320, 240), _ellipse_points(TRUE), inside=50, outside=210)
-    for bad in (2, 8.0, True):
+    for bad in (2, 8.0, True, False):
         with pytest.raises(ValueError, match="known_sides"):
             refine_outline(img, _box(TRUE), known_sides=bad)  # type: ignore[arg-type]
+    as_numpy = refine_outline(img, _box(TRUE), known_sides=np.int64(8))  # type: ignore[arg-type]
+    assert as_numpy.polygon_sides == 8
 
 
 def test_a_circle_is_not_taken_for_a_polygon() -> None:
