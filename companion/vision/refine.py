@@ -510,6 +510,21 @@ def _clip_box(
     )
 
 
+def _sides(n: object, what: str) -> int:
+    """`n` as a polygon's number of sides: an int or a numpy integer >= 3 (not 8.0, not a
+    bool); `ValueError` naming `what` otherwise."""
+    bad = ValueError(f"{what} must be integers >= 3, got {n!r}")
+    if isinstance(n, bool):
+        raise bad
+    try:
+        sides = operator.index(n)  # type: ignore[arg-type]
+    except TypeError:
+        raise bad from None
+    if sides < 3:
+        raise bad
+    return sides
+
+
 def refine_outline(
     image: npt.ArrayLike,
     bbox: Sequence[float] | FloatArray,
@@ -547,15 +562,8 @@ def refine_outline(
     - `seed`: fixes RANSAC.
     """
     if known_sides is not None:
-        bad = ValueError(f"known_sides must be an integer >= 3 or None, got {known_sides!r}")
-        if isinstance(known_sides, bool):
-            raise bad
-        try:
-            known_sides = operator.index(known_sides)  # an int or a numpy integer, not 8.0
-        except TypeError:
-            raise bad from None
-        if known_sides < 3:
-            raise bad
+        known_sides = _sides(known_sides, "known_sides")
+    polygon_sides = tuple(_sides(n, "polygon_sides entries") for n in polygon_sides)
     arr = np.asarray(image)
     if arr.ndim == 3:
         arr = arr[..., 0] if arr.shape[2] == 1 else cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2GRAY)

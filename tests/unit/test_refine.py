@@ -259,6 +259,9 @@ def test_pad_shapes_are_the_settings_ones_and_bad_ones_are_refused() -> None:
             refine_outline(img, _box(TRUE), known_sides=bad)  # type: ignore[arg-type]
     as_numpy = refine_outline(img, _box(TRUE), known_sides=np.int64(8))  # type: ignore[arg-type]
     assert as_numpy.polygon_sides == 8
+    for entries in ((8, 2), (8.0,), (True,)):
+        with pytest.raises(ValueError, match="polygon_sides"):
+            refine_outline(img, _box(TRUE), polygon_sides=entries)  # type: ignore[arg-type]
 
 
 def test_a_circle_is_not_taken_for_a_polygon() -> None:
