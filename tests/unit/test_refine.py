@@ -161,15 +161,24 @@ def test_refine_fails_cleanly() -> None:
         refine_outline(img, (100, 60, 220, 180), min_quality=0.6)
 
 
+def _drawn_octagon(
+    camera: CameraModel, pad_in_cam_m: tuple[float, float, float]
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], Rotation, npt.NDArray[np.float64]]:
+    """The paper's pad (a dark octagon 0.362 m across its corners) drawn at `pad_in_cam_m`
+    from a tilted camera: the image, its corners (px), cam_to_ned and the pad's p_ned."""
+    body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
+    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
+    p_ned = cam_to_ned.apply(pad_in_cam_m)
+    corners = pad_outline_px(camera, cam_to_ned, p_ned, 0.362, 8)
+    img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
+    return img, corners, cam_to_ned, p_ned
+
+
 def test_an_octagon_is_recognised_and_moved_onto_its_circumscribed_ellipse(
     paper_camera: CameraModel,
 ) -> None:
     # The paper's pad: a dark octagon whose diameter is its circumscribed circle's.
-    body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
-    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
-    p_ned = cam_to_ned.apply([-0.2, 0.1, 1.4])
-    corners = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 8)
-    img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
+    img, corners, cam_to_ned, p_ned = _drawn_octagon(paper_camera, (-0.2, 0.1, 1.4))
     out = refine_outline(img, bounding_box(corners))
     assert out.polygon_sides == 8 and out.polygon_recognised
     fix = localize_outline(
@@ -196,11 +205,7 @@ def test_an_octagon_known_from_the_settings_is_circumscribed_where_it_is_not_rec
     # (a circle through its sides: about 4 % of range off); known, its corners are placed.
     from companion.vision.refine import pad_shape_options
 
-    body_to_ned = rotation_from_euler_zyx(1.1, np.radians(-9.0), np.radians(6.0))
-    cam_to_ned: Rotation = CameraMounting().cam_to_ned(body_to_ned)
-    p_ned = cam_to_ned.apply([-0.6, 0.1, 1.4])
-    corners = pad_outline_px(paper_camera, cam_to_ned, p_ned, 0.362, 8)
-    img = _draw((640, 480), corners, inside=60, outside=210, noise=2.0)
+    img, corners, cam_to_ned, p_ned = _drawn_octagon(paper_camera, (-0.6, 0.1, 1.4))
     box = np.clip(bounding_box(corners), -0.5, [639.5, 479.5, 639.5, 479.5])
 
     def error(outline: refine_module.Outline) -> float:
@@ -226,6 +231,7 @@ def test_a_blurred_rendered_octagon_known_from_the_settings_is_circumscribed(ind
 
     scene = synthetic_scene("val", index)
     assert scene.pad_design == "octagon" and scene.bbox is not None and scene.p_ned is not None
+    p_ned = scene.p_ned
 
     def error(outline: refine_module.Outline) -> float:
         fix = localize_outline(
@@ -234,7 +240,7 @@ def test_a_blurred_rendered_octagon_known_from_the_settings_is_circumscribed(ind
             cam_to_ned=scene.cam_to_ned,
             pad_diameter_m=scene.pad_diameter_m,
         )
-        return float(np.linalg.norm(fix.p_ned - scene.p_ned) / np.linalg.norm(scene.p_ned))
+        return float(np.linalg.norm(fix.p_ned - p_ned) / np.linalg.norm(p_ned))
 
     auto = refine_outline(scene.image_bgr, scene.bbox)
     known = refine_outline(scene.image_bgr, scene.bbox, **pad_shape_options("octagon"))
