@@ -55,8 +55,8 @@ What is measured (splits from `companion.vision.training.splits`, never trained 
   is of the boxes and scores as `detect()` returns them, refined (and verified, where the
   refiner verifies: the scores are then the geometric mean of the network's and the
   verifier's, at the card's threshold for them); the `without_box_refiner` entries of
-  `real_test`, `synthetic_test`, `flight_2020_09_25` and `pad_free` give the network's own
-  boxes and scores on the same frames, at its own threshold
+  `real_test`, `synthetic_test`, `flight_2020_09_25`, `pad_free` and `pad_free_hard` give the
+  network's own boxes and scores on the same frames, at its own threshold
   (`box_refiner.operating_threshold_unrefined`). `--no-box-refiner` measures the network alone
   throughout.
 - `refinement`: on the synthetic test frames whose pad is wholly in view and whose top

@@ -558,7 +558,7 @@ def refine_outline(
       (`pad_shape_options("octagon")`): its points always go onto the polygon's circumscribed
       ellipse, also where the harmonic is too faint to recognise it (a small or blurred
       octagon, whose sides' mean radius is 5 % short of the circumscribed one);
-      `polygon_sides` is then not read.
+      `polygon_sides` is then not used (its entries are still checked).
     - `seed`: fixes RANSAC.
     """
     if known_sides is not None:
