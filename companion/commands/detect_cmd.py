@@ -1,17 +1,25 @@
-"""`companion detect IMAGE_OR_DIR`: run the helipad detector on images, print JSON.
+"""`companion detect IMAGE_DIR_OR_VIDEO`: run the helipad detector on images or a video, print
+JSON.
 
 One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp):
 
     {"image": "frames/a.jpg", "ok": true, "width": 640, "height": 480,
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
 
+A video file (.mp4, .avi, .mov, .mkv, .webm, .m4v, .mpg, .mpeg; whatever OpenCV's FFmpeg
+reads) gives one line per frame, `--every N` frames (default every frame):
+
+    {"video": "flight.mp4", "frame": 0, "time_s": 0.0, "ok": true, "width": 640, ...}
+
 With `--refine` each detection also gets its refined outline's `outline` summary (quality,
 ellipse, point count, `polygon_sides`: 8 where the outline is taken for an octagon's, and
 `polygon_recognised`: whether its outline showed it) or `outline_error`; the settings'
 `pad.shape` says whether the pad is round or an octagon (default: recognised by its outline).
 With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
-outlines). An unreadable image gives `"ok": false` and the exit status 1; a missing model or
-bad settings, status 2.
+outlines), or of a video as one Motion-JPEG `STEM.avi` of the frames read. An unreadable image,
+a copy not written, or a video that ends before the frames its file declares gives the exit
+status 1; a missing model, bad settings, or a video that cannot be opened or has no frame that
+can be read, status 2.
 """
 
 from __future__ import annotations
@@ -27,6 +35,9 @@ import numpy as np
 import numpy.typing as npt
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+#: the annotated video's frame rate where the source's is unknown
+_DEFAULT_FPS = 10.0
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -34,11 +45,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "detect",
         parents=[common],
-        help="find helipads in images (JSON out; annotated copies with --out)",
+        help="find helipads in images or a video (JSON out; annotated copies with --out)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("path", metavar="IMAGE_OR_DIR", type=Path)
+    parser.add_argument("path", metavar="IMAGE_DIR_OR_VIDEO", type=Path)
     parser.add_argument("--out", type=Path, metavar="DIR", help="write annotated images here")
     parser.add_argument(
         "--refine", action="store_true", help="also refine each box to the pad's outline"
@@ -50,7 +61,19 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="score threshold (default: detector.score_threshold, else the model card's)",
     )
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: config)")
+    parser.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="a video: detect in every N-th frame only (default 1: every frame)",
+    )
     parser.set_defaults(run=run)
+
+
+def is_video(path: Path) -> bool:
+    """Whether `path` names a video file (by its suffix; a folder never is one)."""
+    return path.suffix.lower() in VIDEO_SUFFIXES and not path.is_dir()
 
 
 def list_images(path: Path) -> list[Path]:
@@ -98,11 +121,69 @@ def _annotate(
     return out
 
 
+def _records(
+    detector: Any, image: npt.NDArray[Any], refine: bool, shape_options: dict[str, Any]
+) -> tuple[list[dict[str, Any]], list[Any]]:
+    """One frame's detections as JSON records, with their outlines (None where not refined
+    or where refinement failed)."""
+    from companion.vision.refine import RefineError, refine_outline
+
+    records: list[dict[str, Any]] = []
+    outlines: list[Any] = []
+    for d in detector.detect(image):
+        rec: dict[str, Any] = {
+            "bbox": [round(v, 2) for v in d.bbox],
+            "score": round(d.score, 4),
+            "label": d.label,
+        }
+        outline = None
+        if refine:
+            try:
+                outline = refine_outline(image, d.bbox, **shape_options)
+                e = outline.ellipse
+                rec["outline"] = {
+                    "quality": round(outline.quality, 3),
+                    "points": len(outline.points_px),
+                    "rms_px": round(outline.rms_px, 3),
+                    "centre_px": [round(v, 2) for v in e.centre_px],
+                    "semi_axes_px": [round(v, 2) for v in e.semi_axes_px],
+                    "angle_deg": round(e.angle_deg, 2),
+                    "polygon_sides": outline.polygon_sides,
+                    "polygon_recognised": outline.polygon_recognised,
+                }
+            except RefineError as exc:
+                rec["outline_error"] = exc.reason
+        records.append(rec)
+        outlines.append(outline)
+    return records, outlines
+
+
+def _fail(message: str) -> int:
+    print(f"companion detect: {message}", file=sys.stderr)
+    return 2
+
+
+def _make_out(out: Path, source: Path) -> str | None:
+    """Makes the folder `out`; the reason it cannot be used, or None."""
+    folder = source if source.is_dir() else source.parent
+    if out.resolve() == folder.resolve():
+        what = "video's" if is_video(source) else "images'"
+        return (
+            f"--out {out} is the {what} own folder: the annotated copies could replace them; "
+            "give another folder"
+        )
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a file of that name, a read-only place
+        return f"--out {out}: cannot make the folder: {exc}"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
-    """Detects in every image; prints one JSON line each."""
+    """Detects in every image, or in a video's frames; prints one JSON line each."""
     from companion.cli import config_from_args
     from companion.vision.detector import DetectorError, HelipadDetector
-    from companion.vision.refine import RefineError, pad_shape_options, refine_outline
+    from companion.vision.refine import pad_shape_options
 
     config = config_from_args(args)
     settings = config.detector
@@ -111,43 +192,30 @@ def run(args: argparse.Namespace) -> int:
         updates["model_path"] = args.model
     if args.threshold is not None:
         if not 0 < args.threshold < 1:
-            print("companion detect: --threshold must be in (0, 1)", file=sys.stderr)
-            return 2
+            return _fail("--threshold must be in (0, 1)")
         updates["score_threshold"] = args.threshold
+    if args.every < 1:
+        return _fail(f"--every must be 1 or more, got {args.every}")
     if updates:
         settings = settings.model_copy(update=updates)
     try:
         detector = HelipadDetector.from_config(settings)
     except DetectorError as exc:
-        print(f"companion detect: {exc}", file=sys.stderr)
-        return 2
+        return _fail(str(exc))
     if not args.path.exists():
-        print(f"companion detect: {args.path}: no such file or folder", file=sys.stderr)
-        return 2
+        return _fail(f"{args.path}: no such file or folder")
+    shape_options = pad_shape_options(config.pad.shape)
+    if is_video(args.path):
+        return _run_video(args, detector, shape_options)
+    if args.every != 1:
+        return _fail("--every is for a video")
     images = list_images(args.path)
     if not images:
         suffixes = ", ".join(sorted(IMAGE_SUFFIXES))
-        print(f"companion detect: {args.path}: no images ({suffixes}) in it", file=sys.stderr)
-        return 2
+        return _fail(f"{args.path}: no images ({suffixes}) in it")
     names = copy_names(images)
-    if args.out is not None:
-        folder = args.path if args.path.is_dir() else args.path.parent
-        if args.out.resolve() == folder.resolve():
-            print(
-                f"companion detect: --out {args.out} is the images' own folder: the annotated "
-                "copies would replace them; give another folder",
-                file=sys.stderr,
-            )
-            return 2
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:  # a file of that name, a read-only place
-            print(
-                f"companion detect: --out {args.out}: cannot make the folder: {exc}",
-                file=sys.stderr,
-            )
-            return 2
-    shape_options = pad_shape_options(config.pad.shape)
+    if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
+        return _fail(reason)
     failed = 0
     with detector:
         for path in images:
@@ -156,34 +224,7 @@ def run(args: argparse.Namespace) -> int:
                 failed += 1
                 print(json.dumps({"image": str(path), "ok": False, "reason": "unreadable"}))
                 continue
-            dets = detector.detect(image)
-            records: list[dict[str, Any]] = []
-            outlines: list[Any] = []
-            for d in dets:
-                rec: dict[str, Any] = {
-                    "bbox": [round(v, 2) for v in d.bbox],
-                    "score": round(d.score, 4),
-                    "label": d.label,
-                }
-                outline = None
-                if args.refine:
-                    try:
-                        outline = refine_outline(image, d.bbox, **shape_options)
-                        e = outline.ellipse
-                        rec["outline"] = {
-                            "quality": round(outline.quality, 3),
-                            "points": len(outline.points_px),
-                            "rms_px": round(outline.rms_px, 3),
-                            "centre_px": [round(v, 2) for v in e.centre_px],
-                            "semi_axes_px": [round(v, 2) for v in e.semi_axes_px],
-                            "angle_deg": round(e.angle_deg, 2),
-                            "polygon_sides": outline.polygon_sides,
-                            "polygon_recognised": outline.polygon_recognised,
-                        }
-                    except RefineError as exc:
-                        rec["outline_error"] = exc.reason
-                records.append(rec)
-                outlines.append(outline)
+            records, outlines = _records(detector, image, args.refine, shape_options)
             h, w = image.shape[:2]
             print(
                 json.dumps(
@@ -197,3 +238,68 @@ def run(args: argparse.Namespace) -> int:
                     failed += 1
                     print(f"companion detect: could not write {copy}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def _run_video(args: argparse.Namespace, detector: Any, shape_options: dict[str, Any]) -> int:
+    """`run` for a video file: every `--every`-th frame, one JSON line each."""
+    capture = cv2.VideoCapture(str(args.path))
+    if not capture.isOpened():
+        return _fail(f"{args.path}: cannot open the video (damaged, or no codec for it here)")
+    try:
+        fps = float(capture.get(cv2.CAP_PROP_FPS))
+        declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
+            return _fail(reason)
+        writer: Any = None
+        copy = None if args.out is None else args.out / f"{args.path.stem}.avi"
+        index = 0
+        with detector:
+            while True:
+                if index % args.every:
+                    if not capture.grab():
+                        break
+                    index += 1
+                    continue
+                ok, frame = capture.read()
+                if not ok:
+                    break
+                time_s = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+                records, outlines = _records(detector, frame, args.refine, shape_options)
+                h, w = frame.shape[:2]
+                print(
+                    json.dumps(
+                        {
+                            "video": str(args.path),
+                            "frame": index,
+                            "time_s": round(time_s, 4),
+                            "ok": True,
+                            "width": w,
+                            "height": h,
+                            "detections": records,
+                        }
+                    ),
+                    flush=True,
+                )
+                if copy is not None:
+                    if writer is None:
+                        rate = fps / args.every if fps > 0 else _DEFAULT_FPS
+                        fourcc = cv2.VideoWriter.fourcc(*"MJPG")
+                        writer = cv2.VideoWriter(str(copy), fourcc, rate, (w, h))
+                        if not writer.isOpened():
+                            return _fail(f"could not write {copy}")
+                    writer.write(_annotate(frame, records, outlines))
+                index += 1
+        if writer is not None:
+            writer.release()
+    finally:
+        capture.release()
+    if index == 0:
+        return _fail(f"{args.path}: not one frame of the video could be read")
+    if declared > index:
+        print(
+            f"companion detect: {args.path}: the file declares {declared} frames, "
+            f"{index} could be read (truncated or damaged?)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

@@ -1,4 +1,5 @@
-"""`companion detect`: JSON out, annotated images, refinement and errors, on a constant model."""
+"""`companion detect`: JSON out, annotated images and videos, refinement and errors, on a
+constant model."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from companion.cli import main
@@ -156,3 +158,118 @@ def test_detect_reads_only_files_of_a_folder(
     assert main(["detect", str(only), "--model", str(model)]) == 2
     captured = capsys.readouterr()
     assert "no images" in captured.err and captured.out == ""
+
+
+def _write_video(path: Path, frames: int, fps: float = 5.0) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), fps, (128, 96))
+    assert writer.isOpened()
+    for k in range(frames):
+        img = np.full((96, 128, 3), 200, np.uint8)
+        cv2.circle(img, (80, 42), 20, (40, 40, 40), -1, cv2.LINE_AA)
+        cv2.putText(img, str(k), (4, 90), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        writer.write(img)
+    writer.release()
+
+
+@pytest.fixture
+def video(tmp_path: Path) -> Path:
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    path = folder / "flight.avi"
+    _write_video(path, 6)
+    return path
+
+
+def _read_video(path: Path) -> tuple[list[npt.NDArray[np.uint8]], float]:
+    capture = cv2.VideoCapture(str(path))
+    assert capture.isOpened()
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    fps = float(capture.get(cv2.CAP_PROP_FPS))
+    capture.release()
+    return frames, fps
+
+
+def test_detect_video_a_line_per_frame_and_an_annotated_video(
+    model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_dir = tmp_path / "annotated"
+    args = ["detect", str(video), "--model", str(model), "--out", str(out_dir), "--refine"]
+    assert main(args) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["frame"] for r in lines] == [0, 1, 2, 3, 4, 5]
+    np.testing.assert_allclose([r["time_s"] for r in lines], np.arange(6) / 5.0, atol=1e-6)
+    for r in lines:
+        assert r["video"] == str(video) and r["ok"] and (r["width"], r["height"]) == (128, 96)
+        det = r["detections"][0]
+        np.testing.assert_allclose(det["bbox"], [60, 22, 100, 62], atol=0.01)
+        np.testing.assert_allclose(det["outline"]["centre_px"], [80, 42], atol=0.5)
+    assert [p.name for p in out_dir.iterdir()] == ["flight.avi"]
+    frames, fps = _read_video(out_dir / "flight.avi")
+    assert len(frames) == 6 and fps == pytest.approx(5.0)
+    # the best box drawn in green on the frame (Motion JPEG: not to the bit)
+    b, g, r_ = (int(v) for v in frames[3][40, 60])
+    assert g > 150 and b < 100 and r_ < 100
+    assert int(frames[3][40, 30, 1]) == pytest.approx(200, abs=20)
+
+
+def test_detect_video_every_nth_frame(
+    model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_dir = tmp_path / "annotated"
+    args = ["detect", str(video), "--model", str(model), "--every", "4", "--out", str(out_dir)]
+    assert main(args) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["frame"] for r in lines] == [0, 4]
+    np.testing.assert_allclose([r["time_s"] for r in lines], [0.0, 0.8], atol=1e-6)
+    frames, fps = _read_video(out_dir / "flight.avi")
+    assert len(frames) == 2 and fps == pytest.approx(1.25)
+
+
+def test_detect_video_cut_short_or_unreadable(
+    model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = video.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: int(len(data) * 0.6)])  # the last frames and the index gone
+    assert main(["detect", str(cut), "--model", str(model)]) == 1
+    captured = capsys.readouterr()
+    read = [json.loads(line)["frame"] for line in captured.out.splitlines()]
+    assert 0 < len(read) < 6 and read == list(range(len(read)))
+    assert f"declares 6 frames, {len(read)} could be read" in captured.err
+    garbage = tmp_path / "garbage.mp4"
+    garbage.write_bytes(b"not a video" * 100)
+    assert main(["detect", str(garbage), "--model", str(model)]) == 2
+    captured = capsys.readouterr()
+    assert "cannot open the video" in captured.err and captured.out == ""
+
+
+def test_detect_video_refusals(
+    model: Path, video: Path, images: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = video.read_bytes()
+    # the annotated copy, flight.avi, would replace the video itself
+    assert main(["detect", str(video), "--model", str(model), "--out", str(video.parent)]) == 2
+    assert "video's own folder" in capsys.readouterr().err
+    assert video.read_bytes() == before and [p.name for p in video.parent.iterdir()] == [
+        "flight.avi"
+    ]
+    assert main(["detect", str(video), "--model", str(model), "--every", "0"]) == 2
+    assert "--every must be 1 or more" in capsys.readouterr().err
+    assert main(["detect", str(images), "--model", str(model), "--every", "2"]) == 2
+    captured = capsys.readouterr()
+    assert "--every is for a video" in captured.err and captured.out == ""
+
+
+def test_detect_video_with_no_frame(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    empty = tmp_path / "empty.avi"
+    _write_video(empty, 0)  # a header and no frame: it opens
+    assert main(["detect", str(empty), "--model", str(model)]) == 2
+    captured = capsys.readouterr()
+    assert "not one frame of the video could be read" in captured.err and captured.out == ""
