@@ -1,7 +1,8 @@
 """`companion detect IMAGE_DIR_OR_VIDEO`: run the helipad detector on images or a video, print
 JSON.
 
-One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp):
+One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp, .webp, .tif,
+.tiff):
 
     {"image": "frames/a.jpg", "ok": true, "width": 640, "height": 480,
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
@@ -34,7 +35,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+from companion.vision.training.data import IMAGE_SUFFIXES
+
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 #: the annotated video's frame rate where the source's is unknown
 _DEFAULT_FPS = 10.0
@@ -212,7 +214,10 @@ def run(args: argparse.Namespace) -> int:
     images = list_images(args.path)
     if not images:
         suffixes = ", ".join(sorted(IMAGE_SUFFIXES))
-        return _fail(f"{args.path}: no images ({suffixes}) in it")
+        hint = ""
+        if (args.path / "images").is_dir():  # a YOLO dataset folder
+            hint = f"; its images are in {args.path / 'images'}: give that"
+        return _fail(f"{args.path}: no images ({suffixes}) in it{hint}")
     names = copy_names(images)
     if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
         return _fail(reason)

@@ -12,10 +12,12 @@ the fixed split seeds).
 Example (your own pad, labelled in YOLO format, plus synthetic frames)::
 
     companion train --train mypad/train --val mypad/val --no-real --out runs/mypad \\
-        --export companion/vision/models/helipad.onnx
+        --export runs/mypad/helipad.onnx
+    companion detect photos/ --model runs/mypad/helipad.onnx
 
-Settings and paths are checked before any frame is rendered: a path that cannot be read or
-written is a `PathError` (a `ValueError`), one line on stderr and exit status 2, as every
+Settings, paths and the folders' label files are checked before any frame is rendered: a path
+that cannot be read or written, or a label line that is not `0 cx cy w h` with fractions of the
+image's size, is a `PathError` (a `ValueError`), one line on stderr and exit status 2, as every
 other refused setting.
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import logging
 import shutil
@@ -41,6 +44,8 @@ from companion.commands.argtypes import (
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a run trains
     from companion.vision.training.train import TrainConfig
+
+log = logging.getLogger(__name__)
 
 #: what a training run writes into its --out folder (an --export there would overwrite one)
 RUN_FILES = ("model.onnx", "model.json", "summary.json", "best.pt", "last.pt", "history.jsonl")
@@ -388,6 +393,62 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
                 )
 
 
+def check_labels(flag: str, paths: Sequence[Path | str]) -> int:
+    """Reads every label file of the `--train` or `--val` folders and list files
+    (`data.parse_yolo_labels`: a bad line is refused with its file and line before any frame
+    is rendered, not after); returns how many boxes they label."""
+    from companion.vision.training.data import DatasetError, dataset_pairs, parse_yolo_labels
+
+    boxes = 0
+    for given in paths:
+        for _, label in dataset_pairs(given):
+            if label.is_file():
+                try:
+                    boxes += len(parse_yolo_labels(label))
+                except DatasetError as exc:
+                    raise PathError(flag, Path(given), str(exc)) from None
+    return boxes
+
+
+def check_apart(train: Sequence[Path | str], val: Sequence[Path | str]) -> int:
+    """Warns of `--val` frames that are also `--train` frames, byte for byte (the training
+    folder, or a copy of it, given for validation too): the best epoch and the threshold are
+    then chosen on frames trained on (too high a recall, too low a threshold), which a run on
+    a handful of photos may mean to do. Only files of a size found on both sides are read;
+    returns how many."""
+    from companion.vision.training.data import dataset_pairs
+
+    def by_size(paths: Sequence[Path | str]) -> dict[int, list[Path]]:
+        out: dict[int, list[Path]] = {}
+        for given in paths:
+            for image, _ in dataset_pairs(given):
+                out.setdefault(image.stat().st_size, []).append(image)
+        return out
+
+    train_sizes, val_sizes = by_size(train), by_size(val)
+    both = sorted(train_sizes.keys() & val_sizes.keys())
+    digests: dict[str, Path] = {}
+    for size in both:
+        for image in train_sizes[size]:
+            digests.setdefault(hashlib.sha256(image.read_bytes()).hexdigest(), image)
+    same = [
+        (image, digests[digest])
+        for size in both
+        for image in val_sizes[size]
+        if (digest := hashlib.sha256(image.read_bytes()).hexdigest()) in digests
+    ]
+    if same:
+        image, twin = same[0]
+        log.warning(
+            "%d of the --val images are --train images (%s is %s): the best epoch and the "
+            "threshold are chosen on frames trained on",
+            len(same),
+            image,
+            twin,
+        )
+    return len(same)
+
+
 def check_real_data(data_root: Path) -> None:
     """Refuses a --data-root without the real labelled sources (`splits.REAL_SOURCES`): the
     run would read none of their frames, and its card still name them."""
@@ -431,9 +492,13 @@ def check_data(
     if train:
         check_inputs("--train", args.train)
         check_splits("--train", args.train, "train", args.data_root)
+        check_labels("--train", args.train)
     if val:
         check_inputs("--val", args.val)
         check_splits("--val", args.val, "val", args.data_root)
+        check_labels("--val", args.val)
+    if train and val:
+        check_apart(args.train, args.val)
     if not args.no_real:
         check_real_data(args.data_root)
     if renders:
@@ -538,6 +603,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     if config is not None:
         check_val_labels(args)
+        check_train_labels(args)
         check_folder(args.out, "--out")
     if args.export is not None:
         if config is not None:
@@ -691,6 +757,20 @@ def check_val_labels(args: argparse.Namespace) -> None:
         "the --val frames have no labelled pad: give a labelled --val folder (pad-free "
         "frames are welcome beside it), --synthetic-val N or the real data"
     )
+
+
+def check_train_labels(args: argparse.Namespace) -> None:
+    """Refuses a training run with no labelled pad to learn from (its `--train` folders
+    label none, and it renders none and reads no real data), before any frame is rendered:
+    a `labels/` folder misnamed left every image pad-free, and the run trained to find
+    nothing. A distillation learns its teacher's outputs and needs none."""
+    if args.synthetic or args.close_pads or not args.no_real or args.distill_from is not None:
+        return
+    if check_labels("--train", args.train) == 0:
+        raise ValueError(
+            "the --train frames have no labelled pad (is each folder's labels/ folder there, "
+            "named so?): give labelled --train folders, --synthetic N or the real data"
+        )
 
 
 def _input_size(model: Path) -> tuple[int, int]:

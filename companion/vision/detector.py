@@ -202,7 +202,11 @@ class ModelNotFoundError(DetectorError):
 
     def __init__(self, path: Path, what: str) -> None:
         self.path = path
-        super().__init__(f"{what} not found: {path}")
+        if path.is_dir():
+            # `--model runs/mypad`: the run's folder, whose model is model.onnx in it
+            super().__init__(f"{what} not found: {path} is a folder; name the .onnx file in it")
+        else:
+            super().__init__(f"{what} not found: {path}")
 
 
 class ModelCardError(DetectorError, ValueError):

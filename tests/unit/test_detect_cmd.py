@@ -273,3 +273,23 @@ def test_detect_video_with_no_frame(
     assert main(["detect", str(empty), "--model", str(model)]) == 2
     captured = capsys.readouterr()
     assert "not one frame of the video could be read" in captured.err and captured.out == ""
+
+
+def test_detect_reads_webp_and_tiff_and_points_into_a_yolo_folder(
+    model: Path, images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    img = cv2.imread(str(images / "a.png"))
+    cv2.imwrite(str(images / "c.webp"), img)
+    cv2.imwrite(str(images / "d.tif"), img)
+    assert main(["detect", str(images), "--model", str(model)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [Path(r["image"]).name for r in lines] == ["a.png", "b.jpg", "c.webp", "d.tif"]
+    # a YOLO dataset's folder: its images are one down
+    dataset = tmp_path / "mypad"
+    (dataset / "labels").mkdir(parents=True)
+    images.rename(dataset / "images")
+    assert main(["detect", str(dataset), "--model", str(model)]) == 2
+    assert f"its images are in {dataset / 'images'}: give that" in capsys.readouterr().err
+    # a training run's folder for the model
+    assert main(["detect", str(dataset / "images"), "--model", str(tmp_path)]) == 2
+    assert f"{tmp_path} is a folder; name the .onnx file in it" in capsys.readouterr().err

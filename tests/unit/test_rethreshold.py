@@ -299,12 +299,15 @@ def test_too_few_pad_free_frames_for_the_confidence_are_warned_of(
     args = ["train", "--rethreshold", str(model), "--val", str(val), "--val", str(site)]
     args += ["--no-real", "--synthetic-val", "0", "--pad-free-val", "0"]
     assert main(args) == 0
-    warned = [line for line in capsys.readouterr().err.splitlines() if "pad-free" in line]
+    err = capsys.readouterr().err
+    # the site's folder, images/ alone, is told of as what it is
+    assert f"{site}: no labels/ folder: its 2 images are taken as pad-free" in err
+    warned = [line for line in err.splitlines() if "pad-free validation frames" in line]
     assert len(warned) == 1, warned
     assert "only 2 pad-free validation frames" in warned[0]
     assert "confidence 0.001, not the 0.95 asked (2995 frames or more reach it)" in warned[0]
     assert main([*args, "--fp-confidence", "0"]) == 0  # the expected-rate rule: nothing to say
-    assert "pad-free" not in capsys.readouterr().err
+    assert "pad-free validation frames" not in capsys.readouterr().err
 
 
 def test_the_confidence_shortfall_is_where_the_frames_are_too_few() -> None:

@@ -2125,3 +2125,62 @@ def test_a_batch_norm_trains_channels_last_as_it_does_in_the_usual_layout(channe
     ref = torch.nn.functional.batch_norm(x.double(), None, None, training=True, eps=1e-4)
     w, b = bns[1].weight.double().view(1, -1, 1, 1), bns[1].bias.double().view(1, -1, 1, 1)
     assert (outs[1].double() - (ref * w + b)).abs().max() < 1e-5
+
+
+def test_training_without_a_labelled_pad_is_refused_before_anything_is_rendered(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A `--train` folder whose labels/ folder is misnamed: every frame was pad-free, and
+    the run trained to find nothing and exited 0, its card counting them as pad-free."""
+    from companion.cli import main
+    from companion.vision.training.train import train
+
+    data = _yolo_folder(tmp_path / "data", 3)
+    (data / "labels").rename(data / "Labels")
+    args = [*_tiny_train_args(tmp_path), "--synthetic", "0", "--train", str(data)]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "the --train frames have no labelled pad (is each folder's labels/ folder" in err
+    assert "(there is Labels/: the name is labels/)" in err
+    assert not (tmp_path / "synth").exists() and not (tmp_path / "run").exists()
+    labelled = _yolo_folder(tmp_path / "val", 3, seed=1)
+    cfg_file = tmp_path / "tiny.cfg"
+    config = _tiny_train_config(cfg_file, data, val_dirs=(str(labelled),))
+    with pytest.raises(ValueError, match="the 3 training frames have no labelled pad"):
+        train(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "history.jsonl").exists()
+
+
+def test_a_bad_label_is_refused_before_anything_is_rendered(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # it was found only once the synthetic frames were drawn (some 15 minutes by default)
+    from companion.cli import main
+
+    data = _yolo_folder(tmp_path / "data", 3)
+    (data / "labels" / "2.txt").write_text("0 0.5 0.5 0.2 0.2\n1 0.5 0.5 0.2 0.2\n")
+    args = [*_tiny_train_args(tmp_path), "--train", str(data), "--out", str(tmp_path / "run")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"--train {data}: {data / 'labels' / '2.txt'}:2: class 1: the detector has" in err
+    assert not (tmp_path / "synth").exists()
+
+
+def test_validation_frames_that_are_training_frames_are_told_of(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from companion.cli import main
+
+    data = _yolo_folder(tmp_path / "data", 3)
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy)
+    args = [*_tiny_train_args(tmp_path), "--train", str(data), "--val", str(copy)]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 0
+    err = capsys.readouterr().err
+    assert f"3 of the --val images are --train images ({copy / 'images'}/" in err
+    other = _yolo_folder(tmp_path / "other", 3, seed=1)
+    args = [*_tiny_train_args(tmp_path), "--train", str(data), "--val", str(other)]
+    assert main([*args, "--out", str(tmp_path / "run2")]) == 0
+    assert "--val images are --train images" not in capsys.readouterr().err

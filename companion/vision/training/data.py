@@ -1,10 +1,11 @@
 """Datasets in YOLO format, letterboxing and augmentation (numpy and OpenCV; no torch).
 
-A YOLO dataset is a folder with `images/*.jpg|png` and `labels/*.txt`, one line per box,
-`class cx cy w h` normalised to the image size, or a list file (`.txt`) naming some of a
-folder's images, one path a line (relative to the list's folder, or absolute; `#` starts a
-comment), each image's labels in the `labels/` folder beside its `images/` folder. Boxes here
-are (x1, y1, x2, y2) pixels.
+A YOLO dataset is a folder with `images/` (`IMAGE_SUFFIXES`, in any case) and `labels/*.txt`
+(one per image, by its stem; an image without one is pad-free), one line per box, `0 cx cy w h`
+with the centre and size fractions of the image's width and height (class 0, the helipad: the
+detector has one class), or a list file (`.txt`) naming some of a folder's images, one path a
+line (relative to the list's folder, or absolute; `#` starts a comment), each image's labels in
+the `labels/` folder beside its `images/` folder. Boxes here are (x1, y1, x2, y2) pixels.
 
 Boxes follow OpenCV's pixel convention, as `companion.sim.scene`'s exact labels do: the centre
 of the top-left pixel is (0, 0), so an image of width `w` spans -0.5 .. w - 0.5. Every
@@ -32,7 +33,9 @@ U8 = npt.NDArray[np.uint8]
 log = logging.getLogger(__name__)
 
 PAD_VALUE = 114
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
+#: how far past 0 .. 1 a label's fraction may lie (rounding in the tool that wrote it)
+_LABEL_SLACK = 1e-3
 
 
 class DatasetError(ValueError):
@@ -57,35 +60,113 @@ def scale_boxes(boxes: FloatArray, sx: float, sy: float) -> FloatArray:
     return np.asarray((b + 0.5) * s - 0.5, dtype=np.float64)
 
 
-def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
-    """Boxes (N, 4) in pixels from a YOLO label file (class column ignored: one class)."""
-    rows: list[list[float]] = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+def parse_yolo_labels(path: Path) -> list[tuple[float, float, float, float]]:
+    """The boxes (cx, cy, w, h), fractions of the image's size, of a YOLO label file; a
+    `DatasetError` naming the file and line for anything else: a line not of five numbers, a
+    class other than 0 (a dataset of several classes would train each as a helipad), a box
+    of no size, or a fraction outside 0 .. 1 (pixels, say, which were clipped to the
+    image's border and trained as a box of no width; an edge past the border is fine: the
+    box is clipped to the image). A UTF-8 byte-order mark is allowed."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: not a text file") from None
+    rows: list[tuple[float, float, float, float]] = []
+    for number, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
         if not parts:
             continue
         if len(parts) != 5:
             raise DatasetError(f"{path}:{number}: expected 'class cx cy w h', got {line!r}")
         try:
-            _, cx, cy, w, h = (float(p) for p in parts)
+            cls, cx, cy, w, h = (float(p) for p in parts)
         except ValueError:
             raise DatasetError(f"{path}:{number}: not five numbers: {line!r}") from None
+        if cls != 0.0:
+            raise DatasetError(
+                f"{path}:{number}: class {parts[0]}: the detector has one class, the helipad, "
+                "labelled 0 (of a dataset of several classes keep the helipad's lines, as 0)"
+            )
         if not all(math.isfinite(v) for v in (cx, cy, w, h)) or w <= 0.0 or h <= 0.0:
             # a NaN or inverted box could never be matched: validation's recall fell, unsaid
             raise DatasetError(f"{path}:{number}: a box needs finite numbers, w, h > 0: {line!r}")
-        rows.append(
-            [
-                (cx - w / 2) * width,
-                (cy - h / 2) * height,
-                (cx + w / 2) * width,
-                (cy + h / 2) * height,
-            ]
-        )
+        if not all(-_LABEL_SLACK <= v <= 1.0 + _LABEL_SLACK for v in (cx, cy, w, h)):
+            raise DatasetError(
+                f"{path}:{number}: {line!r}: cx, cy, w and h are fractions of the image's "
+                "width and height, 0 to 1 (pixels?)"
+            )
+        rows.append((cx, cy, w, h))
+    return rows
+
+
+def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
+    """Boxes (N, 4) in pixels from a YOLO label file (`parse_yolo_labels`) of an image of
+    `width` x `height`, clipped to the image."""
+    rows = [
+        [(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height]
+        for cx, cy, w, h in parse_yolo_labels(path)
+    ]
     boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
     # the image spans -0.5 .. width - 0.5 (the centre of its first pixel is 0)
     boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, width - 0.5)
     boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, height - 0.5)
     return boxes
+
+
+#: the folders whose unread files were told of once already (dataset_pairs is called for
+#: the checks before a run and again for the run)
+_told: set[Path] = set()
+
+
+def _label_files(labels: Path) -> dict[str, Path]:
+    """A labels folder's label files by stem (`.txt` in any case); none if it is absent."""
+    if not labels.is_dir():
+        return {}
+    return {p.stem: p for p in sorted(labels.iterdir()) if p.suffix.lower() == ".txt"}
+
+
+def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> None:
+    """Warns, once a folder, of what in a YOLO folder is not read: no labels/ folder (every
+    image pad-free), sub-folders and other files in images/, label files with no image."""
+    if base.resolve() in _told:
+        return
+    _told.add(base.resolve())
+    labels = base / "labels"
+    if not labels.is_dir():
+        near = [p.name for p in base.iterdir() if p.is_dir() and p.name.lower() == "labels"]
+        hint = f" (there is {near[0]}/: the name is labels/)" if near else ""
+        log.warning(
+            "%s: no labels/ folder: its %d images are taken as pad-free%s", base, len(pairs), hint
+        )
+    entries = list(images.iterdir())
+    folders = sorted(p.name for p in entries if p.is_dir())
+    if folders:
+        log.warning(
+            "%s: %d sub-folders are not read (%s): images/ holds the images itself",
+            images,
+            len(folders),
+            ", ".join(folders[:3]) + (", ..." if len(folders) > 3 else ""),
+        )
+    others = sorted(
+        p.name for p in entries if not p.is_dir() and p.suffix.lower() not in IMAGE_SUFFIXES
+    )
+    if others:
+        log.warning(
+            "%s: %d files are not images (%s) and are not read (images: %s)",
+            images,
+            len(others),
+            ", ".join(others[:3]) + (", ..." if len(others) > 3 else ""),
+            " ".join(IMAGE_SUFFIXES),
+        )
+    stems = {img.stem for img, _ in pairs}
+    orphans = sorted(p.name for stem, p in _label_files(labels).items() if stem not in stems)
+    if orphans:
+        log.warning(
+            "%s: %d label files have no image of their name in images/ (%s)",
+            labels,
+            len(orphans),
+            ", ".join(orphans[:3]) + (", ..." if len(orphans) > 3 else ""),
+        )
 
 
 def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
@@ -97,15 +178,18 @@ def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
     images = base / "images"
     if not images.is_dir():
         raise DatasetError(f"{base}: no images/ folder")
+    labels = _label_files(base / "labels")
     pairs = []
     for img in sorted(images.iterdir()):
-        if img.suffix.lower() in IMAGE_SUFFIXES:
-            pairs.append((img, base / "labels" / f"{img.stem}.txt"))
+        if img.suffix.lower() in IMAGE_SUFFIXES and not img.is_dir():
+            pairs.append((img, labels.get(img.stem, base / "labels" / f"{img.stem}.txt")))
+    _tell_unread(base, images, pairs)
     return pairs
 
 
 def _listed_pairs(listing: Path) -> list[tuple[Path, Path]]:
     pairs = []
+    labels: dict[Path, dict[str, Path]] = {}  # each labels folder listed once
     for n, line in enumerate(listing.read_text().splitlines(), 1):
         entry = line.split("#", 1)[0].strip()
         if not entry:
@@ -115,7 +199,10 @@ def _listed_pairs(listing: Path) -> list[tuple[Path, Path]]:
             raise DatasetError(f"{listing}:{n}: {entry}: no such image")
         if img.parent.name != "images":
             raise DatasetError(f"{listing}:{n}: {entry}: not in an images/ folder")
-        pairs.append((img, img.parent.parent / "labels" / f"{img.stem}.txt"))
+        folder = img.parent.parent / "labels"
+        if folder not in labels:
+            labels[folder] = _label_files(folder)
+        pairs.append((img, labels[folder].get(img.stem, folder / f"{img.stem}.txt")))
     if not pairs:
         raise DatasetError(f"{listing}: lists no image")
     return pairs

@@ -453,7 +453,15 @@ def train(
         real_val = _real_samples(config.data_root, "val", size)
     samples = train_samples + real_train * config.real_repeat
     if not samples:
-        raise ValueError("no training images")
+        where = ", ".join(train_dirs) or "none"
+        raise ValueError(f"no training images (train folders: {where}; no real data)")
+    if config.distill_from is None and not any(len(s.boxes) for s in samples):
+        # a labels/ folder misnamed made every frame pad-free, and the run trained to find
+        # nothing, its card counting them all as pad-free
+        raise ValueError(
+            f"the {len(samples)} training frames have no labelled pad (is each folder's "
+            "labels/ folder there, named so?)"
+        )
     rendered_train = rendered_folders(train_dirs)
     rendered_val = rendered_folders(val_dirs)
     n_synth_train = sum(s.source in rendered_train for s in train_samples)
