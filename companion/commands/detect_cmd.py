@@ -7,8 +7,9 @@ One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp
     {"image": "frames/a.jpg", "ok": true, "width": 640, "height": 480,
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
 
-A video file (.mp4, .avi, .mov, .mkv, .webm, .m4v, .mpg, .mpeg; whatever OpenCV's FFmpeg
-reads) gives one line per frame, `--every N` frames (default every frame):
+A video file, known by its suffix (`VIDEO_SUFFIXES`: .mp4, .avi, .mov, .mkv, .webm, .ts, .3gp
+and more) and read by the FFmpeg inside OpenCV, gives one line per frame, `--every N` frames
+(default every frame):
 
     {"video": "flight.mp4", "frame": 0, "time_s": 0.0, "ok": true, "width": 640, ...}
 
@@ -18,9 +19,9 @@ ellipse, point count, `polygon_sides`: 8 where the outline is taken for an octag
 `pad.shape` says whether the pad is round or an octagon (default: recognised by its outline).
 With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
 outlines), or of a video as one Motion-JPEG `STEM.avi` of the frames read. An unreadable image,
-a copy not written, or a video that ends before the frames its file declares gives the exit
-status 1; a missing model, bad settings, or a video that cannot be opened or has no frame that
-can be read, status 2.
+a copy not written, or a video that falls short of the frame count its file declares by more
+than 2 frames and 1 % of the count gives the exit status 1; a missing model, bad settings, or a
+video that cannot be opened or has no frame that can be read, status 2.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -37,7 +38,13 @@ import numpy.typing as npt
 
 from companion.vision.training.data import IMAGE_SUFFIXES
 
-VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+if TYPE_CHECKING:
+    from companion.vision.detector import HelipadDetector
+
+VIDEO_SUFFIXES = (
+    ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg",
+    ".ts", ".mts", ".m2ts", ".3gp", ".wmv", ".flv", ".ogv",
+)  # fmt: skip
 #: the annotated video's frame rate where the source's is unknown
 _DEFAULT_FPS = 10.0
 
@@ -124,7 +131,10 @@ def _annotate(
 
 
 def _records(
-    detector: Any, image: npt.NDArray[Any], refine: bool, shape_options: dict[str, Any]
+    detector: HelipadDetector,
+    image: npt.NDArray[Any],
+    refine: bool,
+    shape_options: dict[str, Any],
 ) -> tuple[list[dict[str, Any]], list[Any]]:
     """One frame's detections as JSON records, with their outlines (None where not refined
     or where refinement failed)."""
@@ -245,17 +255,20 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def _run_video(args: argparse.Namespace, detector: Any, shape_options: dict[str, Any]) -> int:
+def _run_video(
+    args: argparse.Namespace, detector: HelipadDetector, shape_options: dict[str, Any]
+) -> int:
     """`run` for a video file: every `--every`-th frame, one JSON line each."""
     capture = cv2.VideoCapture(str(args.path))
     if not capture.isOpened():
         return _fail(f"{args.path}: cannot open the video (damaged, or no codec for it here)")
+    writer: Any = None
+    failed = False
     try:
         fps = float(capture.get(cv2.CAP_PROP_FPS))
         declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
             return _fail(reason)
-        writer: Any = None
         copy = None if args.out is None else args.out / f"{args.path.stem}.avi"
         index = 0
         with detector:
@@ -285,26 +298,32 @@ def _run_video(args: argparse.Namespace, detector: Any, shape_options: dict[str,
                     ),
                     flush=True,
                 )
-                if copy is not None:
+                if copy is not None and not failed:
                     if writer is None:
                         rate = fps / args.every if fps > 0 else _DEFAULT_FPS
                         fourcc = cv2.VideoWriter.fourcc(*"MJPG")
                         writer = cv2.VideoWriter(str(copy), fourcc, rate, (w, h))
-                        if not writer.isOpened():
-                            return _fail(f"could not write {copy}")
-                    writer.write(_annotate(frame, records, outlines))
+                    if writer.isOpened():
+                        writer.write(_annotate(frame, records, outlines))
+                    else:  # the detections still come, as for an image whose copy fails
+                        failed = True
+                        print(f"companion detect: could not write {copy}", file=sys.stderr)
                 index += 1
+    finally:
         if writer is not None:
             writer.release()
-    finally:
         capture.release()
     if index == 0:
         return _fail(f"{args.path}: not one frame of the video could be read")
     if declared > index:
+        # A file's frame count can be an estimate (from its duration and rate) a frame or
+        # two over; more than that missing is a file cut short or damaged.
+        cut = declared - index > max(2, declared // 100)
         print(
             f"companion detect: {args.path}: the file declares {declared} frames, "
-            f"{index} could be read (truncated or damaged?)",
+            f"{index} could be read"
+            + (" (truncated or damaged?)" if cut else " (its count may be an estimate)"),
             file=sys.stderr,
         )
-        return 1
-    return 0
+        failed = failed or cut
+    return 1 if failed else 0

@@ -393,15 +393,16 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
                 )
 
 
-def check_labels(flag: str, paths: Sequence[Path | str]) -> int:
+def check_labels(flag: str, paths: Sequence[Path | str], *, tell: bool = True) -> int:
     """Reads every label file of the `--train` or `--val` folders and list files
     (`data.parse_yolo_labels`: a bad line is refused with its file and line before any frame
-    is rendered, not after); returns how many boxes they label."""
+    is rendered, not after) and, with `tell`, warns of what in them is not read
+    (`data.dataset_pairs`); returns how many boxes they label."""
     from companion.vision.training.data import DatasetError, dataset_pairs, parse_yolo_labels
 
     boxes = 0
     for given in paths:
-        for _, label in dataset_pairs(given):
+        for _, label in dataset_pairs(given, tell=tell):
             if label.is_file():
                 try:
                     boxes += len(parse_yolo_labels(label))
@@ -486,9 +487,11 @@ def check_data(
     args: argparse.Namespace, *, renders: bool, train: bool = True, val: bool = True
 ) -> None:
     """The data a `train` or `train-refiner` run reads and renders: its `--train` and
-    `--val` folders exist and hold no frame of another split (`check_splits`), the real
-    sources under `--data-root` (unless `--no-real`), and, where it `renders`, `--synth-dir`
-    can be written."""
+    `--val` folders exist, hold no frame of another split (`check_splits`) and no label line
+    that cannot be read (`check_labels`, which also warns of what in them is not read), with
+    a warning for `--val` images that are `--train` images (`check_apart`); the real sources
+    under `--data-root` (unless `--no-real`); and, where it `renders`, `--synth-dir` can be
+    written."""
     if train:
         check_inputs("--train", args.train)
         check_splits("--train", args.train, "train", args.data_root)
@@ -603,7 +606,6 @@ def _run(args: argparse.Namespace) -> int:
     )
     if config is not None:
         check_val_labels(args)
-        check_train_labels(args)
         check_folder(args.out, "--out")
     if args.export is not None:
         if config is not None:
@@ -618,6 +620,8 @@ def _run(args: argparse.Namespace) -> int:
                 check_output_file(args.export, "--export", not_over=run_files)
         else:  # --rethreshold MODEL.onnx, --resize: naming the model itself is in place
             check_output_file(args.export, "--export")
+    if config is not None:
+        check_train_labels(args)
     for name, where in render_series(args.synth_dir, counts, workers=args.workers).items():
         (val_dirs if name.startswith("val") else train_dirs).append(str(where))
     if _onnx_rethreshold(args) or args.resize is not None:
@@ -764,9 +768,15 @@ def check_train_labels(args: argparse.Namespace) -> None:
     label none, and it renders none and reads no real data), before any frame is rendered:
     a `labels/` folder misnamed left every image pad-free, and the run trained to find
     nothing. A distillation learns its teacher's outputs and needs none."""
-    if args.synthetic or args.close_pads or not args.no_real or args.distill_from is not None:
+    from companion.vision.training.splits import synthetic_is_pad_free
+
+    renders_a_pad = args.close_pads or any(
+        not synthetic_is_pad_free(i) for i in range(args.synthetic)
+    )
+    real = not args.no_real and args.real_repeat > 0
+    if renders_a_pad or real or args.distill_from is not None:
         return
-    if check_labels("--train", args.train) == 0:
+    if check_labels("--train", args.train, tell=False) == 0:
         raise ValueError(
             "the --train frames have no labelled pad (is each folder's labels/ folder there, "
             "named so?): give labelled --train folders, --synthetic N or the real data"

@@ -200,13 +200,9 @@ class DetectorError(RuntimeError):
 class ModelNotFoundError(DetectorError):
     """The ONNX model or its model card does not exist."""
 
-    def __init__(self, path: Path, what: str) -> None:
+    def __init__(self, path: Path, what: str, hint: str = "") -> None:
         self.path = path
-        if path.is_dir():
-            # `--model runs/mypad`: the run's folder, whose model is model.onnx in it
-            super().__init__(f"{what} not found: {path} is a folder; name the .onnx file in it")
-        else:
-            super().__init__(f"{what} not found: {path}")
+        super().__init__(f"{what} not found: {path}" + (f" {hint}" if hint else ""))
 
 
 class ModelCardError(DetectorError, ValueError):
@@ -893,7 +889,9 @@ class HelipadDetector:
     ) -> None:
         path = shipped_model_path() if model_path is None else Path(model_path)
         if not path.is_file():
-            raise ModelNotFoundError(path, "ONNX model")
+            # `--model runs/mypad`: a training run's folder, whose model is in it
+            hint = "(a folder: name the .onnx file in it)" if path.is_dir() else ""
+            raise ModelNotFoundError(path, "ONNX model", hint)
         card_file = card_path_for(path) if card_path is None else Path(card_path)
         self.card = ModelCard.load(card_file)
         graph = None

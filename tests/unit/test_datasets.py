@@ -65,8 +65,9 @@ def test_labels_a_tool_wrote_are_read(tmp_path: Path) -> None:
     boxes = read_yolo_labels(path, 100, 50)
     np.testing.assert_allclose(boxes[0], [40, 20, 60, 30])
     np.testing.assert_allclose(boxes[2], [85, 20, 99.5, 30])  # clipped: pixels span to w - 0.5
-    with pytest.raises(DatasetError, match="not a text file"):
-        parse_yolo_labels(_label(tmp_path, b"\xff\xfe\x00\x01"))
+    utf16 = "0 0.5 0.5 0.2 0.2\n".encode("utf-16")
+    with pytest.raises(DatasetError, match=re.escape("not UTF-8 text (saved as UTF-16?)")):
+        parse_yolo_labels(_label(tmp_path, utf16))
 
 
 def _image(path: Path) -> None:
@@ -87,7 +88,7 @@ def test_a_yolo_folder_as_users_bring_it(tmp_path: Path, caplog: pytest.LogCaptu
     (root / "labels" / "c.txt").write_text("0 0.47 0.42 0.33 0.44\n")
     (root / "labels" / "gone.txt").write_text("0 0.5 0.5 0.2 0.2\n")
     with caplog.at_level(logging.WARNING):
-        pairs = dataset_pairs(root)
+        pairs = dataset_pairs(root, tell=True)
     assert [(i.name, lab.name) for i, lab in pairs] == [
         ("a.jpg", "a.txt"),
         ("b.PNG", "b.TXT"),
@@ -103,7 +104,7 @@ def test_a_yolo_folder_as_users_bring_it(tmp_path: Path, caplog: pytest.LogCaptu
     assert "no labels/ folder" not in told
     caplog.clear()
     with caplog.at_level(logging.WARNING):
-        assert dataset_pairs(root) == pairs  # told once: the checks before a run read it too
+        assert dataset_pairs(root) == pairs  # quiet unless asked: the commands tell once
     assert not caplog.text
 
 
@@ -117,9 +118,35 @@ def test_a_folder_without_labels_is_told_of(
     (site / "Labels").mkdir()  # misnamed: every image was taken as pad-free, unsaid
     (site / "Labels" / "0.txt").write_text("0 0.5 0.5 0.2 0.2\n")
     with caplog.at_level(logging.WARNING):
-        pairs = dataset_pairs(site)
+        pairs = dataset_pairs(site, tell=True)
     assert len(pairs) == 2 and not any(label.is_file() for _, label in pairs)
-    assert (
-        f"{site}: no labels/ folder: its 2 images are taken as pad-free "
+    told = (
+        f"{site}: no labels/ folder, so its images (2) are taken as pad-free "
         "(there is Labels/: the name is labels/)"
-    ) in caplog.text
+    )
+    assert told in caplog.text
+    # a list file naming its images: the same
+    listing = tmp_path / "some.txt"
+    listing.write_text(f"{site / 'images' / '1.jpg'}\n")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        assert len(dataset_pairs(listing, tell=True)) == 1
+    assert told.replace("images (2)", "images (1)") in caplog.text
+
+
+def test_two_images_of_one_stem_share_a_label_and_are_told_of(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    root = tmp_path / "mypad"
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    _image(root / "images" / "a.jpg")
+    _image(root / "images" / "a.png")  # the same photo saved twice, say
+    (root / "labels" / "a.txt").write_text("0 0.47 0.42 0.33 0.44\n")
+    with caplog.at_level(logging.WARNING):
+        pairs = dataset_pairs(root, tell=True)
+    assert [lab.name for _, lab in pairs] == ["a.txt", "a.txt"]
+    assert (
+        "1 label files are each read for several images of one name: a.jpg and a.png (a.txt)"
+        in (caplog.text)
+    )

@@ -233,14 +233,23 @@ def test_detect_video_every_nth_frame(
 def test_detect_video_cut_short_or_unreadable(
     model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    data = video.read_bytes()
+    whole = tmp_path / "whole.avi"
+    _write_video(whole, 20)
+    data = whole.read_bytes()
     cut = tmp_path / "cut.avi"
-    cut.write_bytes(data[: int(len(data) * 0.6)])  # the last frames and the index gone
+    cut.write_bytes(data[: len(data) // 2])  # the last frames and the index gone
     assert main(["detect", str(cut), "--model", str(model)]) == 1
     captured = capsys.readouterr()
     read = [json.loads(line)["frame"] for line in captured.out.splitlines()]
-    assert 0 < len(read) < 6 and read == list(range(len(read)))
-    assert f"declares 6 frames, {len(read)} could be read" in captured.err
+    assert 0 < len(read) < 17 and read == list(range(len(read)))
+    assert f"declares 20 frames, {len(read)} could be read (truncated or damaged?)" in captured.err
+    # a frame or two short: a count can be an estimate, so it is said, not failed
+    cut.write_bytes(data[: len(data) * 95 // 100])
+    assert main(["detect", str(cut), "--model", str(model)]) == 0
+    captured = capsys.readouterr()
+    read = [json.loads(line)["frame"] for line in captured.out.splitlines()]
+    assert 18 <= len(read) < 20
+    assert "could be read (its count may be an estimate)" in captured.err
     garbage = tmp_path / "garbage.mp4"
     garbage.write_bytes(b"not a video" * 100)
     assert main(["detect", str(garbage), "--model", str(model)]) == 2
@@ -292,4 +301,16 @@ def test_detect_reads_webp_and_tiff_and_points_into_a_yolo_folder(
     assert f"its images are in {dataset / 'images'}: give that" in capsys.readouterr().err
     # a training run's folder for the model
     assert main(["detect", str(dataset / "images"), "--model", str(tmp_path)]) == 2
-    assert f"{tmp_path} is a folder; name the .onnx file in it" in capsys.readouterr().err
+    assert f"{tmp_path} (a folder: name the .onnx file in it)" in capsys.readouterr().err
+
+
+def test_detect_video_whose_copy_cannot_be_written(
+    model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_dir = tmp_path / "annotated"
+    (out_dir / "flight.avi").mkdir(parents=True)  # the copy's name taken by a folder
+    assert main(["detect", str(video), "--model", str(model), "--out", str(out_dir)]) == 1
+    captured = capsys.readouterr()
+    # every frame's detections still come, as for an image whose copy cannot be written
+    assert [json.loads(line)["frame"] for line in captured.out.splitlines()] == list(range(6))
+    assert captured.err.count(f"could not write {out_dir / 'flight.avi'}") == 1

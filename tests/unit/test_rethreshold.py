@@ -301,7 +301,7 @@ def test_too_few_pad_free_frames_for_the_confidence_are_warned_of(
     assert main(args) == 0
     err = capsys.readouterr().err
     # the site's folder, images/ alone, is told of as what it is
-    assert f"{site}: no labels/ folder: its 2 images are taken as pad-free" in err
+    assert f"{site}: no labels/ folder, so its images (2) are taken as pad-free" in err
     warned = [line for line in err.splitlines() if "pad-free validation frames" in line]
     assert len(warned) == 1, warned
     assert "only 2 pad-free validation frames" in warned[0]

@@ -2137,18 +2137,24 @@ def test_training_without_a_labelled_pad_is_refused_before_anything_is_rendered(
 
     data = _yolo_folder(tmp_path / "data", 3)
     (data / "labels").rename(data / "Labels")
-    args = [*_tiny_train_args(tmp_path), "--synthetic", "0", "--train", str(data)]
-    assert main([*args, "--out", str(tmp_path / "run")]) == 2
-    err = capsys.readouterr().err
-    assert "the --train frames have no labelled pad (is each folder's labels/ folder" in err
-    assert "(there is Labels/: the name is labels/)" in err
-    assert not (tmp_path / "synth").exists() and not (tmp_path / "run").exists()
+    # the one synthetic frame of _tiny_train_args is pad-free (frame 0), so it is no help
+    for rendered in ([], ["--synthetic", "0"]):
+        args = [*_tiny_train_args(tmp_path), *rendered, "--train", str(data)]
+        assert main([*args, "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err
+        assert "the --train frames have no labelled pad (is each folder's labels/ folder" in err
+        assert "(there is Labels/: the name is labels/)" in err
+        assert not (tmp_path / "synth").exists() and not (tmp_path / "run").exists()
+    # two synthetic frames hold a pad: the run goes on (with the warning)
+    args = [*_tiny_train_args(tmp_path), "--synthetic", "2", "--train", str(data)]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 0
+    assert "(there is Labels/: the name is labels/)" in capsys.readouterr().err
     labelled = _yolo_folder(tmp_path / "val", 3, seed=1)
     cfg_file = tmp_path / "tiny.cfg"
     config = _tiny_train_config(cfg_file, data, val_dirs=(str(labelled),))
     with pytest.raises(ValueError, match="the 3 training frames have no labelled pad"):
-        train(config, tmp_path / "run", progress=False)
-    assert not (tmp_path / "run" / "history.jsonl").exists()
+        train(config, tmp_path / "run-lib", progress=False)
+    assert not (tmp_path / "run-lib" / "history.jsonl").exists()
 
 
 def test_a_bad_label_is_refused_before_anything_is_rendered(

@@ -70,7 +70,8 @@ def parse_yolo_labels(path: Path) -> list[tuple[float, float, float, float]]:
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
-        raise DatasetError(f"{path}: not a text file") from None
+        # PowerShell's `>` writes UTF-16
+        raise DatasetError(f"{path}: not UTF-8 text (saved as UTF-16?)") from None
     rows: list[tuple[float, float, float, float]] = []
     for number, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
@@ -113,31 +114,51 @@ def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
     return boxes
 
 
-#: the folders whose unread files were told of once already (dataset_pairs is called for
-#: the checks before a run and again for the run)
-_told: set[Path] = set()
-
-
 def _label_files(labels: Path) -> dict[str, Path]:
-    """A labels folder's label files by stem (`.txt` in any case); none if it is absent."""
+    """A labels folder's label files by stem (`.txt`, the suffix in any case); none if it
+    is absent."""
     if not labels.is_dir():
         return {}
     return {p.stem: p for p in sorted(labels.iterdir()) if p.suffix.lower() == ".txt"}
 
 
+def _some(names: Sequence[str]) -> str:
+    """The first three of `names`, for a message."""
+    return ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+
+
+def _tell_no_labels(base: Path, n_images: int) -> None:
+    near = [p.name for p in base.iterdir() if p.is_dir() and p.name.lower() == "labels"]
+    hint = f" (there is {near[0]}/: the name is labels/)" if near else ""
+    log.warning(
+        "%s: no labels/ folder, so its images (%d) are taken as pad-free%s", base, n_images, hint
+    )
+
+
+def _tell_shared(pairs: Sequence[tuple[Path, Path]]) -> None:
+    by_label: dict[Path, list[str]] = {}
+    for img, label in pairs:
+        by_label.setdefault(label, []).append(img.name)
+    shared = [
+        f"{' and '.join(names)} ({label.name})"
+        for label, names in by_label.items()
+        if len(names) > 1 and label.is_file()
+    ]
+    if shared:
+        log.warning(
+            "%d label files are each read for several images of one name: %s",
+            len(shared),
+            _some(shared),
+        )
+
+
 def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> None:
-    """Warns, once a folder, of what in a YOLO folder is not read: no labels/ folder (every
-    image pad-free), sub-folders and other files in images/, label files with no image."""
-    if base.resolve() in _told:
-        return
-    _told.add(base.resolve())
+    """Warns of what in a YOLO folder is not read or not as it seems: no labels/ folder
+    (every image pad-free), sub-folders and other files in images/, label files with no
+    image, a label file that images of one stem share."""
     labels = base / "labels"
     if not labels.is_dir():
-        near = [p.name for p in base.iterdir() if p.is_dir() and p.name.lower() == "labels"]
-        hint = f" (there is {near[0]}/: the name is labels/)" if near else ""
-        log.warning(
-            "%s: no labels/ folder: its %d images are taken as pad-free%s", base, len(pairs), hint
-        )
+        _tell_no_labels(base, len(pairs))
     entries = list(images.iterdir())
     folders = sorted(p.name for p in entries if p.is_dir())
     if folders:
@@ -145,7 +166,7 @@ def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> No
             "%s: %d sub-folders are not read (%s): images/ holds the images itself",
             images,
             len(folders),
-            ", ".join(folders[:3]) + (", ..." if len(folders) > 3 else ""),
+            _some(folders),
         )
     others = sorted(
         p.name for p in entries if not p.is_dir() and p.suffix.lower() not in IMAGE_SUFFIXES
@@ -155,7 +176,7 @@ def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> No
             "%s: %d files are not images (%s) and are not read (images: %s)",
             images,
             len(others),
-            ", ".join(others[:3]) + (", ..." if len(others) > 3 else ""),
+            _some(others),
             " ".join(IMAGE_SUFFIXES),
         )
     stems = {img.stem for img, _ in pairs}
@@ -165,16 +186,21 @@ def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> No
             "%s: %d label files have no image of their name in images/ (%s)",
             labels,
             len(orphans),
-            ", ".join(orphans[:3]) + (", ..." if len(orphans) > 3 else ""),
+            _some(orphans),
         )
+    _tell_shared(pairs)
 
 
-def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
+def dataset_pairs(root: Path | str, *, tell: bool = False) -> list[tuple[Path, Path]]:
     """(image, label) pairs of a YOLO folder, or of a list file (see the module docstring) in
-    its order; an image without a label file is pad-free."""
+    its order; an image without a label file is pad-free. With `tell`, warns of what is not
+    read or not as it seems (a folder without labels/, whose images are then all pad-free, a
+    `Labels/` named; sub-folders and other files in images/; label files with no image; a
+    label that images of one stem share): the commands tell once, where they check their
+    folders before a run."""
     base = Path(root)
     if base.is_file():
-        return _listed_pairs(base)
+        return _listed_pairs(base, tell)
     images = base / "images"
     if not images.is_dir():
         raise DatasetError(f"{base}: no images/ folder")
@@ -183,11 +209,12 @@ def dataset_pairs(root: Path | str) -> list[tuple[Path, Path]]:
     for img in sorted(images.iterdir()):
         if img.suffix.lower() in IMAGE_SUFFIXES and not img.is_dir():
             pairs.append((img, labels.get(img.stem, base / "labels" / f"{img.stem}.txt")))
-    _tell_unread(base, images, pairs)
+    if tell:
+        _tell_unread(base, images, pairs)
     return pairs
 
 
-def _listed_pairs(listing: Path) -> list[tuple[Path, Path]]:
+def _listed_pairs(listing: Path, tell: bool) -> list[tuple[Path, Path]]:
     pairs = []
     labels: dict[Path, dict[str, Path]] = {}  # each labels folder listed once
     for n, line in enumerate(listing.read_text().splitlines(), 1):
@@ -205,6 +232,11 @@ def _listed_pairs(listing: Path) -> list[tuple[Path, Path]]:
         pairs.append((img, labels[folder].get(img.stem, folder / f"{img.stem}.txt")))
     if not pairs:
         raise DatasetError(f"{listing}: lists no image")
+    if tell:
+        for folder in labels:
+            if not folder.is_dir():
+                _tell_no_labels(folder.parent, sum(lab.parent == folder for _, lab in pairs))
+        _tell_shared(pairs)
     return pairs
 
 
