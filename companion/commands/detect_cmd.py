@@ -15,7 +15,8 @@ and more) and read by the FFmpeg inside OpenCV, gives one line per frame, `--eve
 
 With `--refine` each detection also gets its refined outline's `outline` summary (quality,
 ellipse, point count, `polygon_sides`: 8 where the outline is taken for an octagon's, and
-`polygon_recognised`: whether its outline showed it) or `outline_error`; the settings'
+`polygon_recognised`: whether its outline showed it; with `--outline-points` the points
+themselves, `points_px`, as `companion localize` takes them) or `outline_error`; the settings'
 `pad.shape` says whether the pad is round or an octagon (default: recognised by its outline).
 With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
 outlines), or of a video as one Motion-JPEG `STEM.avi` of the frames read. An unreadable image,
@@ -36,6 +37,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from companion.vision.images import ImageReadError, read_image
 from companion.vision.training.data import IMAGE_SUFFIXES
 
 if TYPE_CHECKING:
@@ -62,6 +64,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, metavar="DIR", help="write annotated images here")
     parser.add_argument(
         "--refine", action="store_true", help="also refine each box to the pad's outline"
+    )
+    parser.add_argument(
+        "--outline-points",
+        action="store_true",
+        help="with --refine, each outline's points too (raw pixels: what localize's "
+        '"outline" records take)',
     )
     parser.add_argument(
         "--threshold",
@@ -135,9 +143,10 @@ def _records(
     image: npt.NDArray[Any],
     refine: bool,
     shape_options: dict[str, Any],
+    points: bool = False,
 ) -> tuple[list[dict[str, Any]], list[Any]]:
     """One frame's detections as JSON records, with their outlines (None where not refined
-    or where refinement failed)."""
+    or where refinement failed); `points`: each outline's points in its record too."""
     from companion.vision.refine import RefineError, refine_outline
 
     records: list[dict[str, Any]] = []
@@ -163,6 +172,8 @@ def _records(
                     "polygon_sides": outline.polygon_sides,
                     "polygon_recognised": outline.polygon_recognised,
                 }
+                if points:
+                    rec["outline"]["points_px"] = np.round(outline.points_px, 2).tolist()
             except RefineError as exc:
                 rec["outline_error"] = exc.reason
         records.append(rec)
@@ -208,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
         updates["score_threshold"] = args.threshold
     if args.every < 1:
         return _fail(f"--every must be 1 or more, got {args.every}")
+    if args.outline_points and not args.refine:
+        return _fail("--outline-points needs --refine")
     if updates:
         settings = settings.model_copy(update=updates)
     try:
@@ -234,12 +247,15 @@ def run(args: argparse.Namespace) -> int:
     failed = 0
     with detector:
         for path in images:
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if image is None:
+            try:
+                image = read_image(path)
+            except ImageReadError as exc:
                 failed += 1
-                print(json.dumps({"image": str(path), "ok": False, "reason": "unreadable"}))
+                print(json.dumps({"image": str(path), "ok": False, "reason": exc.reason}))
                 continue
-            records, outlines = _records(detector, image, args.refine, shape_options)
+            records, outlines = _records(
+                detector, image, args.refine, shape_options, args.outline_points
+            )
             h, w = image.shape[:2]
             print(
                 json.dumps(
@@ -282,7 +298,9 @@ def _run_video(
                 if not ok:
                     break
                 time_s = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
-                records, outlines = _records(detector, frame, args.refine, shape_options)
+                records, outlines = _records(
+                    detector, frame, args.refine, shape_options, args.outline_points
+                )
                 h, w = frame.shape[:2]
                 print(
                     json.dumps(

@@ -51,13 +51,31 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--box", nargs=4, type=float, metavar=("X1", "Y1", "X2", "Y2"))
+    src.add_argument(
+        "--box",
+        nargs=4,
+        type=float,
+        metavar=("X1", "Y1", "X2", "Y2"),
+        help="the pad's box in raw pixels of frames of the calibration's size (as detect prints)",
+    )
     src.add_argument("--input", metavar="FILE", help="JSON-lines records ('-' for stdin)")
     att = parser.add_mutually_exclusive_group()
     att.add_argument(
-        "--euler-deg", nargs=3, type=float, metavar=("ROLL", "PITCH", "YAW"), default=None
+        "--euler-deg",
+        nargs=3,
+        type=float,
+        metavar=("ROLL", "PITCH", "YAW"),
+        default=None,
+        help="the vehicle's attitude in degrees, body FRD to NED, aerospace Z-Y-X (yaw, then "
+        "pitch, then roll, as MAVLink ATTITUDE gives them; default level, facing north)",
     )
-    att.add_argument("--quaternion", nargs=4, type=float, metavar=("W", "X", "Y", "Z"))
+    att.add_argument(
+        "--quaternion",
+        nargs=4,
+        type=float,
+        metavar=("W", "X", "Y", "Z"),
+        help="the same attitude as a body FRD to NED quaternion, scalar first",
+    )
     parser.add_argument(
         "--method",
         choices=METHODS,

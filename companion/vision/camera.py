@@ -257,6 +257,8 @@ class CameraModel:
         file = Path(path)
         if not file.is_file():
             raise CalibrationError(f"{file}: no such calibration file")
+        if file.stat().st_size == 0:  # OpenCV's message: "returned a result with an exception set"
+            raise CalibrationError(f"{file}: an empty file, not an OpenCV YAML/XML calibration")
         try:
             fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
         except (cv2.error, SystemError) as exc:  # OpenCV's parser raises on malformed YAML
@@ -324,8 +326,12 @@ class CameraModel:
             matrix = np.load(Path(matrix_path), allow_pickle=False)
             dist = np.load(Path(dist_path), allow_pickle=False)
         except (OSError, ValueError) as exc:
+            reason = str(exc)
+            if "allow_pickle" in reason:
+                # numpy's own message suggests allow_pickle=True, which would run the file's code
+                reason = "it holds Python objects, not an array of numbers (not loaded: unsafe)"
             raise CalibrationError(
-                f"cannot read calibration {matrix_path}, {dist_path}: {exc}"
+                f"cannot read calibration {matrix_path}, {dist_path}: {reason}"
             ) from exc
         return cls.from_matrix(matrix, dist, width=width, height=height)
 

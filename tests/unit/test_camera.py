@@ -127,6 +127,16 @@ def test_bad_calibration_files(tmp_path: Path) -> None:
         CameraModel.from_matrix(np.eye(3), np.ones(8), width=10, height=10)
     with pytest.raises(CalibrationError):
         CameraModel.from_npy(tmp_path / "a.npy", tmp_path / "b.npy", width=10, height=10)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    with pytest.raises(CalibrationError, match="an empty file"):
+        CameraModel.from_opencv_yaml(empty)
+    # a pickled object array: numpy's own message advises allow_pickle=True, which runs code
+    np.save(tmp_path / "m.npy", np.array([{"fx": 1}], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "d.npy", np.zeros(5))
+    with pytest.raises(CalibrationError, match="holds Python objects") as info:
+        CameraModel.from_npy(tmp_path / "m.npy", tmp_path / "d.npy", width=10, height=10)
+    assert "allow_pickle" not in str(info.value)
 
 
 def test_the_paper_calibration_files(shared_data: Path, paper_camera: CameraModel) -> None:

@@ -314,3 +314,23 @@ def test_detect_video_whose_copy_cannot_be_written(
     # every frame's detections still come, as for an image whose copy cannot be written
     assert [json.loads(line)["frame"] for line in captured.out.splitlines()] == list(range(6))
     assert captured.err.count(f"could not write {out_dir / 'flight.avi'}") == 1
+
+
+def test_detect_outline_points_feed_localize(
+    model: Path, images: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["detect", str(images / "a.png"), "--model", str(model), "--refine"]
+    assert main([*args, "--outline-points"]) == 0
+    outline = json.loads(capsys.readouterr().out)["detections"][0]["outline"]
+    points = outline["points_px"]
+    assert len(points) == outline["points"] and all(len(p) == 2 for p in points)
+    np.testing.assert_allclose(np.mean(points, axis=0), outline["centre_px"], atol=0.5)
+    record = tmp_path / "fix.jsonl"
+    record.write_text(json.dumps({"outline": points, "q_body_to_ned": [1, 0, 0, 0]}) + "\n")
+    assert main(["localize", "--input", str(record), "--set", "pad.diameter_m=0.5"]) == 0
+    fix = json.loads(capsys.readouterr().out)
+    assert fix["ok"] and fix["method"] == "outline" and fix["range_m"] > 0
+    assert main(args) == 0  # without the flag, the count alone
+    assert "points_px" not in json.loads(capsys.readouterr().out)["detections"][0]["outline"]
+    assert main(["detect", str(images), "--model", str(model), "--outline-points"]) == 2
+    assert "--outline-points needs --refine" in capsys.readouterr().err

@@ -41,7 +41,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -55,6 +54,7 @@ from companion.vision.box_refiner import (
     edge_offsets,
 )
 from companion.vision.detector import HelipadDetector, verified_score
+from companion.vision.images import ImageReadError, read_image
 from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
@@ -319,10 +319,10 @@ def _labelled_images(
     """Each image (BGR uint8) of `pairs` with its labels in its pixels ((0, 4) where it has
     no label file: pad-free)."""
     for image_path, label_path in pairs:
-        read = cv2.imread(str(image_path))
-        if read is None:
-            raise ValueError(f"{image_path}: not a readable image")
-        image = np.asarray(read, dtype=np.uint8)
+        try:
+            image = read_image(image_path)
+        except ImageReadError as exc:
+            raise ValueError(f"{image_path}: not a readable image ({exc.reason})") from None
         h, w = image.shape[:2]
         labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else np.zeros((0, 4))
         yield image, labels

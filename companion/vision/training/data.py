@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from companion.vision.images import ImageReadError, read_image
+
 FloatArray = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
 
@@ -274,15 +276,16 @@ def dataset_names(roots: Sequence[Path | str]) -> list[str]:
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:
     """Reads an image and its labels, scaled (aspect kept) to fit `fit` = (width, height)."""
-    img = cv2.imread(str(image), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{image}: cannot read image")
+    try:
+        img = read_image(image)
+    except ImageReadError as exc:
+        raise DatasetError(f"{image}: cannot read image ({exc.reason})") from None
     h, w = img.shape[:2]
     boxes = read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4))
     s = min(fit[0] / w, fit[1] / h)
     nw, nh = max(1, round(w * s)), max(1, round(h * s))
     if (nw, nh) != (w, h):
-        img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
+        img = np.asarray(cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA), np.uint8)
     boxes = scale_boxes(boxes, nw / w, nh / h)
     return Sample(np.ascontiguousarray(img), boxes, source)
 

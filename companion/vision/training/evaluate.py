@@ -15,11 +15,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector, Resize
+from companion.vision.images import ImageReadError, read_image
 from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
 from companion.vision.training.data import (
     DatasetError,
@@ -53,10 +53,10 @@ def _detections(det: HelipadDetector, image_bgr: npt.NDArray[np.uint8]) -> Float
 
 
 def _imread(path: Path) -> npt.NDArray[np.uint8]:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise OSError(f"{path}: cannot read image")
-    return np.asarray(img, np.uint8)
+    try:
+        return read_image(path)
+    except ImageReadError as exc:
+        raise OSError(f"{path}: cannot read image ({exc.reason})") from None
 
 
 def _run(
