@@ -100,11 +100,12 @@ RECORD_KEYS = (
 EULER_KEYS = ("roll_deg", "pitch_deg", "yaw_deg")
 
 
-def _has_bool(value: Any) -> bool:
-    # JSON true/false would pass float() as 1/0
+def _not_numbers(value: Any) -> bool:
+    """Whether `value` holds a JSON true/false or a string where numbers belong: float()
+    would take true/false as 1/0 and "90" as 90 (a record's strings were read as numbers)."""
     if isinstance(value, list | tuple):
-        return any(_has_bool(v) for v in value)
-    return isinstance(value, bool)
+        return any(_not_numbers(v) for v in value)
+    return isinstance(value, bool | str)
 
 
 def _attitude(record: Mapping[str, Any]) -> Rotation:
@@ -113,15 +114,17 @@ def _attitude(record: Mapping[str, Any]) -> Rotation:
         if any(k in record for k in keys):
             # as --quaternion with --euler-deg: one of the two would be silently ignored
             raise RecordError("give q_body_to_ned or roll_deg/pitch_deg/yaw_deg, not both")
-        if _has_bool(record["q_body_to_ned"]):
-            raise RecordError("q_body_to_ned must be numbers, not true/false")
+        if _not_numbers(record["q_body_to_ned"]):
+            raise RecordError("q_body_to_ned must be numbers, not true/false or strings")
         try:
             return rotation_from_quaternion_wxyz(record["q_body_to_ned"])
         except (TypeError, ValueError) as exc:
             raise RecordError(f"q_body_to_ned: {exc}") from exc
     if any(k in record for k in keys):
-        if any(_has_bool(record.get(k)) for k in keys):
-            raise RecordError("roll_deg/pitch_deg/yaw_deg must be numbers, not true/false")
+        if any(_not_numbers(record.get(k)) for k in keys):
+            raise RecordError(
+                "roll_deg/pitch_deg/yaw_deg must be numbers, not true/false or strings"
+            )
         try:
             roll, pitch, yaw = (float(record.get(k, 0.0)) for k in keys)
         except (TypeError, ValueError) as exc:
@@ -133,8 +136,8 @@ def _attitude(record: Mapping[str, Any]) -> Rotation:
 
 
 def _numbers(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray[Any, Any]:
-    if _has_bool(value):
-        raise RecordError(f"{name} must be numbers, not true/false")
+    if _not_numbers(value):
+        raise RecordError(f"{name} must be numbers, not true/false or strings")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

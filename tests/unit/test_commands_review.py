@@ -64,6 +64,10 @@ def test_output_into_a_closed_pipe_stops_quietly(tmp_path: Path) -> None:
         ({"bbox": [280, 200, 340, 260], "roll_deg": True}, "not true/false"),
         ({"bbox": [True, 200, 340, 260], "roll_deg": 0}, "bbox must be numbers, not true/false"),
         ({"bbox": [280, 200, 340, 260], "q_body_to_ned": [True, 0, 0, 0]}, "not true/false"),
+        # nor is the string "90" the number 90 (it was read as one)
+        ({"bbox": [280, 200, 340, 260], "yaw_deg": "90"}, "not true/false or strings"),
+        ({"bbox": ["280", 200, 340, 260], "roll_deg": 0}, "bbox must be numbers"),
+        ({"bbox": [280, 200, 340, 260], "q_body_to_ned": ["1", 0, 0, 0]}, "or strings"),
     ],
 )
 def test_localize_refuses_what_it_would_have_ignored(
