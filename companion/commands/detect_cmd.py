@@ -41,6 +41,7 @@ from companion.vision.images import ImageReadError, read_image
 from companion.vision.training.data import IMAGE_SUFFIXES
 
 if TYPE_CHECKING:
+    from companion.config import Config
     from companion.vision.detector import HelipadDetector
 
 VIDEO_SUFFIXES = (
@@ -181,6 +182,31 @@ def _records(
     return records, outlines
 
 
+class _SizeCheck:
+    """Warns, once, of frames of another size than the configured camera's: their boxes do
+    not fit its calibration, and `localize` would turn them into wrong metres without a word
+    (a video at 320x240 with a 640x480 calibration gave 2.3 times the range). Only where the
+    settings give a camera of their own: the built-in one is the paper's."""
+
+    def __init__(self, config: Config) -> None:
+        from companion.config import CameraConfig
+
+        own = config.camera != CameraConfig()
+        self.size = (config.camera.width, config.camera.height) if own else None
+
+    def __call__(self, width: int, height: int, what: Path) -> None:
+        if self.size is None or (width, height) == self.size:
+            return
+        w, h = self.size
+        print(
+            f"companion detect: {what}: frames of {width}x{height}, the configured camera's "
+            f"calibration is for {w}x{h}: boxes from them do not fit it (resize the frames, or "
+            "calibrate at their size, before localizing them)",
+            file=sys.stderr,
+        )
+        self.size = None  # once
+
+
 def _fail(message: str) -> int:
     print(f"companion detect: {message}", file=sys.stderr)
     return 2
@@ -230,8 +256,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.path.exists():
         return _fail(f"{args.path}: no such file or folder")
     shape_options = pad_shape_options(config.pad.shape)
+    check_size = _SizeCheck(config)
     if is_video(args.path):
-        return _run_video(args, detector, shape_options)
+        return _run_video(args, detector, shape_options, check_size)
     if args.every != 1:
         return _fail("--every is for a video")
     images = list_images(args.path)
@@ -257,6 +284,7 @@ def run(args: argparse.Namespace) -> int:
                 detector, image, args.refine, shape_options, args.outline_points
             )
             h, w = image.shape[:2]
+            check_size(w, h, path)
             print(
                 json.dumps(
                     {"image": str(path), "ok": True, "width": w, "height": h, "detections": records}
@@ -272,7 +300,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_video(
-    args: argparse.Namespace, detector: HelipadDetector, shape_options: dict[str, Any]
+    args: argparse.Namespace,
+    detector: HelipadDetector,
+    shape_options: dict[str, Any],
+    check_size: _SizeCheck,
 ) -> int:
     """`run` for a video file: every `--every`-th frame, one JSON line each."""
     capture = cv2.VideoCapture(str(args.path))
@@ -302,6 +333,7 @@ def _run_video(
                     detector, frame, args.refine, shape_options, args.outline_points
                 )
                 h, w = frame.shape[:2]
+                check_size(w, h, args.path)
                 print(
                     json.dumps(
                         {

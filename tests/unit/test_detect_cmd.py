@@ -334,3 +334,20 @@ def test_detect_outline_points_feed_localize(
     assert "points_px" not in json.loads(capsys.readouterr().out)["detections"][0]["outline"]
     assert main(["detect", str(images), "--model", str(model), "--outline-points"]) == 2
     assert "--outline-points needs --refine" in capsys.readouterr().err
+
+
+def test_detect_warns_once_of_frames_another_size_than_the_configured_camera(
+    model: Path, images: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["detect", str(images), "--model", str(model)]
+    assert main(args) == 0  # the built-in camera: nothing to compare with
+    assert "configured camera" not in capsys.readouterr().err
+    mine = ["--set", "camera.width=1280", "--set", "camera.height=960"]
+    assert main([*args, *mine]) == 0
+    err = capsys.readouterr().err
+    assert err.count("configured camera's calibration is for 1280x960") == 1  # once
+    assert f"{images / 'a.png'}: frames of 128x96" in err
+    fits = ["--set", "camera.width=128", "--set", "camera.height=96"]
+    fits += ["--set", "camera.cx=64", "--set", "camera.cy=48"]
+    assert main([*args, *fits]) == 0
+    assert "configured camera" not in capsys.readouterr().err
