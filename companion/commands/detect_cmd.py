@@ -18,6 +18,7 @@ ellipse, point count, `polygon_sides`: 8 where the outline is taken for an octag
 `polygon_recognised`: whether its outline showed it; with `--outline-points` the points
 themselves, `points_px`, as `companion localize` takes them) or `outline_error`; the settings'
 `pad.shape` says whether the pad is round or an octagon (default: recognised by its outline).
+A folder or a video ends with a line on stderr: how many of its frames had a detection.
 With `--out DIR` an annotated copy of each image is written there (boxes, scores, refined
 outlines), or of a video as one Motion-JPEG `STEM.avi` of the frames read. An unreadable image,
 a copy not written, or a video that falls short of the frame count its file declares by more
@@ -207,6 +208,13 @@ class _SizeCheck:
         self.size = None  # once
 
 
+def _summary(what: Path, scored: int, found: int, unread: int = 0) -> None:
+    """One line on stderr at the end of a folder or a video: how many frames had a box."""
+    share = f" ({100 * found / scored:.1f} %)" if scored else ""
+    line = f"companion detect: {what}: a detection in {found} of {scored} frames{share}"
+    print(line + (f"; {unread} could not be read" if unread else ""), file=sys.stderr)
+
+
 def _fail(message: str) -> int:
     print(f"companion detect: {message}", file=sys.stderr)
     return 2
@@ -271,13 +279,14 @@ def run(args: argparse.Namespace) -> int:
     names = copy_names(images)
     if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
         return _fail(reason)
-    failed = 0
+    failed = unread = found = 0
     with detector:
         for path in images:
             try:
                 image = read_image(path)
             except ImageReadError as exc:
                 failed += 1
+                unread += 1
                 print(json.dumps({"image": str(path), "ok": False, "reason": exc.reason}))
                 continue
             records, outlines = _records(
@@ -285,6 +294,7 @@ def run(args: argparse.Namespace) -> int:
             )
             h, w = image.shape[:2]
             check_size(w, h, path)
+            found += bool(records)
             print(
                 json.dumps(
                     {"image": str(path), "ok": True, "width": w, "height": h, "detections": records}
@@ -296,6 +306,8 @@ def run(args: argparse.Namespace) -> int:
                 if not cv2.imwrite(str(copy), _annotate(image, records, outlines)):
                     failed += 1
                     print(f"companion detect: could not write {copy}", file=sys.stderr)
+    if len(images) > 1:
+        _summary(args.path, len(images) - unread, found, unread)
     return 1 if failed else 0
 
 
@@ -317,7 +329,7 @@ def _run_video(
         if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
             return _fail(reason)
         copy = None if args.out is None else args.out / f"{args.path.stem}.avi"
-        index = 0
+        index = scored = found = 0
         with detector:
             while True:
                 if index % args.every:
@@ -334,6 +346,8 @@ def _run_video(
                 )
                 h, w = frame.shape[:2]
                 check_size(w, h, args.path)
+                scored += 1
+                found += bool(records)
                 print(
                     json.dumps(
                         {
@@ -365,6 +379,7 @@ def _run_video(
         capture.release()
     if index == 0:
         return _fail(f"{args.path}: not one frame of the video could be read")
+    _summary(args.path, scored, found)
     if declared > index:
         # A file's frame count can be an estimate (from its duration and rate) a frame or
         # two over; more than that missing is a file cut short or damaged.

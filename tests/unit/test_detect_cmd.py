@@ -42,7 +42,9 @@ def test_detect_folder_json_and_annotated_images(
     out_dir = tmp_path / "annotated"
     status = main(["detect", str(images), "--model", str(model), "--out", str(out_dir), "--refine"])
     assert status == 0
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    assert f"{images}: a detection in 2 of 2 frames (100.0 %)" in captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines()]
     assert [Path(r["image"]).name for r in lines] == ["a.png", "b.jpg"]
     first = lines[0]
     assert first["ok"] and (first["width"], first["height"]) == (128, 96)
@@ -200,7 +202,9 @@ def test_detect_video_a_line_per_frame_and_an_annotated_video(
     out_dir = tmp_path / "annotated"
     args = ["detect", str(video), "--model", str(model), "--out", str(out_dir), "--refine"]
     assert main(args) == 0
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    assert f"{video}: a detection in 6 of 6 frames (100.0 %)" in captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines()]
     assert [r["frame"] for r in lines] == [0, 1, 2, 3, 4, 5]
     np.testing.assert_allclose([r["time_s"] for r in lines], np.arange(6) / 5.0, atol=1e-6)
     for r in lines:
@@ -223,7 +227,9 @@ def test_detect_video_every_nth_frame(
     out_dir = tmp_path / "annotated"
     args = ["detect", str(video), "--model", str(model), "--every", "4", "--out", str(out_dir)]
     assert main(args) == 0
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    assert "a detection in 2 of 2 frames" in captured.err  # the frames detected in
+    lines = [json.loads(line) for line in captured.out.splitlines()]
     assert [r["frame"] for r in lines] == [0, 4]
     np.testing.assert_allclose([r["time_s"] for r in lines], [0.0, 0.8], atol=1e-6)
     frames, fps = _read_video(out_dir / "flight.avi")

@@ -62,7 +62,9 @@ def test_detect_and_training_refuse_a_truncated_frame(
     (tmp_path / "frames" / "a.jpg").write_bytes(data)
     (tmp_path / "frames" / "b.jpg").write_bytes(data[: len(data) // 2])
     assert main(["detect", str(tmp_path / "frames")]) == 1
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    captured = capsys.readouterr()
+    assert "of 1 frames (" in captured.err and "; 1 could not be read" in captured.err
+    lines = [json.loads(line) for line in captured.out.splitlines()]
     assert lines[0]["ok"] and lines[1] == {
         "image": str(tmp_path / "frames" / "b.jpg"),
         "ok": False,
