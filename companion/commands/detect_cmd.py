@@ -192,7 +192,9 @@ class _SizeCheck:
     def __init__(self, config: Config) -> None:
         from companion.config import CameraConfig
 
-        own = config.camera != CameraConfig()
+        # the mounting turns the camera, it does not calibrate it
+        given = config.camera.model_dump(exclude={"mounting"})
+        own = given != CameraConfig().model_dump(exclude={"mounting"})
         self.size = (config.camera.width, config.camera.height) if own else None
 
     def __call__(self, width: int, height: int, what: Path) -> None:
@@ -208,10 +210,12 @@ class _SizeCheck:
         self.size = None  # once
 
 
-def _summary(what: Path, scored: int, found: int, unread: int = 0) -> None:
-    """One line on stderr at the end of a folder or a video: how many frames had a box."""
+def _summary(what: Path, scored: int, found: int, unread: int = 0, every: int = 1) -> None:
+    """One line on stderr at the end of a folder or a video: how many of the frames detected
+    in (every `every`-th of a video's) had a box."""
     share = f" ({100 * found / scored:.1f} %)" if scored else ""
-    line = f"companion detect: {what}: a detection in {found} of {scored} frames{share}"
+    frames = "frames" if every == 1 else f"frames detected in (one in {every})"
+    line = f"companion detect: {what}: a detection in {found} of {scored} {frames}{share}"
     print(line + (f"; {unread} could not be read" if unread else ""), file=sys.stderr)
 
 
@@ -306,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
                 if not cv2.imwrite(str(copy), _annotate(image, records, outlines)):
                     failed += 1
                     print(f"companion detect: could not write {copy}", file=sys.stderr)
-    if len(images) > 1:
+    if args.path.is_dir():
         _summary(args.path, len(images) - unread, found, unread)
     return 1 if failed else 0
 
@@ -379,7 +383,7 @@ def _run_video(
         capture.release()
     if index == 0:
         return _fail(f"{args.path}: not one frame of the video could be read")
-    _summary(args.path, scored, found)
+    _summary(args.path, scored, found, every=args.every)
     if declared > index:
         # A file's frame count can be an estimate (from its duration and rate) a frame or
         # two over; more than that missing is a file cut short or damaged.

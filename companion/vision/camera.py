@@ -322,17 +322,17 @@ class CameraModel:
         cls, matrix_path: Path | str, dist_path: Path | str, *, width: int, height: int
     ) -> CameraModel:
         """Reads a 3x3 camera matrix and a distortion vector saved with `numpy.save`."""
-        try:
-            matrix = np.load(Path(matrix_path), allow_pickle=False)
-            dist = np.load(Path(dist_path), allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            reason = str(exc)
-            if "allow_pickle" in reason:
-                # numpy's own message suggests allow_pickle=True, which would run the file's code
-                reason = "it holds Python objects, not an array of numbers (not loaded: unsafe)"
-            raise CalibrationError(
-                f"cannot read calibration {matrix_path}, {dist_path}: {reason}"
-            ) from exc
+        arrays = []
+        for path in (matrix_path, dist_path):
+            try:
+                arrays.append(np.load(Path(path), allow_pickle=False))
+            except (OSError, ValueError) as exc:
+                reason = str(exc)
+                if "allow_pickle" in reason:
+                    # numpy's message suggests allow_pickle=True, which would run the file's code
+                    reason = "it holds Python objects, not an array of numbers (not loaded: unsafe)"
+                raise CalibrationError(f"cannot read calibration {path}: {reason}") from exc
+        matrix, dist = arrays
         return cls.from_matrix(matrix, dist, width=width, height=height)
 
     def to_opencv_yaml(self, path: Path | str) -> None:

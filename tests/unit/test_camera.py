@@ -134,7 +134,7 @@ def test_bad_calibration_files(tmp_path: Path) -> None:
     # a pickled object array: numpy's own message advises allow_pickle=True, which runs code
     np.save(tmp_path / "m.npy", np.array([{"fx": 1}], dtype=object), allow_pickle=True)
     np.save(tmp_path / "d.npy", np.zeros(5))
-    with pytest.raises(CalibrationError, match="holds Python objects") as info:
+    with pytest.raises(CalibrationError, match=r"m\.npy: it holds Python objects") as info:
         CameraModel.from_npy(tmp_path / "m.npy", tmp_path / "d.npy", width=10, height=10)
     assert "allow_pickle" not in str(info.value)
 

@@ -228,7 +228,7 @@ def test_detect_video_every_nth_frame(
     args = ["detect", str(video), "--model", str(model), "--every", "4", "--out", str(out_dir)]
     assert main(args) == 0
     captured = capsys.readouterr()
-    assert "a detection in 2 of 2 frames" in captured.err  # the frames detected in
+    assert "a detection in 2 of 2 frames detected in (one in 4) (100.0 %)" in captured.err
     lines = [json.loads(line) for line in captured.out.splitlines()]
     assert [r["frame"] for r in lines] == [0, 4]
     np.testing.assert_allclose([r["time_s"] for r in lines], [0.0, 0.8], atol=1e-6)
@@ -353,7 +353,20 @@ def test_detect_warns_once_of_frames_another_size_than_the_configured_camera(
     err = capsys.readouterr().err
     assert err.count("configured camera's calibration is for 1280x960") == 1  # once
     assert f"{images / 'a.png'}: frames of 128x96" in err
+    # the mounting turns the built-in camera, it does not calibrate one
+    assert main([*args, "--set", "camera.mounting.yaw_deg=-90"]) == 0
+    assert "configured camera" not in capsys.readouterr().err
     fits = ["--set", "camera.width=128", "--set", "camera.height=96"]
     fits += ["--set", "camera.cx=64", "--set", "camera.cy=48"]
     assert main([*args, *fits]) == 0
     assert "configured camera" not in capsys.readouterr().err
+
+
+def test_detect_sums_up_a_folder_of_one_image(
+    model: Path, images: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (images / "b.jpg").unlink()
+    assert main(["detect", str(images), "--model", str(model)]) == 0
+    assert f"{images}: a detection in 1 of 1 frames (100.0 %)" in capsys.readouterr().err
+    assert main(["detect", str(images / "a.png"), "--model", str(model)]) == 0
+    assert "a detection in" not in capsys.readouterr().err  # an image alone: its line says it

@@ -28,9 +28,16 @@ def test_a_jpeg_cut_anywhere_in_its_scans_is_known(progressive: bool) -> None:
     first_scan = data.find(b"\xff\xda")
     for end in np.linspace(first_scan + 2, len(data) - 1, 25).astype(int):
         assert jpeg_cut_short(data[:end]), end
-    # a preview appended after the image, or other bytes, as some cameras write
+    assert jpeg_cut_short(data[:-1])
+    # a preview appended after the image, or other bytes, as some cameras write: never read
+    # (a first version looked for the markers anywhere, and random bytes after a whole
+    # image made it "truncated" about half the time)
     assert not jpeg_cut_short(data + _jpeg(seed=1))
     assert not jpeg_cut_short(data + b"\x00" * 64 + b"trailer")
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        trailer = rng.integers(0, 256, 4096, dtype=np.uint8).tobytes() + b"\xff\xda\x00\x08"
+        assert not jpeg_cut_short(data + trailer)
     assert not jpeg_cut_short(b"\x89PNG\r\n\x1a\n" + data[2:100])  # not a JPEG
 
 
@@ -43,7 +50,8 @@ def test_read_image_refuses_what_opencv_passes_over(tmp_path: Path) -> None:
     assert cv2.imread(str(cut)) is not None  # OpenCV fills the rest grey
     with pytest.raises(ImageReadError, match=r"cut\.jpg: truncated") as info:
         read_image(cut)
-    assert info.value.reason == "truncated (a JPEG file cut short)"
+    assert info.value.reason == "truncated"  # the message says more
+    assert str(info.value).endswith("cut.jpg: truncated (a JPEG file cut short)")
     garbage = tmp_path / "garbage.png"
     garbage.write_bytes(b"not an image")
     with pytest.raises(ImageReadError, match="unreadable"):
@@ -68,7 +76,7 @@ def test_detect_and_training_refuse_a_truncated_frame(
     assert lines[0]["ok"] and lines[1] == {
         "image": str(tmp_path / "frames" / "b.jpg"),
         "ok": False,
-        "reason": "truncated (a JPEG file cut short)",
+        "reason": "truncated",
     }
     with pytest.raises(DatasetError, match=r"b\.jpg: cannot read image \(truncated"):
         load_sample(tmp_path / "frames" / "b.jpg", tmp_path / "none.txt", (64, 48), "mine")
