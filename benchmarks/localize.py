@@ -23,6 +23,7 @@ import numpy as np
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.sim.pad_geometry import PadView, random_view
 from companion.vision.camera import PAPER_CAMERA
+from companion.vision.training.card import git_commit
 
 PAD_M = 0.362
 CAMERA = PAPER_CAMERA
@@ -97,6 +98,9 @@ def main() -> int:
         "outline_points": args.outline_points,
         "seed": args.seed,
         "pad_diameter_m": PAD_M,
+        # the code the figures came from (+dirty: uncommitted changes where the solvers and
+        # the cases live); the figures moved with later changes to the camera and renderer
+        "code_commit": git_commit(paths=("companion", "benchmarks/localize.py")),
         "machine": {
             "python": sys.version.split()[0],
             "platform": platform.platform(),

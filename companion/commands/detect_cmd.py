@@ -214,8 +214,8 @@ def _summary(what: Path, scored: int, found: int, unread: int = 0, every: int = 
     """One line on stderr at the end of a folder or a video: how many of the frames detected
     in (every `every`-th of a video's) had a box."""
     share = f" ({100 * found / scored:.1f} %)" if scored else ""
-    frames = "frames" if every == 1 else f"frames detected in (one in {every})"
-    line = f"companion detect: {what}: a detection in {found} of {scored} {frames}{share}"
+    thinned = "" if every == 1 else f", one in {every} of the video's"
+    line = f"companion detect: {what}: a detection in {found} of {scored} frames{share}{thinned}"
     print(line + (f"; {unread} could not be read" if unread else ""), file=sys.stderr)
 
 

@@ -228,7 +228,7 @@ def test_detect_video_every_nth_frame(
     args = ["detect", str(video), "--model", str(model), "--every", "4", "--out", str(out_dir)]
     assert main(args) == 0
     captured = capsys.readouterr()
-    assert "a detection in 2 of 2 frames detected in (one in 4) (100.0 %)" in captured.err
+    assert "a detection in 2 of 2 frames (100.0 %), one in 4 of the video's" in captured.err
     lines = [json.loads(line) for line in captured.out.splitlines()]
     assert [r["frame"] for r in lines] == [0, 4]
     np.testing.assert_allclose([r["time_s"] for r in lines], [0.0, 0.8], atol=1e-6)

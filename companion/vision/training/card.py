@@ -14,15 +14,18 @@ from typing import Any
 from companion.vision.training.data import dataset_names
 
 
-def git_commit(repo: Path | None = None) -> str:
-    """The checked-out commit (with `+dirty` when the work tree differs), or "unknown"."""
+def git_commit(
+    repo: Path | None = None, paths: Sequence[str] = ("companion/vision", "companion/sim")
+) -> str:
+    """The checked-out commit (with `+dirty` when the work tree differs under `paths`), or
+    "unknown"."""
     cwd = repo or Path(__file__).resolve().parents[3]
     try:
         sha = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "companion/vision", "companion/sim"],
+            ["git", "status", "--porcelain", "--", *paths],
             cwd=cwd,
             capture_output=True,
             text=True,
