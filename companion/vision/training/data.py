@@ -154,14 +154,18 @@ def _tell_shared(pairs: Sequence[tuple[Path, Path]]) -> None:
         )
 
 
-def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> None:
+def _tell_unread(
+    base: Path,
+    entries: Sequence[Path],
+    labels: dict[str, Path],
+    pairs: list[tuple[Path, Path]],
+) -> None:
     """Warns of what in a YOLO folder is not read or not as it seems: no labels/ folder
-    (every image pad-free), sub-folders and other files in images/, label files with no
-    image, a label file that images of one stem share."""
-    labels = base / "labels"
-    if not labels.is_dir():
+    (every image pad-free), sub-folders and other files in images/ (its `entries`), label
+    files (`labels`, by stem) with no image, a label file that images of one stem share."""
+    images = base / "images"
+    if not (base / "labels").is_dir():
         _tell_no_labels(base, len(pairs))
-    entries = list(images.iterdir())
     folders = sorted(p.name for p in entries if p.is_dir())
     if folders:
         log.warning(
@@ -182,11 +186,11 @@ def _tell_unread(base: Path, images: Path, pairs: list[tuple[Path, Path]]) -> No
             " ".join(IMAGE_SUFFIXES),
         )
     stems = {img.stem for img, _ in pairs}
-    orphans = sorted(p.name for stem, p in _label_files(labels).items() if stem not in stems)
+    orphans = sorted(p.name for stem, p in labels.items() if stem not in stems)
     if orphans:
         log.warning(
             "%s: %d label files have no image of their name in images/ (%s)",
-            labels,
+            base / "labels",
             len(orphans),
             _some(orphans),
         )
@@ -207,12 +211,13 @@ def dataset_pairs(root: Path | str, *, tell: bool = False) -> list[tuple[Path, P
     if not images.is_dir():
         raise DatasetError(f"{base}: no images/ folder")
     labels = _label_files(base / "labels")
+    entries = sorted(images.iterdir())
     pairs = []
-    for img in sorted(images.iterdir()):
+    for img in entries:
         if img.suffix.lower() in IMAGE_SUFFIXES and not img.is_dir():
             pairs.append((img, labels.get(img.stem, base / "labels" / f"{img.stem}.txt")))
     if tell:
-        _tell_unread(base, images, pairs)
+        _tell_unread(base, entries, labels, pairs)
     return pairs
 
 
