@@ -393,16 +393,16 @@ def check_splits(flag: str, paths: Sequence[Path | str], split: str, data_root: 
                 )
 
 
-def check_labels(flag: str, paths: Sequence[Path | str], *, tell: bool = True) -> int:
+def check_labels(flag: str, paths: Sequence[Path | str]) -> int:
     """Reads every label file of the `--train` or `--val` folders and list files
     (`data.parse_yolo_labels`: a bad line is refused with its file and line before any frame
-    is rendered, not after) and, with `tell`, warns of what in them is not read
+    is rendered, not after) and warns of what in them is not read
     (`data.dataset_pairs`); returns how many boxes they label."""
     from companion.vision.training.data import DatasetError, dataset_pairs, parse_yolo_labels
 
     boxes = 0
     for given in paths:
-        for _, label in dataset_pairs(given, tell=tell):
+        for _, label in dataset_pairs(given, tell=True):
             if label.is_file():
                 try:
                     boxes += len(parse_yolo_labels(label))
@@ -485,17 +485,18 @@ def check_detector(path: Path, flag: str, *, refiner: bool = True) -> None:
 
 def check_data(
     args: argparse.Namespace, *, renders: bool, train: bool = True, val: bool = True
-) -> None:
+) -> int:
     """The data a `train` or `train-refiner` run reads and renders: its `--train` and
     `--val` folders exist, hold no frame of another split (`check_splits`) and no label line
     that cannot be read (`check_labels`, which also warns of what in them is not read), with
     a warning for `--val` images that are `--train` images (`check_apart`); the real sources
     under `--data-root` (unless `--no-real`); and, where it `renders`, `--synth-dir` can be
-    written."""
+    written. Returns how many boxes the `--train` folders label (0 where not checked)."""
+    train_boxes = 0
     if train:
         check_inputs("--train", args.train)
         check_splits("--train", args.train, "train", args.data_root)
-        check_labels("--train", args.train)
+        train_boxes = check_labels("--train", args.train)
     if val:
         check_inputs("--val", args.val)
         check_splits("--val", args.val, "val", args.data_root)
@@ -506,6 +507,7 @@ def check_data(
         check_real_data(args.data_root)
     if renders:
         check_folder(args.synth_dir, "--synth-dir")
+    return train_boxes
 
 
 def _onnx_rethreshold(args: argparse.Namespace) -> bool:
@@ -599,7 +601,7 @@ def _run(args: argparse.Namespace) -> int:
         check_run_dir(args.rethreshold)
     elif args.resize is None:
         config = _train_config(args)
-    check_data(
+    train_boxes = check_data(
         args,
         renders=any(n > 0 for n in counts.values()) or (config is not None and args.held_out),
         train=config is not None,
@@ -621,7 +623,7 @@ def _run(args: argparse.Namespace) -> int:
         else:  # --rethreshold MODEL.onnx, --resize: naming the model itself is in place
             check_output_file(args.export, "--export")
     if config is not None:
-        check_train_labels(args)
+        check_train_labels(args, train_boxes)
     for name, where in render_series(args.synth_dir, counts, workers=args.workers).items():
         (val_dirs if name.startswith("val") else train_dirs).append(str(where))
     if _onnx_rethreshold(args) or args.resize is not None:
@@ -763,20 +765,19 @@ def check_val_labels(args: argparse.Namespace) -> None:
     )
 
 
-def check_train_labels(args: argparse.Namespace) -> None:
+def check_train_labels(args: argparse.Namespace, train_boxes: int) -> None:
     """Refuses a training run with no labelled pad to learn from (its `--train` folders
-    label none, and it renders none and reads no real data), before any frame is rendered:
-    a `labels/` folder misnamed left every image pad-free, and the run trained to find
-    nothing. A distillation learns its teacher's outputs and needs none."""
+    label none, `train_boxes` as `check_data` counted them, and it renders none and reads no
+    real data), before any frame is rendered: a `labels/` folder misnamed left every image
+    pad-free, and the run trained to find nothing. A distillation learns its teacher's outputs
+    and needs none."""
     from companion.vision.training.splits import synthetic_is_pad_free
 
     renders_a_pad = args.close_pads or any(
         not synthetic_is_pad_free(i) for i in range(args.synthetic)
     )
     real = not args.no_real and args.real_repeat > 0
-    if renders_a_pad or real or args.distill_from is not None:
-        return
-    if check_labels("--train", args.train, tell=False) == 0:
+    if not (train_boxes or renders_a_pad or real or args.distill_from is not None):
         raise ValueError(
             "the --train frames have no labelled pad (is each folder's labels/ folder there, "
             "named so?): give labelled --train folders, --synthetic N or the real data"
