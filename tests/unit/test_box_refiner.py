@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -742,11 +743,14 @@ def test_passes_are_scored_as_the_runtime_makes_them() -> None:
     label = np.array([[0.0, 0.0, 10.0, 10.0]])
     chain = [np.array(b, dtype=np.float64) for b in ([0, 0, 5, 5], [0, 0, 8, 8], [0, 0, 10, 10])]
     chain.append(np.array([0.0, 0.0, 20.0, 20.0]))
-    assert _median_after([(chain, label)], 1, None) == pytest.approx(0.64)
-    assert _median_after([(chain, label)], 2, None) == pytest.approx(1.0)
-    assert _median_after([(chain, label)], 3, None) == pytest.approx(0.25)
-    assert _median_after([(chain, label)], 3, 9.0) == pytest.approx(1.0)  # 10 px: stops
-    assert _median_after([(chain, label)], 3, 6.0) == pytest.approx(0.64)
+    assert _median_after([(chain, label, 1.0)], 1, None) == pytest.approx(0.64)
+    assert _median_after([(chain, label, 1.0)], 2, None) == pytest.approx(1.0)
+    assert _median_after([(chain, label, 1.0)], 3, None) == pytest.approx(0.25)
+    assert _median_after([(chain, label, 1.0)], 3, 9.0) == pytest.approx(1.0)  # 10 px: stops
+    assert _median_after([(chain, label, 1.0)], 3, 6.0) == pytest.approx(0.64)
+    # a frame twice 640 px: the limit covers twice the pixels, as the runtime's does
+    assert _median_after([(chain, label, 2.0)], 3, 4.5) == pytest.approx(1.0)
+    assert _median_after([(chain, label, 2.0)], 3, 3.0) == pytest.approx(0.64)
 
 
 def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:
@@ -1221,3 +1225,28 @@ def test_copies_of_one_pad_do_not_take_the_places_of_other_detections(tmp_path: 
         got[limit] = det.detect(img)
     assert [d.bbox for d in got[10]] == [tuple(onto[0]), tuple(onto[2])]
     assert got[2] == got[10]
+
+
+def test_validation_bins_boxes_as_the_runtime_limits_them_on_larger_frames(
+    tmp_path: Path,
+) -> None:
+    """The runtime scales `max_box_side_px` by the frame's `frame_scale`, so validation bins a
+    box by its side over that scale: the same frames at twice the size fall in the same bins
+    (binned by their raw pixels, each box would move a bin up, and the limit chosen would be
+    half what the runtime applies)."""
+    pytest.importorskip("torch", reason="validation lives in the [train] extra")
+    from companion.vision.training.box_refiner import labelled_sources, validate_refiner
+
+    small = _tiny_folder(tmp_path / "small", n=4)
+    large = tmp_path / "large"
+    shutil.copytree(small, large)
+    for f in (large / "images").iterdir():
+        image = cv2.imread(str(f))
+        cv2.imwrite(str(f), cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR))
+    figures = []
+    for name, data in (("a", small), ("b", large)):
+        path = write_constant_refiner(tmp_path, (0.0, 0.0, 0.0, 0.0), name=name)
+        card = validate_refiner(path, labelled_sources([str(data)], None, "val"))
+        figures.append({k: v["boxes"] for k, v in card["validation"]["by_size_px"].items()})
+    assert sum(figures[0].values()) == 4
+    assert figures[0] == figures[1]

@@ -21,8 +21,10 @@ to the output `pad_probability`, named by the card's `verifier.output`.
 Validation runs a detector (by default the shipped one) on the validation frames, refines
 its best box where it overlaps the label (IoU >= 0.3), and sets the card's
 `max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
-the label's longer side) where the refined boxes' median IoU falls below the detector's are
-left as the detector gave them; 0 (refine none) where that is the first bin with boxes.
+the detector's box's longer side over the frame's `frame_scale`, as the runtime's limit
+reads it: pixels of a frame of at most 640 px a side) where the refined boxes' median IoU
+falls below the detector's are left as the detector gave them; 0 (refine none) where that is
+the first bin with boxes.
 Then it sets the card's `passes` (`choose_passes`): from 1 up to `MAX_PASSES`, each further
 pass from the last one's box as the runtime makes them, one more only where it raises the
 refined boxes' median IoU by at least `MIN_PASS_GAIN`.
@@ -52,6 +54,7 @@ from companion.vision.box_refiner import (
     apply_offsets,
     crop_box,
     edge_offsets,
+    frame_scale,
 )
 from companion.vision.detector import HelipadDetector, verified_score
 from companion.vision.images import ImageReadError, read_image
@@ -682,15 +685,18 @@ def _side(box: FloatArray) -> float:
 
 
 def _median_after(
-    chains: Sequence[tuple[Sequence[FloatArray], FloatArray]], passes: int, limit: float | None
+    chains: Sequence[tuple[Sequence[FloatArray], FloatArray, float]],
+    passes: int,
+    limit: float | None,
 ) -> float:
     """The median IoU of the boxes after `passes` passes as the runtime makes them: a pass
-    moves a box only while its longer side is within `limit`; `chains` holds each box and
-    the box after each pass, unlimited, with the labels."""
+    moves a box only while its longer side is within `limit` times its frame's
+    `frame_scale`; `chains` holds each box and the box after each pass, unlimited, with the
+    labels and that scale."""
     ious = []
-    for chain, labels in chains:
+    for chain, labels, scale in chains:
         k = 0
-        while k < passes and (limit is None or _side(chain[k]) <= limit):
+        while k < passes and (limit is None or _side(chain[k]) <= limit * scale):
             k += 1
         ious.append(float(box_iou(chain[k], labels).max()))
     return float(np.median(ious)) if ious else float("nan")
@@ -750,7 +756,8 @@ def validate_refiner(
     det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False)
     rows: list[tuple[str, float, float, float]] = []  # source, side, IoU before, after
     candidates: list[tuple[bool, float, float]] = []  # true, network score, probability
-    chains: list[tuple[list[FloatArray], FloatArray]] = []  # each pass's box, the labels
+    # each pass's box, the labels, the frame's scale
+    chains: list[tuple[list[FloatArray], FloatArray, float]] = []
     n_pads = n_pad_free = 0
     for name, pairs, _ in val:
         for image, labels in _labelled_images(pairs):
@@ -773,10 +780,13 @@ def validate_refiner(
             chain = [box]
             for _ in range(MAX_PASSES):
                 chain.append(apply_offsets(chain[-1], refiner.offsets(image, chain[-1]))[0])
-            chains.append((chain, labels))
+            scale = frame_scale(image.shape[1], image.shape[0])
+            chains.append((chain, labels, scale))
             after = float(box_iou(chain[1], labels).max())
-            # binned by the box's side, as the runtime's limit sees it
-            rows.append((name, float(max(box[2] - box[0], box[3] - box[1])), before, after))
+            # binned by the box's side as the runtime's limit reads it: over the frame's scale,
+            # so that a 1280x720 frame's 100 px box falls with a 640x360 frame's 50 px one
+            side = max(box[2] - box[0], box[3] - box[1]) / scale
+            rows.append((name, float(side), before, after))
     card = dict(refiner.card.raw)
     by_bin: dict[str, dict[str, float | int]] = {}
     edges: list[tuple[float, float, float]] = []
