@@ -219,7 +219,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help=(
             "train nothing: choose the threshold again on the validation data, of a finished "
             "run (its best.pt, in torch; rewrites its model.json and summary.json; --export "
-            "copies the result) or of an exported MODEL.onnx and its card, scored by the "
+            "copies the result; refused where its card links a box refiner or a search pass: "
+            "give RUN/model.onnx) or of an exported MODEL.onnx and its card, scored by the "
             "runtime without torch (rewrites the card; with --export, the copy's only)"
         ),
     )

@@ -4,6 +4,7 @@ model whose heads are constant, so that every frame's detections are known."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 import subprocess
 import sys
@@ -392,3 +393,21 @@ def test_the_search_trigger_help_names_the_default_it_takes(
         main(["train", "--help"])
     help_text = " ".join(capsys.readouterr().out.split())
     assert "(default: the card's search trigger where it names a search pass, else" in help_text
+
+
+def test_a_tied_search_trigger_follows_the_threshold_and_says_when_it_rises(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from companion.vision.training.evaluate import _tie_search_trigger
+
+    card: dict[str, Any] = {"search": {"trigger_threshold": 0.7}}
+    with caplog.at_level(logging.WARNING):
+        got = _tie_search_trigger(card, 0.7, 0.75)
+    assert card["search"]["trigger_threshold"] == 0.75
+    assert got == {"previous": 0.7, "now": 0.75, "rule": "tied to the operating threshold"}
+    assert "which the threshold was not chosen with" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        _tie_search_trigger(card, 0.75, 0.6)  # falling: fewer frames searched, nothing said
+    assert card["search"]["trigger_threshold"] == 0.6 and not caplog.text
+    assert _tie_search_trigger({"operating_threshold": 0.6}, 0.6, 0.5) is None

@@ -246,13 +246,29 @@ def test_companion_train_gives_a_model_a_search_pass(
 
     before = read()["operating_threshold"]
     assert main([*args, "--search", "128x96"]) == 0
-    block = {"width": 128, "height": 96, "trigger_threshold": before, "score_scale": 1.0}
+    # the trigger is the first pass's threshold, and follows it as it is chosen again: a frame
+    # with no detection reported is searched (one between the two would be neither)
+    after = read()["operating_threshold"]
+    assert after != before
+    block = {"width": 128, "height": 96, "trigger_threshold": after, "score_scale": 1.0}
     assert read()["search"] == block
+    assert read()["metrics"]["rethreshold"]["search_trigger"] == {
+        "previous": before,
+        "now": after,
+        "rule": "tied to the operating threshold",
+    }
     assert main([*args, "--search", "160x128", "--search-score-scale", "0.9"]) == 0
     block.update(width=160, height=128, score_scale=0.9)  # the trigger stays
     assert read()["search"] == block
     assert main([*args, "--search", "160x128", "--search-trigger", "0.8"]) == 0
     assert read()["search"] == {**block, "trigger_threshold": 0.8}  # the scale stays
+    assert read()["metrics"]["rethreshold"]["search_trigger"]["rule"] == "its own, kept"
+    capsys.readouterr()
+    # a trigger of its own under the threshold: kept, and the dead band between them said
+    assert main([*args, "--search", "160x128", "--search-trigger", "0.01"]) == 0
+    assert read()["search"]["trigger_threshold"] == 0.01
+    assert "is neither reported nor searched" in capsys.readouterr().err
+    assert main([*args, "--search", "160x128", "--search-trigger", "0.8"]) == 0
     assert main([*args, "--search", "100x96"]) == 2  # not a multiple of 32
     assert main([*args, "--search", "160x128", "--search-trigger", "1.5"]) == 2
     assert read()["search"]["trigger_threshold"] == 0.8  # nothing written

@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -721,6 +722,18 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
         "pad-free frames with confidence 0.95"
     )
     assert not (tmp_path / "synth").exists()
+    # a run whose card links a box refiner (by `train-refiner --link`): its thresholds are for
+    # the runtime's verified scores, which torch's network alone does not give; refused, with
+    # the way that works, before anything is read
+    linked = tmp_path / "linked"
+    shutil.copytree(tmp_path / "run", linked)
+    linked_card = json.loads((linked / "model.json").read_text())
+    linked_card["box_refiner"] = {"model": "helipad-box.onnx", "operating_threshold_unrefined": 0.8}
+    (linked / "model.json").write_text(json.dumps(linked_card))
+    with pytest.raises(ValueError, match=r"links a box refiner.*--rethreshold .*model\.onnx"):
+        rethreshold(linked, val_dirs=[str(data)], data_root=None)
+    assert main(["train", "--rethreshold", str(linked), *args[3:]]) == 2
+    assert json.loads((linked / "model.json").read_text()) == linked_card
     # a run can continue from a checkpoint, keeping its anchors; here in bfloat16 autocast
     again = dataclasses.replace(
         config,

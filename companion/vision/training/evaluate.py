@@ -231,6 +231,9 @@ def rethreshold_model(
                 "validation": {k: _summarise(*v, unrefined) for k, v in raw_runs.items()},
                 "highest_pad_free_scores": _highest_pad_free(raw_dets, all_truths),
             }
+    trigger = _tie_search_trigger(card, previous, threshold)
+    if trigger is not None:
+        metrics["rethreshold"]["search_trigger"] = trigger
     folder_runs = [v for k, v in runs.items() if k != "real_val"]  # in the order of val_dirs
     frames = [
         (name, len(t) == 0)
@@ -243,6 +246,43 @@ def rethreshold_model(
     )
     write_card(card, card_path)
     return card
+
+
+def _tie_search_trigger(
+    card: dict[str, Any], previous: float | None, threshold: float
+) -> dict[str, Any] | None:
+    """Where the card's search pass was triggered at its operating threshold (a frame with no
+    detection reported is searched), moves the trigger with the threshold, and says so; a
+    trigger of its own is kept, with a warning where it is now under the threshold. Returns
+    what was done, for the card (None: no search pass)."""
+    search = card.get("search")
+    if not isinstance(search, dict) or "trigger_threshold" not in search:
+        return None
+    before = search["trigger_threshold"]
+    if before == previous:
+        search["trigger_threshold"] = threshold
+        if threshold > before:
+            # fewer frames were searched while the threshold was chosen than will be now: the
+            # search pass's boxes on those frames were not among the pad-free ones it saw
+            log.warning(
+                "the search pass's trigger follows the threshold, from %.3f up to %.3f: frames "
+                "whose best box verifies between the two are now searched, which the threshold "
+                "was not chosen with; choose it again (the same command) to take them in",
+                before,
+                threshold,
+            )
+        return {"previous": before, "now": threshold, "rule": "tied to the operating threshold"}
+    if before < threshold:
+        # a frame whose best box verifies between the two is neither reported nor searched
+        log.warning(
+            "the search pass's own trigger %.3f is under the new threshold %.3f: a frame whose "
+            "best box verifies between the two is neither reported nor searched; give "
+            "--search WIDTHxHEIGHT --search-trigger %.3f to search it",
+            before,
+            threshold,
+            threshold,
+        )
+    return {"previous": before, "now": before, "rule": "its own, kept"}
 
 
 def _highest_pad_free(dets: Sequence[FloatArray], truths: Sequence[FloatArray]) -> list[float]:

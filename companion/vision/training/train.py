@@ -796,14 +796,28 @@ def check_model_file(path: Path, what: str) -> None:
 
 
 def check_run_dir(run_dir: Path | str) -> None:
-    """Refuses a folder that is not a finished run (its `best.pt` and `model.json`)."""
+    """Refuses a folder that is not a finished run (its `best.pt` and `model.json`), or one
+    whose card links a box refiner or names a search pass (`rethreshold` scores the network
+    alone, in torch; those thresholds are for the runtime's scores: `rethreshold_model`)."""
     out = Path(run_dir)
     if not out.is_dir():
         raise ValueError(f"{out}: no such run folder")
     missing = [name for name in ("best.pt", "model.json") if not (out / name).is_file()]
     if missing:
         raise ValueError(f"{out}: not a finished training run (no {' nor '.join(missing)} in it)")
-    load_card(out / "model.json")  # a card that is not JSON, named, before any frame is read
+    card = load_card(out / "model.json")  # one that is not JSON, named, before any frame is read
+    what = [
+        w
+        for key, w in (("box_refiner", "links a box refiner"), ("search", "names a search pass"))
+        if card.get(key)
+    ]
+    if what:
+        # its threshold is for verified scores, which the network alone would be scored
+        # against: a threshold chosen in torch would silently drop nearly every pad
+        raise ValueError(
+            f"{out}: its card {' and '.join(what)}, whose thresholds only the runtime can "
+            f"choose: give --rethreshold {out / 'model.onnx'}"
+        )
 
 
 def _threshold_and_metrics(
