@@ -166,7 +166,17 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="stop after this; the cosine then follows the clock where it leads the steps, "
         "so the run is no longer reproducible",
     )
-    parser.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/train"),
+        help="run folder (one that holds a run is refused, unless --overwrite)",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="train into an --out folder that holds a run, replacing its model and card",
+    )
     parser.add_argument(
         "--export", type=Path, default=None, metavar="ONNX", help="copy the model (and .json) here"
     )
@@ -328,6 +338,20 @@ def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
                 folder_made.rmdir()
             except OSError:
                 break  # not empty (another process's) or gone: its parents are not ours to remove
+
+
+def check_run_over(out: Path, overwrite: bool) -> None:
+    """Refuses an `--out` folder that holds a run, unless `overwrite`: its model, card and
+    checkpoints would be replaced, and a box refiner linked in its card unlinked."""
+    there = [name for name in RUN_FILES if (out / name).exists()]
+    if there and not overwrite:
+        raise PathError(
+            "--out",
+            out,
+            f"holds a run ({', '.join(there)}): give another --out, or --overwrite to train "
+            "over it (its model and card are replaced, and a refiner linked in the card is "
+            "no longer linked)",
+        )
 
 
 def check_output_file(path: Path, flag: str, *, not_over: dict[Path, str] | None = None) -> None:
@@ -610,6 +634,7 @@ def _run(args: argparse.Namespace) -> int:
     if config is not None:
         check_val_labels(args)
         check_folder(args.out, "--out")
+        check_run_over(args.out, args.overwrite)
     if args.export is not None:
         if config is not None:
             run_files = {args.out / name: "a file of the --out run" for name in RUN_FILES}

@@ -274,6 +274,10 @@ def _check_paths(args: argparse.Namespace, *, renders: bool) -> None:
         if not member.is_file():
             raise PathError("--merge", member, "no such refiner")
         BoxRefiner(member).close()  # a missing or bad card, or graph, named
+    if args.merge:
+        from companion.vision.training.ensemble import check_members
+
+        check_members(args.merge)  # one given twice, or of another crop, named
     check_folder(args.out, "--out")
     if args.export is None:
         return

@@ -43,6 +43,8 @@ Errors are the detector's (`companion.vision.detector`): `ModelNotFoundError`,
 
 from __future__ import annotations
 
+import filecmp
+import logging
 import math
 import shutil
 from collections.abc import Mapping
@@ -64,6 +66,8 @@ from companion.vision.detector import (
     read_card_json,
     verified_score,
 )
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "REFINER_FORMAT",
@@ -290,10 +294,22 @@ def copy_named_refiner(src_card: Path | str, dst_card: Path | str) -> Path | Non
         return None
     model, target = src.parent / name, dst.parent / name
     if model.resolve() != target.resolve():
-        for a, b in ((model, target), (card_path_for(model), card_path_for(target))):
+        pairs = ((model, target), (card_path_for(model), card_path_for(target)))
+        for a, _ in pairs:
             if not a.is_file():
                 raise ModelNotFoundError(a, "box refiner named by the card")
-            target.parent.mkdir(parents=True, exist_ok=True)
+        if target.is_file() and not filecmp.cmp(model, target, shallow=False):
+            # another detector's card in that folder may name it: said, not refused, since
+            # exporting again after linking a new refiner means to replace it
+            log.warning(
+                "%s: replaced by %s, the refiner %s names (a detector there whose card names "
+                "it now runs this one)",
+                target,
+                model,
+                src,
+            )
+        target.parent.mkdir(parents=True, exist_ok=True)
+        for a, b in pairs:
             shutil.copyfile(a, b)
     return target
 

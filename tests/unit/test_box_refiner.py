@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import shutil
 from pathlib import Path
@@ -497,10 +498,34 @@ def test_linking_a_refiner_restores_the_networks_own_threshold(tmp_path: Path) -
     path = _detector_with_refiner(
         tmp_path, (0, 0, 0, 0), probability=(0.0, 0.5), link={"operating_threshold_unrefined": 0.93}
     )
+    # the card as a choice of both thresholds left it: the verified scores' figures, and the
+    # network's own beside them
+    data = json.loads(path.with_suffix(".json").read_text())
+    data["operating_threshold"] = 0.4
+    own = {"operating_threshold": 0.93, "threshold_rule": "own rule", "validation": {"v": 1}}
+    data["metrics"] = {
+        "validation": {"v": 2},
+        "threshold_rule": "verified rule",
+        "held_out": {"h": 1},
+        "rethreshold": {"previous_threshold": 0.5, "unrefined": own},
+    }
+    path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
     write_constant_refiner(tmp_path, (0, 0, 0, 0), name="other")
     card = link_refiner(path, tmp_path / "other.onnx")
     assert card["operating_threshold"] == 0.93 and card["box_refiner"] == {"model": "other.onnx"}
     assert HelipadDetector(path).score_threshold == 0.93
+    metrics = card["metrics"]
+    assert (metrics["validation"], metrics["threshold_rule"]) == ({"v": 1}, "own rule")
+    assert "rethreshold" not in metrics and "held_out" not in metrics
+    assert metrics["link"]["previous_threshold"] == 0.4
+    assert metrics["link"]["previous_refiner"] == "box.onnx"
+    # linked again, over a refiner whose figures were never chosen: none left that would not hold
+    data = json.loads(path.with_suffix(".json").read_text())
+    data["box_refiner"]["operating_threshold_unrefined"] = 0.9
+    path.with_suffix(".json").write_text(json.dumps(data), encoding="utf-8")
+    card = link_refiner(path, tmp_path / "other.onnx")
+    assert card["operating_threshold"] == 0.9
+    assert "validation" not in card["metrics"] and "threshold_rule" not in card["metrics"]
 
 
 def test_a_detector_card_naming_a_bad_refiner(tmp_path: Path) -> None:
@@ -985,7 +1010,9 @@ def test_shipped_refiner_sits_beside_the_shipped_model() -> None:
     assert math.isfinite(BoxRefinerCard.load(ref.with_suffix(".json")).context)
 
 
-def test_a_copied_detector_takes_its_refiner_along(tmp_path: Path) -> None:
+def test_a_copied_detector_takes_its_refiner_along(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     from companion.commands.train_cmd import _export
     from companion.vision.box_refiner import copy_named_refiner
 
@@ -996,6 +1023,15 @@ def test_a_copied_detector_takes_its_refiner_along(tmp_path: Path) -> None:
     assert HelipadDetector(tmp_path / "b" / "copy.onnx").detect(img) == HelipadDetector(
         path
     ).detect(img)
+    # exported again, the same refiner: nothing said; over another of its name: said
+    with caplog.at_level(logging.WARNING, logger="companion.vision.box_refiner"):
+        _export(path, tmp_path / "b" / "copy.onnx")
+        assert not caplog.text
+        other = _detector_with_refiner(tmp_path / "e", (0.0, 0.0, 0.0, 0.0))
+        _export(other, tmp_path / "b" / "copy2.onnx")
+    assert (
+        f"{tmp_path / 'b' / 'box.onnx'}: replaced by {tmp_path / 'e' / 'box.onnx'}" in caplog.text
+    )
     # a card naming none copies nothing; one naming a missing refiner is refused
     plain = write_constant_model(tmp_path, empty_heads(), name="plain")
     assert copy_named_refiner(plain.with_suffix(".json"), tmp_path / "c" / "x.json") is None

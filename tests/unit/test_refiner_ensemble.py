@@ -52,21 +52,26 @@ def test_the_ensemble_gives_the_mean_of_its_members(tmp_path: Path, half: bool) 
 
 
 def test_float16_weights_take_half_the_bytes(tmp_path: Path) -> None:
-    """A refiner of the trained shape (random weights) merged with itself: the file of one
-    member, its outputs."""
+    """Two refiners of the trained shape (random weights) merged: the file of one member,
+    the mean of their outputs."""
     torch = pytest.importorskip("torch", reason="building the network needs the [train] extra")
     from companion.vision.training.box_refiner import build_refiner, export_refiner
 
-    torch.manual_seed(0)
-    net = build_refiner(width=8, size_px=SIZE, verify=True).eval()
-    one = export_refiner(net, tmp_path / "one.onnx", refiner_card(verifier=VERIFIER))
-    merge_refiners([one, one], tmp_path / "twice.onnx")
+    members = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = build_refiner(width=8, size_px=SIZE, verify=True).eval()
+        card = refiner_card(verifier=VERIFIER)
+        members.append(export_refiner(net, tmp_path / f"m{seed}.onnx", card))
+    one = members[0]
+    merge_refiners(members, tmp_path / "twice.onnx")
     size, merged_size = one.stat().st_size, (tmp_path / "twice.onnx").stat().st_size
     assert 0.9 * size < merged_size < 1.1 * size
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
     boxes = [(40.0, 50.0, 120.0, 130.0), (200.0, 100.0, 230.0, 125.0)]
-    want = BoxRefiner(one).run(img, boxes)
+    runs = [BoxRefiner(m).run(img, boxes) for m in members]
+    want = [(a + b) / 2 for a, b in zip(*runs, strict=True)]
     got = BoxRefiner(tmp_path / "twice.onnx").run(img, boxes)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, atol=2e-3)
@@ -94,15 +99,20 @@ def test_merging_refuses_what_cannot_be_averaged(tmp_path: Path) -> None:
     (tmp_path / "s.json").write_text(json.dumps(card), encoding="utf-8")
     with pytest.raises(EnsembleError, match="opsets differ"):
         merge_refiners([a, tmp_path / "s.onnx"], tmp_path / "x.onnx")
+    shutil.copyfile(a, tmp_path / "copy.onnx")
+    shutil.copyfile(a.with_suffix(".json"), tmp_path / "copy.json")
+    with pytest.raises(EnsembleError, match=r"copy\.onnx: the same refiner as .*a\.onnx"):
+        merge_refiners([a, tmp_path / "copy.onnx"], tmp_path / "x.onnx")
     assert not (tmp_path / "x.onnx").exists()
 
 
 def test_train_refiner_merge_validates_links_and_rethresholds(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """`--merge` trains nothing: the ensemble of the shipped refiner with itself is
-    validated (its passes and box limit), exported beside a detector, linked, and the
-    detector's threshold chosen again, as a trained refiner would be."""
+    """`--merge` trains nothing: the ensemble of the shipped refiner with a copy of it (its
+    card asking two passes: the refiner itself twice is refused) is validated (its passes and
+    box limit), exported beside a detector, linked, and the detector's threshold chosen again,
+    as a trained refiner would be."""
     pytest.importorskip("torch", reason="the train-refiner command needs the [train] extra")
     from companion.cli import main
     from companion.vision.training import box_refiner as br
@@ -122,7 +132,13 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     card["operating_threshold"] = 0.5
     (models / "det.json").write_text(json.dumps(card), encoding="utf-8")
     ref = shipped.parent / "helipad-box.onnx"
-    args = ["train-refiner", "--merge", str(ref), "--merge", str(ref), "--val", str(data)]
+    copy = tmp_path / "copy.onnx"
+    shutil.copyfile(ref, copy)
+    ref_card = json.loads(ref.with_suffix(".json").read_text())
+    copy.with_suffix(".json").write_text(json.dumps({**ref_card, "passes": 2}), encoding="utf-8")
+    assert main(["train-refiner", "--merge", str(ref), "--merge", str(ref)]) == 2
+    assert "the same refiner as" in capsys.readouterr().err
+    args = ["train-refiner", "--merge", str(ref), "--merge", str(copy), "--val", str(data)]
     args += ["--val", str(free), "--no-real", "--synthetic-val", "0", "--pad-free-val", "0"]
     args += ["--out", str(tmp_path / "run"), "--export", str(models / "box.onnx")]
     args += ["--link", str(models / "det.onnx"), "--synth-dir", str(tmp_path / "synth")]
@@ -135,7 +151,7 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     assert set(printed["validation"]["median_iou_by_passes"]) == {"1", "2", "3"}
     assert printed["passes"] == 1
     assert printed["validation"]["passes_rule"].endswith(", at most 1")
-    assert [m["model"] for m in printed["ensemble"]["members"]] == ["helipad-box.onnx"] * 2
+    assert [m["model"] for m in printed["ensemble"]["members"]] == ["helipad-box.onnx", "copy.onnx"]
     assert "training" not in printed
     assert set(printed["validation"]["by_source"]) == {"data"}
     assert printed["validation"]["verifier"]["pad_free_images"] == 3

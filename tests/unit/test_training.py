@@ -2203,3 +2203,30 @@ def test_validation_frames_that_are_training_frames_are_told_of(
     args = [*_tiny_train_args(tmp_path), "--train", str(data), "--val", str(other)]
     assert main([*args, "--out", str(tmp_path / "run2")]) == 0
     assert "--val images are --train images" not in capsys.readouterr().err
+
+
+def test_a_run_folder_is_not_trained_over_unless_asked(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Training again into a run's folder would replace its model and card (and unlink a
+    refiner linked there), and the default --out is one folder: refused, before anything is
+    rendered, unless --overwrite."""
+    from companion.cli import main
+
+    data = _yolo_folder(tmp_path / "data", 3)
+    other = _yolo_folder(tmp_path / "other", 3, seed=1)
+    args = [*_tiny_train_args(tmp_path), "--train", str(data), "--val", str(other)]
+    run = tmp_path / "run"
+    assert main([*args, "--out", str(run)]) == 0
+    card = (run / "model.json").read_bytes()
+    capsys.readouterr()
+    assert main([*args, "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {run}: holds a run (model.onnx, model.json, summary.json, best.pt" in err
+    assert "--overwrite to train over it" in err
+    assert (run / "model.json").read_bytes() == card
+    assert main([*args, "--out", str(run), "--overwrite"]) == 0
+    # an empty folder, or one of other files, is a folder like any other
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "notes.txt").write_text("mine")
+    assert main([*args, "--out", str(tmp_path / "empty")]) == 0

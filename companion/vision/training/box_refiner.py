@@ -830,16 +830,36 @@ def validate_refiner(
 def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[str, Any]:
     """Names the refiner (which must lie in the same folder) in the detector's card. The
     card's threshold goes back to the network's own (`operating_threshold_unrefined`, where
-    a verifying refiner was linked before): a verifying refiner needs it chosen again
-    (`evaluate.rethreshold_model`)."""
+    a verifying refiner was linked before), and its validation figures and threshold rule
+    with it (the network's own, as `rethreshold_model` wrote them beside the verified ones;
+    dropped where it wrote none): a verifying refiner needs the threshold chosen again
+    (`evaluate.rethreshold_model`). `metrics.link` records the refiner and the threshold
+    before."""
     det, ref = Path(detector_onnx), Path(refiner_onnx)
     if det.resolve().parent != ref.resolve().parent:
         raise ValueError(f"{ref} must lie in the folder of {det}")
     card_path = det.with_suffix(".json")
     card = json.loads(card_path.read_text(encoding="utf-8"))
     old = card.get("box_refiner") or {}
+    previous = card.get("operating_threshold")
+    metrics = card.setdefault("metrics", {})
     if "operating_threshold_unrefined" in old:
         card["operating_threshold"] = old["operating_threshold_unrefined"]
+        # the figures there were the verified scores' at the threshold left behind
+        again = metrics.pop("rethreshold", None)
+        own = again.get("unrefined") if isinstance(again, dict) else None
+        for key in ("validation", "threshold_rule"):
+            if isinstance(own, dict) and key in own:
+                metrics[key] = own[key]
+            else:
+                metrics.pop(key, None)
+        metrics.pop("held_out", None)
+    metrics["link"] = {
+        "refiner": ref.name,
+        "previous_refiner": old.get("model"),
+        "previous_threshold": previous,
+        "code_commit": git_commit(),
+    }
     card["box_refiner"] = {"model": ref.name}
     write_card(card, card_path)
     return dict(card)

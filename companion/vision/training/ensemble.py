@@ -24,7 +24,7 @@ from onnx import TensorProto, compose, helper, numpy_helper
 from companion.vision.box_refiner import BoxRefinerCard
 from companion.vision.training.card import git_commit, write_card
 
-__all__ = ["ENSEMBLE_RULE", "EnsembleError", "merge_refiners"]
+__all__ = ["ENSEMBLE_RULE", "EnsembleError", "check_members", "merge_refiners"]
 
 #: how the members' outputs are combined (the card's `ensemble.rule`)
 ENSEMBLE_RULE = "the mean of the members' offsets and the mean of their pad probabilities"
@@ -56,6 +56,35 @@ def _half_weights(graph: onnx.GraphProto, prefix: str) -> None:
     graph.node.extend(nodes)
 
 
+def check_members(members: Sequence[Path | str]) -> list[dict[str, Any]]:
+    """The cards of `members`, checked as `merge_refiners` needs them (see there) but for
+    their graphs, which are not loaded: for a command to refuse them before any frame is
+    rendered."""
+    paths = [Path(m) for m in members]
+    if len(paths) < 2:
+        raise EnsembleError(f"an ensemble needs two refiners or more, got {len(paths)}")
+    cards = [BoxRefinerCard.load(p.with_suffix(".json")).raw for p in paths]  # each valid
+    digests: dict[str, Path] = {}
+    for p in paths:
+        # the graph and its card: one graph may crop otherwise by another card
+        digest = hashlib.sha256(p.read_bytes() + p.with_suffix(".json").read_bytes()).hexdigest()
+        if digest in digests:
+            # the mean would weigh it twice and add nothing: surely not what was meant
+            raise EnsembleError(f"{p}: the same refiner as {digests[digest]} (graph and card)")
+        digests[digest] = p
+    for p, raw in zip(paths, cards, strict=True):
+        if not raw.get("verifier"):
+            raise EnsembleError(f"{p}: does not verify (no `verifier` in its card)")
+        shared = [(k, raw[k], cards[0][k]) for k in _SHARED_KEYS]
+        shared.append(
+            ("verifier.output", raw["verifier"]["output"], cards[0]["verifier"]["output"])
+        )
+        for key, got, want in shared:
+            if got != want:
+                raise EnsembleError(f"{p}: its card's `{key}` differs from {paths[0]}'s")
+    return cards
+
+
 def merge_refiners(
     members: Sequence[Path | str], out: Path | str, *, half: bool = True
 ) -> dict[str, Any]:
@@ -67,21 +96,9 @@ def merge_refiners(
     `validation`, with `ensemble`: the members' file names, digests, passes, box limits,
     verifiers and training figures, and `ENSEMBLE_RULE`. Raises `EnsembleError` for fewer
     than two members, a member that does not verify, or members whose crops, outputs or
-    ONNX opsets differ (an operator's meaning follows its opset)."""
+    ONNX opsets differ (an operator's meaning follows its opset), and a refiner given twice."""
     paths = [Path(m) for m in members]
-    if len(paths) < 2:
-        raise EnsembleError(f"an ensemble needs two refiners or more, got {len(paths)}")
-    cards = [BoxRefinerCard.load(p.with_suffix(".json")).raw for p in paths]  # each valid
-    for p, raw in zip(paths, cards, strict=True):
-        if not raw.get("verifier"):
-            raise EnsembleError(f"{p}: does not verify (no `verifier` in its card)")
-        shared = [(k, raw[k], cards[0][k]) for k in _SHARED_KEYS]
-        shared.append(
-            ("verifier.output", raw["verifier"]["output"], cards[0]["verifier"]["output"])
-        )
-        for key, got, want in shared:
-            if got != want:
-                raise EnsembleError(f"{p}: its card's `{key}` differs from {paths[0]}'s")
+    cards = check_members(paths)
     in_name = cards[0]["input"]["name"]
     out_names = [cards[0]["output"]["name"], cards[0]["verifier"]["output"]]
     graphs: list[onnx.ModelProto] = []
