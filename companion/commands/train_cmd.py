@@ -103,7 +103,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--cfg", default="helipad-tiny-3l-s.cfg", help="shipped cfg name or path")
+    parser.add_argument(
+        "--cfg",
+        default=None,
+        help="shipped cfg name or path (default helipad-tiny-3l-s.cfg; with --init-from "
+        "MODEL.onnx, the cfg its card gives)",
+    )
     parser.add_argument(
         "--size", type=_size, default=None, help="input WIDTHxHEIGHT (default 320x320)"
     )
@@ -712,7 +717,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     size and the model it starts from are checked here, before any frame is rendered."""
     from companion.vision.training.loss import LossWeights
     from companion.vision.training.model import build_model, read_cfg
-    from companion.vision.training.train import TrainConfig, check_model_file
+    from companion.vision.training.train import DEFAULT_CFG, TrainConfig, check_model_file
 
     width, height = args.size or (320, 320)
     config = TrainConfig(
@@ -741,7 +746,9 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     if not args.val and args.synthetic_val == 0 and args.no_real:
         # the best epoch and the threshold were chosen on training frames, without a word
         raise ValueError(NO_VALIDATION)
-    student = build_model(read_cfg(config.cfg)[1], width=config.width, height=config.height)
+    student = build_model(
+        read_cfg(config.cfg or DEFAULT_CFG)[1], width=config.width, height=config.height
+    )
     for flag, start_from in (
         ("--init-from", args.init_from),
         ("--distill-from", args.distill_from),
@@ -768,7 +775,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         if teacher != heads:
             raise ValueError(
                 f"--distill-from {args.distill_from}: its heads (stride, anchors) {teacher} are "
-                f"not those of --cfg {config.cfg}, {heads}"
+                f"not those of --cfg {config.cfg or DEFAULT_CFG}, {heads}"
             )
     return config
 

@@ -1771,6 +1771,17 @@ def test_an_exported_model_is_imported_and_fine_tuned_with_frozen_batch_norms(
 
     cfg_file.unlink()
     assert import_onnx(tmp_path / "run" / "model.onnx").anchors == net.anchors
+    # no cfg given: the model's own, by its card, and the run's record names it (it named
+    # the default cfg, which was not trained)
+    own = dataclasses.replace(config, cfg=None, init_from=str(tmp_path / "run" / "model.onnx"))
+    train(own, tmp_path / "run_own", progress=False)
+    own_card = json.loads((tmp_path / "run_own" / "model.json").read_text())
+    assert own_card["cfg"] == "tiny.cfg" and own_card["cfg_text"] == TINY_CFG
+    assert own_card["training"]["config"]["cfg"] == "tiny.cfg"
+    # a shipped cfg given by name is the one used (it was ignored, not being a file): here
+    # not the graph's network, so refused
+    with pytest.raises(ValueError, match="anchors"):
+        train(dataclasses.replace(own, cfg="helipad-tiny-3l-m.cfg"), tmp_path / "x", progress=False)
     resize_onnx(tmp_path / "run" / "model.onnx", tmp_path / "r.onnx", 96, 64)
     assert import_onnx(tmp_path / "r.onnx").width == 96
     cfg_file.write_text(TINY_CFG)

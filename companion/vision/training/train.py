@@ -100,11 +100,17 @@ PRECISIONS: tuple[str, ...] = get_args(Precision)
 FloatArray = npt.NDArray[np.float64]
 
 
+#: the cfg a run trains where none is given
+DEFAULT_CFG = "helipad-tiny-3l-s.cfg"
+
+
 @dataclass(frozen=True, slots=True)
 class TrainConfig:
     """Everything a run depends on (written into the run folder and the model card)."""
 
-    cfg: str = "helipad-tiny-3l-s.cfg"
+    #: a shipped cfg's name or a path; None: `DEFAULT_CFG`, or with `init_from` an exported
+    #: model, the cfg its card gives
+    cfg: str | None = None
     width: int = 320
     height: int = 320
     epochs: int = 40
@@ -495,7 +501,7 @@ def train(
     epoch_sets = [with_pad_free(s, config.epoch_pad_free_val) for s in sets]
 
     # ---- model and anchors
-    cfg_name, cfg_text = read_cfg(config.cfg)
+    cfg_name, cfg_text = read_cfg(config.cfg or DEFAULT_CFG)
     model = build_model(cfg_text, width=config.width, height=config.height)
     wh = np.vstack(
         [s.boxes[:, 2:] - s.boxes[:, :2] for s in train_samples + real_train if len(s.boxes)]
@@ -513,9 +519,8 @@ def train(
         init = Path(config.init_from)
         if init.suffix.lower() == ".onnx":
             # its batch norms are folded into the convolutions: trained frozen (import_onnx)
-            cfg_name, cfg_text = (
-                read_cfg(config.cfg) if Path(config.cfg).is_file() else onnx_cfg(init)
-            )
+            # a cfg given, by name or path, is the one (a shipped cfg's name was ignored)
+            cfg_name, cfg_text = onnx_cfg(init) if config.cfg is None else read_cfg(config.cfg)
             start = import_onnx(init, cfg=cfg_text)
             frozen_bn = True
         else:
@@ -749,7 +754,8 @@ def train(
         "machine": _machine(config.threads),
         "seed": config.seed,
         "torch": torch.__version__,
-        "config": _jsonable(asdict(config)),
+        # the cfg trained, not the default or the one a checkpoint's own replaced
+        "config": _jsonable(asdict(config) | {"cfg": cfg_name}),
         "batch_norm": "frozen (from an exported model)" if frozen_bn else "trained",
         "anchors": anchors_from,
     }
