@@ -688,6 +688,9 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
 
     again_card = rethreshold(tmp_path / "run", val_dirs=[str(data)], data_root=None)
     assert again_card == json.loads((tmp_path / "run" / "model.json").read_text())
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["operating_threshold"] == again_card["operating_threshold"]
+    assert summary["metrics"] == again_card["metrics"] and "training" in summary
     assert 0.05 <= again_card["operating_threshold"] <= 0.995
     assert "on the 1 pad-free validation frames" in again_card["metrics"]["threshold_rule"]
     assert again_card["datasets"]["val"]["own_pad_free"] == 1
@@ -2241,3 +2244,27 @@ def test_a_run_folder_is_not_trained_over_unless_asked(
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "notes.txt").write_text("mine")
     assert main([*args, "--out", str(tmp_path / "empty")]) == 0
+
+
+def test_a_run_card_written_again_takes_its_summary_along(tmp_path: Path) -> None:
+    """A refiner linked, or a threshold chosen again by the runtime, rewrites a run's
+    `model.json`; its `summary.json` said the old threshold and no refiner."""
+    from companion.vision.training.card import write_card
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text(
+        json.dumps({"operating_threshold": 0.8, "metrics": {"a": 1}, "training": {"t": 1}})
+    )
+    card = {"operating_threshold": 0.4, "metrics": {"b": 2}, "box_refiner": {"model": "r.onnx"}}
+    write_card(card, run / "model.json")
+    assert json.loads((run / "summary.json").read_text()) == {**card, "training": {"t": 1}}
+    del card["box_refiner"]
+    write_card(card, run / "model.json")
+    assert "box_refiner" not in json.loads((run / "summary.json").read_text())
+    # another card's name, or a summary that is not JSON: the summary is left alone
+    write_card({"operating_threshold": 0.1}, run / "other.json")
+    assert json.loads((run / "summary.json").read_text())["operating_threshold"] == 0.4
+    (run / "summary.json").write_text("{not json")
+    write_card(card, run / "model.json")
+    assert (run / "summary.json").read_text() == "{not json"

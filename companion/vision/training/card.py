@@ -61,9 +61,25 @@ def load_card(path: Path | str) -> dict[str, Any]:
 
 
 def write_card(card: dict[str, Any], path: Path | str) -> Path:
-    """Writes a model card as indented JSON."""
+    """Writes a model card as indented JSON. A training run's card (`model.json` with the
+    run's `summary.json` beside it) takes the summary's threshold, metrics and box refiner
+    along, so that the two do not disagree once the threshold is chosen again or a refiner
+    linked; a summary that cannot be read is left as it is (the card is the record)."""
     out = Path(path)
     out.write_text(json.dumps(card, indent=2) + "\n")
+    summary_path = out.parent / "summary.json"
+    if out.name == "model.json" and summary_path.is_file():
+        try:
+            summary = json.loads(summary_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            return out
+        if isinstance(summary, dict):
+            for key in ("operating_threshold", "metrics", "box_refiner", "search"):
+                if key in card:
+                    summary[key] = card[key]
+                else:
+                    summary.pop(key, None)
+            summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     return out
 
 

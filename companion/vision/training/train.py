@@ -890,13 +890,7 @@ def rethreshold(
         "code_commit": git_commit(),
     }
     card["datasets"]["val"] = _counts(val_folders, real_val, val_dirs, rendered=rendered)
-    write_card(card, card_path)
-    summary_path = out / "summary.json"
-    if summary_path.is_file():
-        summary = json.loads(summary_path.read_text())
-        summary["operating_threshold"] = threshold
-        summary["metrics"] = card["metrics"]
-        summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    write_card(card, card_path)  # and the summary's threshold and metrics
     return card
 
 
