@@ -40,6 +40,7 @@ from companion.commands.argtypes import (
     non_negative_float,
     non_negative_int,
     positive_float,
+    positive_int,
 )
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a run trains
@@ -132,38 +133,46 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--data-root", type=Path, default=Path("../shared/data"), help="real data (see splits)"
     )
     parser.add_argument("--no-real", action="store_true", help="do not use the real data sets")
-    parser.add_argument("--real-repeat", type=int, default=5, help="real images per epoch, x")
-    parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
-    parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
+    parser.add_argument(
+        "--real-repeat", type=non_negative_int, default=5, help="real images per epoch, x"
+    )
+    parser.add_argument(
+        "--synthetic", type=non_negative_int, default=5000, help="synthetic training frames"
+    )
+    parser.add_argument(
+        "--synthetic-val", type=non_negative_int, default=400, help="synthetic val frames"
+    )
     parser.add_argument(
         "--pad-free-train",
-        type=int,
+        type=non_negative_int,
         default=1200,
         help="extra pad-free synthetic training frames",
     )
     parser.add_argument(
         "--hard-negatives",
-        type=int,
+        type=non_negative_int,
         default=1600,
         help="extra pad-free training frames with only pad-like decals (H sheets, rings, H's on "
         "squares, ArUco tags, discs, square outlines) at the sizes and places pads are seen at",
     )
     parser.add_argument(
         "--close-pads",
-        type=int,
+        type=non_negative_int,
         default=0,
         help="extra training frames that each show a pad partly out of view, as at the close "
         "range of a descent (one frame in about eight of the others does)",
     )
     parser.add_argument(
         "--pad-free-val",
-        type=int,
+        type=non_negative_int,
         default=3000,
         help="pad-free synthetic validation frames, for the operating threshold",
     )
     add_fp_limit_arguments(parser)
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
-    parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
+    parser.add_argument(
+        "--workers", type=positive_int, default=2, help="processes rendering frames"
+    )
     parser.add_argument(
         "--time-limit-min",
         type=positive_float,
@@ -295,10 +304,16 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="train nothing: score this model (its card beside it) on the held-out data",
     )
     parser.add_argument(
-        "--synthetic-test", type=int, default=600, help="synthetic test frames (held out)"
+        "--synthetic-test",
+        type=non_negative_int,
+        default=600,
+        help="synthetic test frames (held out)",
     )
     parser.add_argument(
-        "--pad-free-test", type=int, default=1000, help="pad-free test frames (held out)"
+        "--pad-free-test",
+        type=non_negative_int,
+        default=1000,
+        help="pad-free test frames (held out)",
     )
     parser.set_defaults(run=run)
 

@@ -44,7 +44,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.argtypes import non_negative_int
+from companion.commands.argtypes import non_negative_int, positive_int
 from companion.commands.train_cmd import (
     PathError,
     add_fp_limit_arguments,
@@ -75,16 +75,29 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--data-root", type=Path, default=Path("../shared/data"), help="real data (see splits)"
     )
     parser.add_argument("--no-real", action="store_true", help="do not use the real data sets")
-    parser.add_argument("--synthetic", type=int, default=5000, help="synthetic training frames")
-    parser.add_argument("--synthetic-val", type=int, default=400, help="synthetic val frames")
     parser.add_argument(
-        "--pad-free-train", type=int, default=1200, help="pad-free synthetic training frames"
+        "--synthetic", type=non_negative_int, default=5000, help="synthetic training frames"
     )
     parser.add_argument(
-        "--hard-negatives", type=int, default=1600, help="hard-negative training frames"
+        "--synthetic-val", type=non_negative_int, default=400, help="synthetic val frames"
     )
     parser.add_argument(
-        "--pad-free-val", type=int, default=10000, help="pad-free synthetic validation frames"
+        "--pad-free-train",
+        type=non_negative_int,
+        default=1200,
+        help="pad-free synthetic training frames",
+    )
+    parser.add_argument(
+        "--hard-negatives",
+        type=non_negative_int,
+        default=1600,
+        help="hard-negative training frames",
+    )
+    parser.add_argument(
+        "--pad-free-val",
+        type=non_negative_int,
+        default=10000,
+        help="pad-free synthetic validation frames",
     )
     parser.add_argument(
         "--no-verify", action="store_true", help="train the offsets only, no pad probability"
@@ -92,7 +105,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mine-score", type=float, default=0.05, help="lowest network score of a mined candidate"
     )
-    parser.add_argument("--negative-crops", type=int, default=4, help="per false candidate")
+    parser.add_argument(
+        "--negative-crops", type=non_negative_int, default=4, help="per false candidate"
+    )
     parser.add_argument(
         "--jitter-sigmas",
         type=_sigmas,
@@ -103,7 +118,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     add_fp_limit_arguments(parser, "the threshold chosen by --link")
     parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
-    parser.add_argument("--workers", type=int, default=2, help="processes rendering frames")
+    parser.add_argument(
+        "--workers", type=positive_int, default=2, help="processes rendering frames"
+    )
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--lr", type=float, default=2e-3)
@@ -112,8 +129,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
     parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
     parser.add_argument("--context", type=float, default=2.0, help="crop side / box side")
-    parser.add_argument("--crops-per-box", type=int, default=6, help="per synthetic pad")
-    parser.add_argument("--real-crops-per-box", type=int, default=40, help="per real pad")
+    parser.add_argument(
+        "--crops-per-box", type=non_negative_int, default=6, help="per synthetic pad"
+    )
+    parser.add_argument(
+        "--real-crops-per-box", type=non_negative_int, default=40, help="per real pad"
+    )
     parser.add_argument(
         "--crop-norm",
         action="store_true",

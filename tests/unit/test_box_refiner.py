@@ -902,6 +902,11 @@ def test_train_refiner_seed_names_its_option(
     with pytest.raises(SystemExit):
         main([*_tiny_refiner_args(tmp_path), "--seed", "-1"])
     assert "argument --seed: must be an integer >= 0, got '-1'" in capsys.readouterr().err
+    for flag, value, low in (("--pad-free-val", "-5", 0), ("--crops-per-box", "-1", 0)):
+        with pytest.raises(SystemExit):
+            main([*_tiny_refiner_args(tmp_path), flag, value])
+        err = capsys.readouterr().err
+        assert f"argument {flag}: must be an integer >= {low}, got '{value}'" in err
 
 
 @pytest.mark.parametrize(

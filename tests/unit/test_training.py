@@ -1574,6 +1574,11 @@ def test_train_command_refuses_a_run_with_no_validation_frames(
         ("--time-limit-min", "0", "must be a finite number > 0, got '0'"),
         ("--warmup-epochs", "nan", "must be a finite number >= 0, got 'nan'"),
         ("--seed", "-1", "must be an integer >= 0, got '-1'"),
+        # frame counts: a negative one ran as 0, unsaid
+        ("--close-pads", "-3", "must be an integer >= 0, got '-3'"),
+        ("--synthetic", "-1", "must be an integer >= 0, got '-1'"),
+        ("--pad-free-val", "x", "must be an integer >= 0, got 'x'"),
+        ("--workers", "0", "must be an integer >= 1, got '0'"),
         # refused after the whole run (train-refiner --link) or the rendering (--rethreshold)
         ("--fp-per-1000", "inf", "must be a finite number >= 0, got 'inf'"),
     ],
