@@ -363,7 +363,8 @@ def check_folder(folder: Path, flag: str, shown: Path | None = None) -> None:
 def check_run_over(out: Path, overwrite: bool) -> None:
     """Refuses an `--out` folder that holds a run, unless `overwrite`: its model, card and
     checkpoints would be replaced, and a box refiner linked in its card unlinked."""
-    there = [name for name in RUN_FILES if (out / name).exists()]
+    # a history alone is what a run that failed or was stopped in its first epoch leaves
+    there = [name for name in RUN_FILES if name != "history.jsonl" and (out / name).exists()]
     if there and not overwrite:
         raise PathError(
             "--out",

@@ -2245,9 +2245,11 @@ def test_a_run_folder_is_not_trained_over_unless_asked(
     assert "--overwrite to train over it" in err
     assert (run / "model.json").read_bytes() == card
     assert main([*args, "--out", str(run), "--overwrite"]) == 0
-    # an empty folder, or one of other files, is a folder like any other
+    # an empty folder, one of other files, or one that a run stopped in its first epoch left
+    # (its history alone), is a folder like any other
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "notes.txt").write_text("mine")
+    (tmp_path / "empty" / "history.jsonl").write_text("")
     assert main([*args, "--out", str(tmp_path / "empty")]) == 0
 
 
