@@ -778,6 +778,16 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
                     f"{flag} {start_from}: its input is {trained_at[0]}x{trained_at[1]}, the "
                     f"run's {width}x{height} (give --size {trained_at[0]}x{trained_at[1]})"
                 )
+    if args.init_from is not None and args.init_from.suffix.lower() == ".onnx":
+        from companion.vision.training.export import import_onnx
+
+        # its graph against the cfg given (or its card's), as training reads it: a --cfg of
+        # another network was refused only after every frame was rendered
+        try:
+            import_onnx(args.init_from, cfg=args.cfg)
+        except ValueError as exc:
+            given = "its card's cfg" if args.cfg is None else f"--cfg {args.cfg}"
+            raise ValueError(f"--init-from {args.init_from} with {given}: {exc}") from exc
     if args.distill_from is not None:
         from companion.vision.training.card import load_card
 

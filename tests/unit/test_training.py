@@ -1660,6 +1660,18 @@ def test_train_command_refuses_missing_inputs_before_rendering(
     assert "its heads (stride, anchors) [(32, 2), (16, 2), (8, 2)] are not those of --cfg" in (
         capsys.readouterr().err
     )
+    # a --cfg of another network than the graph's (it was refused after the rendering)
+    wrong = [
+        *base,
+        "--size",
+        "320x320",
+        "--init-from",
+        str(model),
+        "--cfg",
+        "helipad-tiny-3l-s.cfg",
+    ]
+    assert main(wrong) == 2
+    assert f"--init-from {model} with --cfg helipad-tiny-3l-s.cfg: " in capsys.readouterr().err
     card = json.loads(model.with_suffix(".json").read_text())
     del card["outputs"]
     model.with_suffix(".json").write_text(json.dumps(card))
