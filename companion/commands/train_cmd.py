@@ -301,7 +301,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="ONNX",
-        help="train nothing: score this model (its card beside it) on the held-out data",
+        help="train nothing: score this model (its card beside it) on the held-out data, "
+        "into its card (with --export, into the copy's only)",
     )
     parser.add_argument(
         "--synthetic-test",
@@ -590,8 +591,16 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.evaluate_only is not None:
         check_detector(args.evaluate_only, "--evaluate-only")
+        model = args.evaluate_only
+        if args.export is not None and args.export.resolve() != model.resolve():
+            check_output_file(args.export, "--export")
         check_data(args, renders=True, train=False, val=False)  # the held-out frames only
-        card = held_out(args, args.evaluate_only)
+        if args.export is not None:
+            # the figures go into the copy's card, the model's own left as it is (it was
+            # rewritten in place, --export ignored)
+            _export(model, args.export)
+            model = args.export
+        card = held_out(args, model)
         print(json.dumps(card["metrics"]["held_out"], indent=2))
         return 0
     train_dirs = [str(d) for d in args.train]

@@ -353,6 +353,15 @@ def test_held_out_scores_only_the_synthetic_test_frames_asked_for(
     again = json.loads(capsys.readouterr().out)
     assert "synthetic_pad_free/test_free" not in again
     assert again["synthetic_test/test"]["images"] == 1
+    # with --export: the figures go into the copy's card, the model's own left as it was
+    before = model.with_suffix(".json").read_bytes()
+    copy = tmp_path / "scored" / "copy.onnx"
+    args = ["train", "--evaluate-only", str(model), *common, "--pad-free-test", "0"]
+    assert main([*args, "--export", str(copy)]) == 0
+    assert model.with_suffix(".json").read_bytes() == before
+    scored = json.loads(copy.with_suffix(".json").read_text())
+    assert scored["metrics"]["held_out"]["synthetic_test/test"]["images"] == 1
+    assert copy.read_bytes() == model.read_bytes()
 
 
 def test_a_card_that_is_not_a_json_object_is_named() -> None:
