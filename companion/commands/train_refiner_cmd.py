@@ -256,6 +256,12 @@ def run(args: argparse.Namespace) -> int:
         card = _merge(args.merge, config) if merging else br.train_refiner(config)
         if args.export is not None:
             src = args.out / "box-refiner.onnx"
+            if args.export.is_file() and args.export.read_bytes() != src.read_bytes():
+                # a detector whose card names it (the --link one too) runs the new one now
+                print(
+                    f"companion train-refiner: {args.export}: an earlier refiner replaced",
+                    file=sys.stderr,
+                )
             args.export.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, args.export)
             shutil.copyfile(src.with_suffix(".json"), args.export.with_suffix(".json"))

@@ -4,6 +4,7 @@ model, the detector's use of it, the shipped one, and a seconds-long training ru
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -519,6 +520,8 @@ def test_linking_a_refiner_restores_the_networks_own_threshold(tmp_path: Path) -
     assert "rethreshold" not in metrics and "held_out" not in metrics
     assert metrics["link"]["previous_threshold"] == 0.4
     assert metrics["link"]["previous_refiner"] == "box.onnx"
+    other = (tmp_path / "other.onnx").read_bytes()
+    assert metrics["link"]["sha256"] == hashlib.sha256(other).hexdigest()
     # linked again, over a refiner whose figures were never chosen: none left that would not hold
     data = json.loads(path.with_suffix(".json").read_text())
     data["box_refiner"]["operating_threshold_unrefined"] = 0.9
@@ -817,8 +820,11 @@ def test_train_refiner_links_a_verifier_and_chooses_both_thresholds(
     args += ["--epochs", "1", "--batch", "16", "--crops-per-box", "2", "--mine-score", "0.01"]
     args += ["--out", str(tmp_path / "run"), "--export", str(models / "box.onnx")]
     args += ["--link", str(models / "det.onnx"), "--synth-dir", str(tmp_path / "synth")]
+    (models / "box.onnx").write_bytes(b"an earlier refiner")  # replaced, and said
     assert main(args) == 0, capsys.readouterr().err
-    printed = json.loads(capsys.readouterr().out)
+    out, err = capsys.readouterr()
+    printed = json.loads(out)
+    assert f"{models / 'box.onnx'}: an earlier refiner replaced" in err
     assert printed["verifier"]["output"] == "pad_probability"
     # mined on the candidates of the network it is linked to (it was the shipped one's)
     assert printed["verifier"]["detector"] == str(models / "det.onnx")

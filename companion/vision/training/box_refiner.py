@@ -32,6 +32,7 @@ refined boxes' median IoU by at least `MIN_PASS_GAIN`.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import logging
@@ -856,6 +857,7 @@ def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[st
         metrics.pop("held_out", None)
     metrics["link"] = {
         "refiner": ref.name,
+        "sha256": hashlib.sha256(ref.read_bytes()).hexdigest(),
         "previous_refiner": old.get("model"),
         "previous_threshold": previous,
         "code_commit": git_commit(),
