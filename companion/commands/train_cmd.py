@@ -243,8 +243,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help=(
             "train nothing: choose the threshold again on the validation data, of a finished "
             "run (its best.pt, in torch; rewrites its model.json and summary.json; --export "
-            "copies the result; refused where its card links a box refiner or a search pass: "
-            "give RUN/model.onnx) or of an exported MODEL.onnx and its card, scored by the "
+            "copies the result; refused where its card links a verifying box refiner: give "
+            "RUN/model.onnx) or of an exported MODEL.onnx and its card, scored by the "
             "runtime without torch (rewrites the card; with --export, the copy's only)"
         ),
     )
@@ -589,6 +589,10 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from companion.vision.training.synth import render_series
 
+    if args.overwrite and (
+        args.evaluate_only is not None or args.rethreshold is not None or args.resize is not None
+    ):
+        raise ValueError("--overwrite is for a training run's --out; this run trains nothing")
     if args.evaluate_only is not None:
         check_detector(args.evaluate_only, "--evaluate-only")
         model = args.evaluate_only
@@ -704,6 +708,8 @@ def _run(args: argparse.Namespace) -> int:
             fp_per_1000=args.fp_per_1000,
             fp_confidence=args.fp_confidence,
             resize=args.letterbox_resize,
+            # a trigger given is the user's own, even where it is the threshold before
+            tie_search=args.search_trigger is None,
         )
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0

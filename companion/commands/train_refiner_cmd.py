@@ -105,9 +105,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mine-score", type=float, default=0.05, help="lowest network score of a mined candidate"
     )
-    parser.add_argument(
-        "--negative-crops", type=non_negative_int, default=4, help="per false candidate"
-    )
+    parser.add_argument("--negative-crops", type=int, default=4, help="per false candidate")
     parser.add_argument(
         "--jitter-sigmas",
         type=_sigmas,
@@ -129,12 +127,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
     parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
     parser.add_argument("--context", type=float, default=2.0, help="crop side / box side")
-    parser.add_argument(
-        "--crops-per-box", type=non_negative_int, default=6, help="per synthetic pad"
-    )
-    parser.add_argument(
-        "--real-crops-per-box", type=non_negative_int, default=40, help="per real pad"
-    )
+    parser.add_argument("--crops-per-box", type=int, default=6, help="per synthetic pad")
+    parser.add_argument("--real-crops-per-box", type=int, default=40, help="per real pad")
     parser.add_argument(
         "--crop-norm",
         action="store_true",

@@ -503,6 +503,9 @@ def test_linking_a_refiner_restores_the_networks_own_threshold(tmp_path: Path) -
     # network's own beside them
     data = json.loads(path.with_suffix(".json").read_text())
     data["operating_threshold"] = 0.4
+    # a search pass triggered at the threshold: still tied after the link, so that the choice
+    # of both thresholds that follows moves it too
+    data["search"] = {"width": 128, "height": 96, "trigger_threshold": 0.4, "score_scale": 1.0}
     own = {"operating_threshold": 0.93, "threshold_rule": "own rule", "validation": {"v": 1}}
     data["metrics"] = {
         "validation": {"v": 2},
@@ -519,6 +522,7 @@ def test_linking_a_refiner_restores_the_networks_own_threshold(tmp_path: Path) -
     assert (metrics["validation"], metrics["threshold_rule"]) == ({"v": 1}, "own rule")
     assert "rethreshold" not in metrics and "held_out" not in metrics
     assert metrics["link"]["previous_threshold"] == 0.4
+    assert card["search"]["trigger_threshold"] == 0.93
     assert metrics["link"]["previous_refiner"] == "box.onnx"
     other = (tmp_path / "other.onnx").read_bytes()
     assert metrics["link"]["sha256"] == hashlib.sha256(other).hexdigest()
@@ -908,7 +912,7 @@ def test_train_refiner_seed_names_its_option(
     with pytest.raises(SystemExit):
         main([*_tiny_refiner_args(tmp_path), "--seed", "-1"])
     assert "argument --seed: must be an integer >= 0, got '-1'" in capsys.readouterr().err
-    for flag, value, low in (("--pad-free-val", "-5", 0), ("--crops-per-box", "-1", 0)):
+    for flag, value, low in (("--pad-free-val", "-5", 0), ("--workers", "0", 1)):
         with pytest.raises(SystemExit):
             main([*_tiny_refiner_args(tmp_path), flag, value])
         err = capsys.readouterr().err

@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import onnx
 import pytest
 
 from companion.vision import detector as det_mod
@@ -109,10 +110,10 @@ def test_merging_refuses_what_cannot_be_averaged(tmp_path: Path) -> None:
 def test_train_refiner_merge_validates_links_and_rethresholds(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """`--merge` trains nothing: the ensemble of the shipped refiner with a copy of it (its
-    card asking two passes: the refiner itself twice is refused) is validated (its passes and
-    box limit), exported beside a detector, linked, and the detector's threshold chosen again,
-    as a trained refiner would be."""
+    """`--merge` trains nothing: the ensemble of the shipped refiner with another of its
+    shape (its weights nudged; the refiner itself twice is refused) is validated (its passes
+    and box limit), exported beside a detector, linked, and the detector's threshold chosen
+    again, as a trained refiner would be."""
     pytest.importorskip("torch", reason="the train-refiner command needs the [train] extra")
     from companion.cli import main
     from companion.vision.training import box_refiner as br
@@ -133,9 +134,18 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     (models / "det.json").write_text(json.dumps(card), encoding="utf-8")
     ref = shipped.parent / "helipad-box.onnx"
     copy = tmp_path / "copy.onnx"
-    shutil.copyfile(ref, copy)
+    graph = onnx.load(str(ref))
+    first = graph.graph.initializer[0]
+    first.CopyFrom(
+        onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(first) * 0.99, first.name)
+    )
+    onnx.save(graph, str(copy))
+    shutil.copyfile(ref.with_suffix(".json"), copy.with_suffix(".json"))
+    shutil.copyfile(ref, tmp_path / "same.onnx")  # the graph again, its card other
     ref_card = json.loads(ref.with_suffix(".json").read_text())
-    copy.with_suffix(".json").write_text(json.dumps({**ref_card, "passes": 2}), encoding="utf-8")
+    (tmp_path / "same.json").write_text(json.dumps({**ref_card, "passes": 2}), encoding="utf-8")
+    assert main(["train-refiner", "--merge", str(ref), "--merge", str(tmp_path / "same.onnx")]) == 2
+    assert "the same refiner as" in capsys.readouterr().err
     assert main(["train-refiner", "--merge", str(ref), "--merge", str(ref)]) == 2
     assert "the same refiner as" in capsys.readouterr().err
     args = ["train-refiner", "--merge", str(ref), "--merge", str(copy), "--val", str(data)]

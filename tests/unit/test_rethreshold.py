@@ -420,3 +420,7 @@ def test_a_tied_search_trigger_follows_the_threshold_and_says_when_it_rises(
         _tie_search_trigger(card, 0.75, 0.6)  # falling: fewer frames searched, nothing said
     assert card["search"]["trigger_threshold"] == 0.6 and not caplog.text
     assert _tie_search_trigger({"operating_threshold": 0.6}, 0.6, 0.5) is None
+    # a trigger just given (no threshold before to be tied to) stays, whatever it equals
+    card = {"search": {"trigger_threshold": 0.6}}
+    assert _tie_search_trigger(card, None, 0.5)["rule"] == "its own, kept"  # type: ignore[index]
+    assert card["search"]["trigger_threshold"] == 0.6

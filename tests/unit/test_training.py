@@ -733,10 +733,18 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     linked_card = json.loads((linked / "model.json").read_text())
     linked_card["box_refiner"] = {"model": "helipad-box.onnx", "operating_threshold_unrefined": 0.8}
     (linked / "model.json").write_text(json.dumps(linked_card))
-    with pytest.raises(ValueError, match=r"links a box refiner.*--rethreshold .*model\.onnx"):
+    with pytest.raises(ValueError, match=r"links a verifying box refiner.*--rethreshold .*\.onnx"):
         rethreshold(linked, val_dirs=[str(data)], data_root=None)
     assert main(["train", "--rethreshold", str(linked), *args[3:]]) == 2
     assert json.loads((linked / "model.json").read_text()) == linked_card
+    # a refiner that does not verify leaves the network's scores and threshold as they are
+    from companion.vision.training.train import check_run_dir
+
+    (linked / "helipad-box.json").write_text(json.dumps({"verifier": None}))
+    check_run_dir(linked)
+    (linked / "helipad-box.json").write_text(json.dumps({"verifier": {"output": "p"}}))
+    with pytest.raises(ValueError, match="verifying box refiner"):
+        check_run_dir(linked)
     # a run can continue from a checkpoint, keeping its anchors; here in bfloat16 autocast
     again = dataclasses.replace(
         config,
@@ -2257,6 +2265,10 @@ def test_a_run_folder_is_not_trained_over_unless_asked(
     assert "--overwrite to train over it" in err
     assert (run / "model.json").read_bytes() == card
     assert main([*args, "--out", str(run), "--overwrite"]) == 0
+    capsys.readouterr()
+    # a run that trains nothing has no --out to train over
+    assert main(["train", "--rethreshold", str(run / "model.onnx"), "--overwrite"]) == 2
+    assert "--overwrite is for a training run's --out" in capsys.readouterr().err
     # an empty folder, one of other files, or one that a run stopped in its first epoch left
     # (its history alone), is a folder like any other
     (tmp_path / "empty").mkdir()

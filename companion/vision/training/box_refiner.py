@@ -812,7 +812,8 @@ def validate_refiner(
         "rule": (
             "the detector's best box where it overlaps a label (IoU >= 0.3); boxes longer "
             "than the lower edge of the first size bin where the refined median IoU falls "
-            "below the detector's are left as they are"
+            "below the detector's are left as they are; sides over the frame's longer side "
+            "/ 640 where that is over 1, as the runtime scales the limit"
         ),
         "by_size_px": by_bin,
         "by_source": by_source,
@@ -833,9 +834,9 @@ def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[st
     card's threshold goes back to the network's own (`operating_threshold_unrefined`, where
     a verifying refiner was linked before), and its validation figures and threshold rule
     with it (the network's own, as `rethreshold_model` wrote them beside the verified ones;
-    dropped where it wrote none): a verifying refiner needs the threshold chosen again
-    (`evaluate.rethreshold_model`). `metrics.link` records the refiner and the threshold
-    before."""
+    dropped where it wrote none), and a search trigger that was the threshold with it: a
+    verifying refiner needs the threshold chosen again (`evaluate.rethreshold_model`).
+    `metrics.link` records the refiner, its SHA-256 and the threshold before."""
     det, ref = Path(detector_onnx), Path(refiner_onnx)
     if det.resolve().parent != ref.resolve().parent:
         raise ValueError(f"{ref} must lie in the folder of {det}")
@@ -846,6 +847,11 @@ def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[st
     metrics = card.setdefault("metrics", {})
     if "operating_threshold_unrefined" in old:
         card["operating_threshold"] = old["operating_threshold_unrefined"]
+        search = card.get("search")
+        if isinstance(search, dict) and search.get("trigger_threshold") == previous:
+            # a trigger tied to the threshold stays tied, so that the choice of both
+            # thresholds that follows moves it too (`evaluate.rethreshold_model`)
+            search["trigger_threshold"] = card["operating_threshold"]
         # the figures there were the verified scores' at the threshold left behind
         again = metrics.pop("rethreshold", None)
         own = again.get("unrefined") if isinstance(again, dict) else None

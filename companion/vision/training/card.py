@@ -61,10 +61,11 @@ def load_card(path: Path | str) -> dict[str, Any]:
 
 
 def write_card(card: dict[str, Any], path: Path | str) -> Path:
-    """Writes a model card as indented JSON. A training run's card (`model.json` with the
-    run's `summary.json` beside it) takes the summary's threshold, metrics and box refiner
-    along, so that the two do not disagree once the threshold is chosen again or a refiner
-    linked; a summary that cannot be read is left as it is (the card is the record)."""
+    """Writes a model card as indented JSON. Where it is a training run's card (`model.json`
+    with the run's `summary.json` beside it), the summary's threshold, metrics, box refiner
+    and search pass are set to the card's, so that the two do not disagree once the threshold
+    is chosen again or a refiner linked; a summary that cannot be read is left as it is (the
+    card is the record)."""
     out = Path(path)
     out.write_text(json.dumps(card, indent=2) + "\n")
     summary_path = out.parent / "summary.json"

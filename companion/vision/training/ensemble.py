@@ -57,21 +57,13 @@ def _half_weights(graph: onnx.GraphProto, prefix: str) -> None:
 
 
 def check_members(members: Sequence[Path | str]) -> list[dict[str, Any]]:
-    """The cards of `members`, checked as `merge_refiners` needs them (see there) but for
-    their graphs, which are not loaded: for a command to refuse them before any frame is
-    rendered."""
+    """The cards of `members`, checked as `merge_refiners` needs them (see there), and no
+    graph given twice (by its bytes; the graphs are not parsed): for a command to refuse them
+    before any frame is rendered."""
     paths = [Path(m) for m in members]
     if len(paths) < 2:
         raise EnsembleError(f"an ensemble needs two refiners or more, got {len(paths)}")
     cards = [BoxRefinerCard.load(p.with_suffix(".json")).raw for p in paths]  # each valid
-    digests: dict[str, Path] = {}
-    for p in paths:
-        # the graph and its card: one graph may crop otherwise by another card
-        digest = hashlib.sha256(p.read_bytes() + p.with_suffix(".json").read_bytes()).hexdigest()
-        if digest in digests:
-            # the mean would weigh it twice and add nothing: surely not what was meant
-            raise EnsembleError(f"{p}: the same refiner as {digests[digest]} (graph and card)")
-        digests[digest] = p
     for p, raw in zip(paths, cards, strict=True):
         if not raw.get("verifier"):
             raise EnsembleError(f"{p}: does not verify (no `verifier` in its card)")
@@ -82,6 +74,14 @@ def check_members(members: Sequence[Path | str]) -> list[dict[str, Any]]:
         for key, got, want in shared:
             if got != want:
                 raise EnsembleError(f"{p}: its card's `{key}` differs from {paths[0]}'s")
+    digests: dict[str, Path] = {}
+    for p in paths:
+        # the graph alone: the cards must agree on the crop anyway (`_SHARED_KEYS`)
+        digest = hashlib.sha256(p.read_bytes()).hexdigest()
+        if digest in digests:
+            # the mean would weigh it twice and add nothing: surely not what was meant
+            raise EnsembleError(f"{p}: the same refiner as {digests[digest]} (one graph)")
+        digests[digest] = p
     return cards
 
 

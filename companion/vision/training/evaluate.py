@@ -152,6 +152,7 @@ def rethreshold_model(
     fp_per_1000: float = 1.0,
     fp_confidence: float | None = FP_CONFIDENCE,
     resize: Resize | None = None,
+    tie_search: bool = True,
 ) -> dict[str, Any]:
     """Chooses an exported model's operating threshold again with the runtime itself (no
     torch, no checkpoint: a shipped model will do), by `choose_threshold` on its detections in
@@ -165,7 +166,9 @@ def rethreshold_model(
     `resize` (unset: the card's), which the card then records as `input.resize`, the
     runtime's default for it. Where the card's box refiner verifies,
     the threshold is for the verified scores, and the same rule on the network's own scores
-    (the refiner off) gives `box_refiner.operating_threshold_unrefined`. Returns the card;
+    (the refiner off) gives `box_refiner.operating_threshold_unrefined`. A search pass
+    triggered at the threshold before has its trigger moved with it, unless `tie_search` is
+    false (a trigger just given). Returns the card;
     `DatasetError` when there is nothing to score."""
     check_limit(fp_per_1000, fp_confidence)  # before the long pass over the frames
     card_path = Path(onnx_path).with_suffix(".json")
@@ -231,7 +234,7 @@ def rethreshold_model(
                 "validation": {k: _summarise(*v, unrefined) for k, v in raw_runs.items()},
                 "highest_pad_free_scores": _highest_pad_free(raw_dets, all_truths),
             }
-    trigger = _tie_search_trigger(card, previous, threshold)
+    trigger = _tie_search_trigger(card, previous if tie_search else None, threshold)
     if trigger is not None:
         metrics["rethreshold"]["search_trigger"] = trigger
     folder_runs = [v for k, v in runs.items() if k != "real_val"]  # in the order of val_dirs
@@ -251,15 +254,16 @@ def rethreshold_model(
 def _tie_search_trigger(
     card: dict[str, Any], previous: float | None, threshold: float
 ) -> dict[str, Any] | None:
-    """Where the card's search pass was triggered at its operating threshold (a frame with no
-    detection reported is searched), moves the trigger with the threshold, and says so; a
-    trigger of its own is kept, with a warning where it is now under the threshold. Returns
-    what was done, for the card (None: no search pass)."""
+    """Where the card's search pass was triggered at its operating threshold `previous` (a
+    frame with no detection reported is searched), moves the trigger with the threshold, and
+    says so; a trigger of its own (or any, where `previous` is None: one just given) is kept,
+    with a warning where it is now under the threshold. Returns what was done, for the card
+    (None: no search pass)."""
     search = card.get("search")
     if not isinstance(search, dict) or "trigger_threshold" not in search:
         return None
     before = search["trigger_threshold"]
-    if before == previous:
+    if previous is not None and before == previous:
         search["trigger_threshold"] = threshold
         if threshold > before:
             # fewer frames were searched while the threshold was chosen than will be now: the
@@ -267,7 +271,8 @@ def _tie_search_trigger(
             log.warning(
                 "the search pass's trigger follows the threshold, from %.3f up to %.3f: frames "
                 "whose best box verifies between the two are now searched, which the threshold "
-                "was not chosen with; choose it again (the same command) to take them in",
+                "was not chosen with; choose it again (the same command, without "
+                "--search-trigger) to take them in",
                 before,
                 threshold,
             )

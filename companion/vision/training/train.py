@@ -36,7 +36,13 @@ from tqdm import tqdm
 
 from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE, RENDERER_VERSION
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
-from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
+from companion.vision.training.card import (
+    CardError,
+    frame_counts,
+    git_commit,
+    load_card,
+    write_card,
+)
 from companion.vision.training.data import (
     Augment,
     Sample,
@@ -803,8 +809,8 @@ def check_model_file(path: Path, what: str) -> None:
 
 def check_run_dir(run_dir: Path | str) -> None:
     """Refuses a folder that is not a finished run (its `best.pt` and `model.json`), or one
-    whose card links a box refiner or names a search pass (`rethreshold` scores the network
-    alone, in torch; those thresholds are for the runtime's scores: `rethreshold_model`)."""
+    whose card links a verifying box refiner (`rethreshold` scores the network alone, in
+    torch; that threshold is for the runtime's verified scores: `rethreshold_model`)."""
     out = Path(run_dir)
     if not out.is_dir():
         raise ValueError(f"{out}: no such run folder")
@@ -812,18 +818,21 @@ def check_run_dir(run_dir: Path | str) -> None:
     if missing:
         raise ValueError(f"{out}: not a finished training run (no {' nor '.join(missing)} in it)")
     card = load_card(out / "model.json")  # one that is not JSON, named, before any frame is read
-    what = [
-        w
-        for key, w in (("box_refiner", "links a box refiner"), ("search", "names a search pass"))
-        if card.get(key)
-    ]
-    if what:
-        # its threshold is for verified scores, which the network alone would be scored
-        # against: a threshold chosen in torch would silently drop nearly every pad
-        raise ValueError(
-            f"{out}: its card {' and '.join(what)}, whose thresholds only the runtime can "
-            f"choose: give --rethreshold {out / 'model.onnx'}"
-        )
+    named = card.get("box_refiner")
+    if named:
+        model = named.get("model") if isinstance(named, dict) else None
+        try:
+            verifies = bool(load_card((out / str(model)).with_suffix(".json")).get("verifier"))
+        except CardError:
+            verifies = True  # its card unreadable: as if it did
+        if verifies:
+            # its threshold is for verified scores (and a search pass runs on them), which
+            # torch's network alone would be scored against: a threshold chosen so would
+            # silently drop nearly every pad
+            raise ValueError(
+                f"{out}: its card links a verifying box refiner ({model}), whose scores "
+                f"only the runtime gives: give --rethreshold {out / 'model.onnx'}"
+            )
 
 
 def _threshold_and_metrics(
