@@ -1,4 +1,4 @@
-"""argparse value types and checks shared by the commands.
+"""argparse value types, checks and the help formatter shared by the commands.
 
 Each type refuses a value with `argparse.ArgumentTypeError`, which argparse reports as
 "argument --NAME: ..." with exit status 2. NaN and infinity are never accepted: NaN passes
@@ -66,3 +66,23 @@ def unwritable_file(path: Path) -> str | None:
     if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         return f"{path}: not writable"
     return None
+
+
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description as written, and after each option's help its default, where it has
+    one that says something (not None, a flag's False or an empty list) and the help does not
+    already give one: `companion train --help` named few of its forty defaults."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            not action.option_strings
+            or default is None
+            or default is False
+            or default == []
+            or default is argparse.SUPPRESS
+            or "default" in text
+        ):
+            return action.help
+        return f"{text} (default: %(default)s)".lstrip()

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from companion.commands.argtypes import DefaultsHelpFormatter
 from companion.vision.images import ImageReadError, read_image
 from companion.vision.training.data import IMAGE_SUFFIXES
 
@@ -60,7 +61,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="find helipads in images or a video (JSON out; annotated copies with --out)",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument("path", metavar="IMAGE_DIR_OR_VIDEO", type=Path)
     parser.add_argument("--out", type=Path, metavar="DIR", help="write annotated images here")

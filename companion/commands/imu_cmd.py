@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from companion.clock import Clock, ManualClock, MonotonicClock
 from companion.commands.argtypes import (
+    DefaultsHelpFormatter,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -103,7 +104,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common, emulate],
         help="walk through the IMU calibration and save the calibration file",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     cal.add_argument(
         "--out",

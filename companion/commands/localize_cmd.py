@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from companion.commands.argtypes import DefaultsHelpFormatter
 from companion.config import Config
 from companion.estimation.frames import (
     CameraMounting,
@@ -48,7 +49,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="turn a bounding box and an attitude into the pad's position in metres",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument(

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from companion.commands.argtypes import (
+    DefaultsHelpFormatter,
     fraction,
     non_negative_float,
     non_negative_int,
@@ -102,7 +103,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="train the helipad detector and export it to ONNX (training needs the [train] extra)",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument(
         "--cfg",
@@ -113,9 +114,11 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--size", type=_size, default=None, help="input WIDTHxHEIGHT (default 320x320)"
     )
-    parser.add_argument("--epochs", type=int, default=40)
-    parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument(
+        "--epochs", type=int, default=40, help="most epochs (early stop: --patience)"
+    )
+    parser.add_argument("--batch", type=int, default=32, help="frames a step")
+    parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
     parser.add_argument("--patience", type=int, default=10, help="early stop after N flat epochs")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -169,7 +172,12 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="pad-free synthetic validation frames, for the operating threshold",
     )
     add_fp_limit_arguments(parser)
-    parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
+    parser.add_argument(
+        "--synth-dir",
+        type=Path,
+        default=Path("runs/synth"),
+        help="where rendered frames are kept between runs (relative to the working folder)",
+    )
     parser.add_argument(
         "--workers", type=positive_int, default=2, help="processes rendering frames"
     )
@@ -212,7 +220,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "the layers the two cfgs share start with its weights, those before the first change "
         "frozen (see companion.vision.training.distill)",
     )
-    parser.add_argument("--warmup-epochs", type=non_negative_float, default=1.0)
+    parser.add_argument(
+        "--warmup-epochs", type=non_negative_float, default=1.0, help="linear warm-up, epochs"
+    )
     parser.add_argument(
         "--epoch-pad-free-val",
         type=int,

@@ -44,7 +44,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.argtypes import non_negative_int, positive_int
+from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int, positive_int
 from companion.commands.train_cmd import (
     PathError,
     add_fp_limit_arguments,
@@ -65,7 +65,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="train the box refiner that tightens the detector's boxes ([train] extra)",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     for flag in ("--train", "--val"):
         parser.add_argument(
@@ -115,13 +115,18 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "0.03,0.06,0.1,0.2)",
     )
     add_fp_limit_arguments(parser, "the threshold chosen by --link")
-    parser.add_argument("--synth-dir", type=Path, default=Path("runs/synth"))
+    parser.add_argument(
+        "--synth-dir",
+        type=Path,
+        default=Path("runs/synth"),
+        help="where rendered frames are kept between runs (relative to the working folder)",
+    )
     parser.add_argument(
         "--workers", type=positive_int, default=2, help="processes rendering frames"
     )
-    parser.add_argument("--epochs", type=int, default=10)
-    parser.add_argument("--batch", type=int, default=128)
-    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--epochs", type=int, default=10, help="epochs (one-cycle schedule)")
+    parser.add_argument("--batch", type=int, default=128, help="crops a step")
+    parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")

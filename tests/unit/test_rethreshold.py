@@ -404,6 +404,35 @@ def test_the_search_trigger_help_names_the_default_it_takes(
     assert "(default: the card's search trigger where it names a search pass, else" in help_text
 
 
+@pytest.mark.parametrize(
+    ("command", "wanted"),
+    [
+        (
+            "train",
+            [
+                "--epochs EPOCHS most epochs (early stop: --patience) (default: 40)",
+                "synthetic training frames (default: 5000)",
+                "(default: runs/train)",
+            ],
+        ),
+        ("train-refiner", ["crops a step (default: 128)", "(default: 10000)"]),
+        ("detect", []),
+    ],
+)
+def test_the_commands_help_gives_each_default(
+    capsys: pytest.CaptureFixture[str], command: str, wanted: list[str]
+) -> None:
+    """An option's default follows its help where it says something and the help does not
+    already give one (`companion train --help` named few of its defaults)."""
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    for text in wanted:
+        assert text in help_text
+    assert "(default: None)" not in help_text and "(default: False)" not in help_text
+    assert "(default: [])" not in help_text
+
+
 def test_a_tied_search_trigger_follows_the_threshold_and_says_when_it_rises(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
