@@ -77,6 +77,20 @@ def _confidence(text: str) -> float | None:
     return value
 
 
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--synth-dir` and `--workers`, where and how frames are rendered, for `train` and
+    `train-refiner`."""
+    parser.add_argument(
+        "--synth-dir",
+        type=Path,
+        default=Path("runs/synth"),
+        help="where rendered frames are kept between runs (relative to the working folder)",
+    )
+    parser.add_argument(
+        "--workers", type=positive_int, default=2, help="processes rendering frames"
+    )
+
+
 def add_fp_limit_arguments(parser: argparse.ArgumentParser, what: str = "the threshold") -> None:
     """`--fp-per-1000` and `--fp-confidence`, the false-positive limit of `choose_threshold`
     (`companion.vision.training.threshold`), for `train` and `train-refiner`."""
@@ -172,15 +186,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="pad-free synthetic validation frames, for the operating threshold",
     )
     add_fp_limit_arguments(parser)
-    parser.add_argument(
-        "--synth-dir",
-        type=Path,
-        default=Path("runs/synth"),
-        help="where rendered frames are kept between runs (relative to the working folder)",
-    )
-    parser.add_argument(
-        "--workers", type=positive_int, default=2, help="processes rendering frames"
-    )
+    add_render_arguments(parser)
     parser.add_argument(
         "--time-limit-min",
         type=positive_float,

@@ -44,10 +44,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int, positive_int
+from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int
 from companion.commands.train_cmd import (
     PathError,
     add_fp_limit_arguments,
+    add_render_arguments,
     check_data,
     check_detector,
     check_folder,
@@ -115,15 +116,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "0.03,0.06,0.1,0.2)",
     )
     add_fp_limit_arguments(parser, "the threshold chosen by --link")
-    parser.add_argument(
-        "--synth-dir",
-        type=Path,
-        default=Path("runs/synth"),
-        help="where rendered frames are kept between runs (relative to the working folder)",
-    )
-    parser.add_argument(
-        "--workers", type=positive_int, default=2, help="processes rendering frames"
-    )
+    add_render_arguments(parser)
     parser.add_argument("--epochs", type=int, default=10, help="epochs (one-cycle schedule)")
     parser.add_argument("--batch", type=int, default=128, help="crops a step")
     parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
