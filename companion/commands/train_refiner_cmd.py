@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import filecmp
 import json
 import logging
 import shutil
@@ -248,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
         card = _merge(args.merge, config) if merging else br.train_refiner(config)
         if args.export is not None:
             src = args.out / "box-refiner.onnx"
-            if args.export.is_file() and args.export.read_bytes() != src.read_bytes():
+            if args.export.is_file() and not filecmp.cmp(args.export, src, shallow=False):
                 # a detector whose card names it (the --link one too) runs the new one now
                 print(
                     f"companion train-refiner: {args.export}: an earlier refiner replaced",

@@ -60,7 +60,7 @@ from companion.vision.box_refiner import (
 from companion.vision.detector import HelipadDetector, verified_score
 from companion.vision.images import ImageReadError, read_image
 from companion.vision.metrics import box_iou
-from companion.vision.training.card import git_commit, write_card
+from companion.vision.training.card import git_commit, move_tied_trigger, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
 from companion.vision.training.splits import Split, real_images
 
@@ -847,11 +847,9 @@ def link_refiner(detector_onnx: Path | str, refiner_onnx: Path | str) -> dict[st
     metrics = card.setdefault("metrics", {})
     if "operating_threshold_unrefined" in old:
         card["operating_threshold"] = old["operating_threshold_unrefined"]
-        search = card.get("search")
-        if isinstance(search, dict) and search.get("trigger_threshold") == previous:
-            # a trigger tied to the threshold stays tied, so that the choice of both
-            # thresholds that follows moves it too (`evaluate.rethreshold_model`)
-            search["trigger_threshold"] = card["operating_threshold"]
+        # a trigger tied to the threshold stays tied, so that the choice of both thresholds
+        # that follows moves it too (`evaluate.rethreshold_model`)
+        move_tied_trigger(card, previous, card["operating_threshold"])
         # the figures there were the verified scores' at the threshold left behind
         again = metrics.pop("rethreshold", None)
         own = again.get("unrefined") if isinstance(again, dict) else None

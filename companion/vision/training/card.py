@@ -60,6 +60,19 @@ def load_card(path: Path | str) -> dict[str, Any]:
     return card
 
 
+def move_tied_trigger(card: dict[str, Any], previous: float | None, threshold: float) -> bool:
+    """Where the card's search pass is triggered at `previous`, its operating threshold before
+    (a frame with no detection reported is the one searched), moves the trigger to the new
+    `threshold`; returns whether it was tied (never where `previous` is None)."""
+    search = card.get("search")
+    if not isinstance(search, dict) or previous is None:
+        return False
+    if search.get("trigger_threshold") != previous:
+        return False
+    search["trigger_threshold"] = threshold
+    return True
+
+
 def write_card(card: dict[str, Any], path: Path | str) -> Path:
     """Writes a model card as indented JSON. Where it is a training run's card (`model.json`
     with the run's `summary.json` beside it), the summary's threshold, metrics, box refiner

@@ -20,7 +20,13 @@ import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector, Resize
 from companion.vision.images import ImageReadError, read_image
-from companion.vision.training.card import frame_counts, git_commit, load_card, write_card
+from companion.vision.training.card import (
+    frame_counts,
+    git_commit,
+    load_card,
+    move_tied_trigger,
+    write_card,
+)
 from companion.vision.training.data import (
     DatasetError,
     dataset_name,
@@ -263,8 +269,7 @@ def _tie_search_trigger(
     if not isinstance(search, dict) or "trigger_threshold" not in search:
         return None
     before = search["trigger_threshold"]
-    if previous is not None and before == previous:
-        search["trigger_threshold"] = threshold
+    if move_tied_trigger(card, previous, threshold):
         if threshold > before:
             # fewer frames were searched while the threshold was chosen than will be now: the
             # search pass's boxes on those frames were not among the pad-free ones it saw
