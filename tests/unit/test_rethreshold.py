@@ -222,7 +222,8 @@ def test_folders_of_one_name_both_count(model: Path, tmp_path: Path) -> None:
     card = rethreshold_model(model, val_dirs=[a, b], data_root=None)
     assert "on the 2 pad-free validation frames" in card["metrics"]["threshold_rule"]
     assert card["operating_threshold"] > PAD_SCORE
-    assert set(card["metrics"]["validation"]) == {f"val/{a}", f"val/{b}"}  # each by its path
+    # each by the tail of its path that tells them apart (it was "val/" and the whole path)
+    assert set(card["metrics"]["validation"]) == {"val/a/val", "val/b/val"}
     assert card["datasets"]["val"]["own"] == 5 and card["datasets"]["val"]["synthetic"] == 0
 
 

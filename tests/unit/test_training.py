@@ -1063,9 +1063,10 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
     assert main(args) == 0
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     train, val = card["datasets"]["train"], card["datasets"]["val"]
-    # both named "train" (and "val"): each goes by its path, the rendered one a list file
-    (own_key,) = [k for k in train["by_folder"] if k == str(own_train)]
-    (synth_key,) = [k for k in train["by_folder"] if k != own_key]
+    # both named "train" (and "val"): each by the tail of its path that tells them apart,
+    # the rendered one a list file in synth/train
+    assert set(train["by_folder"]) == {"mypad/train", "synth/train"}
+    own_key, synth_key = "mypad/train", "synth/train"
     assert train["by_folder"][own_key] == {"frames": 3, "pad_free": 1, "rendered": False}
     assert train["by_folder"][synth_key] == {"frames": 2, "pad_free": 1, "rendered": True}
     assert (train["synthetic"], train["own"], train["own_pad_free"]) == (2, 3, 1)
@@ -1183,15 +1184,23 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
 
     first = _yolo_folder(tmp_path / "a" / "data", 2)
     second = _yolo_folder(tmp_path / "b" / "data", 3, seed=1)
-    assert dataset_names([first, second]) == [str(first), str(second)]
+    # each by the tail of its path that tells the two apart (it was the whole path as given)
+    assert dataset_names([first, second]) == ["a/data", "b/data"]
     assert dataset_names([first, tmp_path]) == ["data", tmp_path.name]
+    # a list file goes by the folder holding it
+    listed = first / "list.txt"
+    listed.write_text("")
+    assert dataset_names([listed, second]) == ["a/data", "b/data"]
+    listed.unlink()
+    # where no tail tells them apart (one folder given twice), each by its path as given
+    assert dataset_names([first, f"{first}/"]) == [str(first), f"{first}/"]
     sources = labelled_sources([str(first), str(second)], None, "train")
     crops = jittered_crops(
         sources, size_px=16, context=2.0, crops_per_box=2, rng=np.random.default_rng(0)
     )
     assert crops.counts == {
-        str(first): {"images": 1, "boxes": 1, "crops": 2},
-        str(second): {"images": 2, "boxes": 2, "crops": 4},
+        "a/data": {"images": 1, "boxes": 1, "crops": 2},
+        "b/data": {"images": 2, "boxes": 2, "crops": 4},
     }
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
@@ -1199,8 +1208,8 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
     train(config, tmp_path / "run", progress=False)
     card = json.loads((tmp_path / "run" / "model.json").read_text())
     assert card["datasets"]["train"]["by_folder"] == {
-        str(first): {"frames": 2, "pad_free": 1, "rendered": False},
-        str(second): {"frames": 3, "pad_free": 1, "rendered": False},
+        "a/data": {"frames": 2, "pad_free": 1, "rendered": False},
+        "b/data": {"frames": 3, "pad_free": 1, "rendered": False},
     }
 
 

@@ -273,10 +273,27 @@ def distinct_roots(roots: Sequence[Path | str], what: str = "folder") -> list[Pa
 
 def dataset_names(roots: Sequence[Path | str]) -> list[str]:
     """`dataset_name` of each of `roots`, but where two have one name (`mypad/train` beside
-    `runs/synth/train`), each such root's path as given: so that the card counts each folder
-    on its own (they were counted as one), whichever comes first."""
+    `runs/synth/train`), each such root's folder by as many of its last path parts as tell
+    them apart (`mypad/train`, `synth/train`): so that the card counts each folder on its own
+    (they were counted as one), whichever comes first. Where no tail tells them apart (one
+    folder given twice), the root's path as given."""
     names = [dataset_name(root) for root in roots]
-    return [str(root) if names.count(n) > 1 else n for root, n in zip(roots, names, strict=True)]
+    folders = [(Path(r).parent if Path(r).is_file() else Path(r)).resolve().parts for r in roots]
+    out: list[str] = []
+    for k, (root, name) in enumerate(zip(roots, names, strict=True)):
+        twins = [folders[j] for j, n in enumerate(names) if n == name and j != k]
+        if not twins:
+            out.append(name)
+            continue
+        mine = folders[k]
+        for depth in range(2, len(mine) + 1):
+            tail = mine[-depth:]
+            if all(t[-depth:] != tail for t in twins):
+                out.append("/".join(tail).lstrip("/"))
+                break
+        else:
+            out.append(str(root))
+    return out
 
 
 def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:
