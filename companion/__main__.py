@@ -1,5 +1,5 @@
 """`python -m companion` is the `companion` console script."""
 
-from companion.cli import main
+from companion.console import run
 
-raise SystemExit(main())
+run()

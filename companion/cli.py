@@ -107,11 +107,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs one command; returns the process exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    configure_logging(LoggingConfig())
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        configure_logging(LoggingConfig())
         status: int = args.run(args)
+        # written out here, so that a full disk is reported as one (at the interpreter's exit
+        # it was a traceback, or only "Exception ignored" and the status 120)
+        sys.stdout.flush()
     except ConfigError as exc:
         print(f"companion: bad configuration:\n{exc}", file=sys.stderr)
         return 2
@@ -122,7 +125,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         # as `yes | head` does, and keep the interpreter's last flush from failing again
         _stdout_to_devnull()
         return 141  # 128 + SIGPIPE, what a shell reports for a writer the pipe stopped
+    except OSError as exc:
+        # the output could not be written (`> /dev/full`, a full SD card): one line, as every
+        # other failure gets, not a traceback
+        _stdout_failed()
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"companion: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     return status
+
+
+def _stdout_failed() -> bool:
+    """Whether standard output can no longer be written; if so it is sent to /dev/null, so
+    that the interpreter's last flush does not fail again."""
+    try:
+        sys.stdout.flush()
+    except OSError:
+        _stdout_to_devnull()
+        return True
+    return False
 
 
 def _stdout_to_devnull() -> None:

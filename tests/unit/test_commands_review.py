@@ -49,6 +49,43 @@ def test_output_into_a_closed_pipe_stops_quietly(tmp_path: Path) -> None:
     assert "Traceback" not in err and "BrokenPipe" not in err
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+@pytest.mark.parametrize(
+    "command", [["config", "check"], ["localize", "--box", "280", "200", "340", "260"]]
+)
+def test_output_onto_a_full_disk_is_one_line(command: list[str]) -> None:
+    # `companion config check > /dev/full` (a full SD card): an OSError traceback, status 1
+    with open("/dev/full", "wb") as full:
+        proc = subprocess.run(
+            [sys.executable, "-m", "companion", *command],
+            stdout=full,
+            stderr=subprocess.PIPE,
+            timeout=120,
+            check=False,
+        )
+    err = proc.stderr.decode()
+    assert proc.returncode == 1, err
+    assert err == "companion: cannot write: No space left on device\n"
+
+
+def test_a_ctrl_c_while_the_commands_are_imported_ends_quietly(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # a Ctrl-C in the first second (the imports of cli.py) gave a 30-line traceback
+    import types
+
+    from companion import console
+
+    class Interrupted(types.ModuleType):
+        def __getattr__(self, name: str) -> object:
+            raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "companion.cli", Interrupted("companion.cli"))
+    with pytest.raises(SystemExit) as stop:
+        console.run()
+    assert stop.value.code == 130
+
+
 @pytest.mark.parametrize(
     ("record", "reason"),
     [
