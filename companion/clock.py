@@ -12,6 +12,9 @@ Exceptions::
 
 from __future__ import annotations
 
+import asyncio
+import heapq
+import itertools
 import time
 from collections import deque
 from typing import Protocol
@@ -26,6 +29,10 @@ class Clock(Protocol):
         """The current time in seconds; never goes backwards."""
         ...
 
+    async def sleep(self, dt_s: float) -> None:
+        """Returns once `dt_s` seconds have passed on this clock."""
+        ...
+
 
 class MonotonicClock:
     """The process's monotonic clock (`time.monotonic`)."""
@@ -33,27 +40,56 @@ class MonotonicClock:
     def now_s(self) -> float:
         return time.monotonic()
 
+    async def sleep(self, dt_s: float) -> None:
+        await asyncio.sleep(max(0.0, dt_s))
+
 
 class ManualClock:
     """A clock that moves only when told to; for tests and as-fast-as-possible replay."""
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._now_s = float(start_s)
+        # (due time, order, future) of each `sleep` under way, the soonest first
+        self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._order = itertools.count()
 
     def now_s(self) -> float:
         return self._now_s
+
+    async def sleep(self, dt_s: float) -> None:
+        """Returns once the clock has been moved `dt_s` on (a fast replay's heartbeats go
+        out each second of the log's time, not of the machine's)."""
+        if dt_s <= 0:
+            await asyncio.sleep(0)
+            return
+        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._sleepers, (self._now_s + dt_s, next(self._order), done))
+        await done
 
     def advance(self, dt_s: float) -> None:
         """Moves the clock forward by `dt_s` seconds (>= 0)."""
         if dt_s < 0:
             raise ValueError(f"a monotonic clock cannot go back (dt_s={dt_s})")
         self._now_s += dt_s
+        self._wake()
 
     def set(self, t_s: float) -> None:
         """Moves the clock to `t_s`, which must not be earlier than now."""
         if t_s < self._now_s:
             raise ValueError(f"a monotonic clock cannot go back ({t_s} < {self._now_s})")
         self._now_s = float(t_s)
+        self._wake()
+
+    def _wake(self) -> None:
+        while self._sleepers and self._sleepers[0][0] <= self._now_s:
+            _, _, done = heapq.heappop(self._sleepers)
+            # through the future's loop: the clock may be moved from another thread
+            done.get_loop().call_soon_threadsafe(_resolve, done)
+
+
+def _resolve(done: asyncio.Future[None]) -> None:
+    if not done.done():  # a sleeper cancelled meanwhile
+        done.set_result(None)
 
 
 BOOT_MS_WRAP_S = 2**32 * 1e-3

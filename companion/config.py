@@ -380,6 +380,10 @@ class AttitudeConfig(_Section):
     mpu9250: Mpu9250Config = Mpu9250Config()
 
 
+#: the shortest `autopilot.heartbeat_timeout_s`: one and a half heartbeat periods of 1 s
+MIN_HEARTBEAT_TIMEOUT_S = 1.5
+
+
 class AutopilotConfig(_Section):
     """The MAVLink link to the autopilot (see README, "Autopilot link")."""
 
@@ -396,8 +400,10 @@ class AutopilotConfig(_Section):
     """Our MAVLink component id; 191 is MAV_COMP_ID_ONBOARD_COMPUTER."""
     target_system: int | None = Field(None, ge=1, le=255)
     """Only accept the autopilot with this system id; unset: the first one heard."""
-    heartbeat_timeout_s: float = Field(3.0, gt=0)
-    """No HEARTBEAT for this long: the link is lost and targets stop until it returns."""
+    heartbeat_timeout_s: float = Field(3.0, ge=MIN_HEARTBEAT_TIMEOUT_S)
+    """No HEARTBEAT for this long: the link is lost and targets stop until it returns. At
+    least `MIN_HEARTBEAT_TIMEOUT_S`: autopilots send one a second, so that a shorter timeout
+    loses the link between two of them (at 0.1 s, nine tenths of the time)."""
     attitude_rate_hz: float = Field(50.0, gt=0, le=1000)
     """ATTITUDE_QUATERNION (or ATTITUDE) rate asked with SET_MESSAGE_INTERVAL."""
     position_rate_hz: float = Field(30.0, gt=0, le=1000)
@@ -411,7 +417,26 @@ class AutopilotConfig(_Section):
     drops it; 4.7 builds before that fix turn it by the yaw the wrong way)."""
     target_num: int = Field(0, ge=0, le=255)
 
-    _resolve = field_validator("signing_key_file")(_resolve_path)
+    @field_validator("signing_key_file")
+    @classmethod
+    def _key_readable(cls, value: Path | None, info: ValidationInfo) -> Path | None:
+        # checked here, where `config check` sees it (it was only when the link opened, as
+        # "cannot open" the link); what the key holds is read then (any text is a passphrase)
+        path = _resolve_path(value, info)
+        if path is None:
+            return None
+        if not path.exists():
+            raise ValueError(f"{path}: no such file")
+        if not path.is_file():
+            raise ValueError(f"{path}: not a file")
+        try:
+            with path.open("rb") as key:
+                empty = not key.read(1)
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        if empty:
+            raise ValueError(f"{path}: an empty file, not a signing key")
+        return path
 
     @model_validator(mode="after")
     def _url_names_an_endpoint(self) -> AutopilotConfig:

@@ -24,7 +24,7 @@ import sys
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from companion.commands.argtypes import finite, positive_float
+from companion.commands.argtypes import DefaultsHelpFormatter, finite, positive_float
 from companion.config import AutopilotConfig
 
 #: the largest `--latency-s`: far past any pipeline (the service sends no fix older than
@@ -40,6 +40,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "check",
         parents=[common],
         help="connect, check the precision-landing parameters, optionally fix them",
+        description=__doc__,
+        formatter_class=DefaultsHelpFormatter,
     )
     check.add_argument(
         "--configure", action="store_true", help="set the wrong parameters (asks first)"

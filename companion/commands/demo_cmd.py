@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 import numpy as np
 
 from companion.commands.argtypes import (
+    DefaultsHelpFormatter,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -36,14 +38,22 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         parents=[common],
         help="simulated descent onto the pad, localized by every solver (no drone needed)",
         description=__doc__,
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument("--frames", type=positive_int, default=120, help="frames in the descent")
-    parser.add_argument("--start-height-m", type=positive_float, default=12.0)
-    parser.add_argument("--end-height-m", type=positive_float, default=1.5)
+    parser.add_argument(
+        "--start-height-m", type=positive_float, default=12.0, help="the first frame's height"
+    )
+    parser.add_argument(
+        "--end-height-m",
+        type=positive_float,
+        default=1.5,
+        help="the last frame's height (not above the first's)",
+    )
     parser.add_argument(
         "--noise-px", type=non_negative_float, default=0.5, help="pixel noise (sigma)"
     )
-    parser.add_argument("--seed", type=non_negative_int, default=7)
+    parser.add_argument("--seed", type=non_negative_int, default=7, help="the noise's seed")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(run=run)
 
@@ -52,6 +62,14 @@ def run(args: argparse.Namespace) -> int:
     """Runs the descent and prints per-solver error statistics."""
     from companion.cli import config_from_args
 
+    if args.end_height_m > args.start_height_m:
+        # (1 m -> 5 m was run, and printed, as a "descent")
+        print(
+            f"companion demo: --end-height-m {args.end_height_m:g} is above "
+            f"--start-height-m {args.start_height_m:g}: the demo is a descent (or a hover)",
+            file=sys.stderr,
+        )
+        return 2
     config = config_from_args(args)
     camera = config.camera.camera_model()
     mounting = config.camera.mounting.camera_mounting()
@@ -96,6 +114,9 @@ def run(args: argparse.Namespace) -> int:
             errors[name].append(float(np.linalg.norm(fix.p_ned - view.p_ned) / view.range_m))
     summary: dict[str, Any] = {
         "frames": args.frames,
+        "start_height_m": args.start_height_m,
+        "end_height_m": args.end_height_m,
+        "seed": args.seed,
         "frames_with_pad_in_view": seen,
         "pad_diameter_m": diameter,
         "noise_px": args.noise_px,

@@ -124,6 +124,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "stream",
         parents=[common, emulate],
         help="print live attitude, rates and Fusion's flags",
+        description=__doc__,
+        formatter_class=DefaultsHelpFormatter,
     )
     stream.add_argument(
         "--seconds",

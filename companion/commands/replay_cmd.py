@@ -117,7 +117,8 @@ def _argument_problem(tlog: Path, out: Path | None) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Prints the replay summary as JSON; exit status 1 if no autopilot was found."""
+    """Prints the replay summary as JSON; exit status 1 if no autopilot was found, 2 if the
+    log cannot be read or holds no MAVLink message."""
     from companion.cli import config_from_args
 
     config = config_from_args(args)
@@ -131,4 +132,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
+    if not summary["link"]["messages"]:
+        # (README.md, an empty file, random bytes: before, status 1 and not a word)
+        print(
+            f"companion replay: {args.tlog}: no MAVLink message in it: not a .tlog (8-byte "
+            "big-endian microseconds, then a raw frame, as MAVProxy writes)",
+            file=sys.stderr,
+        )
+        return 2
     return 0 if summary["autopilot"] is not None else 1

@@ -80,6 +80,9 @@ from companion.link.mavlink import (
 from companion.messages import AttitudeSample, PositionSample, RangeSample
 
 log = logging.getLogger(__name__)
+
+#: the `flavour` settings that name a firmware
+_FORCED_FLAVOURS = {"ardupilot": Flavour.ARDUPILOT, "px4": Flavour.PX4}
 _T = TypeVar("_T")
 
 FloatArray = npt.NDArray[np.float64]
@@ -217,7 +220,8 @@ def encode_px4(
     target_num: int = 0,
 ) -> LandingTargetFields:
     """LANDING_TARGET for PX4: the pad's absolute EKF-frame position `p_target_ned_m`
-    (`p_rel_ned_m`, vehicle to pad, fills distance and angles for logs)."""
+    (`p_rel_ned_m`, vehicle to pad, fills `distance` for logs; the angles are left 0: PX4
+    reads only x, y and z)."""
     p = np.asarray(p_target_ned_m, dtype=np.float64)
     rel = np.asarray(p_rel_ned_m, dtype=np.float64)
     if p.shape != (3,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(rel)):
@@ -623,6 +627,7 @@ class AutopilotBackend(abc.ABC):
         max_gap_s: float,
     ) -> None:
         self._flavour_setting = flavour
+        self._contradicted: Flavour | None = None  # the announced flavour warned of
         self.attitude_rate_hz = attitude_rate_hz
         self.position_rate_hz = position_rate_hz
         self.frame = (
@@ -649,11 +654,29 @@ class AutopilotBackend(abc.ABC):
 
     @property
     def flavour(self) -> Flavour | None:
-        if self._flavour_setting == "ardupilot":
-            return Flavour.ARDUPILOT
-        if self._flavour_setting == "px4":
-            return Flavour.PX4
-        return self._detected_flavour()
+        """The firmware whose conventions the targets follow: the setting's where it names
+        one (with a warning, once, where the autopilot announces the other), else the one
+        the autopilot announced."""
+        forced = _FORCED_FLAVOURS.get(self._flavour_setting)
+        detected = self._detected_flavour()
+        if forced is None:
+            return detected
+        if (
+            detected is not None
+            and detected in _FORCED_FLAVOURS.values()
+            and detected not in (forced, self._contradicted)
+        ):
+            self._contradicted = detected
+            log.warning(
+                'autopilot.flavour is "%s" but the autopilot announces %s in its HEARTBEAT: '
+                "targets go out in %s's convention, which %s does not read as meant "
+                '(set autopilot.flavour = "auto")',
+                forced.value,
+                detected.value,
+                forced.value,
+                detected.value,
+            )
+        return forced
 
     @abc.abstractmethod
     def _detected_flavour(self) -> Flavour | None:

@@ -1238,7 +1238,7 @@ class MavlinkConnection:
         while True:
             if self.send(msg):
                 self.stats.heartbeats_sent += 1
-            await asyncio.sleep(self.heartbeat_interval_s)
+            await self.clock.sleep(self.heartbeat_interval_s)
 
     async def _timesync_requests(self) -> None:
         while True:
@@ -1249,24 +1249,30 @@ class MavlinkConnection:
                 if len(self._pending_timesync) > 32:
                     self._pending_timesync.pop(next(iter(self._pending_timesync)))
                 self.send(dialect.MAVLink_timesync_message(0, ts1))
-            await asyncio.sleep(self.timesync_interval_s)
+            await self.clock.sleep(self.timesync_interval_s)
 
     async def _watchdog(self) -> None:
         step_s = min(0.1, self.heartbeat_timeout_s / 4)
         while True:
             await asyncio.sleep(step_s)
-            last = self._last_heartbeat_s
-            if (
-                self.state is LinkState.CONNECTED
-                and last is not None
-                and self.clock.now_s() - last > self.heartbeat_timeout_s
-            ):
-                self.stats.link_losses += 1
-                log.warning(
-                    "autopilot link lost: no heartbeat for %.1f s; targets stop until it returns",
-                    self.heartbeat_timeout_s,
-                )
-                self._set_state(LinkState.LOST)
+            self._check_heartbeat_age(self.clock.now_s())
+
+    def _check_heartbeat_age(self, now_s: float) -> None:
+        """Declares the link lost where the last heartbeat is older than the timeout at
+        `now_s`: by the watchdog, and on each datagram's arrival time, so that a fast replay,
+        whose clock jumps a recorded silence between two frames, sees the loss too."""
+        last = self._last_heartbeat_s
+        if (
+            self.state is LinkState.CONNECTED
+            and last is not None
+            and now_s - last > self.heartbeat_timeout_s
+        ):
+            self.stats.link_losses += 1
+            log.warning(
+                "autopilot link lost: no heartbeat for %.1f s; targets stop until it returns",
+                self.heartbeat_timeout_s,
+            )
+            self._set_state(LinkState.LOST)
 
     async def _reader(self) -> None:
         backoff_s = 0.2
@@ -1296,6 +1302,7 @@ class MavlinkConnection:
 
     def handle_datagram(self, datagram: Datagram) -> None:
         """Decodes and routes one chunk of received bytes. Never raises for bad input."""
+        self._check_heartbeat_age(datagram.t_rx_s)
         self.stats.bytes += len(datagram.data)
         before_bad = sum(self.codec.stats.bad_data.values())
         # UDP: each sender is its own byte stream (several may share the port)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+from pathlib import Path
 
 import pytest
 
@@ -14,7 +15,7 @@ from companion.sim.vehicle import SimVehicle
 
 
 def _settings(vehicle: SimVehicle) -> AutopilotConfig:
-    return AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.0)
+    return AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.5)
 
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
@@ -128,13 +129,19 @@ def test_a_port_another_program_holds_is_said_plainly(capsys: pytest.CaptureFixt
 
 @pytest.mark.parametrize(
     "setting",
-    ["autopilot.target_system=3", 'autopilot.signing_key_file="/nonexistent.key"'],
+    ["autopilot.target_system=3", 'autopilot.signing_key_file="link.key"'],
     ids=["target_system", "signing"],
 )
 def test_a_setting_the_mavsdk_backend_cannot_keep_is_said_plainly(
-    setting: str, capsys: pytest.CaptureFixture[str]
+    setting: str,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from companion.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "link.key").write_text("a passphrase\n")
 
     args = ["autopilot", "check", "--set", "autopilot.backend=mavsdk", "--set", setting]
     assert main(args) == 2

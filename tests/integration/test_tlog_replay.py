@@ -303,6 +303,20 @@ def test_replay_refuses_to_overwrite_its_log_or_write_where_it_cannot(
     assert "not a file" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("content", [b"", b"# companion\n\nnot a log\n", bytes(range(256)) * 64])
+def test_replay_of_a_file_without_a_frame_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes
+) -> None:
+    # README.md, an empty file, random bytes: status 1 ("no autopilot") and not a word
+    from companion.cli import main
+
+    path = tmp_path / "notes.tlog"
+    path.write_bytes(content)
+    assert main(["replay", "--fast", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: no MAVLink message in it: not a .tlog" in err and "Traceback" not in err
+
+
 async def test_a_replay_goes_on_when_what_it_sends_cannot_be_logged(tmp_path: Path) -> None:
     # `replay --out` on a full disk: the write raised into the heartbeat task, and the
     # connection ended in an ExceptionGroup (the link's own recorder counts such errors).
@@ -351,3 +365,62 @@ async def test_a_late_first_read_delays_the_replay_not_bunches_it(tmp_path: Path
     stamps = [(await transport.recv()).t_rx_s for _ in range(3)]
     await transport.close()
     assert stamps[2] - stamps[0] >= 0.039
+
+
+def _heartbeat_log(path: Path, seconds: list[float]) -> None:
+    """An ArduPilot's heartbeats (and 10 Hz ATTITUDE from 0 to the last second) at `seconds`
+    into the .tlog `path`."""
+    codec = MavlinkCodec(1, 1)
+    heartbeat = dialect.MAVLink_heartbeat_message(
+        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+    )
+    t0_us = 1_700_000_000_000_000
+    rows = [(s, codec.encode(heartbeat)) for s in seconds]
+    rows += [
+        (k / 10, codec.encode(dialect.MAVLink_attitude_message(k * 100, 0.0, 0.0, 0.0, 0, 0, 0)))
+        for k in range(round(seconds[-1] * 10) + 1)
+    ]
+    with TlogWriter(path) as w:
+        for s, frame in sorted(rows, key=lambda r: r[0]):
+            w.write(frame, t0_us + round(s * 1e6))
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "recorded-speed"])
+async def test_a_silence_in_the_log_is_a_link_loss_at_any_speed(tmp_path: Path, fast: bool) -> None:
+    # `replay --fast` jumped a 10 s silence between two frames, between two looks of the
+    # watchdog: no loss, where the recorded speed had one; and it sent 2 heartbeats in 88 s
+    # of the log's time (the machine's, not the log's, second)
+    log, sent = tmp_path / "gap.tlog", tmp_path / "sent.tlog"
+    _heartbeat_log(log, [0, 1, 2, 6, 7])  # 4 s without one: the timeout is 3 s
+    summary = await replay(log, AutopilotConfig(), fast=fast, out=sent)
+    assert summary["link"]["link_losses"] == 1
+    codec = MavlinkCodec(250, 1)
+    ours = [
+        m
+        for r in read_tlog(sent, strict=True)
+        for m in codec.decode(r.frame)
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+    ]
+    assert 6 <= len(ours) <= 9  # one a second of the log's 7
+
+
+async def test_a_flavour_forced_against_the_heartbeat_is_warned_of(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # `--set autopilot.flavour=px4` on an ArduPilot: PX4's targets, which ArduPilot reads
+    # otherwise, and not a word
+    log = tmp_path / "ardupilot.tlog"
+    _heartbeat_log(log, [0, 1, 2])
+    with caplog.at_level("WARNING"):
+        summary = await replay(log, AutopilotConfig(flavour="px4"), fast=True)
+    assert summary["autopilot"] == "px4"  # as forced
+    said = [r.getMessage() for r in caplog.records if "announces" in r.getMessage()]
+    assert said == [
+        'autopilot.flavour is "px4" but the autopilot announces ardupilot in its HEARTBEAT: '
+        "targets go out in px4's convention, which ardupilot does not read as meant "
+        '(set autopilot.flavour = "auto")'
+    ]
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        await replay(log, AutopilotConfig(flavour="ardupilot"), fast=True)
+    assert not [r for r in caplog.records if "announces" in r.getMessage()]

@@ -157,6 +157,8 @@ def test_demo_shows_the_papers_scale_error_and_our_fix(capsys: pytest.CaptureFix
     summary = json.loads(capsys.readouterr().out)
     methods = summary["methods"]
     assert summary["frames_with_pad_in_view"] == 30
+    # the descent as run (the JSON left the heights and the seed out)
+    assert (summary["start_height_m"], summary["end_height_m"], summary["seed"]) == (12, 1.5, 7)
     assert all(m["solved"] == 30 for m in methods.values())
     assert methods["tangent"]["median_error_pct_of_range"] < 2.0
     assert methods["outline"]["median_error_pct_of_range"] < 1.0
@@ -164,6 +166,14 @@ def test_demo_shows_the_papers_scale_error_and_our_fix(capsys: pytest.CaptureFix
     assert methods["paper"]["median_error_pct_of_range"] == pytest.approx(
         methods["corners"]["median_error_pct_of_range"], abs=1e-3
     )
+
+
+def test_demo_is_a_descent(capsys: pytest.CaptureFixture[str]) -> None:
+    # 1 m -> 5 m ran, and printed itself as a "simulated descent 1 m -> 5 m"
+    args = ["demo", "--start-height-m", "1", "--end-height-m", "5"]
+    assert main(args) == 2
+    assert "--end-height-m 5 is above --start-height-m 1" in capsys.readouterr().err
+    assert main(["demo", "--frames", "3", "--start-height-m", "3", "--end-height-m", "3"]) == 0
 
 
 def test_demo_follows_the_localization_settings(capsys: pytest.CaptureFixture[str]) -> None:

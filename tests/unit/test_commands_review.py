@@ -189,7 +189,7 @@ async def test_autopilot_check_says_the_link_was_lost_not_the_firmware() -> None
     # every parameter was "not answered: this firmware may lack it", exit status 1
     async with SimVehicle(Flavour.ARDUPILOT, armed=False) as vehicle:
         out = _SilencesVehicle(vehicle)
-        settings = AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.0)
+        settings = AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.5)
         status = await asyncio.wait_for(check(settings, out=out, timeout_s=3.0), 30)
     text = out.getvalue()
     assert status == 2, text

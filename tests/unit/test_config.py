@@ -224,7 +224,11 @@ def test_a_calibration_file_is_the_effective_camera(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "setting", ["autopilot.target_system=3", "autopilot.signing_key_file='link.key'"]
 )
-def test_settings_the_mavsdk_backend_cannot_keep_are_bad_configuration(setting: str) -> None:
+def test_settings_the_mavsdk_backend_cannot_keep_are_bad_configuration(
+    setting: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "link.key").write_text("a passphrase\n")
     with pytest.raises(ConfigError, match="pymavlink backend only") as info:
         load_config(None, ["autopilot.backend=mavsdk", setting])
     assert _problems(info) == [("--set", "autopilot")]
@@ -244,8 +248,23 @@ def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
     assert from_file.attitude.mpu9250.calibration_file == tmp_path / "cfg" / "in-cfg.json"
     typed = load_config(rig, ['attitude.mpu9250.calibration_file="imu.json"'])
     assert typed.attitude.mpu9250.calibration_file == tmp_path / "imu.json"
+    (tmp_path / "keys").mkdir()
+    (tmp_path / "keys" / "link.key").write_bytes(bytes(range(32)))
     key = load_config(None, ["autopilot.signing_key_file=keys/link.key"])
     assert key.autopilot.signing_key_file == tmp_path / "keys" / "link.key"
+
+
+def test_a_signing_key_that_cannot_be_read_is_bad_configuration(tmp_path: Path) -> None:
+    # passed `config check`, then failed as "cannot open" the link
+    (tmp_path / "empty.key").write_bytes(b"")
+    for name, says in (
+        ("nokey", "no such file"),
+        (".", "not a file"),
+        ("empty.key", "an empty file, not a signing key"),
+    ):
+        with pytest.raises(ConfigError, match=says) as info:
+            load_config(None, [f"autopilot.signing_key_file='{tmp_path / name}'"])
+        assert _problems(info) == [("--set", "autopilot.signing_key_file")]
 
 
 def test_default_mounting_is_the_reference() -> None:
