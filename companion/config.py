@@ -32,7 +32,13 @@ from pydantic_core import PydanticCustomError
 
 from companion.estimation.frames import CameraMounting
 from companion.link.endpoint import EndpointError, mavsdk_problem, parse_endpoint
-from companion.vision.camera import PAPER_CAMERA, CalibrationError, CameraModel, load_calibration
+from companion.vision.camera import (
+    PAPER_CAMERA,
+    CalibrationError,
+    CameraModel,
+    five_distortion_coefficients,
+    load_calibration,
+)
 
 Vector3 = tuple[float, float, float]
 
@@ -150,7 +156,8 @@ class CameraConfig(_Section):
     cx: float = PAPER_CAMERA.cx
     cy: float = PAPER_CAMERA.cy
     dist: tuple[float, float, float, float, float] = PAPER_CAMERA.dist
-    """Distortion (k1, k2, p1, p2, k3), OpenCV's order."""
+    """Distortion (k1, k2, p1, p2, k3), OpenCV's order; 4 (k3 = 0), or OpenCV's 8, 12 or 14
+    with the terms past k3 zero, are taken as a calibration file's are."""
     calibration_file: Path | None = None
     mounting: MountingConfig = MountingConfig()
 
@@ -185,6 +192,20 @@ class CameraConfig(_Section):
             }
         )
 
+    @field_validator("dist", mode="before")
+    @classmethod
+    def _five_coefficients(cls, value: Any) -> Any:
+        # (k1, k2, p1, p2) alone, common, was "camera.dist.4: Field required"
+        numbers = isinstance(value, list | tuple) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        )
+        if not numbers:
+            return value  # pydantic says what is wrong with it
+        try:
+            return five_distortion_coefficients(value)
+        except CalibrationError as exc:
+            raise ValueError(str(exc)) from None
+
     @field_validator("calibration_file")
     @classmethod
     def _load(cls, value: Path | None, info: ValidationInfo) -> Path | None:
@@ -204,6 +225,13 @@ class CameraConfig(_Section):
 
     @model_validator(mode="after")
     def _no_fold(self) -> CameraConfig:
+        # A principal point outside the image is no camera's (cx = 10000 was taken, and
+        # localize failed later as "the pad would be 207 m away").
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise ValueError(
+                f"cx, cy: the principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                f"{self.width}x{self.height} image"
+            )
         # A calibration that folds back inside the image gives wrong rays near its corners
         # (a file's is refused as it is read; these are the settings as given).
         try:
@@ -230,9 +258,22 @@ class ArucoConfig(_Section):
     """An ArUco tag printed beside the pad (the paper's reference estimator)."""
 
     dictionary: str = "DICT_6X6_250"
+    """One of OpenCV's predefined dictionaries (`cv2.aruco.DICT_*`)."""
     side_m: float = Field(0.18, gt=0)
     pad_offset_in_tag_m: Vector3 = (0.245, 0.0, 0.0)
     """The pad centre in the tag's own axes (x right, y up on the printed tag), metres."""
+
+    @field_validator("dictionary")
+    @classmethod
+    def _known_dictionary(cls, value: str) -> str:
+        import cv2
+
+        known = sorted({n for n in dir(cv2.aruco) if n.startswith("DICT_")})
+        if value not in known:
+            raise ValueError(
+                f"{value!r} is not one of OpenCV's ArUco dictionaries ({', '.join(known)})"
+            )
+        return value
 
 
 class PadConfig(_Section):
@@ -539,8 +580,10 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
     if path is not None:
         file = Path(path)
         try:
-            with file.open("rb") as fh:
-                data = tomllib.load(fh)
+            raw = file.read_bytes()
+            # a byte-order mark (Windows Notepad writes one), which tomllib refuses as "Invalid
+            # statement (at line 1, column 1)", naming nothing
+            data = tomllib.loads(raw.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
         except FileNotFoundError:
             raise ConfigError([ConfigProblem(source, "", "no such file")]) from None
         except OSError as exc:

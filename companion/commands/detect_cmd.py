@@ -7,9 +7,9 @@ One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp
     {"image": "frames/a.jpg", "ok": true, "width": 640, "height": 480,
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
 
-A video file, known by its suffix (`VIDEO_SUFFIXES`: .mp4, .avi, .mov, .mkv, .webm, .ts, .3gp
-and more) and read by the FFmpeg inside OpenCV, gives one line per frame, `--every N` frames
-(default every frame):
+A video file, known by its suffix (`VIDEO_SUFFIXES`: .mp4, .avi, .mov, .mkv, .webm, .ts, .3gp,
+a Raspberry Pi camera's raw .h264 and more) and read by the FFmpeg inside OpenCV, gives one
+line per frame, `--every N` frames (default every frame):
 
     {"video": "flight.mp4", "frame": 0, "time_s": 0.0, "ok": true, "width": 640, ...}
 
@@ -49,6 +49,8 @@ if TYPE_CHECKING:
 VIDEO_SUFFIXES = (
     ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg",
     ".ts", ".mts", ".m2ts", ".3gp", ".wmv", ".flv", ".ogv",
+    # raw streams: a Raspberry Pi camera's (rpicam-vid, raspivid), Motion-JPEG
+    ".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg",
 )  # fmt: skip
 #: the annotated video's frame rate where the source's is unknown
 _DEFAULT_FPS = 10.0
@@ -129,15 +131,20 @@ def _annotate(
     image: npt.NDArray[Any], records: list[dict[str, Any]], outlines: list[Any]
 ) -> npt.NDArray[Any]:
     out = image.copy()
+    # marks as thick, and text as tall, against the image as on a 640 px one (on a 6000 px
+    # photo a 2 px box could not be seen)
+    k = max(1.0, max(image.shape[:2]) / 640)
+    line = max(1, round(k))
     for rank, (rec, outline) in enumerate(zip(records, outlines, strict=True)):
         x1, y1, x2, y2 = (round(v) for v in rec["bbox"])
         colour = (0, 255, 0) if rank == 0 else (0, 200, 255)
-        cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2)
+        cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2 * line)
         text = f"{rec['label']} {rec['score']:.2f}"
-        cv2.putText(out, text, (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1)
+        origin = (x1, max(round(12 * k), y1 - round(4 * k)))
+        cv2.putText(out, text, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5 * k, colour, line)
         if outline is not None:
             pts = np.round(outline.points_px * 4).astype(np.int32).reshape(-1, 1, 2)
-            cv2.polylines(out, [pts], False, (255, 0, 255), 1, cv2.LINE_AA, shift=2)
+            cv2.polylines(out, [pts], False, (255, 0, 255), line, cv2.LINE_AA, shift=2)
     return out
 
 
@@ -188,14 +195,12 @@ class _SizeCheck:
     """Warns, once, of frames of another size than the configured camera's: their boxes do
     not fit its calibration, and `localize` would turn them into wrong metres without a word
     (a video at 320x240 with a 640x480 calibration gave 2.3 times the range). Only where the
-    settings give a camera of their own: the built-in one is the paper's."""
+    settings give a camera of their own, whatever its values (`config/paper-prototype.toml`
+    gives the built-in one's, and was not warned of): the built-in one is the paper's."""
 
     def __init__(self, config: Config) -> None:
-        from companion.config import CameraConfig
-
         # the mounting turns the camera, it does not calibrate it
-        given = config.camera.model_dump(exclude={"mounting"})
-        own = given != CameraConfig().model_dump(exclude={"mounting"})
+        own = bool(config.camera.model_fields_set - {"mounting"})
         self.size = (config.camera.width, config.camera.height) if own else None
 
     def __call__(self, width: int, height: int, what: Path) -> None:
@@ -274,12 +279,20 @@ def run(args: argparse.Namespace) -> int:
         return _run_video(args, detector, shape_options, check_size)
     if args.every != 1:
         return _fail("--every is for a video")
+    if not args.path.is_dir() and args.path.suffix.lower() not in IMAGE_SUFFIXES:
+        # (a raw .mjpeg was read as its first frame, the others lost without a word)
+        return _fail(
+            f"{args.path}: neither an image ({', '.join(IMAGE_SUFFIXES)}) nor a video "
+            f"({', '.join(VIDEO_SUFFIXES)}) by its suffix: rename it to what it holds"
+        )
     images = list_images(args.path)
     if not images:
         suffixes = ", ".join(sorted(IMAGE_SUFFIXES))
         hint = ""
         if (args.path / "images").is_dir():  # a YOLO dataset folder
             hint = f"; its images are in {args.path / 'images'}: give that"
+        elif videos := sorted(p.name for p in args.path.iterdir() if is_video(p)):
+            hint = f"; a video is read on its own: companion detect {args.path / videos[0]}"
         return _fail(f"{args.path}: no images ({suffixes}) in it{hint}")
     names = copy_names(images)
     if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:

@@ -219,15 +219,7 @@ class CameraModel:
             raise CalibrationError(
                 f"camera matrix has a skew of {k[0, 1]:g} px; this camera model has none"
             )
-        d = np.asarray(dist, dtype=np.float64).ravel()
-        if d.size < 4:
-            raise CalibrationError(f"need at least 4 distortion coefficients, got {d.size}")
-        if d.size > 5 and np.any(d[5:] != 0):
-            raise CalibrationError(
-                "only (k1, k2, p1, p2, k3) are supported; the rational/prism terms are not zero"
-            )
-        d5 = np.zeros(5)
-        d5[: min(5, d.size)] = d[:5]
+        d5 = five_distortion_coefficients(dist)
         try:
             camera = cls(
                 fx=float(k[0, 0]),
@@ -236,7 +228,7 @@ class CameraModel:
                 cy=float(k[1, 2]),
                 width=int(width),
                 height=int(height),
-                dist=(float(d5[0]), float(d5[1]), float(d5[2]), float(d5[3]), float(d5[4])),
+                dist=d5,
             )
         except ValueError as exc:
             raise CalibrationError(str(exc)) from exc
@@ -263,6 +255,9 @@ class CameraModel:
             fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
         except (cv2.error, SystemError) as exc:  # OpenCV's parser raises on malformed YAML
             reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
+            if "returned a result with an exception set" in reason:
+                # (an image given as the file: OpenCV's own words name only its class)
+                reason = "OpenCV could not parse it"
             raise CalibrationError(
                 f"{file}: not a readable OpenCV YAML/XML file: {reason}"
             ) from None
@@ -345,6 +340,26 @@ class CameraModel:
             fs.write("distortion_coefficients", self.dist_coeffs.reshape(1, 5))
         finally:
             fs.release()
+
+
+def five_distortion_coefficients(
+    dist: npt.ArrayLike,
+) -> tuple[float, float, float, float, float]:
+    """OpenCV distortion of 4, 5 or more coefficients as (k1, k2, p1, p2, k3): 4 (k1, k2, p1,
+    p2) with k3 = 0; more only where the rational and prism terms past k3 are all zero
+    (this camera model has none). Otherwise a `CalibrationError` saying so."""
+    d = np.asarray(dist, dtype=np.float64).ravel()
+    if d.size < 4:
+        raise CalibrationError(
+            f"need at least 4 distortion coefficients (k1, k2, p1, p2[, k3]), got {d.size}"
+        )
+    if d.size > 5 and np.any(d[5:] != 0):
+        raise CalibrationError(
+            "only (k1, k2, p1, p2, k3) are supported; the rational/prism terms are not zero"
+        )
+    d5 = np.zeros(5)
+    d5[: min(5, d.size)] = d[:5]
+    return (float(d5[0]), float(d5[1]), float(d5[2]), float(d5[3]), float(d5[4]))
 
 
 #: ROS camera_info's distortion models that are OpenCV's polynomial one (sensor_msgs'

@@ -314,3 +314,62 @@ def test_an_empty_path_is_no_file(tmp_path: Path, key: str) -> None:
     assert _problems(info) == [(str(path), key)]
     with pytest.raises(ConfigError, match="not empty"):
         load_config(None, [f'{key}=""'])
+
+
+def test_a_byte_order_mark_is_read_past(tmp_path: Path) -> None:
+    # Windows Notepad's: "not valid TOML: Invalid statement (at line 1, column 1)"
+    path = tmp_path / "c.toml"
+    path.write_bytes(b"\xef\xbb\xbf[pad]\ndiameter_m = 0.5\n")
+    assert load_config(path).pad.diameter_m == 0.5
+
+
+def test_a_principal_point_outside_the_image_is_bad_configuration() -> None:
+    # cx = 10000 was taken; localize then failed as "the pad would be 207 m away"
+    with pytest.raises(ConfigError, match=r"principal point \(10000, -5000\) lies outside"):
+        load_config(None, ["camera.cx=10000", "camera.cy=-5000"])
+    # a calibration at a larger size, set by hand, keeps a principal point inside it
+    assert load_config(None, ["camera.width=1280", "camera.height=960"]).camera.cx == 306
+
+
+@pytest.mark.parametrize(
+    ("dist", "taken"),
+    [
+        ("[0.1, 0.02, 0.001, 0.002]", (0.1, 0.02, 0.001, 0.002, 0.0)),  # k1, k2, p1, p2
+        ("[0.1, 0.02, 0.001, 0.002, 0.3, 0, 0, 0]", (0.1, 0.02, 0.001, 0.002, 0.3)),
+    ],
+)
+def test_four_distortion_coefficients_or_more_are_taken_as_a_files(
+    dist: str, taken: tuple[float, ...]
+) -> None:
+    # four were "camera.dist.4: Field required", eight "at most 5 items"
+    assert load_config(None, [f"camera.dist={dist}"]).camera.dist == taken
+
+
+@pytest.mark.parametrize(
+    ("dist", "says"),
+    [
+        ("[0.1]", "need at least 4 distortion coefficients"),
+        ("[0.1, 0, 0, 0, 0, 0.2, 0, 0]", "the rational/prism terms are not zero"),
+    ],
+)
+def test_distortion_this_camera_cannot_hold_is_said_plainly(dist: str, says: str) -> None:
+    with pytest.raises(ConfigError, match=re.escape(says)) as info:
+        load_config(None, [f"camera.dist={dist}"])
+    assert _problems(info) == [("--set", "camera.dist")]
+
+
+def test_an_aruco_dictionary_opencv_lacks_is_bad_configuration() -> None:
+    with pytest.raises(ConfigError, match="'DICT_FOO' is not one of OpenCV's ArUco dict") as info:
+        load_config(None, ["pad.aruco.dictionary='DICT_FOO'"])
+    assert _problems(info) == [("--set", "pad.aruco.dictionary")]
+    assert load_config(None, ["pad.aruco.dictionary='DICT_4X4_50'"]).pad.aruco is not None
+
+
+def test_an_image_given_as_the_calibration_file_is_said_plainly(tmp_path: Path) -> None:
+    import cv2
+
+    image = tmp_path / "frame.jpg"
+    cv2.imwrite(str(image), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ConfigError, match="not a readable OpenCV YAML/XML file") as info:
+        load_config(None, [f"camera.calibration_file='{image}'"])
+    assert "exception set" not in str(info.value)

@@ -360,6 +360,11 @@ def test_detect_warns_once_of_frames_another_size_than_the_configured_camera(
     fits += ["--set", "camera.cx=64", "--set", "camera.cy=48"]
     assert main([*args, *fits]) == 0
     assert "configured camera" not in capsys.readouterr().err
+    # a camera given with the built-in one's values is given all the same
+    # (config/paper-prototype.toml: not warned of, and localize gave wrong metres)
+    paper = Path(__file__).resolve().parents[2] / "config" / "paper-prototype.toml"
+    assert main([*args, "--config", str(paper)]) == 0
+    assert "configured camera's calibration is for 640x480" in capsys.readouterr().err
 
 
 def test_detect_sums_up_a_folder_of_one_image(
@@ -370,3 +375,34 @@ def test_detect_sums_up_a_folder_of_one_image(
     assert f"{images}: a detection in 1 of 1 frames (100.0 %)" in capsys.readouterr().err
     assert main(["detect", str(images / "a.png"), "--model", str(model)]) == 0
     assert "a detection in" not in capsys.readouterr().err  # an image alone: its line says it
+
+
+def test_detect_refuses_a_file_neither_image_nor_video_by_its_suffix(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a raw Motion-JPEG stream under an unknown suffix was read as its first frame alone
+    stream = tmp_path / "flight.mjp"
+    _, jpeg = cv2.imencode(".jpg", np.zeros((96, 128, 3), np.uint8))
+    stream.write_bytes(jpeg.tobytes() * 3)
+    assert main(["detect", str(stream), "--model", str(model)]) == 2
+    err = capsys.readouterr().err
+    assert f"{stream}: neither an image" in err and ".h264" in err
+    # a folder holding only a video says how a video is read
+    folder = tmp_path / "clips"
+    folder.mkdir()
+    (folder / "flight.mp4").write_bytes(b"")
+    assert main(["detect", str(folder), "--model", str(model)]) == 2
+    assert f"a video is read on its own: companion detect {folder / 'flight.mp4'}" in (
+        capsys.readouterr().err
+    )
+
+
+def test_detect_draws_marks_to_the_images_scale(tmp_path: Path) -> None:
+    from companion.commands.detect_cmd import _annotate
+
+    rec = {"bbox": [100.0, 100.0, 300.0, 300.0], "score": 0.9, "label": "helipad"}
+    for side, thick in ((640, 2), (3200, 10)):
+        image = np.zeros((side, side, 3), np.uint8)
+        out = _annotate(image, [rec], [None])
+        column = out[150:250, 95:110, 1]  # across the box's left edge
+        assert int((column.max(axis=0) > 0).sum()) == thick + 1  # drawn 2 px per 640 px
