@@ -8,12 +8,14 @@ common)`; this module only gathers them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, TextIO
 
 from companion import __version__
 from companion.commands import (
@@ -107,6 +109,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs one command; returns the process exit status."""
+    watched = _WatchedOutput(sys.stdout)
+    sys.stdout = watched
+    try:
+        return _main(argv, watched)
+    finally:
+        if sys.stdout is watched:
+            sys.stdout = watched.stream
+
+
+def _main(argv: Sequence[str] | None, out: _WatchedOutput) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -114,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         status: int = args.run(args)
         # written out here, so that a full disk is reported as one (at the interpreter's exit
         # it was a traceback, or only "Exception ignored" and the status 120)
-        sys.stdout.flush()
+        out.flush()
     except ConfigError as exc:
         print(f"companion: bad configuration:\n{exc}", file=sys.stderr)
         return 2
@@ -125,25 +137,54 @@ def main(argv: Sequence[str] | None = None) -> int:
         # as `yes | head` does, and keep the interpreter's last flush from failing again
         _stdout_to_devnull()
         return 141  # 128 + SIGPIPE, what a shell reports for a writer the pipe stopped
+    except SystemExit:
+        # argparse's --help, --version and usage errors: written before it exits
+        with contextlib.suppress(OSError):
+            out.flush()
+        if out.error is None:
+            raise
+        return _cannot_write(out.error)
     except OSError as exc:
+        if out.error is None:
+            raise  # another file's fault: its traceback names it
         # the output could not be written (`> /dev/full`, a full SD card): one line, as every
         # other failure gets, not a traceback
-        _stdout_failed()
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"companion: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
-        return 1
+        return _cannot_write(exc)
     return status
 
 
-def _stdout_failed() -> bool:
-    """Whether standard output can no longer be written; if so it is sent to /dev/null, so
-    that the interpreter's last flush does not fail again."""
-    try:
-        sys.stdout.flush()
-    except OSError:
-        _stdout_to_devnull()
-        return True
-    return False
+class _WatchedOutput:
+    """Standard output as the commands write it, keeping the error of a write that failed
+    (after one, the stream's buffer is dropped: a second flush succeeds and tells nothing)."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.error: OSError | None = None
+
+    def write(self, text: str) -> int:
+        try:
+            return self.stream.write(text)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        try:
+            self.stream.flush()
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.stream, name)
+
+
+def _cannot_write(exc: OSError) -> int:
+    if not isinstance(exc, BrokenPipeError):
+        print(f"companion: cannot write the output: {exc.strerror or exc}", file=sys.stderr)
+    # and the interpreter's last flush must not fail again
+    _stdout_to_devnull()
+    return 141 if isinstance(exc, BrokenPipeError) else 1
 
 
 def _stdout_to_devnull() -> None:

@@ -13,8 +13,10 @@ Exceptions::
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import heapq
 import itertools
+import threading
 import time
 from collections import deque
 from typing import Protocol
@@ -45,10 +47,14 @@ class MonotonicClock:
 
 
 class ManualClock:
-    """A clock that moves only when told to; for tests and as-fast-as-possible replay."""
+    """A clock that moves only when told to; for tests and as-fast-as-possible replay.
+
+    Thread-safe: a test may move it from another thread (an emulated sensor's), and a
+    sleeper is woken through its own event loop."""
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._now_s = float(start_s)
+        self._lock = threading.Lock()
         # (due time, order, future) of each `sleep` under way, the soonest first
         self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
@@ -63,27 +69,44 @@ class ManualClock:
             await asyncio.sleep(0)
             return
         done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        heapq.heappush(self._sleepers, (self._now_s + dt_s, next(self._order), done))
-        await done
+        with self._lock:
+            heapq.heappush(self._sleepers, (self._now_s + dt_s, next(self._order), done))
+        try:
+            await done
+        finally:
+            done.cancel()  # cancelled meanwhile: left in the heap, passed over when due
 
     def advance(self, dt_s: float) -> None:
         """Moves the clock forward by `dt_s` seconds (>= 0)."""
         if dt_s < 0:
             raise ValueError(f"a monotonic clock cannot go back (dt_s={dt_s})")
-        self._now_s += dt_s
-        self._wake()
+        with self._lock:
+            self._now_s += dt_s
+            due = self._due()
+        _wake(due)
 
     def set(self, t_s: float) -> None:
         """Moves the clock to `t_s`, which must not be earlier than now."""
-        if t_s < self._now_s:
-            raise ValueError(f"a monotonic clock cannot go back ({t_s} < {self._now_s})")
-        self._now_s = float(t_s)
-        self._wake()
+        with self._lock:
+            if t_s < self._now_s:
+                raise ValueError(f"a monotonic clock cannot go back ({t_s} < {self._now_s})")
+            self._now_s = float(t_s)
+            due = self._due()
+        _wake(due)
 
-    def _wake(self) -> None:
+    def _due(self) -> list[asyncio.Future[None]]:
+        due = []
         while self._sleepers and self._sleepers[0][0] <= self._now_s:
-            _, _, done = heapq.heappop(self._sleepers)
-            # through the future's loop: the clock may be moved from another thread
+            due.append(heapq.heappop(self._sleepers)[2])
+        return due
+
+
+def _wake(due: list[asyncio.Future[None]]) -> None:
+    for done in due:
+        if done.done():  # cancelled: its sleeper is gone
+            continue
+        # through the future's loop: the clock may be moved from another thread
+        with contextlib.suppress(RuntimeError):  # its loop closed meanwhile
             done.get_loop().call_soon_threadsafe(_resolve, done)
 
 

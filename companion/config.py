@@ -421,6 +421,25 @@ class AttitudeConfig(_Section):
     mpu9250: Mpu9250Config = Mpu9250Config()
 
 
+def unreadable_file(path: Path | None, what: str) -> str | None:
+    """Why the file a setting names cannot be read (missing, not a file, unreadable, empty),
+    or None: for `config check`, where a file read only when it is used (the signing key,
+    read when the link opens) is found before the flight. Not a validation rule: a command
+    that never reads it (replay, demo) runs without it."""
+    if path is None:
+        return None
+    if not path.exists():
+        return f"{path}: no such file"
+    if not path.is_file():
+        return f"{path}: not a file"
+    try:
+        with path.open("rb") as fh:
+            empty = not fh.read(1)
+    except OSError as exc:
+        return f"{path}: cannot read: {exc.strerror or exc}"
+    return f"{path}: an empty file, not {what}" if empty else None
+
+
 #: the shortest `autopilot.heartbeat_timeout_s`: one and a half heartbeat periods of 1 s
 MIN_HEARTBEAT_TIMEOUT_S = 1.5
 
@@ -458,26 +477,7 @@ class AutopilotConfig(_Section):
     drops it; 4.7 builds before that fix turn it by the yaw the wrong way)."""
     target_num: int = Field(0, ge=0, le=255)
 
-    @field_validator("signing_key_file")
-    @classmethod
-    def _key_readable(cls, value: Path | None, info: ValidationInfo) -> Path | None:
-        # checked here, where `config check` sees it (it was only when the link opened, as
-        # "cannot open" the link); what the key holds is read then (any text is a passphrase)
-        path = _resolve_path(value, info)
-        if path is None:
-            return None
-        if not path.exists():
-            raise ValueError(f"{path}: no such file")
-        if not path.is_file():
-            raise ValueError(f"{path}: not a file")
-        try:
-            with path.open("rb") as key:
-                empty = not key.read(1)
-        except OSError as exc:
-            raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
-        if empty:
-            raise ValueError(f"{path}: an empty file, not a signing key")
-        return path
+    _resolve = field_validator("signing_key_file")(_resolve_path)
 
     @model_validator(mode="after")
     def _url_names_an_endpoint(self) -> AutopilotConfig:

@@ -73,9 +73,10 @@ async def check(
     confirm: Callable[[str], bool] = _ask,
     latency_s: float | None = None,
     timeout_s: float = 10.0,
-    out: TextIO = sys.stdout,
+    out: TextIO | None = None,
 ) -> int:
-    """Runs the check (and the configuration); returns the exit status."""
+    """Runs the check (and the configuration); returns the exit status. The report goes to
+    `out` (None: standard output, as it is when called)."""
     from companion.link.autopilot import (
         ARDUPILOT_PRECLAND_PARAMS,
         PX4_PRECLAND_PARAMS,
@@ -87,8 +88,10 @@ async def check(
     )
     from companion.link.mavlink import Flavour, LinkError, LinkState
 
+    report = sys.stdout if out is None else out
+
     def say(text: str) -> None:
-        print(text, file=out, flush=True)
+        print(text, file=report, flush=True)
 
     ap = autopilot_from_config(settings)
     async with ap:

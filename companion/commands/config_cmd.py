@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from companion.config import config_as_dict, load_config
+from companion.config import config_as_dict, load_config, unreadable_file
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -41,4 +41,18 @@ def run_check(args: argparse.Namespace) -> int:
     config = load_config(path, args.overrides)
     configure_logging(config.logging)
     print(json.dumps(config_as_dict(config), indent=2))
+    # files read only when they are used: found here, before the flight (the signing key
+    # passed, then the link failed to open)
+    key = unreadable_file(config.autopilot.signing_key_file, "a signing key")
+    if key is not None:
+        print(f"companion config check: autopilot.signing_key_file: {key}", file=sys.stderr)
+        return 2
+    imu = config.attitude.mpu9250.calibration_file
+    if imu is not None and not imu.exists():
+        # (the file `imu calibrate` writes: not there yet is no fault)
+        print(
+            f"companion config check: note: attitude.mpu9250.calibration_file {imu} does not "
+            "exist yet (`companion imu calibrate` writes it; `imu stream` needs it)",
+            file=sys.stderr,
+        )
     return 0

@@ -52,6 +52,14 @@ VIDEO_SUFFIXES = (
     # raw streams: a Raspberry Pi camera's (rpicam-vid, raspivid), Motion-JPEG
     ".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg",
 )  # fmt: skip
+#: image files OpenCV reads besides `IMAGE_SUFFIXES` (which a folder is listed by), taken
+#: when given one by one
+OTHER_IMAGE_SUFFIXES = (
+    ".pgm", ".ppm", ".pnm", ".pbm", ".pfm", ".jp2", ".sr", ".ras", ".exr", ".hdr", ".pic", ".avif",
+)  # fmt: skip
+#: the raw streams among them: no container, so no frame rate or count (FFmpeg assumes 25
+#: frames a second, and may guess a count from the size)
+RAW_STREAM_SUFFIXES = (".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg")
 #: the annotated video's frame rate where the source's is unknown
 _DEFAULT_FPS = 10.0
 
@@ -279,10 +287,11 @@ def run(args: argparse.Namespace) -> int:
         return _run_video(args, detector, shape_options, check_size)
     if args.every != 1:
         return _fail("--every is for a video")
-    if not args.path.is_dir() and args.path.suffix.lower() not in IMAGE_SUFFIXES:
+    known_images = (*IMAGE_SUFFIXES, *OTHER_IMAGE_SUFFIXES)
+    if not args.path.is_dir() and args.path.suffix.lower() not in known_images:
         # (a raw .mjpeg was read as its first frame, the others lost without a word)
         return _fail(
-            f"{args.path}: neither an image ({', '.join(IMAGE_SUFFIXES)}) nor a video "
+            f"{args.path}: neither an image ({', '.join(known_images)}) nor a video "
             f"({', '.join(VIDEO_SUFFIXES)}) by its suffix: rename it to what it holds"
         )
     images = list_images(args.path)
@@ -344,6 +353,8 @@ def _run_video(
     try:
         fps = float(capture.get(cv2.CAP_PROP_FPS))
         declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        if args.path.suffix.lower() in RAW_STREAM_SUFFIXES:
+            declared = 0  # a guess, not the file's: no "truncated" from it
         if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
             return _fail(reason)
         copy = None if args.out is None else args.out / f"{args.path.stem}.avi"

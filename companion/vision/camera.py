@@ -345,14 +345,17 @@ class CameraModel:
 def five_distortion_coefficients(
     dist: npt.ArrayLike,
 ) -> tuple[float, float, float, float, float]:
-    """OpenCV distortion of 4, 5 or more coefficients as (k1, k2, p1, p2, k3): 4 (k1, k2, p1,
-    p2) with k3 = 0; more only where the rational and prism terms past k3 are all zero
+    """OpenCV distortion of 4, 5, 8, 12 or 14 coefficients as (k1, k2, p1, p2, k3): 4 (k1, k2,
+    p1, p2) with k3 = 0; more only where the rational and prism terms past k3 are all zero
     (this camera model has none). Otherwise a `CalibrationError` saying so."""
     d = np.asarray(dist, dtype=np.float64).ravel()
-    if d.size < 4:
+    if d.size not in (4, 5, 8, 12, 14):
         raise CalibrationError(
-            f"need at least 4 distortion coefficients (k1, k2, p1, p2[, k3]), got {d.size}"
+            "distortion is 4, 5, 8, 12 or 14 coefficients in OpenCV's order (k1, k2, p1, p2[, "
+            f"k3[, ...]]), got {d.size}"
         )
+    if not np.all(np.isfinite(d)):
+        raise CalibrationError(f"distortion coefficients must be finite, got {d.tolist()}")
     if d.size > 5 and np.any(d[5:] != 0):
         raise CalibrationError(
             "only (k1, k2, p1, p2, k3) are supported; the rational/prism terms are not zero"

@@ -65,7 +65,7 @@ def test_output_onto_a_full_disk_is_one_line(command: list[str]) -> None:
         )
     err = proc.stderr.decode()
     assert proc.returncode == 1, err
-    assert err == "companion: cannot write: No space left on device\n"
+    assert err == "companion: cannot write the output: No space left on device\n"
 
 
 def test_a_ctrl_c_while_the_commands_are_imported_ends_quietly(

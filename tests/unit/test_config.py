@@ -254,17 +254,33 @@ def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
     assert key.autopilot.signing_key_file == tmp_path / "keys" / "link.key"
 
 
-def test_a_signing_key_that_cannot_be_read_is_bad_configuration(tmp_path: Path) -> None:
-    # passed `config check`, then failed as "cannot open" the link
+def test_config_check_finds_a_signing_key_that_cannot_be_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # passed `config check`, then failed as "cannot open" the link; a command that never
+    # reads it (replay, demo) still runs without it
+    from companion.cli import main
+
     (tmp_path / "empty.key").write_bytes(b"")
     for name, says in (
         ("nokey", "no such file"),
         (".", "not a file"),
         ("empty.key", "an empty file, not a signing key"),
     ):
-        with pytest.raises(ConfigError, match=says) as info:
-            load_config(None, [f"autopilot.signing_key_file='{tmp_path / name}'"])
-        assert _problems(info) == [("--set", "autopilot.signing_key_file")]
+        setting = f"autopilot.signing_key_file='{tmp_path / name}'"
+        assert main(["config", "check", "--set", setting]) == 2
+        err = capsys.readouterr().err
+        assert f"autopilot.signing_key_file: {(tmp_path / name)}" in err and says in err
+        assert load_config(None, [setting]).autopilot.signing_key_file is not None
+    (tmp_path / "link.key").write_text("a passphrase\n")
+    assert (
+        main(["config", "check", "--set", f"autopilot.signing_key_file='{tmp_path / 'link.key'}'"])
+        == 0
+    )
+    # the IMU's calibration file, which `imu calibrate` writes: a note, not a fault
+    imu = f"attitude.mpu9250.calibration_file='{tmp_path / 'imu.json'}'"
+    assert main(["config", "check", "--set", imu]) == 0
+    assert "does not exist yet (`companion imu calibrate` writes it" in capsys.readouterr().err
 
 
 def test_default_mounting_is_the_reference() -> None:
@@ -348,7 +364,9 @@ def test_four_distortion_coefficients_or_more_are_taken_as_a_files(
 @pytest.mark.parametrize(
     ("dist", "says"),
     [
-        ("[0.1]", "need at least 4 distortion coefficients"),
+        ("[0.1]", "distortion is 4, 5, 8, 12 or 14 coefficients"),
+        ("[0.1, 0, 0, 0, 0, 0]", "distortion is 4, 5, 8, 12 or 14 coefficients"),
+        ("[0.1, 0, 0, 0, 0, nan, 0, 0]", "must be finite"),
         ("[0.1, 0, 0, 0, 0, 0.2, 0, 0]", "the rational/prism terms are not zero"),
     ],
 )

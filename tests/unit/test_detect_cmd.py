@@ -387,6 +387,11 @@ def test_detect_refuses_a_file_neither_image_nor_video_by_its_suffix(
     assert main(["detect", str(stream), "--model", str(model)]) == 2
     err = capsys.readouterr().err
     assert f"{stream}: neither an image" in err and ".h264" in err
+    # an image OpenCV reads, given alone, is read whatever the folder listing takes
+    netpbm = tmp_path / "frame.ppm"
+    cv2.imwrite(str(netpbm), np.zeros((96, 128, 3), np.uint8))
+    assert main(["detect", str(netpbm), "--model", str(model)]) == 0
+    assert json.loads(capsys.readouterr().out)["width"] == 128
     # a folder holding only a video says how a video is read
     folder = tmp_path / "clips"
     folder.mkdir()

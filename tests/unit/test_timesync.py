@@ -182,3 +182,47 @@ def test_boot_time_tells_a_reboot_from_a_wrap() -> None:
     assert boot.observe(500)[1]
     boot.observe(10_000)
     assert boot.observe(9_500) == (pytest.approx(9.5), False)  # under a second back: jitter
+
+
+async def test_a_manual_clock_sleeps_on_its_own_time() -> None:
+    import asyncio
+    import threading
+
+    from companion.clock import ManualClock
+
+    clock = ManualClock(10.0)
+    woke: list[float] = []
+
+    async def sleeper(dt_s: float) -> None:
+        await clock.sleep(dt_s)
+        woke.append(clock.now_s())
+
+    tasks = [asyncio.create_task(sleeper(dt)) for dt in (2.0, 1.0, 5.0)]
+    await asyncio.sleep(0.05)
+    assert woke == []  # the machine's time passing moves nothing
+    clock.advance(1.5)
+    await asyncio.sleep(0.01)
+    assert woke == [11.5]
+    # moved from another thread (an emulated sensor's), woken through the loop
+    mover = threading.Thread(target=clock.set, args=(16.0,))
+    mover.start()
+    mover.join()
+    await asyncio.wait_for(asyncio.gather(*tasks), 1.0)
+    assert sorted(woke) == [11.5, 16.0, 16.0]
+
+
+def test_a_cancelled_sleep_leaves_nothing_behind() -> None:
+    import asyncio
+
+    from companion.clock import ManualClock
+
+    clock = ManualClock()
+
+    async def cancelled() -> None:
+        task = asyncio.create_task(clock.sleep(1.0))
+        await asyncio.sleep(0)
+        task.cancel()
+
+    asyncio.run(cancelled())
+    clock.advance(2.0)  # its loop closed: raised RuntimeError("Event loop is closed")
+    assert clock.now_s() == 2.0

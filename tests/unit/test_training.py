@@ -1194,6 +1194,10 @@ def test_folders_of_one_name_are_counted_each_on_its_own(tmp_path: Path) -> None
     listed.unlink()
     # where no tail tells them apart (one folder given twice), each by its path as given
     assert dataset_names([first, f"{first}/"]) == [str(first), f"{first}/"]
+    # a link by its own name, not its target's
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "data").symlink_to(tmp_path / "b" / "data")
+    assert dataset_names([first, tmp_path / "c" / "data"]) == ["a/data", "c/data"]
     sources = labelled_sources([str(first), str(second)], None, "train")
     crops = jittered_crops(
         sources, size_px=16, context=2.0, crops_per_box=2, rng=np.random.default_rng(0)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -278,7 +279,10 @@ def dataset_names(roots: Sequence[Path | str]) -> list[str]:
     (they were counted as one), whichever comes first. Where no tail tells them apart (one
     folder given twice), the root's path as given."""
     names = [dataset_name(root) for root in roots]
-    folders = [(Path(r).parent if Path(r).is_file() else Path(r)).resolve().parts for r in roots]
+    # as given (made absolute), not resolved: a link's own name, not its target's
+    folders = [
+        Path(os.path.abspath(Path(r).parent if Path(r).is_file() else Path(r))).parts for r in roots
+    ]
     out: list[str] = []
     for k, (root, name) in enumerate(zip(roots, names, strict=True)):
         twins = [folders[j] for j, n in enumerate(names) if n == name and j != k]

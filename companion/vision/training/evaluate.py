@@ -29,7 +29,6 @@ from companion.vision.training.card import (
 )
 from companion.vision.training.data import (
     DatasetError,
-    dataset_name,
     dataset_names,
     dataset_pairs,
     distinct_roots,
@@ -131,10 +130,11 @@ def evaluate_held_out(
                 "frames_with_detection": hits,
                 "note": "all frames, including those where the pad is partly out of view",
             }
-    for d in synthetic_dirs:
-        result[f"synthetic_test/{dataset_name(d)}"] = _score(model, dataset_pairs(d), thr)
-    for d in pad_free_dirs:
-        result[f"synthetic_pad_free/{dataset_name(d)}"] = _score(model, dataset_pairs(d), thr)
+    # two folders of one name (a/test and b/test) each by its own name (dataset_names)
+    for d, name in zip(synthetic_dirs, dataset_names(synthetic_dirs), strict=True):
+        result[f"synthetic_test/{name}"] = _score(model, dataset_pairs(d), thr)
+    for d, name in zip(pad_free_dirs, dataset_names(pad_free_dirs), strict=True):
+        result[f"synthetic_pad_free/{name}"] = _score(model, dataset_pairs(d), thr)
     result["latency_ms_640x480_1thread"] = round(_latency(onnx_path, thr), 2)
     return result
 
