@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
-from companion.commands.argtypes import DefaultsHelpFormatter
+from companion.commands.argtypes import DefaultsHelpFormatter, finite
 from companion.config import Config
 from companion.estimation.frames import (
     CameraMounting,
@@ -64,7 +64,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     att.add_argument(
         "--euler-deg",
         nargs=3,
-        type=float,
+        type=finite(-360.0, 360.0),
         metavar=("ROLL", "PITCH", "YAW"),
         default=None,
         help="the vehicle's attitude in degrees, body FRD to NED, aerospace Z-Y-X (yaw, then "
@@ -294,7 +294,8 @@ def run(args: argparse.Namespace) -> int:
                     out = {"ok": False, "error": type(exc).__name__, "reason": str(exc)}
                 if "id" in item:
                     out = {"id": item["id"], **out}
-                out.setdefault("line", lineno)
+                if args.input is not None:  # (--box has no input whose line it would be)
+                    out.setdefault("line", lineno)
             failed += not out["ok"]
             print(json.dumps(out), flush=True)
     return 1 if failed else 0
