@@ -16,7 +16,9 @@ from pathlib import Path
 
 def finite(low: float, high: float = math.inf, *, above: bool = False) -> Callable[[str], float]:
     """A type: a finite number from `low` (excluded with `above`) to `high` (included)."""
-    if high < math.inf:
+    if low == -math.inf and high == math.inf:
+        wanted = ""
+    elif high < math.inf:
         wanted = f"in {'(' if above else '['}{low:g}, {high:g}]"
     else:
         wanted = f"{'>' if above else '>='} {low:g}"
@@ -27,7 +29,9 @@ def finite(low: float, high: float = math.inf, *, above: bool = False) -> Callab
         except ValueError:
             value = math.nan
         if not (math.isfinite(value) and (value > low if above else value >= low)) or value > high:
-            raise argparse.ArgumentTypeError(f"must be a finite number {wanted}, got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number{' ' if wanted else ''}{wanted}, got {text!r}"
+            )
         return value
 
     return parse
@@ -48,6 +52,7 @@ def whole(low: int) -> Callable[[str], int]:
     return parse
 
 
+any_finite = finite(-math.inf)
 positive_float = finite(0.0, above=True)
 non_negative_float = finite(0.0)
 fraction = finite(0.0, 1.0)

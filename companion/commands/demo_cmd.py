@@ -29,6 +29,8 @@ from companion.estimation.localize import LocalizationError
 from companion.sim.pad_geometry import NotInView, view_of_pad
 
 DEMO_METHODS = ("paper", "corners", "tangent", "outline")
+#: the descent's last height where `--end-height-m` is not given, metres
+END_HEIGHT_M = 1.5
 
 
 def register(sub: Any, common: argparse.ArgumentParser) -> None:
@@ -47,8 +49,9 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--end-height-m",
         type=positive_float,
-        default=1.5,
-        help="the last frame's height (not above the first's)",
+        default=None,
+        help=f"the last frame's height, not above the first's (default: {END_HEIGHT_M:g}, "
+        "or the first's where that is lower)",
     )
     parser.add_argument(
         "--noise-px", type=non_negative_float, default=0.5, help="pixel noise (sigma)"
@@ -62,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
     """Runs the descent and prints per-solver error statistics."""
     from companion.cli import config_from_args
 
+    if args.end_height_m is None:
+        # (--start-height-m 1 alone was refused for a default the user never typed)
+        args.end_height_m = min(END_HEIGHT_M, args.start_height_m)
     if args.end_height_m > args.start_height_m:
         # (1 m -> 5 m was run, and printed, as a "descent")
         print(

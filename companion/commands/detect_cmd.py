@@ -2,7 +2,7 @@
 JSON.
 
 One JSON line per image (a folder is read in name order: .jpg, .jpeg, .png, .bmp, .webp, .tif,
-.tiff):
+.tiff, and OpenCV's other formats, `OTHER_IMAGE_SUFFIXES`):
 
     {"image": "frames/a.jpg", "ok": true, "width": 640, "height": 480,
      "detections": [{"bbox": [x1, y1, x2, y2], "score": 0.93, "label": "helipad"}, ...]}
@@ -52,11 +52,12 @@ VIDEO_SUFFIXES = (
     # raw streams: a Raspberry Pi camera's (rpicam-vid, raspivid), Motion-JPEG
     ".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg",
 )  # fmt: skip
-#: image files OpenCV reads besides `IMAGE_SUFFIXES` (which a folder is listed by), taken
-#: when given one by one
+#: image files OpenCV reads besides the training sets' `IMAGE_SUFFIXES`
 OTHER_IMAGE_SUFFIXES = (
     ".pgm", ".ppm", ".pnm", ".pbm", ".pfm", ".jp2", ".sr", ".ras", ".exr", ".hdr", ".pic", ".avif",
 )  # fmt: skip
+#: the images `detect` reads, alone or in a folder
+DETECT_IMAGE_SUFFIXES = (*IMAGE_SUFFIXES, *OTHER_IMAGE_SUFFIXES)
 #: the raw streams among them: no container, so no frame rate or count (FFmpeg assumes 25
 #: frames a second, and may guess a count from the size)
 RAW_STREAM_SUFFIXES = (".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg")
@@ -111,7 +112,9 @@ def list_images(path: Path) -> list[Path]:
     out, whatever their names)."""
     if path.is_dir():
         return sorted(
-            p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir()
+            p
+            for p in path.iterdir()
+            if p.suffix.lower() in DETECT_IMAGE_SUFFIXES and not p.is_dir()
         )
     return [path]
 
@@ -287,16 +290,15 @@ def run(args: argparse.Namespace) -> int:
         return _run_video(args, detector, shape_options, check_size)
     if args.every != 1:
         return _fail("--every is for a video")
-    known_images = (*IMAGE_SUFFIXES, *OTHER_IMAGE_SUFFIXES)
-    if not args.path.is_dir() and args.path.suffix.lower() not in known_images:
+    if not args.path.is_dir() and args.path.suffix.lower() not in DETECT_IMAGE_SUFFIXES:
         # (a raw .mjpeg was read as its first frame, the others lost without a word)
         return _fail(
-            f"{args.path}: neither an image ({', '.join(known_images)}) nor a video "
+            f"{args.path}: neither an image ({', '.join(DETECT_IMAGE_SUFFIXES)}) nor a video "
             f"({', '.join(VIDEO_SUFFIXES)}) by its suffix: rename it to what it holds"
         )
     images = list_images(args.path)
     if not images:
-        suffixes = ", ".join(sorted(IMAGE_SUFFIXES))
+        suffixes = ", ".join(sorted(DETECT_IMAGE_SUFFIXES))
         hint = ""
         if (args.path / "images").is_dir():  # a YOLO dataset folder
             hint = f"; its images are in {args.path / 'images'}: give that"

@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
-from companion.commands.argtypes import DefaultsHelpFormatter, finite
+from companion.commands.argtypes import DefaultsHelpFormatter, any_finite, finite
 from companion.config import Config
 from companion.estimation.frames import (
     CameraMounting,
@@ -55,7 +55,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     src.add_argument(
         "--box",
         nargs=4,
-        type=float,
+        type=any_finite,
         metavar=("X1", "Y1", "X2", "Y2"),
         help="the pad's box in raw pixels of frames of the calibration's size (as detect prints)",
     )
@@ -73,7 +73,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     att.add_argument(
         "--quaternion",
         nargs=4,
-        type=float,
+        type=any_finite,
         metavar=("W", "X", "Y", "Z"),
         help="the same attitude as a body FRD to NED quaternion, scalar first",
     )
@@ -256,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
             "with --input each record gives its attitude",
             file=sys.stderr,
         )
+        return 2
+    if args.quaternion is not None and not any(args.quaternion):
+        print("companion localize: --quaternion 0 0 0 0 is no rotation", file=sys.stderr)
         return 2
     config = config_from_args(args)
     camera = config.camera.camera_model()

@@ -89,7 +89,10 @@ async def replay(
                 "statustexts": ap.health.statustexts[-10:],
                 "link": {
                     "messages": conn.stats.messages,
+                    # decoded before an autopilot was heard (a ground station's), or never
+                    "before_autopilot": conn.stats.before_autopilot,
                     "from_other_systems": conn.stats.from_other_systems,
+                    "from_other_components": conn.stats.from_other_components,
                     "bad_data": conn.stats.bad_data,
                     "unknown_ids": conn.stats.unknown_ids,
                     "link_losses": conn.stats.link_losses,
@@ -131,13 +134,25 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # the log unreadable, or --out unwritable
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2))
-    if not summary["link"]["messages"]:
-        # (README.md, an empty file, random bytes: before, status 1 and not a word)
+    link = summary["link"]
+    decoded = sum(
+        link[k]
+        for k in (
+            "messages",
+            "before_autopilot",
+            "from_other_systems",
+            "from_other_components",
+            "unknown_ids",
+        )
+    )
+    if not decoded:
+        # (README.md, an empty file, random bytes: before, status 1 and not a word; a log of
+        # a ground station's frames alone decodes, and is a log without an autopilot)
         print(
             f"companion replay: {args.tlog}: no MAVLink message in it: not a .tlog (8-byte "
             "big-endian microseconds, then a raw frame, as MAVProxy writes)",
             file=sys.stderr,
         )
         return 2
+    print(json.dumps(summary, indent=2))
     return 0 if summary["autopilot"] is not None else 1

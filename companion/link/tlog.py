@@ -167,6 +167,16 @@ class TlogWriter:
         self.close()
 
 
+#: the longest step a fast replay moves its clock by (see `ReplayTransport.recv`)
+FAST_STEP_S = 0.1
+
+
+async def _let_run() -> None:
+    """A few turns of the event loop: a sleeper the clock woke (through the loop) sends."""
+    for _ in range(3):
+        await asyncio.sleep(0)
+
+
 class ReplayTransport:
     """A `Transport` that plays a .tlog into a `MavlinkConnection`.
 
@@ -234,6 +244,11 @@ class ReplayTransport:
             clock = self.clock
             assert isinstance(clock, ManualClock)
             target = self._t0_clock_s + offset_s
+            # through a silence in the log in steps, each let run, so that what the link
+            # sends on its clock (a heartbeat a second) goes out in it as at recorded speed
+            while target - clock.now_s() > FAST_STEP_S:
+                clock.set(clock.now_s() + FAST_STEP_S)
+                await _let_run()
             if target > clock.now_s():
                 clock.set(target)
             await asyncio.sleep(0)  # let the consumers run between frames

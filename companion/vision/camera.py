@@ -407,7 +407,14 @@ def load_calibration(path: Path | str, *, width: int, height: int) -> CameraMode
     """
     p = Path(path)
     if p.is_dir():
-        camera = CameraModel.from_npy(p / "cam_mat.npy", p / "dist.npy", width=width, height=height)
+        try:
+            camera = CameraModel.from_npy(
+                p / "cam_mat.npy", p / "dist.npy", width=width, height=height
+            )
+        except CalibrationError as exc:
+            if str(p) in str(exc):  # a file of it named already
+                raise
+            raise CalibrationError(f"{p}: {exc}") from exc
         if abs(camera.cx - (width - 1) / 2) > width / 4 or abs(camera.cy - (height - 1) / 2) > (
             height / 4
         ):

@@ -4,6 +4,7 @@ the same attitude stream; read the real SITL logs where present."""
 from __future__ import annotations
 
 import asyncio
+import json
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -315,6 +316,26 @@ def test_replay_of_a_file_without_a_frame_says_so(
     assert main(["replay", "--fast", str(path)]) == 2
     err = capsys.readouterr().err
     assert f"{path}: no MAVLink message in it: not a .tlog" in err and "Traceback" not in err
+    assert capsys.readouterr().out == ""  # and no summary before the refusal
+
+
+def test_replay_of_a_log_without_an_autopilot_is_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # a ground station's frames alone were called "not a .tlog"
+    from companion.cli import main
+
+    path = tmp_path / "gcs.tlog"
+    codec = MavlinkCodec(255, 190)
+    gcs = dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_GCS, 8, 0, 0, 4, 3)
+    with TlogWriter(path) as w:
+        for k in range(3):
+            w.write(codec.encode(gcs), 1_700_000_000_000_000 + k * 1_000_000)
+    assert main(["replay", "--fast", str(path)]) == 1
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["autopilot"] is None and summary["link"]["before_autopilot"] == 3
+    assert "not a .tlog" not in captured.err
 
 
 async def test_a_replay_goes_on_when_what_it_sends_cannot_be_logged(tmp_path: Path) -> None:
@@ -367,9 +388,11 @@ async def test_a_late_first_read_delays_the_replay_not_bunches_it(tmp_path: Path
     assert stamps[2] - stamps[0] >= 0.039
 
 
-def _heartbeat_log(path: Path, seconds: list[float]) -> None:
-    """An ArduPilot's heartbeats (and 10 Hz ATTITUDE from 0 to the last second) at `seconds`
-    into the .tlog `path`."""
+def _heartbeat_log(
+    path: Path, seconds: list[float], silent: tuple[float, float] = (0.0, 0.0)
+) -> None:
+    """An ArduPilot's heartbeats at `seconds` (and 10 Hz ATTITUDE from 0 to the last second,
+    but in the `silent` span) into the .tlog `path`."""
     codec = MavlinkCodec(1, 1)
     heartbeat = dialect.MAVLink_heartbeat_message(
         dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
@@ -379,6 +402,7 @@ def _heartbeat_log(path: Path, seconds: list[float]) -> None:
     rows += [
         (k / 10, codec.encode(dialect.MAVLink_attitude_message(k * 100, 0.0, 0.0, 0.0, 0, 0, 0)))
         for k in range(round(seconds[-1] * 10) + 1)
+        if not silent[0] < k / 10 < silent[1]
     ]
     with TlogWriter(path) as w:
         for s, frame in sorted(rows, key=lambda r: r[0]):
@@ -391,17 +415,19 @@ async def test_a_silence_in_the_log_is_a_link_loss_at_any_speed(tmp_path: Path, 
     # watchdog: no loss, where the recorded speed had one; and it sent 2 heartbeats in 88 s
     # of the log's time (the machine's, not the log's, second)
     log, sent = tmp_path / "gap.tlog", tmp_path / "sent.tlog"
-    _heartbeat_log(log, [0, 1, 2, 6, 7])  # 4 s without one: the timeout is 3 s
+    # 4 s without one (the timeout is 3 s), and without any frame: the clock jumps it
+    _heartbeat_log(log, [0, 1, 2, 6, 7], silent=(2.0, 6.0))
     summary = await replay(log, AutopilotConfig(), fast=fast, out=sent)
     assert summary["link"]["link_losses"] == 1
     codec = MavlinkCodec(250, 1)
     ours = [
-        m
+        r.t_unix_us * 1e-6
         for r in read_tlog(sent, strict=True)
         for m in codec.decode(r.frame)
         if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
     ]
     assert 6 <= len(ours) <= 9  # one a second of the log's 7
+    assert max(np.diff(ours)) < 1.5  # through the silence too (it was a hole of its length)
 
 
 async def test_a_flavour_forced_against_the_heartbeat_is_warned_of(

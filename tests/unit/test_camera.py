@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -310,3 +311,11 @@ def test_a_distortion_that_folds_back_inside_the_image_is_refused(tmp_path: Path
     # settings given directly are checked too, against the key
     with pytest.raises(ConfigError, match=r"dist: the distortion .* folds back"):
         load_config(overrides=["camera.dist=[-0.4, 0.1, 0, 0, -0.2]"])
+
+
+def test_a_calibration_folder_names_itself_in_what_is_wrong(tmp_path: Path) -> None:
+    # six coefficients in dist.npy: refused without the folder's path, where a YAML names its
+    np.save(tmp_path / "cam_mat.npy", np.array([[597.0, 0, 306], [0, 596, 222], [0, 0, 1]]))
+    np.save(tmp_path / "dist.npy", np.zeros(6))
+    with pytest.raises(CalibrationError, match=rf"^{re.escape(str(tmp_path))}: distortion is 4"):
+        load_calibration(tmp_path, width=640, height=480)

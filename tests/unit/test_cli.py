@@ -174,6 +174,10 @@ def test_demo_is_a_descent(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(args) == 2
     assert "--end-height-m 5 is above --start-height-m 1" in capsys.readouterr().err
     assert main(["demo", "--frames", "3", "--start-height-m", "3", "--end-height-m", "3"]) == 0
+    capsys.readouterr()
+    # a start under the default end: a hover there, not a refusal of a default not typed
+    assert main(["demo", "--frames", "3", "--start-height-m", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["end_height_m"] == 1
 
 
 def test_demo_follows_the_localization_settings(capsys: pytest.CaptureFixture[str]) -> None:

@@ -5,6 +5,7 @@ autopilot check)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import json
 import subprocess
@@ -29,6 +30,34 @@ def _localize(
     path.write_text("\n".join(json.dumps(r) for r in records) + "\n")
     status = main(["localize", "--input", str(path)])
     return status, [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--box", "nan", "150", "390", "290"], "argument --box: must be a finite number, got"),
+        (
+            ["--box", "250", "150", "390", "290", "--quaternion", "nan", "0", "0", "0"],
+            "argument --quaternion",
+        ),
+        (
+            ["--box", "250", "150", "390", "290", "--euler-deg", "0", "0", "inf"],
+            "argument --euler-deg",
+        ),
+        (
+            ["--box", "250", "150", "390", "290", "--quaternion", "0", "0", "0", "0"],
+            "is no rotation",
+        ),
+    ],
+)
+def test_localize_refuses_bad_numbers_by_the_flags_name(
+    args: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # they were JSON lines of RecordError or InvalidInputError, status 1
+    with pytest.raises(SystemExit) if "argument" in says else contextlib.nullcontext():
+        assert main(["localize", *args]) == 2
+    captured = capsys.readouterr()
+    assert says in captured.err and captured.out == ""
 
 
 def test_output_into_a_closed_pipe_stops_quietly(tmp_path: Path) -> None:

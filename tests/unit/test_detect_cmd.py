@@ -392,6 +392,11 @@ def test_detect_refuses_a_file_neither_image_nor_video_by_its_suffix(
     cv2.imwrite(str(netpbm), np.zeros((96, 128, 3), np.uint8))
     assert main(["detect", str(netpbm), "--model", str(model)]) == 0
     assert json.loads(capsys.readouterr().out)["width"] == 128
+    # and in a folder (it was "no images")
+    assert main(["detect", str(tmp_path), "--model", str(model)]) == 0
+    assert [json.loads(line)["image"] for line in capsys.readouterr().out.splitlines()] == [
+        str(netpbm)
+    ]
     # a folder holding only a video says how a video is read
     folder = tmp_path / "clips"
     folder.mkdir()
