@@ -614,6 +614,9 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
             reason = err["msg"]
             if err["type"] == "extra_forbidden":
                 reason = "unknown setting"
+            elif err["type"] == "value_error":
+                # our validators' own words, without pydantic's "Value error, " before them
+                reason = reason.removeprefix("Value error, ")
             problems.append(ConfigProblem("--set" if from_override else source, key, reason))
         raise ConfigError(problems) from None
 

@@ -1,4 +1,4 @@
-"""Typed, frozen messages that flow between the stages (see DESIGN.md, "Data flow").
+"""Typed, frozen messages that flow between the stages (README, "Layout").
 
 Times are seconds on the companion's monotonic clock. Samples (`AttitudeSample`,
 `PositionSample`, `RangeSample`) carry their measurement time; a `Detection` or `TargetFix`

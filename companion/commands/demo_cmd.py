@@ -153,7 +153,11 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{name:<9} {stats['solved']:>6} {_cell(median, 9)} {_cell(p90, 7)} {_cell(worst, 7)}"
         )
-    print("paper/corners assume the box corners lie a pad diameter apart (the paper's choice);")
+    corners_m = config.localization.paper_corner_distance_m
+    if corners_m is None:
+        print("paper/corners assume the box corners lie a pad diameter apart (the paper's choice);")
+    else:  # (the line said the diameter with the setting given)
+        print(f"paper/corners assume the box corners lie {corners_m:g} m apart (the setting);")
     print("tangent and outline use the pad's round outline and the attitude.")
     return 0
 

@@ -11,8 +11,8 @@ what the two share is `AutopilotBackend`). It:
   time the autopilot measured it, on the companion clock (its `time_boot_ms` mapped through
   TIMESYNC), never at its arrival time, and keeps the latest reading of a rangefinder that
   looks down as `range`, stamped at its `time_boot_ms` alike (ArduPilot's: when it is sent);
-- encodes LANDING_TARGET the way each autopilot reads it (DESIGN.md, "LANDING_TARGET, as the
-  autopilots actually read it"):
+- encodes LANDING_TARGET the way each autopilot reads it (README, "ArduPilot" and "PX4"
+  under "Autopilot link"):
 
   ArduPilot: `MAV_FRAME_BODY_FRD` (or `MAV_FRAME_LOCAL_FRD`), `position_valid=1`, x/y/z the
   pad in that frame at the frame's capture time, `distance` = |(x, y, z)|, and angle_x /

@@ -198,6 +198,8 @@ def test_demo_follows_the_localization_settings(capsys: pytest.CaptureFixture[st
     assert main(args) == 0
     paper = json.loads(capsys.readouterr().out)["methods"]["paper"]
     assert paper["median_error_pct_of_range"] < 20.0
+    assert main([a for a in args if a != "--json"]) == 0
+    assert "corners lie 1.41421 m apart (the setting)" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

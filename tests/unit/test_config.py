@@ -79,7 +79,10 @@ def test_paper_prototype_describes_the_papers_rig() -> None:
     assert cfg.pad.aruco.side_m == 0.18
     assert cfg.pad.aruco.dictionary == "DICT_6X6_250"
     assert cfg.attitude.source == "mpu9250"
-    assert cfg.camera.mounting.yaw_deg == -90.0
+    # the authors' Rbc (body -> camera, -90 degrees about the vertical) is the reference
+    # mounting (test_frames: test_the_papers_matrices_are_ours_inverted); it was read as
+    # camera -> body, yaw -90, a quarter turn off
+    assert cfg.camera.mounting.camera_mounting().cam_to_body.approx_equal(CAM_DOWN_TO_BODY)
     cam = cfg.camera.camera_model()
     assert (cam.fx, cam.fy, cam.cx, cam.cy) == (597.0, 596.6, 306.0, 222.0)
 

@@ -1,4 +1,4 @@
-"""The layout rules of DESIGN.md: who may import what."""
+"""The layout rules (README, "Layout"): who may import what."""
 
 from __future__ import annotations
 
