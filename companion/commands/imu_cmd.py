@@ -396,7 +396,9 @@ async def _stream(
                     compared += 1
             if t < next_print_s:
                 continue
-            next_print_s = t + period_s
+            # on a fixed schedule: from each line's own time, every line's lateness (up to a
+            # sample period) was added to the next wait (95 lines in 10 s at 10 Hz)
+            next_print_s = t + period_s if next_print_s + period_s <= t else next_print_s + period_s
             roll, pitch, yaw = _rpy_deg(out.attitude.rotation)
             rates = np.degrees(out.rates_body_rad_s)
             h = out.health

@@ -184,13 +184,33 @@ def _holds_bool(value: Any) -> bool:
     return isinstance(value, bool)
 
 
+def _holds_text(value: Any) -> bool:
+    # numpy reads ["1", "1", "1"] as numbers
+    if isinstance(value, list):
+        return any(_holds_text(v) for v in value)
+    return isinstance(value, str)
+
+
+#: the largest value on an axis of each calibration vector that an MPU9250 + AK8963 can have (its
+#: datasheet's spreads, with a wide margin: ±5 deg/s gyroscope bias, ±80 mg accelerometer
+#: offset, ±3 % scale, hard iron of a board's magnets), so that a file of another sensor or in
+#: other units is refused (a gyroscope bias of 1e300 rad/s ended in a traceback)
+_CALIBRATION_LIMITS = {
+    "gyro_bias_board_rad_s": (math.radians(30.0), "rad/s"),
+    "accel_offset_board_m_s2": (0.5 * STANDARD_GRAVITY_M_S2, "m/s^2"),
+    "mag_hard_iron_board_ut": (1000.0, "uT"),
+}
+#: the accelerometer's scale factors, each within these
+_ACCEL_SCALE_RANGE = (0.5, 2.0)
+
+
 def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuCalibration:
     """An `ImuCalibration` from `to_json_dict` data; raises `CalibrationFileError`."""
     if not isinstance(data, dict):
         raise CalibrationFileError(source, "", "must be a JSON object")
     if data.get("format") != CALIBRATION_FORMAT:
         raise CalibrationFileError(source, "format", f"expected {CALIBRATION_FORMAT!r}")
-    if data.get("version") != CALIBRATION_VERSION:
+    if type(data.get("version")) is not int or data.get("version") != CALIBRATION_VERSION:
         raise CalibrationFileError(
             source, "version", f"unsupported version {data.get('version')!r}"
         )
@@ -203,13 +223,27 @@ def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuC
             raise CalibrationFileError(source, key, "missing")
         try:
             # JSON true/false would pass as 1 and 0 (a gyro bias of 1 rad/s)
-            if _holds_bool(data[key]):
-                raise TypeError("true/false")
+            if _holds_bool(data[key]) or _holds_text(data[key]):
+                raise TypeError("true/false or text")
             arr = np.asarray(data[key], dtype=np.float64)
         except (TypeError, ValueError):
             raise CalibrationFileError(source, key, "must be numbers") from None
         if arr.shape != shape or not np.all(np.isfinite(arr)):
             raise CalibrationFileError(source, key, f"must be finite numbers of shape {shape}")
+        if key in _CALIBRATION_LIMITS:
+            limit, unit = _CALIBRATION_LIMITS[key]
+            worst = float(np.max(np.abs(arr)))
+            if worst > limit:
+                raise CalibrationFileError(
+                    source,
+                    key,
+                    f"{worst:.4g} {unit} is no MPU9250's (at most {limit:.3g} on an axis): a "
+                    "file of another sensor, or in other units?",
+                )
+        if key == "accel_scale_board":
+            lo, hi = _ACCEL_SCALE_RANGE
+            if not np.all((arr >= lo) & (arr <= hi)):
+                raise CalibrationFileError(source, key, f"each scale must be in [{lo}, {hi}]")
         values[key] = arr
     try:
         return ImuCalibration(**values)
@@ -240,6 +274,8 @@ def load_calibration(path: Path | str) -> ImuCalibration:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CalibrationFileError(path, "", f"not JSON: {exc.msg}") from exc
+    except (ValueError, RecursionError) as exc:  # a 5000-digit number, 200000 nested lists
+        raise CalibrationFileError(path, "", f"not a calibration file: {exc}") from None
     return calibration_from_json_dict(data, path)
 
 

@@ -164,6 +164,16 @@ def test_calibration_file_round_trip(tmp_path: Path) -> None:
         (lambda d: d.update(gyro_bias_board_rad_s=[True, 0, 0]), "gyro_bias_board_rad_s"),
         (lambda d: d.update(version=99), "version"),
         (lambda d: d.update(colour="red"), "colour"),
+        # numpy read numbers written as text, and true as version 1
+        (lambda d: d.update(accel_scale_board=["1", "1", "1"]), "accel_scale_board"),
+        (lambda d: d.update(version=True), "version"),
+        # a file of another sensor or units: 1e300 rad/s ended in a traceback at the first
+        # sample, 100 rad/s and a scale of 1e-12 in a nonsense attitude
+        (lambda d: d.update(gyro_bias_board_rad_s=[1e300, 0, 0]), "gyro_bias_board_rad_s"),
+        (lambda d: d.update(gyro_bias_board_rad_s=[100.0, 0, 0]), "gyro_bias_board_rad_s"),
+        (lambda d: d.update(accel_scale_board=[1e-12, 1, 1]), "accel_scale_board"),
+        (lambda d: d.update(accel_offset_board_m_s2=[0, 0, 9.81]), "accel_offset_board_m_s2"),
+        (lambda d: d.update(mag_hard_iron_board_ut=[5000.0, 0, 0]), "mag_hard_iron_board_ut"),
     ],
 )
 def test_bad_calibration_file_names_file_and_key(tmp_path: Path, mutate: object, key: str) -> None:
@@ -186,6 +196,11 @@ def test_missing_and_non_json_calibration_files(tmp_path: Path) -> None:
     (tmp_path / "x.json").write_bytes(b"\xff\xfe")
     with pytest.raises(CalibrationFileError, match="not UTF-8"):
         ahrs.load_calibration(tmp_path / "x.json")
+    # what json itself refuses other than by JSONDecodeError: tracebacks before
+    for text in ("[" * 200_000, '{"version": ' + "9" * 5000 + "}"):
+        (tmp_path / "x.json").write_text(text)
+        with pytest.raises(CalibrationFileError, match="not a calibration file"):
+            ahrs.load_calibration(tmp_path / "x.json")
 
 
 def test_calibration_apply() -> None:

@@ -113,6 +113,15 @@ def test_stream_text(capsys: pytest.CaptureFixture[str]) -> None:
     assert lines[-1].startswith("summary: fused_samples 20")  # 2 s at 100 Hz
 
 
+def test_stream_prints_as_many_lines_a_second_as_asked(capsys: pytest.CaptureFixture[str]) -> None:
+    # each line's lateness was added to the next wait: 95 lines in 10 s at 10 Hz, 250 at 30
+    for hz, lines in (("10", 30), ("30", 90)):
+        args = ["imu", "stream", "--emulate", "--seconds", "3", "--print-hz", hz]
+        assert main(args) == 0
+        out = capsys.readouterr().out.splitlines()
+        assert sum(line.startswith("t=") for line in out) == lines
+
+
 def test_stream_with_a_bad_calibration_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
