@@ -88,10 +88,16 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from companion.commands.argtypes import (
+    DefaultsHelpFormatter,
+    non_negative_int,
+    positive_int,
+    unwritable_file,
+)
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.messages import Detection
 from companion.sim.scene import RENDERER_VERSION
-from companion.vision.detector import RESIZES, HelipadDetector, card_path_for
+from companion.vision.detector import RESIZES, DetectorError, HelipadDetector, card_path_for
 from companion.vision.metrics import (
     DetectionMetrics,
     ap_interval,
@@ -650,14 +656,25 @@ def _finite(value: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs every measurement; prints the JSON (and writes it with --out)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
-    parser.add_argument("--synthetic", type=int, default=600, help="synthetic test frames")
-    parser.add_argument("--pad-free", type=int, default=1000, help="pad-free test frames")
-    parser.add_argument(
-        "--pad-free-hard", type=int, default=1000, help="hard-negative pad-free test frames"
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
     )
-    parser.add_argument("--repeats", type=int, default=3, help="latency passes over the frames")
+    parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
+    parser.add_argument(
+        "--synthetic", type=non_negative_int, default=600, help="synthetic test frames"
+    )
+    parser.add_argument(
+        "--pad-free", type=non_negative_int, default=1000, help="pad-free test frames"
+    )
+    parser.add_argument(
+        "--pad-free-hard",
+        type=non_negative_int,
+        default=1000,
+        help="hard-negative pad-free test frames",
+    )
+    parser.add_argument(
+        "--repeats", type=positive_int, default=3, help="latency passes over the frames"
+    )
     parser.add_argument(
         "--resize",
         choices=RESIZES,
@@ -675,7 +692,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="the network's boxes only, without the box refiner its card names",
     )
-    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     parser.add_argument(
         "--cache", type=Path, default=None, help="folder of rendered test frames (read/write)"
     )
@@ -683,6 +700,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--render-only", action="store_true", help="fill --cache with the frames and stop"
     )
     args = parser.parse_args(argv)
+    # refused now, not after minutes of measuring (or of rendering frames kept nowhere)
+    if args.render_only and args.cache is None:
+        parser.error("--render-only fills --cache: give one")
+    if args.cache is not None and args.cache.exists() and not args.cache.is_dir():
+        parser.error(f"--cache {args.cache} is a file; give a folder")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        if (problem := unwritable_file(args.out)) is not None:
+            parser.error(f"--out {problem}")
+    for flag, path in (("--model", args.model), ("--latency-baseline", args.latency_baseline)):
+        if path is not None:
+            try:
+                HelipadDetector(path, threads=1).close()
+            except DetectorError as exc:
+                parser.error(f"{flag}: {exc}")
     global _CACHE
     _CACHE = args.cache
     if args.render_only:
@@ -783,10 +815,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["pad_free_hard"]["without_box_refiner"] = pad_free(raw, hard)
     result["wall_time_s"] = time.perf_counter() - started
     text = json.dumps(_finite(result), indent=2, default=float)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.out is not None:  # first: a full standard output must not lose it
         args.out.write_text(text + "\n", encoding="utf-8")
+    print(text)
     return 0
 
 

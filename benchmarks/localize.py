@@ -20,6 +20,14 @@ from typing import Any
 
 import numpy as np
 
+from companion.commands.argtypes import (
+    DefaultsHelpFormatter,
+    non_negative_float,
+    non_negative_int,
+    positive_int,
+    unwritable_file,
+    whole,
+)
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.sim.pad_geometry import PadView, random_view
 from companion.vision.camera import PAPER_CAMERA
@@ -59,7 +67,7 @@ def run(cases: int, noise_px: float, outline_points: int, seed: int) -> dict[str
         (box + rng.normal(0.0, noise_px, 4), outline + rng.normal(0.0, noise_px, outline.shape))
         for box, outline in exact_inputs
     ]
-    result: dict[str, Any] = {}
+    result: dict[str, Any] = {"outline_points_used": len(exact_inputs[0][1])}
     for method in METHODS:
         per_method: dict[str, Any] = {}
         for label, inputs in (("exact", exact_inputs), ("noisy", noisy_inputs)):
@@ -83,19 +91,33 @@ def run(cases: int, noise_px: float, outline_points: int, seed: int) -> dict[str
     return result
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", type=int, default=500)
-    parser.add_argument("--noise-px", type=float, default=0.5)
-    parser.add_argument("--outline-points", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=20201)
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
+    parser.add_argument("--cases", type=positive_int, default=500, help="random views")
+    parser.add_argument(
+        "--noise-px", type=non_negative_float, default=0.5, help="pixel noise (sigma)"
+    )
+    parser.add_argument(
+        "--outline-points",
+        type=whole(6),
+        default=64,
+        help="outline points given to the outline solver (at most the projected outline's)",
+    )
+    parser.add_argument("--seed", type=non_negative_int, default=20201, help="the cases' seed")
     parser.add_argument("--out", type=Path, help="also write the JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    # checked before the run, so that its result is not lost at the end
+    if args.out is not None and (problem := unwritable_file(args.out)) is not None:
+        parser.error(f"--out {problem}")
+    methods = run(args.cases, args.noise_px, args.outline_points, args.seed)
     report = {
         "benchmark": "localize",
         "cases": args.cases,
         "noise_px": args.noise_px,
-        "outline_points": args.outline_points,
+        # the points used: every n-th of the projected outline, so at most all of them
+        "outline_points": methods.pop("outline_points_used"),
         "seed": args.seed,
         "pad_diameter_m": PAD_M,
         # the code the figures came from (+dirty: uncommitted changes where the solvers and
@@ -106,12 +128,12 @@ def main() -> int:
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
         },
-        "methods": run(args.cases, args.noise_px, args.outline_points, args.seed),
+        "methods": methods,
     }
     text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
+    if args.out:  # first: a full standard output must not lose it
         args.out.write_text(text + "\n")
+    print(text)
     return 0
 
 

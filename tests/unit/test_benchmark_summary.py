@@ -116,3 +116,62 @@ def test_the_pad_free_sets_are_the_test_splits_pad_free_frames_and_hard_negative
     assert len(set(free)) == len(set(hard)) == 1000 and not set(free) & set(hard)
     assert all(synthetic_is_pad_free(i) and not synthetic_is_hard_negative(i) for i in free)
     assert all(synthetic_is_pad_free(i) and synthetic_is_hard_negative(i) for i in hard)
+
+
+def _localize_benchmark() -> ModuleType:
+    spec = importlib.util.spec_from_file_location(
+        "localize_benchmark", ROOT / "benchmarks" / "localize.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    ("which", "args", "says"),
+    [
+        # tracebacks (IndexError, ZeroDivisionError, StatisticsError) or a false JSON before
+        ("localize", ["--cases", "0"], "--cases: must be an integer >= 1"),
+        ("localize", ["--noise-px", "nan"], "--noise-px: must be a finite number >= 0"),
+        ("localize", ["--outline-points", "0"], "--outline-points: must be an integer >= 6"),
+        ("localize", ["--out", "/nonexistent/l.json"], "does not exist"),
+        ("detector", ["--repeats", "0"], "--repeats: must be an integer >= 1"),
+        ("detector", ["--synthetic", "-5"], "--synthetic: must be an integer >= 0"),
+        ("detector", ["--render-only"], "--render-only fills --cache"),
+        ("detector", ["--model", "/nonexistent/m.onnx"], "--model: ONNX model not found"),
+    ],
+)
+def test_a_benchmark_refuses_bad_arguments_before_it_runs(
+    which: str, args: list[str], says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    module = _localize_benchmark() if which == "localize" else _benchmark()
+    with pytest.raises(SystemExit) as stop:
+        module.main(args)
+    assert stop.value.code == 2
+    assert says in capsys.readouterr().err
+    # a folder as --out, and a file as --cache, refused as well
+    if which == "detector":
+        with pytest.raises(SystemExit):
+            module.main(["--out", str(tmp_path)])
+        assert "is a folder; give a file" in capsys.readouterr().err
+        (tmp_path / "c").write_text("")
+        with pytest.raises(SystemExit):
+            module.main(["--cache", str(tmp_path / "c")])
+        assert "is a file; give a folder" in capsys.readouterr().err
+
+
+def test_the_localize_benchmark_says_how_many_outline_points_it_used(tmp_path: Path) -> None:
+    # --outline-points 100000 was written into the JSON while the 4096 projected were used
+    import json
+
+    out = tmp_path / "l.json"
+    assert (
+        _localize_benchmark().main(
+            ["--cases", "3", "--outline-points", "100000", "--out", str(out)]
+        )
+        == 0
+    )
+    report = json.loads(out.read_text())
+    assert report["outline_points"] == 4096 and "outline_points_used" not in report["methods"]
