@@ -344,9 +344,14 @@ async def _first_ctrl_c_stops() -> AsyncIterator[asyncio.Event]:
     ends with its summary; a second Ctrl-C interrupts as usual (a stalled source)."""
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+    interrupted = False
 
     def on_sigint() -> None:
+        nonlocal interrupted
+        if interrupted:
+            return  # a third: the shutdown under way (the chip put to sleep) goes on
         if stop.is_set():
+            interrupted = True
             raise KeyboardInterrupt
         stop.set()
 
@@ -358,7 +363,10 @@ async def _first_ctrl_c_stops() -> AsyncIterator[asyncio.Event]:
     try:
         yield stop
     finally:
-        loop.remove_signal_handler(signal.SIGINT)
+        if not interrupted:
+            loop.remove_signal_handler(signal.SIGINT)
+        # else kept, ignoring any more, until the loop closes: three quick Ctrl-Cs broke
+        # the source's shutdown ("Event loop is closed", a reader task destroyed pending)
 
 
 async def _stream(
