@@ -12,6 +12,7 @@ Units and frames are in the names: `_m` metres, `_deg` degrees, `_s` seconds, `_
 
 from __future__ import annotations
 
+import re
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -566,6 +567,18 @@ def _dotted(loc: Iterable[int | str]) -> str:
     return ".".join(str(part) for part in loc)
 
 
+def _is_setting(dotted: str) -> bool:
+    """Whether `dotted` names a setting (a field of `Config` or of a section in it)."""
+    model: Any = Config
+    for part in dotted.split("."):
+        fields = getattr(model, "model_fields", None)
+        if not isinstance(fields, dict) or part not in fields:
+            return False
+        kinds = get_args(fields[part].annotation) or (fields[part].annotation,)
+        model = next((k for k in kinds if isinstance(k, type) and issubclass(k, BaseModel)), None)
+    return True
+
+
 def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -> Config:
     """Loads and validates the configuration.
 
@@ -607,16 +620,21 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
         problems = []
         for err in exc.errors():
             key = _dotted(err["loc"])
-            from_override = any(
-                key == k or key.startswith(k + ".") or k.startswith(key + ".")
-                for k in override_keys
-            )
             reason = err["msg"]
             if err["type"] == "extra_forbidden":
                 reason = "unknown setting"
             elif err["type"] == "value_error":
-                # our validators' own words, without pydantic's "Value error, " before them
+                # our validators' own words, without pydantic's "Value error, " before them;
+                # a section's validator that names one of its keys first ("url: ...") is
+                # reported against that key (it was "autopilot: Value error, url: ...")
                 reason = reason.removeprefix("Value error, ")
+                named = re.match(r"([a-z_][a-z0-9_]*): (.+)", reason, re.DOTALL)
+                if named and _is_setting(f"{key}.{named[1]}" if key else named[1]):
+                    key, reason = (f"{key}.{named[1]}" if key else named[1]), named[2]
+            from_override = any(
+                key == k or key.startswith(k + ".") or k.startswith(key + ".")
+                for k in override_keys
+            )
             problems.append(ConfigProblem("--set" if from_override else source, key, reason))
         raise ConfigError(problems) from None
 

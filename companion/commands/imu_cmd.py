@@ -474,11 +474,13 @@ def run_stream(args: argparse.Namespace) -> int:
             print(f"companion imu stream: {exc}", file=sys.stderr)
             return 2
     else:
-        print(
-            "companion imu stream: no calibration file, raw sensors "
-            "(run `companion imu calibrate`)",
-            file=sys.stderr,
-        )
+        # a note: where stderr cannot take it (2>/dev/full), the stream still runs
+        with contextlib.suppress(OSError):
+            print(
+                "companion imu stream: no calibration file, raw sensors "
+                "(run `companion imu calibrate`)",
+                file=sys.stderr,
+            )
     seconds = args.seconds
     if args.emulate:
         rig = emulated_rig(mpu, args.seed)

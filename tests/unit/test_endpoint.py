@@ -63,8 +63,14 @@ def test_a_string_that_names_no_endpoint_is_refused_everywhere(url: str, reason:
             parse(url)
     # and the settings refuse it, against the key: `config check` passed "udpin:14550"
     # and the service learnt of it only when the link opened
-    with pytest.raises(ConfigError, match=re.escape(f"url: bad connection string {url!r}")):
+    with pytest.raises(ConfigError, match=re.escape(f"url: bad connection string {url!r}")) as info:
         load_config(overrides=[f'autopilot.url="{url}"'])
+    # named by its own key (it was the section's, "autopilot: Value error, url: ...")
+    (problem,) = info.value.problems
+    assert (problem.key, problem.reason.startswith("bad connection string")) == (
+        "autopilot.url",
+        True,
+    )
 
 
 def test_mavsdk_gets_each_endpoint_in_its_own_form() -> None:

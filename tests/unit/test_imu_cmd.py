@@ -207,3 +207,23 @@ def test_stream_until_ctrl_c_ends_with_its_summary() -> None:
     assert proc.returncode == 0, err
     assert "summary: fused_samples" in out
     assert "Traceback" not in err
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full")
+def test_stream_runs_where_stderr_cannot_take_its_note() -> None:
+    # the "no calibration file" note onto a full stderr ended the stream before its first line
+    import subprocess
+    import sys
+
+    args = ["imu", "stream", "--emulate", "--seconds", "2", "--print-hz", "1"]
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run(
+            [sys.executable, "-m", "companion", *args],
+            stdout=subprocess.PIPE,
+            stderr=full,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    assert proc.returncode == 0
+    assert sum(line.startswith("t=") for line in proc.stdout.splitlines()) == 2
