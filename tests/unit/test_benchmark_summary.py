@@ -16,9 +16,10 @@ from companion.messages import Detection
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _benchmark() -> ModuleType:
+def _benchmark(name: str = "detector") -> ModuleType:
+    """benchmarks/NAME.py, which is no package, as a module."""
     spec = importlib.util.spec_from_file_location(
-        "detector_benchmark", ROOT / "benchmarks" / "detector.py"
+        f"{name}_benchmark", ROOT / "benchmarks" / f"{name}.py"
     )
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
@@ -118,17 +119,6 @@ def test_the_pad_free_sets_are_the_test_splits_pad_free_frames_and_hard_negative
     assert all(synthetic_is_pad_free(i) and synthetic_is_hard_negative(i) for i in hard)
 
 
-def _localize_benchmark() -> ModuleType:
-    spec = importlib.util.spec_from_file_location(
-        "localize_benchmark", ROOT / "benchmarks" / "localize.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize(
     ("which", "args", "says"),
     [
@@ -146,7 +136,7 @@ def _localize_benchmark() -> ModuleType:
 def test_a_benchmark_refuses_bad_arguments_before_it_runs(
     which: str, args: list[str], says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    module = _localize_benchmark() if which == "localize" else _benchmark()
+    module = _benchmark(which)
     with pytest.raises(SystemExit) as stop:
         module.main(args)
     assert stop.value.code == 2
@@ -168,7 +158,7 @@ def test_the_localize_benchmark_says_how_many_outline_points_it_used(tmp_path: P
 
     out = tmp_path / "l.json"
     assert (
-        _localize_benchmark().main(
+        _benchmark("localize").main(
             ["--cases", "3", "--outline-points", "100000", "--out", str(out)]
         )
         == 0
