@@ -46,11 +46,14 @@ if TYPE_CHECKING:
     from companion.config import Config
     from companion.vision.detector import HelipadDetector
 
+#: raw streams, a Raspberry Pi camera's (rpicam-vid, raspivid) and Motion-JPEG: no container,
+#: so no frame rate or count (FFmpeg assumes 25 frames a second, and may guess a count from
+#: the size)
+RAW_STREAM_SUFFIXES = (".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg")
 VIDEO_SUFFIXES = (
     ".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg",
     ".ts", ".mts", ".m2ts", ".3gp", ".wmv", ".flv", ".ogv",
-    # raw streams: a Raspberry Pi camera's (rpicam-vid, raspivid), Motion-JPEG
-    ".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg",
+    *RAW_STREAM_SUFFIXES,
 )  # fmt: skip
 #: image files OpenCV reads besides the training sets' `IMAGE_SUFFIXES`
 OTHER_IMAGE_SUFFIXES = (
@@ -58,9 +61,6 @@ OTHER_IMAGE_SUFFIXES = (
 )  # fmt: skip
 #: the images `detect` reads, alone or in a folder
 DETECT_IMAGE_SUFFIXES = (*IMAGE_SUFFIXES, *OTHER_IMAGE_SUFFIXES)
-#: the raw streams among them: no container, so no frame rate or count (FFmpeg assumes 25
-#: frames a second, and may guess a count from the size)
-RAW_STREAM_SUFFIXES = (".h264", ".264", ".h265", ".hevc", ".mjpeg", ".mjpg")
 #: the annotated video's frame rate where the source's is unknown
 _DEFAULT_FPS = 10.0
 

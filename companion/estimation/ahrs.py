@@ -178,17 +178,11 @@ _CALIBRATION_KEYS = {
 }
 
 
-def _holds_bool(value: Any) -> bool:
+def _holds_no_number(value: Any) -> bool:
+    # JSON true/false, and text: numpy reads both as numbers (true as 1, "1" as 1.0)
     if isinstance(value, list):
-        return any(_holds_bool(v) for v in value)
-    return isinstance(value, bool)
-
-
-def _holds_text(value: Any) -> bool:
-    # numpy reads ["1", "1", "1"] as numbers
-    if isinstance(value, list):
-        return any(_holds_text(v) for v in value)
-    return isinstance(value, str)
+        return any(_holds_no_number(v) for v in value)
+    return isinstance(value, bool | str)
 
 
 #: the largest value on an axis of each calibration vector that an MPU9250 + AK8963 can have (its
@@ -223,7 +217,7 @@ def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuC
             raise CalibrationFileError(source, key, "missing")
         try:
             # JSON true/false would pass as 1 and 0 (a gyro bias of 1 rad/s)
-            if _holds_bool(data[key]) or _holds_text(data[key]):
+            if _holds_no_number(data[key]):
                 raise TypeError("true/false or text")
             arr = np.asarray(data[key], dtype=np.float64)
         except (TypeError, ValueError):
