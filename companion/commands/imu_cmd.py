@@ -65,6 +65,7 @@ from companion.link.mpu9250 import (
 from companion.link.mpu9250_emulator import (
     EmulatedBus,
     Motion,
+    SensorErrors,
     SwitchableMotion,
     board_axis_up,
     still,
@@ -174,12 +175,18 @@ def chip_rig(config: Mpu9250Config) -> Rig:
     return Rig(config, MonotonicClock(), lambda: open_smbus(config.bus))
 
 
-def emulated_rig(config: Mpu9250Config, seed: int = 0) -> Rig:
-    """An emulated chip, mounted as configured, on a simulated clock."""
+def emulated_rig(config: Mpu9250Config, seed: int = 0, errors: SensorErrors | None = None) -> Rig:
+    """An emulated chip, mounted as configured, on a simulated clock, with `errors` (the
+    emulator's default bias, offsets, iron and noise where None) and `seed`'s noise."""
     clock = ManualClock()
     motion = SwitchableMotion(still())
     bus = EmulatedBus(
-        motion, clock, address=config.address, board_to_body=board_to_body(config), seed=seed
+        motion,
+        clock,
+        address=config.address,
+        board_to_body=board_to_body(config),
+        errors=errors,
+        seed=seed,
     )
 
     def open_bus() -> SmbusLike:
@@ -187,6 +194,42 @@ def emulated_rig(config: Mpu9250Config, seed: int = 0) -> Rig:
         return bus
 
     return Rig(config, clock, open_bus, clock.advance, bus, motion)
+
+
+def _wrap_deg(angle_deg: float) -> float:
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+def _rpy_deg(rotation: Rotation) -> tuple[float, float, float]:
+    yaw, pitch, roll = euler_zyx(rotation)
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+async def attitude_errors(
+    rig: Rig, calibration: ImuCalibration | None, motion: Motion, seconds: float
+) -> np.ndarray:
+    """Flies an emulated rig through `motion` for `seconds` with the fusion of the service
+    (`Mpu9250AttitudeSource`), and compares each attitude with the emulator's truth at the
+    attitude's stamp. Returns one row per attitude: seconds since the first, then the
+    absolute roll, pitch and yaw errors in degrees."""
+    if rig.emulated is None or rig.motion is None:
+        raise ValueError("attitude errors need an emulated rig: the chip has no truth")
+    rig.motion.motion = motion
+    source = Mpu9250AttitudeSource.from_config(
+        rig.config, rig.open_bus, rig.clock, calibration, **rig.source_options()
+    )
+    rows: list[tuple[float, float, float, float]] = []
+    t0: float | None = None
+    async with source, contextlib.aclosing(aiter(source)) as stream:
+        async for att in stream:
+            t0 = att.t_s if t0 is None else t0
+            if att.t_s - t0 > seconds:
+                break
+            est = _rpy_deg(att.rotation)
+            ref = _rpy_deg(rig.emulated.truth(att.t_s).body_to_ned)
+            roll, pitch, yaw = (abs(_wrap_deg(e - r)) for e, r in zip(est, ref, strict=True))
+            rows.append((att.t_s - t0, roll, pitch, yaw))
+    return np.array(rows).reshape(-1, 4)
 
 
 #: Samples in the first moments after the chip's reset are dropped (gyroscope start-up and
@@ -327,15 +370,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
     ):
         print(f"use it with: --set attitude.mpu9250.calibration_file='\"{out}\"'")
     return 0
-
-
-def _wrap_deg(angle_deg: float) -> float:
-    return (angle_deg + 180.0) % 360.0 - 180.0
-
-
-def _rpy_deg(rotation: Rotation) -> tuple[float, float, float]:
-    yaw, pitch, roll = euler_zyx(rotation)
-    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
 @contextlib.asynccontextmanager

@@ -131,6 +131,10 @@ def test_the_pad_free_sets_are_the_test_splits_pad_free_frames_and_hard_negative
         ("detector", ["--synthetic", "-5"], "--synthetic: must be an integer >= 0"),
         ("detector", ["--render-only"], "--render-only fills --cache"),
         ("detector", ["--model", "/nonexistent/m.onnx"], "--model: ONNX model not found"),
+        ("imu", ["--seeds", "0"], "--seeds: must be an integer >= 1"),
+        ("imu", ["--seconds", "inf"], "--seconds: must be a finite number > 0"),
+        ("imu", ["--seconds", "10"], "--settle-s 15 leaves nothing of --seconds 10"),
+        ("imu", ["--out", "/nonexistent/i.json"], "does not exist"),
     ],
 )
 def test_a_benchmark_refuses_bad_arguments_before_it_runs(
@@ -165,3 +169,24 @@ def test_the_localize_benchmark_says_how_many_outline_points_it_used(tmp_path: P
     )
     report = json.loads(out.read_text())
     assert report["outline_points"] == 4096 and "outline_points_used" not in report["methods"]
+
+
+def test_the_imu_benchmark_scores_the_calibrated_flight_against_the_raw_one(
+    tmp_path: Path,
+) -> None:
+    import json
+
+    out = tmp_path / "i.json"
+    assert _benchmark("imu").main(["--seeds", "1", "--seconds", "20", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    flight = report["varied_flight"]
+    (seed,) = flight["per_seed"]
+    # 5 s scored at 100 Hz, and the overall figures are the one seed's
+    assert abs(seed["calibrated"]["samples"] - 500) <= 1
+    assert flight["overall"]["calibrated"]["max_deg"] == seed["calibrated"]["max_deg"]
+    calibrated, raw = seed["calibrated"]["max_deg"], seed["raw"]["max_deg"]
+    # the emulated hard iron throws the raw heading off; calibrated, within the limits
+    assert raw["yaw"] > 10.0 and calibrated["yaw"] < 3.0
+    assert calibrated["roll"] < 1.0 and calibrated["pitch"] < 1.0
+    for dlpf in ("dlpf_41_hz", "dlpf_10_hz"):
+        assert report["turning"][dlpf]["max_deg"]["roll"] < 0.2

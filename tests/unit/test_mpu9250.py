@@ -20,17 +20,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from companion.clock import ManualClock, MonotonicClock
-from companion.commands.imu_cmd import CalibrationWalkthrough, Rig, emulated_rig
+from companion.commands.imu_cmd import CalibrationWalkthrough, Rig, attitude_errors, emulated_rig
 from companion.config import Config, ConfigError, Mpu9250Config, load_config
 from companion.estimation.ahrs import ImuCalibration, ImuSample
-from companion.estimation.frames import euler_zyx
 from companion.link import mpu9250 as drv
 from companion.link.mpu9250 import (
     BusError,
     DataTimeoutError,
     I2cAdapter,
     Mpu9250,
-    Mpu9250AttitudeSource,
     Mpu9250Source,
     ProbeError,
     SourceStopped,
@@ -686,35 +684,13 @@ def _calibrate(rig: Rig) -> ImuCalibration:
     return walk.run()
 
 
-async def _fly(rig: Rig, calibration: ImuCalibration | None, seconds: float) -> np.ndarray:
-    """Flies the varied motion; returns |error| (roll, pitch, yaw) in degrees per sample."""
-    assert rig.motion is not None and rig.emulated is not None
-    rig.motion.motion = varied_motion()
-    source = Mpu9250AttitudeSource.from_config(
-        rig.config, rig.open_bus, rig.clock, calibration, **rig.source_options()
-    )
-    errors = []
-    t0 = None
-    async with source, contextlib.aclosing(aiter(source)) as stream:
-        async for att in stream:
-            t0 = att.t_s if t0 is None else t0
-            if att.t_s - t0 > seconds:
-                break
-            truth = rig.emulated.truth(att.t_s).body_to_ned
-            est = np.degrees(euler_zyx(att.rotation))
-            ref = np.degrees(euler_zyx(truth))
-            err = (est - ref + 180.0) % 360.0 - 180.0
-            errors.append((att.t_s - t0, abs(err[2]), abs(err[1]), abs(err[0])))
-    return np.array(errors)
-
-
 def test_calibrated_attitude_over_a_minute_of_varied_motion() -> None:
     """The issue's figure: after convergence (15 s), roll and pitch within 1 degree and yaw
     within 3 degrees of the truth, with bias, temperature drift, offsets, scale errors, hard
     and soft iron and noise all present in the emulated chip."""
     rig = emulated_rig(Mpu9250Config(), seed=11)
     calibration = _calibrate(rig)
-    errors = asyncio.run(_fly(rig, calibration, 60.0))
+    errors = asyncio.run(attitude_errors(rig, calibration, varied_motion(), 60.0))
     settled = errors[errors[:, 0] >= 15.0]
     assert len(settled) > 4000
     max_roll, max_pitch, max_yaw = settled[:, 1:].max(axis=0)
@@ -725,7 +701,7 @@ def test_without_calibration_the_same_flight_misses() -> None:
     """The same flight on raw sensors: hard iron alone throws the heading well off, so the
     test above is not passing by construction."""
     rig = emulated_rig(Mpu9250Config(), seed=11)
-    errors = asyncio.run(_fly(rig, None, 30.0))
+    errors = asyncio.run(attitude_errors(rig, None, varied_motion(), 30.0))
     settled = errors[errors[:, 0] >= 15.0]
     assert settled[:, 3].max() > 10.0
 
