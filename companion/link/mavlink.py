@@ -40,6 +40,7 @@ import enum
 import hashlib
 import hmac
 import logging
+import math
 import os
 import select
 import socket
@@ -983,7 +984,9 @@ class MavlinkConnection:
     wrongly signed frames are dropped and counted. `recorder`, when set, is called with every
     frame received (each valid frame on its own, however the transport cut the bytes) and sent
     (`recorder(frame_bytes, t_s)`), for telemetry logs; an exception from it is counted
-    (`stats.record_errors`) and logged, and the link goes on.
+    (`stats.record_errors`) and logged, and the link goes on. `heartbeat_timeout_s` and
+    `heartbeat_interval_s` are positive; `timesync_interval_s` 0 sends no TIMESYNC (a
+    `ValueError` otherwise, before anything is opened).
     """
 
     def __init__(
@@ -1003,6 +1006,15 @@ class MavlinkConnection:
         recorder: Callable[[bytes, float], None] | None = None,
         send_heartbeat: bool = True,
     ) -> None:
+        for name, value, zero_allowed in (
+            ("heartbeat_timeout_s", heartbeat_timeout_s, False),
+            ("heartbeat_interval_s", heartbeat_interval_s, False),
+            ("timesync_interval_s", timesync_interval_s, True),
+        ):
+            # checked first: a 0 or NaN period spun its loop, or lost the link at once
+            if not (math.isfinite(value) and (value > 0 or (zero_allowed and value == 0))):
+                bound = ">= 0" if zero_allowed else "> 0"
+                raise ValueError(f"{name} must be a finite number {bound} (got {value!r})")
         self.url = url
         self.clock: Clock = clock or MonotonicClock()
         self.transport: Transport = transport or open_transport(url, baud=baud, clock=self.clock)

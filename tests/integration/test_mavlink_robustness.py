@@ -284,3 +284,26 @@ async def test_a_ground_stations_command_ack_is_not_taken_for_ours() -> None:
                 ack = dialect.MAVLink_command_ack_message(cmd, result, 0, 0, system, component)
                 await loop.sock_sendto(sock, autopilot.encode(ack), ("127.0.0.1", port))
             assert await asking == dialect.MAV_RESULT_ACCEPTED
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "says"),
+    [
+        ("heartbeat_timeout_s", 0.0, "heartbeat_timeout_s must be a finite number > 0"),
+        ("heartbeat_timeout_s", float("nan"), "heartbeat_timeout_s must be a finite number > 0"),
+        ("heartbeat_interval_s", 0.0, "heartbeat_interval_s must be a finite number > 0"),
+        ("timesync_interval_s", -0.1, "timesync_interval_s must be a finite number >= 0"),
+        ("timesync_interval_s", float("inf"), "timesync_interval_s must be a finite number >= 0"),
+    ],
+)
+def test_a_link_refuses_periods_it_cannot_keep_before_it_opens_anything(
+    option: str, value: float, says: str
+) -> None:
+    # a 0 heartbeat timeout lost the link at every frame; a 0 heartbeat period spun its loop
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(ValueError, match=says):
+        MavlinkConnection(f"udpin:127.0.0.1:{port}", **{option: value})
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(("127.0.0.1", port))  # nothing was left bound to it
