@@ -74,11 +74,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pickle
-import platform
 import statistics
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,6 +84,7 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
+from report import emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
@@ -643,17 +641,6 @@ def _git(*args: str) -> str | None:
     return out.stdout.strip() or None
 
 
-def _finite(value: Any) -> Any:
-    """JSON has no NaN: undefined figures become null."""
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs every measurement; prints the JSON (and writes it with --out)."""
     parser = argparse.ArgumentParser(
@@ -781,11 +768,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "training_crops": (det.box_refiner.card.raw.get("training") or {}).get("crops"),
             "ensemble": _members(det.box_refiner.card.raw),
         },
-        "machine": {
-            "python": sys.version.split()[0],
-            "platform": platform.platform(),
-            "cpu": platform.processor() or platform.machine(),
-        },
+        "machine": machine(),
     }
     result["resize"] = det.resize
     spec = det.search
@@ -814,10 +797,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["pad_free"]["without_box_refiner"] = pad_free(raw, free)
         result["pad_free_hard"]["without_box_refiner"] = pad_free(raw, hard)
     result["wall_time_s"] = time.perf_counter() - started
-    text = json.dumps(_finite(result), indent=2, default=float)
-    if args.out is not None:  # first: a full standard output must not lose it
-        args.out.write_text(text + "\n", encoding="utf-8")
-    print(text)
+    emit(result, args.out)
     return 0
 
 

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import math
-import platform
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from report import emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
@@ -141,18 +140,11 @@ def main(argv: list[str] | None = None) -> int:
         "code_commit": git_commit(
             paths=("companion", "benchmarks/imu.py"),
         ),
-        "machine": {
-            "python": sys.version.split()[0],
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
+        "machine": machine(),
         "varied_flight": varied_flight(args.seeds, args.seconds, args.settle_s),
         "turning": turning(),
     }
-    text = json.dumps(report, indent=2)
-    if args.out:  # first: a full standard output must not lose it
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(report, args.out)
     return 0
 
 

@@ -11,14 +11,12 @@ Boxes and outlines come from the pad circle projected densely through the distor
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from report import emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
@@ -123,17 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         # the code the figures came from (+dirty: uncommitted changes where the solvers and
         # the cases live); the figures moved with later changes to the camera and renderer
         "code_commit": git_commit(paths=("companion", "benchmarks/localize.py")),
-        "machine": {
-            "python": sys.version.split()[0],
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-        },
+        "machine": machine(),
         "methods": methods,
     }
-    text = json.dumps(report, indent=2)
-    if args.out:  # first: a full standard output must not lose it
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(report, args.out)
     return 0
 
 

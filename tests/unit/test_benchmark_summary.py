@@ -17,7 +17,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _benchmark(name: str = "detector") -> ModuleType:
-    """benchmarks/NAME.py, which is no package, as a module."""
+    """benchmarks/NAME.py, which is no package, as a module (run as a script, it finds the
+    scripts' shared `report` beside it)."""
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.append(str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(
         f"{name}_benchmark", ROOT / "benchmarks" / f"{name}.py"
     )

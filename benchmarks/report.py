@@ -1,0 +1,39 @@
+"""What the benchmark scripts share: the machine a run was on, and its JSON put out so that
+nothing is lost (`--out` written before standard output, which may be full or closed)."""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def machine() -> dict[str, str]:
+    """The Python, platform and processor the figures were measured on."""
+    return {
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+    }
+
+
+def finite(value: Any) -> Any:
+    """JSON has no NaN: undefined figures become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    return value
+
+
+def emit(report: dict[str, Any], out: Path | None) -> None:
+    """Writes `report` as JSON to `out` (where given), then prints it."""
+    text = json.dumps(finite(report), indent=2, default=float)
+    if out is not None:  # first: a full standard output must not lose it
+        out.write_text(text + "\n", encoding="utf-8")
+    print(text)
