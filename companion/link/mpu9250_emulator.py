@@ -5,9 +5,11 @@ like `smbus2.SMBus` with both chips on it: register maps, hardware reset, the sa
 divider and range settings, the data-ready flag (cleared when INT_STATUS is read), the I2C
 bypass that makes the AK8963 visible at 0x0C, its fuse ROM (ASA), 16-bit continuous mode at
 100 Hz, DRDY/ST2 handshake and overflow flag, a burst read that returns one sample whole,
-and the digital low-pass filter's delay (as a pure delay: each sample shows the motion
-`DLPF_GYRO_DELAY_S` / `DLPF_ACCEL_DELAY_S` before the chip wrote it; its attenuation is not
-modelled). The real driver runs against it unchanged: this is the only layer that is faked.
+and the digital low-pass filter's delay (as a pure delay: each sample shows the motion that
+long before the chip wrote it; its attenuation is not modelled). The real driver runs against
+it unchanged: this is the only layer that is faked. Its register map (`reg`) is its own,
+written from the datasheets, not the driver's: a wrong address or unit in the driver shows as
+a driver that does not work against it.
 
 Its measurements come from a known `Motion` (attitude, body rates and acceleration as
 functions of time) read on a `Clock` (a `ManualClock` in tests: simulated time), turned into
@@ -23,16 +25,80 @@ import errno
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from companion.clock import Clock
-from companion.link import mpu9250 as reg
 
 FloatArray = npt.NDArray[np.float64]
+
+
+class reg:  # noqa: N801 - read as the chips' register map, `reg.WHO_AM_I`
+    """The two chips as their datasheets give them: the MPU-9250 register map RM-MPU-9250A-00
+    rev 1.6 (addresses, bits, the filters' delays), its product specification PS-MPU-9250A-01
+    (the temperature sensor's 333.87 LSB/degC, 21 degC at 0) and the AK8963 datasheet
+    (registers, 0.15 uT/LSB at 16 bits)."""
+
+    SMPLRT_DIV = 0x19
+    CONFIG = 0x1A
+    GYRO_CONFIG = 0x1B
+    ACCEL_CONFIG = 0x1C
+    ACCEL_CONFIG2 = 0x1D
+    INT_PIN_CFG = 0x37
+    INT_ENABLE = 0x38
+    INT_STATUS = 0x3A
+    ACCEL_XOUT_H = 0x3B  # then ACCEL Y, Z, TEMP, GYRO X, Y, Z: 14 bytes, big-endian
+    USER_CTRL = 0x6A
+    PWR_MGMT_1 = 0x6B
+    WHO_AM_I = 0x75
+    H_RESET = 0x80  # PWR_MGMT_1
+    SLEEP = 0x40  # PWR_MGMT_1
+    BYPASS_EN = 0x02  # INT_PIN_CFG
+    I2C_MST_EN = 0x20  # USER_CTRL
+    RAW_RDY_EN = 0x01  # INT_ENABLE
+    RAW_DATA_RDY_INT = 0x01  # INT_STATUS
+    INTERNAL_RATE_HZ = 1000.0  # with DLPF_CFG 1-6; the sample rate is this / (1 + SMPLRT_DIV)
+    # the filters' delay by DLPF_CFG (CONFIG) and A_DLPFCFG (ACCEL_CONFIG2), 1 to 6, seconds
+    GYRO_DELAY_S_BY_CFG: ClassVar[dict[int, float]] = {
+        1: 2.9e-3,
+        2: 3.9e-3,
+        3: 5.9e-3,
+        4: 9.9e-3,
+        5: 17.85e-3,
+        6: 33.48e-3,
+    }
+    ACCEL_DELAY_S_BY_CFG: ClassVar[dict[int, float]] = {
+        1: 1.88e-3,
+        2: 2.88e-3,
+        3: 4.88e-3,
+        4: 8.87e-3,
+        5: 16.83e-3,
+        6: 32.48e-3,
+    }
+    TEMP_LSB_PER_C = 333.87  # TEMP_degC = TEMP_OUT / 333.87 + 21
+    TEMP_AT_ZERO_C = 21.0
+
+    AK8963_ADDRESS = 0x0C
+    AK_WIA = 0x00
+    AK_WIA_VALUE = 0x48
+    AK_ST1 = 0x02
+    AK_ST1_DRDY = 0x01
+    AK_HXL = 0x03  # then HXH, HYL, HYH, HZL, HZH, ST2: little-endian
+    AK_ST2 = 0x09
+    AK_ST2_HOFL = 0x08
+    AK_ST2_BITM = 0x10  # 16-bit output
+    AK_CNTL1 = 0x0A
+    AK_CNTL2 = 0x0B
+    AK_SRST = 0x01  # CNTL2
+    AK_ASAX = 0x10
+    AK_MODE_POWER_DOWN = 0x00
+    AK_MODE_CONTINUOUS_100HZ = 0x06
+    AK_MODE_FUSE_ROM = 0x0F
+    AK_UT_PER_LSB_16BIT = 0.15
+
 
 GRAVITY_NED_M_S2 = np.array([0.0, 0.0, 9.80665])
 
@@ -350,7 +416,7 @@ class EmulatedBus:
         )
 
     def _asleep(self) -> bool:
-        return bool(self._mpu[reg.PWR_MGMT_1] & 0x40)
+        return bool(self._mpu[reg.PWR_MGMT_1] & reg.SLEEP)
 
     @property
     def asleep(self) -> bool:
@@ -378,12 +444,9 @@ class EmulatedBus:
     def _filter_delays_s(self) -> tuple[float, float]:
         """The gyroscope's and the accelerometer's low-pass filter delay as configured (none
         for a DLPF_CFG the driver does not use)."""
-        by_cfg = {cfg: bw for bw, cfg in reg.DLPF_CFG.items()}
-        gyro_bw = by_cfg.get(self._mpu[reg.CONFIG] & 0x07)
-        accel_bw = by_cfg.get(self._mpu[reg.ACCEL_CONFIG2] & 0x07)
         return (
-            0.0 if gyro_bw is None else reg.DLPF_GYRO_DELAY_S[gyro_bw],
-            0.0 if accel_bw is None else reg.DLPF_ACCEL_DELAY_S[accel_bw],
+            reg.GYRO_DELAY_S_BY_CFG.get(self._mpu[reg.CONFIG] & 0x07, 0.0),
+            reg.ACCEL_DELAY_S_BY_CFG.get(self._mpu[reg.ACCEL_CONFIG2] & 0x07, 0.0),
         )
 
     def _tick(self, rate_hz: float) -> int:
@@ -418,7 +481,7 @@ class EmulatedBus:
         gyro_lsb = 32768.0 / self.gyro_range_dps
         accel_lsb = 32768.0 / (self.accel_range_g * 9.80665)
         words = [_clamp16(a * accel_lsb) for a in accel]
-        words.append(_clamp16((temp_c - reg.TEMP_OFFSET_C) * reg.TEMP_LSB_PER_C))
+        words.append(_clamp16((temp_c - reg.TEMP_AT_ZERO_C) * reg.TEMP_LSB_PER_C))
         words += [_clamp16(g * gyro_lsb) for g in gyro_dps]
         out = bytearray()
         for w in words:
@@ -440,7 +503,7 @@ class EmulatedBus:
         for c in counts:
             v = int(max(-32760, min(32760, round(c)))) & 0xFFFF
             out += bytes((v & 0xFF, v >> 8))  # little-endian, HXL first
-        st2 = 0x10 | (reg.AK_ST2_HOFL if overflow else 0)
+        st2 = reg.AK_ST2_BITM | (reg.AK_ST2_HOFL if overflow else 0)
         out.append(st2)
         return bytes(out)
 
@@ -480,7 +543,8 @@ class EmulatedBus:
         if register == reg.INT_STATUS:
             tick = self._tick(self.sample_rate_hz)
             ready = tick > self._status_tick and not self.faults.data_ready_never
-            ready = ready and not self._asleep() and bool(self._mpu[reg.INT_ENABLE] & 1)
+            enabled = bool(self._mpu[reg.INT_ENABLE] & reg.RAW_RDY_EN)
+            ready = ready and not self._asleep() and enabled
             if ready:
                 self._status_tick = tick
             return reg.RAW_DATA_RDY_INT if ready else 0

@@ -626,6 +626,35 @@ def test_the_delay_tables_cover_every_setting() -> None:
     assert drv.DLPF_ACCEL_DELAY_S[41] == pytest.approx(4.88e-3)
 
 
+def test_the_emulator_has_its_own_register_map_and_the_driver_agrees_with_it() -> None:
+    """The emulator is written from the datasheets, not from the driver, so that a wrong
+    address, bit or unit in the driver makes it fail against the emulator (when the emulator
+    read the driver's map, a wrong WHO_AM_I address or temperature scale passed every test)."""
+    import companion.link.mpu9250_emulator as emulator
+
+    source = Path(emulator.__file__).read_text()
+    assert "import mpu9250" not in source and "link.mpu9250 import" not in source
+    chip = emulator.reg
+    shared = [
+        name
+        for name in vars(chip)
+        if name.isupper() and hasattr(drv, name) and name != "AK_UT_PER_LSB_16BIT"
+    ]
+    assert len(shared) >= 30
+    for name in shared:
+        assert getattr(drv, name) == getattr(chip, name), name
+    by_cfg = {cfg: bw for bw, cfg in drv.DLPF_CFG.items()}
+    assert {cfg: drv.DLPF_GYRO_DELAY_S[bw] for cfg, bw in by_cfg.items()} == (
+        chip.GYRO_DELAY_S_BY_CFG
+    )
+    assert {cfg: drv.DLPF_ACCEL_DELAY_S[bw] for cfg, bw in by_cfg.items()} == (
+        chip.ACCEL_DELAY_S_BY_CFG
+    )
+    assert drv.TEMP_LSB_PER_C == chip.TEMP_LSB_PER_C and drv.TEMP_OFFSET_C == chip.TEMP_AT_ZERO_C
+    # 4912 uT over 32760 counts (the driver) is the datasheet's 0.15 uT/LSB to 0.05 %
+    assert abs(drv.AK_UT_PER_LSB_16BIT / chip.AK_UT_PER_LSB_16BIT - 1.0) < 5e-4
+
+
 @pytest.mark.parametrize("dlpf_hz", [41, 10])
 def test_stamps_are_when_the_measured_motion_happened(dlpf_hz: int) -> None:
     """The emulated chip's samples show the motion its filter's delay before it wrote them
@@ -644,7 +673,7 @@ def test_stamps_are_when_the_measured_motion_happened(dlpf_hz: int) -> None:
         for s, r in zip(samples, rates, strict=True)
     ]
     assert math.degrees(max(at_stamp)) < 1.0
-    assert d.gyro_delay_s == drv.DLPF_GYRO_DELAY_S[dlpf_hz]
+    assert d.gyro_delay_s == {41: 5.9e-3, 10: 17.85e-3}[dlpf_hz]  # the register map's table
     at_seen = [
         np.abs(r - bus.truth(s.t_s + d.gyro_delay_s).rates_body_rad_s).max()
         for s, r in zip(samples, rates, strict=True)
