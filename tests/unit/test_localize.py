@@ -89,7 +89,8 @@ def test_corners_equals_paper(paper_camera: CameraModel, data: st.DataObject) ->
     corners = localize(view.bbox, method="corners", **kwargs)  # type: ignore[arg-type]
     assert np.linalg.norm(paper.p_ned - corners.p_ned) < 1e-6
     assert paper.residual < 1e-9
-    np.testing.assert_allclose(paper.cov_ned, corners.cov_ned)
+    # (their covariances come from one Jacobian, so comparing them would test nothing; the
+    # corners' is checked against a Monte Carlo run in test_covariance_matches_monte_carlo)
 
 
 def test_tangent_median_error_with_half_pixel_noise_at_5m(paper_camera: CameraModel) -> None:

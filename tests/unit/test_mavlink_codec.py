@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -21,13 +23,26 @@ _SENDER = MavlinkCodec(1, 1)
 _VALID = _SENDER.encode(dialect.MAVLink_attitude_message(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
 
 
+def _attitudes(messages: list[Any]) -> list[Any]:
+    return [m for m in messages if m.get_type() == "ATTITUDE"]
+
+
+# After any garbage, valid frames come through again: a stray start byte or a damaged length
+# may rightly make the parser wait for up to 280 bytes first (a 255-byte payload with header,
+# checksum and signature), so twelve 28-byte frames are sent after it.
+_RECOVERY = _VALID * 12
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.one_of(st.binary(max_size=300), st.just(_VALID)), max_size=8))
-def test_decoder_never_raises(chunks: list[bytes]) -> None:
+def test_the_decoder_takes_any_bytes_and_recovers(chunks: list[bytes]) -> None:
     codec = MavlinkCodec(1, 191)
-    for chunk in chunks:
-        for msg in codec.decode(chunk):
-            assert msg.get_type() not in ("BAD_DATA",)
+    got = [msg for chunk in chunks for msg in codec.decode(chunk)]
+    # only the valid frames' message can come out of the garbage (a random frame that passes
+    # the checksum by chance aside), and decoding goes on afterwards
+    assert all(m.roll == pytest.approx(0.1) for m in _attitudes(got))
+    assert len(_attitudes(got)) <= sum(chunk == _VALID for chunk in chunks)
+    assert _attitudes(codec.decode(_RECOVERY)), "the decoder did not recover"
 
 
 @settings(max_examples=200, deadline=None)
@@ -36,11 +51,12 @@ def test_any_corrupted_byte_is_dropped_or_still_a_valid_frame(i: int, xor: int) 
     data = bytearray(_VALID)
     data[i] ^= xor
     codec = MavlinkCodec(1, 191)
-    got = codec.decode(bytes(data)) + codec.decode(_VALID)
+    corrupted = codec.decode(bytes(data))
     # the corrupted frame never decodes as an ATTITUDE with other values
-    for msg in got:
-        if msg.get_type() == "ATTITUDE":
-            assert msg.roll == pytest.approx(0.1)
+    assert all(m.roll == pytest.approx(0.1) and m.time_boot_ms == 5 for m in _attitudes(corrupted))
+    recovered = codec.decode(_RECOVERY)
+    assert _attitudes(recovered), "the decoder did not recover"
+    assert all(m.roll == pytest.approx(0.1) for m in _attitudes(recovered))
 
 
 def test_round_trip_and_header() -> None:

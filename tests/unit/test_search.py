@@ -83,7 +83,9 @@ def test_a_bad_search_block_names_its_key(search: Any, message: str) -> None:
 # --- the network at another input size ------------------------------------------------------
 
 
-def test_the_network_at_another_size_is_the_export_at_that_size(tmp_path: Path) -> None:
+def test_the_network_at_another_size_is_the_export_at_that_size(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The graph resized in memory gives the outputs of the same weights exported at that
     size by the training code (a different path: torch's import and export)."""
     pytest.importorskip("torch", reason="exporting a model needs the [train] extra")
@@ -101,9 +103,15 @@ def test_the_network_at_another_size_is_the_export_at_that_size(tmp_path: Path) 
     for name in want:
         np.testing.assert_allclose(got[name], want[name], atol=2e-4)
     assert resized.detect(image) == exported.detect(image)
-    # and at the card's own size it is the model as shipped
-    same = HelipadDetector(SHIPPED, input_size_px=(288, 224), refine_boxes=False)
-    assert same.detect(image) == HelipadDetector(SHIPPED, refine_boxes=False).detect(image)
+    # and at the card's own size it is the model as shipped: its graph is not rewritten
+
+    def no_resize(*args: Any) -> bytes:
+        raise AssertionError("the graph was resized to its own size")
+
+    monkeypatch.setattr(det_mod, "resized_graph", no_resize)
+    HelipadDetector(SHIPPED, input_size_px=(288, 224), refine_boxes=False).close()
+    with pytest.raises(AssertionError, match="resized"):
+        HelipadDetector(SHIPPED, input_size_px=(256, 192), refine_boxes=False)
 
 
 def test_a_graph_that_fixes_its_size_is_refused(tmp_path: Path) -> None:

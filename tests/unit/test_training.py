@@ -7,6 +7,7 @@ import hashlib
 import json
 import re
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -407,6 +408,7 @@ def test_augment_keeps_boxes_on_the_pad() -> None:
     img[20:40, 150:190] = 0  # a dark pad: its box is where the pixels are dark
     sample = Sample(img, np.array([[150.0, 20.0, 190.0, 40.0]]), "t")
     rng = np.random.default_rng(4)
+    checked = 0
     for _ in range(20):
         out, boxes = augment(rng, [sample], 0, (128, 96), Augment(mosaic=0.0, hsv=(0, 0, 0)))
         assert out.shape == (96, 128, 3)
@@ -414,6 +416,8 @@ def test_augment_keeps_boxes_on_the_pad() -> None:
             inner = out[int(y1) + 2 : int(y2) - 1, int(x1) + 2 : int(x2) - 1]
             if inner.size:
                 assert inner.mean() < 30
+                checked += 1
+    assert checked >= 8  # 11 of the 20 draws keep a box big enough to look inside
 
 
 def _centroid_px(img: np.ndarray) -> np.ndarray:
@@ -886,12 +890,32 @@ def test_model_card_records_a_known_resize_and_refuses_others() -> None:
         )
 
 
+def _decode_as_the_loss_does(
+    raw: np.ndarray, stride: int, anchors: Sequence[tuple[float, float]], xy_scale: float
+) -> np.ndarray:
+    """One head (A*6, H, W) of a one-class model decoded by the loss's own formulas (its
+    centre `xy_scale * sigmoid - (xy_scale - 1) / 2 + cell`, size `exp * anchor`), written out
+    here apart from the runtime's `decode_head`: (N, 5) boxes and scores of 0.01 or more, in the
+    runtime's order (anchor, row, column)."""
+    v = raw.reshape(len(anchors), 6, *raw.shape[1:]).astype(np.float64)
+    sig = 1.0 / (1.0 + np.exp(-v))
+    score = sig[:, 4] * sig[:, 5]
+    a, gy, gx = np.nonzero(score >= 0.01)
+    shift = (xy_scale - 1.0) / 2.0
+    cx = (xy_scale * sig[a, 0, gy, gx] - shift + gx) * stride
+    cy = (xy_scale * sig[a, 1, gy, gx] - shift + gy) * stride
+    anchor = np.asarray(anchors)[a]
+    w, h = np.exp(v[a, 2, gy, gx]) * anchor[:, 0], np.exp(v[a, 3, gy, gx]) * anchor[:, 1]
+    return np.column_stack((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2, score[a, gy, gx]))
+
+
 def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Path) -> None:
+    """The torch model's heads decoded as its loss reads them, against the exported model's
+    heads decoded by the runtime from the card (its xy_scale, strides and anchors)."""
     pytest.importorskip("onnxruntime")
-    from companion.vision.detector import HelipadDetector
+    from companion.vision.detector import HelipadDetector, decode_head
     from companion.vision.training.card import write_card
     from companion.vision.training.export import export_onnx, model_card
-    from companion.vision.training.metrics import decode_heads
 
     torch.manual_seed(3)
     model = build_model("helipad-tiny-3l-m.cfg", width=128, height=96).eval()
@@ -904,23 +928,24 @@ def test_an_xy_scale_2_model_decodes_alike_in_torch_and_at_runtime(tmp_path: Pat
     assert [h.xy_scale for h in det.card.heads] == [2.0, 2.0, 2.0]
     x = np.random.default_rng(0).random((1, 3, 96, 128)).astype(np.float32)
     with torch.no_grad():
-        ref = decode_heads(
-            [t[0].numpy() for t in model(torch.from_numpy(x))],
-            model.strides,
-            model.anchors,
-            conf=0.01,
-            xy_scales=[h.xy_scale for h in model.heads],
-        )
-    raw = det.run_raw(x)
-    got = decode_heads(
-        [raw[h.name][0] for h in det.card.heads],
-        [h.stride for h in det.card.heads],
-        [h.anchors_px for h in det.card.heads],
-        conf=0.01,
-        xy_scales=[h.xy_scale for h in det.card.heads],
+        heads = [t[0].numpy() for t in model(torch.from_numpy(x))]
+    ref = np.vstack(
+        [
+            _decode_as_the_loss_does(t, stride, anchors, h.xy_scale)
+            for t, stride, anchors, h in zip(
+                heads, model.strides, model.anchors, model.heads, strict=True
+            )
+        ]
     )
-    assert len(ref) > 10 and ref.shape == got.shape
-    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=2e-3)  # card anchors: 0.01 px
+    raw = det.run_raw(x)
+    got = []
+    for head in det.card.heads:
+        boxes, scores, _ = decode_head(
+            raw[head.name], head.stride, head.anchors_px, 1, 0.01, head.xy_scale
+        )
+        got.append(np.column_stack((boxes, scores)))
+    assert len(ref) > 10 and ref.shape == np.vstack(got).shape
+    np.testing.assert_allclose(np.vstack(got), ref, rtol=1e-3, atol=2e-3)  # card anchors: 0.01 px
 
 
 def test_export_of_a_shipped_cfg(tmp_path: Path) -> None:
