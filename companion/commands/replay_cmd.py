@@ -66,6 +66,8 @@ async def replay(
         )
         async with ap:
             await transport.finished.wait()
+            if (error := transport.error) is not None:
+                raise OSError(error.errno, f"cannot read the log: {error.strerror}", str(path))
             await asyncio.sleep(0.05)  # let the consumers drain
             attitude = list(ap.attitude._samples)
             duration = (attitude[-1].t_s - attitude[0].t_s) if len(attitude) > 1 else 0.0

@@ -899,7 +899,9 @@ class LinkStats:
     send_refused_lost: int = 0
     bad_data: dict[str, int] = field(default_factory=dict)
     unknown_ids: int = 0
-    parser_errors: int = 0
+    parser_errors: int = 0  # the third-party codec raised (its input dropped)
+    route_errors: int = 0  # a decoded message that could not be handled (logged)
+    listener_errors: int = 0  # a state or reboot listener raised (logged; the others ran)
     record_errors: int = 0
 
 
@@ -1105,8 +1107,17 @@ class MavlinkConnection:
             self._connected_or_closed.set()
         else:
             self._connected_or_closed.clear()
-        for listener in list(self._state_listeners):
-            listener(state)
+        self._notify(self._state_listeners, state)
+
+    def _notify(self, listeners: list[Callable[..., None]], *args: object) -> None:
+        """Calls each listener; one that raises is counted and logged with its traceback, and
+        the rest are still called (a listener's bug must not cost another its news)."""
+        for listener in list(listeners):
+            try:
+                listener(*args)
+            except Exception:
+                self.stats.listener_errors += 1
+                log.exception("link listener %r failed", listener)
 
     def on_state_change(self, listener: Callable[[LinkState], None]) -> None:
         """Calls `listener(state)` on every state change."""
@@ -1331,10 +1342,10 @@ class MavlinkConnection:
                 self._record(bytes(msg.get_msgbuf()), datagram.t_rx_s)
             try:
                 self._route(msg, datagram)
-            except Exception:  # a malformed but decodable message must not kill the reader
-                self.stats.parser_errors += 1
+            except Exception as exc:  # a malformed but decodable message must not kill the reader
+                self.stats.route_errors += 1
                 self._limited.warning(
-                    "route", datagram.t_rx_s, "could not handle %s", msg.get_type()
+                    "route", datagram.t_rx_s, "could not handle %s: %r", msg.get_type(), exc
                 )
                 log.debug("handling %s failed", msg.get_type(), exc_info=True)
 
@@ -1346,7 +1357,7 @@ class MavlinkConnection:
                 "unknown", now_s, "%d messages of ids this dialect lacks (ignored)", cs.unknown_ids
             )
         self.stats.unknown_ids = cs.unknown_ids
-        self.stats.parser_errors = max(self.stats.parser_errors, cs.parser_errors)
+        self.stats.parser_errors = cs.parser_errors
         # pymavlink reports unsigned and wrongly signed frames alike ("Invalid signature");
         # its signing counters tell them apart.
         bad_sig = self.codec.signature_counts["bad"]
@@ -1432,8 +1443,7 @@ class MavlinkConnection:
             self.timesync.reset()
             self._pending_timesync.clear()
             self.stats.autopilot_reboots += 1
-            for listener in list(self._reboot_listeners):
-                listener()
+            self._notify(self._reboot_listeners)
         if one_way:
             self.timesync.add_one_way(t_remote_s, t_rx_s)
 

@@ -187,7 +187,8 @@ class ReplayTransport:
     is moved to each record's time, seconds since the log's first record. `sent`, when set,
     receives every frame the application sends, stamped in the log's own time base; a frame
     it cannot take (a full disk) is counted in `sent_errors`, and the replay goes on.
-    `finished` is set after the last frame.
+    `finished` is set after the last frame, or where the log could not be read on (`error`
+    says why).
     """
 
     def __init__(
@@ -208,6 +209,7 @@ class ReplayTransport:
         self.finished = asyncio.Event()
         self.delivered = 0
         self.sent_errors = 0
+        self.error: OSError | None = None  # why the log stopped before its end
         self.read_stats = TlogReadStats()  # the log's corrupt stretches, passed over
         self._records: Iterator[TlogRecord] | None = None
         self._t0_unix_us: int | None = None
@@ -234,7 +236,13 @@ class ReplayTransport:
         return (record.t_unix_us - self._t0_unix_us) * 1e-6
 
     async def recv(self) -> Datagram:
-        record = next(self._records, None) if self._records is not None else None
+        try:
+            record = next(self._records, None) if self._records is not None else None
+        except OSError as exc:
+            # the log itself failed (a bad disk, a file that cannot be read): no reopening
+            # helps, and raised to the link it was taken for a dropped link, retried forever
+            self.error = exc
+            record = None
         if record is None:
             self.finished.set()
             await asyncio.Event().wait()  # nothing more, ever; the owner closes us

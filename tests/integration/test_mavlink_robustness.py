@@ -307,3 +307,29 @@ def test_a_link_refuses_periods_it_cannot_keep_before_it_opens_anything(
         MavlinkConnection(f"udpin:127.0.0.1:{port}", **{option: value})
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
         again.bind(("127.0.0.1", port))  # nothing was left bound to it
+
+
+async def test_a_listener_that_raises_costs_no_other_listener_or_subscriber_its_news(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # the first listener's bug was caught around the whole message: the second was never
+    # called, the HEARTBEAT never reached subscribers, and it was counted as a parser error
+    async with SimVehicle() as vehicle, MavlinkConnection(vehicle.url) as link:
+        seen: list[str] = []
+
+        def broken() -> None:
+            raise AttributeError("a bug in a listener")
+
+        link.on_reboot(broken)
+        link.on_reboot(lambda: seen.append("reboot"))
+        await link.wait_connected(3.0)
+        with link.subscribe(frozenset({"HEARTBEAT"})) as beats:
+            await asyncio.sleep(0.3)
+            vehicle.reboot()
+            await _until(lambda: seen == ["reboot"])
+            assert link.stats.listener_errors == 1
+            assert link.stats.parser_errors == 0 and link.stats.route_errors == 0
+            async with asyncio.timeout(3.0):
+                while (await beats.get()).t_rx_s < link.clock.now_s() - 0.5:
+                    pass  # heartbeats after the reboot still reach subscribers
+        assert "a bug in a listener" in caplog.text

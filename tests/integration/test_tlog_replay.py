@@ -319,6 +319,25 @@ def test_replay_of_a_file_without_a_frame_says_so(
     assert capsys.readouterr().out == ""  # and no summary before the refusal
 
 
+@pytest.mark.skipif(not Path("/proc/self/mem").exists(), reason="no /proc/self/mem to fail")
+def test_replay_of_a_log_that_cannot_be_read_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    # a read error of the log itself was taken for a dropped link and retried for ever: a hang
+    # (/proc/self/mem answers every read at offset 0 with EIO, as a failing disk does)
+    import threading
+
+    from companion.cli import main
+
+    status: list[int] = []
+    worker = threading.Thread(
+        target=lambda: status.append(main(["replay", "--fast", "/proc/self/mem"])), daemon=True
+    )
+    worker.start()
+    worker.join(20.0)
+    assert status == [2], "the replay hung on a log it cannot read"
+    err = capsys.readouterr().err
+    assert "cannot read the log: Input/output error: '/proc/self/mem'" in err
+
+
 def test_replay_of_a_log_without_an_autopilot_is_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
