@@ -106,6 +106,10 @@ async def check(
         n0 = ap.health.attitude_samples
         await asyncio.sleep(1.0)
         say(f"  attitude: {ap.health.attitude_samples - n0} samples in the last second")
+        for kind, count in ap.health.samples_rejected.items():
+            # an estimator not yet initialised sends zero quaternions, PX4 without a position
+            # fix NaN positions: their samples were not used
+            say(f"  {kind}: {count} samples not used (see the log for why)")
         if isinstance(ap, MavlinkAutopilot):
             vehicle = ap.link.vehicle
             assert vehicle is not None

@@ -84,6 +84,8 @@ async def replay(
                 "attitude_samples": len(attitude),
                 "attitude_rate_hz": round((len(attitude) - 1) / duration, 2) if duration else None,
                 "position_samples": len(ap.position),
+                # not finite, not a unit quaternion, unreadable fields, before time was mapped
+                "samples_rejected": ap.health.samples_rejected,
                 # a rangefinder looking down: its readings, those out of its range, the last
                 "range_samples": ap.health.range_samples,
                 "ranges_out_of_range": ap.health.ranges_out_of_range,
@@ -97,6 +99,10 @@ async def replay(
                     "from_other_components": conn.stats.from_other_components,
                     "bad_data": conn.stats.bad_data,
                     "unknown_ids": conn.stats.unknown_ids,
+                    # the codec raised, a decoded message or a listener failed (each logged)
+                    "parser_errors": conn.stats.parser_errors,
+                    "route_errors": conn.stats.route_errors,
+                    "listener_errors": conn.stats.listener_errors,
                     "link_losses": conn.stats.link_losses,
                 },
                 "sent_frames": None if writer is None else writer.records,

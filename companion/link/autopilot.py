@@ -47,6 +47,7 @@ import contextlib
 import logging
 import math
 import struct
+import time
 from collections.abc import Awaitable, Callable, Coroutine, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, Protocol, TypeVar
@@ -74,6 +75,7 @@ from companion.link.mavlink import (
     LinkState,
     MavlinkConnection,
     Message,
+    RateLimitedLog,
     dialect,
     load_signing_key,
 )
@@ -259,6 +261,8 @@ eight times as long, until samples come (a request lost on a lossy link, a reboo
 to lose the link, another component turning the stream off)."""
 
 MAX_TARGET_AGE_S = 0.5
+#: Samples that cannot be used are logged at most this often per kind (and all counted).
+REJECTED_LOG_INTERVAL_S = 5.0
 """The oldest fix sent, behind the newest attitude sample (ArduPilot's PLND_LAG tops at
 0.25 s; its estimator drops a target after about a second)."""
 
@@ -566,6 +570,11 @@ class AutopilotHealth:
     ranges_other_sensors: int = 0
     """Readings of other rangefinders that look down (only the first sensor id heard is kept)."""
     samples_out_of_order: int = 0
+    samples_rejected: dict[str, int] = field(default_factory=dict)
+    """Samples that could not be used: `attitude` and `position` ones the buffers refused
+    (not finite; a quaternion that is not unit, as an estimator not yet initialised sends),
+    and by message type those whose fields could not be read or that came before the
+    autopilot's time could be mapped to ours."""
     stream_requests: dict[str, str] = field(default_factory=dict)
     streams_asked_again: int = 0
     """Times the streams were asked for again because attitude stopped with the link up
@@ -646,6 +655,7 @@ class AutopilotBackend(abc.ABC):
         later)."""
         self._range_sensor: int | None = None
         self.health = AutopilotHealth()
+        self._rejected_log = RateLimitedLog(self._log, REJECTED_LOG_INTERVAL_S)
         self.max_target_age_s = MAX_TARGET_AGE_S
         """A fix captured longer than this before the newest attitude sample is not sent."""
         self._last_target_capture_s: float | None = None
@@ -733,8 +743,17 @@ class AutopilotBackend(abc.ABC):
 
     # ---- samples
 
-    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any) -> bool:
-        """Whether `sample` was buffered (not: out of order, counted)."""
+    def _reject(self, kind: str, reason: object, *, expected: bool = False) -> None:
+        """Counts a sample that could not be used, and says why (a warning, or where it is
+        `expected` in the link's first moments a note; each kind at most every
+        `REJECTED_LOG_INTERVAL_S`)."""
+        self.health.samples_rejected[kind] = self.health.samples_rejected.get(kind, 0) + 1
+        say = self._rejected_log.info if expected else self._rejected_log.warning
+        say(kind, time.monotonic(), "%s sample not used: %s", kind, reason)
+
+    def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any, kind: str) -> bool:
+        """Whether `sample` was buffered (not: out of order, or refused by the buffer as not
+        finite or not unit; each counted)."""
         try:
             buffer.push(sample)
         except OutOfOrderSample:
@@ -745,17 +764,20 @@ class AutopilotBackend(abc.ABC):
             else:
                 self.health.samples_out_of_order += 1
                 return False
+        except ValueError as exc:
+            self._reject(kind, exc)
+            return False
         return True
 
     def _add_attitude(self, sample: AttitudeSample) -> None:
-        """Buffers and counts one attitude sample (`ValueError`: not buffered, not counted;
-        out of order: not buffered, counted as such)."""
-        if self._push(self.attitude, sample):
+        """Buffers and counts one attitude sample (not buffered where refused or out of
+        order, counted as such)."""
+        if self._push(self.attitude, sample, "attitude"):
             self.health.attitude_samples += 1
 
     def _add_position(self, sample: PositionSample) -> None:
         """Buffers and counts one position sample (as `_add_attitude`)."""
-        if self._push(self.position, sample):
+        if self._push(self.position, sample, "position"):
             self.health.position_samples += 1
 
     def _add_range(self, t_s: float, fields: Mapping[str, Any]) -> None:
@@ -1046,8 +1068,10 @@ class MavlinkAutopilot(AutopilotBackend):
         async for rx in self._samples:
             try:
                 self._on_sample(rx.msg)
-            except (ValueError, TimeSyncUnavailable) as exc:
-                log.debug("sample dropped: %s", exc)
+            except ValueError as exc:  # a message whose fields cannot be used
+                self._reject(rx.msg.get_type(), exc)
+            except TimeSyncUnavailable as exc:  # before the autopilot's time could be mapped
+                self._reject(rx.msg.get_type(), exc, expected=True)
 
     def _stamp(self, time_boot_ms: int) -> float:
         return self.link.to_local_time(self.link.boot_time.seconds(time_boot_ms))

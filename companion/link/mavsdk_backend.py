@@ -90,6 +90,19 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
     return f"{scheme}://{end.host}:{end.port}"
 
 
+def _fields(message: Any, required: tuple[str, ...]) -> dict[str, Any] | None:
+    """The fields of a `mavlink_direct` message (its JSON), or None where they are not a JSON
+    object holding `required` (only the JSON is guarded: an attribute MAVSDK renamed is an
+    error, not a message passed over)."""
+    try:
+        fields = json.loads(message.fields_json)
+    except ValueError:
+        return None
+    if not isinstance(fields, dict) or any(key not in fields for key in required):
+        return None
+    return fields
+
+
 class MavsdkAutopilot(AutopilotBackend):
     """`Autopilot` over MAVSDK. An async context manager owning its tasks."""
 
@@ -353,8 +366,7 @@ class MavsdkAutopilot(AutopilotBackend):
                 self._stamp(q.timestamp_us // 1000),
                 (float(q.w), float(q.x), float(q.y), float(q.z)),
             )
-            with contextlib.suppress(ValueError):
-                self._add_attitude(sample)
+            self._add_attitude(sample)  # a refused one is counted
 
     async def _position(self) -> None:
         async for pv in self._telemetry.subscribe_position_velocity_ned():
@@ -364,8 +376,7 @@ class MavsdkAutopilot(AutopilotBackend):
                 (float(p.north_m), float(p.east_m), float(p.down_m)),
                 (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s)),
             )
-            with contextlib.suppress(ValueError):
-                self._add_position(sample)
+            self._add_position(sample)
 
     async def _distance(self) -> None:
         # the raw message, for its time_boot_ms (MAVSDK's distance_sensor telemetry has none)
@@ -374,19 +385,24 @@ class MavsdkAutopilot(AutopilotBackend):
                 # another component's (its own boot clock), as the pymavlink link drops them
                 log.debug("DISTANCE_SENSOR of component %d dropped", message.component_id)
                 continue
+            fields = _fields(message, ("time_boot_ms", "orientation"))
+            if fields is None:
+                self._reject("DISTANCE_SENSOR", "fields that cannot be read")
+                continue
             try:
-                fields = json.loads(message.fields_json)
                 self._add_range(self._stamp(int(fields["time_boot_ms"])), fields)
-            except (ValueError, KeyError, TypeError, TimeSyncUnavailable) as exc:
-                log.debug("DISTANCE_SENSOR dropped: %s", exc)
+            except (ValueError, TypeError) as exc:  # a field of the wrong kind
+                self._reject("DISTANCE_SENSOR", exc)
+            except TimeSyncUnavailable as exc:
+                self._reject("DISTANCE_SENSOR", exc, expected=True)
 
     async def _statustext(self) -> None:
         async for message in self._direct.subscribe_message("STATUSTEXT"):
-            try:
-                text = str(json.loads(message.fields_json).get("text", ""))
-            except (ValueError, AttributeError):
+            fields = _fields(message, ("text",))
+            if fields is None:
+                self._reject("STATUSTEXT", "fields that cannot be read")
                 continue
-            self._add_statustext(text)
+            self._add_statustext(str(fields["text"]))
 
     async def _sender(self) -> None:
         from mavsdk.plugins.mavlink_direct import MavlinkDirectError

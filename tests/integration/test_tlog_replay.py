@@ -338,6 +338,40 @@ def test_replay_of_a_log_that_cannot_be_read_says_so(capsys: pytest.CaptureFixtu
     assert "cannot read the log: Input/output error: '/proc/self/mem'" in err
 
 
+async def test_samples_that_cannot_be_used_are_counted_and_said(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # an estimator not yet initialised (zero quaternions) and PX4 without a position fix
+    # (NaN positions): every sample vanished, the summary said 0 and nothing else
+    path = tmp_path / "uninitialised.tlog"
+    codec = MavlinkCodec(1, 1)
+    beat = dialect.MAVLink_heartbeat_message(
+        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_PX4, 0, 0, 4, 3
+    )
+    nan = float("nan")
+    t0 = 1_700_000_000_000_000
+    with TlogWriter(path) as w:
+        for k in range(20):
+            t_ms = 1000 + 50 * k
+            w.write(codec.encode(beat), t0 + k * 50_000)
+            zero_q = dialect.MAVLink_attitude_quaternion_message(t_ms, 0, 0, 0, 0, 0, 0, 0)
+            w.write(codec.encode(zero_q), t0 + k * 50_000 + 1)
+            w.write(
+                codec.encode(
+                    dialect.MAVLink_local_position_ned_message(t_ms, nan, nan, nan, 0, 0, 0)
+                ),
+                t0 + k * 50_000 + 2,
+            )
+    with caplog.at_level("WARNING"):
+        summary = await replay(path, AutopilotConfig(), fast=True)
+    assert summary["attitude_samples"] == 0 and summary["position_samples"] == 0
+    rejected = summary["samples_rejected"]
+    assert rejected == {"attitude": 20, "position": 20}
+    assert "attitude sample not used: quaternion is not unit" in caplog.text
+    # each kind said once in the 5 s, not 20 times
+    assert caplog.text.count("attitude sample not used") == 1
+
+
 def test_replay_of_a_log_without_an_autopilot_is_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
