@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import json
 import logging
-import shutil
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -43,6 +42,7 @@ from companion.commands.argtypes import (
     positive_float,
     positive_int,
 )
+from companion.files import copy_atomically
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a run trains
     from companion.vision.training.train import TrainConfig
@@ -950,8 +950,8 @@ def _export(model: Path, onnx_path: Path) -> None:
     if model.resolve() == onnx_path.resolve():
         return  # in place (--rethreshold RUN --export RUN/model.onnx): nothing to copy
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(model, onnx_path)
-    shutil.copyfile(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
+    copy_atomically(model, onnx_path)
+    copy_atomically(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
     copy_named_refiner(model.with_suffix(".json"), onnx_path.with_suffix(".json"))
 
 

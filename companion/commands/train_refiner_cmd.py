@@ -40,7 +40,6 @@ import dataclasses
 import filecmp
 import json
 import logging
-import shutil
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,6 +54,7 @@ from companion.commands.train_cmd import (
     check_folder,
     check_output_file,
 )
+from companion.files import copy_atomically
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a command runs
     from companion.vision.training.box_refiner import RefinerConfig
@@ -256,8 +256,8 @@ def run(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
             args.export.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, args.export)
-            shutil.copyfile(src.with_suffix(".json"), args.export.with_suffix(".json"))
+            copy_atomically(src, args.export)
+            copy_atomically(src.with_suffix(".json"), args.export.with_suffix(".json"))
             if args.link is not None:
                 br.link_refiner(args.link, args.export)
                 if config.verify:  # its scores are new: the threshold is chosen again

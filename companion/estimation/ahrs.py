@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
+from companion.files import write_text_atomically
 from companion.messages import AttitudeSample
 
 FloatArray = npt.NDArray[np.float64]
@@ -246,10 +247,11 @@ def calibration_from_json_dict(data: Any, source: Path | str = "(data)") -> ImuC
 
 
 def save_calibration(calibration: ImuCalibration, path: Path | str) -> None:
-    """Writes the calibration as JSON (see `ImuCalibration.to_json_dict`)."""
+    """Writes the calibration as JSON (see `ImuCalibration.to_json_dict`), whole or not at
+    all: a write that fails leaves the file there before as it was."""
     text = json.dumps(calibration.to_json_dict(), indent=2) + "\n"
     try:
-        Path(path).write_text(text, encoding="utf-8")
+        write_text_atomically(path, text)
     except OSError as exc:
         raise CalibrationFileError(path, "", f"cannot write: {exc}") from exc
 

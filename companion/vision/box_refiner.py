@@ -46,7 +46,6 @@ from __future__ import annotations
 import filecmp
 import logging
 import math
-import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +55,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from companion.files import copy_atomically
 from companion.vision.detector import (
     InferenceError,
     ModelCardError,
@@ -310,7 +310,7 @@ def copy_named_refiner(src_card: Path | str, dst_card: Path | str) -> Path | Non
             )
         target.parent.mkdir(parents=True, exist_ok=True)
         for a, b in pairs:
-            shutil.copyfile(a, b)
+            copy_atomically(a, b)
     return target
 
 

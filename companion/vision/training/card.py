@@ -11,6 +11,7 @@ from collections.abc import Collection, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from companion.files import write_text_atomically
 from companion.vision.training.data import dataset_names
 
 
@@ -80,7 +81,7 @@ def write_card(card: dict[str, Any], path: Path | str) -> Path:
     is chosen again or a refiner linked; a summary that cannot be read is left as it is (the
     card is the record)."""
     out = Path(path)
-    out.write_text(json.dumps(card, indent=2) + "\n")
+    write_text_atomically(out, json.dumps(card, indent=2) + "\n")
     summary_path = out.parent / "summary.json"
     if out.name == "model.json" and summary_path.is_file():
         try:
@@ -93,7 +94,7 @@ def write_card(card: dict[str, Any], path: Path | str) -> Path:
                     summary[key] = card[key]
                 else:
                     summary.pop(key, None)
-            summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+            write_text_atomically(summary_path, json.dumps(summary, indent=2) + "\n")
     return out
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, compose, helper, numpy_helper
 
+from companion.files import replacing
 from companion.vision.box_refiner import BoxRefinerCard
 from companion.vision.training.card import git_commit, write_card
 
@@ -136,7 +137,8 @@ def merge_refiners(
     onnx.checker.check_model(merged, full_check=True)
     target = Path(out)
     target.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(merged, str(target))
+    with replacing(target) as tmp:
+        onnx.save(merged, str(tmp))
     card = dict(cards[0])
     card["ensemble"] = {
         "rule": ENSEMBLE_RULE,

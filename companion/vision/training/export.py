@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from companion.files import replacing
 from companion.vision.box_refiner import copy_named_refiner
 from companion.vision.detector import BOX_MAPS, RESIZES
 from companion.vision.training.card import git_commit, load_card, write_card
@@ -101,7 +102,8 @@ def _simplify(path: Path) -> bool:
     slim = onnxslim.slim(onnx.load(str(path)))
     if slim is None:
         return False
-    onnx.save(slim, str(path))
+    with replacing(path) as tmp:
+        onnx.save(slim, str(tmp))
     return True
 
 
@@ -213,7 +215,8 @@ def resize_onnx(
         staged = export_onnx(net, Path(tmp) / "model.onnx")
         _check_against_graph(net, staged)
         out.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(staged, out)
+        with replacing(out) as new:
+            shutil.copyfile(staged, new)
     inp = card["input"]
     card["training"] = dict(card.get("training") or {})
     card["training"]["resized_from"] = {

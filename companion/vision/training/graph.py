@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from companion.files import replacing
+
 # The fused convolution's name: the original's with this suffix, so that its layer index
 # ("/layers.N/") still maps it back to the cfg (export.import_onnx).
 FUSED_SUFFIX = "_pool2x2"
@@ -359,7 +361,8 @@ def _rewrite_file(src: Path | str, dst: Path | str | None, rewrite: Any) -> list
     for a, b in zip(before, after, strict=True):
         if a.shape != b.shape or not np.allclose(a, b, rtol=1e-5, atol=1e-5):
             raise ValueError(f"{src}: the rewritten graph computes something else")
-    onnx.save(model, str(Path(dst) if dst is not None else src))
+    with replacing(Path(dst) if dst is not None else Path(src)) as tmp:
+        onnx.save(model, str(tmp))
     return list(changed)
 
 

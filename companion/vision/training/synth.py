@@ -11,6 +11,7 @@ from typing import cast
 
 import cv2
 
+from companion.files import write_bytes_atomically, write_text_atomically
 from companion.sim.scene import (
     CONFUSING_DECAL_KINDS,
     DECAL_KINDS,
@@ -74,8 +75,10 @@ def _render_one(job: tuple[Split, int, str]) -> int:
     scene = synthetic_scene(split, index)
     root = Path(out)
     name = _frame_name(split, index)
-    (root / "images" / f"{name}.jpg").write_bytes(_encoded(scene))
-    (root / "labels" / f"{name}.txt").write_text(yolo_label(scene))
+    # each whole, the label last: a frame counts as stored once its label is there, so a
+    # Ctrl-C midway must not leave one cut short (an empty label is a pad-free frame's)
+    write_bytes_atomically(root / "images" / f"{name}.jpg", _encoded(scene))
+    write_text_atomically(root / "labels" / f"{name}.txt", yolo_label(scene))
     return index
 
 

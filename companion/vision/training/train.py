@@ -34,6 +34,7 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
+from companion.files import replacing, write_text_atomically
 from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE, RENDERER_VERSION
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
 from companion.vision.training.card import (
@@ -725,10 +726,13 @@ def train(
             "epoch": epoch + 1,
             "metrics": metrics,
         }
-        torch.save(ckpt, out / "last.pt")
+        # each whole: a Ctrl-C or a full disk while one is saved keeps the one before
+        with replacing(out / "last.pt") as tmp:
+            torch.save(ckpt, tmp)
         if fit > best_fit:
             best_fit, best_epoch, stale = fit, epoch + 1, 0
-            torch.save(ckpt, out / "best.pt")
+            with replacing(out / "best.pt") as tmp:
+                torch.save(ckpt, tmp)
         else:
             stale += 1
         if on_epoch is not None:
@@ -794,7 +798,7 @@ def train(
         ),
     )
     write_card(card, out / "model.json")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_text_atomically(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
