@@ -36,8 +36,8 @@ import asyncio
 import contextlib
 import json
 import logging
-from collections.abc import Sequence
-from typing import Any, ClassVar, Literal
+from collections.abc import Awaitable, Sequence
+from typing import Any, ClassVar, Literal, TypeVar
 
 from companion.clock import BootTime, Clock, MonotonicClock, TimeSync, TimeSyncUnavailable
 from companion.config import AutopilotConfig
@@ -88,6 +88,21 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
         return f"serial://{end.device}:{end.baud}"
     scheme = "tcpout" if end.kind == "tcp" else end.kind
     return f"{scheme}://{end.host}:{end.port}"
+
+
+_T = TypeVar("_T")
+
+
+def _forget_in(in_flight: set[asyncio.Future[Any]]) -> Any:
+    """A done callback that drops a finished call from `in_flight` and reads its outcome (a
+    call whose caller had gone would otherwise be logged as "never retrieved")."""
+
+    def forget(work: asyncio.Future[Any]) -> None:
+        in_flight.discard(work)
+        if not work.cancelled():
+            work.exception()
+
+    return forget
 
 
 def _fields(message: Any, required: tuple[str, ...]) -> dict[str, Any] | None:
@@ -152,6 +167,7 @@ class MavsdkAutopilot(AutopilotBackend):
         self._ready = asyncio.Event()
         self._connected = asyncio.Event()
         self._outbox: asyncio.Queue[Any] = asyncio.Queue(send_queue_size)
+        self._in_flight: set[asyncio.Future[Any]] = set()  # MAVSDK calls still in a thread
 
     @classmethod
     def from_config(
@@ -212,6 +228,7 @@ class MavsdkAutopilot(AutopilotBackend):
             try:
                 await self._close_tasks()
             finally:
+                await self._wait_for_calls()  # the cancellation being raised is this one
                 mavsdk.destroy()
             raise
         return self
@@ -221,13 +238,37 @@ class MavsdkAutopilot(AutopilotBackend):
         # wake wait_ready(), which then raises LinkClosed
         self._ready.set()
         self._connected.set()
+        cancelled = None
         try:
             await self._close_tasks()
         finally:
+            cancelled = await self._wait_for_calls()
             if self._direct is not None:
                 self._direct.destroy()
             if self._mavsdk is not None:
                 self._mavsdk.destroy()
+        if cancelled is not None:
+            raise cancelled
+
+    async def _native(self, call: Awaitable[_T]) -> _T:
+        """Awaits one of MAVSDK's calls, which run in a worker thread that no cancellation
+        stops: the caller is cancelled (or timed out) at once, while the call is kept in
+        `_in_flight` until its thread returns (MAVSDK's own timeouts end it), so that MAVSDK
+        is not destroyed under it (that hung the process for good)."""
+        work = asyncio.ensure_future(call)
+        self._in_flight.add(work)
+        work.add_done_callback(_forget_in(self._in_flight))
+        return await asyncio.shield(work)
+
+    async def _wait_for_calls(self) -> asyncio.CancelledError | None:
+        """Waits out every MAVSDK call still in its thread; returns a cancellation that came
+        meanwhile, for the caller to raise once MAVSDK is destroyed."""
+        if self._in_flight:
+            log.info("waiting for %d MAVSDK call(s) to return", len(self._in_flight))
+        cancelled = None
+        for work in list(self._in_flight):
+            cancelled = await wait_out(work) or cancelled
+        return cancelled
 
     def _check_open(self) -> None:
         if self.state in (LinkState.UNOPENED, LinkState.CLOSED):
@@ -267,10 +308,11 @@ class MavsdkAutopilot(AutopilotBackend):
 
         system = None
         while system is None:
-            system = await self._mavsdk.first_autopilot(timeout_s=1.0)
+            system = await self._native(self._mavsdk.first_autopilot(timeout_s=1.0))
         self._system = system
-        await system.enable_timesync()  # answer PX4's TIMESYNC: it reads time_usec through it
-        kind = await system.autopilot_type()
+        # answer PX4's TIMESYNC: it reads time_usec through it
+        await self._native(system.enable_timesync())
+        kind = await self._native(system.autopilot_type())
         self._detected = {
             MavsdkAutopilotType.ARDUPILOT: Flavour.ARDUPILOT,
             MavsdkAutopilotType.PX4: Flavour.PX4,
@@ -332,7 +374,7 @@ class MavsdkAutopilot(AutopilotBackend):
             ),
         ):
             try:
-                await call(rate)
+                await self._native(call(rate))
             except TelemetryError as exc:
                 self.health.stream_requests[name] = f"refused ({exc.result.name})"
                 log.warning("the autopilot refused %s at %g Hz: %s", name, rate, exc)
@@ -410,7 +452,7 @@ class MavsdkAutopilot(AutopilotBackend):
         while True:
             message = await self._outbox.get()
             try:
-                await self._direct.send_message(message)
+                await self._native(self._direct.send_message(message))
             except MavlinkDirectError as exc:
                 self.health.targets_not_sent["mavsdk"] = (
                     self.health.targets_not_sent.get("mavsdk", 0) + 1
@@ -480,7 +522,7 @@ class MavsdkAutopilot(AutopilotBackend):
             for getter in (self._param.get_param_float, self._param.get_param_int):
                 try:
                     async with asyncio.timeout(timeout_s * 3):
-                        value = float(await getter(name))
+                        value = float(await self._native(getter(name)))
                     break
                 except (MavsdkParamError, TimeoutError):
                     continue
@@ -498,7 +540,7 @@ class MavsdkAutopilot(AutopilotBackend):
             (self._param.set_param_int, lambda v: round(v)),
         ):
             try:
-                await setter(name, cast(value))
+                await self._native(setter(name, cast(value)))
             except MavsdkParamError as exc:
                 last = exc
                 continue
@@ -513,12 +555,14 @@ class MavsdkAutopilot(AutopilotBackend):
         from mavsdk.plugins.mavlink_direct import MavlinkDirectError
 
         self._require_open()
-        armed = await self._telemetry.armed()
+        armed = await self._native(self._telemetry.armed())
         if armed:
             raise AutopilotError("refusing to reboot the autopilot: it is armed")
         fields = _command_long(dialect.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)
         try:
-            ack = await self._direct.send_command(self._message("COMMAND_LONG", fields))
+            ack = await self._native(
+                self._direct.send_command(self._message("COMMAND_LONG", fields))
+            )
         except MavlinkDirectError as exc:
             raise AutopilotError(f"reboot: no answer: {exc}") from exc
         result = json.loads(ack.fields_json or "{}").get("result")

@@ -547,3 +547,43 @@ async def test_wait_ready_ends_when_the_autopilot_closes(backend: str) -> None:
         async with asyncio.timeout(2.0):
             with pytest.raises(LinkClosed):
                 await waiting
+
+
+# In a child process: a regression hangs that process for good, not the test run.
+_MAVSDK_EXIT_DURING_A_CALL = """
+import asyncio, threading
+from companion.link.mavlink import Flavour
+from companion.link.mavsdk_backend import MavsdkAutopilot
+from companion.sim.vehicle import SimVehicle
+
+async def main():
+    async with SimVehicle(Flavour.ARDUPILOT, params={"PLND_ENABLED": 1.0}) as vehicle:
+        async with MavsdkAutopilot(vehicle.url) as ap:
+            await ap.wait_ready(8.0)
+            reading = asyncio.create_task(ap.read_params(["NO_SUCH_PARAM"], timeout_s=5.0))
+            await asyncio.sleep(0.3)
+            reading.cancel()  # its MAVSDK call goes on in a thread, retrying for seconds
+            try:
+                await reading
+            except asyncio.CancelledError:
+                pass
+        # left while that call was still running: MAVSDK was destroyed under it
+
+asyncio.run(main())
+print("exited", [t.name for t in threading.enumerate()])
+"""
+
+
+def test_leaving_the_mavsdk_backend_during_a_call_waits_it_out_and_exits() -> None:
+    # the process could not be stopped even by a second Ctrl-C: only SIGKILL
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _MAVSDK_EXIT_DURING_A_CALL],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "exited ['MainThread']" in done.stdout
