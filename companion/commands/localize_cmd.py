@@ -239,6 +239,9 @@ def _records(stream: TextIO, name: str) -> Iterator[tuple[int, dict[str, Any] | 
         except json.JSONDecodeError as exc:
             yield lineno, RecordError(f"{name}:{lineno}: not JSON: {exc.msg}")
             continue
+        except (ValueError, RecursionError) as exc:  # a 5000-digit number, 100000 nested lists
+            yield lineno, RecordError(f"{name}:{lineno}: not a record: {exc}")
+            continue
         if not isinstance(value, dict):
             yield lineno, RecordError(f"{name}:{lineno}: a record must be a JSON object")
             continue

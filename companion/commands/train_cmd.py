@@ -582,7 +582,9 @@ def run(args: argparse.Namespace) -> int:
     if args.evaluate_only is None and not _onnx_rethreshold(args):
         try:
             import companion.vision.training.train  # noqa: F401  (torch: the [train] extra)
-        except ImportError as exc:
+        except ModuleNotFoundError as exc:
+            if (exc.name or "").partition(".")[0] == "companion":
+                raise  # our own import broken: not a missing extra
             print(f"companion train needs the [train] extra: {exc}", file=sys.stderr)
             return 2
     from companion.cli import config_from_args

@@ -184,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the card as JSON."""
     try:
         from companion.vision.training import box_refiner as br
-    except ImportError as exc:
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").partition(".")[0] == "companion":
+            raise  # our own import broken: not a missing extra
         print(f"companion train-refiner needs the [train] extra: {exc}", file=sys.stderr)
         return 2
     from companion.cli import config_from_args

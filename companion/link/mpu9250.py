@@ -375,6 +375,7 @@ class Mpu9250:
         self.gyro_rad_s_per_lsb = math.radians(config.gyro_range_dps / 32768.0)
         self.accel_m_s2_per_lsb = config.accel_range_g * GRAVITY_M_S2 / 32768.0
         self.chip: str | None = None
+        self._closed = False
         self.mag_adjust = np.ones(3)
         self.has_magnetometer = False
         self._mag_expected = False  # it answered once: a silence from it is a fault
@@ -398,6 +399,7 @@ class Mpu9250:
         """Probes, resets and configures the IMU (and the magnetometer if configured)."""
         bus, addr = self.i2c.bus_name, self.address
         self.chip = None
+        self._closed = False
         who = self.i2c.read_byte(addr, WHO_AM_I)
         if who not in WHO_AM_I_VALUES:
             raise ProbeError(bus, addr, WHO_AM_I, who, "0x71 (MPU9250) or 0x73 (MPU9255)")
@@ -595,7 +597,11 @@ class Mpu9250:
         return np.array([ak_ut[1], ak_ut[0], -ak_ut[2]])
 
     def close(self) -> None:
-        """Puts the magnetometer and the IMU to sleep (best effort) and closes the bus."""
+        """Puts the magnetometer and the IMU to sleep (best effort) and closes the bus; again,
+        does nothing (it wrote to the closed bus, whose error escaped as a TypeError)."""
+        if self._closed:
+            return
+        self._closed = True
         # Each on its own: an AK8963 that does not answer must not keep the MPU awake.
         if self.has_magnetometer:
             with contextlib.suppress(BusError):
@@ -833,6 +839,7 @@ class Mpu9250Source:
                 try:
                     driver.open()
                 except Mpu9250Error as reinit_exc:
+                    log.warning("re-initialising the MPU9250 failed: %s", reinit_exc)
                     driver.health = replace(driver.health, last_error=str(reinit_exc))
                     if (
                         isinstance(reinit_exc, ProbeError)

@@ -69,7 +69,6 @@ Exceptions: none of its own; bad input is counted (`stats`), as the real firmwar
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
 import struct
 from collections import Counter, deque
@@ -507,13 +506,19 @@ class SimVehicle:
     async def stop(self) -> None:
         """Closes the socket and stops the task (the vehicle has gone away)."""
         task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        try:
+            if task is not None:
+                task.cancel()
+                # waited for, not awaited: awaiting it raised its error before the socket
+                # was closed, and swallowing CancelledError swallowed our caller's too
+                await asyncio.wait((task,))
+                error = None if task.cancelled() else task.exception()
+                if error is not None:
+                    raise error
+        finally:
+            if self._transport is not None:
+                self._transport.close()
+                self._transport = None
 
     async def __aenter__(self) -> SimVehicle:
         await self.start()

@@ -284,3 +284,27 @@ def test_px4_time_sync_counts_only_quick_round_trips() -> None:
     for _ in range(3):
         answer(0.001)
     assert vehicle.timesync_converged
+
+
+async def test_stopping_the_vehicle_passes_a_cancellation_on_and_closes_its_socket() -> None:
+    # stop() swallowed the cancellation of whoever called it, which then ran on
+    import socket
+
+    vehicle = SimVehicle()
+    await vehicle.start()
+    port = vehicle.port
+    went_on = False
+
+    async def stopper() -> None:
+        nonlocal went_on
+        await vehicle.stop()
+        went_on = True
+
+    task = asyncio.create_task(stopper())
+    await asyncio.sleep(0)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert not went_on
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(("127.0.0.1", port))  # its socket was closed all the same

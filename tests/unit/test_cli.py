@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -88,10 +89,16 @@ def test_localize_jsonl_keeps_one_line_per_record(
         {"id": "inverted", "bbox": [10, 10, 5, 5], "roll_deg": 0},
     ]
     path = tmp_path / "boxes.jsonl"
-    path.write_text("\n".join(json.dumps(r) for r in records) + "\nnot json\n")
+    # then lines that are no JSON, or that JSON refuses otherwise (a 5000-digit number, lists
+    # nested 100000 deep: a traceback that lost every record after them), and a good one
+    huge, deep = '{"bbox": [' + "9" * 5000 + "]}", "[" * 100_000 + "]" * 100_000
+    extra = ["not json", huge, deep, json.dumps(records[0])]
+    path.write_text("\n".join([*(json.dumps(r) for r in records), *extra]) + "\n")
     assert main(["localize", "--input", str(path), "--set", "pad.diameter_m=0.362"]) == 1
     out = _lines(capsys.readouterr().out)
-    assert [o.get("id") for o in out] == [r["id"] for r in records] + [None]
+    assert [o.get("id") for o in out] == [r["id"] for r in records] + [None] * 3 + ["box"]
+    assert [o.get("line") for o in out[6:8]] == [7, 8] and not any(o["ok"] for o in out[5:8])
+    assert out[8]["ok"] is True
     for o in out[:3]:
         assert o["ok"] is True
     tangent, paper, outline = (np.array(o["p_ned_m"]) for o in out[:3])
@@ -249,3 +256,29 @@ def test_logging_settings_are_applied(capsys: pytest.CaptureFixture[str]) -> Non
     finally:
         main(["config", "check"])
         capsys.readouterr()
+
+
+@pytest.mark.parametrize("command", ["train", "train-refiner"])
+def test_a_missing_train_extra_is_said_and_a_broken_import_of_ours_is_not_called_that(
+    command: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # every ImportError was "needs the [train] extra", a bug in our own imports too
+    import builtins
+    import sys
+
+    real_import = builtins.__import__
+    missing = {"name": "torch"}
+
+    def importing(name: str, *args: Any, **kwargs: Any) -> Any:
+        if name.startswith("companion.vision.training"):
+            raise ModuleNotFoundError(f"No module named {missing['name']!r}", name=missing["name"])
+        return real_import(name, *args, **kwargs)
+
+    for mod in [m for m in sys.modules if m.startswith("companion.vision.training")]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setattr(builtins, "__import__", importing)
+    assert main([command]) == 2
+    assert f"companion {command} needs the [train] extra" in capsys.readouterr().err
+    missing["name"] = "companion.vision.training.loss"
+    with pytest.raises(ModuleNotFoundError, match=r"companion\.vision\.training\.loss"):
+        main([command])

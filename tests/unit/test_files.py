@@ -61,3 +61,15 @@ def test_a_calibration_that_cannot_be_written_keeps_the_one_before(tmp_path: Pat
     # it was overwritten in place, and 200 bytes of invalid JSON were left
     assert path.read_text() == '{"the": "calibration before"}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["imu-calibration.json"]
+
+
+def test_a_run_summary_that_cannot_be_read_is_said_not_silently_left(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from companion.vision.training.card import write_card
+
+    (tmp_path / "summary.json").write_text("{ cut short")
+    with caplog.at_level("WARNING"):
+        write_card({"operating_threshold": 0.5}, tmp_path / "model.json")
+    assert "summary.json: not updated to match" in caplog.text and "cannot be read" in caplog.text
+    assert (tmp_path / "summary.json").read_text() == "{ cut short"  # left as it was

@@ -777,6 +777,21 @@ def test_mpu9250_source_validates() -> None:
     assert drv.rate_divider(config.attitude.mpu9250.sample_rate_hz) == 3
 
 
+def test_closing_twice_writes_nothing_the_second_time() -> None:
+    # a second close wrote to the closed bus (smbus2 then raises TypeError, which escaped)
+    d, bus, _ = _driver()
+    d.open()
+    d.close()
+    writes: list[int] = []
+
+    def write(i2c_addr: int, register: int, value: int) -> None:
+        writes.append(register)
+
+    bus.write_byte_data = write  # type: ignore[method-assign]
+    d.close()
+    assert writes == []
+
+
 def test_a_wrong_chip_is_never_written_to() -> None:
     d, bus, _ = _driver(faults=Faults(who_am_i=0x12))
     writes: list[int] = []

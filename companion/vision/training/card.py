@@ -6,6 +6,7 @@ Errors: `CardError` (a `ValueError`), a card file that is not a JSON object.
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 from collections.abc import Collection, Iterable, Sequence
 from pathlib import Path
@@ -13,6 +14,8 @@ from typing import Any
 
 from companion.files import write_text_atomically
 from companion.vision.training.data import dataset_names
+
+log = logging.getLogger(__name__)
 
 
 def git_commit(
@@ -86,7 +89,10 @@ def write_card(card: dict[str, Any], path: Path | str) -> Path:
     if out.name == "model.json" and summary_path.is_file():
         try:
             summary = json.loads(summary_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            log.warning(
+                "%s: not updated to match %s, it cannot be read: %s", summary_path, out, exc
+            )
             return out
         if isinstance(summary, dict):
             for key in ("operating_threshold", "metrics", "box_refiner", "search"):
