@@ -133,6 +133,8 @@ def _main(argv: Sequence[str] | None, out: _WatchedOutput) -> int:
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
+        if out.error is None:
+            raise  # another pipe's (a socket's, a subprocess's): its traceback names it
         # the reader went away (`companion localize --input big.jsonl | head`): stop quietly,
         # as `yes | head` does, and keep the interpreter's last flush from failing again
         _stdout_to_devnull()

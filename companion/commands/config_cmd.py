@@ -43,7 +43,15 @@ def run_check(args: argparse.Namespace) -> int:
     print(json.dumps(config_as_dict(config), indent=2))
     # files read only when they are used: found here, before the flight (the signing key
     # passed, then the link failed to open)
-    key = unreadable_file(config.autopilot.signing_key_file, "a signing key")
+    key_file = config.autopilot.signing_key_file
+    key = unreadable_file(key_file, "a signing key")
+    if key is None and key_file is not None:
+        from companion.link.mavlink import TransportError, load_signing_key
+
+        try:
+            load_signing_key(key_file)  # read as the link will: a mistyped hex key is refused
+        except TransportError as exc:
+            key = f"{key_file}: {exc.reason}"
     if key is not None:
         print(f"companion config check: autopilot.signing_key_file: {key}", file=sys.stderr)
         return 2

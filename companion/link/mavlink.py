@@ -44,6 +44,7 @@ import math
 import os
 import select
 import socket
+import string
 import sys
 import threading
 import time
@@ -212,7 +213,8 @@ def load_signing_key(path: Path) -> bytes:
 
     A 32-byte file that is all text (printable ASCII, tabs, line ends) is a passphrase: a
     31-character one with its newline, or 32 characters without one (a random key is all
-    text once in about 10**13)."""
+    text once in about 10**13). Text of 60 to 68 characters that is hex digits but for at
+    most two, and no 64-digit key, is refused as a mistyped hex key."""
     try:
         raw = path.read_bytes()
     except OSError as exc:
@@ -223,6 +225,15 @@ def load_signing_key(path: Path) -> bytes:
     if len(text) == 64:
         with contextlib.suppress(ValueError):
             return bytes.fromhex(text)
+    not_hex = sum(c not in string.hexdigits for c in text)
+    if abs(len(text) - 64) <= 4 and not_hex <= 2:
+        # a hex key with a digit dropped, added or mistyped: hashed as a passphrase, it
+        # gave another key, and signing failed only against the autopilot
+        raise TransportError(
+            str(path),
+            f"signing key looks like a hex key but is not one ({len(text)} characters, "
+            f"{not_hex} not hex digits; a hex key is 64 hex digits)",
+        )
     if not text:
         raise TransportError(str(path), "signing key file is empty")
     return hashlib.sha256(text.encode("utf-8")).digest()

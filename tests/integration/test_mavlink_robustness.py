@@ -19,6 +19,7 @@ from companion.link.mavlink import (
     LinkState,
     MavlinkCodec,
     MavlinkConnection,
+    TransportError,
     dialect,
     load_signing_key,
 )
@@ -258,6 +259,16 @@ def test_signing_key_file_forms(tmp_path: Path) -> None:
         phrase.write_bytes(text.encode())
         assert len(text.encode()) == 32
         assert load_signing_key(phrase) == hashlib.sha256(text.strip().encode()).digest()
+    # a hex key with a digit dropped, one added, or one mistyped was hashed as a passphrase:
+    # another key, and `config check` said nothing
+    good = KEY.hex()
+    for typo in (good[:-1], good + "0", good[:10] + "g" + good[11:]):
+        hexed.write_text(typo + "\n")
+        with pytest.raises(TransportError, match="looks like a hex key but is not one"):
+            load_signing_key(hexed)
+    # while a passphrase of that length, which is mostly not hex, is one
+    phrase.write_text("the quick brown fox jumps over the lazy dog, twice over, at noon\n")
+    assert len(load_signing_key(phrase)) == 32
 
 
 async def test_a_ground_stations_command_ack_is_not_taken_for_ours() -> None:

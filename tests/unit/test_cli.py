@@ -282,3 +282,17 @@ def test_a_missing_train_extra_is_said_and_a_broken_import_of_ours_is_not_called
     missing["name"] = "companion.vision.training.loss"
     with pytest.raises(ModuleNotFoundError, match=r"companion\.vision\.training\.loss"):
         main([command])
+
+
+def test_a_broken_pipe_that_is_not_the_output_is_no_quiet_141(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # any BrokenPipeError (a socket's, a subprocess's) was taken for `| head` going away
+    from companion.commands import demo_cmd
+
+    def broken(args: Any) -> int:
+        raise BrokenPipeError(32, "Broken pipe (a helper process)")
+
+    monkeypatch.setattr(demo_cmd, "run", broken)
+    with pytest.raises(BrokenPipeError, match="a helper process"):
+        main(["demo"])

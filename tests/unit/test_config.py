@@ -265,10 +265,12 @@ def test_config_check_finds_a_signing_key_that_cannot_be_read(
     from companion.cli import main
 
     (tmp_path / "empty.key").write_bytes(b"")
+    (tmp_path / "typo.key").write_text("ab" * 31 + "a\n")  # a hex key a digit short
     for name, says in (
         ("nokey", "no such file"),
         (".", "not a file"),
         ("empty.key", "an empty file, not a signing key"),
+        ("typo.key", "looks like a hex key but is not one (63 characters"),
     ):
         setting = f"autopilot.signing_key_file='{tmp_path / name}'"
         assert main(["config", "check", "--set", setting]) == 2
