@@ -42,6 +42,7 @@ from companion.commands.argtypes import (
     positive_float,
     positive_int,
 )
+from companion.commands.errors import report
 from companion.files import copy_atomically
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a run trains
@@ -599,8 +600,9 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, DetectorError, OSError) as exc:
         # bad settings, no images, stale frames (StaleFramesError), a model or card unusable,
         # a path refused (PathError); OSError: what the checks before any work could not
-        # foresee (a full disk, a file removed meanwhile)
-        print(f"companion train: {exc}", file=sys.stderr)
+        # foresee (a full disk, a file removed meanwhile); raised inside a library, with its
+        # traceback
+        report("train", exc)
         return 2
 
 

@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int
+from companion.commands.errors import report
 from companion.commands.train_cmd import (
     PathError,
     add_fp_limit_arguments,
@@ -264,17 +265,27 @@ def run(args: argparse.Namespace) -> int:
                 br.link_refiner(args.link, args.export)
                 if config.verify:  # its scores are new: the threshold is chosen again
                     data_root = None if args.no_real else args.data_root
-                    rethreshold_model(
-                        args.link,
-                        val_dirs=val,
-                        data_root=data_root,
-                        fp_per_1000=args.fp_per_1000,
-                        fp_confidence=args.fp_confidence,
-                    )
+                    try:
+                        rethreshold_model(
+                            args.link,
+                            val_dirs=val,
+                            data_root=data_root,
+                            fp_per_1000=args.fp_per_1000,
+                            fp_confidence=args.fp_confidence,
+                        )
+                    except BaseException:
+                        # linked, not thresholded: said, so that the card is not trusted
+                        print(
+                            f"companion train-refiner: {args.link} is linked to "
+                            f"{args.export}, but its thresholds were not chosen again: run "
+                            f"`companion train --rethreshold {args.link}`",
+                            file=sys.stderr,
+                        )
+                        raise
     except (ValueError, DetectorError, OSError) as exc:
         # OSError: what the checks before any work could not foresee (a full disk, a file
-        # removed meanwhile)
-        print(f"companion train-refiner: {exc}", file=sys.stderr)
+        # removed meanwhile); raised inside a library, with its traceback
+        report("train-refiner", exc)
         return 2
     print(json.dumps(card, indent=2))
     return 0

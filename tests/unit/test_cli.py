@@ -296,3 +296,26 @@ def test_a_broken_pipe_that_is_not_the_output_is_no_quiet_141(
     monkeypatch.setattr(demo_cmd, "run", broken)
     with pytest.raises(BrokenPipeError, match="a helper process"):
         main(["demo"])
+
+
+def test_a_long_commands_error_from_inside_a_library_keeps_its_traceback(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # a numpy broadcast error hours into training was one line, as bad input is
+    from companion.commands.errors import raised_by_us, report
+    from companion.config import load_config
+
+    try:
+        np.ones(2) + np.ones(3)
+    except ValueError as exc:
+        from_numpy = exc
+    try:
+        load_config(None, ["no_such_section.key=1"])
+    except ValueError as exc:
+        from_us = exc
+    assert not raised_by_us(from_numpy) and raised_by_us(from_us)
+    report("train", from_numpy)
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.endswith(f"companion train: {from_numpy}\n")
+    report("train", from_us)
+    assert capsys.readouterr().err == f"companion train: {from_us}\n"

@@ -172,6 +172,20 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     det = HelipadDetector(models / "det.onnx")
     assert det.verifies and det.score_threshold == linked["operating_threshold"]
     assert not (tmp_path / "synth").exists()  # nothing rendered
+    # linked, then the thresholds not chosen: said, so that the half-updated card is known
+
+    def no_threshold(*args: object, **kwargs: object) -> None:
+        raise ValueError("no pad-free frame to choose it on")
+
+    from companion.vision.training import evaluate
+
+    monkeypatch.setattr(evaluate, "rethreshold_model", no_threshold)
+    again = [a if a != str(tmp_path / "run") else str(tmp_path / "run2") for a in args]
+    again = [a if a != str(models / "box.onnx") else str(models / "box2.onnx") for a in again]
+    assert main([*again, "--max-passes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert f"{models / 'det.onnx'} is linked to {models / 'box2.onnx'}, but its thresholds" in err
+    assert "companion train-refiner: no pad-free frame to choose it on" in err
     assert main(["train-refiner", "--merge", str(ref), "--no-verify"]) == 2
     assert "--merge takes verifying refiners" in capsys.readouterr().err
     assert main(["train-refiner", "--merge", str(ref), "--synthetic-val", "0"]) == 2
