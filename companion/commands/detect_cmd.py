@@ -261,7 +261,6 @@ def run(args: argparse.Namespace) -> int:
     """Detects in every image, or in a video's frames; prints one JSON line each."""
     from companion.cli import config_from_args
     from companion.vision.detector import DetectorError, HelipadDetector
-    from companion.vision.refine import pad_shape_options
 
     config = config_from_args(args)
     settings = config.detector
@@ -282,6 +281,14 @@ def run(args: argparse.Namespace) -> int:
         detector = HelipadDetector.from_config(settings)
     except DetectorError as exc:
         return _fail(str(exc))
+    with detector:  # closed on every return, the refusals below too
+        return _detect(args, config, detector)
+
+
+def _detect(args: argparse.Namespace, config: Config, detector: HelipadDetector) -> int:
+    """`run` once the detector is loaded."""
+    from companion.vision.refine import pad_shape_options
+
     if not args.path.exists():
         return _fail(f"{args.path}: no such file or folder")
     shape_options = pad_shape_options(config.pad.shape)
@@ -309,13 +316,15 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None and (reason := _make_out(args.out, args.path)) is not None:
         return _fail(reason)
     failed = unread = found = 0
-    with detector:
+    done = 0  # the images finished, for an interruption's note
+    try:
         for path in images:
             try:
                 image = read_image(path)
             except ImageReadError as exc:
                 failed += 1
                 unread += 1
+                done += 1
                 print(json.dumps({"image": str(path), "ok": False, "reason": exc.reason}))
                 continue
             records, outlines = _records(
@@ -335,9 +344,26 @@ def run(args: argparse.Namespace) -> int:
                 if not cv2.imwrite(str(copy), _annotate(image, records, outlines)):
                     failed += 1
                     print(f"companion detect: could not write {copy}", file=sys.stderr)
+            done += 1
+    except KeyboardInterrupt:
+        where = f"; their annotated copies are in {args.out}" if args.out is not None else ""
+        print(
+            f"companion detect: interrupted after {done} of {len(images)} images{where}",
+            file=sys.stderr,
+        )
+        raise
     if args.path.is_dir():
         _summary(args.path, len(images) - unread, found, unread)
     return 1 if failed else 0
+
+
+def _frames_in(video: Path) -> int:
+    """The frames a video file says it holds (0 where it cannot be opened)."""
+    check = cv2.VideoCapture(str(video))
+    try:
+        return int(check.get(cv2.CAP_PROP_FRAME_COUNT)) if check.isOpened() else 0
+    finally:
+        check.release()
 
 
 def _run_video(
@@ -352,6 +378,8 @@ def _run_video(
         return _fail(f"{args.path}: cannot open the video (damaged, or no codec for it here)")
     writer: Any = None
     failed = False
+    written = 0
+    copy: Path | None = None
     try:
         fps = float(capture.get(cv2.CAP_PROP_FPS))
         declared = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -361,53 +389,70 @@ def _run_video(
             return _fail(reason)
         copy = None if args.out is None else args.out / f"{args.path.stem}.avi"
         index = scored = found = 0
-        with detector:
-            while True:
-                if index % args.every:
-                    if not capture.grab():
-                        break
-                    index += 1
-                    continue
-                ok, frame = capture.read()
-                if not ok:
+        while True:
+            if index % args.every:
+                if not capture.grab():
                     break
-                time_s = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
-                records, outlines = _records(
-                    detector, frame, args.refine, shape_options, args.outline_points
-                )
-                h, w = frame.shape[:2]
-                check_size(w, h, args.path)
-                scored += 1
-                found += bool(records)
-                print(
-                    json.dumps(
-                        {
-                            "video": str(args.path),
-                            "frame": index,
-                            "time_s": round(time_s, 4),
-                            "ok": True,
-                            "width": w,
-                            "height": h,
-                            "detections": records,
-                        }
-                    ),
-                    flush=True,
-                )
-                if copy is not None and not failed:
-                    if writer is None:
-                        rate = fps / args.every if fps > 0 else _DEFAULT_FPS
-                        fourcc = cv2.VideoWriter.fourcc(*"MJPG")
-                        writer = cv2.VideoWriter(str(copy), fourcc, rate, (w, h))
-                    if writer.isOpened():
-                        writer.write(_annotate(frame, records, outlines))
-                    else:  # the detections still come, as for an image whose copy fails
-                        failed = True
-                        print(f"companion detect: could not write {copy}", file=sys.stderr)
                 index += 1
+                continue
+            ok, frame = capture.read()
+            if not ok:
+                break
+            time_s = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+            records, outlines = _records(
+                detector, frame, args.refine, shape_options, args.outline_points
+            )
+            h, w = frame.shape[:2]
+            check_size(w, h, args.path)
+            scored += 1
+            found += bool(records)
+            print(
+                json.dumps(
+                    {
+                        "video": str(args.path),
+                        "frame": index,
+                        "time_s": round(time_s, 4),
+                        "ok": True,
+                        "width": w,
+                        "height": h,
+                        "detections": records,
+                    }
+                ),
+                flush=True,
+            )
+            if copy is not None and not failed:
+                if writer is None:
+                    rate = fps / args.every if fps > 0 else _DEFAULT_FPS
+                    fourcc = cv2.VideoWriter.fourcc(*"MJPG")
+                    writer = cv2.VideoWriter(str(copy), fourcc, rate, (w, h))
+                if writer.isOpened():
+                    writer.write(_annotate(frame, records, outlines))
+                    written += 1
+                else:  # the detections still come, as for an image whose copy fails
+                    failed = True
+                    print(f"companion detect: could not write {copy}", file=sys.stderr)
+            index += 1
+    except KeyboardInterrupt:
+        if writer is not None and copy is not None:
+            writer.release()  # a playable copy of what was done
+            writer = None
+            print(
+                f"companion detect: interrupted: {copy} holds the first {written} frames",
+                file=sys.stderr,
+            )
+        raise
     finally:
         if writer is not None:
             writer.release()
         capture.release()
+    if copy is not None and written and (held := _frames_in(copy)) != written:
+        # VideoWriter says nothing of a write that failed (a full disk): read the copy back
+        failed = True
+        print(
+            f"companion detect: {copy}: holds {held} of the {written} frames written "
+            "(a full disk?)",
+            file=sys.stderr,
+        )
     if index == 0:
         return _fail(f"{args.path}: not one frame of the video could be read")
     _summary(args.path, scored, found, every=args.every)

@@ -142,6 +142,13 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # the log unreadable, or --out unwritable
         print(f"companion replay: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        if args.out is not None:  # closed whole: what was sent until then
+            print(
+                f"companion replay: interrupted: {args.out} holds what was sent until then",
+                file=sys.stderr,
+            )
+        raise
     link = summary["link"]
     decoded = sum(
         link[k]

@@ -372,6 +372,25 @@ async def test_samples_that_cannot_be_used_are_counted_and_said(
     assert caplog.text.count("attitude sample not used") == 1
 
 
+def test_replay_interrupted_says_what_its_out_holds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Ctrl-C with --out: status 130 and not a word of the log of what was sent
+    from companion.cli import main
+    from companion.commands import replay_cmd
+
+    log = tmp_path / "flight.tlog"
+    _heartbeat_log(log, [0, 1, 2])
+
+    async def interrupted(*args: object, **kwargs: object) -> dict[str, object]:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(replay_cmd, "replay", interrupted)
+    out = tmp_path / "sent.tlog"
+    assert main(["replay", "--fast", str(log), "--out", str(out)]) == 130
+    assert f"interrupted: {out} holds what was sent until then" in capsys.readouterr().err
+
+
 def test_replay_of_a_log_without_an_autopilot_is_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -320,6 +321,74 @@ def test_detect_video_whose_copy_cannot_be_written(
     # every frame's detections still come, as for an image whose copy cannot be written
     assert [json.loads(line)["frame"] for line in captured.out.splitlines()] == list(range(6))
     assert captured.err.count(f"could not write {out_dir / 'flight.avi'}") == 1
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full to fill")
+def test_detect_video_whose_copy_fills_the_disk_says_so(
+    model: Path, video: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # VideoWriter says nothing of a write that fails: an empty copy, and status 0
+    out_dir = tmp_path / "annotated"
+    out_dir.mkdir()
+    (out_dir / "flight.avi").symlink_to("/dev/full")
+    assert main(["detect", str(video), "--model", str(model), "--out", str(out_dir)]) == 1
+    captured = capsys.readouterr()
+    assert [json.loads(line)["frame"] for line in captured.out.splitlines()] == list(range(6))
+    assert f"{out_dir / 'flight.avi'}: holds 0 of the 6 frames written" in captured.err
+
+
+def test_detect_interrupted_says_what_its_copies_hold(
+    model: Path,
+    video: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Ctrl-C: status 130 and not a word of the copy, which held part of the frames
+    from companion.commands import detect_cmd
+
+    real = detect_cmd._records
+    calls = 0
+
+    def records(*args: Any, **kwargs: Any) -> Any:
+        nonlocal calls
+        calls += 1
+        if calls == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(detect_cmd, "_records", records)
+    out_dir = tmp_path / "annotated"
+    assert main(["detect", str(video), "--model", str(model), "--out", str(out_dir)]) == 130
+    copy = out_dir / "flight.avi"
+    assert f"interrupted: {copy} holds the first 3 frames" in capsys.readouterr().err
+    assert len(_read_video(copy)[0]) == 3  # and it plays
+    calls = 0
+    folder = video.parent / "stills"
+    folder.mkdir()
+    for name in ("a.png", "b.png", "c.png", "d.png", "e.png"):
+        cv2.imwrite(str(folder / name), np.full((96, 128, 3), 200, np.uint8))
+    assert main(["detect", str(folder), "--model", str(model), "--out", str(out_dir)]) == 130
+    assert f"interrupted after 3 of 5 images; their annotated copies are in {out_dir}" in (
+        capsys.readouterr().err
+    )
+
+
+def test_detect_closes_the_detector_on_a_refusal(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from companion.vision.detector import HelipadDetector
+
+    closed: list[bool] = []
+    real_close = HelipadDetector.close
+
+    def close(self: HelipadDetector) -> None:
+        closed.append(True)
+        real_close(self)
+
+    monkeypatch.setattr(HelipadDetector, "close", close)
+    assert main(["detect", str(tmp_path / "nothing"), "--model", str(model)]) == 2
+    assert closed  # its sessions were left open on six of the refusals
 
 
 def test_detect_outline_points_feed_localize(
