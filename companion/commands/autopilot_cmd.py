@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import inspect
+import os
 import sys
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any, TextIO
 
 from companion.commands.argtypes import DefaultsHelpFormatter, finite, positive_float
@@ -59,18 +61,66 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     check.set_defaults(run=run_check)
 
 
-def _ask(question: str) -> bool:
-    try:
-        return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
-    except EOFError:
-        return False
+async def _ask(question: str) -> bool:
+    """Asks on the terminal; the answer is read without holding up the event loop, so that
+    the link's heartbeats and watchdog go on while the person thinks, and a Ctrl-C stops the
+    wait (`input()` froze the link, which was lost after 3 s, and took the Ctrl-C for the
+    event loop's alone). The end of stdin is a no."""
+    print(f"{question} [y/N] ", end="", flush=True)
+    line = await _STDIN.readline()
+    return line.strip().lower() in ("y", "yes")
+
+
+class _LineReader:
+    """Lines of a file descriptor, read as the event loop finds it readable (a terminal, a
+    pipe), or at once where it cannot watch it (a regular file, which never blocks)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self._buffer = b""
+
+    async def readline(self) -> str:
+        """The next line with its newline; what is left at the end of input; "" after it."""
+        while b"\n" not in self._buffer:
+            chunk = await self._read()
+            if not chunk:
+                line, self._buffer = self._buffer, b""
+                return line.decode(errors="replace")
+            self._buffer += chunk
+        line, _, self._buffer = self._buffer.partition(b"\n")
+        return line.decode(errors="replace") + "\n"
+
+    async def _read(self) -> bytes:
+        loop = asyncio.get_running_loop()
+        ready: asyncio.Future[None] = loop.create_future()
+
+        def readable() -> None:
+            if not ready.done():
+                ready.set_result(None)
+
+        try:
+            loop.add_reader(self.fd, readable)
+        except (OSError, ValueError, NotImplementedError):
+            return os.read(self.fd, 4096)  # a regular file (epoll refuses it): never blocks
+        try:
+            await ready
+        finally:
+            loop.remove_reader(self.fd)
+        return os.read(self.fd, 4096)
+
+
+_STDIN = _LineReader(0)
+
+
+async def _answer(answer: bool | Awaitable[bool]) -> bool:
+    return await answer if inspect.isawaitable(answer) else bool(answer)
 
 
 async def check(
     settings: AutopilotConfig,
     *,
     configure: bool = False,
-    confirm: Callable[[str], bool] = _ask,
+    confirm: Callable[[str], bool | Awaitable[bool]] = _ask,
     latency_s: float | None = None,
     timeout_s: float = 10.0,
     out: TextIO | None = None,
@@ -148,7 +198,7 @@ async def check(
             if f.wanted is None:
                 left_wrong += 1
                 continue
-            if not confirm(f"set {f.name} from {f.value:g} to {f.wanted:g}?"):
+            if not await _answer(confirm(f"set {f.name} from {f.value:g} to {f.wanted:g}?")):
                 left_wrong += 1
                 continue
             try:
@@ -162,7 +212,7 @@ async def check(
         boot_read = sorted(REBOOT_PARAMS & set(changed))
         if flavour is Flavour.ARDUPILOT and boot_read:
             boot_names = "/".join(boot_read)
-            if not confirm(f"reboot the autopilot now (needed for {boot_names})?"):
+            if not await _answer(confirm(f"reboot the autopilot now (needed for {boot_names})?")):
                 say(f"reboot the autopilot for {boot_names} to take effect")
                 return 1
             try:
@@ -187,8 +237,8 @@ def run_check(args: argparse.Namespace) -> int:
     from companion.link.autopilot import AutopilotError
     from companion.link.mavlink import ConnectionUrlError, TransportError
 
-    def confirm(question: str) -> bool:
-        return True if args.yes else _ask(question)
+    async def confirm(question: str) -> bool:
+        return True if args.yes else await _ask(question)
 
     try:
         return asyncio.run(

@@ -180,3 +180,89 @@ async def test_a_lag_change_asks_for_a_reboot_and_vector_turners_are_reported() 
             while vehicle.boots < 1:  # noqa: ASYNC110 - the vehicle's own task reboots it
                 await asyncio.sleep(0.02)
         assert vehicle.precland_lag_s == pytest.approx(0.08)  # read at boot, as ArduPilot
+
+
+async def test_the_question_is_waited_for_while_the_event_loop_runs(tmp_path: Path) -> None:
+    # input() froze the event loop while the person thought: no heartbeat went out, the
+    # link was lost after 3 s, and a Ctrl-C only reached the loop
+    import os
+
+    from companion.commands.autopilot_cmd import _LineReader
+
+    read_fd, write_fd = os.pipe()
+    try:
+        reader = _LineReader(read_fd)
+        ticks = 0
+
+        async def ticking() -> None:
+            nonlocal ticks
+            while True:
+                await asyncio.sleep(0.01)
+                ticks += 1
+
+        ticker = asyncio.create_task(ticking())
+        answer = asyncio.create_task(reader.readline())
+        await asyncio.sleep(0.3)
+        assert not answer.done() and ticks >= 10  # the loop ran on while it waited
+        os.write(write_fd, b"yes\nno\n")  # two answers in one read: both kept
+        assert await answer == "yes\n"
+        assert await reader.readline() == "no\n"
+        waiting = asyncio.create_task(reader.readline())
+        await asyncio.sleep(0.05)
+        waiting.cancel()  # a Ctrl-C (asyncio.run cancels the main task) ends the wait
+        with pytest.raises(asyncio.CancelledError):
+            await waiting
+        os.close(write_fd)
+        write_fd = -1
+        assert await reader.readline() == ""  # the end of input: a no
+        ticker.cancel()
+    finally:
+        os.close(read_fd)
+        if write_fd >= 0:
+            os.close(write_fd)
+    # a regular file as stdin (epoll cannot watch it): read at once
+    answers = tmp_path / "answers.txt"
+    answers.write_text("y\n")
+    with answers.open("rb") as fh:
+        assert await _LineReader(fh.fileno()).readline() == "y\n"
+
+
+async def test_configure_asks_on_stdin_and_keeps_the_link_while_it_waits() -> None:
+    # the command as a person runs it: answers typed a while after each question; the link
+    # stays up meanwhile (input() had frozen it) and the answers are taken
+    import sys
+
+    async with SimVehicle(Flavour.ARDUPILOT, armed=False, reboot_s=0.2) as vehicle:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "companion",
+            "autopilot",
+            "check",
+            "--configure",
+            "--latency-s",
+            "0.08",
+            "--set",
+            f"autopilot.url='{vehicle.url}'",
+            stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.PIPE,
+            stderr=asyncio.subprocess.PIPE,
+        )
+        assert proc.stdin is not None and proc.stdout is not None
+        said = b""
+        async with asyncio.timeout(60.0):
+            while b"reboot requested" not in said:
+                chunk = await proc.stdout.read(4096)
+                if not chunk:
+                    break
+                said += chunk
+                if said.rstrip().endswith(b"[y/N]"):
+                    await asyncio.sleep(4.0 if b"PLND_ENABLED from" in said[-80:] else 0.1)
+                    proc.stdin.write(b"y\n")
+                    await proc.stdin.drain()
+            proc.stdin.close()
+            status = await proc.wait()
+            err = (await proc.stderr.read()).decode() if proc.stderr is not None else ""
+        assert status == 0, said.decode() + err
+        assert "link lost" not in err  # 4 s of thought, a 3 s heartbeat timeout
+        assert vehicle.param("PLND_ENABLED") == 1 and b"reboot requested" in said
