@@ -78,9 +78,21 @@ class _LineReader:
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self._buffer = b""
+        self._reading = False
 
     async def readline(self) -> str:
-        """The next line with its newline; what is left at the end of input; "" after it."""
+        """The next line with its newline; what is left at the end of input; "" after it.
+        One at a time (a second reader's add_reader would replace the first's, which then
+        waited for ever): `RuntimeError` for a second while one waits."""
+        if self._reading:
+            raise RuntimeError("a line is already being read from this file descriptor")
+        self._reading = True
+        try:
+            return await self._readline()
+        finally:
+            self._reading = False
+
+    async def _readline(self) -> str:
         while b"\n" not in self._buffer:
             chunk = await self._read()
             if not chunk:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -15,12 +16,14 @@ def raised_by_us(exc: BaseException) -> bool:
     """Whether `exc` was raised by a `raise` of the project's own code (a check that says
     what is wrong), not by a library it called or an operation that failed in it (numpy,
     torch, onnx; `a + b` of the wrong shapes: most likely a bug)."""
+    if isinstance(exc, OSError):
+        return True  # the environment's (a full disk, a file removed), said as it is
     frames = traceback.extract_tb(exc.__traceback__)
     if not frames:
         return True
     last = frames[-1]
     ours = Path(last.filename).resolve().is_relative_to(_OURS)
-    return ours and (last.line or "").lstrip().startswith("raise")
+    return ours and re.match(r"raise\b", (last.line or "").lstrip()) is not None
 
 
 def report(command: str, exc: BaseException) -> None:

@@ -261,10 +261,11 @@ eight times as long, until samples come (a request lost on a lossy link, a reboo
 to lose the link, another component turning the stream off)."""
 
 MAX_TARGET_AGE_S = 0.5
-#: Samples that cannot be used are logged at most this often per kind (and all counted).
-REJECTED_LOG_INTERVAL_S = 5.0
 """The oldest fix sent, behind the newest attitude sample (ArduPilot's PLND_LAG tops at
 0.25 s; its estimator drops a target after about a second)."""
+
+REJECTED_LOG_INTERVAL_S = 5.0
+"""Samples that cannot be used are logged at most this often per kind (and all counted)."""
 
 ARDUPILOT_PRECLAND_PARAMS = (
     "PLND_ENABLED",
@@ -749,7 +750,8 @@ class AutopilotBackend(abc.ABC):
         `REJECTED_LOG_INTERVAL_S`)."""
         self.health.samples_rejected[kind] = self.health.samples_rejected.get(kind, 0) + 1
         say = self._rejected_log.info if expected else self._rejected_log.warning
-        say(kind, time.monotonic(), "%s sample not used: %s", kind, reason)
+        # keyed by level too: an expected note must not hold back a warning of the same kind
+        say(f"{kind}:{expected}", time.monotonic(), "%s sample not used: %s", kind, reason)
 
     def _push(self, buffer: AttitudeBuffer | PositionBuffer, sample: Any, kind: str) -> bool:
         """Whether `sample` was buffered (not: out of order, or refused by the buffer as not

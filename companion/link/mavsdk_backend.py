@@ -91,6 +91,14 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
 
 
 _T = TypeVar("_T")
+#: DISTANCE_SENSOR's fields that `range_sample` reads (a reading without one is passed over)
+_DISTANCE_FIELDS = (
+    "time_boot_ms",
+    "orientation",
+    "min_distance",
+    "max_distance",
+    "current_distance",
+)
 
 
 def _forget_in(in_flight: set[asyncio.Future[Any]]) -> Any:
@@ -266,8 +274,8 @@ class MavsdkAutopilot(AutopilotBackend):
         if self._in_flight:
             log.info("waiting for %d MAVSDK call(s) to return", len(self._in_flight))
         cancelled = None
-        for work in list(self._in_flight):
-            cancelled = await wait_out(work) or cancelled
+        while self._in_flight:  # those started meanwhile too
+            cancelled = await wait_out(next(iter(self._in_flight))) or cancelled
         return cancelled
 
     def _check_open(self) -> None:
@@ -308,7 +316,8 @@ class MavsdkAutopilot(AutopilotBackend):
 
         system = None
         while system is None:
-            system = await self._native(self._mavsdk.first_autopilot(timeout_s=1.0))
+            # not through _native: MAVSDK cancels this one itself (and frees its handle)
+            system = await self._mavsdk.first_autopilot(timeout_s=1.0)
         self._system = system
         # answer PX4's TIMESYNC: it reads time_usec through it
         await self._native(system.enable_timesync())
@@ -427,13 +436,13 @@ class MavsdkAutopilot(AutopilotBackend):
                 # another component's (its own boot clock), as the pymavlink link drops them
                 log.debug("DISTANCE_SENSOR of component %d dropped", message.component_id)
                 continue
-            fields = _fields(message, ("time_boot_ms", "orientation"))
+            fields = _fields(message, _DISTANCE_FIELDS)
             if fields is None:
                 self._reject("DISTANCE_SENSOR", "fields that cannot be read")
                 continue
             try:
                 self._add_range(self._stamp(int(fields["time_boot_ms"])), fields)
-            except (ValueError, TypeError) as exc:  # a field of the wrong kind
+            except (ValueError, TypeError, KeyError) as exc:  # a field of the wrong kind
                 self._reject("DISTANCE_SENSOR", exc)
             except TimeSyncUnavailable as exc:
                 self._reject("DISTANCE_SENSOR", exc, expected=True)

@@ -91,6 +91,7 @@ class reg:  # noqa: N801 - read as the chips' register map, `reg.WHO_AM_I`
     AK_ST2_HOFL = 0x08
     AK_ST2_BITM = 0x10  # 16-bit output
     AK_CNTL1 = 0x0A
+    AK_CNTL1_16BIT = 0x10  # CNTL1's BIT: 16-bit output, else 14-bit
     AK_CNTL2 = 0x0B
     AK_SRST = 0x01  # CNTL2
     AK_ASAX = 0x10
@@ -98,6 +99,7 @@ class reg:  # noqa: N801 - read as the chips' register map, `reg.WHO_AM_I`
     AK_MODE_CONTINUOUS_100HZ = 0x06
     AK_MODE_FUSE_ROM = 0x0F
     AK_UT_PER_LSB_16BIT = 0.15
+    AK_UT_PER_LSB_14BIT = 0.6
 
 
 GRAVITY_NED_M_S2 = np.array([0.0, 0.0, 9.80665])
@@ -497,13 +499,17 @@ class EmulatedBus:
         measured = measured + self._rng.normal(0.0, e.mag_noise_ut, 3)
         ak = np.array([measured[1], measured[0], -measured[2]])
         adjust = np.array([(a - 128) * 0.5 / 128.0 + 1.0 for a in e.asa])
-        counts = ak / (reg.AK_UT_PER_LSB_16BIT * adjust)
-        overflow = bool(np.any(np.abs(counts) > 32760)) or self.faults.mag_overflow
+        # the output width CNTL1 asked for: a driver that forgot 16 bits reads 4x the field
+        wide = bool(self._ak_mode & reg.AK_CNTL1_16BIT)
+        ut_per_lsb = reg.AK_UT_PER_LSB_16BIT if wide else reg.AK_UT_PER_LSB_14BIT
+        limit = 32760 if wide else 8190
+        counts = ak / (ut_per_lsb * adjust)
+        overflow = bool(np.any(np.abs(counts) > limit)) or self.faults.mag_overflow
         out = bytearray()
         for c in counts:
-            v = int(max(-32760, min(32760, round(c)))) & 0xFFFF
+            v = int(max(-limit, min(limit, round(c)))) & 0xFFFF
             out += bytes((v & 0xFF, v >> 8))  # little-endian, HXL first
-        st2 = reg.AK_ST2_BITM | (reg.AK_ST2_HOFL if overflow else 0)
+        st2 = (reg.AK_ST2_BITM if wide else 0) | (reg.AK_ST2_HOFL if overflow else 0)
         out.append(st2)
         return bytes(out)
 

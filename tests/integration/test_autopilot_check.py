@@ -209,6 +209,8 @@ async def test_the_question_is_waited_for_while_the_event_loop_runs(tmp_path: Pa
         assert await reader.readline() == "no\n"
         waiting = asyncio.create_task(reader.readline())
         await asyncio.sleep(0.05)
+        with pytest.raises(RuntimeError, match="already being read"):
+            await reader.readline()  # a second reader had replaced the first's callback
         waiting.cancel()  # a Ctrl-C (asyncio.run cancels the main task) ends the wait
         with pytest.raises(asyncio.CancelledError):
             await waiting

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import socket
 import time
 from collections.abc import AsyncIterator, Callable
@@ -587,3 +588,20 @@ def test_leaving_the_mavsdk_backend_during_a_call_waits_it_out_and_exits() -> No
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "exited ['MainThread']" in done.stdout
+
+
+def test_mavsdk_distance_readings_without_a_field_are_passed_over() -> None:
+    # a reading without min_distance raised KeyError out of the reader: the task group, and
+    # with it the link, went down
+    from types import SimpleNamespace
+
+    from companion.link.mavsdk_backend import _DISTANCE_FIELDS, _fields
+
+    full = {"time_boot_ms": 1, "orientation": 25, "min_distance": 10, "max_distance": 4000}
+    full["current_distance"] = 120
+    assert _fields(SimpleNamespace(fields_json=json.dumps(full)), _DISTANCE_FIELDS) == full
+    for key in full:
+        partial = {k: v for k, v in full.items() if k != key}
+        assert _fields(SimpleNamespace(fields_json=json.dumps(partial)), _DISTANCE_FIELDS) is None
+    for text in ("[1, 2]", "not json", "null"):
+        assert _fields(SimpleNamespace(fields_json=text), _DISTANCE_FIELDS) is None

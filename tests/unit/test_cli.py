@@ -314,6 +314,10 @@ def test_a_long_commands_error_from_inside_a_library_keeps_its_traceback(
     except ValueError as exc:
         from_us = exc
     assert not raised_by_us(from_numpy) and raised_by_us(from_us)
+    try:
+        Path("/nonexistent/folder/x").write_text("")
+    except OSError as exc:  # the environment's, raised inside pathlib: one line, no traceback
+        assert raised_by_us(exc)
     report("train", from_numpy)
     err = capsys.readouterr().err
     assert "Traceback" in err and err.endswith(f"companion train: {from_numpy}\n")

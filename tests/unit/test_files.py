@@ -73,3 +73,44 @@ def test_a_run_summary_that_cannot_be_read_is_said_not_silently_left(
         write_card({"operating_threshold": 0.5}, tmp_path / "model.json")
     assert "summary.json: not updated to match" in caplog.text and "cannot be read" in caplog.text
     assert (tmp_path / "summary.json").read_text() == "{ cut short"  # left as it was
+
+
+def test_a_link_is_written_through_and_new_files_get_the_umasks_permissions(
+    tmp_path: Path,
+) -> None:
+    # os.replace over a link swapped the link for a file, and the link's target kept the old
+    real = tmp_path / "real.json"
+    real.write_text("old\n")
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    write_text_atomically(link, "new\n")
+    assert link.is_symlink() and real.read_text() == "new\n"
+    fresh = tmp_path / "fresh.json"
+    write_text_atomically(fresh, "x\n")
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert fresh.stat().st_mode & 0o777 == 0o666 & ~mask  # not mkstemp's 0600
+
+
+def test_writers_in_threads_do_not_share_a_temporary(tmp_path: Path) -> None:
+    # the temporary was named by the process id alone: threads writing one file collided
+    import threading
+
+    path = tmp_path / "card.json"
+    errors: list[BaseException] = []
+
+    def writer(k: int) -> None:
+        try:
+            for i in range(50):
+                write_text_atomically(path, f"{k} {i}\n")
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert path.read_text().endswith(" 49\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["card.json"]
