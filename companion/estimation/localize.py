@@ -55,7 +55,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from companion.messages import TargetFix
-from companion.vision.camera import CameraModel
+from companion.vision.camera import CameraModel, ProjectionError
 
 FloatArray = npt.NDArray[np.float64]
 METHODS: tuple[str, ...] = ("paper", "corners", "tangent", "outline")
@@ -80,6 +80,13 @@ _BORDER_CHECK_FRACTION = 0.2
 # it by a little (on 532 validation frames with the shipped detector's boxes: without this, 5
 # such pads lost an edge (p90 error 7.17 against 7.03 %); with it, 2)
 _BORDER_CROSS_FRACTION = 0.05
+# A box edge this close to its image border (pixels, or this fraction of the box's size where
+# more) may be where the border cuts the pad; two such edges at a corner leave the pad
+# undetermined (only two tangents are known for sure): refused. Solved as tangents, a pad cut
+# at the top-right corner with its box 1.5 px short of the right border came out at twice its
+# height, with a sigma of 1 %.
+_CORNER_SLACK_PX = 3.0
+_CORNER_SLACK_FRACTION = 0.03
 # Outline points used for the covariance's Jacobian (it scales to the whole outline).
 _OUTLINE_COV_POINTS = 12
 
@@ -134,6 +141,11 @@ def localize(
             f"box {box.tolist()} does not overlap the {camera.width}x{camera.height} image "
             "(a box from frames of another size than the calibration?)"
         )
+    if not _within_reach(box.reshape(2, 2), camera):
+        raise InvalidInputError(
+            f"box {box.tolist()} reaches more than the image's size past the "
+            f"{camera.width}x{camera.height} image (a detector's box lies inside it)"
+        )
     _check_common(pad_diameter_m, pixel_sigma_px, max_range_m)
     if method in ("paper", "corners"):
         distance = pad_diameter_m if corner_distance_m is None else corner_distance_m
@@ -152,9 +164,14 @@ def localize(
             edges_used=("top_left", "bottom_right"),
         )
     elif method == "tangent":
-        fix = _solve_tangent(
-            box, camera, cam_to_ned, pad_diameter_m / 2.0, pixel_sigma_px, border_margin_px
-        )
+        try:
+            fix = _solve_tangent(
+                box, camera, cam_to_ned, pad_diameter_m / 2.0, pixel_sigma_px, border_margin_px
+            )
+        except (ProjectionError, np.linalg.LinAlgError) as exc:
+            # a box too small to give independent tangents, or one whose tangent points
+            # project nowhere (reaching far out of a strongly distorted image)
+            raise InvalidInputError(f"box {box.tolist()}: no tangent solution: {exc}") from exc
     elif method == "outline":
         raise InvalidInputError("method 'outline' takes outline points: use localize_outline")
     else:
@@ -185,6 +202,11 @@ def localize_outline(
         raise InvalidInputError(f"need at least 6 outline points, got {len(pts)}")
     if not np.all(np.isfinite(pts)):
         raise InvalidInputError("outline points contain NaN or infinity")
+    if not np.any(camera.contains(pts)) or not _within_reach(pts, camera):
+        raise InvalidInputError(
+            f"outline points do not lie on the {camera.width}x{camera.height} image (points "
+            "from frames of another size than the calibration?)"
+        )
     _check_common(pad_diameter_m, pixel_sigma_px, max_range_m)
     radius = pad_diameter_m / 2.0
     n_cam = cam_to_ned.inv().apply(_DOWN)
@@ -252,6 +274,15 @@ def _check_common(pad_diameter_m: float, pixel_sigma_px: float, max_range_m: flo
         raise InvalidInputError(f"pixel sigma must be >= 0, got {pixel_sigma_px}")
     if not (max_range_m > 0):
         raise InvalidInputError(f"max range must be positive, got {max_range_m}")
+
+
+def _within_reach(points_px: FloatArray, camera: CameraModel) -> bool:
+    """Whether every point lies within the image's own size past its borders (what a pad
+    cut by the border can reach; farther is a unit or size mistake, and the solvers would put
+    the pad a micrometre from the camera)."""
+    w, h = camera.width, camera.height
+    x, y = points_px[:, 0], points_px[:, 1]
+    return bool(np.all((x >= -w) & (x <= 2 * w) & (y >= -h) & (y <= 2 * h)))
 
 
 def _check_plausible(p_ned: FloatArray, cam_to_ned: Rotation, max_range_m: float) -> None:
@@ -371,6 +402,22 @@ def _usable_edges(box: FloatArray, camera: CameraModel, margin_px: float) -> lis
     if box[3] < camera.height - 0.5 - margin_px:
         edges.append("bottom")
     return edges
+
+
+def _corner_edges(box: FloatArray, camera: CameraModel) -> list[Edge]:
+    """Two perpendicular edges of the box within the corner slack of their image borders
+    (where the border may be cutting the pad on both sides of a corner), or none."""
+    size = max(box[2] - box[0], box[3] - box[1])
+    slack = max(_CORNER_SLACK_PX, _CORNER_SLACK_FRACTION * size)
+    near_border = {
+        "left": box[0] - (-0.5) <= slack,
+        "right": (camera.width - 0.5) - box[2] <= slack,
+        "top": box[1] - (-0.5) <= slack,
+        "bottom": (camera.height - 0.5) - box[3] <= slack,
+    }
+    across: list[Edge] = [e for e in ("left", "right") if near_border[e]]
+    along: list[Edge] = [e for e in ("top", "bottom") if near_border[e]]
+    return [across[0], along[0]] if across and along else []
 
 
 def _edge_planes(
@@ -505,6 +552,12 @@ def _solve_tangent(
     if len(edges) < 3:
         raise InvalidInputError(
             f"only {len(edges)} box edge(s) clear of the image border; the tangent method needs 3"
+        )
+    corner = _corner_edges(box, camera)
+    if corner:
+        raise InvalidInputError(
+            f"the box reaches the image's corner ({' and '.join(corner)} edges at the border): "
+            "the pad may be cut by both borders, which leaves it undetermined"
         )
     n_cam = np.asarray(cam_to_ned.inv().apply(_DOWN), dtype=np.float64)
     centre_xy = camera.undistort_points([((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)])[0]

@@ -50,6 +50,12 @@ class CalibrationError(ValueError):
     """A calibration file is missing, unreadable or malformed."""
 
 
+#: The field of view, across either axis of the image, a calibration may give (a pinhole
+#: with Brown-Conrady distortion: wider lenses need a fisheye model).
+MIN_FOV_DEG = 1.0
+MAX_FOV_DEG = 170.0
+
+
 class ProjectionError(ValueError):
     """A ray points away from the image plane and has no pixel."""
 
@@ -80,8 +86,19 @@ class CameraModel:
     def check_no_fold(self) -> None:
         """Raises `CalibrationError` where the distortion folds back inside the image
         (`distortion_fold_px`): a calibration fitted without targets near the corners, whose
-        rays there are wrong. Calibration files and settings are checked; models built in
-        code (the renderer's random lenses) are not."""
+        rays there are wrong; or where the focal lengths give a field of view no camera of
+        this model has (`MIN_FOV_DEG` to `MAX_FOV_DEG` across: a focal length in millimetres,
+        3.04 for the Pi Camera v2's 597 px, put every pad within a metre). Calibration files
+        and settings are checked; models built in code (the renderer's random lenses) are
+        not."""
+        for axis, f, size in (("x", self.fx, self.width), ("y", self.fy, self.height)):
+            fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                raise CalibrationError(
+                    f"f{axis} = {f:g} px gives a field of view of {fov:.1f} degrees across the "
+                    f"{size} px image (a camera of this model has {MIN_FOV_DEG:g} to "
+                    f"{MAX_FOV_DEG:g}): a focal length in pixels is needed (millimetres given?)"
+                )
         fold = self.distortion_fold_px()
         if fold is not None:
             raise CalibrationError(

@@ -319,3 +319,15 @@ def test_a_calibration_folder_names_itself_in_what_is_wrong(tmp_path: Path) -> N
     np.save(tmp_path / "dist.npy", np.zeros(6))
     with pytest.raises(CalibrationError, match=rf"^{re.escape(str(tmp_path))}: distortion is 4"):
         load_calibration(tmp_path, width=640, height=480)
+
+
+def test_a_focal_length_in_millimetres_is_refused(paper_camera: CameraModel) -> None:
+    # the Pi Camera v2's 3.04 mm for its 597 px: every pad came out within a metre
+    k = [[3.04, 0.0, 306.0], [0.0, 3.04, 222.0], [0.0, 0.0, 1.0]]
+    says = r"fx = 3\.04 px gives a field of view of 178\.9 degrees"
+    with pytest.raises(CalibrationError, match=says):
+        CameraModel.from_matrix(k, paper_camera.dist, width=640, height=480)
+    with pytest.raises(CalibrationError, match="field of view"):
+        CameraModel.from_matrix(np.diag([1e6, 1e6, 1.0]), np.zeros(5), width=640, height=480)
+    # a wide lens of this model is no fault
+    CameraModel.from_matrix(np.diag([200.0, 200.0, 1.0]), np.zeros(5), width=640, height=480)

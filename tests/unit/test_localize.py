@@ -482,3 +482,39 @@ def test_bad_outlines(paper_camera: CameraModel) -> None:
     line = np.column_stack((np.linspace(100, 200, 20), np.linspace(100, 150, 20)))
     with pytest.raises(LocalizationError):
         localize_outline(line, **kwargs)  # type: ignore[arg-type]
+
+
+_IDEAL = CameraModel(fx=500, fy=500, cx=319.5, cy=239.5, width=640, height=480)
+
+
+def test_a_pad_cut_at_an_image_corner_is_refused_not_put_at_twice_its_height() -> None:
+    """A pad 1 m below the camera, its centre on the top-right corner pixel: only its left
+    and bottom tangents are in view. Its box stopping 1.5 px short of the right border was
+    solved as a tangent there: 2.0 m down, with a sigma of 1 %."""
+    from companion.estimation.frames import CAM_DOWN_TO_BODY
+
+    kwargs = {"camera": _IDEAL, "cam_to_ned": CAM_DOWN_TO_BODY, "pad_diameter_m": 1.0}
+    for box in ((390, -0.5, 638, 250), (390, 1.0, 638, 250), (1.5, 230, 250, 479.5)):
+        with pytest.raises(InvalidInputError, match="reaches the image's corner"):
+            localize(box, **kwargs)  # type: ignore[arg-type]
+    # a pad cut by one border only, well clear of the corner, is still solved
+    fix = localize((100, -0.5, 300, 150), **kwargs)  # type: ignore[arg-type]
+    assert fix.p_ned[2] == pytest.approx(2.5, rel=1e-3)
+
+
+def test_boxes_and_outlines_far_off_the_image_and_degenerate_boxes_are_refused() -> None:
+    # a box a billion pixels wide put the pad half a micrometre below the camera; an outline
+    # of another frame size was solved; a box of 1e-9 px raised numpy's LinAlgError
+    from companion.estimation.frames import CAM_DOWN_TO_BODY
+
+    kwargs = {"camera": _IDEAL, "cam_to_ned": CAM_DOWN_TO_BODY, "pad_diameter_m": 1.0}
+    for method in ("corners", "paper", "tangent"):
+        for box in ((100, 100, 1e9, 300), (-1e9, -1e9, 1e9, 1e9), (160, 260, 200, 1500)):
+            with pytest.raises(InvalidInputError, match="reaches more than the image's size"):
+                localize(box, method=method, **kwargs)  # type: ignore[arg-type]
+    with pytest.raises(LocalizationError):
+        localize((320, 240, 320 + 1e-9, 240 + 1e-9), **kwargs)  # type: ignore[arg-type]
+    theta = np.linspace(0, 2 * np.pi, 32)
+    elsewhere = np.column_stack((1000 + 40 * np.cos(theta), 800 + 40 * np.sin(theta)))
+    with pytest.raises(InvalidInputError, match="do not lie on the 640x480 image"):
+        localize_outline(elsewhere, **kwargs)  # type: ignore[arg-type]
