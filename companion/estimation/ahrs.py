@@ -74,6 +74,11 @@ class CalibrationFileError(AhrsError):
         super().__init__(f"{where}: {reason}")
 
 
+class BadSampleError(AhrsError):
+    """A sample holds a value that is not finite: it is refused, the filter left as it was
+    (fused, one NaN made every later attitude NaN)."""
+
+
 class SampleOrderError(AhrsError):
     """A sample's time is not after the previous sample's."""
 
@@ -83,6 +88,14 @@ class SampleOrderError(AhrsError):
         super().__init__(
             f"sample at t={t_s:.6f} s is not after the previous ({previous_t_s:.6f} s)"
         )
+
+
+def _check_finite(sample: ImuSample) -> None:
+    readings = [sample.gyro_board_rad_s, sample.accel_board_m_s2]
+    if sample.mag_board_ut is not None:
+        readings.append(sample.mag_board_ut)
+    if not math.isfinite(sample.t_s) or not all(np.all(np.isfinite(r)) for r in readings):
+        raise BadSampleError(f"sample at t={sample.t_s} s holds a value that is not finite")
 
 
 def _vec3(value: npt.ArrayLike, name: str) -> FloatArray:
@@ -577,7 +590,9 @@ class AttitudeFilter:
         self._last_rates_body = None
 
     def update(self, sample: ImuSample) -> AhrsOutput:
-        """Fuses one raw (uncalibrated) sample; returns the attitude at `sample.t_s`."""
+        """Fuses one raw (uncalibrated) sample; returns the attitude at `sample.t_s`.
+        `BadSampleError` (the filter unchanged) for a time or reading that is not finite."""
+        _check_finite(sample)
         s = self.settings
         nominal_s = 1.0 / s.sample_rate_hz
         if self._last_t_s is not None and not sample.t_s > self._last_t_s:

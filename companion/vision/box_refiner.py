@@ -210,7 +210,13 @@ def crop_box(
     whole blocks of 2**n pixels by padding it with `pad` past the image's right and bottom
     edges, so every image pixel the crop spans is in it (training cuts its crops with this
     function too)."""
+    if not (isinstance(size_px, int | np.integer) and size_px >= 1):
+        raise ValueError(f"size_px must be an integer >= 1, got {size_px!r}")
+    if not (math.isfinite(context) and context > 0):
+        raise ValueError(f"context must be a finite number > 0, got {context!r}")
     b = np.asarray(box, dtype=np.float64).reshape(4)
+    if not np.all(np.isfinite(b)):
+        raise ValueError(f"box must be finite, got {b.tolist()}")
     cx, cy = (b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0
     side = float(_longer_sides(b[None])[0]) * context
     s = size_px / side
@@ -219,9 +225,11 @@ def crop_box(
     if s < 0.5:
         # Halve the region first, n times with INTER_AREA (2x2 means: OpenCV's fast path;
         # one fractional shrink took 1 ms here), leaving the warp a scale in (0.5, 1].
-        n = math.floor(math.log2(1.0 / s))
-        k = 2**n
         h, w = image_bgr.shape[:2]
+        # at most blocks of twice the image: past that the image is under a crop pixel
+        # either way (a box side of 1e7 px asked for 206 GB)
+        n = min(math.floor(math.log2(1.0 / s)), math.ceil(math.log2(max(w, h))) + 1)
+        k = 2**n
         x0 = max(0, math.floor(cx - side / 2) - k)
         y0 = max(0, math.floor(cy - side / 2) - k)
         # whole blocks from (x0, y0); the margin of k covers what the floor cuts off

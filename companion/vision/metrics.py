@@ -125,7 +125,7 @@ def match_detections(
     """Greedy matching of one image's detections to its labels (see the module docstring);
     `ignore`, one flag per label, marks the labels to ignore."""
     det = as_boxes(boxes)
-    sc = np.asarray(scores, dtype=np.float64).reshape(-1)
+    sc = _numbers(scores, "scores").reshape(-1)
     gt = as_boxes(labels)
     skip = np.zeros(len(gt), dtype=bool) if ignore is None else np.asarray(ignore).reshape(-1)
     if len(skip) != len(gt) or (len(skip) and skip.dtype != np.bool_):
@@ -175,10 +175,13 @@ def average_precision(scores: npt.ArrayLike, true_positive: npt.ArrayLike, n_lab
     are one point of the curve (as a threshold sees them), so the AP does not depend on
     their order. With no labels the AP is undefined and this returns NaN.
     """
-    sc = np.asarray(scores, dtype=np.float64).reshape(-1)
+    sc = _numbers(scores, "scores").reshape(-1)
     tp = np.asarray(true_positive, dtype=bool).reshape(-1)
     if len(sc) != len(tp):
         raise MetricsError(f"{len(sc)} scores but {len(tp)} true-positive flags")
+    if not np.all(np.isfinite(sc)):
+        # a NaN-scored false box sorted nowhere and was never counted: AP 1.0
+        raise MetricsError("scores contain NaN or infinity")
     if n_labels <= 0:
         return float("nan")
     if tp.sum() > n_labels:
@@ -360,8 +363,10 @@ def yolo_labels_to_boxes(
     if arr.ndim != 2 or arr.shape[1] != 5:
         raise MetricsError(f"YOLO label rows must be `class cx cy w h`, (N, 5), got {arr.shape}")
     ids = arr[:, 0]
-    if not np.all((ids >= 0) & (ids == np.floor(ids))):  # NaN fails too
+    if not np.all((ids >= 0) & (ids == np.floor(ids)) & np.isfinite(ids)):  # NaN fails too
         raise MetricsError(f"YOLO label rows: classes must be whole numbers from 0, got {ids}")
+    if not np.all(arr[:, 3:5] > 0):
+        raise MetricsError(f"YOLO label rows: w and h must be positive, got {arr[:, 3:5]}")
     cx, cy, w, h = arr[:, 1] * width, arr[:, 2] * height, arr[:, 3] * width, arr[:, 4] * height
     boxes = np.column_stack((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
     return as_boxes(boxes), arr[:, 0].astype(np.int64)

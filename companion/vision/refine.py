@@ -177,6 +177,12 @@ def _check_box(bbox: Sequence[float] | FloatArray, width: int, height: int) -> F
         raise InvalidBoxError(f"box has zero or negative size: {box.tolist()}")
     if box[2] <= 0 or box[3] <= 0 or box[0] >= width or box[1] >= height:
         raise InvalidBoxError(f"box {box.tolist()} does not overlap the {width}x{height} image")
+    if box[0] < -width or box[1] < -height or box[2] > 2 * width or box[3] > 2 * height:
+        # (a box of 1e9 px sized the search past memory: 5.6 GiB asked for)
+        raise InvalidBoxError(
+            f"box {box.tolist()} reaches more than the image's size past the {width}x{height} "
+            "image (a detector's box lies inside it)"
+        )
     return box
 
 
@@ -565,10 +571,13 @@ def refine_outline(
         known_sides = _sides(known_sides, "known_sides")
     polygon_sides = tuple(_sides(n, "polygon_sides entries") for n in polygon_sides)
     arr = np.asarray(image)
+    # checked before OpenCV sees it: a float64, bool, 2-channel or empty image was a cv2.error
+    if arr.ndim not in (2, 3) or arr.size == 0 or (arr.ndim == 3 and arr.shape[2] not in (1, 3, 4)):
+        raise InvalidBoxError(f"image must be HxW, HxWx1, HxWx3 or HxWx4, got shape {arr.shape}")
+    if arr.dtype not in (np.uint8, np.uint16, np.float32):
+        raise InvalidBoxError(f"image must be uint8, uint16 or float32, got {arr.dtype}")
     if arr.ndim == 3:
         arr = arr[..., 0] if arr.shape[2] == 1 else cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2GRAY)
-    if arr.ndim != 2 or arr.size == 0:
-        raise InvalidBoxError(f"image must be HxW or HxWxC, got shape {arr.shape}")
     height, width = arr.shape
     box = _check_box(bbox, width, height)
     bw, bh = box[2] - box[0], box[3] - box[1]

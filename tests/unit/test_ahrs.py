@@ -373,3 +373,28 @@ def test_the_attitude_is_that_of_its_stamp_while_turning() -> None:
         out = filt.update(_static_sample(t, truth, rate))
         errors.append(abs(_angles_deg(out.attitude.rotation)[0] - math.degrees(roll)))
     assert max(errors) < 0.1
+
+
+def test_a_sample_that_is_not_finite_is_refused_and_leaves_the_filter_as_it_was() -> None:
+    # fused, one NaN made every later attitude NaN until a gap restarted the filter; a NaN
+    # first time made every later sample "not after the previous"
+    import dataclasses
+
+    filt = AttitudeFilter(FusionSettings(sample_rate_hz=100.0))
+    t = 0.0
+    for _ in range(400):
+        out = filt.update(_static_sample(t, Rotation.identity()))
+        t += 0.01
+    before = out.attitude.q_body_to_ned
+    good = _static_sample(t, Rotation.identity())
+    for bad in (
+        dataclasses.replace(good, gyro_board_rad_s=np.array([np.nan, 0.0, 0.0])),
+        dataclasses.replace(good, accel_board_m_s2=np.array([0.0, np.inf, -G])),
+        dataclasses.replace(good, mag_board_ut=np.array([np.nan, 0.0, 30.0])),
+        dataclasses.replace(good, t_s=math.nan),
+    ):
+        with pytest.raises(ahrs.BadSampleError, match="not finite"):
+            filt.update(bad)
+    after = filt.update(good).attitude.q_body_to_ned
+    assert np.all(np.isfinite(after))
+    np.testing.assert_allclose(after, before, atol=1e-3)

@@ -1301,3 +1301,14 @@ def test_validation_bins_boxes_as_the_runtime_limits_them_on_larger_frames(
         figures.append({k: v["boxes"] for k, v in card["validation"]["by_size_px"].items()})
     assert sum(figures[0].values()) == 4
     assert figures[0] == figures[1]
+
+
+def test_a_crop_of_a_huge_box_is_small_work_and_bad_crop_sizes_are_refused() -> None:
+    # a box side of 1e7 px padded the region to 206 GB; size 0 or context 0 divided by zero
+    image = np.full((480, 640, 3), 100, np.uint8)
+    for side in (1e6, 1e7, 1e12):
+        crop = crop_box(image, (0.0, 0.0, side, side), 64, 1.5)
+        assert crop.shape == (64, 64, 3)
+    for size, context in ((0, 1.5), (64, 0.0), (64, float("nan"))):
+        with pytest.raises(ValueError, match="must be"):
+            crop_box(image, (0.0, 0.0, 10.0, 10.0), size, context)

@@ -300,3 +300,16 @@ def test_more_hits_than_labels_is_refused() -> None:
     with pytest.raises(MetricsError, match="true positives"):
         average_precision([0.9, 0.8], [True, True], 1)
     assert average_precision([0.9, 0.8], [True, False], 1) == pytest.approx(1.0)
+
+
+def test_scores_and_labels_metrics_cannot_use_are_metrics_errors() -> None:
+    # a NaN-scored false box was never counted (AP 1.0); text scores were a bare ValueError;
+    # a class of inf became -9223372036854775808
+    with pytest.raises(MetricsError, match="NaN"):
+        average_precision([0.9, float("nan")], [True, False], 1)
+    with pytest.raises(MetricsError, match="scores must be numbers"):
+        match_detections([[0, 0, 10, 10]], ["x"], [[0, 0, 10, 10]])
+    with pytest.raises(MetricsError, match="classes must be whole numbers"):
+        yolo_labels_to_boxes([[float("inf"), 0.5, 0.5, 0.1, 0.1]], 100, 100)
+    with pytest.raises(MetricsError, match="w and h must be positive"):
+        yolo_labels_to_boxes([[0, 0.5, 0.5, -0.1, 0.1]], 100, 100)

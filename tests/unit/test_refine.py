@@ -389,3 +389,22 @@ def test_batched_distances_are_distance_px() -> None:
     batch = refine_module._distances_px(ellipses, points)
     assert np.array_equal(batch, np.array([one(e) for e in ellipses]))
     assert np.array_equal(ellipses[3].distance_px(points), batch[3])
+
+
+def test_images_and_boxes_refine_cannot_take_are_invalid_box_errors() -> None:
+    # float64, bool, 2-channel and empty images were cv2.errors; a box of 1e9 px asked for
+    # 5.6 GiB
+    from companion.vision.refine import InvalidBoxError, refine_outline
+
+    good = np.full((96, 128, 3), 200, np.uint8)
+    for image in (
+        good.astype(np.float64),
+        good.astype(bool),
+        good[..., :2],
+        np.zeros((0, 0, 3), np.uint8),
+    ):
+        with pytest.raises(InvalidBoxError, match="image must be"):
+            refine_outline(image, (40, 20, 80, 60))
+    for box in ((10, 10, 1e9, 60), (-1e5, 10, 60, 60)):
+        with pytest.raises(InvalidBoxError, match="reaches more than the image's size"):
+            refine_outline(good, box)
