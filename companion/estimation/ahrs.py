@@ -26,6 +26,7 @@ Exceptions::
      │                          missing, too little rotation for the ellipsoid, ...)
      ├─ CalibrationFileError    a calibration file is missing, unreadable or malformed
      │                          (names the file and the key)
+     ├─ BadSampleError          a sample's time or reading is not finite
      └─ SampleOrderError        a sample is not newer than the previous one
 """
 

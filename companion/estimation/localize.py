@@ -80,13 +80,13 @@ _BORDER_CHECK_FRACTION = 0.2
 # it by a little (on 532 validation frames with the shipped detector's boxes: without this, 5
 # such pads lost an edge (p90 error 7.17 against 7.03 %); with it, 2)
 _BORDER_CROSS_FRACTION = 0.05
-# A box edge this close to its image border (pixels, or this fraction of the box's size where
-# more) may be where the border cuts the pad; two such edges at a corner leave the pad
-# undetermined (only two tangents are known for sure): refused. Solved as tangents, a pad cut
-# at the top-right corner with its box 1.5 px short of the right border came out at twice its
-# height, with a sigma of 1 %.
+# A box edge this close to its image border (pixels) may be where the border cuts the pad;
+# two such edges at a corner leave the pad undetermined (only two tangents are known for
+# sure): refused. Solved as tangents, a pad cut at the top-right corner with its box 1.5 px
+# short of the right border came out at twice its height, with a sigma of 1 %. (A slack
+# growing with the box, 3 % of it, refused good fixes of big pads near a border and caught
+# no more bad ones, in a review's random descents.)
 _CORNER_SLACK_PX = 3.0
-_CORNER_SLACK_FRACTION = 0.03
 # Outline points used for the covariance's Jacobian (it scales to the whole outline).
 _OUTLINE_COV_POINTS = 12
 
@@ -405,19 +405,21 @@ def _usable_edges(box: FloatArray, camera: CameraModel, margin_px: float) -> lis
 
 
 def _corner_edges(box: FloatArray, camera: CameraModel) -> list[Edge]:
-    """Two perpendicular edges of the box within the corner slack of their image borders
-    (where the border may be cutting the pad on both sides of a corner), or none."""
-    size = max(box[2] - box[0], box[3] - box[1])
-    slack = max(_CORNER_SLACK_PX, _CORNER_SLACK_FRACTION * size)
-    near_border = {
-        "left": box[0] - (-0.5) <= slack,
-        "right": (camera.width - 0.5) - box[2] <= slack,
-        "top": box[1] - (-0.5) <= slack,
-        "bottom": (camera.height - 0.5) - box[3] <= slack,
+    """Two perpendicular edges of the box within `_CORNER_SLACK_PX` of their image borders
+    (where the border may be cutting the pad on both sides of a corner), the nearer of each
+    pair; or none."""
+    gap: dict[Edge, float] = {
+        "left": box[0] - (-0.5),
+        "right": (camera.width - 0.5) - box[2],
+        "top": box[1] - (-0.5),
+        "bottom": (camera.height - 0.5) - box[3],
     }
-    across: list[Edge] = [e for e in ("left", "right") if near_border[e]]
-    along: list[Edge] = [e for e in ("top", "bottom") if near_border[e]]
-    return [across[0], along[0]] if across and along else []
+    horizontal: tuple[Edge, Edge] = ("left", "right")
+    vertical: tuple[Edge, Edge] = ("top", "bottom")
+    across = min(horizontal, key=lambda e: gap[e])
+    along = min(vertical, key=lambda e: gap[e])
+    near = gap[across] <= _CORNER_SLACK_PX and gap[along] <= _CORNER_SLACK_PX
+    return [across, along] if near else []
 
 
 def _edge_planes(
@@ -556,8 +558,9 @@ def _solve_tangent(
     corner = _corner_edges(box, camera)
     if corner:
         raise InvalidInputError(
-            f"the box reaches the image's corner ({' and '.join(corner)} edges at the border): "
-            "the pad may be cut by both borders, which leaves it undetermined"
+            f"the box reaches the image's corner (its {' and '.join(corner)} edges within "
+            f"{_CORNER_SLACK_PX:g} px of the border): the pad may be cut by both borders, "
+            "which leaves it undetermined"
         )
     n_cam = np.asarray(cam_to_ned.inv().apply(_DOWN), dtype=np.float64)
     centre_xy = camera.undistort_points([((box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0)])[0]

@@ -94,10 +94,15 @@ class CameraModel:
         for axis, f, size in (("x", self.fx, self.width), ("y", self.fy, self.height)):
             fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
             if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                hint = (
+                    ": a focal length in pixels is needed (millimetres given?)"
+                    if fov > MAX_FOV_DEG
+                    else ""
+                )
                 raise CalibrationError(
                     f"f{axis} = {f:g} px gives a field of view of {fov:.1f} degrees across the "
                     f"{size} px image (a camera of this model has {MIN_FOV_DEG:g} to "
-                    f"{MAX_FOV_DEG:g}): a focal length in pixels is needed (millimetres given?)"
+                    f"{MAX_FOV_DEG:g}){hint}"
                 )
         fold = self.distortion_fold_px()
         if fold is not None:

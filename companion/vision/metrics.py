@@ -365,8 +365,12 @@ def yolo_labels_to_boxes(
     ids = arr[:, 0]
     if not np.all((ids >= 0) & (ids == np.floor(ids)) & np.isfinite(ids)):  # NaN fails too
         raise MetricsError(f"YOLO label rows: classes must be whole numbers from 0, got {ids}")
-    if not np.all(arr[:, 3:5] > 0):
-        raise MetricsError(f"YOLO label rows: w and h must be positive, got {arr[:, 3:5]}")
+    sizes_ok = arr[:, 3:5] > 0
+    if not np.all(sizes_ok):
+        row = int(np.flatnonzero(~sizes_ok.all(axis=1))[0])
+        raise MetricsError(
+            f"YOLO label rows: w and h must be positive, row {row} has {arr[row, 3:5].tolist()}"
+        )
     cx, cy, w, h = arr[:, 1] * width, arr[:, 2] * height, arr[:, 3] * width, arr[:, 4] * height
     boxes = np.column_stack((cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
     return as_boxes(boxes), arr[:, 0].astype(np.int64)

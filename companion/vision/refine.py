@@ -574,8 +574,9 @@ def refine_outline(
     # checked before OpenCV sees it: a float64, bool, 2-channel or empty image was a cv2.error
     if arr.ndim not in (2, 3) or arr.size == 0 or (arr.ndim == 3 and arr.shape[2] not in (1, 3, 4)):
         raise InvalidBoxError(f"image must be HxW, HxWx1, HxWx3 or HxWx4, got shape {arr.shape}")
-    if arr.dtype not in (np.uint8, np.uint16, np.float32):
-        raise InvalidBoxError(f"image must be uint8, uint16 or float32, got {arr.dtype}")
+    if arr.ndim == 3 and arr.shape[2] > 1 and arr.dtype not in (np.uint8, np.uint16, np.float32):
+        # (only the colour conversion needs these; grey of any number type is cast)
+        raise InvalidBoxError(f"a colour image must be uint8, uint16 or float32, got {arr.dtype}")
     if arr.ndim == 3:
         arr = arr[..., 0] if arr.shape[2] == 1 else cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2GRAY)
     height, width = arr.shape

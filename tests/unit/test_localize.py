@@ -497,9 +497,12 @@ def test_a_pad_cut_at_an_image_corner_is_refused_not_put_at_twice_its_height() -
     for box in ((390, -0.5, 638, 250), (390, 1.0, 638, 250), (1.5, 230, 250, 479.5)):
         with pytest.raises(InvalidInputError, match="reaches the image's corner"):
             localize(box, **kwargs)  # type: ignore[arg-type]
-    # a pad cut by one border only, well clear of the corner, is still solved
+    # a pad cut by one border only, well clear of the corner, is still solved, and so is one
+    # wholly in view 6 px from two borders (a slack of 3 % of the box refused it)
     fix = localize((100, -0.5, 300, 150), **kwargs)  # type: ignore[arg-type]
     assert fix.p_ned[2] == pytest.approx(2.5, rel=1e-3)
+    fix = localize((5.5, 5.5, 255.5, 255.5), **kwargs)  # type: ignore[arg-type]
+    assert fix.p_ned[2] == pytest.approx(2.0, rel=1e-3)
 
 
 def test_boxes_and_outlines_far_off_the_image_and_degenerate_boxes_are_refused() -> None:

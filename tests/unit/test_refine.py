@@ -394,7 +394,7 @@ def test_batched_distances_are_distance_px() -> None:
 def test_images_and_boxes_refine_cannot_take_are_invalid_box_errors() -> None:
     # float64, bool, 2-channel and empty images were cv2.errors; a box of 1e9 px asked for
     # 5.6 GiB
-    from companion.vision.refine import InvalidBoxError, refine_outline
+    from companion.vision.refine import InvalidBoxError, OutlineNotFoundError, refine_outline
 
     good = np.full((96, 128, 3), 200, np.uint8)
     for image in (
@@ -405,6 +405,10 @@ def test_images_and_boxes_refine_cannot_take_are_invalid_box_errors() -> None:
     ):
         with pytest.raises(InvalidBoxError, match="image must be"):
             refine_outline(image, (40, 20, 80, 60))
+    # grey of any number type is taken (it is cast), as before
+    grey = good[..., 0].astype(np.float64) / 255.0
+    with pytest.raises(OutlineNotFoundError):
+        refine_outline(grey, (40, 20, 80, 60))  # a blank image: no outline, but no cv2.error
     for box in ((10, 10, 1e9, 60), (-1e5, 10, 60, 60)):
         with pytest.raises(InvalidBoxError, match="reaches more than the image's size"):
             refine_outline(good, box)
