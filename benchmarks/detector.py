@@ -84,13 +84,12 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
-from report import emit, machine
+from report import check_out, emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
     non_negative_int,
     positive_int,
-    unwritable_file,
 )
 from companion.estimation.localize import LocalizationError, localize, localize_outline
 from companion.messages import Detection
@@ -694,8 +693,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--cache {args.cache} is a file; give a folder")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        if (problem := unwritable_file(args.out)) is not None:
-            parser.error(f"--out {problem}")
+    check_out(parser, args.out)
     for flag, path in (("--model", args.model), ("--latency-baseline", args.latency_baseline)):
         if path is not None:
             try:

@@ -25,14 +25,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from report import emit, machine
+from report import check_out, emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
     non_negative_float,
     positive_float,
     positive_int,
-    unwritable_file,
 )
 from companion.commands.imu_cmd import CalibrationWalkthrough, attitude_errors, emulated_rig
 from companion.config import Mpu9250Config
@@ -130,9 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.settle_s >= args.seconds:
         parser.error(f"--settle-s {args.settle_s:g} leaves nothing of --seconds {args.seconds:g}")
-    # checked before the run, so that its result is not lost at the end
-    if args.out is not None and (problem := unwritable_file(args.out)) is not None:
-        parser.error(f"--out {problem}")
+    check_out(parser, args.out)
     report = {
         "benchmark": "imu",
         # the code the figures came from (+dirty: uncommitted changes where the driver, the

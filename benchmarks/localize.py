@@ -16,14 +16,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from report import emit, machine
+from report import check_out, emit, machine
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
     non_negative_float,
     non_negative_int,
     positive_int,
-    unwritable_file,
     whole,
 )
 from companion.estimation.localize import LocalizationError, localize, localize_outline
@@ -106,9 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=non_negative_int, default=20201, help="the cases' seed")
     parser.add_argument("--out", type=Path, help="also write the JSON here")
     args = parser.parse_args(argv)
-    # checked before the run, so that its result is not lost at the end
-    if args.out is not None and (problem := unwritable_file(args.out)) is not None:
-        parser.error(f"--out {problem}")
+    check_out(parser, args.out)
     methods = run(args.cases, args.noise_px, args.outline_points, args.seed)
     report = {
         "benchmark": "localize",

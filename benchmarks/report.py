@@ -3,12 +3,15 @@ nothing is lost (`--out` written before standard output, which may be full or cl
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import platform
 import sys
 from pathlib import Path
 from typing import Any
+
+from companion.commands.argtypes import unwritable_file
 
 
 def machine() -> dict[str, str]:
@@ -37,3 +40,10 @@ def emit(report: dict[str, Any], out: Path | None) -> None:
     if out is not None:  # first: a full standard output must not lose it
         out.write_text(text + "\n", encoding="utf-8")
     print(text)
+
+
+def check_out(parser: argparse.ArgumentParser, out: Path | None) -> None:
+    """Refuses (a usage error) an `--out` that cannot be written: checked before the run, so
+    that its result is not lost at the end."""
+    if out is not None and (problem := unwritable_file(out)) is not None:
+        parser.error(f"--out {problem}")
