@@ -164,6 +164,9 @@ def localize(
             edges_used=("top_left", "bottom_right"),
         )
     elif method == "tangent":
+        if not (np.isfinite(border_margin_px) and border_margin_px >= 0):
+            # (NaN dropped every edge, and the message blamed the image border)
+            raise InvalidInputError(f"border margin must be >= 0, got {border_margin_px}")
         try:
             fix = _solve_tangent(
                 box, camera, cam_to_ned, pad_diameter_m / 2.0, pixel_sigma_px, border_margin_px

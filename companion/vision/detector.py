@@ -700,6 +700,8 @@ def nms(
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if len(b) != len(s):
         raise ValueError(f"{len(b)} boxes but {len(s)} scores")
+    if not 0.0 <= iou_threshold <= 1.0:  # NaN too: it kept only the best box
+        raise ValueError(f"iou_threshold must be in [0, 1], got {iou_threshold}")
     order = np.argsort(-s, kind="stable")
     area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
     keep: list[int] = []

@@ -580,3 +580,12 @@ def test_the_letterbox_refuses_a_resize_it_does_not_know() -> None:
         letterbox(img, 288, 224, resize="cubic")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="resize"):
         resize_image(img, (288, 216), "nearest")  # type: ignore[arg-type]
+
+
+def test_nms_refuses_an_overlap_that_is_no_number_in_0_1() -> None:
+    # NaN compared false everywhere, and only the best box was kept
+    boxes, scores = [[0, 0, 10, 10], [50, 50, 60, 60]], [0.9, 0.8]
+    for bad in (float("nan"), -0.1, 1.5):
+        with pytest.raises(ValueError, match="iou_threshold must be in"):
+            nms(boxes, scores, bad)
+    assert nms(boxes, scores, 0.5).tolist() == [0, 1]

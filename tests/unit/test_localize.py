@@ -521,3 +521,17 @@ def test_boxes_and_outlines_far_off_the_image_and_degenerate_boxes_are_refused()
     elsewhere = np.column_stack((1000 + 40 * np.cos(theta), 800 + 40 * np.sin(theta)))
     with pytest.raises(InvalidInputError, match="do not lie on the 640x480 image"):
         localize_outline(elsewhere, **kwargs)  # type: ignore[arg-type]
+
+
+def test_a_border_margin_that_is_no_number_is_refused() -> None:
+    # NaN dropped every edge, and the message blamed the image border
+    from companion.estimation.frames import CAM_DOWN_TO_BODY
+
+    with pytest.raises(InvalidInputError, match="border margin must be >= 0"):
+        localize(
+            (280, 200, 340, 260),
+            camera=_IDEAL,
+            cam_to_ned=CAM_DOWN_TO_BODY,
+            pad_diameter_m=1.0,
+            border_margin_px=float("nan"),
+        )
