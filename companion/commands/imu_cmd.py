@@ -205,6 +205,12 @@ def _rpy_deg(rotation: Rotation) -> tuple[float, float, float]:
     return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
+def _error_rpy_deg(estimate: Rotation, truth: Rotation) -> list[float]:
+    """The estimate's roll, pitch and yaw less the truth's, degrees, each in [-180, 180)."""
+    est, ref = _rpy_deg(estimate), _rpy_deg(truth)
+    return [_wrap_deg(e - r) for e, r in zip(est, ref, strict=True)]
+
+
 async def attitude_errors(
     rig: Rig, calibration: ImuCalibration | None, motion: Motion, seconds: float
 ) -> np.ndarray:
@@ -225,9 +231,8 @@ async def attitude_errors(
             t0 = att.t_s if t0 is None else t0
             if att.t_s - t0 > seconds:
                 break
-            est = _rpy_deg(att.rotation)
-            ref = _rpy_deg(rig.emulated.truth(att.t_s).body_to_ned)
-            roll, pitch, yaw = (abs(_wrap_deg(e - r)) for e, r in zip(est, ref, strict=True))
+            err = _error_rpy_deg(att.rotation, rig.emulated.truth(att.t_s).body_to_ned)
+            roll, pitch, yaw = (abs(e) for e in err)
             rows.append((att.t_s - t0, roll, pitch, yaw))
     return np.array(rows).reshape(-1, 4)
 
@@ -430,9 +435,7 @@ async def _stream(
             err = None
             if rig.emulated is not None:
                 truth = rig.emulated.truth(t).body_to_ned
-                true_rpy = _rpy_deg(truth)
-                est_rpy = _rpy_deg(out.attitude.rotation)
-                err = [_wrap_deg(e - tr) for e, tr in zip(est_rpy, true_rpy, strict=True)]
+                err = _error_rpy_deg(out.attitude.rotation, truth)
                 if t - t0 >= args.settle_s:
                     max_err = np.maximum(max_err, np.abs(err))
                     compared += 1
