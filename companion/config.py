@@ -12,6 +12,7 @@ Units and frames are in the names: `_m` metres, `_deg` degrees, `_s` seconds, `_
 
 from __future__ import annotations
 
+import copy
 import re
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
@@ -88,8 +89,9 @@ class _Section(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_stand_ins(cls, value: Any, info: ValidationInfo) -> Any:
-        # pydantic's lax mode reads true as 1 (a 1 m pad, a 1 px wide image) and "" as the
-        # path "." (a folder, found wrong only when the file is opened): neither is a setting
+        # pydantic's lax mode reads true as 1 (a 1 m pad, a 1 px wide image), "1" as 1 and
+        # "" as the path "." (a folder, found wrong only when the file is opened): none is a
+        # setting
         assert info.field_name is not None
         annotation = cls.model_fields[info.field_name].annotation
         if _numeric(annotation) and (
@@ -99,6 +101,15 @@ class _Section(BaseModel):
             raise PydanticCustomError(
                 "bool_is_no_number", "Input should be a number, not true/false"
             )
+        if _numeric(annotation) and (
+            isinstance(value, str)
+            or (isinstance(value, list | tuple) and any(isinstance(v, str) for v in value))
+        ):
+            # and a quoted "1" read as 1: a number typed as text is a slip somewhere
+            raise PydanticCustomError("text_is_no_number", "Input should be a number, not text")
+        if annotation is bool and not isinstance(value, bool):
+            # lax mode reads 1, "yes" and "on" as true
+            raise PydanticCustomError("not_a_bool", "Input should be true or false")
         if _takes_path(annotation) and value == "":
             raise PydanticCustomError("empty_path", "Input should be a file path, not empty")
         return value
@@ -228,15 +239,22 @@ class CameraConfig(_Section):
     def _no_fold(self) -> CameraConfig:
         # A principal point outside the image is no camera's (cx = 10000 was taken, and
         # localize failed later as "the pad would be 207 m away").
-        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
-            raise ValueError(
-                f"cx, cy: the principal point ({self.cx:g}, {self.cy:g}) lies outside the "
-                f"{self.width}x{self.height} image"
-            )
+        # The image spans -0.5 to width - 0.5 (the centre of the top-left pixel is 0, 0).
+        for name, centre, size in (("cx", self.cx, self.width), ("cy", self.cy, self.height)):
+            if not -0.5 <= centre <= size - 0.5:
+                raise ValueError(
+                    f"{name}: the principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                    f"{self.width}x{self.height} image (x from -0.5 to {self.width - 0.5:g}, y "
+                    f"from -0.5 to {self.height - 0.5:g})"
+                )
+        model = self.camera_model()
+        focal = model.field_of_view_problem()
+        if focal is not None:
+            raise ValueError(f"{focal[0]}: {focal[1]}")
         # A calibration that folds back inside the image gives wrong rays near its corners
         # (a file's is refused as it is read; these are the settings as given).
         try:
-            self.camera_model().check_no_fold()
+            model.check_no_fold()
         except CalibrationError as exc:
             raise ValueError(f"dist: {exc}") from None
         return self
@@ -341,6 +359,10 @@ class LocalizationConfig(_Section):
     """A fix farther than this is rejected as implausible."""
 
 
+#: the shortest `attitude.mpu9250.data_timeout_s`, in sample periods
+MIN_DATA_TIMEOUT_SAMPLES = 2
+
+
 class Mpu9250Config(_Section):
     """A local MPU9250 (or MPU9255) IMU on I2C, with its AK8963 magnetometer.
 
@@ -405,8 +427,21 @@ class Mpu9250Config(_Section):
     def _dlpf_below_nyquist(self) -> Mpu9250Config:
         if self.dlpf_bandwidth_hz >= self.sample_rate_hz / 2:
             raise ValueError(
-                f"dlpf_bandwidth_hz {self.dlpf_bandwidth_hz} must be below half of "
+                f"dlpf_bandwidth_hz: {self.dlpf_bandwidth_hz} must be below half of "
                 f"sample_rate_hz {self.sample_rate_hz} (aliasing)"
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _timeout_spans_samples(self) -> Mpu9250Config:
+        # the wait for a new sample starts before the reader sleeps most of a period, so a
+        # timeout under a period or two fails nearly every read (0.001 s: 358 of 359)
+        shortest = MIN_DATA_TIMEOUT_SAMPLES / self.sample_rate_hz
+        if self.data_timeout_s < shortest:
+            raise ValueError(
+                f"data_timeout_s: {self.data_timeout_s:g} s is under "
+                f"{MIN_DATA_TIMEOUT_SAMPLES} sample periods at sample_rate_hz "
+                f"{self.sample_rate_hz} ({shortest:g} s): nearly every read would time out"
             )
         return self
 
@@ -487,6 +522,11 @@ class AutopilotConfig(_Section):
             end = parse_endpoint(self.url, baud=self.baud)
         except EndpointError as exc:
             raise ValueError(f"url: {exc}") from None
+        if end.kind == "serial" and "baud" in self.model_fields_set and end.baud != self.baud:
+            # a device's ",57600" and baud = 115200: one of the two would be silently dropped
+            raise ValueError(
+                f"baud: {self.baud} but url {self.url!r} gives {end.baud}: give the rate once"
+            )
         problem = mavsdk_problem(end) if self.backend == "mavsdk" else None
         if problem is not None:  # as mavsdk_backend.mavsdk_url refuses it
             raise ValueError(f"url: {self.url!r}: {problem}")
@@ -500,8 +540,15 @@ class AutopilotConfig(_Section):
             for name in ("signing_key_file", "target_system"):
                 if getattr(self, name) is not None:
                     raise ValueError(
-                        f"{name} is supported by the pymavlink backend only (backend = mavsdk)"
+                        f"{name}: supported by the pymavlink backend only (backend = mavsdk)"
                     )
+            default = type(self).model_fields["heartbeat_timeout_s"].default
+            if self.heartbeat_timeout_s != default:
+                raise ValueError(
+                    f"heartbeat_timeout_s: the MAVSDK backend keeps MAVSDK's own link timeout "
+                    f"(about {default:g} s); {self.heartbeat_timeout_s:g} needs backend = "
+                    "pymavlink"
+                )
         return self
 
 
@@ -509,7 +556,7 @@ class TelemetryConfig(_Section):
     """MQTT telemetry for ground stations."""
 
     enabled: bool = True
-    host: str = "127.0.0.1"
+    host: str = Field("127.0.0.1", min_length=1)
     port: int = Field(1883, ge=1, le=65535)
     topic_prefix: str = Field("companion", min_length=1)
     client_id: str = "companion"
@@ -606,20 +653,21 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
         except UnicodeDecodeError as exc:
             raise ConfigError([ConfigProblem(source, "", f"not UTF-8 text: {exc}")]) from exc
         base_dir = file.resolve().parent
+    file_data = copy.deepcopy(data)
     override_keys: set[str] = set()
     for text in overrides:
         key, value = parse_override(text)
-        if key in PATH_KEYS and isinstance(value, str) and value:
-            # typed on a command line: relative to where it was typed, not to the file
-            value = str(Path(value).expanduser().absolute())
-        _apply_override(data, key, value)
+        _apply_override(data, key, _absolute_paths(key, value))
         override_keys.add(key)
     try:
         return Config.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
+        # a check across keys (cx against width) fails on a key no override named: the
+        # override is to blame only where the file alone passes that key
+        file_keys = _failing_keys(file_data, base_dir) if override_keys else set()
         problems = []
         for err in exc.errors():
-            key = _dotted(err["loc"])
+            key = _error_key(err)
             reason = err["msg"]
             if err["type"] == "extra_forbidden":
                 reason = "unknown setting"
@@ -628,15 +676,47 @@ def load_config(path: Path | str | None = None, overrides: Sequence[str] = ()) -
                 # a section's validator that names one of its keys first ("url: ...") is
                 # reported against that key (it was "autopilot: Value error, url: ...")
                 reason = reason.removeprefix("Value error, ")
-                named = re.match(r"([a-z_][a-z0-9_]*): (.+)", reason, re.DOTALL)
-                if named and _is_setting(f"{key}.{named[1]}" if key else named[1]):
-                    key, reason = (f"{key}.{named[1]}" if key else named[1]), named[2]
+                if key != _dotted(err["loc"]):
+                    reason = reason.split(": ", 1)[1]
             from_override = any(
                 key == k or key.startswith(k + ".") or k.startswith(key + ".")
                 for k in override_keys
-            )
+            ) or (bool(override_keys) and key not in file_keys)
             problems.append(ConfigProblem("--set" if from_override else source, key, reason))
         raise ConfigError(problems) from None
+
+
+def _error_key(err: Any) -> str:
+    """The dotted key a validation error is about (a section's validator that begins its
+    words with "name: " names it)."""
+    key = _dotted(err["loc"])
+    if err["type"] == "value_error":
+        named = re.match(r"([a-z_][a-z0-9_]*): ", err["msg"].removeprefix("Value error, "))
+        if named and _is_setting(f"{key}.{named[1]}" if key else named[1]):
+            return f"{key}.{named[1]}" if key else named[1]
+    return key
+
+
+def _failing_keys(data: dict[str, Any], base_dir: Path | None) -> set[str]:
+    """The keys that fail validation in `data` (the file without the overrides)."""
+    try:
+        Config.model_validate(data, context={"base_dir": base_dir})
+    except ValidationError as exc:
+        return {_error_key(err) for err in exc.errors()}
+    return set()
+
+
+def _absolute_paths(key: str, value: Any) -> Any:
+    """An override's value with every file path in it (the key's own, or those of a table
+    given inline: `camera={calibration_file="cal.yaml"}`) made absolute: typed on a command
+    line, a relative path is relative to where it was typed, not to the file."""
+    if key in PATH_KEYS:
+        return (
+            str(Path(value).expanduser().absolute()) if isinstance(value, str) and value else value
+        )
+    if isinstance(value, dict):
+        return {k: _absolute_paths(f"{key}.{k}", v) for k, v in value.items()}
+    return value
 
 
 def _path_keys(model: type[BaseModel], prefix: str = "") -> frozenset[str]:

@@ -29,7 +29,7 @@ def run_check(args: argparse.Namespace) -> int:
 
     from companion.cli import configure_logging
 
-    if args.file is not None and args.config is not None and Path(args.file) != args.config:
+    if args.file is not None and args.config is not None and not _same_file(args.file, args.config):
         # one of the two would be checked and the other silently not
         print(
             f"companion config check: FILE ({args.file}) and --config ({args.config}) name "
@@ -55,7 +55,17 @@ def run_check(args: argparse.Namespace) -> int:
     if key is not None:
         print(f"companion config check: autopilot.signing_key_file: {key}", file=sys.stderr)
         return 2
+    model = _unreadable_model(config.detector.model_path)
+    if model is not None:
+        print(f"companion config check: detector.model_path: {model}", file=sys.stderr)
+        return 2
     imu = config.attitude.mpu9250.calibration_file
+    if imu is not None and imu.exists() and not imu.is_file():
+        print(
+            f"companion config check: attitude.mpu9250.calibration_file: {imu}: not a file",
+            file=sys.stderr,
+        )
+        return 2
     if imu is not None and not imu.exists():
         # (the file `imu calibrate` writes: not there yet is no fault)
         print(
@@ -64,3 +74,27 @@ def run_check(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     return 0
+
+
+def _same_file(a: str | Path, b: str | Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve() or Path(a).samefile(b)
+    except OSError:  # one of them missing: loading it says so
+        return False
+
+
+def _unreadable_model(path: Path | None) -> str | None:
+    """Why the detector could not load the model a setting names (the file or the model card
+    beside it), or None; the network itself is read only when the detector opens."""
+    if path is None:
+        return None
+    problem = unreadable_file(path, "an ONNX model")
+    if problem is not None:
+        return problem
+    from companion.vision.detector import DetectorError, ModelCard, card_path_for
+
+    try:
+        ModelCard.load(card_path_for(path))
+    except DetectorError as exc:  # missing, unreadable or malformed
+        return str(exc)
+    return None

@@ -189,6 +189,13 @@ class MavsdkAutopilot(AutopilotBackend):
             raise AutopilotError(
                 "autopilot.target_system is supported by the pymavlink backend only"
             )
+        default_timeout_s = type(config).model_fields["heartbeat_timeout_s"].default
+        if config.heartbeat_timeout_s != default_timeout_s:
+            # link loss is MAVSDK's own connection state, its timeout about 3 s
+            raise AutopilotError(
+                f"autopilot.heartbeat_timeout_s = {config.heartbeat_timeout_s:g} is supported "
+                f"by the pymavlink backend only (MAVSDK's own is about {default_timeout_s:g} s)"
+            )
         return cls(
             config.url,
             baud=config.baud,

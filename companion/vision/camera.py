@@ -91,19 +91,9 @@ class CameraModel:
         3.04 for the Pi Camera v2's 597 px, put every pad within a metre). Calibration files
         and settings are checked; models built in code (the renderer's random lenses) are
         not."""
-        for axis, f, size in (("x", self.fx, self.width), ("y", self.fy, self.height)):
-            fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
-            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
-                hint = (
-                    ": a focal length in pixels is needed (millimetres given?)"
-                    if fov > MAX_FOV_DEG
-                    else ""
-                )
-                raise CalibrationError(
-                    f"f{axis} = {f:g} px gives a field of view of {fov:.1f} degrees across the "
-                    f"{size} px image (a camera of this model has {MIN_FOV_DEG:g} to "
-                    f"{MAX_FOV_DEG:g}){hint}"
-                )
+        problem = self.field_of_view_problem()
+        if problem is not None:
+            raise CalibrationError(problem[1])
         fold = self.distortion_fold_px()
         if fold is not None:
             raise CalibrationError(
@@ -113,6 +103,24 @@ class CameraModel:
                 "The fit was not constrained there: calibrate again with the target in the "
                 "image's corners"
             )
+
+    def field_of_view_problem(self) -> tuple[str, str] | None:
+        """The focal length whose field of view no camera of this model has (`MIN_FOV_DEG` to
+        `MAX_FOV_DEG` across its image side), as `("fx" or "fy", why)`, or None."""
+        for axis, f, size in (("x", self.fx, self.width), ("y", self.fy, self.height)):
+            fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                hint = (
+                    ": a focal length in pixels is needed (millimetres given?)"
+                    if fov > MAX_FOV_DEG
+                    else ""
+                )
+                return f"f{axis}", (
+                    f"f{axis} = {f:g} px gives a field of view of {fov:.1f} degrees across the "
+                    f"{size} px image (a camera of this model has {MIN_FOV_DEG:g} to "
+                    f"{MAX_FOV_DEG:g}){hint}"
+                )
+        return None
 
     def distortion_fold_px(self) -> float | None:
         """Where the radial distortion stops growing with the angle off the axis (its

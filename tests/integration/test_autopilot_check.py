@@ -14,7 +14,10 @@ from companion.link.mavlink import Flavour
 from companion.sim.vehicle import SimVehicle
 
 
-def _settings(vehicle: SimVehicle) -> AutopilotConfig:
+def _settings(vehicle: SimVehicle, backend: str = "pymavlink") -> AutopilotConfig:
+    # MAVSDK keeps its own link timeout (a shorter one is bad configuration there)
+    if backend == "mavsdk":
+        return AutopilotConfig(url=vehicle.url, backend="mavsdk")
     return AutopilotConfig(url=vehicle.url, heartbeat_timeout_s=1.5)
 
 
@@ -23,7 +26,7 @@ async def test_ardupilot_with_precland_off_is_reported_and_fixed_with_a_reboot(
     backend: str,
 ) -> None:
     async with SimVehicle(Flavour.ARDUPILOT, armed=False, reboot_s=0.2) as vehicle:
-        settings = _settings(vehicle).model_copy(update={"backend": backend})
+        settings = _settings(vehicle, backend)
         out = io.StringIO()
         status = await check(settings, out=out, timeout_s=3.0, latency_s=0.08)
         text = out.getvalue()
@@ -75,7 +78,7 @@ async def test_ardupilot_all_good() -> None:
 async def test_px4_params_read_with_integers_bytewise(backend: str) -> None:
     async with SimVehicle(Flavour.PX4, params={"PLD_BTOUT": 0.1}) as vehicle:
         out = io.StringIO()
-        settings = _settings(vehicle).model_copy(update={"backend": backend})
+        settings = _settings(vehicle, backend)
         status = await check(settings, out=out, timeout_s=3.0)
         text = out.getvalue()
         assert status == 1

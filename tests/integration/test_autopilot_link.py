@@ -605,3 +605,24 @@ def test_mavsdk_distance_readings_without_a_field_are_passed_over() -> None:
         assert _fields(SimpleNamespace(fields_json=json.dumps(partial)), _DISTANCE_FIELDS) is None
     for text in ("[1, 2]", "not json", "null"):
         assert _fields(SimpleNamespace(fields_json=text), _DISTANCE_FIELDS) is None
+
+
+@pytest.mark.parametrize(
+    ("setting", "says"),
+    [
+        ({"target_system": 3}, "target_system is supported by the pymavlink backend only"),
+        ({"heartbeat_timeout_s": 10.0}, "heartbeat_timeout_s = 10 is supported by the pymavlink"),
+    ],
+)
+def test_mavsdk_refuses_settings_of_a_pymavlink_configuration_it_cannot_keep(
+    setting: dict[str, Any], says: str
+) -> None:
+    # a configuration validated for the pymavlink backend, handed to the MAVSDK one: its
+    # heartbeat timeout was silently MAVSDK's own
+    from companion.config import AutopilotConfig
+    from companion.link.autopilot import AutopilotError
+
+    config = AutopilotConfig(url="udpin:127.0.0.1:14550", **setting)
+    with pytest.raises(AutopilotError, match=says):
+        MavsdkAutopilot.from_config(config)
+    assert MavsdkAutopilot.from_config(AutopilotConfig(heartbeat_timeout_s=3.0)) is not None

@@ -46,6 +46,10 @@ def test_config_check_takes_one_file(capsys: pytest.CaptureFixture[str]) -> None
     assert "two files" in capsys.readouterr().err
     assert main(["config", "check", str(paper), "--config", str(paper)]) == 0
     assert json.loads(capsys.readouterr().out)["pad"]["diameter_m"] == 0.362
+    # one file spelled two ways is one file
+    roundabout = paper.parent / ".." / "config" / paper.name
+    assert main(["config", "check", str(roundabout), "--config", str(paper)]) == 0
+    assert json.loads(capsys.readouterr().out)["pad"]["diameter_m"] == 0.362
 
 
 def test_config_check_reports_bad_settings(
@@ -55,7 +59,7 @@ def test_config_check_reports_bad_settings(
     path.write_text("[pad]\ndiameter_m = 'big'\n")
     assert main(["config", "check", str(path)]) == 2
     err = capsys.readouterr().err
-    assert f"{path}: pad.diameter_m: Input should be a valid number" in err
+    assert f"{path}: pad.diameter_m: Input should be a number, not text" in err
 
 
 def test_localize_one_box_matches_the_library(

@@ -225,17 +225,25 @@ def test_a_calibration_file_is_the_effective_camera(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "setting", ["autopilot.target_system=3", "autopilot.signing_key_file='link.key'"]
+    ("setting", "says"),
+    [
+        ("autopilot.target_system=3", "pymavlink backend only"),
+        ("autopilot.signing_key_file='link.key'", "pymavlink backend only"),
+        # MAVSDK notices link loss by its own timeout: 10 s was taken and never kept
+        ("autopilot.heartbeat_timeout_s=10", "MAVSDK's own link timeout"),
+    ],
 )
 def test_settings_the_mavsdk_backend_cannot_keep_are_bad_configuration(
-    setting: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    setting: str, says: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.chdir(tmp_path)
     (tmp_path / "link.key").write_text("a passphrase\n")
-    with pytest.raises(ConfigError, match="pymavlink backend only") as info:
+    with pytest.raises(ConfigError, match=says) as info:
         load_config(None, ["autopilot.backend=mavsdk", setting])
-    assert _problems(info) == [("--set", "autopilot")]
+    assert _problems(info) == [("--set", setting.partition("=")[0])]
     load_config(None, [setting])  # the pymavlink backend keeps it
+    # written out at MAVSDK's own value (as a copy of default.toml has it), it is kept
+    load_config(None, ["autopilot.backend=mavsdk", "autopilot.heartbeat_timeout_s=3.0"])
 
 
 def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
@@ -348,6 +356,13 @@ def test_a_principal_point_outside_the_image_is_bad_configuration() -> None:
     # cx = 10000 was taken; localize then failed as "the pad would be 207 m away"
     with pytest.raises(ConfigError, match=r"principal point \(10000, -5000\) lies outside"):
         load_config(None, ["camera.cx=10000", "camera.cy=-5000"])
+    # the image spans -0.5 to width - 0.5: 640 was taken, -0.3 refused
+    for inside in ("camera.cx=-0.3", "camera.cx=639.5", "camera.cy=479.5"):
+        load_config(None, [inside])
+    for outside, key in (("camera.cx=640", "camera.cx"), ("camera.cy=-0.6", "camera.cy")):
+        with pytest.raises(ConfigError, match="lies outside") as info:
+            load_config(None, [outside])
+        assert _problems(info) == [("--set", key)]
     # a calibration at a larger size, set by hand, keeps a principal point inside it
     assert load_config(None, ["camera.width=1280", "camera.height=960"]).camera.cx == 306
 
@@ -396,3 +411,107 @@ def test_an_image_given_as_the_calibration_file_is_said_plainly(tmp_path: Path) 
     with pytest.raises(ConfigError, match="not a readable OpenCV YAML/XML file") as info:
         load_config(None, [f"camera.calibration_file='{image}'"])
     assert "exception set" not in str(info.value)
+
+
+def test_a_check_across_keys_blames_where_the_bad_value_came_from(tmp_path: Path) -> None:
+    # the section's checks named the section, and any --set in it took the blame for the
+    # file's value (or the file for an override's)
+    file_cx = tmp_path / "cx.toml"
+    file_cx.write_text("[camera]\ncx = 700.0\n")
+    with pytest.raises(ConfigError, match="principal point") as info:
+        load_config(file_cx, ["camera.mounting.yaw_deg=1"])
+    assert _problems(info) == [(str(file_cx), "camera.cx")]
+    # the file's principal point, fine at its width, outside the width an override gives
+    wide = tmp_path / "wide.toml"
+    wide.write_text("[camera]\nwidth = 1280\nheight = 960\ncx = 1000.0\n")
+    load_config(wide)
+    with pytest.raises(ConfigError, match="principal point") as info:
+        load_config(wide, ["camera.width=640"])
+    assert _problems(info) == [("--set", "camera.cx")]
+    dlpf = tmp_path / "dlpf.toml"
+    dlpf.write_text("[attitude.mpu9250]\ndlpf_bandwidth_hz = 184\n")
+    with pytest.raises(ConfigError, match="below half of sample_rate_hz") as info:
+        load_config(dlpf, ["attitude.mpu9250.bus=2"])
+    assert _problems(info) == [(str(dlpf), "attitude.mpu9250.dlpf_bandwidth_hz")]
+    # a focal length in millimetres is fx's fault, not the distortion's
+    with pytest.raises(ConfigError, match="millimetres given") as info:
+        load_config(None, ["camera.fx=3.04"])
+    assert _problems(info) == [("--set", "camera.fx")]
+    with pytest.raises(ConfigError, match="field of view") as info:
+        load_config(None, ["camera.fy=100000"])
+    assert _problems(info) == [("--set", "camera.fy")]
+
+
+def test_a_data_timeout_under_two_sample_periods_is_bad_configuration() -> None:
+    # 0.001 s was taken: 358 of 359 reads timed out, and the stream went on at exit status 0
+    with pytest.raises(ConfigError, match="under 2 sample periods") as info:
+        load_config(None, ["attitude.mpu9250.data_timeout_s=0.001"])
+    assert _problems(info) == [("--set", "attitude.mpu9250.data_timeout_s")]
+    with pytest.raises(ConfigError, match="under 2 sample periods"):
+        load_config(None, ["attitude.mpu9250.data_timeout_s=0.019"])
+    load_config(None, ["attitude.mpu9250.data_timeout_s=0.02"])
+    fast = ["attitude.mpu9250.sample_rate_hz=1000", "attitude.mpu9250.dlpf_bandwidth_hz=184"]
+    load_config(None, [*fast, "attitude.mpu9250.data_timeout_s=0.002"])
+
+
+def test_a_serial_rate_given_twice_must_agree() -> None:
+    # the url's ",57600" silently beat baud = 115200
+    with pytest.raises(ConfigError, match="give the rate once") as info:
+        load_config(None, ["autopilot.url='/dev/ttyAMA0,57600'", "autopilot.baud=115200"])
+    assert _problems(info) == [("--set", "autopilot.baud")]
+    assert load_config(None, ["autopilot.url='/dev/ttyAMA0,57600'"]).autopilot.baud == 921600
+    load_config(None, ["autopilot.url='/dev/ttyAMA0,57600'", "autopilot.baud=57600"])
+
+
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [
+        ('pad.diameter_m="1"', "a number, not text"),  # read as 1.0
+        ("pad.diameter_m=one", "a number, not text"),
+        ('camera.mounting.offset_m=[0, "1", 0]', "a number, not text"),
+        ('telemetry.qos="1"', "a number, not text"),
+        ("telemetry.enabled=1", "true or false"),  # read as true
+        ("telemetry.enabled=yes", "true or false"),
+        ("detector.refine_boxes=0", "true or false"),
+        ('telemetry.host=""', "at least 1 character"),
+    ],
+)
+def test_a_value_of_another_type_is_not_read_as_one(text: str, says: str) -> None:
+    with pytest.raises(ConfigError, match=says) as info:
+        load_config(None, [text])
+    assert _problems(info) == [("--set", text.partition("=")[0])]
+
+
+def test_a_path_in_a_table_given_inline_is_read_from_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # it was read against the configuration file's folder, as only a whole key was seen
+    (tmp_path / "cfg").mkdir()
+    rig = tmp_path / "cfg" / "rig.toml"
+    rig.write_text("[pad]\ndiameter_m = 0.5\n")
+    monkeypatch.chdir(tmp_path)
+    typed = load_config(rig, ['attitude.mpu9250={calibration_file="imu.json"}'])
+    assert typed.attitude.mpu9250.calibration_file == tmp_path / "imu.json"
+    nested = load_config(rig, ['attitude={mpu9250={calibration_file="imu.json"}}'])
+    assert nested.attitude.mpu9250.calibration_file == tmp_path / "imu.json"
+
+
+def test_config_check_finds_a_model_or_imu_calibration_that_cannot_be_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # both passed `config check`; `detect` then said "ONNX model not found"
+    from companion.cli import main
+    from companion.vision.detector import shipped_model_path
+
+    lone = tmp_path / "lone.onnx"
+    lone.write_bytes(shipped_model_path().read_bytes())  # no card beside it
+    for setting, says in (
+        (f"detector.model_path='{tmp_path / 'none.onnx'}'", "no such file"),
+        (f"detector.model_path='{lone}'", "model card not found"),
+        (f"attitude.mpu9250.calibration_file='{tmp_path}'", "not a file"),
+    ):
+        assert main(["config", "check", "--set", setting]) == 2
+        err = capsys.readouterr().err
+        assert setting.partition("=")[0] in err and says in err, err
+    shipped = f"detector.model_path='{shipped_model_path()}'"
+    assert main(["config", "check", "--set", shipped]) == 0
