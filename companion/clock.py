@@ -125,7 +125,10 @@ class BootTime:
     The field wraps after 49.7 days of uptime (a vehicle left powered in a dock), where
     TIMESYNC's 64-bit `tc1` does not: read raw, every stamp after the wrap is 49.7 days early.
     A step back from the last `wrap_window_s` before the wrap to its first `wrap_window_s` is
-    a wrap; any other step back of more than `reboot_step_s` is a reboot (`observe` says so).
+    a wrap, and so is one whose wrapped reading is the time the clock sync expects (a link
+    down across the wrap); any other step back of more than `reboot_step_s` is a reboot
+    (`observe` says so). A full time since boot (`observe_since_boot`, from `tc1`) sets the
+    wrap count outright: a companion started after the wrap has seen none happen.
     """
 
     def __init__(self, wrap_window_s: float = 60.0, reboot_step_s: float = 1.0) -> None:
@@ -143,25 +146,54 @@ class BootTime:
             t -= BOOT_MS_WRAP_S  # stamped just before the wrap, read after it
         return t
 
-    def observe(self, time_boot_ms: int) -> tuple[float, bool]:
-        """(`time_boot_ms` unwrapped, whether the autopilot rebooted before it)."""
+    def observe(
+        self,
+        time_boot_ms: int,
+        *,
+        expected_s: float | None = None,
+        tolerance_s: float = 0.0,
+    ) -> tuple[float, bool]:
+        """(`time_boot_ms` unwrapped, whether the autopilot rebooted before it).
+
+        `expected_s`: the autopilot time the clock sync predicts for it, good to
+        `tolerance_s`, where there is one: a step back whose wrapped reading is within
+        that of it is a wrap, however long the link was down."""
         t = self.seconds(time_boot_ms)
         last = self.last_s
         rebooted = False
         if last is not None and t < last - self.reboot_step_s:
             since_wrap_s = last - self.wraps * BOOT_MS_WRAP_S
+            wrapped_s = t + BOOT_MS_WRAP_S
             if (
                 since_wrap_s > BOOT_MS_WRAP_S - self.wrap_window_s
                 and time_boot_ms * 1e-3 < self.wrap_window_s
-            ):
+            ) or (expected_s is not None and abs(wrapped_s - expected_s) <= tolerance_s):
                 self.wraps += 1
-                t += BOOT_MS_WRAP_S
+                t = wrapped_s
             else:
                 rebooted = True
                 self.wraps = 0
                 t = time_boot_ms * 1e-3
         self.last_s = t
         return t, rebooted
+
+    def observe_since_boot(self, t_s: float) -> bool:
+        """A full time since boot that does not wrap (TIMESYNC's 64-bit `tc1`, seconds):
+        the wrap count is taken from it. Whether the autopilot rebooted before it (it is
+        more than `reboot_step_s` before the newest time observed)."""
+        rebooted = self.last_s is not None and t_s < self.last_s - self.reboot_step_s
+        if rebooted or self.last_s is None or t_s > self.last_s:
+            self.last_s = t_s
+        # (from the newest time: a stamp just past the wrap may have come before this)
+        self.wraps = int(self.last_s // BOOT_MS_WRAP_S)
+        return rebooted
+
+    def restart(self, t_s: float) -> None:
+        """Starts again from a full time since boot (the autopilot restarted, as its clock
+        sync found without a step back: a reboot during a link outage longer than the
+        uptime before it)."""
+        self.wraps = int(t_s // BOOT_MS_WRAP_S)
+        self.last_s = t_s
 
 
 class TimeSyncUnavailable(LookupError):
@@ -248,6 +280,11 @@ class TimeSync:
         return None
 
     @property
+    def last_round_trip_s(self) -> float | None:
+        """The local midpoint of the newest round trip in the fit, or None."""
+        return self._rt[-1][0] if self._fit is not None else None
+
+    @property
     def drift_ppm(self) -> float:
         """The fitted drift of the remote clock against ours, parts per million."""
         return 0.0 if self._fit is None else self._fit[2] * 1e6
@@ -268,9 +305,13 @@ class TimeSync:
             return False
         t_mid = 0.5 * (t_send_local_s + t_recv_local_s)
         offset = t_remote_s - t_mid
-        if self._fit is not None and abs(offset - self._predict_offset(t_mid)) > self.jump_s:
-            # Far off the fit: an outlier, or the remote clock restarted. Three in a row
-            # (with nothing good between) means it restarted.
+        # Far off the fit: an outlier, or the remote clock restarted. Three in a row (with
+        # nothing good between) means it restarted. A reply fixes the offset only to half
+        # its round trip: replies held up by a radio's buffer (1.2 s) are no restart.
+        if (
+            self._fit is not None
+            and abs(offset - self._predict_offset(t_mid)) > self.jump_s + rtt / 2
+        ):
             self._jumps += 1
             self.rejected += 1
             if self._jumps < 3:

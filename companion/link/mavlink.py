@@ -39,6 +39,7 @@ import contextlib
 import enum
 import hashlib
 import hmac
+import ipaddress
 import logging
 import math
 import os
@@ -520,8 +521,12 @@ class UdpTransport:
         loop = asyncio.get_running_loop()
         protocol = _UdpProtocol(self._inbox, self._clock)
         self._protocol = protocol
+        if not self.server:
+            # a host name resolved once, here: sent to by name, every frame looked it up
+            # again in the event loop (seconds each where no DNS server answers)
+            self._peer = (await self._resolved(loop), self.port)
         local = (self.host, self.port) if self.server else ("127.0.0.1", 0)
-        if not self.server and self.host not in ("127.0.0.1", "localhost"):
+        if not self.server and self._peer is not None and self._peer[0] != "127.0.0.1":
             local = ("0.0.0.0", 0)
         try:
             transport, _ = await loop.create_datagram_endpoint(
@@ -530,6 +535,22 @@ class UdpTransport:
         except OSError as exc:
             raise TransportError(self.description, str(exc)) from exc
         self._transport = transport
+
+    async def _resolved(self, loop: asyncio.AbstractEventLoop) -> str:
+        """The IPv4 address of `host` (itself where it is one)."""
+        try:
+            return str(ipaddress.IPv4Address(self.host))
+        except ValueError:
+            pass
+        try:
+            infos = await loop.getaddrinfo(
+                self.host, self.port, family=socket.AF_INET, type=socket.SOCK_DGRAM
+            )
+        except OSError as exc:  # socket.gaierror: no such name, no DNS server
+            raise TransportError(self.description, f"cannot resolve {self.host}: {exc}") from exc
+        if not infos:
+            raise TransportError(self.description, f"{self.host} has no IPv4 address")
+        return str(infos[0][4][0])
 
     async def recv(self) -> Datagram:
         d = await self._inbox.get()
@@ -1446,17 +1467,31 @@ class MavlinkConnection:
         if self.state in (LinkState.SEARCHING, LinkState.LOST):
             self._set_state(LinkState.CONNECTED)
 
-    def _observe_boot_time(self, time_boot_ms: int, t_rx_s: float, *, one_way: bool = True) -> None:
+    def _observe_boot_time(self, time_boot_ms: int, t_rx_s: float) -> None:
         last = self.boot_time.last_s
-        t_remote_s, rebooted = self.boot_time.observe(time_boot_ms)
+        expected_s, tolerance_s = self._expected_remote_s(t_rx_s)
+        t_remote_s, rebooted = self.boot_time.observe(
+            time_boot_ms, expected_s=expected_s, tolerance_s=tolerance_s
+        )
         if rebooted:
-            log.warning("autopilot time went back %.1f s: it rebooted; time sync reset", last)
-            self.timesync.reset()
-            self._pending_timesync.clear()
-            self.stats.autopilot_reboots += 1
-            self._notify(self._reboot_listeners)
-        if one_way:
-            self.timesync.add_one_way(t_remote_s, t_rx_s)
+            self._rebooted(f"went back {(last or 0.0) - t_remote_s:.1f} s")
+        self.timesync.add_one_way(t_remote_s, t_rx_s)
+
+    def _expected_remote_s(self, t_rx_s: float) -> tuple[float | None, float]:
+        """The autopilot time the clock sync predicts at `t_rx_s` and how far it may be off
+        (a second, and the largest drift since the newest round trip), or (None, 0)."""
+        newest_s = self.timesync.last_round_trip_s
+        if newest_s is None:
+            return None, 0.0
+        since_s = abs(t_rx_s - newest_s)
+        return self.timesync.to_remote(t_rx_s), 1.0 + self.timesync.max_drift * since_s
+
+    def _rebooted(self, how: str) -> None:
+        log.warning("autopilot time %s: it rebooted; time sync reset", how)
+        self.timesync.reset()
+        self._pending_timesync.clear()
+        self.stats.autopilot_reboots += 1
+        self._notify(self._reboot_listeners)
 
     def _on_timesync(self, msg: Message, t_rx_s: float) -> None:
         if msg.tc1 == 0:
@@ -1467,9 +1502,21 @@ class MavlinkConnection:
         if t_sent_s is None:
             return  # not ours (or too old)
         # tc1 is the autopilot's time since boot: where it goes back, the autopilot rebooted,
-        # which the answers show even where it streams nothing (it forgot what we asked for)
-        self._observe_boot_time(int(msg.tc1) // 1_000_000 % 2**32, t_rx_s, one_way=False)
-        self.timesync.add_round_trip(t_sent_s, msg.tc1 * 1e-9, t_rx_s)
+        # which the answers show even where it streams nothing (it forgot what we asked for).
+        # Its 64 bits do not wrap, so it also says how often time_boot_ms has.
+        t_remote_s = msg.tc1 * 1e-9
+        last = self.boot_time.last_s
+        if self.boot_time.observe_since_boot(t_remote_s):
+            self._rebooted(f"went back {(last or 0.0) - t_remote_s:.1f} s")
+        resets = self.timesync.resets
+        self.timesync.add_round_trip(t_sent_s, t_remote_s, t_rx_s)
+        if self.timesync.resets != resets:
+            # three answers in a row off the fit and no step back: the autopilot restarted
+            # while the link was down for longer than it had been up
+            log.warning("autopilot clock restarted (time sync off by seconds): it rebooted")
+            self.boot_time.restart(t_remote_s)
+            self.stats.autopilot_reboots += 1
+            self._notify(self._reboot_listeners)
 
     def to_local_time(self, t_remote_s: float) -> float:
         """An autopilot time (since its boot, seconds) on the companion clock."""

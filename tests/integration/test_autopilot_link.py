@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.clock import BOOT_MS_WRAP_S
+from companion.clock import BOOT_MS_WRAP_S, ManualClock
 from companion.link.autopilot import (
     RANGE_LOOKS_DOWN,
     MavlinkAutopilot,
@@ -626,3 +626,78 @@ def test_mavsdk_refuses_settings_of_a_pymavlink_configuration_it_cannot_keep(
     with pytest.raises(AutopilotError, match=says):
         MavsdkAutopilot.from_config(config)
     assert MavsdkAutopilot.from_config(AutopilotConfig(heartbeat_timeout_s=3.0)) is not None
+
+
+async def _lockstep(clock: ManualClock, seconds: float, step_s: float = 0.05) -> None:
+    # the vehicle and the link share a ManualClock; real UDP between them on loopback, each
+    # step given a little real time to cross
+    for _ in range(round(seconds / step_s)):
+        clock.advance(step_s)
+        await asyncio.sleep(0.002)
+
+
+@asynccontextmanager
+async def _lockstep_link(vehicle: SimVehicle) -> AsyncIterator[MavlinkAutopilot]:
+    async with vehicle:
+        conn = MavlinkConnection(vehicle.url, heartbeat_timeout_s=3.0, clock=vehicle.clock)
+        async with MavlinkAutopilot(conn) as ap:
+            await _lockstep(vehicle.clock, 3.0)
+            assert ap.link_state is LinkState.CONNECTED and ap.link.timesync.synced
+            yield ap
+
+
+def _stamps_true(ap: MavlinkAutopilot, vehicle: SimVehicle) -> bool:
+    # the newest attitude sample mapped onto our clock where the vehicle stamped it
+    last = ap.attitude.last_s
+    sent_s = vehicle.stamped_s[dialect.MAVLINK_MSG_ID_ATTITUDE_QUATERNION]
+    return last is not None and min(abs(t - last) for t in list(sent_s)[-20:]) < 0.001
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS, ids=lambda f: f.value)
+async def test_a_companion_started_after_the_wrap_takes_the_wrap_count_from_timesync(
+    flavour: Flavour,
+) -> None:
+    # The companion (re)started while the autopilot had been up 49.7 days and an hour: its
+    # time_boot_ms had wrapped where nothing here saw it, and every stamp was 49.7 days
+    # early (no target sent again). TIMESYNC's 64-bit tc1 says how often it wrapped.
+    vehicle = _vehicle(flavour, clock=ManualClock(100.0), clock_offset_s=BOOT_MS_WRAP_S + 3600)
+    async with _lockstep_link(vehicle) as ap:
+        assert ap.link.boot_time.wraps == 1
+        assert _stamps_true(ap, vehicle)
+        assert ap.link.stats.autopilot_reboots == 0
+
+
+async def test_a_link_down_across_the_wrap_is_no_reboot() -> None:
+    # Silent for 120 s across the wrap (out of radio range): the step back was taken for a
+    # reboot (outside the 60 s window around the wrap) and the stamps were 49.7 days early.
+    vehicle = _vehicle(
+        Flavour.ARDUPILOT, clock=ManualClock(100.0), clock_offset_s=BOOT_MS_WRAP_S - 70
+    )
+    async with _lockstep_link(vehicle) as ap:
+        assert ap.link.boot_time.wraps == 0
+        vehicle.silent = True
+        await _lockstep(vehicle.clock, 120.0)
+        assert ap.link_state is LinkState.LOST
+        vehicle.silent = False
+        await _lockstep(vehicle.clock, 5.0)
+        assert ap.link_state is LinkState.CONNECTED
+        assert ap.link.boot_time.wraps == 1
+        assert ap.link.stats.autopilot_reboots == 0
+        assert _stamps_true(ap, vehicle)
+
+
+async def test_a_reboot_during_an_outage_longer_than_the_uptime_is_seen() -> None:
+    # Up 10 s, then down 40 s and booted again: its new stamps (40 s on) are past the old
+    # ones, so no step back; the clock sync was off by 30 s until three answers disagreed,
+    # and then reset quietly (no reboot counted, the streams not asked again).
+    vehicle = _vehicle(
+        Flavour.ARDUPILOT, clock=ManualClock(100.0), clock_offset_s=7.0, reboot_s=40.0
+    )
+    async with _lockstep_link(vehicle) as ap:
+        vehicle.reboot()
+        await _lockstep(vehicle.clock, 45.0)
+        assert ap.link_state is LinkState.CONNECTED
+        assert ap.link.stats.autopilot_reboots == 1
+        uptime_s = vehicle.autopilot_time_s(vehicle.clock.now_s())
+        assert ap.link.boot_time.last_s == pytest.approx(uptime_s, abs=0.5)
+        assert _stamps_true(ap, vehicle)

@@ -9,6 +9,7 @@ import asyncio
 import contextlib
 import errno
 import os
+import socket
 import threading
 import time
 import tty
@@ -553,3 +554,46 @@ async def test_a_cancelled_consumer_leaves_no_subscription_behind() -> None:
         for _ in range(3):
             heartbeat()
         assert link.stats.subscriber_dropped == 0
+
+
+async def test_udp_to_a_host_name_resolves_it_once_when_it_opens(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # sent to by name, every frame looked the name up again inside the event loop (seconds
+    # each where no DNS server answers), and a name that never resolved was only counted
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    peer.settimeout(2.0)
+    port = peer.getsockname()[1]
+    loop = asyncio.get_running_loop()
+    lookups: list[str] = []
+    real_getaddrinfo = loop.getaddrinfo
+
+    async def counted(host: Any, *args: Any, **kwargs: Any) -> Any:
+        lookups.append(host)
+        return await real_getaddrinfo(host, *args, **kwargs)
+
+    monkeypatch.setattr(loop, "getaddrinfo", counted)
+    transport = mavlink.UdpTransport(
+        "localhost", port, server=False, clock=mavlink.MonotonicClock()
+    )
+    await transport.open()
+    try:
+        for _ in range(5):
+            assert transport.send(b"frame")
+        for _ in range(5):
+            assert peer.recvfrom(64)[0] == b"frame"
+        assert lookups == ["localhost"]
+    finally:
+        await transport.close()
+        peer.close()
+
+    async def unresolvable(*args: Any, **kwargs: Any) -> Any:
+        raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+
+    monkeypatch.setattr(loop, "getaddrinfo", unresolvable)
+    nowhere = mavlink.UdpTransport(
+        "gcs.example", port, server=False, clock=mavlink.MonotonicClock()
+    )
+    with pytest.raises(TransportError, match=r"cannot resolve gcs\.example"):
+        await nowhere.open()

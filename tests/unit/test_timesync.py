@@ -156,6 +156,26 @@ def test_remote_restart_resets_after_three_jumps() -> None:
     assert sync.to_local(0.0) == pytest.approx(2.2, abs=2e-3)
 
 
+def test_replies_held_up_by_the_link_are_no_restart() -> None:
+    # A radio that holds the answers back 1.2 s: each reply's offset is off by half its round
+    # trip (0.6 s, over jump_s), three in a row reset the fit and it took the late one,
+    # stamps 0.6 s in the future. A reply bounds the offset only to half its round trip.
+    sync = TimeSync()
+    for i in range(40):
+        t = 0.1 * i
+        sync.add_round_trip(t, t + 50.001, t + 0.002)
+    for i in range(5):
+        t = 4.0 + 0.1 * i
+        assert sync.add_round_trip(t, t + 50.0, t + 1.2)  # stamped on arrival, answer late
+    assert sync.resets == 0 and sync.rejected == 0
+    assert sync.to_local(55.0) == pytest.approx(5.0 - 0.001, abs=1e-3)
+    # a restart still shows, however slow its answers
+    for i in range(3):
+        t = 5.0 + 0.1 * i
+        sync.add_round_trip(t, 0.5 + 0.1 * i, t + 1.2)
+    assert sync.resets == 1
+
+
 # --- the autopilot's uint32 boot time ---------------------------------------------------
 
 
@@ -226,3 +246,42 @@ def test_a_cancelled_sleep_leaves_nothing_behind() -> None:
     asyncio.run(cancelled())
     clock.advance(2.0)  # its loop closed: raised RuntimeError("Event loop is closed")
     assert clock.now_s() == 2.0
+
+
+def test_boot_time_takes_the_wrap_count_from_a_full_time_since_boot() -> None:
+    # A companion started 49.7 days and an hour into the autopilot's uptime has seen no wrap:
+    # TIMESYNC's 64-bit tc1 says it happened.
+    boot = BootTime()
+    assert boot.observe(3_600_000) == (pytest.approx(3600.0), False)
+    assert not boot.observe_since_boot(BOOT_MS_WRAP_S + 3600.05)
+    assert boot.wraps == 1
+    assert boot.observe(3_600_100) == (pytest.approx(BOOT_MS_WRAP_S + 3600.1), False)
+    # a stamp just past the wrap came before an answer stamped just before it
+    late = BootTime()
+    late.observe(2**32 - 100)
+    late.observe(50)
+    assert late.wraps == 1
+    assert not late.observe_since_boot(BOOT_MS_WRAP_S - 0.02)
+    assert late.wraps == 1 and late.seconds(60) == pytest.approx(BOOT_MS_WRAP_S + 0.06)
+    # and where it goes back, the autopilot rebooted
+    assert late.observe_since_boot(12.0)
+    assert (late.wraps, late.last_s) == (0, 12.0)
+
+
+def test_boot_time_takes_a_long_outage_across_the_wrap_for_a_wrap_where_expected() -> None:
+    # Silent 120 s across the wrap: the step back is outside the 60 s window either side
+    boot = BootTime()
+    boot.observe(2**32 - 70_000)
+    assert boot.observe(50_000, expected_s=BOOT_MS_WRAP_S + 50.3, tolerance_s=1.0) == (
+        pytest.approx(BOOT_MS_WRAP_S + 50.0),
+        False,
+    )
+    assert boot.wraps == 1
+    # the same step with no clock sync to say where it should be: a reboot, as before
+    guess = BootTime()
+    guess.observe(2**32 - 70_000)
+    assert guess.observe(50_000) == (pytest.approx(50.0), True)
+    # a reboot during it: its stamps are far from where the sync expects a wrapped clock
+    rebooted = BootTime()
+    rebooted.observe(2**32 - 70_000)
+    assert rebooted.observe(30_000, expected_s=BOOT_MS_WRAP_S + 50.3, tolerance_s=1.0)[1]
