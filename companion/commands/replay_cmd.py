@@ -40,12 +40,19 @@ async def replay(
     """Replays `path`; returns a summary (messages, autopilot, samples, link counters)."""
     from companion.link.autopilot import MavlinkAutopilot
     from companion.link.mavlink import MavlinkConnection
-    from companion.link.tlog import ReplayTransport, TlogWriter
+    from companion.link.tlog import FAST_STEPPED_SILENCE_S, ReplayTransport, TlogWriter
 
     clock = ManualClock() if fast else MonotonicClock()
     writer = TlogWriter(out, clock=clock) if out is not None else None
     try:
-        transport = ReplayTransport(path, fast=fast, clock=clock, sent=writer)
+        transport = ReplayTransport(
+            path,
+            fast=fast,
+            clock=clock,
+            sent=writer,
+            # a silence stepped through long enough for the link to notice the loss
+            stepped_silence_s=max(FAST_STEPPED_SILENCE_S, 2 * settings.heartbeat_timeout_s),
+        )
         conn = MavlinkConnection(
             f"replay:{path}",
             transport=transport,
@@ -157,9 +164,8 @@ def run(args: argparse.Namespace) -> int:
             "before_autopilot",
             "from_other_systems",
             "from_other_components",
-            "unknown_ids",
         )
-    )
+    )  # not `unknown_ids`: a frame of an unknown id has no CRC to check (random bytes pass)
     if not decoded:
         # (README.md, an empty file, random bytes: before, status 1 and not a word; a log of
         # a ground station's frames alone decodes, and is a log without an autopilot)

@@ -49,6 +49,9 @@ _KINDS: dict[str, EndpointKind] = {
 
 
 def _host_port(url: str, kind: EndpointKind, rest: str) -> tuple[str, int]:
+    if rest.startswith("[") and "]:" not in rest:
+        # (split at its last ':', [::1] was the host "[:" and the port "1]")
+        raise EndpointError(url, "expected [HOST]:PORT (an IPv6 host in brackets, a port after)")
     host, sep, port_text = rest.rpartition(":")
     if not sep or not host:
         raise EndpointError(url, "expected HOST:PORT")

@@ -583,9 +583,13 @@ class UdpTransport:
 class TcpTransport:
     """TCP client; `recv` raises `ConnectionError` when the stream ends."""
 
-    def __init__(self, host: str, port: int, *, clock: Clock) -> None:
+    def __init__(
+        self, host: str, port: int, *, clock: Clock, connect_timeout_s: float = 5.0
+    ) -> None:
         self.host, self.port = host, port
-        self.description = f"tcp:{host}:{port}"
+        # as it was given: an IPv6 host in brackets (tcp:::1:5760 is no connection string)
+        self.description = f"tcp:[{host}]:{port}" if ":" in host else f"tcp:{host}:{port}"
+        self.connect_timeout_s = connect_timeout_s
         self._clock = clock
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
@@ -599,8 +603,15 @@ class TcpTransport:
         return 0
 
     async def open(self) -> None:
+        # bounded: a peer that drops the SYNs (or a full backlog) held the open for 2 minutes,
+        # whatever timeout the caller had
         try:
-            self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+            async with asyncio.timeout(self.connect_timeout_s):
+                self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        except TimeoutError:
+            raise TransportError(
+                self.description, f"no connection within {self.connect_timeout_s:g} s"
+            ) from None
         except OSError as exc:
             raise TransportError(self.description, str(exc)) from exc
 

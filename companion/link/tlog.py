@@ -30,6 +30,7 @@ from companion.link.mavlink import Datagram
 log = logging.getLogger(__name__)
 
 _STAMP = struct.Struct(">Q")
+_MAX_STAMP_US = 2**64 - 1
 _SIGNED = 0x01
 
 
@@ -141,9 +142,14 @@ class TlogWriter:
         self.records = 0
 
     def write(self, frame: bytes, t_unix_us: int) -> None:
+        """Raises `ValueError` where the file is closed or the stamp is past what a .tlog's
+        64 bits hold (a replay of a log stamped near them)."""
         if self._file is None:
             raise ValueError(f"{self.path} is closed")
-        self._file.write(_STAMP.pack(max(0, int(t_unix_us))) + frame)
+        stamp_us = max(0, int(t_unix_us))
+        if stamp_us > _MAX_STAMP_US:  # struct.error, which no caller expected
+            raise ValueError(f"stamp {stamp_us} us is past a .tlog's 64-bit stamps")
+        self._file.write(_STAMP.pack(stamp_us) + frame)
         self.records += 1
 
     def record(self, frame: bytes, t_s: float) -> None:
@@ -170,6 +176,9 @@ class TlogWriter:
 #: the longest step a fast replay moves its clock by (see `ReplayTransport.recv`)
 FAST_STEP_S = 0.1
 
+#: how much of a silence in the log a fast replay steps through (the rest it jumps over)
+FAST_STEPPED_SILENCE_S = 60.0
+
 
 async def _let_run() -> None:
     """A few turns of the event loop: a sleeper the clock woke (through the loop) sends."""
@@ -184,7 +193,9 @@ class ReplayTransport:
     when its recorded offset from the first has elapsed on the real clock since (recorded
     speed). `fast=True`: frames go as fast as the
     connection takes them, and `clock` (a `ManualClock`, which the connection must also use)
-    is moved to each record's time, seconds since the log's first record. `sent`, when set,
+    is moved to each record's time, seconds since the log's first record, in steps of
+    `FAST_STEP_S` through the first `stepped_silence_s` of a silence in the log (so that the
+    link's heartbeats go out, and a loss is noticed) and at once past that. `sent`, when set,
     receives every frame the application sends, stamped in the log's own time base; a frame
     it cannot take (a full disk) is counted in `sent_errors`, and the replay goes on.
     `finished` is set after the last frame, or where the log could not be read on (`error`
@@ -198,9 +209,11 @@ class ReplayTransport:
         fast: bool = False,
         clock: Clock | None = None,
         sent: TlogWriter | None = None,
+        stepped_silence_s: float = FAST_STEPPED_SILENCE_S,
     ) -> None:
         self.path = Path(path)
         self.fast = fast
+        self.stepped_silence_s = stepped_silence_s
         if fast and not isinstance(clock, ManualClock):
             raise ValueError("fast replay needs the connection's ManualClock")
         self.clock: Clock = clock or MonotonicClock()
@@ -253,8 +266,12 @@ class ReplayTransport:
             assert isinstance(clock, ManualClock)
             target = self._t0_clock_s + offset_s
             # through a silence in the log in steps, each let run, so that what the link
-            # sends on its clock (a heartbeat a second) goes out in it as at recorded speed
-            while target - clock.now_s() > FAST_STEP_S:
+            # sends on its clock (a heartbeat a second) goes out in it as at recorded speed,
+            # and it notices the loss; past `stepped_silence_s`, straight to the next record
+            # (a board without a clock that stamps 1970 until it has one jumps 56 years:
+            # stepped, that took days)
+            stepped_until = clock.now_s() + self.stepped_silence_s
+            while target - clock.now_s() > FAST_STEP_S and clock.now_s() < stepped_until:
                 clock.set(clock.now_s() + FAST_STEP_S)
                 await _let_run()
             if target > clock.now_s():

@@ -597,3 +597,32 @@ async def test_udp_to_a_host_name_resolves_it_once_when_it_opens(
     )
     with pytest.raises(TransportError, match=r"cannot resolve gcs\.example"):
         await nowhere.open()
+
+
+async def test_a_tcp_connect_that_is_never_answered_gives_up_in_its_time() -> None:
+    # A peer that drops the SYNs (here: a listener whose backlog is full) held the open for
+    # two minutes, whatever timeout `autopilot check` had been given.
+    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(0)
+    port = listener.getsockname()[1]
+    fillers = []
+    try:
+        for _ in range(4):  # never accepted: the backlog fills, and later SYNs go unanswered
+            filler = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            filler.setblocking(False)
+            with contextlib.suppress(BlockingIOError):
+                filler.connect(("127.0.0.1", port))
+            fillers.append(filler)
+        await asyncio.sleep(0.1)
+        transport = mavlink.TcpTransport(
+            "127.0.0.1", port, clock=mavlink.MonotonicClock(), connect_timeout_s=0.5
+        )
+        started = time.monotonic()
+        with pytest.raises(TransportError, match=r"no connection within 0\.5 s"):
+            await transport.open()
+        assert time.monotonic() - started < 3.0
+    finally:
+        for filler in fillers:
+            filler.close()
+        listener.close()

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import random
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -304,7 +306,22 @@ def test_replay_refuses_to_overwrite_its_log_or_write_where_it_cannot(
     assert "not a file" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("content", [b"", b"# companion\n\nnot a log\n", bytes(range(256)) * 64])
+def _random_bytes(seed: int, n: int) -> bytes:
+    rng = random.Random(seed)
+    return bytes(rng.getrandbits(8) for _ in range(n))
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"",
+        b"# companion\n\nnot a log\n",
+        bytes(range(256)) * 64,
+        # a frame of an id no dialect knows has no CRC to check: these bytes held one, and
+        # passed for a log (status 1, "no autopilot")
+        _random_bytes(1, 20000),
+    ],
+)
 def test_replay_of_a_file_without_a_frame_says_so(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes
 ) -> None:
@@ -522,3 +539,54 @@ async def test_a_flavour_forced_against_the_heartbeat_is_warned_of(
     with caplog.at_level("WARNING"):
         await replay(log, AutopilotConfig(flavour="ardupilot"), fast=True)
     assert not [r for r in caplog.records if "announces" in r.getMessage()]
+
+
+async def test_a_fast_replay_jumps_a_silence_of_years(tmp_path: Path) -> None:
+    # A board without a clock stamps 1970 until it has one: a jump of decades between two
+    # records. `replay --fast` stepped through it 0.1 s at a time (10 years: some 40 hours).
+    codec = MavlinkCodec(1, 1)
+    heartbeat = codec.encode(
+        dialect.MAVLink_heartbeat_message(
+            dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+        )
+    )
+    log, sent = tmp_path / "years.tlog", tmp_path / "sent.tlog"
+    years_us = 10 * 365 * 86400 * 10**6
+    with TlogWriter(log) as w:
+        for t_s in (0, 1, 2):
+            w.write(heartbeat, 1_000_000 + t_s * 10**6)
+        for t_s in (0, 1, 2):
+            w.write(heartbeat, 1_000_000 + years_us + t_s * 10**6)
+    started = time.monotonic()
+    summary = await asyncio.wait_for(replay(log, AutopilotConfig(), fast=True, out=sent), 60)
+    assert time.monotonic() - started < 30
+    assert summary["frames"] == 6 and summary["link"]["link_losses"] == 1
+    # the link's heartbeats went out through the silence's first minute, as at recorded
+    # speed, and then the clock jumped
+    decoder = MavlinkCodec(250, 1)
+    ours = [
+        r.t_unix_us
+        for r in read_tlog(sent, strict=True)
+        for m in decoder.decode(r.frame)
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+    ]
+    assert 55 <= sum(t < 1_000_000 + 70 * 10**6 for t in ours) <= 66
+    assert len(ours) <= 70
+
+
+async def test_a_replay_of_a_log_stamped_near_the_end_of_64_bits_goes_on(tmp_path: Path) -> None:
+    # its --out stamps passed 2**64 us: struct.error, which nothing caught, ended the link
+    log, sent = tmp_path / "late.tlog", tmp_path / "sent.tlog"
+    codec = MavlinkCodec(1, 1)
+    heartbeat = codec.encode(
+        dialect.MAVLink_heartbeat_message(
+            dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+        )
+    )
+    with TlogWriter(log) as w:
+        for k in range(5):
+            w.write(heartbeat, 2**64 - 3_000_000 + k * 500_000)
+    summary = await replay(log, AutopilotConfig(), fast=True, out=sent)
+    assert summary["autopilot"] == "ardupilot" and summary["frames"] == 5
+    with pytest.raises(ValueError, match=r"past a \.tlog's 64-bit stamps"), TlogWriter(sent) as w:
+        w.write(heartbeat, 2**64)

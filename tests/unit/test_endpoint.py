@@ -51,6 +51,8 @@ def test_each_form_names_its_endpoint() -> None:
         ("tcp:127.0.0.1:+5760", "port '+5760' is not a number"),
         ("/dev/ttyAMA0,+57600", "baud '+57600' is not a number"),
         ("Command:5760", "expected udpin:, udpout:, tcp: or a serial device path"),
+        # split at its last ':': "host '[:' has a ':'"
+        ("tcp:[::1]", "expected [HOST]:PORT (an IPv6 host in brackets, a port after)"),
     ],
 )
 def test_a_string_that_names_no_endpoint_is_refused_everywhere(url: str, reason: str) -> None:
@@ -94,6 +96,7 @@ def test_an_ipv6_tcp_host_connects_and_mavsdk_refuses_it() -> None:
         port = server.sockets[0].getsockname()[1]
         async with server:
             t = open_transport(f"tcp:[::1]:{port}")  # "[::1]" was the host, unresolvable
+            assert t.description == f"tcp:[::1]:{port}"  # as given ("tcp:::1:..." before)
             await t.open()
             try:
                 assert t.send(b"abc")
