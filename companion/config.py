@@ -412,7 +412,8 @@ class Mpu9250Config(_Section):
     max_consecutive_errors: int = Field(5, ge=1, le=1000)
     """Failed reads in a row before the chip is reset and configured again."""
     max_reinits: int = Field(3, ge=0, le=1000)
-    """Re-initialisations before the source stops."""
+    """Re-initialisations in a row (none followed by a second of good reads) before the source
+    stops."""
 
     _resolve = field_validator("calibration_file")(_resolve_path)
 

@@ -128,6 +128,11 @@ async def _answer(answer: bool | Awaitable[bool]) -> bool:
     return await answer if inspect.isawaitable(answer) else bool(answer)
 
 
+#: no heartbeat for this long in the middle of the check (autopilots send one a second) is a
+#: link that went away, whatever the link's own timeout says yet
+_HEARTBEAT_GAP_S = 1.5
+
+
 async def check(
     settings: AutopilotConfig,
     *,
@@ -155,12 +160,37 @@ async def check(
     def say(text: str) -> None:
         print(text, file=report, flush=True)
 
+    def lost() -> bool:
+        # Unanswered on a link still up is a firmware without the parameter; the link is
+        # declared lost only heartbeat_timeout_s after the last heartbeat, longer than a
+        # parameter's tries take, so the heartbeat's age is read too (pymavlink).
+        if ap.link_state is not LinkState.CONNECTED:
+            return True
+        if isinstance(ap, MavlinkAutopilot):
+            heartbeat = ap.link.last_heartbeat
+            age_s = None if heartbeat is None else ap.link.clock.now_s() - heartbeat.t_rx_s
+            return age_s is None or age_s > _HEARTBEAT_GAP_S
+        return False
+
+    def say_lost(what: str) -> int:
+        say(
+            f"the autopilot link was lost during the check ({what}): check the connection and "
+            "run the check again"
+        )
+        return 2
+
     ap = autopilot_from_config(settings)
     async with ap:
         try:
             flavour = await ap.wait_ready(timeout_s)
         except TimeoutError:
-            say(f"no autopilot heard on {settings.url} within {timeout_s:g} s")
+            if ap.flavour is not None:  # heard, but the stream requests went unanswered
+                say(
+                    f"autopilot heard on {settings.url} ({ap.flavour.value}), but it answered "
+                    f"no stream request within {timeout_s:g} s"
+                )
+            else:
+                say(f"no autopilot heard on {settings.url} within {timeout_s:g} s")
             return 2
         say(f"autopilot: {flavour.value} (over {settings.backend})")
         for name, state in ap.health.stream_requests.items():
@@ -190,13 +220,9 @@ async def check(
         names = ARDUPILOT_PRECLAND_PARAMS if flavour is Flavour.ARDUPILOT else PX4_PRECLAND_PARAMS
         params = await ap.read_params(names)
         unanswered = sum(v is None for v in params.values())
-        if unanswered and ap.link_state is not LinkState.CONNECTED:
+        if unanswered and lost():
             # not "this firmware may lack it": the autopilot went away while it was asked
-            say(
-                f"the autopilot link was lost during the check ({unanswered} of {len(names)} "
-                "parameters unanswered): check the connection and run the check again"
-            )
-            return 2
+            return say_lost(f"{unanswered} of {len(names)} parameters unanswered")
         findings = check_precland_params(flavour, params, measured_latency_s=latency_s)
         for f in findings:
             value = "unanswered" if f.value is None else f"{f.value:g}"
@@ -216,6 +242,8 @@ async def check(
             try:
                 got = await ap.set_param(f.name, f.wanted)
             except (LinkError, ValueError) as exc:  # ValueError: a value PARAM_SET cannot carry
+                if isinstance(exc, LinkError) and lost():
+                    return say_lost(f"{f.name} not set: {exc}")
                 say(f"could not set {f.name}: {exc}")
                 left_wrong += 1
                 continue
@@ -230,6 +258,8 @@ async def check(
             try:
                 await ap.reboot()  # refuses while armed
             except (AutopilotError, LinkError) as exc:
+                if lost():
+                    return say_lost(f"not rebooted: {exc}")
                 say(f"not rebooted: {exc}; disarm and reboot it for PLND_* changes to apply")
                 return 1
             say("reboot requested")

@@ -22,7 +22,8 @@ Three layers:
 - `Mpu9250Source` (async context manager) runs the driver in a worker thread and yields
   `ImuSample`s at the IMU rate; a failing read is retried, after `max_consecutive_errors`
   failures in a row the chip is reset and configured again, and after `max_reinits` of those
-  the source stops with `SourceStopped` naming the reason. Leaving it, or failing to enter
+  in a row (without a second of good reads after one) the source stops with `SourceStopped`
+  naming the reason. Leaving it, or failing to enter
   it, however (an error, a cancellation, a second one while leaving), waits for the worker
   thread, puts the chips to sleep and closes the bus before the exception goes on.
   `Mpu9250AttitudeSource` adds the calibration and fusion (`companion.estimation.ahrs`) and
@@ -814,6 +815,11 @@ class Mpu9250Source:
         """Read, retry, re-initialise, or stop (returning why)."""
         driver = self.driver
         failures = 0
+        # re-initialisations with no second of good reads after them: a glitch an hour
+        # that one reset cures must not use up a budget meant for a chip that will not work
+        unhelped = 0
+        good = 0
+        good_run = max(1, round(INTERNAL_RATE_HZ / (1 + rate_divider(self.config.sample_rate_hz))))
         while not self._stop.is_set():
             try:
                 sample = driver.read()
@@ -825,30 +831,34 @@ class Mpu9250Source:
                     exc, StuckDataError
                 ):
                     continue
-                if self._reinits >= self.config.max_reinits:
+                good = 0
+                if unhelped >= self.config.max_reinits:
                     return SourceStopped(
-                        f"{failures} failed reads in a row and {self._reinits} "
-                        "re-initialisations did not help",
+                        f"{failures} failed reads in a row and {unhelped} "
+                        "re-initialisations in a row did not help",
                         exc,
                         self.health,
                     )
+                unhelped += 1
                 self._reinits += 1
                 log.warning(
-                    "re-initialising the MPU9250 (%d of %d)", self._reinits, self.config.max_reinits
+                    "re-initialising the MPU9250 (%d of %d in a row)",
+                    unhelped,
+                    self.config.max_reinits,
                 )
                 try:
                     driver.open()
                 except Mpu9250Error as reinit_exc:
                     log.warning("re-initialising the MPU9250 failed: %s", reinit_exc)
                     driver.health = replace(driver.health, last_error=str(reinit_exc))
-                    if (
-                        isinstance(reinit_exc, ProbeError)
-                        or self._reinits >= self.config.max_reinits
-                    ):
+                    if isinstance(reinit_exc, ProbeError) or unhelped >= self.config.max_reinits:
                         return SourceStopped("re-initialisation failed", reinit_exc, self.health)
                 failures = 0
                 continue
             failures = 0
+            good += 1
+            if good >= good_run:
+                unhelped = 0
             if sample is not None:  # None: the previous sample again, counted, not emitted
                 self._hand_over(loop, sample)
         return None

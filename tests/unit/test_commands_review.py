@@ -201,15 +201,16 @@ def test_autopilot_check_bad_numbers_are_refused_by_name(
 
 
 class _SilencesVehicle(io.StringIO):
-    """The check's output; once it has measured the attitude, the vehicle goes quiet (a
-    cable pulled, a radio out of range)."""
+    """The check's output; once it has written `after` (the attitude it measured), the
+    vehicle goes quiet (a cable pulled, a radio out of range)."""
 
-    def __init__(self, vehicle: SimVehicle) -> None:
+    def __init__(self, vehicle: SimVehicle, after: str = "attitude:") -> None:
         super().__init__()
         self.vehicle = vehicle
+        self.after = after
 
     def write(self, text: str) -> int:
-        if "attitude:" in text:
+        if self.after in text:
             self.vehicle.silent = True
         return super().write(text)
 
@@ -234,3 +235,28 @@ def test_imu_stream_shorter_than_its_settling_reports_no_error_figure(
     summary = json.loads(capsys.readouterr().out.splitlines()[-1])["summary"]
     assert summary["compared_samples"] == 0
     assert summary["max_error_rpy_deg"] is None
+
+
+@pytest.mark.parametrize("after", ["attitude:", "WRONG PLND_TYPE"])
+async def test_a_link_lost_under_its_timeout_is_told_from_the_firmware(after: str) -> None:
+    # At the default heartbeat timeout (3 s, the length of a parameter's three tries) the
+    # loss was mostly not declared yet: "this firmware may lack it" or "could not set", 1
+    async with SimVehicle(Flavour.ARDUPILOT, armed=False) as vehicle:
+        out = _SilencesVehicle(vehicle, after)
+        settings = AutopilotConfig(url=vehicle.url)
+        status = await asyncio.wait_for(
+            check(settings, configure=True, confirm=lambda q: True, out=out, timeout_s=3.0), 30
+        )
+    text = out.getvalue()
+    assert status == 2, text
+    assert "link was lost during the check" in text
+    assert "firmware may lack it" not in text and "could not set" not in text
+
+
+async def test_an_autopilot_heard_that_answers_no_stream_request_is_said_so() -> None:
+    # "no autopilot heard", of one that had been
+    async with SimVehicle(Flavour.ARDUPILOT, ignore_commands=10**6) as vehicle:
+        out = io.StringIO()
+        status = await check(AutopilotConfig(url=vehicle.url), out=out, timeout_s=3.0)
+    assert status == 2
+    assert "(ardupilot), but it answered no stream request within 3 s" in out.getvalue()

@@ -294,6 +294,21 @@ async def test_many_failures_reinitialise_the_chip() -> None:
     assert health.reinits == 1 and health.bus_errors == 3
 
 
+async def test_rare_glitches_each_cured_by_a_reset_never_stop_the_source() -> None:
+    # max_reinits counted over the source's whole life: a burst of NACKs every few seconds,
+    # each cured by one reset, stopped a service at the fourth with "3 re-initialisations
+    # did not help". The budget is for resets in a row with no good second after them.
+    config = Mpu9250Config(max_consecutive_errors=3, max_reinits=2)
+    bus, clock = _bus(config)
+    async with _source(config, bus, clock) as source:
+        for t_s in (0.5, 2.5, 4.5, 6.5, 8.5):
+            bus.at(t_s, lambda f: setattr(f, "nack_next", 3))
+        samples = await _take(source, 1000)  # 10 s at 100 Hz
+        health = source.health
+    assert len(samples) == 1000
+    assert health.reinits == 5 and health.bus_errors == 15
+
+
 @pytest.mark.parametrize("fault", ["locked", "absent_at_reinit"])
 async def test_a_silent_magnetometer_is_cured_by_a_reset(fault: str) -> None:
     # locked: a read that never reached ST2 leaves the real AK8963's data protected, so it
@@ -335,7 +350,7 @@ async def test_permanently_stuck_data_stops_the_source_with_a_reason() -> None:
         with pytest.raises(SourceStopped) as info:
             await _take(source, 1000)
     assert isinstance(info.value.last_error, StuckDataError)
-    assert "re-initialisations did not help" in info.value.reason
+    assert "re-initialisations in a row did not help" in info.value.reason
     assert info.value.health.reinits == 2
 
 
