@@ -64,8 +64,11 @@ class TargetFix:
 
     `p_ned` is the vector from the camera's optical centre to the pad centre, in NED axes,
     metres; `cov_ned` its covariance (m^2) propagated from the configured pixel noise.
-    `residual` is the solver's residual (metres for box methods, the conic's normalised
-    algebraic residual for `outline`). `edges_used` names the box edges that entered the solve.
+    `residual` is the solver's residual: for `tangent` the misfit of its edge planes, metres;
+    for `paper` the norm of its five dimensionless equations (about 1e-15 where it converged);
+    0 for `corners` (closed form); for `outline` the fitted ellipse's radii in the pad plane
+    as `|r1 - r2| / (r1 + r2)` (0 for a circle under the given attitude). `edges_used` names
+    the box edges that entered the solve.
     """
 
     p_ned: FloatArray

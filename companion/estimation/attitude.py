@@ -200,7 +200,8 @@ class TimedBuffer(Generic[S, V]):
         if self._times[i] == t_s:
             return self._value(self._samples[i])
         t0, t1 = self._times[i - 1], self._times[i]
-        if t1 - t0 > self.max_gap_s:
+        # (a hair over: samples 0.1 s apart come out 0.10000000000000003 apart in floats)
+        if t1 - t0 > self.max_gap_s * (1.0 + 1e-9):
             raise type(self)._gap(t_s, t1 - t0, self.max_gap_s)
         return self._interpolate(self._samples[i - 1], self._samples[i], (t_s - t0) / (t1 - t0))
 
@@ -243,7 +244,11 @@ class PositionBuffer(TimedBuffer[PositionSample, FloatArray]):
     _gap = PositionGap
 
     def _check_finite(self, sample: PositionSample) -> None:
-        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(sample.p_ned_m)):
+        p = np.asarray(sample.p_ned_m, dtype=np.float64)
+        v = np.asarray(sample.v_ned_m_s, dtype=np.float64)
+        if p.shape != (3,) or v.shape != (3,):
+            raise ValueError(f"position and velocity must be (north, east, down): {sample}")
+        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(v)):
             raise ValueError(f"sample is not finite: {sample}")
 
     def _value(self, sample: PositionSample) -> FloatArray:

@@ -194,9 +194,9 @@ def localize_outline(
 ) -> TargetFix:
     """Localizes the pad from points of its round outer outline, shape (N, 2), raw pixels.
 
-    Needs at least 6 points spread around the outline. The fix's `residual` is the relative
-    difference of the two radii of the fitted outline in the pad plane (0 for a perfect
-    circle under the given attitude).
+    Needs at least 6 points spread around the outline. The fix's `residual` is
+    `|r1 - r2| / (r1 + r2)` of the two radii of the fitted outline in the pad plane (0 for a
+    perfect circle under the given attitude).
     """
     pts = np.asarray(points_px, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:

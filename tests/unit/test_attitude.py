@@ -14,9 +14,10 @@ from companion.estimation.attitude import (
     AttitudeOutOfRange,
     AttitudeUnavailable,
     OutOfOrderSample,
+    PositionBuffer,
 )
 from companion.estimation.frames import quaternion_wxyz
-from companion.messages import AttitudeSample
+from companion.messages import AttitudeSample, PositionSample
 
 
 def _filled(times: np.ndarray, rotations: Rotation, **kwargs: float) -> AttitudeBuffer:
@@ -65,6 +66,35 @@ def test_a_gap_is_not_interpolated_across() -> None:
     with pytest.raises(AttitudeGap) as info:
         buf.at(0.2)
     assert info.value.gap_s == pytest.approx(0.49)
+
+
+def test_samples_exactly_the_largest_gap_apart_are_interpolated() -> None:
+    # 0.4 - 0.3 is 0.10000000000000003: samples 0.1 s apart were refused at max_gap_s 0.1
+    times = np.array([0.0, 0.1, 0.2, 0.3, 0.4])
+    buf = _filled(times, Rotation.random(5, rng=3), max_gap_s=0.1)
+    for t in (0.05, 0.15, 0.25, 0.35):
+        buf.at(t)
+    with pytest.raises(AttitudeGap):
+        _filled(np.array([0.0, 0.1001]), Rotation.random(2, rng=4), max_gap_s=0.1).at(0.05)
+
+
+@pytest.mark.parametrize(
+    ("p", "v"),
+    [
+        ((1.0, 2.0, -3.0), (float("nan"), 0.0, 0.0)),  # a NaN velocity was taken
+        ((1.0, 2.0), (0.0, 0.0, 0.0)),  # and a position of two axes, at() of shape (2,)
+        ((1.0, 2.0, -3.0), (0.0, 0.0)),
+    ],
+)
+def test_a_position_sample_not_finite_or_not_three_axes_is_refused(
+    p: tuple[float, ...], v: tuple[float, ...]
+) -> None:
+    buf = PositionBuffer(capacity=4)
+    with pytest.raises(ValueError, match=r"finite|north, east, down"):
+        buf.push(PositionSample(1.0, p, v))  # type: ignore[arg-type]
+    assert len(buf) == 0
+    buf.push(PositionSample(1.0, (1.0, 2.0, -3.0), (0.5, 0.0, 0.0)))
+    assert buf.at(1.0).shape == (3,)
 
 
 def test_memory_is_bounded_and_oldest_samples_go() -> None:
