@@ -723,6 +723,7 @@ class SerialTransport:
             attrs = termios.tcgetattr(fd)
             attrs[4] = attrs[5] = speed
             termios.tcsetattr(fd, termios.TCSANOW, attrs)
+            wake = os.pipe()  # (EMFILE where the process is out of descriptors)
         except (OSError, termios.error) as exc:
             os.close(fd)  # else every failed reopen would leak a descriptor
             raise TransportError(self.description, str(exc)) from exc
@@ -733,8 +734,8 @@ class SerialTransport:
         self._failed = False
         self._pending = memoryview(b"")
         self._stop.clear()
-        self._wake = os.pipe()
-        os.set_blocking(self._wake[1], False)
+        self._wake = wake
+        os.set_blocking(wake[1], False)
         self._thread_done = loop.run_in_executor(
             None, self._read_loop, loop, fd, self._wake[0], self._opening
         )
@@ -1362,7 +1363,9 @@ class MavlinkConnection:
                 await self.transport.open()
                 self.stats.reconnects += 1
                 return
-            except LinkError as exc:
+            except (LinkError, OSError) as exc:
+                # an OSError a transport did not wrap too: out of the reader, it left the
+                # link gone for good with the service still up
                 self._limited.warning("reopen", self.clock.now_s(), "link reopen failed: %s", exc)
                 delay_s = min(delay_s * 2, 5.0)
 

@@ -195,6 +195,64 @@ def _readable(fd: int) -> bool:
     return bool(select.select([fd], [], [], 0.2)[0])
 
 
+async def test_a_bare_os_error_from_a_reopen_is_retried_not_the_end_of_the_link() -> None:
+    # The reader caught only LinkError from a reopen: an OSError a transport did not wrap
+    # ended the reader task, and the link stayed down with the service up.
+    codec = MavlinkCodec(1, 1)
+    writers: list[asyncio.StreamWriter] = []
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writers.append(writer)
+        with contextlib.suppress(ConnectionError):
+            while not writer.is_closing():
+                writer.write(codec.encode(HEARTBEAT))
+                await writer.drain()
+                await asyncio.sleep(0.05)
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    async with server, MavlinkConnection(f"tcp:127.0.0.1:{port}") as link:
+        await link.wait_connected(3.0)
+        transport = link.transport
+        real_open = transport.open
+        failures = 0
+
+        async def open_failing_once() -> None:
+            nonlocal failures
+            if failures == 0:
+                failures += 1
+                raise OSError(errno.EMFILE, "Too many open files")
+            await real_open()
+
+        transport.open = open_failing_once  # type: ignore[method-assign]
+        writers[0].close()
+        await _until(lambda: link.stats.reconnects == 1, timeout_s=5.0)
+        assert failures == 1
+        n = link.stats.messages
+        await _until(lambda: link.stats.messages > n + 2)
+        for w in writers:
+            w.close()
+
+
+async def test_a_serial_device_opened_with_no_descriptor_left_for_its_pipe_is_closed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The wake-up pipe was made after the device was taken: EMFILE there raised a bare
+    # OSError past the reopen loop and left the device's descriptor open.
+    def no_pipe() -> tuple[int, int]:
+        raise OSError(errno.EMFILE, "Too many open files")
+
+    with _pty() as (_master, slave):
+        before = _open_fds()
+        monkeypatch.setattr(os, "pipe", no_pipe)
+        transport = SerialTransport(os.ttyname(slave), 115200, clock=mavlink.MonotonicClock())
+        with pytest.raises(TransportError, match="Too many open files"):
+            await transport.open()
+        monkeypatch.undo()
+        assert _open_fds() == before
+        assert transport._fd is None
+
+
 async def test_a_serial_device_that_is_no_tty_is_refused_without_leaking_it(
     tmp_path: Path,
 ) -> None:
