@@ -18,7 +18,7 @@ import asyncio
 import logging
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -79,54 +79,102 @@ class TlogReadStats:
 #: a record found by resynchronising must be stamped within this of the last good one
 _RESYNC_WINDOW_US = 24 * 3600 * 1_000_000
 
+#: how much of a log `read_tlog` reads at a time
+_CHUNK_BYTES = 1 << 20
 
-def _record_at(data: bytes, i: int) -> tuple[int, int] | None:
+
+class _Window:
+    """A file read on in chunks as far as asked, addressed by file offset; what lies before
+    the offset given to `drop` is freed (a long flight's log, hundreds of megabytes, read
+    whole, held as much memory as a companion board has beside the service)."""
+
+    def __init__(self, file: BinaryIO) -> None:
+        self._file = file
+        self._buf = bytearray()
+        self._base = 0  # the file offset of _buf[0]
+        self._eof = False
+
+    @property
+    def end(self) -> int:
+        """The offset after the last byte read so far (the file's size once `has` is False)."""
+        return self._base + len(self._buf)
+
+    def has(self, end: int) -> bool:
+        """Whether the file holds the bytes up to offset `end`, reading on as needed."""
+        while self.end < end and not self._eof:
+            chunk = self._file.read(max(_CHUNK_BYTES, end - self.end))
+            if chunk:
+                self._buf += chunk
+            else:
+                self._eof = True
+        return self.end >= end
+
+    def get(self, start: int, end: int) -> bytes:
+        return bytes(self._buf[start - self._base : end - self._base])
+
+    def stamp(self, start: int) -> int:
+        return int(_STAMP.unpack_from(self._buf, start - self._base)[0])
+
+    def drop(self, before: int) -> None:
+        if before - self._base >= _CHUNK_BYTES:  # (in large steps: each is a copy of the rest)
+            del self._buf[: before - self._base]
+            self._base = before
+
+
+def _record_at(data: _Window, i: int) -> tuple[int, int] | None:
     """(timestamp, frame length) of a whole record starting at `i`, or None."""
-    if i + _STAMP.size + 3 > len(data):
+    if not data.has(i + _STAMP.size + 3):
         return None
-    n = frame_length(data[i + 8 : i + 11])
-    if n is None or i + 8 + n > len(data):
+    n = frame_length(data.get(i + 8, i + 11))
+    if n is None or not data.has(i + 8 + n):
         return None
-    return int(_STAMP.unpack_from(data, i)[0]), n
+    return data.stamp(i), n
 
 
 def read_tlog(
     path: Path | str, *, strict: bool = False, stats: TlogReadStats | None = None
 ) -> Iterator[TlogRecord]:
-    """The records of a .tlog. Where a record does not start a MAVLink frame (a corrupt
-    byte), reading goes on at the next place where a record does, stamped within a day of
-    the last good one, and the bytes between (a truncated last record's too) are counted in
-    `stats`. With `strict`, `TlogError` instead."""
+    """The records of a .tlog, read as they are taken. Where a record does not start a
+    MAVLink frame (a corrupt byte), reading goes on at the next place where a record does,
+    stamped within a day of the last good one, and the bytes between (a truncated last
+    record's too) are counted in `stats`. With `strict`, `TlogError` instead."""
     path = Path(path)
-    data = path.read_bytes()
-    i = 0
-    last_us: int | None = None
-    while i + _STAMP.size + 3 <= len(data):
-        found = _record_at(data, i)
-        if found is None:
-            n = frame_length(data[i + 8 : i + 11])
+    with path.open("rb") as file:
+        data = _Window(file)
+        i = 0
+        last_us: int | None = None
+        while data.has(i + _STAMP.size + 3):
+            data.drop(i)
+            found = _record_at(data, i)
+            if found is None:
+                if strict:
+                    n = frame_length(data.get(i + 8, i + 11))
+                    reason = "not a MAVLink frame" if n is None else "truncated frame"
+                    raise TlogError(path, i, reason)
+                j = i + 1
+                while (nxt := _record_at(data, j)) is None or (
+                    last_us is not None and abs(nxt[0] - last_us) > _RESYNC_WINDOW_US
+                ):
+                    j += 1
+                    data.drop(j)
+                    if not data.has(j + _STAMP.size + 3):
+                        j = data.end  # no record after it: the rest is passed over
+                        break
+                if stats is not None:
+                    stats.skipped_bytes += j - i
+                    stats.skips += 1
+                i = j
+                continue
+            t_us, n = found
+            last_us = t_us
+            yield TlogRecord(t_us, data.get(i + 8, i + 8 + n))
+            i += 8 + n
+        if i < data.end:
             if strict:
-                reason = "not a MAVLink frame" if n is None else "truncated frame"
-                raise TlogError(path, i, reason)
-            j = i + 1
-            while (nxt := _record_at(data, j)) is None or (
-                last_us is not None and abs(nxt[0] - last_us) > _RESYNC_WINDOW_US
-            ):
-                j += 1
-                if j + _STAMP.size + 3 > len(data):
-                    j = len(data)  # no record after it: the rest is passed over
-                    break
-            if stats is not None:
-                stats.skipped_bytes += j - i
+                raise TlogError(path, i, "trailing bytes")
+            if stats is not None:  # fewer bytes than a record's head: a truncated last record
+                stats.skipped_bytes += data.end - i
                 stats.skips += 1
-            i = j
-            continue
-        t_us, n = found
-        last_us = t_us
-        yield TlogRecord(t_us, data[i + 8 : i + 8 + n])
-        i += 8 + n
-    if strict and i != len(data):
-        raise TlogError(path, i, "trailing bytes")
 
 
 class TlogWriter:
@@ -301,4 +349,6 @@ class ReplayTransport:
         return None
 
     async def close(self) -> None:
-        self._records = None
+        records, self._records = self._records, None
+        if isinstance(records, Generator):
+            records.close()  # closes the log now, not when the generator is collected

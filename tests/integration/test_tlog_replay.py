@@ -6,7 +6,9 @@ from __future__ import annotations
 import asyncio
 import json
 import random
+import struct
 import time
+import tracemalloc
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -16,6 +18,7 @@ import pytest
 
 from companion.commands.replay_cmd import replay
 from companion.config import AutopilotConfig
+from companion.link import tlog
 from companion.link.autopilot import MavlinkAutopilot
 from companion.link.mavlink import Flavour, MavlinkCodec, MavlinkConnection, dialect, frame_header
 from companion.link.tlog import TlogError, TlogReadStats, TlogWriter, read_tlog
@@ -119,10 +122,42 @@ def test_tlog_round_trip_and_errors(tmp_path: Path) -> None:
     assert stats.skipped_bytes == 8 + len(frames[4]) - 3
     with pytest.raises(TlogError, match="truncated"):
         list(read_tlog(path, strict=True))
+    path.write_bytes(path.read_bytes()[: -(8 + len(frames[4]) - 3) + 5])
+    stats = TlogReadStats()
+    assert len(list(read_tlog(path, stats=stats))) == 4
+    assert (stats.skipped_bytes, stats.skips) == (5, 1)  # too short for a record's head
+    with pytest.raises(TlogError, match="trailing bytes"):
+        list(read_tlog(path, strict=True))
 
 
-def test_a_corrupt_record_is_passed_over_not_the_end_of_the_log(tmp_path: Path) -> None:
-    # A flipped byte in a flight's log must not silently end its replay there.
+def test_a_long_log_is_read_in_chunks_not_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # read whole, a long flight's log (hundreds of megabytes) took as much memory
+    monkeypatch.setattr(tlog, "_CHUNK_BYTES", 1 << 16)
+    path = tmp_path / "long.tlog"
+    frame = MavlinkCodec(1, 1).encode(dialect.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
+    n = 4_000_000 // (8 + len(frame))
+    path.write_bytes(
+        b"".join(struct.pack(">Q", 1_700_000_000_000_000 + k) + frame for k in range(n))
+    )
+    tracemalloc.start()
+    try:
+        count = sum(1 for _ in read_tlog(path, strict=True))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert count == n
+    assert peak < 1_000_000, f"{peak} bytes held reading a {path.stat().st_size}-byte log"
+
+
+@pytest.mark.parametrize("chunk_bytes", [1, 7, 1 << 20])
+def test_a_corrupt_record_is_passed_over_not_the_end_of_the_log(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, chunk_bytes: int
+) -> None:
+    # A flipped byte in a flight's log must not silently end its replay there; and the log
+    # is read in chunks, records and corrupt stretches cut across their edges.
+    monkeypatch.setattr(tlog, "_CHUNK_BYTES", chunk_bytes)
     path = tmp_path / "flight.tlog"
     frames = _attitude_log(path, 500, 0.01)
     data = bytearray(path.read_bytes())
