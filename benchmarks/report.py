@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import sys
 from pathlib import Path
@@ -14,13 +15,32 @@ from typing import Any
 from companion.commands.argtypes import unwritable_file
 
 
-def machine() -> dict[str, str]:
-    """The Python, platform and processor the figures were measured on."""
+def machine() -> dict[str, str | int | None]:
+    """The Python, platform and processor the figures were measured on: its model name as
+    the kernel gives it (`platform.processor()` says only x86_64 on Linux, and timings are
+    compared across machines by it) and the cores this process may run on."""
     return {
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": _cpu_model(),
+        "cpus_usable": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
     }
+
+
+def _cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+    """The first `model name` in /proc/cpuinfo (None where there is none: not Linux, ARM)."""
+    try:
+        text = cpuinfo.read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() in ("model name", "Model"):
+            return value.strip()
+    return None
 
 
 def finite(value: Any) -> Any:

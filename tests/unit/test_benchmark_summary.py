@@ -193,3 +193,20 @@ def test_the_imu_benchmark_scores_the_calibrated_flight_against_the_raw_one(
     assert calibrated["roll"] < 1.0 and calibrated["pitch"] < 1.0
     for dlpf in ("dlpf_41_hz", "dlpf_10_hz"):
         assert report["turning"][dlpf]["max_deg"]["roll"] < 0.2
+
+
+def test_the_machine_record_names_the_cpu_model(tmp_path: Path) -> None:
+    # platform.processor() says only x86_64 on Linux: timings of two machines looked alike
+    report = _benchmark("report")
+    x86 = tmp_path / "x86"
+    x86.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7B13\n")
+    pi = tmp_path / "pi"
+    pi.write_text("processor\t: 0\nBogoMIPS\t: 108.00\n\nModel\t\t: Raspberry Pi 4 Model B\n")
+    bare = tmp_path / "bare"
+    bare.write_text("processor\t: 0\n")
+    assert report._cpu_model(x86) == "AMD EPYC 7B13"
+    assert report._cpu_model(pi) == "Raspberry Pi 4 Model B"
+    assert report._cpu_model(bare) is None
+    assert report._cpu_model(tmp_path / "missing") is None
+    record = report.machine()
+    assert isinstance(record["cpus_usable"], int) and record["cpus_usable"] >= 1
