@@ -444,9 +444,9 @@ def _held_out_samples() -> list[tuple[Path, Path]]:
 FLIGHT_FRAMES = ("image0010_", "image0060_", "image0100_", "image0140_")
 
 
-# The runtime check: the shipped model, through this runtime, ranks the pad first in real
-# frames. How often it clears its operating threshold (recall) is the benchmark's business.
-FIND_SCORE = 0.25
+# The runtime check: the shipped model, through this runtime, as the snippet makes
+# it (`HelipadDetector()`, its operating threshold), ranks the pad first in real frames. How
+# often it clears the threshold over all of them (recall) is the benchmark's business.
 
 
 def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
@@ -459,7 +459,7 @@ def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
 
     from companion.vision.metrics import yolo_labels_to_boxes
 
-    det = HelipadDetector(score_threshold=FIND_SCORE)
+    det = HelipadDetector()
     for img_path, lab_path in samples:
         img = cv2.imread(str(img_path))
         h, w = img.shape[:2]
@@ -468,9 +468,31 @@ def test_the_shipped_model_finds_the_pad_in_real_images() -> None:
         assert dets, f"no detection in {img_path.name}"
         assert box_iou(dets[0].bbox, labels).max() >= 0.5, img_path.name
     flight = DATA / "helipad-yolo" / "flight-2020-09-25"
-    for prefix in FLIGHT_FRAMES:
-        for path in flight.glob(f"{prefix}*.jpg"):
-            assert det.detect(cv2.imread(str(path))), f"no detection in {path.name}"
+    frames = [path for prefix in FLIGHT_FRAMES for path in flight.glob(f"{prefix}*.jpg")]
+    assert len(frames) == len(FLIGHT_FRAMES), f"the flight's frames are not all in {flight}"
+    for path in frames:
+        assert det.detect(cv2.imread(str(path))), f"no detection in {path.name}"
+
+
+def test_the_shipped_model_is_the_format_the_runtime_promises() -> None:
+    # opset >= 17 and a static 1x3xHxW input (the export rules), checked on the
+    # shipped files, not only on models exported in the tests
+    onnx = pytest.importorskip("onnx", reason="reading the graph needs the [train] extra")
+    path = det_mod.shipped_model_path()
+    if not path.is_file():
+        pytest.skip("the shipped model (companion/vision/models/helipad.onnx) is not built yet")
+    model = onnx.load(str(path))
+    opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
+    assert opsets["ai.onnx"] >= 17
+    (graph_input,) = model.graph.input
+    dims = [
+        d.dim_value if d.HasField("dim_value") else d.dim_param
+        for d in graph_input.type.tensor_type.shape.dim
+    ]
+    assert dims[:2] == [1, 3] and all(isinstance(d, int) and d > 0 for d in dims) and len(dims) == 4
+    card = HelipadDetector().card
+    assert (dims[3], dims[2]) == (card.input_width_px, card.input_height_px)
+    assert path.stat().st_size + path.with_name("helipad-box.onnx").stat().st_size <= 4_000_000
 
 
 def test_a_model_exported_by_the_training_code_runs(tmp_path: Path) -> None:
