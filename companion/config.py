@@ -362,6 +362,9 @@ class LocalizationConfig(_Section):
 #: the shortest `attitude.mpu9250.data_timeout_s`, in sample periods
 MIN_DATA_TIMEOUT_SAMPLES = 2
 
+#: the shortest `attitude.max_gap_s`, in periods of the attitude source: one sample lost
+MIN_GAP_SAMPLES = 2
+
 
 class Mpu9250Config(_Section):
     """A local MPU9250 (or MPU9255) IMU on I2C, with its AK8963 magnetometer.
@@ -583,6 +586,24 @@ class Config(_Section):
     telemetry: TelemetryConfig = TelemetryConfig()
     logging: LoggingConfig = LoggingConfig()
 
+    @model_validator(mode="after")
+    def _attitude_comes_within_its_gap(self) -> Config:
+        # across sections: the gap allowed is the attitude's, the rate the source's
+        if self.attitude.source == "autopilot":
+            rate_key, rate_hz = "autopilot.attitude_rate_hz", self.autopilot.attitude_rate_hz
+        else:
+            rate_key = "attitude.mpu9250.sample_rate_hz"
+            rate_hz = float(self.attitude.mpu9250.sample_rate_hz)
+        shortest_s = MIN_GAP_SAMPLES / rate_hz
+        if self.attitude.max_gap_s < shortest_s * (1 - 1e-9):
+            raise ValueError(
+                f"attitude.max_gap_s: {self.attitude.max_gap_s:g} s is under "
+                f"{MIN_GAP_SAMPLES} sample periods at {rate_key} {rate_hz:g} "
+                f"({shortest_s:g} s): a frame beside one lost sample would get no attitude"
+                + (" (nor would any frame)" if self.attitude.max_gap_s < 1 / rate_hz else "")
+            )
+        return self
+
 
 def parse_override(text: str) -> tuple[str, Any]:
     """Splits `dotted.key=value`; the value is read as a TOML value, else kept as a string."""
@@ -692,7 +713,8 @@ def _error_key(err: Any) -> str:
     words with "name: " names it)."""
     key = _dotted(err["loc"])
     if err["type"] == "value_error":
-        named = re.match(r"([a-z_][a-z0-9_]*): ", err["msg"].removeprefix("Value error, "))
+        # (dotted where the check is across sections: "attitude.max_gap_s: ...")
+        named = re.match(r"([a-z_][a-z0-9_.]*): ", err["msg"].removeprefix("Value error, "))
         if named and _is_setting(f"{key}.{named[1]}" if key else named[1]):
             return f"{key}.{named[1]}" if key else named[1]
     return key

@@ -454,6 +454,29 @@ def test_a_data_timeout_under_two_sample_periods_is_bad_configuration() -> None:
     load_config(None, [*fast, "attitude.mpu9250.data_timeout_s=0.002"])
 
 
+def test_an_attitude_gap_under_two_periods_of_its_source_is_bad_configuration(
+    tmp_path: Path,
+) -> None:
+    # attitude_rate_hz = 10 with max_gap_s 0.1: samples 0.1 s apart, and one lost left every
+    # frame in the 0.2 s gap without an attitude (at 5 Hz, every frame)
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[autopilot]\nattitude_rate_hz = 10\n")
+    with pytest.raises(ConfigError, match="under 2 sample periods at autopilot") as info:
+        load_config(slow)
+    assert _problems(info) == [(str(slow), "attitude.max_gap_s")]
+    assert "(nor would any frame)" not in str(info.value)
+    load_config(slow, ["attitude.max_gap_s=0.2"])
+    with pytest.raises(ConfigError, match=r"nor would any frame") as info:
+        load_config(None, ["autopilot.attitude_rate_hz=5", "attitude.max_gap_s=0.15"])
+    assert _problems(info) == [("--set", "attitude.max_gap_s")]
+    load_config(None, ["autopilot.attitude_rate_hz=20"])  # 2 periods: exactly 0.1 s
+    # the local IMU's rate where it is the source (the autopilot's then does not count)
+    imu = ["attitude.source=mpu9250", "autopilot.attitude_rate_hz=1"]
+    load_config(None, imu)
+    with pytest.raises(ConfigError, match=r"mpu9250\.sample_rate_hz 100"):
+        load_config(None, [*imu, "attitude.max_gap_s=0.015"])
+
+
 def test_a_serial_rate_given_twice_must_agree() -> None:
     # the url's ",57600" silently beat baud = 115200
     with pytest.raises(ConfigError, match="give the rate once") as info:
