@@ -533,9 +533,14 @@ def encode_observation(
 ) -> LandingTargetFields:
     """The LANDING_TARGET for `obs` in `flavour`'s convention, using the attitude (ArduPilot)
     or the EKF position (PX4) at the capture time. Raises `SampleUnavailable` when the
-    buffers have nothing at that time, `ValueError` for an unknown flavour or bad numbers."""
+    buffers have nothing at that time, `ValueError` for an unknown flavour, bad numbers or a
+    pad not below the vehicle."""
     rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
     t = obs.t_capture_s
+    if rel_ned.shape == (3,) and not rel_ned[2] > 0:
+        # a pad level with the vehicle or above it is no landing target: ArduPilot drops
+        # it without a word (AC_PrecLand takes a line of sight only with a down component)
+        raise ValueError(f"the pad is not below the vehicle ({rel_ned[2]:.3g} m down)")
     if flavour is Flavour.PX4:
         return encode_px4(
             position.at(t) + rel_ned, rel_ned, time_usec=time_usec, target_num=target_num

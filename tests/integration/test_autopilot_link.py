@@ -208,6 +208,7 @@ def _steady(flavour: Flavour) -> SimVehicle:
 
 
 PAD_NED_M = np.array([1.7, -1.0, 0.0])
+REL_NED_M = np.array([1.7, -1.0, 10.0])  # vehicle to pad, a fix as the pipeline gives it
 
 
 @pytest.mark.parametrize(
@@ -321,12 +322,12 @@ async def test_a_stale_or_repeated_fix_is_not_sent(backend: str) -> None:
         await _until(lambda: len(ap.position) > 2 and (ap.attitude.last_s or 0.0) > 0.7)
         newest = ap.attitude.last_s or 0.0
         with pytest.raises(TargetNotSent, match="before the newest attitude sample"):
-            ap.send_landing_target(TargetObservation(newest - 0.6, PAD_NED_M))
-        ap.send_landing_target(TargetObservation(newest, PAD_NED_M))
+            ap.send_landing_target(TargetObservation(newest - 0.6, REL_NED_M))
+        ap.send_landing_target(TargetObservation(newest, REL_NED_M))
         with pytest.raises(TargetNotSent, match="not after"):
-            ap.send_landing_target(TargetObservation(newest, PAD_NED_M))
+            ap.send_landing_target(TargetObservation(newest, REL_NED_M))
         with pytest.raises(TargetNotSent, match="not after"):
-            ap.send_landing_target(TargetObservation(newest - 0.1, PAD_NED_M))
+            ap.send_landing_target(TargetObservation(newest - 0.1, REL_NED_M))
         assert ap.health.targets_not_sent == {"stale": 1, "out_of_order": 2}
         await _until(lambda: len(vehicle.targets) == 1)
 
@@ -341,15 +342,32 @@ async def test_a_target_the_transport_drops_is_not_counted_as_sent(
         monkeypatch.setattr(ap.link.transport, "send", lambda data: False)
         t = ap.attitude.last_s or 0.0
         with pytest.raises(TargetNotSent, match="backed up"):
-            ap.send_landing_target(TargetObservation(t, PAD_NED_M))
+            ap.send_landing_target(TargetObservation(t, REL_NED_M))
         assert ap.health.targets_sent == 0
         assert ap.health.targets_not_sent == {"dropped": 1}
         assert ap.link.stats.send_dropped >= 1
         monkeypatch.undo()
         # a fix dropped is not a fix sent: the next one of the same capture time goes out
-        ap.send_landing_target(TargetObservation(t, PAD_NED_M))
+        ap.send_landing_target(TargetObservation(t, REL_NED_M))
         assert ap.health.targets_sent == 1
         await _until(lambda: len(vehicle.targets) == 1)
+
+
+@pytest.mark.parametrize("flavour", [Flavour.ARDUPILOT, Flavour.PX4])
+async def test_a_pad_not_below_the_vehicle_is_not_sent(flavour: Flavour) -> None:
+    # ArduPilot drops a line of sight without a down component without a word: a fix
+    # level with the vehicle or above it (a bad solve, a sign error) looked sent
+    async with _linked(_steady(flavour)) as (vehicle, ap):
+        await _until(lambda: len(ap.position) > 2 and (ap.attitude.last_s or 0.0) > 0.2)
+        t = ap.attitude.last_s or 0.0
+        for down_m in (0.0, -2.0):
+            with pytest.raises(TargetNotSent, match="not below the vehicle"):
+                ap.send_landing_target(TargetObservation(t, np.array([1.0, 0.5, down_m])))
+        assert ap.health.targets_not_sent == {"encoding": 2}
+        ap.send_landing_target(TargetObservation(t, REL_NED_M))
+        await _until(lambda: len(vehicle.targets) == 1)
+        await asyncio.sleep(0.1)
+        assert len(vehicle.targets) == 1
 
 
 async def test_no_target_without_attitude_at_capture_time() -> None:
