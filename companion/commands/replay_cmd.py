@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from companion.clock import ManualClock, MonotonicClock
 from companion.commands.argtypes import unwritable_file
 from companion.config import AutopilotConfig
@@ -77,7 +79,6 @@ async def replay(
                 raise OSError(error.errno, f"cannot read the log: {error.strerror}", str(path))
             await asyncio.sleep(0.05)  # let the consumers drain
             attitude = list(ap.attitude._samples)
-            duration = (attitude[-1].t_s - attitude[0].t_s) if len(attitude) > 1 else 0.0
             flavour = ap.flavour
             return {
                 "tlog": str(path),
@@ -88,9 +89,10 @@ async def replay(
                 "vehicle": None
                 if conn.vehicle is None
                 else [conn.vehicle.system_id, conn.vehicle.component_id],
-                "attitude_samples": len(attitude),
-                "attitude_rate_hz": round((len(attitude) - 1) / duration, 2) if duration else None,
-                "position_samples": len(ap.position),
+                # all those taken: the buffers start again where the autopilot rebooted
+                "attitude_samples": ap.health.attitude_samples,
+                "attitude_rate_hz": _stream_rate_hz([a.t_s for a in attitude]),
+                "position_samples": ap.health.position_samples,
                 # not finite, not a unit quaternion, unreadable fields, before time was mapped
                 "samples_rejected": ap.health.samples_rejected,
                 # a rangefinder looking down: its readings, those out of its range, the last
@@ -111,12 +113,22 @@ async def replay(
                     "route_errors": conn.stats.route_errors,
                     "listener_errors": conn.stats.listener_errors,
                     "link_losses": conn.stats.link_losses,
+                    "autopilot_reboots": conn.stats.autopilot_reboots,
                 },
                 "sent_frames": None if writer is None else writer.records,
             }
     finally:
         if writer is not None:
             writer.close()
+
+
+def _stream_rate_hz(times_s: list[float]) -> float | None:
+    """The rate of a stream from its samples' times: one over the median interval (samples
+    over the time they span counted every gap in the log, a link lost for a minute, as a
+    slower stream)."""
+    steps = np.diff(np.asarray(times_s, dtype=np.float64))
+    steps = steps[steps > 0]
+    return round(float(1.0 / np.median(steps)), 2) if len(steps) else None
 
 
 def _argument_problem(tlog: Path, out: Path | None) -> str | None:

@@ -390,6 +390,38 @@ def test_replay_of_a_log_that_cannot_be_read_says_so(capsys: pytest.CaptureFixtu
     assert "cannot read the log: Input/output error: '/proc/self/mem'" in err
 
 
+async def test_the_summary_of_a_log_with_a_reboot_in_it(tmp_path: Path) -> None:
+    # the rate was the samples over the time they spanned: the 10 s the autopilot was away
+    # made a 50 Hz stream 20.8 Hz; the counts are the autopilot's own (they were the
+    # buffers' lengths, which start again where a reboot steps its clock back)
+    path = tmp_path / "rebooted.tlog"
+    codec = MavlinkCodec(1, 1)
+    beat = dialect.MAVLink_heartbeat_message(
+        dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3
+    )
+    t0 = 1_700_000_000_000_000
+    with TlogWriter(path) as w:
+        for stretch, (n, boot_ms) in enumerate(((150, 60_000), (100, 500))):
+            base_us = t0 + stretch * 10_000_000
+            for k in range(n):
+                t_us = base_us + k * 20_000
+                if k % 50 == 0:
+                    w.write(codec.encode(beat), t_us)
+                quat = dialect.MAVLink_attitude_quaternion_message(
+                    boot_ms + 20 * k, 1, 0, 0, 0, 0, 0, 0
+                )
+                w.write(codec.encode(quat), t_us + 1)
+                pos = dialect.MAVLink_local_position_ned_message(
+                    boot_ms + 20 * k, 0, 0, -5, 0, 0, 0
+                )
+                w.write(codec.encode(pos), t_us + 2)
+    summary = await replay(path, AutopilotConfig(), fast=True)
+    assert summary["link"]["autopilot_reboots"] == 1
+    assert summary["attitude_samples"] == 250
+    assert summary["position_samples"] == 250
+    assert summary["attitude_rate_hz"] == pytest.approx(50.0, abs=0.5)
+
+
 async def test_samples_that_cannot_be_used_are_counted_and_said(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
