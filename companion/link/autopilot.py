@@ -823,7 +823,8 @@ class AutopilotBackend(abc.ABC):
     @abc.abstractmethod
     def _target_time_usec(self, obs: TargetObservation) -> int:
         """LANDING_TARGET's `time_usec` for `obs`: its capture time in the clock the
-        autopilot reads it in."""
+        autopilot reads it in; raises `TargetNotSent` where the autopilot reads it and
+        there is no such time yet."""
 
     @abc.abstractmethod
     def _send_target(self, obs: TargetObservation, fields: LandingTargetFields) -> None:

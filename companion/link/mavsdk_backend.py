@@ -489,8 +489,14 @@ class MavsdkAutopilot(AutopilotBackend):
         # goes out in autopilot time here (ArduPilot ignores it).
         try:
             return round(self.timesync.to_remote(obs.t_capture_s) * 1e6)
-        except TimeSyncUnavailable:
-            return 0
+        except TimeSyncUnavailable as exc:
+            if self.flavour is Flavour.PX4:
+                # 0 is a capture time long past to PX4, whose target timeout counts from
+                # it: the target went out and was as good as dropped there, without a word
+                raise self._not_sent(
+                    obs, "TimeSyncUnavailable", f"no capture time in PX4's clock yet: {exc}"
+                ) from exc
+            return 0  # ArduPilot ignores time_usec
 
     def _send_target(self, obs: TargetObservation, fields: LandingTargetFields) -> None:
         # Queued for the sender: the oldest queued one is dropped, and counted, if the

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.clock import BOOT_MS_WRAP_S, ManualClock
+from companion.clock import BOOT_MS_WRAP_S, ManualClock, TimeSyncUnavailable
 from companion.link.autopilot import (
     RANGE_LOOKS_DOWN,
     MavlinkAutopilot,
@@ -368,6 +368,30 @@ async def test_a_pad_not_below_the_vehicle_is_not_sent(flavour: Flavour) -> None
         await _until(lambda: len(vehicle.targets) == 1)
         await asyncio.sleep(0.1)
         assert len(vehicle.targets) == 1
+
+
+async def test_mavsdk_sends_px4_no_target_before_it_has_a_capture_time_in_px4s_clock() -> None:
+    # time_usec went out 0 where MAVSDK's clock mapping had no sample yet (at the start, or
+    # after a reboot reset it): PX4 read it as captured long ago, and the target was lost
+    async with _linked(_steady(Flavour.PX4), "mavsdk") as (vehicle, ap):
+        await _until(lambda: len(ap.position) > 2 and (ap.attitude.last_s or 0.0) > 0.2)
+        t = ap.position.last_s or 0.0
+        ap.timesync.reset()  # as a reboot seen in the attitude stamps does
+        with pytest.raises(TargetNotSent, match="no capture time in PX4's clock yet"):
+            ap.send_landing_target(TargetObservation(t, REL_NED_M))
+        assert ap.health.targets_not_sent == {"TimeSyncUnavailable": 1}
+
+        def mapped() -> bool:
+            try:
+                ap.timesync.to_remote(t)
+            except TimeSyncUnavailable:
+                return False
+            return True
+
+        await _until(mapped)  # the next attitude sample maps it again
+        sent = ap.send_landing_target(TargetObservation(ap.position.last_s or 0.0, REL_NED_M))
+        assert sent.time_usec > 0
+        await _until(lambda: len(vehicle.targets) == 1)
 
 
 async def test_no_target_without_attitude_at_capture_time() -> None:
