@@ -13,7 +13,7 @@ import socket
 import threading
 import time
 import tty
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,27 +43,50 @@ async def _until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
             await asyncio.sleep(0.01)
 
 
-async def test_tcp_link_reconnects_after_the_peer_drops_it() -> None:
+def _beating(
+    writers: list[asyncio.StreamWriter], interval_s: float = 0.05
+) -> Callable[[asyncio.StreamReader, asyncio.StreamWriter], Awaitable[None]]:
+    """A TCP autopilot's handler: a HEARTBEAT every `interval_s` to each peer until it is
+    closed; each peer's writer is put in `writers` (the test closes them)."""
     codec = MavlinkCodec(1, 1)
-    accepted = 0
-    writers: list[asyncio.StreamWriter] = []
 
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        nonlocal accepted
-        accepted += 1
         writers.append(writer)
         with contextlib.suppress(ConnectionError):
             while not writer.is_closing():
                 writer.write(codec.encode(HEARTBEAT))
                 await writer.drain()
-                await asyncio.sleep(0.05)
+                await asyncio.sleep(interval_s)
 
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    return serve
+
+
+@pytest.mark.parametrize("first_reopen_fails", [False, True])
+async def test_tcp_link_reconnects_after_the_peer_drops_it(first_reopen_fails: bool) -> None:
+    # With a first reopen that fails with an OSError no transport wrapped: the reader caught
+    # only LinkError there, ended, and the link stayed down with the service up.
+    writers: list[asyncio.StreamWriter] = []
+    server = await asyncio.start_server(_beating(writers), "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
     async with server, MavlinkConnection(f"tcp:127.0.0.1:{port}") as link:
         await link.wait_connected(3.0)
+        transport = link.transport
+        real_open = transport.open
+        failures = 0
+
+        async def open_failing_once() -> None:
+            nonlocal failures
+            if failures == 0:
+                failures += 1
+                raise OSError(errno.EMFILE, "Too many open files")
+            await real_open()
+
+        if first_reopen_fails:
+            transport.open = open_failing_once  # type: ignore[method-assign]
         writers[0].close()  # the autopilot side drops the connection
-        await _until(lambda: accepted == 2)  # the link opened a new one by itself
+        await _until(lambda: len(writers) == 2, 5.0)  # the link opened a new one by itself
+        assert failures == int(first_reopen_fails)
+        assert link.stats.reconnects == 1
         n = link.stats.messages
         await _until(lambda: link.stats.messages > n + 2)
         assert link.stats.transport_errors >= 1
@@ -195,45 +218,6 @@ def _readable(fd: int) -> bool:
     return bool(select.select([fd], [], [], 0.2)[0])
 
 
-async def test_a_bare_os_error_from_a_reopen_is_retried_not_the_end_of_the_link() -> None:
-    # The reader caught only LinkError from a reopen: an OSError a transport did not wrap
-    # ended the reader task, and the link stayed down with the service up.
-    codec = MavlinkCodec(1, 1)
-    writers: list[asyncio.StreamWriter] = []
-
-    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        writers.append(writer)
-        with contextlib.suppress(ConnectionError):
-            while not writer.is_closing():
-                writer.write(codec.encode(HEARTBEAT))
-                await writer.drain()
-                await asyncio.sleep(0.05)
-
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
-    port = server.sockets[0].getsockname()[1]
-    async with server, MavlinkConnection(f"tcp:127.0.0.1:{port}") as link:
-        await link.wait_connected(3.0)
-        transport = link.transport
-        real_open = transport.open
-        failures = 0
-
-        async def open_failing_once() -> None:
-            nonlocal failures
-            if failures == 0:
-                failures += 1
-                raise OSError(errno.EMFILE, "Too many open files")
-            await real_open()
-
-        transport.open = open_failing_once  # type: ignore[method-assign]
-        writers[0].close()
-        await _until(lambda: link.stats.reconnects == 1, timeout_s=5.0)
-        assert failures == 1
-        n = link.stats.messages
-        await _until(lambda: link.stats.messages > n + 2)
-        for w in writers:
-            w.close()
-
-
 async def test_a_serial_device_opened_with_no_descriptor_left_for_its_pipe_is_closed(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -305,22 +289,12 @@ async def test_a_telemetry_log_of_a_byte_stream_holds_one_frame_a_record(
 
 
 async def test_a_failing_telemetry_log_does_not_stop_the_link() -> None:
-    codec = MavlinkCodec(1, 1)
-
     writers: list[asyncio.StreamWriter] = []
-
-    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        writers.append(writer)
-        with contextlib.suppress(ConnectionError):
-            while not writer.is_closing():
-                writer.write(codec.encode(HEARTBEAT))
-                await writer.drain()
-                await asyncio.sleep(0.02)
 
     def full_card(frame: bytes, t_s: float) -> None:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    server = await asyncio.start_server(_beating(writers, 0.02), "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
     async with (
         server,

@@ -246,15 +246,23 @@ def test_settings_the_mavsdk_backend_cannot_keep_are_bad_configuration(
     load_config(None, ["autopilot.backend=mavsdk", "autopilot.heartbeat_timeout_s=3.0"])
 
 
+def _rig_in_a_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, text: str) -> Path:
+    """cfg/rig.toml holding `text`, with the working directory the folder above cfg/."""
+    (tmp_path / "cfg").mkdir()
+    rig = tmp_path / "cfg" / "rig.toml"
+    rig.write_text(text)
+    monkeypatch.chdir(tmp_path)
+    return rig
+
+
 def test_a_relative_path_given_with_set_is_read_from_the_working_directory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # What a shell user means: `--config cfg/rig.toml --set ...calibration_file=imu.json`
     # names ./imu.json, where `companion imu calibrate --out imu.json` wrote it.
-    (tmp_path / "cfg").mkdir()
-    rig = tmp_path / "cfg" / "rig.toml"
-    rig.write_text("[attitude.mpu9250]\ncalibration_file = 'in-cfg.json'\n")
-    monkeypatch.chdir(tmp_path)
+    rig = _rig_in_a_folder(
+        tmp_path, monkeypatch, "[attitude.mpu9250]\ncalibration_file = 'in-cfg.json'\n"
+    )
     from_file = load_config(rig)
     assert from_file.attitude.mpu9250.calibration_file == tmp_path / "cfg" / "in-cfg.json"
     typed = load_config(rig, ['attitude.mpu9250.calibration_file="imu.json"'])
@@ -509,10 +517,7 @@ def test_a_path_in_a_table_given_inline_is_read_from_the_working_directory(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # it was read against the configuration file's folder, as only a whole key was seen
-    (tmp_path / "cfg").mkdir()
-    rig = tmp_path / "cfg" / "rig.toml"
-    rig.write_text("[pad]\ndiameter_m = 0.5\n")
-    monkeypatch.chdir(tmp_path)
+    rig = _rig_in_a_folder(tmp_path, monkeypatch, "[pad]\ndiameter_m = 0.5\n")
     typed = load_config(rig, ['attitude.mpu9250={calibration_file="imu.json"}'])
     assert typed.attitude.mpu9250.calibration_file == tmp_path / "imu.json"
     nested = load_config(rig, ['attitude={mpu9250={calibration_file="imu.json"}}'])
