@@ -458,6 +458,21 @@ class FusionSettings:
             raise ValueError(f"gain must not be negative, got {self.gain}")
         if not self.max_sample_gap_s > 0:
             raise ValueError(f"max_sample_gap_s must be positive, got {self.max_sample_gap_s}")
+        # what the configuration checks, checked for a caller who builds these directly (a
+        # NaN or a negative angle went into Fusion as it was)
+        for name in ("gyro_range_dps", "recovery_trigger_period_s", "max_mag_age_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value}")
+        for name in ("acceleration_rejection_deg", "magnetic_rejection_deg"):
+            value = getattr(self, name)
+            if not 0 <= value <= 90:  # (Fusion takes the sine of it: past 90 it falls again)
+                raise ValueError(f"{name} must be within 0..90 degrees, got {value}")
+        if not -180 <= self.magnetic_declination_deg <= 180:
+            raise ValueError(
+                f"magnetic_declination_deg must be within -180..180, got "
+                f"{self.magnetic_declination_deg}"
+            )
 
 
 @dataclass(frozen=True, slots=True)

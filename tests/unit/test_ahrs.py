@@ -398,3 +398,26 @@ def test_a_sample_that_is_not_finite_is_refused_and_leaves_the_filter_as_it_was(
     after = filt.update(good).attitude.q_body_to_ned
     assert np.all(np.isfinite(after))
     np.testing.assert_allclose(after, before, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("sample_rate_hz", 0.0),
+        ("gain", float("nan")),
+        ("gyro_range_dps", -1.0),
+        ("recovery_trigger_period_s", float("nan")),
+        ("max_mag_age_s", -0.1),
+        ("acceleration_rejection_deg", -5.0),
+        ("magnetic_rejection_deg", 120.0),
+        ("magnetic_declination_deg", float("nan")),
+    ],
+)
+def test_fusion_settings_built_directly_are_checked_as_the_configuration_is(
+    field: str, value: float
+) -> None:
+    # only the configuration checked most of these: a NaN or a negative angle given to the
+    # dataclass went into Fusion as it was
+    with pytest.raises(ValueError, match=field):
+        FusionSettings(**{field: value})
+    FusionSettings(**{field: {"magnetic_declination_deg": -90.0}.get(field, 10.0)})
