@@ -602,6 +602,18 @@ class Config(_Section):
                 f"({shortest_s:g} s): a frame beside one lost sample would get no attitude"
                 + (" (nor would any frame)" if self.attitude.max_gap_s < 1 / rate_hz else "")
             )
+        # positions (PX4's targets are placed with them) are interpolated across twice it
+        position_hz = self.autopilot.position_rate_hz
+        if self.autopilot.flavour != "ardupilot" and 2 * self.attitude.max_gap_s < (
+            MIN_GAP_SAMPLES / position_hz * (1 - 1e-9)
+        ):
+            raise ValueError(
+                f"attitude.max_gap_s: twice its {self.attitude.max_gap_s:g} s, the gap allowed "
+                f"between positions, is under {MIN_GAP_SAMPLES} periods at "
+                f"autopilot.position_rate_hz {position_hz:g} ({MIN_GAP_SAMPLES / position_hz:g}"
+                f" s): a PX4 target beside one lost position would not be sent (with ArduPilot, "
+                f'which needs no position, set autopilot.flavour = "ardupilot")'
+            )
         return self
 
 

@@ -123,12 +123,16 @@ async def replay(
 
 
 def _stream_rate_hz(times_s: list[float]) -> float | None:
-    """The rate of a stream from its samples' times: one over the median interval (samples
-    over the time they span counted every gap in the log, a link lost for a minute, as a
-    slower stream)."""
+    """The rate of a stream from its samples' times: its intervals over the time they span,
+    leaving out the gaps, intervals over 1.5 times the median (counted, a link lost for a
+    minute read as a slower stream; the median alone is one of the two whole milliseconds a
+    60 Hz stream's stamps alternate between, 58.8 Hz)."""
     steps = np.diff(np.asarray(times_s, dtype=np.float64))
     steps = steps[steps > 0]
-    return round(float(1.0 / np.median(steps)), 2) if len(steps) else None
+    if not len(steps):
+        return None
+    kept = steps[steps <= 1.5 * np.median(steps)]
+    return round(float(len(kept) / kept.sum()), 2)
 
 
 def _argument_problem(tlog: Path, out: Path | None) -> str | None:

@@ -248,7 +248,9 @@ class PositionBuffer(TimedBuffer[PositionSample, FloatArray]):
         v = np.asarray(sample.v_ned_m_s, dtype=np.float64)
         if p.shape != (3,) or v.shape != (3,):
             raise ValueError(f"position and velocity must be (north, east, down): {sample}")
-        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(v)):
+        # (the velocity is not used: a position whose velocity the EKF does not give, NaN,
+        # is still one)
+        if not np.isfinite(sample.t_s) or not np.all(np.isfinite(p)):
             raise ValueError(f"sample is not finite: {sample}")
 
     def _value(self, sample: PositionSample) -> FloatArray:

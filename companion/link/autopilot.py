@@ -537,7 +537,7 @@ def encode_observation(
     pad not below the vehicle."""
     rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
     t = obs.t_capture_s
-    if rel_ned.shape == (3,) and not rel_ned[2] > 0:
+    if rel_ned.shape == (3,) and rel_ned[2] <= 0:  # (a NaN goes on to the encoders' check)
         # a pad level with the vehicle or above it is no landing target: ArduPilot drops
         # it without a word (AC_PrecLand takes a line of sight only with a down component)
         raise ValueError(f"the pad is not below the vehicle ({rel_ned[2]:.3g} m down)")

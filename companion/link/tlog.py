@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import re
 import struct
 import time
 from collections.abc import Generator, Iterator
@@ -59,12 +60,14 @@ class TlogRecord:
 def frame_length(head: bytes) -> int | None:
     """The full length of the MAVLink frame starting with `head` (at least 3 bytes), or
     None if `head` does not start a frame."""
-    if len(head) < 3:
-        return None
-    if head[0] == 0xFD:
-        return 10 + head[1] + 2 + (13 if head[2] & _SIGNED else 0)
-    if head[0] == 0xFE:
-        return 6 + head[1] + 2
+    return _frame_length_at(head, 0) if len(head) >= 3 else None
+
+
+def _frame_length_at(buf: bytes | bytearray, at: int) -> int | None:
+    if buf[at] == 0xFD:
+        return 10 + buf[at + 1] + 2 + (13 if buf[at + 2] & _SIGNED else 0)
+    if buf[at] == 0xFE:
+        return 6 + buf[at + 1] + 2
     return None
 
 
@@ -81,6 +84,9 @@ _RESYNC_WINDOW_US = 24 * 3600 * 1_000_000
 
 #: how much of a log `read_tlog` reads at a time
 _CHUNK_BYTES = 1 << 20
+
+#: the bytes a MAVLink 2 or 1 frame starts with
+_FRAME_START = re.compile(b"[\xfd\xfe]")
 
 
 class _Window:
@@ -112,23 +118,31 @@ class _Window:
     def get(self, start: int, end: int) -> bytes:
         return bytes(self._buf[start - self._base : end - self._base])
 
-    def stamp(self, start: int) -> int:
-        return int(_STAMP.unpack_from(self._buf, start - self._base)[0])
+    def record_at(self, i: int) -> tuple[int, int] | None:
+        """(timestamp, frame length) of a whole record starting at `i`, or None."""
+        if not self.has(i + _STAMP.size + 3):
+            return None
+        at = i - self._base  # (`has` only appends: the offset holds)
+        n = _frame_length_at(self._buf, at + _STAMP.size)
+        if n is None or not self.has(i + _STAMP.size + n):
+            return None
+        return int(_STAMP.unpack_from(self._buf, at)[0]), n
+
+    def next_frame_start(self, start: int) -> int:
+        """The offset of the first byte at or after `start` that can start a MAVLink frame
+        (0xFD or 0xFE), reading on as needed; `end` where none follows."""
+        while True:
+            found = _FRAME_START.search(self._buf, max(0, start - self._base))
+            if found is not None:
+                return self._base + found.start()
+            start = self.end
+            if not self.has(self.end + 1):
+                return self.end
 
     def drop(self, before: int) -> None:
         if before - self._base >= _CHUNK_BYTES:  # (in large steps: each is a copy of the rest)
             del self._buf[: before - self._base]
             self._base = before
-
-
-def _record_at(data: _Window, i: int) -> tuple[int, int] | None:
-    """(timestamp, frame length) of a whole record starting at `i`, or None."""
-    if not data.has(i + _STAMP.size + 3):
-        return None
-    n = frame_length(data.get(i + 8, i + 11))
-    if n is None or not data.has(i + 8 + n):
-        return None
-    return data.stamp(i), n
 
 
 def read_tlog(
@@ -145,21 +159,27 @@ def read_tlog(
         last_us: int | None = None
         while data.has(i + _STAMP.size + 3):
             data.drop(i)
-            found = _record_at(data, i)
+            found = data.record_at(i)
             if found is None:
                 if strict:
                     n = frame_length(data.get(i + 8, i + 11))
                     reason = "not a MAVLink frame" if n is None else "truncated frame"
                     raise TlogError(path, i, reason)
                 j = i + 1
-                while (nxt := _record_at(data, j)) is None or (
-                    last_us is not None and abs(nxt[0] - last_us) > _RESYNC_WINDOW_US
-                ):
-                    j += 1
+                while True:
+                    # only where a frame can start (a byte at a time, a long corrupt stretch
+                    # took seconds on the event loop)
+                    j = data.next_frame_start(j + _STAMP.size) - _STAMP.size
                     data.drop(j)
                     if not data.has(j + _STAMP.size + 3):
                         j = data.end  # no record after it: the rest is passed over
                         break
+                    nxt = data.record_at(j)
+                    if nxt is not None and (
+                        last_us is None or abs(nxt[0] - last_us) <= _RESYNC_WINDOW_US
+                    ):
+                        break
+                    j += 1
                 if stats is not None:
                     stats.skipped_bytes += j - i
                     stats.skips += 1

@@ -363,7 +363,9 @@ async def test_a_pad_not_below_the_vehicle_is_not_sent(flavour: Flavour) -> None
         for down_m in (0.0, -2.0):
             with pytest.raises(TargetNotSent, match="not below the vehicle"):
                 ap.send_landing_target(TargetObservation(t, np.array([1.0, 0.5, down_m])))
-        assert ap.health.targets_not_sent == {"encoding": 2}
+        with pytest.raises(TargetNotSent, match="finite"):  # not "not below": it is no number
+            ap.send_landing_target(TargetObservation(t, np.array([1.0, 0.5, np.nan])))
+        assert ap.health.targets_not_sent == {"encoding": 3}
         ap.send_landing_target(TargetObservation(t, REL_NED_M))
         await _until(lambda: len(vehicle.targets) == 1)
         await asyncio.sleep(0.1)

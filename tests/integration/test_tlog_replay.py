@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from companion.commands.replay_cmd import replay
+from companion.commands.replay_cmd import _stream_rate_hz, replay
 from companion.config import AutopilotConfig
 from companion.link import tlog
 from companion.link.autopilot import MavlinkAutopilot
@@ -130,14 +130,14 @@ def test_tlog_round_trip_and_errors(tmp_path: Path) -> None:
         list(read_tlog(path, strict=True))
 
 
-def test_a_long_log_is_read_in_chunks_not_whole(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # read whole, a long flight's log (hundreds of megabytes) took as much memory
-    monkeypatch.setattr(tlog, "_CHUNK_BYTES", 1 << 16)
+def test_a_long_log_is_read_in_chunks_not_whole(tmp_path: Path) -> None:
+    # read whole, a long flight's log (hundreds of megabytes) took as much memory; now the
+    # shipped chunk bounds it (3.2 MB for a 4 MB log and for a 40 MB one alike)
     path = tmp_path / "long.tlog"
-    frame = MavlinkCodec(1, 1).encode(dialect.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0))
-    n = 4_000_000 // (8 + len(frame))
+    # long frames (FILE_TRANSFER_PROTOCOL's 251-byte payload): fewer records to trace
+    big = dialect.MAVLink_file_transfer_protocol_message(0, 1, 1, list(range(251)))
+    frame = MavlinkCodec(1, 1).encode(big)
+    n = 12_000_000 // (8 + len(frame))
     path.write_bytes(
         b"".join(struct.pack(">Q", 1_700_000_000_000_000 + k) + frame for k in range(n))
     )
@@ -148,7 +148,7 @@ def test_a_long_log_is_read_in_chunks_not_whole(
     finally:
         tracemalloc.stop()
     assert count == n
-    assert peak < 1_000_000, f"{peak} bytes held reading a {path.stat().st_size}-byte log"
+    assert peak < 4 * tlog._CHUNK_BYTES, f"{peak} bytes held reading a {n}-record log"
 
 
 @pytest.mark.parametrize("chunk_bytes", [1, 7, 1 << 20])
@@ -390,10 +390,22 @@ def test_replay_of_a_log_that_cannot_be_read_says_so(capsys: pytest.CaptureFixtu
     assert "cannot read the log: Input/output error: '/proc/self/mem'" in err
 
 
+@pytest.mark.parametrize("rate_hz", [30, 50, 60])
+def test_the_summary_rate_of_a_stream_stamped_in_whole_milliseconds(rate_hz: int) -> None:
+    # time_boot_ms: a 60 Hz stream's intervals are 16 and 17 ms, and a median of them gave
+    # 58.82 Hz (30 Hz: 30.3); a gap of 10 s in it is no slower stream
+    t_s = np.floor(np.arange(0.0, 20.0, 1.0 / rate_hz) * 1000 + 0.5) / 1000
+    with_gap = np.concatenate([t_s, t_s[-1] + 10.0 + t_s])
+    assert _stream_rate_hz(list(t_s)) == pytest.approx(rate_hz, abs=0.01)
+    assert _stream_rate_hz(list(with_gap)) == pytest.approx(rate_hz, abs=0.01)
+    assert _stream_rate_hz([1.0]) is None
+
+
 async def test_the_summary_of_a_log_with_a_reboot_in_it(tmp_path: Path) -> None:
     # the rate was the samples over the time they spanned: the 10 s the autopilot was away
-    # made a 50 Hz stream 20.8 Hz; the counts are the autopilot's own (they were the
-    # buffers' lengths, which start again where a reboot steps its clock back)
+    # made a 50 Hz stream 20.8 Hz; the counts are the autopilot's own (the buffers' lengths
+    # before, which a reboot seen as a step back in the mapped clock starts again; here the
+    # mapping carries the clock on, and the two agree)
     path = tmp_path / "rebooted.tlog"
     codec = MavlinkCodec(1, 1)
     beat = dialect.MAVLink_heartbeat_message(

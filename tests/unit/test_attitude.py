@@ -81,8 +81,8 @@ def test_samples_exactly_the_largest_gap_apart_are_interpolated() -> None:
 @pytest.mark.parametrize(
     ("p", "v"),
     [
-        ((1.0, 2.0, -3.0), (float("nan"), 0.0, 0.0)),  # a NaN velocity was taken
-        ((1.0, 2.0), (0.0, 0.0, 0.0)),  # and a position of two axes, at() of shape (2,)
+        ((1.0, 2.0, float("nan")), (0.0, 0.0, 0.0)),
+        ((1.0, 2.0), (0.0, 0.0, 0.0)),  # a position of two axes was taken, at() of shape (2,)
         ((1.0, 2.0, -3.0), (0.0, 0.0)),
     ],
 )
@@ -93,7 +93,8 @@ def test_a_position_sample_not_finite_or_not_three_axes_is_refused(
     with pytest.raises(ValueError, match=r"finite|north, east, down"):
         buf.push(PositionSample(1.0, p, v))  # type: ignore[arg-type]
     assert len(buf) == 0
-    buf.push(PositionSample(1.0, (1.0, 2.0, -3.0), (0.5, 0.0, 0.0)))
+    # a velocity the EKF does not give (NaN) does not cost the position: it is not used
+    buf.push(PositionSample(1.0, (1.0, 2.0, -3.0), (float("nan"), 0.0, 0.0)))
     assert buf.at(1.0).shape == (3,)
 
 

@@ -478,6 +478,12 @@ def test_an_attitude_gap_under_two_periods_of_its_source_is_bad_configuration(
         load_config(None, ["autopilot.attitude_rate_hz=5", "attitude.max_gap_s=0.15"])
     assert _problems(info) == [("--set", "attitude.max_gap_s")]
     load_config(None, ["autopilot.attitude_rate_hz=20"])  # 2 periods: exactly 0.1 s
+    # positions are interpolated across twice the gap: PX4's targets need them
+    with pytest.raises(ConfigError, match="position_rate_hz 4 ") as info:
+        load_config(None, ["autopilot.position_rate_hz=4"])
+    assert _problems(info) == [("--set", "attitude.max_gap_s")]
+    load_config(None, ["autopilot.position_rate_hz=10"])  # 2 periods: exactly 0.2 s
+    load_config(None, ["autopilot.position_rate_hz=4", "autopilot.flavour=ardupilot"])
     # the local IMU's rate where it is the source (the autopilot's then does not count)
     imu = ["attitude.source=mpu9250", "autopilot.attitude_rate_hz=1"]
     load_config(None, imu)
