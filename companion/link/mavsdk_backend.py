@@ -491,8 +491,10 @@ class MavsdkAutopilot(AutopilotBackend):
             return round(self.timesync.to_remote(obs.t_capture_s) * 1e6)
         except TimeSyncUnavailable as exc:
             if self.flavour is Flavour.PX4:
-                # 0 is a capture time long past to PX4, whose target timeout counts from
-                # it: the target went out and was as good as dropped there, without a word
+                # 0 is a capture time long past to PX4 once its time sync has converged
+                # (before, it stamps arrival), and its target timeout counts from it: the
+                # target went out and was as good as dropped there, without a word; the
+                # next attitude sample, a few tens of milliseconds on, maps it again
                 raise self._not_sent(
                     obs, "TimeSyncUnavailable", f"no capture time in PX4's clock yet: {exc}"
                 ) from exc
