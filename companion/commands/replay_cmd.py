@@ -78,7 +78,6 @@ async def replay(
             if (error := transport.error) is not None:
                 raise OSError(error.errno, f"cannot read the log: {error.strerror}", str(path))
             await asyncio.sleep(0.05)  # let the consumers drain
-            attitude = list(ap.attitude._samples)
             flavour = ap.flavour
             return {
                 "tlog": str(path),
@@ -91,7 +90,7 @@ async def replay(
                 else [conn.vehicle.system_id, conn.vehicle.component_id],
                 # all those taken: the buffers start again where the autopilot rebooted
                 "attitude_samples": ap.health.attitude_samples,
-                "attitude_rate_hz": _stream_rate_hz([a.t_s for a in attitude]),
+                "attitude_rate_hz": _stream_rate_hz(list(ap.attitude._times)),
                 "position_samples": ap.health.position_samples,
                 # not finite, not a unit quaternion, unreadable fields, before time was mapped
                 "samples_rejected": ap.health.samples_rejected,
