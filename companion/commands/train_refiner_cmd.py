@@ -124,6 +124,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--precision",
+        choices=("fp32", "bf16"),
+        default="fp32",
+        help="bf16: the training steps' forward passes in bfloat16 autocast (about 2x faster "
+        "a step on CPUs with AVX512-BF16/AMX, slower without); validation in fp32",
+    )
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
     parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
     parser.add_argument("--context", type=float, default=2.0, help="crop side / box side")
@@ -242,6 +249,7 @@ def run(args: argparse.Namespace) -> int:
             negative_crops=args.negative_crops,
             max_passes=args.max_passes,
             crop_norm=args.crop_norm,
+            precision=args.precision,
             **({} if args.jitter_sigmas is None else {"jitter_sigmas": args.jitter_sigmas}),
         )
         _check_paths(args, renders=any(n > 0 for n in counts.values()))

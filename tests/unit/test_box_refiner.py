@@ -634,6 +634,54 @@ def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path
     )
 
 
+def test_a_bf16_training_run_steps_in_autocast_and_exports_float32(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`precision="bf16"`: the training steps' forward passes in bfloat16 autocast, on
+    channels-last crops (as in float32); the exported graph is float32 and the runtime runs it."""
+    pytest.importorskip("torch", reason="training needs the [train] extra")
+    import torch
+
+    from companion.vision.training.box_refiner import RefinerConfig, train_refiner
+
+    calls: list[tuple[bool, bool, bool]] = []  # (training mode, autocast, channels-last)
+    forward = torch.nn.Sequential.forward
+
+    def recording(self: torch.nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        if self.training and not torch.jit.is_tracing() and x.dim() == 4 and x.shape[1] == 3:
+            # a training step's call of the refiner (not the export's trace)
+            channels_last = x.is_contiguous(memory_format=torch.channels_last)
+            calls.append((self.training, torch.is_autocast_enabled("cpu"), channels_last))
+        return forward(self, x)
+
+    monkeypatch.setattr(torch.nn.Sequential, "forward", recording)
+    data = _tiny_folder(tmp_path / "data")
+    cfg = RefinerConfig(
+        train=(str(data),),
+        out_dir=str(tmp_path / "a"),
+        epochs=2,
+        batch=8,
+        crops_per_box=8,
+        verify=False,
+    )
+    card = train_refiner(dataclasses.replace(cfg, precision="bf16"))
+    # 24 crops, 3 steps an epoch
+    assert calls == [(True, True, True)] * 6
+    calls.clear()
+    train_refiner(dataclasses.replace(cfg, out_dir=str(tmp_path / "b")))
+    assert calls == [(True, False, True)] * 6
+    monkeypatch.undo()
+    assert card["training"]["config"]["precision"] == "bf16"
+    assert np.isfinite(card["training"]["loss_by_epoch"]).all()
+    import onnxruntime as ort
+
+    graph = ort.InferenceSession(str(tmp_path / "a" / "box-refiner.onnx"))
+    assert [t.type for t in graph.get_inputs() + graph.get_outputs()] == ["tensor(float)"] * 2
+    ref = BoxRefiner(tmp_path / "a" / "box-refiner.onnx")
+    img = cv2.imread(str(next((data / "images").glob("*.jpg"))))
+    assert np.isfinite(ref.offsets(img, [(100.0, 100.0, 160.0, 150.0)])).all()
+
+
 @pytest.mark.parametrize("crop_norm", [True, False])
 def test_crop_norm_makes_the_exported_refiner_blind_to_exposure(
     tmp_path: Path, crop_norm: bool
@@ -977,6 +1025,7 @@ def test_train_refiner_refuses_unusable_paths_before_rendering(
         {"negative_crops": 0},
         {"seed": -1},
         {"jitter_sigmas": ()},
+        {"precision": "fp16"},
     ],
 )
 def test_bad_refiner_settings_are_refused_by_the_config(bad: dict[str, Any]) -> None:
@@ -1002,7 +1051,7 @@ def test_train_refiner_command_defaults_are_the_configs(
     for flag in (
         "size", "context", "width", "epochs", "batch", "lr", "seed", "threads",
         "crops_per_box", "real_crops_per_box", "mine_score", "negative_crops", "max_passes",
-        "crop_norm",
+        "crop_norm", "precision",
     ):  # fmt: skip
         assert getattr(args, flag) == getattr(config, renamed.get(flag, flag)), flag
     assert args.out == Path(config.out_dir)

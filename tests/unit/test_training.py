@@ -856,16 +856,16 @@ def test_bf16_autocast_heads_are_close_to_float32() -> None:
     # The bf16 training path runs the same network: its heads differ by bfloat16 rounding
     # only (8 bits of mantissa), and come back as float32 for the loss.
     from companion.vision.training.model import build_model
-    from companion.vision.training.train import _autocast
+    from companion.vision.training.precision import autocast
 
     torch.manual_seed(0)
     model = build_model("helipad-tiny-3l-m.cfg", width=96, height=64).eval()
     x = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
         ref = model(x)
-        with _autocast("bf16"):
+        with autocast("bf16"):
             low = model(x)
-        with _autocast("fp32"):
+        with autocast("fp32"):
             same = model(x)
     assert all(h.dtype == torch.bfloat16 for h in low)
     for a, b, c in zip(ref, low, same, strict=True):

@@ -62,6 +62,13 @@ from companion.vision.images import ImageReadError, read_image
 from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, move_tied_trigger, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.precision import (
+    SLOW_BF16_WARNING,
+    Precision,
+    autocast,
+    check_precision,
+    has_bf16_units,
+)
 from companion.vision.training.splits import Split, real_images
 
 __all__ = [
@@ -142,11 +149,15 @@ class RefinerConfig:
     crop_norm: bool = False
     """Each crop scaled to zero mean and unit deviation inside the network (`CropNorm`), so
     that a faint pad's crop reaches the first layer with the contrast of a clear one."""
+    precision: Precision = "fp32"
+    """"fp32", or "bf16": the training steps' forward passes in bfloat16 autocast (the
+    weights, optimiser and loss float32; validation runs the exported float32 graph)."""
 
     def __post_init__(self) -> None:
         # checked before the frames are rendered and mined and hours of training, not when
         # they fail with a ZeroDivisionError or torch's own words
         _check_max_passes(self.max_passes)
+        check_precision(self.precision)
         counts = {"width": self.width, "epochs": self.epochs, "batch": self.batch}
         counts |= {"threads": self.threads, "crops_per_box": self.crops_per_box}
         counts |= {"real_crops_per_box": self.real_crops_per_box}
@@ -413,8 +424,9 @@ def _augment(
 
 
 def _to_input(x: npt.NDArray[np.float32]) -> torch.Tensor:
-    """(N, S, S, 3) BGR in [0, 1] to the network's (N, 3, S, S) RGB."""
-    return torch.from_numpy(np.ascontiguousarray(x[..., ::-1].transpose(0, 3, 1, 2)))
+    """(N, S, S, 3) BGR in [0, 1] to the network's (N, 3, S, S) RGB, channels-last in memory
+    (the pixels' order as they are: one copy, for the channels' flip)."""
+    return torch.from_numpy(np.ascontiguousarray(x[..., ::-1])).permute(0, 3, 1, 2)
 
 
 def train_refiner(
@@ -424,6 +436,8 @@ def train_refiner(
     card (validated on `config.val` where given), and returns the card."""
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
+    if config.precision == "bf16" and not has_bf16_units():
+        log.warning(SLOW_BF16_WARNING)
     rng = np.random.default_rng(config.seed)
     started = time.monotonic()
     sources = labelled_sources(config.train, config.data_root, "train")
@@ -477,6 +491,9 @@ def train_refiner(
     net = build_refiner(
         config.width, config.size_px, verify=config.verify, crop_norm=config.crop_norm
     )
+    # channels-last: oneDNN runs a step some 1.25 times faster so (0.15 s against 0.19 s a
+    # batch of 128 in float32 on 2 cores), the same float32 sums in another order
+    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     opt = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, config.lr, total_steps=config.epochs * steps, pct_start=0.1
@@ -490,7 +507,9 @@ def train_refiner(
             idx = order[step * config.batch : (step + 1) * config.batch]
             x, y = _augment(rng, data.crops[idx].astype(np.float32) / 255.0, data.offsets[idx])
             target = torch.from_numpy(np.ascontiguousarray(y)) * OFFSET_GAIN
-            loss = _loss(net(_to_input(x)), target, torch.from_numpy(data.is_pad[idx]))
+            with autocast(config.precision):
+                out = net(_to_input(x))
+            loss = _loss(out.float(), target, torch.from_numpy(data.is_pad[idx]))
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
@@ -500,7 +519,7 @@ def train_refiner(
         log.info("epoch %d: loss %.4f", epoch + 1, history[-1])
         if on_epoch is not None:
             on_epoch(epoch + 1, history[-1])
-    net.eval()
+    net.eval().to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card: dict[str, Any] = {

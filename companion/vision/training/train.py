@@ -26,7 +26,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any
 
 import cv2
 import numpy as np
@@ -76,6 +76,13 @@ from companion.vision.training.metrics import (
     nms,
 )
 from companion.vision.training.model import Darknet, build_model, read_cfg
+from companion.vision.training.precision import (
+    SLOW_BF16_WARNING,
+    Precision,
+    autocast,
+    check_precision,
+    has_bf16_units,
+)
 from companion.vision.training.splits import (
     BLOCK,
     CLOSE_PAD_FROM,
@@ -101,8 +108,6 @@ from companion.vision.training.threshold import (
 
 log = logging.getLogger(__name__)
 
-Precision = Literal["fp32", "bf16"]
-PRECISIONS: tuple[str, ...] = get_args(Precision)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -192,8 +197,7 @@ class TrainConfig:
             raise ValueError("init_from and distill_from exclude each other")
         if self.distill_from is not None and Path(self.distill_from).suffix.lower() != ".onnx":
             raise ValueError(f"distill_from must be an exported model (.onnx): {self.distill_from}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        check_precision(self.precision)
 
 
 @dataclass(slots=True)
@@ -395,16 +399,6 @@ def fitness(metrics: dict[str, dict[str, float]]) -> float:
     return float(np.mean(scores)) if scores else float("nan")
 
 
-def _has_bf16_units() -> bool:
-    # AVX512-BF16 (Cooper Lake, Zen 4 on) or AMX (Sapphire Rapids on): without them oneDNN
-    # converts to and from float32 around every bfloat16 kernel.
-    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-
-
-def _autocast(precision: Precision) -> torch.autocast:
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-
-
 def _lr_factor(step: int, total: int, warmup: int, final: float) -> float:
     if step < warmup:
         return (step + 1) / warmup
@@ -451,8 +445,8 @@ def train(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
-    if config.precision == "bf16" and not _has_bf16_units():
-        log.warning("this CPU has no bfloat16 units: precision bf16 will be slower than fp32")
+    if config.precision == "bf16" and not has_bf16_units():
+        log.warning(SLOW_BF16_WARNING)
 
     # ---- data
     train_dirs = [str(d) for d in distinct_roots(config.train_dirs, "--train")]
@@ -673,11 +667,11 @@ def train(
                     * _lr_factor(sched_step, total_steps, warmup, config.final_lr_ratio)
                 )
             if distiller is None:
-                with _autocast(config.precision):
+                with autocast(config.precision):
                     heads = model(x)
                 loss, parts = criterion([h.float() for h in heads], t)
             else:
-                with _autocast(config.precision):
+                with autocast(config.precision):
                     loss, parts = distiller.loss(x)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -701,7 +695,7 @@ def train(
                 f"the time limit ({config.time_limit_s:g} s) passed before the first "
                 "training step (loading the data took it): nothing trained, nothing exported"
             )
-        with _autocast(config.precision):
+        with autocast(config.precision):
             metrics = evaluate(ema.model, epoch_sets)
         fit = fitness(metrics)
         record = {
