@@ -604,19 +604,21 @@ def _tiny_folder(root: Path, n: int = 3) -> Path:
     return root
 
 
+def _two_epochs_of_24_crops(data: Path, out_dir: Path) -> Any:
+    """A seconds-long offsets-only run: 3 pads, 8 crops each, 3 steps of 8 an epoch."""
+    from companion.vision.training.box_refiner import RefinerConfig
+
+    return RefinerConfig(
+        train=(str(data),), out_dir=str(out_dir), epochs=2, batch=8, crops_per_box=8, verify=False
+    )
+
+
 def test_a_seconds_long_training_run_exports_a_refiner_the_runtime_runs(tmp_path: Path) -> None:
     pytest.importorskip("torch", reason="training needs the [train] extra")
-    from companion.vision.training.box_refiner import RefinerConfig, train_refiner
+    from companion.vision.training.box_refiner import train_refiner
 
     data = _tiny_folder(tmp_path / "data")
-    cfg = RefinerConfig(
-        train=(str(data),),
-        out_dir=str(tmp_path / "a"),
-        epochs=2,
-        batch=8,
-        crops_per_box=8,
-        verify=False,
-    )
+    cfg = _two_epochs_of_24_crops(data, tmp_path / "a")
     card = train_refiner(cfg)
     assert card["training"]["crops"] == {"data": {"images": 3, "boxes": 3, "crops": 24}}
     assert card["verifier"] is None
@@ -642,7 +644,7 @@ def test_a_bf16_training_run_steps_in_autocast_and_exports_float32(
     pytest.importorskip("torch", reason="training needs the [train] extra")
     import torch
 
-    from companion.vision.training.box_refiner import RefinerConfig, train_refiner
+    from companion.vision.training.box_refiner import train_refiner
 
     calls: list[tuple[bool, bool, bool]] = []  # (training mode, autocast, channels-last)
     forward = torch.nn.Sequential.forward
@@ -656,14 +658,7 @@ def test_a_bf16_training_run_steps_in_autocast_and_exports_float32(
 
     monkeypatch.setattr(torch.nn.Sequential, "forward", recording)
     data = _tiny_folder(tmp_path / "data")
-    cfg = RefinerConfig(
-        train=(str(data),),
-        out_dir=str(tmp_path / "a"),
-        epochs=2,
-        batch=8,
-        crops_per_box=8,
-        verify=False,
-    )
+    cfg = _two_epochs_of_24_crops(data, tmp_path / "a")
     card = train_refiner(dataclasses.replace(cfg, precision="bf16"))
     # 24 crops, 3 steps an epoch
     assert calls == [(True, True, True)] * 6
