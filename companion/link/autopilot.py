@@ -537,7 +537,11 @@ def encode_observation(
     pad not below the vehicle."""
     rel_ned = np.asarray(obs.p_rel_ned_m, dtype=np.float64)
     t = obs.t_capture_s
-    if rel_ned.shape == (3,) and rel_ned[2] <= 0:  # (a NaN goes on to the encoders' check)
+    if rel_ned.shape != (3,) or not np.all(np.isfinite(rel_ned)):
+        # before the buffers are read: a fix that is no number was counted as "no position"
+        # where the capture time was past the newest position sample
+        raise ValueError(f"target must be 3 finite numbers, got {obs.p_rel_ned_m!r}")
+    if rel_ned[2] <= 0:
         # a pad level with the vehicle or above it is no landing target: ArduPilot drops
         # it without a word (AC_PrecLand takes a line of sight only with a down component)
         raise ValueError(f"the pad is not below the vehicle ({rel_ned[2]:.3g} m down)")

@@ -359,7 +359,10 @@ async def test_a_pad_not_below_the_vehicle_is_not_sent(flavour: Flavour) -> None
     # level with the vehicle or above it (a bad solve, a sign error) looked sent
     async with _linked(_steady(flavour)) as (vehicle, ap):
         await _until(lambda: len(ap.position) > 2 and (ap.attitude.last_s or 0.0) > 0.2)
-        t = ap.attitude.last_s or 0.0
+        # PX4's targets are placed with positions, which come at their own rate: a capture
+        # time after the newest of them has no position yet (this test failed so once in 281
+        # runs on a loaded machine)
+        t = min(ap.attitude.last_s or 0.0, ap.position.last_s or 0.0)
         for down_m in (0.0, -2.0):
             with pytest.raises(TargetNotSent, match="not below the vehicle"):
                 ap.send_landing_target(TargetObservation(t, np.array([1.0, 0.5, down_m])))

@@ -24,10 +24,12 @@ from companion.estimation.attitude import (
 from companion.link.autopilot import (
     MAX_TARGET_AGE_S,
     ParamFinding,
+    TargetObservation,
     ardupilot_angles,
     check_precland_params,
     decode_param_value,
     encode_ardupilot,
+    encode_observation,
     encode_param_value,
     encode_px4,
 )
@@ -161,6 +163,24 @@ def test_param_findings() -> None:
     assert lag.wanted == 0.25  # clamped to ArduPilot's range
     px4 = check_precland_params(Flavour.PX4, {"PLD_BTOUT": 5.0, "PLD_HACC_RAD": 0.0})
     assert [f.name for f in px4 if not f.ok][:1] == ["PLD_HACC_RAD"]
+
+
+@pytest.mark.parametrize("flavour", [Flavour.ARDUPILOT, Flavour.PX4])
+def test_a_fix_that_is_no_number_is_refused_before_the_buffers_are_read(
+    flavour: Flavour,
+) -> None:
+    """A NaN or a vector not of three axes is the fix's own fault: said so ("finite"), not
+    "no position" or "no attitude" where the buffers hold nothing at its capture time."""
+    empty = {"attitude": AttitudeBuffer(), "position": PositionBuffer()}
+    kw = {"flavour": flavour, "frame": dialect.MAV_FRAME_BODY_FRD, "target_num": 0}
+    for bad in ([1.0, 0.5, np.nan], [np.inf, 0.0, 3.0], [1.0, 3.0]):
+        with pytest.raises(ValueError, match="3 finite numbers"):
+            encode_observation(TargetObservation(5.0, np.array(bad)), **empty, **kw, time_usec=0)
+    # a good fix then needs the buffers: refused for want of a sample
+    with pytest.raises(SampleUnavailable):
+        encode_observation(
+            TargetObservation(5.0, np.array([1.0, 0.5, 3.0])), **empty, **kw, time_usec=0
+        )
 
 
 def test_position_buffer_interpolates_and_says_why_not() -> None:
