@@ -242,8 +242,8 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "--precision",
         choices=("fp32", "bf16"),
         default="fp32",
-        help="bf16: training's forward passes in bfloat16 autocast (about 2.4x faster a step "
-        "on CPUs with AVX512-BF16/AMX, slower without); the threshold is chosen in fp32",
+        help="bf16: training's forward passes in bfloat16 autocast (2.4x faster a step with AMX, "
+        "1.1x an epoch with AVX512-BF16, slower without either); the threshold is chosen in fp32",
     )
     parser.add_argument(
         "--iou-ratio",

@@ -129,7 +129,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         choices=("fp32", "bf16"),
         default="fp32",
         help="bf16: the training steps' forward passes in bfloat16 autocast (about 2x faster "
-        "a step on CPUs with AVX512-BF16/AMX, slower without); validation in fp32",
+        "a step with AVX512-BF16, slower without bfloat16 units); validation in fp32",
     )
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
     parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
