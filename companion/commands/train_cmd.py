@@ -44,6 +44,7 @@ from companion.commands.argtypes import (
 )
 from companion.commands.errors import report
 from companion.files import copy_atomically
+from companion.vision.training.precision import PRECISIONS
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a run trains
     from companion.vision.training.train import TrainConfig
@@ -240,7 +241,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--precision",
-        choices=("fp32", "bf16"),
+        choices=PRECISIONS,
         default="fp32",
         help="bf16: training's forward passes in bfloat16 autocast (2.4x faster a step with AMX, "
         "1.1x an epoch with AVX512-BF16, slower without either); the threshold is chosen in fp32",

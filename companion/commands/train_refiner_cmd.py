@@ -56,6 +56,7 @@ from companion.commands.train_cmd import (
     check_output_file,
 )
 from companion.files import copy_atomically
+from companion.vision.training.precision import PRECISIONS
 
 if TYPE_CHECKING:  # torch, from the [train] extra, is imported only when a command runs
     from companion.vision.training.box_refiner import RefinerConfig
@@ -126,7 +127,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument(
         "--precision",
-        choices=("fp32", "bf16"),
+        choices=PRECISIONS,
         default="fp32",
         help="bf16: the training steps' forward passes in bfloat16 autocast (about 2x faster "
         "a step with AVX512-BF16, slower without bfloat16 units); validation in fp32",

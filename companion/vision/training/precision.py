@@ -1,14 +1,16 @@
 """The arithmetic a training run's forward passes use, shared by `train` and `box_refiner`.
 
 "bf16" runs them in bfloat16 autocast (convolutions and matrix products; weights, optimiser
-and losses stay float32). It pays only where the CPU has bfloat16 units.
+and losses stay float32). It pays only where the CPU has bfloat16 units. Importing it needs
+no torch (the commands take their `--precision` choices from here).
 """
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import TYPE_CHECKING, Literal, get_args
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 Precision = Literal["fp32", "bf16"]
 PRECISIONS: tuple[str, ...] = get_args(Precision)
@@ -24,11 +26,15 @@ def has_bf16_units() -> bool:
     """Whether this CPU computes in bfloat16 natively."""
     # AVX512-BF16 (Cooper Lake, Zen 4 on) or AMX (Sapphire Rapids on): without them oneDNN
     # converts to and from float32 around every bfloat16 kernel.
+    import torch
+
     return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
 def autocast(precision: Precision) -> torch.autocast:
     """The autocast context of `precision` (a no-op one for "fp32")."""
+    import torch
+
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
