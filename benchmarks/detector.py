@@ -84,7 +84,7 @@ from typing import Any
 import cv2
 import numpy as np
 import numpy.typing as npt
-from report import check_out, emit, machine
+from report import check_out, emit, machine, shown_path
 
 from companion.commands.argtypes import (
     DefaultsHelpFormatter,
@@ -595,7 +595,7 @@ def latency(
         }
     if baseline is not None:
         out["baseline"] = {
-            "model": str(baseline.model_path),
+            "model": shown_path(baseline.model_path),
             "box_refiner": baseline.box_refiner is not None,
             "median_ms": statistics.median(t_base),
             "p90_ms": _pct(t_base, 90),
@@ -739,7 +739,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     started = time.perf_counter()
     result: dict[str, Any] = {
-        "model": str(det.model_path),
+        "model": shown_path(det.model_path),
         # the newest commit of any file the pipeline reads: the network, its card (threshold,
         # search pass) and the box refiner's model and card
         "model_commit": _git("log", "-1", "--format=%h", "--", *map(str, _model_files(det))),
@@ -758,7 +758,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "box_refiner": None
         if det.box_refiner is None
         else {
-            "model": str(det.box_refiner.model_path),
+            "model": shown_path(det.box_refiner.model_path),
             **{
                 k: det.box_refiner.card.raw.get(k)
                 for k in ("max_box_side_px", "passes", "code_commit", "validation")

@@ -43,6 +43,20 @@ def _cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
     return None
 
 
+#: the repository's root: files inside it are named relative to it in a result
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def shown_path(path: Path | str, root: Path = REPO_ROOT) -> str:
+    """`path` as a result names it: relative to the repository where it lies inside (the
+    shipped model is the same file on every machine, wherever the clone is), else absolute."""
+    resolved = Path(path).resolve()
+    try:
+        return resolved.relative_to(root).as_posix()
+    except ValueError:
+        return str(resolved)
+
+
 def finite(value: Any) -> Any:
     """JSON has no NaN: undefined figures become null."""
     if isinstance(value, float) and not math.isfinite(value):

@@ -21,7 +21,8 @@ thresholds.
 averages their offsets and pad probabilities (`companion.vision.training.ensemble`; the
 shipped refiner is such an ensemble), validates it and exports and links it as above.
 `--max-passes` caps the passes validation gives the card (a pass of an ensemble runs every
-member).
+member). The flags that shape training alone (`--epochs`, `--precision`, `--synthetic` and the
+like) are refused with `--merge`, not ignored.
 
 Example (the training recipe of the shipped ensemble's members; on the shipped detector,
 whose card names a search pass, it mines both passes' candidates as the second member did: the
@@ -174,7 +175,38 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         metavar="DETECTOR_ONNX",
         help="name the exported refiner in this detector's card (same folder as --export)",
     )
-    parser.set_defaults(run=run)
+    # what a merge would ignore, with its default: given, it is refused (see run)
+    parser.set_defaults(
+        run=run, training_defaults={d: parser.get_default(d) for d in _TRAINING_ONLY}
+    )
+
+
+#: the flags that shape training alone, by destination: `--merge` trains nothing, so a
+#: value other than the default is refused rather than ignored without a word
+_TRAINING_ONLY = (
+    "train",
+    "synthetic",
+    "pad_free_train",
+    "hard_negatives",
+    "mine_score",
+    "negative_crops",
+    "jitter_sigmas",
+    "epochs",
+    "batch",
+    "lr",
+    "seed",
+    "precision",
+    "width",
+    "size",
+    "context",
+    "crops_per_box",
+    "real_crops_per_box",
+    "crop_norm",
+)
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
 
 
 def _sigmas(text: str) -> tuple[float, ...]:
@@ -221,6 +253,14 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--merge takes verifying refiners: drop --no-verify")
         if merging and len(args.merge) < 2:  # before any frame is rendered
             raise ValueError(f"--merge needs two refiners or more, got {len(args.merge)}")
+        if merging:
+            given = [_flag(d) for d, v in args.training_defaults.items() if getattr(args, d) != v]
+            if given:
+                raise ValueError(
+                    f"--merge trains nothing, so {', '.join(given)} would be ignored: drop "
+                    f"{'it' if len(given) == 1 else 'them'} (each member keeps the "
+                    "training it had)"
+                )
         counts = {
             "train": 0 if merging else args.synthetic,
             "train_free": 0 if args.no_verify or merging else args.pad_free_train,

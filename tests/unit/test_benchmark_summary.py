@@ -210,3 +210,15 @@ def test_the_machine_record_names_the_cpu_model(tmp_path: Path) -> None:
     assert report._cpu_model(tmp_path / "missing") is None
     record = report.machine()
     assert isinstance(record["cpus_usable"], int) and record["cpus_usable"] >= 1
+
+
+def test_a_result_names_the_repositorys_files_relative_to_it(tmp_path: Path) -> None:
+    # the shipped model was named by the clone's absolute path: a result of another clone
+    # (another machine, a CI folder) differed for nothing
+    report = _benchmark("report")
+    shipped = ROOT / "companion" / "vision" / "models" / "helipad.onnx"
+    assert report.shown_path(shipped) == "companion/vision/models/helipad.onnx"
+    assert report.shown_path(shipped, root=tmp_path) == str(shipped.resolve())
+    other = tmp_path / "elsewhere" / "model.onnx"
+    assert report.shown_path(other) == str(other.resolve())
+    assert report.shown_path(tmp_path / "a" / ".." / "m.onnx", root=tmp_path) == "m.onnx"

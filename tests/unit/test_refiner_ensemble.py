@@ -190,6 +190,16 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     assert "--merge takes verifying refiners" in capsys.readouterr().err
     assert main(["train-refiner", "--merge", str(ref), "--synthetic-val", "0"]) == 2
     assert "two refiners or more" in capsys.readouterr().err
+    # a training flag is refused with --merge, not ignored: before anything is rendered
+    two = ["train-refiner", "--merge", str(ref), "--merge", str(ref), "--no-real"]
+    two += ["--synth-dir", str(tmp_path / "synth3"), "--out", str(tmp_path / "run3")]
+    assert main([*two, "--precision", "bf16"]) == 2
+    err = capsys.readouterr().err
+    assert "--merge trains nothing, so --precision would be ignored: drop it" in err, err
+    assert main([*two, "--epochs", "3", "--crop-norm", "--train", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "so --train, --epochs, --crop-norm would be ignored: drop them" in err, err
+    assert not (tmp_path / "synth3").exists() and not (tmp_path / "run3").exists()
 
 
 def test_train_refiner_merge_refuses_unusable_paths_before_any_work(
