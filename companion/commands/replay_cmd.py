@@ -90,7 +90,7 @@ async def replay(
                 else [conn.vehicle.system_id, conn.vehicle.component_id],
                 # all those taken: the buffers start again where the autopilot rebooted
                 "attitude_samples": ap.health.attitude_samples,
-                "attitude_rate_hz": _stream_rate_hz(list(ap.attitude._times)),
+                "attitude_rate_hz": _stream_rate_hz(list(ap.attitude.times_s())),
                 "position_samples": ap.health.position_samples,
                 # not finite, not a unit quaternion, unreadable fields, before time was mapped
                 "samples_rejected": ap.health.samples_rejected,

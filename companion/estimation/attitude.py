@@ -153,6 +153,10 @@ class TimedBuffer(Generic[S, V]):
         """Time of the newest sample, or None when empty."""
         return self._times[-1] if self._times else None
 
+    def times_s(self) -> tuple[float, ...]:
+        """The kept samples' times, oldest first (a copy: for a stream's rate, say)."""
+        return tuple(self._times)
+
     @property
     def latest(self) -> S | None:
         """The newest sample (for health output, never for geometry), or None."""

@@ -107,6 +107,7 @@ def test_memory_is_bounded_and_oldest_samples_go() -> None:
     with pytest.raises(AttitudeOutOfRange):
         buf.at(0.5)
     assert buf.age_s(1.0) == pytest.approx(0.01)
+    assert buf.times_s() == pytest.approx([k * 0.01 for k in range(90, 100)])
 
 
 def test_out_of_order_and_repeated_samples() -> None:
@@ -116,7 +117,7 @@ def test_out_of_order_and_repeated_samples() -> None:
         buf.push(AttitudeSample(0.5, (1.0, 0.0, 0.0, 0.0)))
     turned = quaternion_wxyz(Rotation.from_euler("z", 0.3))
     buf.push(AttitudeSample(1.0, turned))  # same stamp: replaces
-    assert len(buf) == 1
+    assert len(buf) == 1 and buf.times_s() == (1.0,)
     assert buf.at(1.0).approx_equal(Rotation.from_euler("z", 0.3))
     with pytest.raises(ValueError):
         buf.push(AttitudeSample(float("nan"), (1.0, 0.0, 0.0, 0.0)))
