@@ -244,7 +244,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         choices=PRECISIONS,
         default="fp32",
         help="bf16: training's forward passes in bfloat16 autocast (2.4x faster a step with AMX, "
-        "1.1x an epoch with AVX512-BF16, slower without either); the threshold is chosen in fp32",
+        "1.1x an epoch with AVX512-BF16, slower without either); validation runs in fp32",
     )
     parser.add_argument(
         "--iou-ratio",

@@ -33,6 +33,7 @@ from companion.vision.training.loss import LossWeights, YoloLoss  # noqa: E402
 from companion.vision.training.metrics import (  # noqa: E402
     decode_heads,
     detection_metrics,
+    nms,
 )
 from companion.vision.training.model import (  # noqa: E402
     CfgError,
@@ -264,6 +265,43 @@ def test_validation_metrics_are_the_benchmarks() -> None:
     # at IoU 0.55..0.9 only the second box matches, behind a false positive: AP 0.5 at those
     # eight thresholds, 1 at 0.5 and 0 at 0.95
     assert m["map50_95"] == pytest.approx((1.0 + 8 * 0.5) / 10)
+
+
+def test_validation_runs_the_exported_graph_as_torch_would() -> None:
+    """`predict` runs the network exported and in onnxruntime: the boxes torch's own forward
+    pass decodes to, in float32 even inside a bfloat16 run, and a frame of another size than
+    the network's is refused, not scored."""
+    pytest.importorskip("onnxruntime")
+    from companion.vision.training.data import to_chw_rgb
+    from companion.vision.training.train import predict
+
+    torch.manual_seed(0)
+    model = build_model(TINY_CFG).eval()
+    with torch.no_grad():  # objectness up: some cells pass the validation's 0.001
+        for layer in (6, 11):
+            model.layers[layer][0].bias[4::6] += 4.0
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(3)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = predict(model, images)
+    for image, dets in zip(images, got, strict=True):
+        with torch.no_grad():
+            heads = [h[0].numpy() for h in model(torch.from_numpy(to_chw_rgb(image)[None]))]
+        want = nms(decode_heads(heads, model.strides, model.anchors, conf=0.001), 0.45)
+        assert len(want) > 0 and dets.shape == want.shape
+        np.testing.assert_allclose(dets, want, rtol=1e-4, atol=1e-3)
+    assert model.training is False
+    with pytest.raises(ValueError, match=r"image 1 has shape \(48, 64, 3\).*letterbox"):
+        predict(model, [images[0], images[1][:48]])
+
+
+def test_network_input_is_rgb_scaled_to_one() -> None:
+    from companion.vision.training.data import to_chw_rgb
+
+    image = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    x = to_chw_rgb(image)
+    assert x.shape == (3, 5, 7) and x.dtype == np.float32 and x.flags.c_contiguous
+    np.testing.assert_array_equal(x, image[..., ::-1].transpose(2, 0, 1).astype(np.float32) / 255)
 
 
 @pytest.mark.parametrize(("height", "expected"), [(95, 1.0), (90, 0.9), (70, 0.5), (60, 0.3)])
@@ -769,8 +807,10 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setattr(Darknet, "forward", recording)
     summary2 = train(again, tmp_path / "run2", progress=False)
     monkeypatch.undo()
-    # training steps and the epoch's validation in autocast, the final threshold not
-    assert calls[0] == (True, True) and (False, True) in calls and calls[-1] == (False, False)
+    # the training steps in autocast; validation (the epoch's and the threshold's) exports the
+    # network in float32, as it ships: every eval-mode forward (the export's trace) is outside
+    assert calls[0] == (True, True)
+    assert (False, False) in calls and (False, True) not in calls
     assert load_checkpoint(tmp_path / "run2" / "best.pt").anchors == model.anchors
     assert summary2["training"]["config"]["precision"] == "bf16"
     # the epoch scored the 5 frames with a pad only, the threshold all 6

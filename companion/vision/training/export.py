@@ -62,31 +62,45 @@ def export_onnx(
     net = build_model(model) if isinstance(model, str | Path) else model
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(onnx_graph(net))
+    if simplify:
+        _simplify(out)
+    if fuse:
+        fuse_file(out)
+    return out
+
+
+def onnx_graph(net: Darknet) -> bytes:
+    """`net` as a serialised ONNX graph, as `export_onnx` writes it before simplifying and
+    fusing: opset 17, static input 1x3xHxW at the network's `width` x `height`, the batch
+    norms folded into the convolutions, float32 whatever autocast is in force around the
+    call (validation exports the network it scores from inside a bfloat16 training run)."""
     was_training = net.training
     net.eval()
     dummy = torch.zeros(1, 3, net.height, net.width)
     try:
         # The TorchScript exporter needs no onnxscript; it warns that it is the old one.
-        with torch.no_grad(), warnings.catch_warnings():
+        with (
+            torch.no_grad(),
+            torch.autocast("cpu", enabled=False),
+            warnings.catch_warnings(),
+            tempfile.TemporaryDirectory() as tmp,
+        ):
             warnings.simplefilter("ignore", DeprecationWarning)
             warnings.simplefilter("ignore", UserWarning)
             torch.onnx.export(
                 net,
                 (dummy,),
-                str(out),
+                str(Path(tmp) / "network.onnx"),
                 input_names=["images"],
                 output_names=head_names(net),
                 opset_version=OPSET,
                 dynamo=False,
                 do_constant_folding=True,
             )
+            return (Path(tmp) / "network.onnx").read_bytes()
     finally:
         net.train(was_training)
-    if simplify:
-        _simplify(out)
-    if fuse:
-        fuse_file(out)
-    return out
 
 
 def _simplify(path: Path) -> bool:

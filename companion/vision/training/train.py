@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from companion.files import replacing, write_text_atomically
 from companion.sim.scene import CONFUSING_DECAL_KINDS, PAD_SCALE_DECAL_RANGE, RENDERER_VERSION
+from companion.vision.detector import open_session
 from companion.vision.training.anchors import kmeans_anchors, mean_best_iou
 from companion.vision.training.card import (
     CardError,
@@ -68,6 +69,7 @@ from companion.vision.training.export import (
     import_onnx,
     model_card,
     onnx_cfg,
+    onnx_graph,
 )
 from companion.vision.training.loss import LossWeights, YoloLoss
 from companion.vision.training.metrics import (
@@ -152,9 +154,9 @@ class TrainConfig:
     """The confidence that the rate is within `fp_per_1000`; None: an expected rate of at
     most that (see `choose_threshold`)."""
     precision: Precision = "fp32"
-    """"fp32", or "bf16": the forward passes of training and of the per-epoch validation
-    under bfloat16 autocast (weights, optimiser and loss stay float32; the final threshold
-    and metrics are float32, as the exported model runs). About 2.4 times faster a step
+    """"fp32", or "bf16": the training steps' forward passes under bfloat16 autocast
+    (weights, optimiser and loss stay float32; validation, each epoch's and the final one, runs
+    the exported network in float32, as it ships: `predict`). About 2.4 times faster a step
     where the CPU has bfloat16 units (AVX512-BF16 / AMX), slower where it has not."""
     epoch_pad_free_val: int | None = None
     """How many of each validation set's pad-free frames (the first ones) the per-epoch
@@ -319,26 +321,33 @@ class ModelEMA:
 
 
 def predict(
-    model: Darknet, images: Sequence[npt.NDArray[np.uint8]], *, batch: int = 32, conf: float = 0.001
+    model: Darknet, images: Sequence[npt.NDArray[np.uint8]], *, conf: float = 0.001
 ) -> list[FloatArray]:
-    """Detections (N, 5) per letterboxed image, after NMS (IoU 0.45), in input pixels."""
-    model.eval()
+    """Detections (N, 5) per image letterboxed to the network's input size, after NMS (IoU
+    0.45), in input pixels.
+
+    The network runs as it would ship: exported (`onnx_graph`) and run by onnxruntime, in
+    float32 whatever the training's precision, on as many threads as torch has. On a 2-core
+    AVX2 EPYC that is a third of the time of torch's own forward pass (4.4 against 12 to 14 ms
+    a 384x288 frame, float32; bfloat16 without bfloat16 units 60), and validation is most of
+    an epoch's time that is not training steps."""
+    want = (model.height, model.width, 3)
+    for k, im in enumerate(images):
+        if im.shape != want:
+            raise ValueError(
+                f"image {k} has shape {im.shape}, the network takes {want} (letterbox it first)"
+            )
+    graph = onnx_graph(model)
+    session = open_session(Path("<the network validated>"), torch.get_num_threads(), graph)
+    name = session.get_inputs()[0].name
+    xy_scales = [h.xy_scale for h in model.heads]
     out: list[FloatArray] = []
-    with torch.no_grad():
-        for i in range(0, len(images), batch):
-            x = torch.from_numpy(np.stack([to_chw_rgb(im) for im in images[i : i + batch]]))
-            heads = [
-                h.float().numpy() for h in model(x.contiguous(memory_format=torch.channels_last))
-            ]
-            for j in range(x.shape[0]):
-                dets = decode_heads(
-                    [h[j] for h in heads],
-                    model.strides,
-                    model.anchors,
-                    conf=conf,
-                    xy_scales=[h.xy_scale for h in model.heads],
-                )
-                out.append(nms(dets, 0.45) if len(dets) else dets)
+    for im in images:
+        heads = session.run(None, {name: to_chw_rgb(im)[None]})
+        dets = decode_heads(
+            [h[0] for h in heads], model.strides, model.anchors, conf=conf, xy_scales=xy_scales
+        )
+        out.append(nms(dets, 0.45) if len(dets) else dets)
     return out
 
 
@@ -695,8 +704,7 @@ def train(
                 f"the time limit ({config.time_limit_s:g} s) passed before the first "
                 "training step (loading the data took it): nothing trained, nothing exported"
             )
-        with autocast(config.precision):
-            metrics = evaluate(ema.model, epoch_sets)
+        metrics = evaluate(ema.model, epoch_sets)
         fit = fitness(metrics)
         record = {
             "epoch": epoch + 1,
