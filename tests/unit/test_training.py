@@ -816,6 +816,8 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     # the epoch scored the 5 frames with a pad only, the threshold all 6
     record = json.loads((tmp_path / "run2" / "history.jsonl").read_text())
     assert record["val_frames"] == {"own_val": 5}
+    assert record["train_seconds"] > 0 and record["val_seconds"] >= 0
+    assert record["train_seconds"] + record["val_seconds"] <= record["seconds"]
     assert "on the 1 pad-free validation frames" in summary2["metrics"]["threshold_rule"]
     assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])
 

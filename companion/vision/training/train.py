@@ -644,6 +644,7 @@ def train(
         model.train()
         if frozen_bn:
             freeze_batch_norm(model)
+        t_epoch = time.monotonic()
         batches = _loader(TrainBatches(samples, config, epoch), config.loader_workers)
         running = np.zeros(3)
         bar = tqdm(
@@ -704,11 +705,16 @@ def train(
                 f"the time limit ({config.time_limit_s:g} s) passed before the first "
                 "training step (loading the data took it): nothing trained, nothing exported"
             )
+        t_val = time.monotonic()
         metrics = evaluate(ema.model, epoch_sets)
         fit = fitness(metrics)
+        t_end = time.monotonic()
         record = {
             "epoch": epoch + 1,
-            "seconds": round(time.monotonic() - t_start, 1),
+            "seconds": round(t_end - t_start, 1),  # since the run began
+            # this epoch's steps (with its batch loader's start) and its validation
+            "train_seconds": round(t_val - t_epoch, 1),
+            "val_seconds": round(t_end - t_val, 1),
             "loss": dict(zip(part_names, map(float, running), strict=True)),
             "val": metrics,
             "val_frames": {e.name: len(e.images) for e in epoch_sets},
