@@ -540,20 +540,26 @@ class AutopilotConfig(_Section):
     def _backend_keeps_every_setting(self) -> AutopilotConfig:
         # MAVSDK takes the first autopilot it hears and does not sign: a setting it cannot
         # keep is refused here, where `config check` sees it, not only when the link opens
-        if self.backend == "mavsdk":
-            for name in ("signing_key_file", "target_system"):
-                if getattr(self, name) is not None:
-                    raise ValueError(
-                        f"{name}: supported by the pymavlink backend only (backend = mavsdk)"
-                    )
-            default = type(self).model_fields["heartbeat_timeout_s"].default
-            if self.heartbeat_timeout_s != default:
-                raise ValueError(
-                    f"heartbeat_timeout_s: the MAVSDK backend keeps MAVSDK's own link timeout "
-                    f"(about {default:g} s); {self.heartbeat_timeout_s:g} needs backend = "
-                    "pymavlink"
-                )
+        if self.backend == "mavsdk" and (problem := mavsdk_cannot_keep(self)) is not None:
+            raise ValueError(problem)
         return self
+
+
+def mavsdk_cannot_keep(config: AutopilotConfig) -> str | None:
+    """What of `config` the MAVSDK backend cannot keep, said as an error (the setting's name
+    first), whatever its `backend`; None where it keeps every setting. MAVSDK takes the
+    first autopilot it hears, does not sign, and notices link loss by its own timeout."""
+    for name in ("signing_key_file", "target_system"):
+        if getattr(config, name) is not None:
+            return f"{name}: supported by the pymavlink backend only (backend = mavsdk)"
+    default = type(config).model_fields["heartbeat_timeout_s"].default
+    if config.heartbeat_timeout_s != default:
+        return (
+            f"heartbeat_timeout_s: the MAVSDK backend keeps MAVSDK's own link timeout "
+            f"(about {default:g} s); {config.heartbeat_timeout_s:g} is supported by the "
+            "pymavlink backend only"
+        )
+    return None
 
 
 class TelemetryConfig(_Section):

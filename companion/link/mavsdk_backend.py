@@ -40,7 +40,7 @@ from collections.abc import Awaitable, Sequence
 from typing import Any, ClassVar, Literal, TypeVar
 
 from companion.clock import BootTime, Clock, MonotonicClock, TimeSync, TimeSyncUnavailable
-from companion.config import AutopilotConfig
+from companion.config import AutopilotConfig, mavsdk_cannot_keep
 from companion.link.autopilot import (
     RANGE_RATE_HZ,
     AutopilotBackend,
@@ -182,20 +182,9 @@ class MavsdkAutopilot(AutopilotBackend):
         cls, config: AutopilotConfig, *, buffer_capacity: int = 2048, max_gap_s: float = 0.1
     ) -> MavsdkAutopilot:
         """An autopilot for the `[autopilot]` settings (not yet entered)."""
-        if config.signing_key_file is not None:
-            raise AutopilotError("MAVLink signing is supported by the pymavlink backend only")
-        if config.target_system is not None:
-            # MAVSDK takes the first autopilot it hears: a setting it cannot keep is an error
-            raise AutopilotError(
-                "autopilot.target_system is supported by the pymavlink backend only"
-            )
-        default_timeout_s = type(config).model_fields["heartbeat_timeout_s"].default
-        if config.heartbeat_timeout_s != default_timeout_s:
-            # link loss is MAVSDK's own connection state, its timeout about 3 s
-            raise AutopilotError(
-                f"autopilot.heartbeat_timeout_s = {config.heartbeat_timeout_s:g} is supported "
-                f"by the pymavlink backend only (MAVSDK's own is about {default_timeout_s:g} s)"
-            )
+        # a configuration validated for the pymavlink backend may reach this one
+        if (problem := mavsdk_cannot_keep(config)) is not None:
+            raise AutopilotError(f"autopilot.{problem}")
         return cls(
             config.url,
             baud=config.baud,

@@ -657,8 +657,9 @@ def test_mavsdk_distance_readings_without_a_field_are_passed_over() -> None:
 @pytest.mark.parametrize(
     ("setting", "says"),
     [
-        ({"target_system": 3}, "target_system is supported by the pymavlink backend only"),
-        ({"heartbeat_timeout_s": 10.0}, "heartbeat_timeout_s = 10 is supported by the pymavlink"),
+        ({"target_system": 3}, "autopilot.target_system: supported by the pymavlink backend only"),
+        ({"signing_key_file": "link.key"}, "autopilot.signing_key_file: supported by the pymav"),
+        ({"heartbeat_timeout_s": 10.0}, r"heartbeat_timeout_s: .*; 10 is supported by the pymav"),
     ],
 )
 def test_mavsdk_refuses_settings_of_a_pymavlink_configuration_it_cannot_keep(
