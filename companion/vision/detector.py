@@ -685,6 +685,11 @@ def decode_head(
     return boxes, score, class_id
 
 
+#: the most boxes `nms` compares all pairs of at once: past it the matrices (0.5 MB each at
+#: 256) are bound by memory, and the loop over kept boxes is as fast (3 ms at 300 boxes)
+_ALL_PAIRS_NMS_MAX = 256
+
+
 def nms(
     boxes: npt.ArrayLike,
     scores: npt.ArrayLike,
@@ -706,6 +711,31 @@ def nms(
     area = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
     keep: list[int] = []
     limit = len(b) if max_keep is None else max_keep
+    if len(b) <= _ALL_PAIRS_NMS_MAX:
+        # Every pair's IoU at once, by the loop's own arithmetic, then the greedy pass over
+        # rows: the same boxes kept, in a tenth of the time at 100 boxes (0.25 against 2.8
+        # ms: the loop below pays some 30 us a kept box), which validation's low score
+        # floor (0.001) gives a network still learning
+        sb, sa = b[order], area[order]
+        inter = np.clip(
+            np.minimum(sb[:, None, 2], sb[None, :, 2]) - np.maximum(sb[:, None, 0], sb[None, :, 0]),
+            0,
+            None,
+        ) * np.clip(
+            np.minimum(sb[:, None, 3], sb[None, :, 3]) - np.maximum(sb[:, None, 1], sb[None, :, 1]),
+            0,
+            None,
+        )
+        union = sa[:, None] + sa[None, :] - inter
+        over = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0) > iou_threshold
+        dropped = np.zeros(len(b), dtype=bool)
+        for k in range(len(b)):
+            if len(keep) >= limit:
+                break
+            if not dropped[k]:
+                keep.append(int(order[k]))
+                dropped |= over[k]
+        return np.asarray(keep, dtype=np.int64)
     while len(order) and len(keep) < limit:
         i = int(order[0])
         keep.append(i)

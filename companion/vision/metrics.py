@@ -144,7 +144,12 @@ def match_detections(
     matched = np.full(len(det), -1, dtype=np.int64)
     matched_iou = np.zeros(len(det), dtype=np.float64)
     dropped = np.zeros(len(det), dtype=bool)
-    for k in range(len(det)):
+    # Without ignored labels only a detection overlapping some label by the threshold can
+    # match (and none is dropped): the others are false whatever came before, so the loop
+    # visits those alone, not a frame's ~100 low-scored boxes at validation's score floor at
+    # each of mAP@0.5:0.95's ten IoUs (a third of a validation pass's time otherwise).
+    rows = range(len(det)) if skip.any() else np.flatnonzero((ious >= iou_threshold).any(axis=1))
+    for k in rows:
         if len(gt) == 0:
             break
         candidates = np.where(taken | skip, -1.0, ious[k])

@@ -150,10 +150,11 @@ def _greedy_nms(boxes: np.ndarray, scores: np.ndarray, thr: float, max_keep: int
     return keep
 
 
-@pytest.mark.parametrize("n", [1, 7, 60, 300, 600])  # 600: past the all-pairs path's limit
+# up to 256 boxes the all-pairs path, past it the loop
+@pytest.mark.parametrize("n", [1, 7, 60, 256, 257, 600])
 def test_nms_is_the_greedy_definition(n: int) -> None:
     rng = np.random.default_rng(n)
-    for trial in range(12 if n < 300 else 2):
+    for trial in range(12 if n < 256 else 2):
         centres = rng.uniform(0, 200, (n, 2))
         sizes = rng.uniform(0, 60, (n, 2))
         if trial % 3 == 0:  # whole pixels: exact ties in IoU and boxes repeated
