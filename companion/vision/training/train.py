@@ -327,10 +327,10 @@ def predict(
     0.45), in input pixels.
 
     The network runs as it would ship: exported (`onnx_graph`) and run by onnxruntime, in
-    float32 whatever the training's precision, on as many threads as torch has. On a 2-core
-    AVX2 EPYC that is a third of the time of torch's own forward pass (4.4 against 12 to 14 ms
-    a 384x288 frame, float32; bfloat16 without bfloat16 units 60), and validation is most of
-    an epoch's time that is not training steps."""
+    float32 whatever the training's precision, on as many threads as torch has: what is
+    scored is what ships. On a 2-core AVX2 EPYC, onnxruntime's forward pass of a 384x288
+    frame took 3.9 to 4.8 ms where torch's took 7.4 to 8.3 (float32, batches of 32, three
+    interleaved runs; bfloat16 autocast, without bfloat16 units, some 60)."""
     want = (model.height, model.width, 3)
     for k, im in enumerate(images):
         if im.shape != want:
