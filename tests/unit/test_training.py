@@ -616,9 +616,10 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
 
     data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
 
-    # the run's start; the first step 600 s on (the loading: 600 s of the 1000), a second a
-    # reading after; then, at the third step, 90 % of the 400 s left spent
-    _fake_clock(monkeypatch, 0.0, 600.0, 601.0, 602.0, *np.arange(960.0, 1000.0))
+    # the run's start; the first epoch and its first step 600 s on (the loading: 600 s of the
+    # 1000), a second step a second after, the epoch's validation from 601.5 to 602; then, at
+    # the third step, 90 % of the 400 s left spent
+    _fake_clock(monkeypatch, 0.0, 600.0, 600.0, 601.0, 601.5, 602.0, *np.arange(960.0, 1000.0))
     # 6 frames, batch 3: 2 steps an epoch; 3 epochs, 1 of warm-up
     config = _tiny_train_config(cfg_file, data, epochs=3, batch=3, lr=0.01, time_limit_s=1000.0)
     lrs: list[float] = []
@@ -816,8 +817,9 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     # the epoch scored the 5 frames with a pad only, the threshold all 6
     record = json.loads((tmp_path / "run2" / "history.jsonl").read_text())
     assert record["val_frames"] == {"own_val": 5}
-    assert record["train_seconds"] > 0 and record["val_seconds"] >= 0
-    assert record["train_seconds"] + record["val_seconds"] <= record["seconds"]
+    # the epoch's parts within the run's time (each rounded to 0.1 s, so within 0.1 s more)
+    assert record["train_seconds"] >= 0 and record["val_seconds"] >= 0
+    assert record["train_seconds"] + record["val_seconds"] <= record["seconds"] + 0.1 + 1e-9
     assert "on the 1 pad-free validation frames" in summary2["metrics"]["threshold_rule"]
     assert np.isfinite(json.loads((tmp_path / "run2" / "history.jsonl").read_text())["loss"]["box"])
 
@@ -1390,7 +1392,8 @@ def test_a_run_is_the_same_with_and_without_loader_workers(
     # a time limit ends the epoch with batches still to come: their worker does not outlive it
     import multiprocessing
 
-    _fake_clock(monkeypatch, 0.0, 1.0, *np.arange(100.0, 200.0))  # the limit passes after a step
+    # the epoch and its first step at 1 s, the limit passed at the second
+    _fake_clock(monkeypatch, 0.0, 1.0, 1.0, *np.arange(100.0, 200.0))
     config = _tiny_train_config(cfg_file, data, epochs=3, batch=2, time_limit_s=10.0)
     alive: list[int] = []
     summary = train(
