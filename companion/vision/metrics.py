@@ -148,10 +148,9 @@ def match_detections(
     # match (and none is dropped): the others are false whatever came before, so the loop
     # visits those alone, not a frame's ~100 low-scored boxes at validation's score floor at
     # each of mAP@0.5:0.95's ten IoUs (a third of a validation pass's time otherwise).
+    # (With no label there is no such detection, and no ignored label: nothing is visited.)
     rows = range(len(det)) if skip.any() else np.flatnonzero((ious >= iou_threshold).any(axis=1))
     for k in rows:
-        if len(gt) == 0:
-            break
         candidates = np.where(taken | skip, -1.0, ious[k])
         j = int(np.argmax(candidates))
         if candidates[j] >= iou_threshold:

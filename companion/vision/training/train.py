@@ -331,24 +331,35 @@ def predict(
     scored is what ships. On a 2-core AVX2 EPYC, onnxruntime's forward pass of a 384x288
     frame took 3.9 to 4.8 ms where torch's took 7.4 to 8.3 (float32, batches of 32, three
     interleaved runs; bfloat16 autocast, without bfloat16 units, some 60)."""
+    return predict_sets(model, [images], conf=conf)[0]
+
+
+def predict_sets(
+    model: Darknet, image_sets: Sequence[Sequence[npt.NDArray[np.uint8]]], *, conf: float = 0.001
+) -> list[list[FloatArray]]:
+    """`predict` on each of several sets of images, the network exported once for them all."""
     want = (model.height, model.width, 3)
-    for k, im in enumerate(images):
-        if im.shape != want:
-            raise ValueError(
-                f"image {k} has shape {im.shape}, the network takes {want} (letterbox it first)"
-            )
+    for images in image_sets:
+        for k, im in enumerate(images):
+            if im.shape != want:
+                raise ValueError(
+                    f"image {k} has shape {im.shape}, the network takes {want} (letterbox it first)"
+                )
     graph = onnx_graph(model)
     session = open_session(Path("<the network validated>"), torch.get_num_threads(), graph)
     name = session.get_inputs()[0].name
     xy_scales = [h.xy_scale for h in model.heads]
-    out: list[FloatArray] = []
-    for im in images:
-        heads = session.run(None, {name: to_chw_rgb(im)[None]})
-        dets = decode_heads(
-            [h[0] for h in heads], model.strides, model.anchors, conf=conf, xy_scales=xy_scales
-        )
-        out.append(nms(dets, 0.45) if len(dets) else dets)
-    return out
+    found: list[list[FloatArray]] = []
+    for images in image_sets:
+        out: list[FloatArray] = []
+        for im in images:
+            heads = session.run(None, {name: to_chw_rgb(im)[None]})
+            dets = decode_heads(
+                [h[0] for h in heads], model.strides, model.anchors, conf=conf, xy_scales=xy_scales
+            )
+            out.append(nms(dets, 0.45) if len(dets) else dets)
+        found.append(out)
+    return found
 
 
 def _val_sets(
@@ -391,7 +402,8 @@ def with_pad_free(s: EvalSet, n: int | None) -> EvalSet:
 
 def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, float]]:
     """mAP@0.5, mAP@0.5:0.95 and median IoU on each set."""
-    return {s.name: detection_metrics(predict(model, s.images), s.truths) for s in sets}
+    found = predict_sets(model, [s.images for s in sets])
+    return {s.name: detection_metrics(dets, s.truths) for s, dets in zip(sets, found, strict=True)}
 
 
 def fitness(metrics: dict[str, dict[str, float]]) -> float:
@@ -853,7 +865,7 @@ def _threshold_and_metrics(
     """One pass of `model` over the validation sets: the operating threshold, each set's
     metrics, how many pad-free frames the threshold was chosen on, and how many false
     positives on them it lets through."""
-    per_set = [predict(model, s.images) for s in sets]
+    per_set = predict_sets(model, [s.images for s in sets])
     dets = [d for found in per_set for d in found]
     truths = [t for s in sets for t in s.truths]
     threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000, confidence=fp_confidence)
