@@ -13,6 +13,8 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+from companion.vision.training.device import DeviceError, check_device
+
 
 def finite(low: float, high: float = math.inf, *, above: bool = False) -> Callable[[str], float]:
     """A type: a finite number from `low` (excluded with `above`) to `high` (included)."""
@@ -58,6 +60,16 @@ non_negative_float = finite(0.0)
 fraction = finite(0.0, 1.0)
 positive_int = whole(1)
 non_negative_int = whole(0)  # a random seed
+
+
+def training_device(text: str) -> str:
+    """A type: where a training run's steps run ("cpu", "cuda" or "cuda:N"; whether this
+    machine has it is asked of torch when the run starts, before any frame is rendered)."""
+    try:
+        check_device(text)
+    except DeviceError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+    return text
 
 
 def unwritable_file(path: Path) -> str | None:

@@ -41,6 +41,7 @@ from companion.commands.argtypes import (
     non_negative_int,
     positive_float,
     positive_int,
+    training_device,
 )
 from companion.commands.errors import report
 from companion.files import copy_atomically
@@ -245,6 +246,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         default="fp32",
         help="bf16: training's forward passes in bfloat16 autocast (2.4x faster a step with AMX, "
         "1.1x an epoch with AVX512-BF16, slower without either); validation runs in fp32",
+    )
+    parser.add_argument(
+        "--device",
+        type=training_device,
+        default="cpu",
+        help="where the training steps run: cpu, cuda or cuda:N (a GPU, torch built with "
+        "CUDA); the batches are augmented, and validation and export run, on the CPU",
     )
     parser.add_argument(
         "--iou-ratio",
@@ -767,6 +775,7 @@ NO_VALIDATION = (
 def _train_config(args: argparse.Namespace) -> TrainConfig:
     """The run's `TrainConfig`, its folders still to come: its settings, its cfg at its
     size and the model it starts from are checked here, before any frame is rendered."""
+    from companion.vision.training.device import torch_device
     from companion.vision.training.loss import LossWeights
     from companion.vision.training.model import build_model, read_cfg
     from companion.vision.training.train import DEFAULT_CFG, TrainConfig, check_model_file
@@ -792,12 +801,14 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         distill_from=None if args.distill_from is None else str(args.distill_from),
         warmup_epochs=args.warmup_epochs,
         precision=args.precision,
+        device=args.device,
         epoch_pad_free_val=args.epoch_pad_free_val,
         data_root=None if args.no_real else str(args.data_root),
     )
     if not args.val and args.synthetic_val == 0 and args.no_real:
         # the best epoch and the threshold were chosen on training frames, without a word
         raise ValueError(NO_VALIDATION)
+    torch_device(config.device)  # a GPU this machine lacks: said before anything is rendered
     student = build_model(
         read_cfg(config.cfg or DEFAULT_CFG)[1], width=config.width, height=config.height
     )

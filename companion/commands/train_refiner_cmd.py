@@ -45,7 +45,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int
+from companion.commands.argtypes import DefaultsHelpFormatter, non_negative_int, training_device
 from companion.commands.errors import report
 from companion.commands.train_cmd import (
     PathError,
@@ -133,6 +133,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         help="bf16: the training steps' forward passes in bfloat16 autocast (about 2x faster "
         "a step with AVX512-BF16, slower without bfloat16 units); validation in fp32",
     )
+    parser.add_argument(
+        "--device",
+        type=training_device,
+        default="cpu",
+        help="where the training steps run: cpu, cuda or cuda:N (a GPU, torch built with "
+        "CUDA); mining, augmentation and validation run on the CPU",
+    )
     parser.add_argument("--width", type=int, default=16, help="filters of the first layer")
     parser.add_argument("--size", type=int, default=64, help="crop side, pixels (x16)")
     parser.add_argument("--context", type=float, default=2.0, help="crop side / box side")
@@ -196,6 +203,7 @@ _TRAINING_ONLY = (
     "lr",
     "seed",
     "precision",
+    "device",
     "width",
     "size",
     "context",
@@ -225,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
     """Renders what is missing, trains, exports; prints the card as JSON."""
     try:
         from companion.vision.training import box_refiner as br
+        from companion.vision.training.device import torch_device
     except ModuleNotFoundError as exc:
         if (exc.name or "").partition(".")[0] == "companion":
             raise  # our own import broken: not a missing extra
@@ -291,8 +300,10 @@ def run(args: argparse.Namespace) -> int:
             max_passes=args.max_passes,
             crop_norm=args.crop_norm,
             precision=args.precision,
+            device=args.device,
             **({} if args.jitter_sigmas is None else {"jitter_sigmas": args.jitter_sigmas}),
         )
+        torch_device(config.device)  # a GPU this machine lacks: said before any rendering
         _check_paths(args, renders=any(n > 0 for n in counts.values()))
         for name, where in render_series(args.synth_dir, counts, workers=args.workers).items():
             (val if name.startswith("val") else train).append(str(where))

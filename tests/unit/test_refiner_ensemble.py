@@ -196,6 +196,9 @@ def test_train_refiner_merge_validates_links_and_rethresholds(
     assert main([*two, "--precision", "bf16"]) == 2
     err = capsys.readouterr().err
     assert "--merge trains nothing, so --precision would be ignored: drop it" in err, err
+    assert main([*two, "--device", "cuda"]) == 2  # a GPU named or not, it would train nothing
+    err = capsys.readouterr().err
+    assert "--merge trains nothing, so --device would be ignored: drop it" in err, err
     assert main([*two, "--epochs", "3", "--crop-norm", "--train", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "so --train, --epochs, --crop-norm would be ignored: drop them" in err, err

@@ -62,12 +62,12 @@ from companion.vision.images import ImageReadError, read_image
 from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, move_tied_trigger, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.device import check_device, torch_device
 from companion.vision.training.precision import (
-    SLOW_BF16_WARNING,
     Precision,
     autocast,
     check_precision,
-    has_bf16_units,
+    slow_bf16_warning,
 )
 from companion.vision.training.splits import Split, real_images
 
@@ -152,12 +152,16 @@ class RefinerConfig:
     precision: Precision = "fp32"
     """"fp32", or "bf16": the training steps' forward passes in bfloat16 autocast (the
     weights, optimiser and loss float32; validation runs the exported float32 graph)."""
+    device: str = "cpu"
+    """Where the training steps run: "cpu", or "cuda" / "cuda:N" (`companion.vision.training.
+    device`); the crops are mined, augmented and validated on the CPU either way."""
 
     def __post_init__(self) -> None:
         # checked before the frames are rendered and mined and hours of training, not when
         # they fail with a ZeroDivisionError or torch's own words
         _check_max_passes(self.max_passes)
         check_precision(self.precision)
+        check_device(self.device)
         counts = {"width": self.width, "epochs": self.epochs, "batch": self.batch}
         counts |= {"threads": self.threads, "crops_per_box": self.crops_per_box}
         counts |= {"real_crops_per_box": self.real_crops_per_box}
@@ -434,10 +438,12 @@ def train_refiner(
 ) -> dict[str, Any]:
     """Trains a refiner on `config.train`, exports it to `out_dir/box-refiner.onnx` with its
     card (validated on `config.val` where given), and returns the card."""
+    device = torch_device(config.device)  # one this machine lacks: said before any mining
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
-    if config.precision == "bf16" and not has_bf16_units():
-        log.warning(SLOW_BF16_WARNING)
+    slow = slow_bf16_warning(config.precision, device)
+    if slow is not None:
+        log.warning(slow)
     rng = np.random.default_rng(config.seed)
     started = time.monotonic()
     sources = labelled_sources(config.train, config.data_root, "train")
@@ -493,7 +499,7 @@ def train_refiner(
     )
     # channels-last: oneDNN runs a step some 1.25 times faster so (0.15 s against 0.19 s a
     # batch of 128 in float32 on 2 cores), the same float32 sums in another order
-    net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    net.to(device, memory_format=torch.channels_last)  # type: ignore[call-overload]
     opt = torch.optim.AdamW(net.parameters(), config.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, config.lr, total_steps=config.epochs * steps, pct_start=0.1
@@ -506,10 +512,10 @@ def train_refiner(
         for step in range(steps):
             idx = order[step * config.batch : (step + 1) * config.batch]
             x, y = _augment(rng, data.crops[idx].astype(np.float32) / 255.0, data.offsets[idx])
-            target = torch.from_numpy(np.ascontiguousarray(y)) * OFFSET_GAIN
-            with autocast(config.precision):
-                out = net(_to_input(x))
-            loss = _loss(out.float(), target, torch.from_numpy(data.is_pad[idx]))
+            target = torch.from_numpy(np.ascontiguousarray(y)).to(device) * OFFSET_GAIN
+            with autocast(config.precision, device.type):
+                out = net(_to_input(x).to(device))
+            loss = _loss(out.float(), target, torch.from_numpy(data.is_pad[idx]).to(device))
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()
@@ -519,7 +525,7 @@ def train_refiner(
         log.info("epoch %d: loss %.4f", epoch + 1, history[-1])
         if on_epoch is not None:
             on_epoch(epoch + 1, history[-1])
-    net.eval().to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
+    net.eval().to("cpu", memory_format=torch.contiguous_format)  # type: ignore[call-overload]
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     card: dict[str, Any] = {

@@ -168,8 +168,9 @@ def distill_loss(
     mean anything, and a logit's difference where the sigmoid is flat means nothing. The
     objectness and class terms are cross-entropies less the teacher's own: a perfect copy
     scores 0 on every term."""
-    box = torch.zeros(())
-    obj = torch.zeros(())
+    device = student_heads[0].device  # the sums start there (stacked below: one device)
+    box = torch.zeros((), device=device)
+    obj = torch.zeros((), device=device)
     for s, t, head in zip(student_heads, teacher_heads, heads, strict=True):
         n = len(head.anchors)
         b, c, h, w = t.shape
@@ -192,7 +193,7 @@ def distill_loss(
         dwh = s5[:, :, 2:4] - t5[:, :, 2:4]
         err = (dxy**2).sum(2) + (dwh**2).sum(2)
         box = box + BOX_GAIN * (p * err).sum() / norm
-    feat = torch.zeros(())
+    feat = torch.zeros((), device=device)
     for s, t in features:
         feat = feat + ((s.float() - t.float()) ** 2).mean() / (t.float().var() + 1e-6)
     total = box + obj + feat

@@ -15,6 +15,7 @@ outputs, computed faster by onnxruntime; the card's `graph.fused_conv_pools` lis
 
 from __future__ import annotations
 
+import copy
 import logging
 import re
 import shutil
@@ -74,7 +75,10 @@ def onnx_graph(net: Darknet) -> bytes:
     """`net` as a serialised ONNX graph, as `export_onnx` writes it before simplifying and
     fusing: opset 17, static input 1x3xHxW at the network's `width` x `height`, the batch
     norms folded into the convolutions, float32 whatever autocast is in force around the
-    call (validation exports the network it scores from inside a bfloat16 training run)."""
+    call (validation exports the network it scores from inside a bfloat16 training run), from
+    a copy on the CPU where `net` lies on a GPU."""
+    if any(p.device.type != "cpu" for p in net.parameters()):
+        net = copy.deepcopy(net).cpu()
     was_training = net.training
     net.eval()
     dummy = torch.zeros(1, 3, net.height, net.width)

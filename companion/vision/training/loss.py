@@ -85,7 +85,7 @@ class YoloLoss(nn.Module):
             ratio = wh[:, None, :] / all_anchors[None, :, :]
             worst = torch.max(ratio, 1 / ratio).max(dim=2).values  # (T, A)
             positive = worst < self.w.anchor_t
-            positive[torch.arange(len(targets)), worst.argmin(dim=1)] = True
+            positive[torch.arange(len(targets), device=device), worst.argmin(dim=1)] = True
         else:
             positive = torch.zeros((0, len(all_anchors)), dtype=torch.bool, device=device)
         n_pos = 0
@@ -129,7 +129,7 @@ class YoloLoss(nn.Module):
                 r = self.w.iou_ratio
                 tobj[img, slot, gj, gi] = (1.0 - r) + r * ciou.detach().clamp(0)
                 cls_t = torch.zeros_like(ps[:, 5:])
-                cls_t[torch.arange(len(tg)), tg[:, 1].long()] = 1.0
+                cls_t[torch.arange(len(tg), device=device), tg[:, 1].long()] = 1.0
                 lcls = lcls + self.bce(ps[:, 5:], cls_t)
                 n_pos += len(tg)
             lobj = lobj + self.balance[hi] * self.bce(p[..., 4], tobj)

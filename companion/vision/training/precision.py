@@ -31,11 +31,25 @@ def has_bf16_units() -> bool:
     return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
-def autocast(precision: Precision) -> torch.autocast:
-    """The autocast context of `precision` (a no-op one for "fp32")."""
+def autocast(precision: Precision, device_type: str = "cpu") -> torch.autocast:
+    """The autocast context of `precision` on `device_type` ("cpu" or "cuda"; a no-op one for
+    "fp32")."""
     import torch
 
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+def slow_bf16_warning(precision: Precision, device: torch.device) -> str | None:
+    """What to warn of where `precision` is "bf16" and `device` computes it slowly: a CPU
+    without bfloat16 units, or a GPU older than Ampere's (which emulates it); else None."""
+    import torch
+
+    if precision != "bf16":
+        return None
+    if device.type == "cuda":
+        fast = torch.cuda.get_device_capability(device) >= (8, 0)
+        return None if fast else f"{device} has no bfloat16 units: precision bf16 will be slow"
+    return None if has_bf16_units() else SLOW_BF16_WARNING
 
 
 SLOW_BF16_WARNING = "this CPU has no bfloat16 units: precision bf16 will be slower than fp32"

@@ -57,6 +57,7 @@ from companion.vision.training.data import (
     scale_boxes,
     to_chw_rgb,
 )
+from companion.vision.training.device import check_device, describe_device, torch_device
 from companion.vision.training.distill import (
     COPIED_LR_RATIO,
     Distiller,
@@ -79,11 +80,10 @@ from companion.vision.training.metrics import (
 )
 from companion.vision.training.model import Darknet, build_model, read_cfg
 from companion.vision.training.precision import (
-    SLOW_BF16_WARNING,
     Precision,
     autocast,
     check_precision,
-    has_bf16_units,
+    slow_bf16_warning,
 )
 from companion.vision.training.splits import (
     BLOCK,
@@ -158,6 +158,11 @@ class TrainConfig:
     (weights, optimiser and loss stay float32; validation, each epoch's and the final one, runs
     the exported network in float32, as it ships: `predict`). About 2.4 times faster a step
     where the CPU has bfloat16 units (AVX512-BF16 / AMX), slower where it has not."""
+    device: str = "cpu"
+    """Where the training steps run: "cpu", or "cuda" / "cuda:N" (`companion.vision.training.
+    device`). The batches are augmented on the CPU either way, and validation and export run
+    on it (onnxruntime). On a GPU the run is the same only to float rounding (its kernels sum
+    in their own order)."""
     epoch_pad_free_val: int | None = None
     """How many of each validation set's pad-free frames (the first ones) the per-epoch
     validation scores; None: all. The final threshold and metrics always use all of them. Pad-free
@@ -200,6 +205,7 @@ class TrainConfig:
         if self.distill_from is not None and Path(self.distill_from).suffix.lower() != ".onnx":
             raise ValueError(f"distill_from must be an exported model (.onnx): {self.distill_from}")
         check_precision(self.precision)
+        check_device(self.device)
 
 
 @dataclass(slots=True)
@@ -453,7 +459,8 @@ def train(
     """Runs training; writes `best.pt`, `last.pt`, `history.jsonl`, `model.onnx`, `model.json`
     into `run_dir`. Returns the summary (also the card's `metrics` and `training`)."""
     t_start = time.monotonic()
-    # a missing model is an error now, not after minutes of loading the data
+    # a missing model or device is an error now, not after minutes of loading the data
+    device = torch_device(config.device)
     for what, start_from in (
         ("init_from", config.init_from),
         ("distill_from", config.distill_from),
@@ -466,8 +473,9 @@ def train(
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     size = (config.width, config.height)
-    if config.precision == "bf16" and not has_bf16_units():
-        log.warning(SLOW_BF16_WARNING)
+    slow = slow_bf16_warning(config.precision, device)
+    if slow is not None:
+        log.warning(slow)
 
     # ---- data
     train_dirs = [str(d) for d in distinct_roots(config.train_dirs, "--train")]
@@ -611,9 +619,10 @@ def train(
     # training step and half the time of a validation pass of the shipped cfg (2-core
     # Skylake-SP, float32), the same network to float rounding. Checkpoints load into either.
     # (Module.to takes memory_format, as documented; torch's overloads leave it out)
-    model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    # (Module.to takes a device and a memory format at once, as documented)
+    model.to(device, memory_format=torch.channels_last)  # type: ignore[call-overload]
     if distiller is not None:
-        distiller.teacher.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        distiller.teacher.to(device, memory_format=torch.channels_last)  # type: ignore[call-overload]
     criterion = YoloLoss(model.heads, config.loss)
     ema = ModelEMA(model, config.ema_decay)
     # (weight decay, learning-rate ratio) -> parameters; with a teacher, the layers copied
@@ -668,6 +677,8 @@ def train(
         )
         for it in bar:
             x, t = next(batches)
+            if device.type != "cpu":
+                x, t = x.to(device, non_blocking=True), t.to(device, non_blocking=True)
             sched_step = step
             if config.time_limit_s is not None:
                 now = time.monotonic()
@@ -689,11 +700,11 @@ def train(
                     * _lr_factor(sched_step, total_steps, warmup, config.final_lr_ratio)
                 )
             if distiller is None:
-                with autocast(config.precision):
+                with autocast(config.precision, device.type):
                     heads = model(x)
                 loss, parts = criterion([h.float() for h in heads], t)
             else:
-                with autocast(config.precision):
+                with autocast(config.precision, device.type):
                     loss, parts = distiller.loss(x)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -701,7 +712,8 @@ def train(
             opt.step()
             ema.update(model)
             step += 1
-            running = 0.9 * running + 0.1 * parts.numpy() if it else parts.numpy()
+            part_values = parts.cpu().numpy()
+            running = 0.9 * running + 0.1 * part_values if it else part_values
             bar.set_postfix(
                 box=f"{running[0]:.3f}",
                 obj=f"{running[1]:.4f}",
@@ -736,7 +748,8 @@ def train(
             f.write(json.dumps(record) + "\n")
         log.info("epoch %d: %s fitness %.4f", epoch + 1, json.dumps(metrics), fit)
         ckpt = {
-            "model": ema.model.state_dict(),
+            # on the CPU, so that a checkpoint of a GPU's run loads on any machine
+            "model": {k: v.cpu() for k, v in ema.model.state_dict().items()},
             "anchors": [list(a) for h in model.heads for a in h.anchors],
             "cfg": cfg_text,
             "cfg_name": cfg_name,
@@ -781,7 +794,7 @@ def train(
         "best_epoch": best_epoch,
         "stopped": stopped,
         "seconds": round(seconds, 1),
-        "machine": _machine(config.threads),
+        "machine": _machine(config.threads, device),
         "seed": config.seed,
         "torch": torch.__version__,
         # the cfg trained, not the default or the one a checkpoint's own replaced
@@ -973,7 +986,7 @@ def describe_datasets(
     }
 
 
-def _machine(threads: int) -> str:
+def _machine(threads: int, device: torch.device | None = None) -> str:
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -984,7 +997,9 @@ def _machine(threads: int) -> str:
         pass
     import os
 
-    return f"{cpu}, {os.cpu_count()} CPUs, {threads} torch threads"
+    machine = f"{cpu}, {os.cpu_count()} CPUs, {threads} torch threads"
+    gpu = None if device is None else describe_device(device)
+    return machine if gpu is None else f"{machine}; steps on {gpu}"
 
 
 def _jsonable(value: Any) -> Any:
