@@ -295,6 +295,52 @@ def test_validation_runs_the_exported_graph_as_torch_would() -> None:
         predict(model, [images[0], images[1][:48]])
 
 
+def test_validation_in_worker_processes_finds_what_one_process_finds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`predict_sets` shares the frames out to forked processes where each has 64 or more:
+    every frame's detections the same to the bit, in the sets' order, chunks crossing no set;
+    fewer frames stay in this process."""
+    pytest.importorskip("onnxruntime")
+    import concurrent.futures
+
+    from companion.vision.training import train as train_module
+
+    if not train_module._can_fork():
+        pytest.skip("this system cannot fork")
+    pools: list[int] = []
+
+    class CountedPool(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, workers: int, **kwargs: Any) -> None:
+            pools.append(workers)
+            super().__init__(workers, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
+    torch.manual_seed(0)
+    model = build_model(TINY_CFG).eval()
+    with torch.no_grad():  # objectness up: some cells pass the validation's 0.001
+        for layer in (6, 11):
+            model.layers[layer][0].bias[4::6] += 4.0
+    rng = np.random.default_rng(2)
+    sets = [
+        [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(n)] for n in (70, 5, 91)
+    ]
+    alone = train_module.predict_sets(model, sets, workers=1)
+    assert pools == []
+    shared = train_module.predict_sets(model, sets, workers=2)
+    assert pools == [2]
+    assert [len(found) for found in shared] == [70, 5, 91]
+    assert sum(len(d) for found in alone for d in found) > 166  # boxes to compare
+    for found_alone, found_shared in zip(alone, shared, strict=True):
+        for a, b in zip(found_alone, found_shared, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert len(train_module.predict_sets(model, [sets[0] + sets[2][:57]], workers=2)[0]) == 127
+    assert pools == [2]  # 63 frames a worker: one process did them
+    assert train_module._FORKED_SETS == ()  # the frames are not held after the pass
+    with pytest.raises(ValueError, match="workers must be at least 1, got 0"):
+        train_module.predict_sets(model, sets, workers=0)
+
+
 def test_network_input_is_rgb_scaled_to_one() -> None:
     from companion.vision.training.data import to_chw_rgb
 

@@ -14,6 +14,8 @@ limit).
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import copy
 import json
 import logging
@@ -78,7 +80,7 @@ from companion.vision.training.metrics import (
     detection_metrics,
     nms,
 )
-from companion.vision.training.model import Darknet, build_model, read_cfg
+from companion.vision.training.model import Darknet, YoloHead, build_model, read_cfg
 from companion.vision.training.precision import (
     Precision,
     autocast,
@@ -261,26 +263,18 @@ class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
         return x, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
 
 
-def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-    if workers == 0:
-        return (batches[i] for i in range(len(batches)))
-    # Forked where the system can (Python 3.14 starts workers by forkserver by default,
-    # which would pickle every training frame to each epoch's worker).
-    fork = "fork" in multiprocessing.get_all_start_methods()
-    loader = torch.utils.data.DataLoader(
-        batches,
-        batch_size=None,  # the items are batches already
-        shuffle=False,
-        num_workers=workers,
-        prefetch_factor=2,
-        timeout=300.0,  # seconds for a batch (they take under one): a stuck worker is an error
-        multiprocessing_context="fork" if fork else None,
-    )
-    # A forked child inherits OpenCV's thread pool without its threads: here,
-    # cv2.setNumThreads in the child hung every time, and a child's OpenCV calls on large
-    # images once in 24 tries. With one thread at the fork there is no pool to inherit; the
-    # training process gets its own back. torch resets its own pools in a forked child, so
-    # Python's warning (3.12+) on forking a process with threads is not for this fork.
+def _can_fork() -> bool:
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+@contextlib.contextmanager
+def _forking() -> Iterator[None]:
+    """Around the start of forked workers. A forked child inherits OpenCV's thread pool
+    without its threads: here, cv2.setNumThreads in the child hung every time, and a child's
+    OpenCV calls on large images once in 24 tries. With one thread at the fork there is no
+    pool to inherit; this process gets its own back. torch resets its own pools in a forked
+    child, so Python's warning (3.12+) on forking a process with threads is not for this
+    fork."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -290,9 +284,28 @@ def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor,
                 message=r".*use of fork\(\) may lead to deadlocks",
                 category=DeprecationWarning,
             )
-            return iter(loader)
+            yield
     finally:
         cv2.setNumThreads(threads)
+
+
+def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    if workers == 0:
+        return (batches[i] for i in range(len(batches)))
+    # Forked where the system can (Python 3.14 starts workers by forkserver by default,
+    # which would pickle every training frame to each epoch's worker).
+    fork = _can_fork()
+    loader = torch.utils.data.DataLoader(
+        batches,
+        batch_size=None,  # the items are batches already
+        shuffle=False,
+        num_workers=workers,
+        prefetch_factor=2,
+        timeout=300.0,  # seconds for a batch (they take under one): a stuck worker is an error
+        multiprocessing_context="fork" if fork else None,
+    )
+    with _forking():  # (the DataLoader forks its workers when iterated)
+        return iter(loader)
 
 
 def _eval_set(name: str, samples: Sequence[Sample], size: tuple[int, int]) -> EvalSet:
@@ -333,17 +346,77 @@ def predict(
     0.45), in input pixels.
 
     The network runs as it would ship: exported (`onnx_graph`) and run by onnxruntime, in
-    float32 whatever the training's precision, on as many threads as torch has: what is
-    scored is what ships. On a 2-core AVX2 EPYC, onnxruntime's forward pass of a 384x288
-    frame took 3.9 to 4.8 ms where torch's took 7.4 to 8.3 (float32, batches of 32, three
-    interleaved runs; bfloat16 autocast, without bfloat16 units, some 60)."""
+    float32 whatever the training's precision: what is scored is what ships. On a 2-core AVX2
+    EPYC, onnxruntime's forward pass of a 384x288 frame took 3.9 to 4.8 ms where torch's took
+    7.4 to 8.3 (float32, batches of 32, three interleaved runs; bfloat16 autocast, without
+    bfloat16 units, some 60). See `predict_sets` for the processes it runs in."""
     return predict_sets(model, [images], conf=conf)[0]
 
 
+class _Predictor:
+    """The exported network in an onnxruntime session, with its decoding and NMS."""
+
+    def __init__(self, graph: bytes, threads: int, heads: Sequence[YoloHead], conf: float):
+        self.session = open_session(Path("<the network validated>"), threads, graph)
+        self.name = self.session.get_inputs()[0].name
+        self.strides = [h.stride for h in heads]
+        self.anchors = [h.anchors for h in heads]
+        self.xy_scales = [h.xy_scale for h in heads]
+        self.conf = conf
+
+    def __call__(self, image: npt.NDArray[np.uint8]) -> FloatArray:
+        heads = self.session.run(None, {self.name: to_chw_rgb(image)[None]})
+        dets = decode_heads(
+            [h[0] for h in heads],
+            self.strides,
+            self.anchors,
+            conf=self.conf,
+            xy_scales=self.xy_scales,
+        )
+        return nms(dets, 0.45) if len(dets) else dets
+
+
+#: the frames a validation pass's forked workers read: set before the fork, inherited by
+#: the children (copy-on-write) rather than pickled to them
+_FORKED_SETS: Sequence[Sequence[npt.NDArray[np.uint8]]] = ()
+_worker_predictor: _Predictor | None = None
+
+#: frames a worker's task holds (the results come back a task at a time)
+_PREDICT_CHUNK = 32
+
+#: the fewest frames a worker's share may be before one process does them all: the fork, a
+#: session opened in each worker and the results' return cost some 0.1 s
+_MIN_FRAMES_PER_WORKER = 64
+
+
+def _start_worker(graph: bytes, heads: Sequence[YoloHead], conf: float) -> None:
+    global _worker_predictor
+    _worker_predictor = _Predictor(graph, 1, heads, conf)
+
+
+def _predict_chunk(task: tuple[int, int, int]) -> list[FloatArray]:
+    k, start, stop = task
+    assert _worker_predictor is not None  # (set by the pool's initializer)
+    return [_worker_predictor(im) for im in _FORKED_SETS[k][start:stop]]
+
+
 def predict_sets(
-    model: Darknet, image_sets: Sequence[Sequence[npt.NDArray[np.uint8]]], *, conf: float = 0.001
+    model: Darknet,
+    image_sets: Sequence[Sequence[npt.NDArray[np.uint8]]],
+    *,
+    conf: float = 0.001,
+    workers: int | None = None,
 ) -> list[list[FloatArray]]:
-    """`predict` on each of several sets of images, the network exported once for them all."""
+    """`predict` on each of several sets of images, the network exported once for them all.
+
+    `workers` (default: torch's thread count, `--threads`) processes run it, each with one
+    onnxruntime thread, forked where the system can fork and each has 64 frames or more;
+    otherwise one process with that many onnxruntime threads. The decoding and NMS, in
+    Python, are half of a frame's time, and only processes share them out: on the 2-core AVX2
+    EPYC, 2 processes validated in (see docs/detector-log.md, session 43) the time of 1 with
+    2 threads; on a GPU machine's many cores, where validation would be most of an epoch, the
+    more so. The detections are the same either way (a test checks it)."""
+    global _FORKED_SETS
     want = (model.height, model.width, 3)
     for images in image_sets:
         for k, im in enumerate(images):
@@ -351,20 +424,38 @@ def predict_sets(
                 raise ValueError(
                     f"image {k} has shape {im.shape}, the network takes {want} (letterbox it first)"
                 )
+    asked = torch.get_num_threads() if workers is None else workers
+    if asked < 1:
+        raise ValueError(f"workers must be at least 1, got {asked}")
     graph = onnx_graph(model)
-    session = open_session(Path("<the network validated>"), torch.get_num_threads(), graph)
-    name = session.get_inputs()[0].name
-    xy_scales = [h.xy_scale for h in model.heads]
-    found: list[list[FloatArray]] = []
-    for images in image_sets:
-        out: list[FloatArray] = []
-        for im in images:
-            heads = session.run(None, {name: to_chw_rgb(im)[None]})
-            dets = decode_heads(
-                [h[0] for h in heads], model.strides, model.anchors, conf=conf, xy_scales=xy_scales
-            )
-            out.append(nms(dets, 0.45) if len(dets) else dets)
-        found.append(out)
+    frames = sum(len(images) for images in image_sets)
+    n_workers = min(asked, frames // _MIN_FRAMES_PER_WORKER)
+    if n_workers <= 1 or not _can_fork():
+        predictor = _Predictor(graph, asked, model.heads, conf)
+        return [[predictor(im) for im in images] for images in image_sets]
+    tasks = [
+        (k, start, min(start + _PREDICT_CHUNK, len(images)))
+        for k, images in enumerate(image_sets)
+        for start in range(0, len(images), _PREDICT_CHUNK)
+    ]
+    _FORKED_SETS = image_sets
+    try:
+        with (
+            _forking(),
+            concurrent.futures.ProcessPoolExecutor(
+                n_workers,
+                mp_context=multiprocessing.get_context("fork"),
+                initializer=_start_worker,
+                initargs=(graph, model.heads, conf),
+            ) as pool,
+        ):
+            # a worker that dies (killed for memory) is BrokenProcessPool here, not a hang
+            chunks = list(pool.map(_predict_chunk, tasks))
+    finally:
+        _FORKED_SETS = ()
+    found: list[list[FloatArray]] = [[] for _ in image_sets]
+    for (k, _, _), dets in zip(tasks, chunks, strict=True):
+        found[k].extend(dets)
     return found
 
 
