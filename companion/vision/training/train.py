@@ -413,9 +413,11 @@ def predict_sets(
     onnxruntime thread, forked where the system can fork and each has 64 frames or more;
     otherwise one process with that many onnxruntime threads. The decoding and NMS, in
     Python, are half of a frame's time, and only processes share them out: on the 2-core AVX2
-    EPYC, 2 processes validated in (see docs/detector-log.md, session 43) the time of 1 with
-    2 threads; on a GPU machine's many cores, where validation would be most of an epoch, the
-    more so. The detections are the same either way (a test checks it)."""
+    EPYC, 2 processes took two thirds of the time of 1 process with 2 threads for a network
+    still learning (6.6 to 7.4 against 9.6 to 10.6 ms a 384x288 frame) and four fifths for the
+    shipped one (docs/detector-log.md, session 43); on a GPU machine's many cores, where
+    validation would be most of an epoch, more. The detections are the same to the bit either
+    way (a test checks it)."""
     global _FORKED_SETS
     want = (model.height, model.width, 3)
     for images in image_sets:
