@@ -138,7 +138,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
     parser.add_argument("--patience", type=int, default=10, help="early stop after N flat epochs")
     parser.add_argument("--seed", type=non_negative_int, default=0)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--threads",
+        type=positive_int,
+        default=2,
+        help="torch threads; and the processes that validation, the threshold and the "
+        "held-out scoring share their frames out to (one onnxruntime thread each)",
+    )
     parser.add_argument(
         "--loader-workers",
         type=int,
@@ -739,6 +745,7 @@ def _run(args: argparse.Namespace) -> int:
             resize=args.letterbox_resize,
             # a trigger given is the user's own, even where it is the threshold before
             tie_search=args.search_trigger is None,
+            workers=args.threads,
         )
         print(json.dumps({"operating_threshold": card["operating_threshold"]}))
         return 0
@@ -997,6 +1004,7 @@ def held_out(args: argparse.Namespace, onnx_path: Path) -> dict[str, Any]:
         data_root=None if args.no_real else args.data_root,
         synthetic_dirs=dirs["test"],
         pad_free_dirs=dirs["test_free"],
+        workers=args.threads,
     )
     write_card(card, card_path)
     return card

@@ -125,7 +125,13 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=128, help="crops a step")
     parser.add_argument("--lr", type=float, default=2e-3, help="AdamW's peak learning rate")
     parser.add_argument("--seed", type=non_negative_int, default=0)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="torch threads; and the processes that mining, validation and the threshold "
+        "share their frames out to (one onnxruntime thread each)",
+    )
     parser.add_argument(
         "--precision",
         choices=PRECISIONS,
@@ -332,6 +338,7 @@ def run(args: argparse.Namespace) -> int:
                             data_root=data_root,
                             fp_per_1000=args.fp_per_1000,
                             fp_confidence=args.fp_confidence,
+                            workers=args.threads,
                         )
                     except BaseException:
                         # linked, not thresholded: said, so that the card is not trusted

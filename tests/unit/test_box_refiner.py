@@ -1242,7 +1242,7 @@ def test_mining_takes_the_candidates_of_every_detector_given(tmp_path: Path) -> 
         kw = {"size_px": SIZE, "context": 2.0, "negative_crops": 3}
         return mined_candidates(sources, detectors, rng=np.random.default_rng(0), **kw)
 
-    one, two = mine(det), mine([det, det])
+    one, two = mine(lambda threads: [det]), mine(lambda threads: [det, det])
     assert one.counts["data"] == {
         "candidate_images": 1,
         "true_candidates": 1,
@@ -1356,3 +1356,86 @@ def test_a_crop_of_a_huge_box_is_small_work_and_bad_crop_sizes_are_refused() -> 
     for size, context in ((0, 1.5), (64, 0.0), (64, float("nan"))):
         with pytest.raises(ValueError, match="must be"):
             crop_box(image, (0.0, 0.0, 10.0, 10.0), size, context)
+
+
+def _frames_of_many_sizes(root: Path, n: int) -> Path:
+    """`n` frames of 4:3 sizes and grey levels of their own (the constant detector's boxes
+    then fall on other pixels in each, and the verifier's probability, from the crop's mean,
+    differs), a label near the detector's box in most and none in every fifth (pad-free)."""
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    rng = np.random.default_rng(5)
+    for i in range(n):
+        w = int(rng.integers(16, 48)) * 8
+        image = np.full((w * 3 // 4, w, 3), int(rng.integers(30, 220)), np.uint8)
+        cv2.imwrite(str(root / "images" / f"f{i:03d}.png"), image)
+        if i % 5:
+            cx, cy = 0.625 + rng.normal(0, 0.03), 0.333 + rng.normal(0, 0.03)
+            (root / "labels" / f"f{i:03d}.txt").write_text(f"0 {cx:.5f} {cy:.5f} 0.3125 0.2083\n")
+    return root
+
+
+def test_the_passes_over_frames_find_in_worker_processes_what_one_process_finds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Mining, the refiner's validation and the choice of the threshold, with their frames
+    shared out to forked processes: the same crops, figures and thresholds as in one."""
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    import concurrent.futures
+
+    from companion.vision.training import parallel
+    from companion.vision.training.box_refiner import (
+        labelled_sources,
+        mined_candidates,
+        validate_refiner,
+    )
+    from companion.vision.training.evaluate import rethreshold_model
+
+    if not parallel.can_fork():
+        pytest.skip("this system cannot fork")
+    pools: list[int] = []
+
+    class CountedPool(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, workers: int, **kwargs: Any) -> None:
+            pools.append(workers)
+            super().__init__(workers, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
+    monkeypatch.setattr(parallel, "MIN_ITEMS_PER_WORKER", 4)  # a pool for these few frames
+    path = _detector_with_refiner(
+        tmp_path / "m", (0.02, -0.01, 0.0, 0.03), second=0.5, probability=(0.8, 0.1)
+    )
+    a, b = _frames_of_many_sizes(tmp_path / "a", 21), _frames_of_many_sizes(tmp_path / "b", 14)
+    sources = labelled_sources([str(a), str(b)], None, "val")
+
+    def mine(workers: int) -> Any:
+        return mined_candidates(
+            sources,
+            lambda threads: [HelipadDetector(path, score_threshold=0.1, refine_boxes=False)] * 2,
+            size_px=SIZE,
+            context=2.0,
+            negative_crops=3,
+            rng=np.random.default_rng(0),
+            workers=workers,
+        )
+
+    alone, shared = mine(1), mine(3)
+    assert pools == [3]
+    assert alone.counts == shared.counts and alone.counts["a"]["false_candidates"] > 0
+    for field in ("crops", "offsets", "is_pad"):
+        np.testing.assert_array_equal(getattr(alone, field), getattr(shared, field))
+
+    refiner = path.parent / "box.onnx"
+    validated = validate_refiner(refiner, sources, detector=str(path), workers=1)["validation"]
+    assert (
+        validated == validate_refiner(refiner, sources, detector=str(path), workers=3)["validation"]
+    )
+    assert validated["by_source"]["a"]["boxes"] > 0 and validated["verifier"]
+    assert pools == [3, 3]
+
+    once = rethreshold_model(path, val_dirs=[a, b], data_root=None, workers=1)
+    again = rethreshold_model(path, val_dirs=[a, b], data_root=None, workers=3)
+    assert pools == [3] * 6  # two folders, each with the refiner and without
+    assert again["operating_threshold"] == once["operating_threshold"]
+    assert again["metrics"]["validation"] == once["metrics"]["validation"]
+    assert again["box_refiner"] == once["box_refiner"]

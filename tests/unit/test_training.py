@@ -304,9 +304,10 @@ def test_validation_in_worker_processes_finds_what_one_process_finds(
     pytest.importorskip("onnxruntime")
     import concurrent.futures
 
+    from companion.vision.training import parallel
     from companion.vision.training import train as train_module
 
-    if not train_module._can_fork():
+    if not parallel.can_fork():
         pytest.skip("this system cannot fork")
     pools: list[int] = []
 
@@ -336,7 +337,7 @@ def test_validation_in_worker_processes_finds_what_one_process_finds(
             np.testing.assert_array_equal(a, b)
     assert len(train_module.predict_sets(model, [sets[0] + sets[2][:57]], workers=2)[0]) == 127
     assert pools == [2]  # 63 frames a worker: one process did them
-    assert train_module._FORKED_SETS == ()  # the frames are not held after the pass
+    assert parallel._forked is None  # the frames are not held after the pass
     with pytest.raises(ValueError, match="workers must be at least 1, got 0"):
         train_module.predict_sets(model, sets, workers=0)
 

@@ -52,6 +52,7 @@ from torch import nn
 from companion.vision.box_refiner import (
     MIN_SIDE_PX,
     REFINER_FORMAT,
+    BoxRefiner,
     apply_offsets,
     crop_box,
     edge_offsets,
@@ -63,6 +64,7 @@ from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, move_tied_trigger, write_card
 from companion.vision.training.data import dataset_pairs, read_yolo_labels
 from companion.vision.training.device import check_device, torch_device
+from companion.vision.training.parallel import map_in_workers
 from companion.vision.training.precision import (
     Precision,
     autocast,
@@ -338,30 +340,53 @@ def _labelled_images(
     """Each image (BGR uint8) of `pairs` with its labels in its pixels ((0, 4) where it has
     no label file: pad-free)."""
     for image_path, label_path in pairs:
-        try:
-            image = read_image(image_path)
-        except ImageReadError as exc:
-            raise ValueError(f"{image_path}: not a readable image ({exc.reason})") from None
-        h, w = image.shape[:2]
-        labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else np.zeros((0, 4))
-        yield image, labels
+        yield _read_labelled(image_path, label_path)
+
+
+def _read_labelled(image_path: Path, label_path: Path) -> tuple[npt.NDArray[np.uint8], FloatArray]:
+    try:
+        image = read_image(image_path)
+    except ImageReadError as exc:
+        raise ValueError(f"{image_path}: not a readable image ({exc.reason})") from None
+    h, w = image.shape[:2]
+    labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else np.zeros((0, 4))
+    return image, labels
+
+
+#: opens the detectors a pass runs, with the onnxruntime threads given (in each worker)
+DetectorsFactory = Callable[[int], Sequence[HelipadDetector]]
 
 
 def mined_candidates(
     sources: Sequence[tuple[str, Pairs, bool]],
-    detector: HelipadDetector | Sequence[HelipadDetector],
+    open_detectors: DetectorsFactory,
     *,
     size_px: int,
     context: float,
     negative_crops: int,
     rng: np.random.Generator,
     jitter_sigmas: Sequence[float] = JITTER_SIGMAS,
+    workers: int = 1,
 ) -> CropSet:
-    """Crops of `detector`'s candidates on every image of `sources` (see the module
-    docstring): a true one (IoU >= 0.5 with a label) once, with its offsets; a false one (IoU
-    < 0.3 with every label) `negative_crops` times, jittered. Several detectors (a model at
-    its own input size and at its search pass's): the candidates of each."""
-    detectors = [detector] if isinstance(detector, HelipadDetector) else list(detector)
+    """Crops of the candidates of the detectors `open_detectors` opens on every image of
+    `sources` (see the module docstring): a true one (IoU >= 0.5 with a label) once, with its
+    offsets; a false one (IoU < 0.3 with every label) `negative_crops` times, jittered.
+    Several detectors (a model at its own input size and at its search pass's): the
+    candidates of each. The detectors run in `workers` processes (`parallel`), the crops are
+    cut here, in the frames' order: the same crops and jitter either way."""
+
+    def make_job(threads: int) -> Callable[[tuple[Path, Path]], FloatArray]:
+        detectors = open_detectors(threads)
+
+        def candidates(pair: tuple[Path, Path]) -> FloatArray:
+            image, _ = _read_labelled(*pair)
+            found = [[*d.bbox, d.score] for det in detectors for d in det.detect(image)]
+            return np.array(found, dtype=np.float64).reshape(-1, 5)
+
+        return candidates
+
+    items = [pair for _, pairs, _ in sources for pair in pairs]
+    found = iter(map_in_workers(make_job, items, workers))
     crops: list[npt.NDArray[np.uint8]] = []
     offsets: list[FloatArray] = []
     is_pad: list[bool] = []
@@ -370,8 +395,8 @@ def mined_candidates(
         n_images = n_true = n_false = 0
         for image, labels in _labelled_images(pairs):
             n_images += 1
-            for d in (d for det in detectors for d in det.detect(image)):
-                box = np.asarray(d.bbox, dtype=np.float64)
+            for row in next(found):
+                box = row[:4].copy()
                 ious = box_iou(box, labels) if len(labels) else np.zeros(1)
                 best = int(np.argmax(ious))
                 if ious[best] >= 0.5:
@@ -460,33 +485,33 @@ def train_refiner(
         raise ValueError("no labelled boxes in the training folders")
     search = None
     if config.verify:
-        miners = [
-            HelipadDetector(config.detector, score_threshold=config.mine_score, refine_boxes=False)
-        ]
-        search = miners[0].card.search
-        if search is not None:
-            # the search pass's candidates too, which the verifier scores where it runs
-            miners.append(
-                HelipadDetector(
+        with HelipadDetector(config.detector, refine_boxes=False) as probe:
+            search = probe.card.search
+
+        def open_miners(threads: int) -> list[HelipadDetector]:
+            def miner(size: tuple[int, int] | None) -> HelipadDetector:
+                return HelipadDetector(
                     config.detector,
                     score_threshold=config.mine_score,
                     refine_boxes=False,
-                    input_size_px=(search.width_px, search.height_px),
+                    input_size_px=size,
+                    threads=threads,
                 )
-            )
-        try:
-            data = data + mined_candidates(
-                sources,
-                miners,
-                size_px=config.size_px,
-                context=config.context,
-                negative_crops=config.negative_crops,
-                rng=rng,
-                jitter_sigmas=config.jitter_sigmas,
-            )
-        finally:
-            for miner in miners:
-                miner.close()
+
+            # the search pass's candidates too, which the verifier scores where it runs
+            sizes = [None] if search is None else [None, (search.width_px, search.height_px)]
+            return [miner(size) for size in sizes]
+
+        data = data + mined_candidates(
+            sources,
+            open_miners,
+            size_px=config.size_px,
+            context=config.context,
+            negative_crops=config.negative_crops,
+            rng=rng,
+            jitter_sigmas=config.jitter_sigmas,
+            workers=config.threads,
+        )
         if data.is_pad.all():
             raise ValueError(
                 "the detector has no false candidates on the training frames to verify "
@@ -572,7 +597,9 @@ def validate_run(path: Path, config: RefinerConfig, card: dict[str, Any]) -> dic
     val = labelled_sources(config.val, config.data_root, "val")
     if not val:
         return card
-    return validate_refiner(path, val, detector=config.detector, max_passes=config.max_passes)
+    return validate_refiner(
+        path, val, detector=config.detector, max_passes=config.max_passes, workers=config.threads
+    )
 
 
 def _loss(out: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
@@ -761,58 +788,89 @@ def _verifier_figures(
     }
 
 
+#: what `validate_refiner` takes from a frame: its labels' count, the verified candidates
+#: (true, network score, probability), and where the detector's best box overlaps a label,
+#: the chain of its refined boxes with the labels and the frame's scale, and (side, IoU
+#: before, IoU after one pass)
+_FrameFigures = tuple[
+    int,
+    list[tuple[bool, float, float]],
+    tuple[list[FloatArray], FloatArray, float] | None,
+    tuple[float, float, float] | None,
+]
+
+
+def _validate_frame(
+    det: HelipadDetector,
+    refiner: BoxRefiner,
+    mine_score: float,
+    image: npt.NDArray[np.uint8],
+    labels: FloatArray,
+) -> _FrameFigures:
+    dets = det.detect(image)
+    candidates = []
+    if refiner.verifies:
+        cands = [d for d in dets if d.score >= mine_score]
+        _, probs = refiner.run(image, [d.bbox for d in cands])
+        for d, prob in zip(cands, probs, strict=True):
+            iou = float(box_iou(d.bbox, labels).max()) if len(labels) else 0.0
+            if iou >= 0.5 or iou < 0.3:
+                candidates.append((iou >= 0.5, d.score, float(prob)))
+    if not dets or not len(labels):
+        return len(labels), candidates, None, None
+    box = np.asarray(dets[0].bbox, dtype=np.float64)
+    before = float(box_iou(box, labels).max())
+    if before < 0.3:
+        return len(labels), candidates, None, None
+    chain = [box]
+    for _ in range(MAX_PASSES):
+        chain.append(apply_offsets(chain[-1], refiner.offsets(image, chain[-1]))[0])
+    scale = frame_scale(image.shape[1], image.shape[0])
+    after = float(box_iou(chain[1], labels).max())
+    # binned by the box's side as the runtime's limit reads it: over the frame's scale, so
+    # that a 1280x720 frame's 100 px box falls with a 640x360 frame's 50 px one
+    side = max(box[2] - box[0], box[3] - box[1]) / scale
+    return len(labels), candidates, (chain, labels, scale), (float(side), before, after)
+
+
 def validate_refiner(
     model: Path | str,
     val: Sequence[tuple[str, Pairs, bool]],
     *,
     detector: str | None = None,
     max_passes: int = MAX_PASSES,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Scores the refiner at `model` on the detector's best boxes of `val` (see
     `labelled_sources`), sets `max_box_side_px` and `passes` (at most `max_passes`) in its
     card from them (see the module docstring), writes the card and returns it. A verifying
     refiner is also scored on the detector's candidates of every frame of `val` (`verifier`
-    in the card's validation)."""
-    from companion.vision.box_refiner import BoxRefiner
-
+    in the card's validation). The frames are shared out to `workers` processes
+    (`parallel`): the same figures either way."""
     _check_max_passes(max_passes)
 
     refiner = BoxRefiner(model)
     mine_score = float((refiner.card.raw.get("verifier") or {}).get("mine_score", 0.3))
-    det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False)
+
+    def make_job(threads: int) -> Callable[[tuple[Path, Path]], _FrameFigures]:
+        det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False, threads=threads)
+        frame_refiner = BoxRefiner(model, threads=threads)
+        return lambda pair: _validate_frame(det, frame_refiner, mine_score, *_read_labelled(*pair))
+
+    items = [(name, pair) for name, pairs, _ in val for pair in pairs]
+    figures = map_in_workers(make_job, [pair for _, pair in items], workers)
     rows: list[tuple[str, float, float, float]] = []  # source, side, IoU before, after
     candidates: list[tuple[bool, float, float]] = []  # true, network score, probability
     # each pass's box, the labels, the frame's scale
     chains: list[tuple[list[FloatArray], FloatArray, float]] = []
     n_pads = n_pad_free = 0
-    for name, pairs, _ in val:
-        for image, labels in _labelled_images(pairs):
-            dets = det.detect(image)
-            n_pads += len(labels)
-            n_pad_free += not len(labels)
-            if refiner.verifies:
-                cands = [d for d in dets if d.score >= mine_score]
-                _, probs = refiner.run(image, [d.bbox for d in cands])
-                for d, prob in zip(cands, probs, strict=True):
-                    iou = float(box_iou(d.bbox, labels).max()) if len(labels) else 0.0
-                    if iou >= 0.5 or iou < 0.3:
-                        candidates.append((iou >= 0.5, d.score, float(prob)))
-            if not dets or not len(labels):
-                continue
-            box = np.asarray(dets[0].bbox, dtype=np.float64)
-            before = float(box_iou(box, labels).max())
-            if before < 0.3:
-                continue
-            chain = [box]
-            for _ in range(MAX_PASSES):
-                chain.append(apply_offsets(chain[-1], refiner.offsets(image, chain[-1]))[0])
-            scale = frame_scale(image.shape[1], image.shape[0])
-            chains.append((chain, labels, scale))
-            after = float(box_iou(chain[1], labels).max())
-            # binned by the box's side as the runtime's limit reads it: over the frame's scale,
-            # so that a 1280x720 frame's 100 px box falls with a 640x360 frame's 50 px one
-            side = max(box[2] - box[0], box[3] - box[1]) / scale
-            rows.append((name, float(side), before, after))
+    for (name, _), (n_labels, verified, chain, row) in zip(items, figures, strict=True):
+        n_pads += n_labels
+        n_pad_free += not n_labels
+        candidates.extend(verified)
+        if chain is not None and row is not None:
+            chains.append(chain)
+            rows.append((name, *row))
     card = dict(refiner.card.raw)
     by_bin: dict[str, dict[str, float | int]] = {}
     edges: list[tuple[float, float, float]] = []

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,6 @@ import numpy as np
 import numpy.typing as npt
 
 from companion.vision.detector import HelipadDetector, Resize
-from companion.vision.images import ImageReadError, read_image
 from companion.vision.training.card import (
     frame_counts,
     git_commit,
@@ -35,6 +34,7 @@ from companion.vision.training.data import (
     read_yolo_labels,
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
+from companion.vision.training.parallel import map_images
 from companion.vision.training.splits import HELD_OUT_FLIGHT, real_images
 from companion.vision.training.synth import rendered_folders
 from companion.vision.training.threshold import (
@@ -50,6 +50,9 @@ log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
+#: opens a detector with the onnxruntime threads given (one in each worker process)
+DetectorFactory = Callable[[int], HelipadDetector]
+
 
 def _detections(det: HelipadDetector, image_bgr: npt.NDArray[np.uint8]) -> FloatArray:
     """Detections (N, 5) = (x1, y1, x2, y2, score) in the image's pixels, best first."""
@@ -57,23 +60,28 @@ def _detections(det: HelipadDetector, image_bgr: npt.NDArray[np.uint8]) -> Float
     return np.array([[*d.bbox, d.score] for d in found], dtype=np.float64).reshape(-1, 5)
 
 
-def _imread(path: Path) -> npt.NDArray[np.uint8]:
-    try:
-        return read_image(path)
-    except ImageReadError as exc:
-        raise OSError(f"{path}: cannot read image ({exc.reason})") from None
+def _detect_all(
+    open_detector: DetectorFactory, images: Sequence[Path], workers: int
+) -> list[tuple[FloatArray, tuple[int, int]]]:
+    """Each image's detections (as `_detections`) and its (height, width), the images shared
+    out to `workers` processes (`parallel.map_images`)."""
+
+    def make_job(threads: int) -> Callable[[npt.NDArray[np.uint8]], FloatArray]:
+        det = open_detector(threads)
+        return lambda image: _detections(det, image)
+
+    return map_images(make_job, images, workers)
 
 
 def _run(
-    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]]
+    open_detector: DetectorFactory, pairs: Sequence[tuple[Path, Path]], workers: int = 1
 ) -> tuple[list[FloatArray], list[FloatArray]]:
-    """The model's detections and the true boxes, per image, in the image's pixels."""
+    """The detector's detections and the true boxes, per image, in the image's pixels."""
     dets, truths = [], []
-    for image, label in pairs:
-        img = _imread(image)
-        h, w = img.shape[:2]
+    found = _detect_all(open_detector, [image for image, _ in pairs], workers)
+    for (d, (h, w)), (_, label) in zip(found, pairs, strict=True):
         truths.append(read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4)))
-        dets.append(_detections(model, img))
+        dets.append(d)
     return dets, truths
 
 
@@ -93,9 +101,12 @@ def _summarise(
 
 
 def _score(
-    model: HelipadDetector, pairs: Sequence[tuple[Path, Path]], threshold: float
+    open_detector: DetectorFactory,
+    pairs: Sequence[tuple[Path, Path]],
+    threshold: float,
+    workers: int,
 ) -> dict[str, Any]:
-    return _summarise(*_run(model, pairs), threshold)
+    return _summarise(*_run(open_detector, pairs, workers), threshold)
 
 
 def evaluate_held_out(
@@ -105,25 +116,31 @@ def evaluate_held_out(
     data_root: Path | str | None,
     synthetic_dirs: Sequence[Path | str] = (),
     pad_free_dirs: Sequence[Path | str] = (),
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Held-out figures of a model at the operating threshold of `card`; the network's
     geometry (heads, anchors, NMS) is read by `HelipadDetector` from the card file beside
-    `onnx_path`."""
+    `onnx_path`. The frames are shared out to `workers` processes (`parallel`); the latency
+    is measured apart, in this one, on one thread."""
+
     # The runtime itself, down to score 0.001 for the AP; the card's threshold for the rest.
-    model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100)
+    def model(threads: int) -> HelipadDetector:
+        return HelipadDetector(
+            onnx_path, score_threshold=0.001, max_detections=100, threads=threads
+        )
+
     thr = float(card["operating_threshold"])
     result: dict[str, Any] = {"operating_threshold": thr}
     if data_root is not None and Path(data_root).is_dir():
         test = real_images(data_root, "test")
-        result["real_test"] = _score(model, [(i.image, i.label) for i in test], thr)
+        result["real_test"] = _score(model, [(i.image, i.label) for i in test], thr, workers)
         for source in sorted({i.source for i in test}):
             pairs = [(i.image, i.label) for i in test if i.source == source]
-            result[f"real_test/{source}"] = _score(model, pairs, thr)
+            result[f"real_test/{source}"] = _score(model, pairs, thr, workers)
         flight = sorted((Path(data_root) / HELD_OUT_FLIGHT).glob("*.jpg"))
         if flight:
             hits = sum(
-                int(len(d) > 0 and d[0, 4] >= thr)
-                for d in (_detections(model, _imread(f)) for f in flight)
+                int(len(d) > 0 and d[0, 4] >= thr) for d, _ in _detect_all(model, flight, workers)
             )
             result["flight-2020-09-25"] = {
                 "frames": len(flight),
@@ -132,9 +149,9 @@ def evaluate_held_out(
             }
     # two folders of one name (a/test and b/test) each by its own name (dataset_names)
     for d, name in zip(synthetic_dirs, dataset_names(synthetic_dirs), strict=True):
-        result[f"synthetic_test/{name}"] = _score(model, dataset_pairs(d), thr)
+        result[f"synthetic_test/{name}"] = _score(model, dataset_pairs(d), thr, workers)
     for d, name in zip(pad_free_dirs, dataset_names(pad_free_dirs), strict=True):
-        result[f"synthetic_pad_free/{name}"] = _score(model, dataset_pairs(d), thr)
+        result[f"synthetic_pad_free/{name}"] = _score(model, dataset_pairs(d), thr, workers)
     result["latency_ms_640x480_1thread"] = round(_latency(onnx_path, thr), 2)
     return result
 
@@ -159,6 +176,7 @@ def rethreshold_model(
     fp_confidence: float | None = FP_CONFIDENCE,
     resize: Resize | None = None,
     tie_search: bool = True,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Chooses an exported model's operating threshold again with the runtime itself (no
     torch, no checkpoint: a shipped model will do), by `choose_threshold` on its detections in
@@ -174,14 +192,27 @@ def rethreshold_model(
     the threshold is for the verified scores, and the same rule on the network's own scores
     (the refiner off) gives `box_refiner.operating_threshold_unrefined`. A search pass
     triggered at the threshold before has its trigger moved with it, unless `tie_search` is
-    false (a trigger just given). Returns the card;
+    false (a trigger just given). The frames are shared out to `workers` processes
+    (`parallel`: the same detections, in about half the time with 2 on 2 cores, against
+    the detector's one onnxruntime thread). Returns the card;
     `DatasetError` when there is nothing to score."""
     check_limit(fp_per_1000, fp_confidence)  # before the long pass over the frames
     card_path = Path(onnx_path).with_suffix(".json")
     card = load_card(card_path)
     model = HelipadDetector(onnx_path, score_threshold=0.001, max_detections=100, resize=resize)
+
+    def at(threads: int, *, refine: bool = True) -> HelipadDetector:
+        return HelipadDetector(
+            onnx_path,
+            score_threshold=0.001,
+            max_detections=100,
+            resize=model.resize,
+            refine_boxes=refine,
+            threads=threads,
+        )
+
     val_dirs = distinct_roots(val_dirs, "--val")
-    runs = _validation_runs(model, val_dirs, data_root)
+    runs = _validation_runs(at, val_dirs, data_root, workers)
     all_dets = [d for dets, _ in runs.values() for d in dets]
     all_truths = [t for _, truths in runs.values() for t in truths]
     if not all_dets:
@@ -216,14 +247,9 @@ def rethreshold_model(
     if isinstance(refiner, dict):
         refiner.pop("operating_threshold_unrefined", None)
         if model.verifies:
-            with HelipadDetector(
-                onnx_path,
-                score_threshold=0.001,
-                max_detections=100,
-                resize=model.resize,
-                refine_boxes=False,
-            ) as raw:
-                raw_runs = _validation_runs(raw, val_dirs, data_root)
+            raw_runs = _validation_runs(
+                lambda threads: at(threads, refine=False), val_dirs, data_root, workers
+            )
             raw_dets = [d for dets, _ in raw_runs.values() for d in dets]
             unrefined = choose_threshold(
                 raw_dets, all_truths, fp_per_1000=fp_per_1000, confidence=fp_confidence
@@ -303,15 +329,18 @@ def _highest_pad_free(dets: Sequence[FloatArray], truths: Sequence[FloatArray]) 
 
 
 def _validation_runs(
-    model: HelipadDetector, val_dirs: Sequence[Path | str], data_root: Path | str | None
+    open_detector: DetectorFactory,
+    val_dirs: Sequence[Path | str],
+    data_root: Path | str | None,
+    workers: int = 1,
 ) -> dict[str, tuple[list[FloatArray], list[FloatArray]]]:
-    """The model's detections and the true boxes on each folder of `val_dirs` (`val/<name>`)
-    and on the real validation split (`real_val`)."""
+    """The detector's detections and the true boxes on each folder of `val_dirs`
+    (`val/<name>`) and on the real validation split (`real_val`)."""
     runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
     # two folders of one name (mypad/val and runs/synth/val): both count (dataset_names)
     for d, name in zip(val_dirs, dataset_names(val_dirs), strict=True):
-        runs[f"val/{name}"] = _run(model, dataset_pairs(d))
+        runs[f"val/{name}"] = _run(open_detector, dataset_pairs(d), workers)
     real = real_images(data_root, "val") if data_root is not None else []
     if real:
-        runs["real_val"] = _run(model, [(i.image, i.label) for i in real])
+        runs["real_val"] = _run(open_detector, [(i.image, i.label) for i in real], workers)
     return runs

@@ -14,23 +14,18 @@ limit).
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import copy
 import json
 import logging
 import math
-import multiprocessing
 import platform
 import sys
 import time
-import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -81,6 +76,7 @@ from companion.vision.training.metrics import (
     nms,
 )
 from companion.vision.training.model import Darknet, YoloHead, build_model, read_cfg
+from companion.vision.training.parallel import can_fork, forking, map_in_workers
 from companion.vision.training.precision import (
     Precision,
     autocast,
@@ -263,38 +259,12 @@ class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
         return x, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
 
 
-def _can_fork() -> bool:
-    return "fork" in multiprocessing.get_all_start_methods()
-
-
-@contextlib.contextmanager
-def _forking() -> Iterator[None]:
-    """Around the start of forked workers. A forked child inherits OpenCV's thread pool
-    without its threads: here, cv2.setNumThreads in the child hung every time, and a child's
-    OpenCV calls on large images once in 24 tries. With one thread at the fork there is no
-    pool to inherit; this process gets its own back. torch resets its own pools in a forked
-    child, so Python's warning (3.12+) on forking a process with threads is not for this
-    fork."""
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings(
-                "ignore",
-                message=r".*use of fork\(\) may lead to deadlocks",
-                category=DeprecationWarning,
-            )
-            yield
-    finally:
-        cv2.setNumThreads(threads)
-
-
 def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
     if workers == 0:
         return (batches[i] for i in range(len(batches)))
     # Forked where the system can (Python 3.14 starts workers by forkserver by default,
     # which would pickle every training frame to each epoch's worker).
-    fork = _can_fork()
+    fork = can_fork()
     loader = torch.utils.data.DataLoader(
         batches,
         batch_size=None,  # the items are batches already
@@ -304,7 +274,7 @@ def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor,
         timeout=300.0,  # seconds for a batch (they take under one): a stuck worker is an error
         multiprocessing_context="fork" if fork else None,
     )
-    with _forking():  # (the DataLoader forks its workers when iterated)
+    with forking():  # (the DataLoader forks its workers when iterated)
         return iter(loader)
 
 
@@ -376,30 +346,6 @@ class _Predictor:
         return nms(dets, 0.45) if len(dets) else dets
 
 
-#: the frames a validation pass's forked workers read: set before the fork, inherited by
-#: the children (copy-on-write) rather than pickled to them
-_FORKED_SETS: Sequence[Sequence[npt.NDArray[np.uint8]]] = ()
-_worker_predictor: _Predictor | None = None
-
-#: frames a worker's task holds (the results come back a task at a time)
-_PREDICT_CHUNK = 32
-
-#: the fewest frames a worker's share may be before one process does them all: the fork, a
-#: session opened in each worker and the results' return cost some 0.1 s
-_MIN_FRAMES_PER_WORKER = 64
-
-
-def _start_worker(graph: bytes, heads: Sequence[YoloHead], conf: float) -> None:
-    global _worker_predictor
-    _worker_predictor = _Predictor(graph, 1, heads, conf)
-
-
-def _predict_chunk(task: tuple[int, int, int]) -> list[FloatArray]:
-    k, start, stop = task
-    assert _worker_predictor is not None  # (set by the pool's initializer)
-    return [_worker_predictor(im) for im in _FORKED_SETS[k][start:stop]]
-
-
 def predict_sets(
     model: Darknet,
     image_sets: Sequence[Sequence[npt.NDArray[np.uint8]]],
@@ -411,14 +357,14 @@ def predict_sets(
 
     `workers` (default: torch's thread count, `--threads`) processes run it, each with one
     onnxruntime thread, forked where the system can fork and each has 64 frames or more;
-    otherwise one process with that many onnxruntime threads. The decoding and NMS, in
+    otherwise one process with that many onnxruntime threads (`parallel.map_in_workers`).
+    The decoding and NMS, in
     Python, are half of a frame's time, and only processes share them out: on the 2-core AVX2
     EPYC, 2 processes took two thirds of the time of 1 process with 2 threads for a network
     still learning (6.6 to 7.4 against 9.6 to 10.6 ms a 384x288 frame) and four fifths for the
     shipped one (docs/detector-log.md, session 43); on a GPU machine's many cores, where
     validation would be most of an epoch, more. The detections are the same to the bit either
     way (a test checks it)."""
-    global _FORKED_SETS
     want = (model.height, model.width, 3)
     for images in image_sets:
         for k, im in enumerate(images):
@@ -426,39 +372,18 @@ def predict_sets(
                 raise ValueError(
                     f"image {k} has shape {im.shape}, the network takes {want} (letterbox it first)"
                 )
-    asked = torch.get_num_threads() if workers is None else workers
-    if asked < 1:
-        raise ValueError(f"workers must be at least 1, got {asked}")
     graph = onnx_graph(model)
-    frames = sum(len(images) for images in image_sets)
-    n_workers = min(asked, frames // _MIN_FRAMES_PER_WORKER)
-    if n_workers <= 1 or not _can_fork():
-        predictor = _Predictor(graph, asked, model.heads, conf)
-        return [[predictor(im) for im in images] for images in image_sets]
-    tasks = [
-        (k, start, min(start + _PREDICT_CHUNK, len(images)))
-        for k, images in enumerate(image_sets)
-        for start in range(0, len(images), _PREDICT_CHUNK)
-    ]
-    _FORKED_SETS = image_sets
-    try:
-        with (
-            _forking(),
-            concurrent.futures.ProcessPoolExecutor(
-                n_workers,
-                mp_context=multiprocessing.get_context("fork"),
-                initializer=_start_worker,
-                initargs=(graph, model.heads, conf),
-            ) as pool,
-        ):
-            # a worker that dies (killed for memory) is BrokenProcessPool here, not a hang
-            chunks = list(pool.map(_predict_chunk, tasks))
-    finally:
-        _FORKED_SETS = ()
-    found: list[list[FloatArray]] = [[] for _ in image_sets]
-    for (k, _, _), dets in zip(tasks, chunks, strict=True):
-        found[k].extend(dets)
-    return found
+    flat = [im for images in image_sets for im in images]
+    found = map_in_workers(
+        lambda threads: _Predictor(graph, threads, model.heads, conf),
+        flat,
+        torch.get_num_threads() if workers is None else workers,
+    )
+    out, at = [], 0
+    for images in image_sets:
+        out.append(found[at : at + len(images)])
+        at += len(images)
+    return out
 
 
 def _val_sets(
