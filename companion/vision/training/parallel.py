@@ -103,6 +103,8 @@ def map_in_workers(
     if n <= 1 or not can_fork():
         job = make_job(workers)
         return [job(item) for item in items]
+    if _forked is not None:  # the workers read one pass's job and items from this module
+        raise RuntimeError("map_in_workers runs one pass at a time in a process")
     spans = [(i, min(i + _CHUNK, len(items))) for i in range(0, len(items), _CHUNK)]
     _forked = (make_job, items)
     try:
