@@ -35,3 +35,25 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"the paper authors' data is not at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture
+def process_pools(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The worker counts of the process pools started while the test runs (the passes over
+    frames of `companion.vision.training.parallel`), in order; skips where no pool forks."""
+    import concurrent.futures
+    from typing import Any
+
+    from companion.vision.training import parallel
+
+    if not parallel.can_fork():
+        pytest.skip("this system cannot fork")
+    pools: list[int] = []
+
+    class CountedPool(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, workers: int, **kwargs: Any) -> None:
+            pools.append(workers)
+            super().__init__(workers, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
+    return pools

@@ -1376,13 +1376,11 @@ def _frames_of_many_sizes(root: Path, n: int) -> Path:
 
 
 def test_the_passes_over_frames_find_in_worker_processes_what_one_process_finds(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, process_pools: list[int]
 ) -> None:
     """Mining, the refiner's validation and the choice of the threshold, with their frames
     shared out to forked processes: the same crops, figures and thresholds as in one."""
     pytest.importorskip("torch", reason="the training module needs the [train] extra")
-    import concurrent.futures
-
     from companion.vision.training import parallel
     from companion.vision.training.box_refiner import (
         labelled_sources,
@@ -1391,16 +1389,7 @@ def test_the_passes_over_frames_find_in_worker_processes_what_one_process_finds(
     )
     from companion.vision.training.evaluate import rethreshold_model
 
-    if not parallel.can_fork():
-        pytest.skip("this system cannot fork")
-    pools: list[int] = []
-
-    class CountedPool(concurrent.futures.ProcessPoolExecutor):
-        def __init__(self, workers: int, **kwargs: Any) -> None:
-            pools.append(workers)
-            super().__init__(workers, **kwargs)
-
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
+    pools = process_pools
     monkeypatch.setattr(parallel, "MIN_ITEMS_PER_WORKER", 4)  # a pool for these few frames
     path = _detector_with_refiner(
         tmp_path / "m", (0.02, -0.01, 0.0, 0.03), second=0.5, probability=(0.8, 0.1)

@@ -267,6 +267,17 @@ def test_validation_metrics_are_the_benchmarks() -> None:
     assert m["map50_95"] == pytest.approx((1.0 + 8 * 0.5) / 10)
 
 
+def _tiny_model_that_finds_boxes() -> Any:
+    """TINY_CFG's network, seeded, its objectness biased up: some cells of any frame pass
+    the validation's score floor (0.001)."""
+    torch.manual_seed(0)
+    model = build_model(TINY_CFG).eval()
+    with torch.no_grad():
+        for layer in (6, 11):
+            model.layers[layer][0].bias[4::6] += 4.0
+    return model
+
+
 def test_validation_runs_the_exported_graph_as_torch_would() -> None:
     """`predict` runs the network exported and in onnxruntime: the boxes torch's own forward
     pass decodes to, in float32 even inside a bfloat16 run, and a frame of another size than
@@ -275,11 +286,7 @@ def test_validation_runs_the_exported_graph_as_torch_would() -> None:
     from companion.vision.training.data import to_chw_rgb
     from companion.vision.training.train import predict
 
-    torch.manual_seed(0)
-    model = build_model(TINY_CFG).eval()
-    with torch.no_grad():  # objectness up: some cells pass the validation's 0.001
-        for layer in (6, 11):
-            model.layers[layer][0].bias[4::6] += 4.0
+    model = _tiny_model_that_finds_boxes()
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(3)]
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -296,32 +303,17 @@ def test_validation_runs_the_exported_graph_as_torch_would() -> None:
 
 
 def test_validation_in_worker_processes_finds_what_one_process_finds(
-    monkeypatch: pytest.MonkeyPatch,
+    process_pools: list[int],
 ) -> None:
     """`predict_sets` shares the frames out to forked processes where each has 64 or more:
-    every frame's detections the same to the bit, in the sets' order, chunks crossing no set;
-    fewer frames stay in this process."""
+    every frame's detections the same to the bit, in the sets' order; fewer frames stay in
+    this process."""
     pytest.importorskip("onnxruntime")
-    import concurrent.futures
-
     from companion.vision.training import parallel
     from companion.vision.training import train as train_module
 
-    if not parallel.can_fork():
-        pytest.skip("this system cannot fork")
-    pools: list[int] = []
-
-    class CountedPool(concurrent.futures.ProcessPoolExecutor):
-        def __init__(self, workers: int, **kwargs: Any) -> None:
-            pools.append(workers)
-            super().__init__(workers, **kwargs)
-
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", CountedPool)
-    torch.manual_seed(0)
-    model = build_model(TINY_CFG).eval()
-    with torch.no_grad():  # objectness up: some cells pass the validation's 0.001
-        for layer in (6, 11):
-            model.layers[layer][0].bias[4::6] += 4.0
+    pools = process_pools
+    model = _tiny_model_that_finds_boxes()
     rng = np.random.default_rng(2)
     sets = [
         [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(n)] for n in (70, 5, 91)

@@ -59,10 +59,9 @@ from companion.vision.box_refiner import (
     frame_scale,
 )
 from companion.vision.detector import HelipadDetector, verified_score
-from companion.vision.images import ImageReadError, read_image
 from companion.vision.metrics import box_iou
 from companion.vision.training.card import git_commit, move_tied_trigger, write_card
-from companion.vision.training.data import dataset_pairs, read_yolo_labels
+from companion.vision.training.data import dataset_pairs, read_labelled
 from companion.vision.training.device import check_device, torch_device
 from companion.vision.training.parallel import map_in_workers
 from companion.vision.training.precision import (
@@ -340,17 +339,7 @@ def _labelled_images(
     """Each image (BGR uint8) of `pairs` with its labels in its pixels ((0, 4) where it has
     no label file: pad-free)."""
     for image_path, label_path in pairs:
-        yield _read_labelled(image_path, label_path)
-
-
-def _read_labelled(image_path: Path, label_path: Path) -> tuple[npt.NDArray[np.uint8], FloatArray]:
-    try:
-        image = read_image(image_path)
-    except ImageReadError as exc:
-        raise ValueError(f"{image_path}: not a readable image ({exc.reason})") from None
-    h, w = image.shape[:2]
-    labels = read_yolo_labels(label_path, w, h) if label_path.is_file() else np.zeros((0, 4))
-    return image, labels
+        yield read_labelled(image_path, label_path)
 
 
 #: opens the detectors a pass runs, with the onnxruntime threads given (in each worker)
@@ -379,7 +368,7 @@ def mined_candidates(
         detectors = open_detectors(threads)
 
         def candidates(pair: tuple[Path, Path]) -> FloatArray:
-            image, _ = _read_labelled(*pair)
+            image, _ = read_labelled(*pair)
             found = [[*d.bbox, d.score] for det in detectors for d in det.detect(image)]
             return np.array(found, dtype=np.float64).reshape(-1, 5)
 
@@ -855,7 +844,7 @@ def validate_refiner(
     def make_job(threads: int) -> Callable[[tuple[Path, Path]], _FrameFigures]:
         det = HelipadDetector(detector, score_threshold=0.001, refine_boxes=False, threads=threads)
         frame_refiner = BoxRefiner(model, threads=threads)
-        return lambda pair: _validate_frame(det, frame_refiner, mine_score, *_read_labelled(*pair))
+        return lambda pair: _validate_frame(det, frame_refiner, mine_score, *read_labelled(*pair))
 
     items = [(name, pair) for name, pairs, _ in val for pair in pairs]
     figures = map_in_workers(make_job, [pair for _, pair in items], workers)

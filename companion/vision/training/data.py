@@ -300,14 +300,21 @@ def dataset_names(roots: Sequence[Path | str]) -> list[str]:
     return out
 
 
-def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:
-    """Reads an image and its labels, scaled (aspect kept) to fit `fit` = (width, height)."""
+def read_labelled(image: Path, label: Path) -> tuple[U8, FloatArray]:
+    """An image (BGR uint8) and its labels' boxes in its pixels ((0, 4) where it has no label
+    file: pad-free); `DatasetError` naming the file that cannot be read."""
     try:
         img = read_image(image)
     except ImageReadError as exc:
         raise DatasetError(f"{image}: cannot read image ({exc.reason})") from None
     h, w = img.shape[:2]
-    boxes = read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4))
+    return img, read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4))
+
+
+def load_sample(image: Path, label: Path, fit: tuple[int, int], source: str) -> Sample:
+    """Reads an image and its labels, scaled (aspect kept) to fit `fit` = (width, height)."""
+    img, boxes = read_labelled(image, label)
+    h, w = img.shape[:2]
     s = min(fit[0] / w, fit[1] / h)
     nw, nh = max(1, round(w * s)), max(1, round(h * s))
     if (nw, nh) != (w, h):
