@@ -758,6 +758,7 @@ def _run(args: argparse.Namespace) -> int:
             data_root=None if args.no_real else str(args.data_root),
             fp_per_1000=args.fp_per_1000,
             fp_confidence=args.fp_confidence,
+            workers=args.threads,
         )
         if args.export is not None:
             _export(args.rethreshold / "model.onnx", args.export)

@@ -1387,7 +1387,7 @@ def test_the_passes_over_frames_find_in_worker_processes_what_one_process_finds(
         mined_candidates,
         validate_refiner,
     )
-    from companion.vision.training.evaluate import rethreshold_model
+    from companion.vision.training.evaluate import evaluate_held_out, rethreshold_model
 
     pools = process_pools
     monkeypatch.setattr(parallel, "MIN_ITEMS_PER_WORKER", 4)  # a pool for these few frames
@@ -1414,17 +1414,33 @@ def test_the_passes_over_frames_find_in_worker_processes_what_one_process_finds(
     for field in ("crops", "offsets", "is_pad"):
         np.testing.assert_array_equal(getattr(alone, field), getattr(shared, field))
 
-    refiner = path.parent / "box.onnx"
-    validated = validate_refiner(refiner, sources, detector=str(path), workers=1)["validation"]
-    assert (
-        validated == validate_refiner(refiner, sources, detector=str(path), workers=3)["validation"]
-    )
-    assert validated["by_source"]["a"]["boxes"] > 0 and validated["verifier"]
+    def fresh(k: int) -> Path:  # each pass below rewrites a card: each on its own copy
+        shutil.copytree(path.parent, tmp_path / f"m{k}")
+        return tmp_path / f"m{k}" / path.name
+
+    validated = [
+        validate_refiner(m.parent / "box.onnx", sources, detector=str(m), workers=w)["validation"]
+        for m, w in ((fresh(1), 1), (fresh(2), 3))
+    ]
+    assert validated[0].pop("detector") != validated[1].pop("detector")  # (each its copy)
+    assert validated[0] == validated[1]
+    assert validated[0]["by_source"]["a"]["boxes"] > 0 and validated[0]["verifier"]
     assert pools == [3, 3]
 
-    once = rethreshold_model(path, val_dirs=[a, b], data_root=None, workers=1)
-    again = rethreshold_model(path, val_dirs=[a, b], data_root=None, workers=3)
+    once = rethreshold_model(fresh(3), val_dirs=[a, b], data_root=None, workers=1)
+    again = rethreshold_model(fresh(4), val_dirs=[a, b], data_root=None, workers=3)
     assert pools == [3] * 6  # two folders, each with the refiner and without
     assert again["operating_threshold"] == once["operating_threshold"]
     assert again["metrics"]["validation"] == once["metrics"]["validation"]
     assert again["box_refiner"] == once["box_refiner"]
+
+    held_out = [
+        evaluate_held_out(
+            path, once, data_root=None, synthetic_dirs=[a], pad_free_dirs=[b], workers=w
+        )
+        for w in (1, 3)
+    ]
+    assert pools == [3] * 8
+    for scores in held_out:
+        scores.pop("latency_ms_640x480_1thread")
+    assert held_out[0] == held_out[1] and held_out[0]["synthetic_test/a"]["images"] == 21

@@ -4,6 +4,7 @@ asked. No GPU is here: its runtime's answers are faked at the lowest layer (the
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from pathlib import Path
 
 import pytest
@@ -103,6 +104,9 @@ def test_autocast_is_that_of_the_device() -> None:
     assert not torch.is_autocast_enabled("cpu")
     with precision.autocast("fp32", "cpu"):
         assert not torch.is_autocast_enabled("cpu")
+    with pytest.warns(UserWarning, match="CUDA is not available") if NO_CUDA else nullcontext():
+        on_gpu = precision.autocast("bf16", "cuda")  # (built here; entered only on a GPU)
+    assert on_gpu.device == "cuda" and on_gpu.fast_dtype == torch.bfloat16
 
 
 def test_the_distillation_loss_stays_on_its_inputs_device() -> None:

@@ -362,7 +362,8 @@ def mined_candidates(
     offsets; a false one (IoU < 0.3 with every label) `negative_crops` times, jittered.
     Several detectors (a model at its own input size and at its search pass's): the
     candidates of each. The detectors run in `workers` processes (`parallel`), the crops are
-    cut here, in the frames' order: the same crops and jitter either way."""
+    cut here, in the frames' order, each frame read again: the same crops and jitter either
+    way (the random draws stay here, in order)."""
 
     def make_job(threads: int) -> Callable[[tuple[Path, Path]], FloatArray]:
         detectors = open_detectors(threads)
@@ -474,7 +475,9 @@ def train_refiner(
         raise ValueError("no labelled boxes in the training folders")
     search = None
     if config.verify:
-        with HelipadDetector(config.detector, refine_boxes=False) as probe:
+        with HelipadDetector(
+            config.detector, score_threshold=config.mine_score, refine_boxes=False
+        ) as probe:  # (the miners below, opened in each worker process, are the same)
             search = probe.card.search
 
         def open_miners(threads: int) -> list[HelipadDetector]:

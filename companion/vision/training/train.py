@@ -259,7 +259,11 @@ class TrainBatches(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
         return x, torch.tensor(targets, dtype=torch.float32).reshape(-1, 6)
 
 
-def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+def _loader(
+    batches: TrainBatches, workers: int, *, pin: bool = False
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """The epoch's batches, made by `workers` processes ahead of the steps (0: here, as they
+    are taken); `pin`: in page-locked memory, which a copy to a GPU can overlap."""
     if workers == 0:
         return (batches[i] for i in range(len(batches)))
     # Forked where the system can (Python 3.14 starts workers by forkserver by default,
@@ -273,6 +277,7 @@ def _loader(batches: TrainBatches, workers: int) -> Iterator[tuple[torch.Tensor,
         prefetch_factor=2,
         timeout=300.0,  # seconds for a batch (they take under one): a stuck worker is an error
         multiprocessing_context="fork" if fork else None,
+        pin_memory=pin,
     )
     with forking():  # (the DataLoader forks its workers when iterated)
         return iter(loader)
@@ -424,9 +429,11 @@ def with_pad_free(s: EvalSet, n: int | None) -> EvalSet:
     return EvalSet(s.name, [s.images[i] for i in keep], [s.truths[i] for i in keep])
 
 
-def evaluate(model: Darknet, sets: Sequence[EvalSet]) -> dict[str, dict[str, float]]:
-    """mAP@0.5, mAP@0.5:0.95 and median IoU on each set."""
-    found = predict_sets(model, [s.images for s in sets])
+def evaluate(
+    model: Darknet, sets: Sequence[EvalSet], workers: int | None = None
+) -> dict[str, dict[str, float]]:
+    """mAP@0.5, mAP@0.5:0.95 and median IoU on each set (`predict_sets`' `workers`)."""
+    found = predict_sets(model, [s.images for s in sets], workers=workers)
     return {s.name: detection_metrics(dets, s.truths) for s, dets in zip(sets, found, strict=True)}
 
 
@@ -684,7 +691,9 @@ def train(
         if frozen_bn:
             freeze_batch_norm(model)
         t_epoch = time.monotonic()
-        batches = _loader(TrainBatches(samples, config, epoch), config.loader_workers)
+        batches = _loader(
+            TrainBatches(samples, config, epoch), config.loader_workers, pin=device.type == "cuda"
+        )
         running = np.zeros(3)
         bar = tqdm(
             range(steps_per_epoch),
@@ -695,8 +704,7 @@ def train(
         )
         for it in bar:
             x, t = next(batches)
-            if device.type != "cpu":
-                x, t = x.to(device, non_blocking=True), t.to(device, non_blocking=True)
+            x, t = x.to(device, non_blocking=True), t.to(device, non_blocking=True)  # (CPU: as is)
             sched_step = step
             if config.time_limit_s is not None:
                 now = time.monotonic()
@@ -748,7 +756,7 @@ def train(
                 "training step (loading the data took it): nothing trained, nothing exported"
             )
         t_val = time.monotonic()
-        metrics = evaluate(ema.model, epoch_sets)
+        metrics = evaluate(ema.model, epoch_sets, config.threads)
         fit = fitness(metrics)
         t_end = time.monotonic()
         record = {
@@ -797,7 +805,7 @@ def train(
     # ---- the best epoch, its threshold, export
     best = load_checkpoint(out / "best.pt")
     threshold, validation, n_free, let_through = _threshold_and_metrics(
-        best, sets, config.fp_per_1000, config.fp_confidence
+        best, sets, config.fp_per_1000, config.fp_confidence, config.threads
     )
     seconds = time.monotonic() - t_start
     metrics_out: dict[str, Any] = {
@@ -891,12 +899,16 @@ def check_run_dir(run_dir: Path | str) -> None:
 
 
 def _threshold_and_metrics(
-    model: Darknet, sets: Sequence[EvalSet], fp_per_1000: float, fp_confidence: float | None
+    model: Darknet,
+    sets: Sequence[EvalSet],
+    fp_per_1000: float,
+    fp_confidence: float | None,
+    workers: int,
 ) -> tuple[float, dict[str, dict[str, float]], int, int]:
-    """One pass of `model` over the validation sets: the operating threshold, each set's
-    metrics, how many pad-free frames the threshold was chosen on, and how many false
-    positives on them it lets through."""
-    per_set = predict_sets(model, [s.images for s in sets])
+    """One pass of `model` over the validation sets (in `workers` processes): the operating
+    threshold, each set's metrics, how many pad-free frames the threshold was chosen on, and
+    how many false positives on them it lets through."""
+    per_set = predict_sets(model, [s.images for s in sets], workers=workers)
     dets = [d for found in per_set for d in found]
     truths = [t for s in sets for t in s.truths]
     threshold = choose_threshold(dets, truths, fp_per_1000=fp_per_1000, confidence=fp_confidence)
@@ -917,12 +929,14 @@ def rethreshold(
     data_root: str | None,
     fp_per_1000: float = 1.0,
     fp_confidence: float | None = FP_CONFIDENCE,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Chooses the operating threshold of a finished run again (`choose_threshold` on the
     best epoch's detections), on the validation folders given and the real validation split,
     for example with a longer pad-free validation series than training had; rescores the
     validation sets and rewrites the run's `model.json` (dropping its held-out figures, which
-    were taken at the old threshold) and `summary.json`. Returns the card."""
+    were taken at the old threshold) and `summary.json`; the frames in `workers` processes
+    (`predict_sets`). Returns the card."""
     check_limit(fp_per_1000, fp_confidence)
     out = Path(run_dir)
     check_run_dir(out)
@@ -938,7 +952,7 @@ def rethreshold(
     if not sets:
         raise ValueError("no validation images")
     threshold, validation, n_free, let_through = _threshold_and_metrics(
-        best, sets, fp_per_1000, fp_confidence
+        best, sets, fp_per_1000, fp_confidence, workers
     )
     card["operating_threshold"] = threshold
     card["metrics"]["validation"] = validation
