@@ -907,7 +907,9 @@ def test_the_best_epoch_is_kept_and_flat_epochs_stop_the_run(
     monkeypatch.setattr(
         train_mod,
         "evaluate",
-        lambda _model, sets: {s.name: {"map50": 0.5, "map50_95": next(per_epoch)} for s in sets},
+        lambda _model, sets, _workers: {
+            s.name: {"map50": 0.5, "map50_95": next(per_epoch)} for s in sets
+        },
     )
     config = _tiny_train_config(cfg_file, data, epochs=5, patience=2)
     summary = train_mod.train(config, tmp_path / "run", progress=False)
