@@ -782,13 +782,12 @@ def _verifier_figures(
 
 #: what `validate_refiner` takes from a frame: its labels' count, the verified candidates
 #: (true, network score, probability), and where the detector's best box overlaps a label,
-#: the chain of its refined boxes with the labels and the frame's scale, and (side, IoU
+#: the chain of its refined boxes with the labels and the frame's scale, with (side, IoU
 #: before, IoU after one pass)
 _FrameFigures = tuple[
     int,
     list[tuple[bool, float, float]],
-    tuple[list[FloatArray], FloatArray, float] | None,
-    tuple[float, float, float] | None,
+    tuple[tuple[list[FloatArray], FloatArray, float], tuple[float, float, float]] | None,
 ]
 
 
@@ -809,11 +808,11 @@ def _validate_frame(
             if iou >= 0.5 or iou < 0.3:
                 candidates.append((iou >= 0.5, d.score, float(prob)))
     if not dets or not len(labels):
-        return len(labels), candidates, None, None
+        return len(labels), candidates, None
     box = np.asarray(dets[0].bbox, dtype=np.float64)
     before = float(box_iou(box, labels).max())
     if before < 0.3:
-        return len(labels), candidates, None, None
+        return len(labels), candidates, None
     chain = [box]
     for _ in range(MAX_PASSES):
         chain.append(apply_offsets(chain[-1], refiner.offsets(image, chain[-1]))[0])
@@ -822,7 +821,7 @@ def _validate_frame(
     # binned by the box's side as the runtime's limit reads it: over the frame's scale, so
     # that a 1280x720 frame's 100 px box falls with a 640x360 frame's 50 px one
     side = max(box[2] - box[0], box[3] - box[1]) / scale
-    return len(labels), candidates, (chain, labels, scale), (float(side), before, after)
+    return len(labels), candidates, ((chain, labels, scale), (float(side), before, after))
 
 
 def validate_refiner(
@@ -856,13 +855,13 @@ def validate_refiner(
     # each pass's box, the labels, the frame's scale
     chains: list[tuple[list[FloatArray], FloatArray, float]] = []
     n_pads = n_pad_free = 0
-    for (name, _), (n_labels, verified, chain, row) in zip(items, figures, strict=True):
+    for (name, _), (n_labels, verified, refined) in zip(items, figures, strict=True):
         n_pads += n_labels
         n_pad_free += not n_labels
         candidates.extend(verified)
-        if chain is not None and row is not None:
-            chains.append(chain)
-            rows.append((name, *row))
+        if refined is not None:
+            chains.append(refined[0])
+            rows.append((name, *refined[1]))
     card = dict(refiner.card.raw)
     by_bin: dict[str, dict[str, float | int]] = {}
     edges: list[tuple[float, float, float]] = []

@@ -360,10 +360,9 @@ def predict_sets(
 ) -> list[list[FloatArray]]:
     """`predict` on each of several sets of images, the network exported once for them all.
 
-    `workers` (default: torch's thread count, `--threads`) processes run it, each with one
-    onnxruntime thread, forked where the system can fork and each has 64 frames or more;
-    otherwise one process with that many onnxruntime threads (`parallel.map_in_workers`).
-    The decoding and NMS, in
+    Up to `workers` (default: torch's thread count, `--threads`) forked processes run it,
+    sharing that many onnxruntime threads, where each gets 64 frames or more (on Linux); else
+    one process with that many threads (`parallel.map_in_workers`). The decoding and NMS, in
     Python, are half of a frame's time, and only processes share them out: on the 2-core AVX2
     EPYC, 2 processes took two thirds of the time of 1 process with 2 threads for a network
     still learning (6.6 to 7.4 against 9.6 to 10.6 ms a 384x288 frame) and four fifths for the
