@@ -365,6 +365,41 @@ def test_held_out_scores_only_the_synthetic_test_frames_asked_for(
     assert copy.read_bytes() == model.read_bytes()
 
 
+def test_a_bad_label_file_is_refused_before_any_frame_is_run(
+    model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The held-out scoring and the threshold's choice read every set's labels first: a bad
+    file in the last set was refused only after the detector's passes over the others."""
+    from companion.vision.training import evaluate
+    from companion.vision.training.data import DatasetError
+
+    passes: list[int] = []
+    detect_all = evaluate._detect_all
+
+    def counted(*args: Any) -> Any:
+        passes.append(1)
+        return detect_all(*args)
+
+    monkeypatch.setattr(evaluate, "_detect_all", counted)
+    good = _folder(tmp_path / "good", 2, labelled=True)
+    bad = _folder(tmp_path / "bad", 2, labelled=True)
+    (bad / "labels" / "f1.txt").write_text("0 0.5 0.5 0.2 0.1\n1 0.5 0.5 0.2 0.1\n")
+    card = json.loads(model.with_suffix(".json").read_text())
+    with pytest.raises(DatasetError, match=r"f1\.txt:2: class 1"):
+        evaluate.evaluate_held_out(model, card, data_root=None, synthetic_dirs=[good, bad])
+    with pytest.raises(DatasetError, match=r"f1\.txt:2: class 1"):
+        evaluate.evaluate_held_out(
+            model, card, data_root=None, pad_free_dirs=[bad], synthetic_dirs=[good]
+        )
+    with pytest.raises(DatasetError, match=r"f1\.txt:2: class 1"):
+        evaluate.rethreshold_model(model, val_dirs=[good, bad], data_root=None)
+    assert passes == []
+    # and with the labels mended, the same calls run a pass for each set
+    (bad / "labels" / "f1.txt").write_text("0 0.5 0.5 0.2 0.1\n")
+    scores = evaluate.evaluate_held_out(model, card, data_root=None, synthetic_dirs=[good, bad])
+    assert len(passes) == 2 and scores["synthetic_test/bad"]["images"] == 2
+
+
 def test_a_card_that_is_not_a_json_object_is_named() -> None:
     from companion.vision.training.card import CardError, load_card
 

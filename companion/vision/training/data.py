@@ -106,11 +106,18 @@ def parse_yolo_labels(path: Path) -> list[tuple[float, float, float, float]]:
 def read_yolo_labels(path: Path, width: int, height: int) -> FloatArray:
     """Boxes (N, 4) in pixels from a YOLO label file (`parse_yolo_labels`) of an image of
     `width` x `height`, clipped to the image."""
-    rows = [
-        [(cx - w / 2) * width, (cy - h / 2) * height, (cx + w / 2) * width, (cy + h / 2) * height]
-        for cx, cy, w, h in parse_yolo_labels(path)
-    ]
-    boxes = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    return yolo_boxes(parse_yolo_labels(path), width, height)
+
+
+def yolo_boxes(
+    rows: Sequence[tuple[float, float, float, float]], width: int, height: int
+) -> FloatArray:
+    """Boxes (N, 4) in pixels from YOLO boxes (cx, cy, w, h), fractions of an image of
+    `width` x `height` (`parse_yolo_labels`), clipped to the image."""
+    boxes = np.array(
+        [[cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2] for cx, cy, w, h in rows],
+        dtype=np.float64,
+    ).reshape(-1, 4) * np.array([width, height, width, height], dtype=np.float64)
     # the image spans -0.5 .. width - 0.5 (the centre of its first pixel is 0)
     boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, width - 0.5)
     boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, height - 0.5)

@@ -31,7 +31,8 @@ from companion.vision.training.data import (
     dataset_names,
     dataset_pairs,
     distinct_roots,
-    read_yolo_labels,
+    parse_yolo_labels,
+    yolo_boxes,
 )
 from companion.vision.training.metrics import detection_metrics, recall_and_false_positives
 from companion.vision.training.parallel import map_images
@@ -73,14 +74,28 @@ def _detect_all(
     return map_images(make_job, images, workers)
 
 
+Labels = list[list[tuple[float, float, float, float]]]
+
+
+def _read_labels(pairs: Sequence[tuple[Path, Path]]) -> Labels:
+    """Each image's boxes (`data.parse_yolo_labels`; none without a label file): read before
+    any pass over the frames, so that a bad file is refused (`DatasetError`, its file and
+    line) before the detector has run, not after."""
+    return [parse_yolo_labels(label) if label.is_file() else [] for _, label in pairs]
+
+
 def _run(
-    open_detector: DetectorFactory, pairs: Sequence[tuple[Path, Path]], workers: int = 1
+    open_detector: DetectorFactory,
+    pairs: Sequence[tuple[Path, Path]],
+    workers: int,
+    labels: Labels,
 ) -> tuple[list[FloatArray], list[FloatArray]]:
-    """The detector's detections and the true boxes, per image, in the image's pixels."""
-    dets, truths = [], []
+    """The detector's detections and the true boxes, per image, in the image's pixels;
+    `labels` the pairs' boxes as `_read_labels` read them."""
     found = _detect_all(open_detector, [image for image, _ in pairs], workers)
-    for (d, (h, w)), (_, label) in zip(found, pairs, strict=True):
-        truths.append(read_yolo_labels(label, w, h) if label.is_file() else np.zeros((0, 4)))
+    dets, truths = [], []
+    for (d, (h, w)), boxes in zip(found, labels, strict=True):
+        truths.append(yolo_boxes(boxes, w, h))
         dets.append(d)
     return dets, truths
 
@@ -105,8 +120,9 @@ def _score(
     pairs: Sequence[tuple[Path, Path]],
     threshold: float,
     workers: int,
+    labels: Labels,
 ) -> dict[str, Any]:
-    return _summarise(*_run(open_detector, pairs, workers), threshold)
+    return _summarise(*_run(open_detector, pairs, workers, labels), threshold)
 
 
 def evaluate_held_out(
@@ -120,8 +136,9 @@ def evaluate_held_out(
 ) -> dict[str, Any]:
     """Held-out figures of a model at the operating threshold of `card`; the network's
     geometry (heads, anchors, NMS) is read by `HelipadDetector` from the card file beside
-    `onnx_path`. The frames are shared out to `workers` processes (`parallel`); the latency
-    is measured apart, in this one, on one thread."""
+    `onnx_path`. Every set's label files are read first (`DatasetError` for a bad one, before
+    any frame is run). The frames are shared out to `workers` processes (`parallel`); the
+    latency is measured apart, in this one, on one thread."""
 
     # The runtime itself, down to score 0.001 for the AP; the card's threshold for the rest.
     def model(threads: int) -> HelipadDetector:
@@ -131,27 +148,36 @@ def evaluate_held_out(
 
     thr = float(card["operating_threshold"])
     result: dict[str, Any] = {"operating_threshold": thr}
+    # every labelled set's labels are read before the first frame is run (a bad label file
+    # of the last set was refused only after the passes over the others)
+    real: dict[str, list[tuple[Path, Path]]] = {}
+    flight: list[Path] = []
     if data_root is not None and Path(data_root).is_dir():
         test = real_images(data_root, "test")
-        result["real_test"] = _score(model, [(i.image, i.label) for i in test], thr, workers)
+        real["real_test"] = [(i.image, i.label) for i in test]
         for source in sorted({i.source for i in test}):
-            pairs = [(i.image, i.label) for i in test if i.source == source]
-            result[f"real_test/{source}"] = _score(model, pairs, thr, workers)
+            real[f"real_test/{source}"] = [(i.image, i.label) for i in test if i.source == source]
         flight = sorted((Path(data_root) / HELD_OUT_FLIGHT).glob("*.jpg"))
-        if flight:
-            hits = sum(
-                int(len(d) > 0 and d[0, 4] >= thr) for d, _ in _detect_all(model, flight, workers)
-            )
-            result["flight-2020-09-25"] = {
-                "frames": len(flight),
-                "frames_with_detection": hits,
-                "note": "all frames, including those where the pad is partly out of view",
-            }
+    synthetic: dict[str, list[tuple[Path, Path]]] = {}
     # two folders of one name (a/test and b/test) each by its own name (dataset_names)
     for d, name in zip(synthetic_dirs, dataset_names(synthetic_dirs), strict=True):
-        result[f"synthetic_test/{name}"] = _score(model, dataset_pairs(d), thr, workers)
+        synthetic[f"synthetic_test/{name}"] = dataset_pairs(d)
     for d, name in zip(pad_free_dirs, dataset_names(pad_free_dirs), strict=True):
-        result[f"synthetic_pad_free/{name}"] = _score(model, dataset_pairs(d), thr, workers)
+        synthetic[f"synthetic_pad_free/{name}"] = dataset_pairs(d)
+    labels = {key: _read_labels(pairs) for key, pairs in {**real, **synthetic}.items()}
+    for key, pairs in real.items():
+        result[key] = _score(model, pairs, thr, workers, labels[key])
+    if flight:
+        hits = sum(
+            int(len(d) > 0 and d[0, 4] >= thr) for d, _ in _detect_all(model, flight, workers)
+        )
+        result["flight-2020-09-25"] = {
+            "frames": len(flight),
+            "frames_with_detection": hits,
+            "note": "all frames, including those where the pad is partly out of view",
+        }
+    for key, pairs in synthetic.items():
+        result[key] = _score(model, pairs, thr, workers, labels[key])
     result["latency_ms_640x480_1thread"] = round(_latency(onnx_path, thr), 2)
     return result
 
@@ -335,12 +361,15 @@ def _validation_runs(
     workers: int = 1,
 ) -> dict[str, tuple[list[FloatArray], list[FloatArray]]]:
     """The detector's detections and the true boxes on each folder of `val_dirs`
-    (`val/<name>`) and on the real validation split (`real_val`)."""
-    runs: dict[str, tuple[list[FloatArray], list[FloatArray]]] = {}
+    (`val/<name>`) and on the real validation split (`real_val`); every label file is read
+    before the first frame is run."""
+    sets: dict[str, list[tuple[Path, Path]]] = {}
     # two folders of one name (mypad/val and runs/synth/val): both count (dataset_names)
     for d, name in zip(val_dirs, dataset_names(val_dirs), strict=True):
-        runs[f"val/{name}"] = _run(open_detector, dataset_pairs(d), workers)
+        sets[f"val/{name}"] = dataset_pairs(d)
     real = real_images(data_root, "val") if data_root is not None else []
     if real:
-        runs["real_val"] = _run(open_detector, [(i.image, i.label) for i in real], workers)
+        sets["real_val"] = [(i.image, i.label) for i in real]
+    labels = {key: _read_labels(pairs) for key, pairs in sets.items()}  # all before any pass
+    runs = {key: _run(open_detector, pairs, workers, labels[key]) for key, pairs in sets.items()}
     return runs
