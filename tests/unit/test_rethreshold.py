@@ -206,7 +206,7 @@ def test_a_rendered_folder_is_synthetic_and_a_folder_given_twice_counts_once(
     assert "given twice" in caplog.text
     assert card["datasets"]["val"]["by_folder"] == {
         "mine": {"frames": 3, "pad_free": 0, "rendered": False},
-        "val": {"frames": 2, "pad_free": 2, "rendered": True},
+        "val": {"frames": 2, "pad_free": 2, "rendered": True, "renderer": 3},
     }
     assert card["datasets"]["val"]["synthetic_pad_free"] == 2
     assert card["datasets"]["val"]["own"] == 3

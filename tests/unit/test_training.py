@@ -787,6 +787,7 @@ def test_smoke_training_run_and_export(tmp_path: Path, monkeypatch: pytest.Monke
     mixed_card = rethreshold(tmp_path / "run", val_dirs=[str(data), str(rendered)], data_root=None)
     assert set(mixed_card["metrics"]["validation"]) == {"own_val", "synthetic_val"}
     assert mixed_card["datasets"]["val"]["by_folder"]["val"]["rendered"] is True
+    assert mixed_card["datasets"]["val"]["by_folder"]["val"]["renderer"] == RENDERER_VERSION
     assert (mixed_card["datasets"]["val"]["synthetic"], mixed_card["datasets"]["val"]["own"]) == (
         2,
         6,
@@ -1127,6 +1128,7 @@ def test_companion_train_uses_the_synthetic_frames_asked_for_not_all_those_store
     tmp_path: Path,
 ) -> None:
     from companion.cli import main
+    from companion.sim.scene import RENDERER_VERSION
 
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
@@ -1146,6 +1148,7 @@ def test_companion_train_uses_the_synthetic_frames_asked_for_not_all_those_store
             "frames": n,
             "pad_free": 1,  # frame 0 of a series is pad-free
             "rendered": True,
+            "renderer": RENDERER_VERSION,
         }
         assert card["datasets"]["train"]["synthetic"] == n and card["datasets"]["train"]["own"] == 0
         assert card["datasets"]["val"]["by_folder"]["val"]["frames"] == n
@@ -1159,6 +1162,7 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
     """The card called every `--train`/`--val` folder synthetic, your photos included, and
     training pooled your validation frames into `synthetic_val`."""
     from companion.cli import main
+    from companion.sim.scene import RENDERER_VERSION
 
     cfg_file = tmp_path / "tiny.cfg"
     cfg_file.write_text(TINY_CFG)
@@ -1178,7 +1182,12 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
     assert set(train["by_folder"]) == {"mypad/train", "synth/train"}
     own_key, synth_key = "mypad/train", "synth/train"
     assert train["by_folder"][own_key] == {"frames": 3, "pad_free": 1, "rendered": False}
-    assert train["by_folder"][synth_key] == {"frames": 2, "pad_free": 1, "rendered": True}
+    assert train["by_folder"][synth_key] == {
+        "frames": 2,
+        "pad_free": 1,
+        "rendered": True,
+        "renderer": RENDERER_VERSION,
+    }
     assert (train["synthetic"], train["own"], train["own_pad_free"]) == (2, 3, 1)
     assert (val["synthetic"], val["synthetic_pad_free"], val["own"], val["own_pad_free"]) == (
         2,
@@ -1198,6 +1207,7 @@ def test_your_own_folders_are_counted_and_scored_apart_from_the_rendered_ones(
 def test_a_folder_is_rendered_only_where_every_frame_is_a_stored_one(tmp_path: Path) -> None:
     import shutil
 
+    from companion.sim.scene import RENDERER_VERSION
     from companion.vision.training.synth import render_frames, rendered_folders
 
     stored = render_frames("val", [0, 1], tmp_path / "synth" / "val")
@@ -1218,10 +1228,22 @@ def test_a_folder_is_rendered_only_where_every_frame_is_a_stored_one(tmp_path: P
     (empty / "renderer.txt").write_text("3\n")
     # the folder and the list in it share a name: each goes by its path (`dataset_names`)
     assert rendered_folders([stored, copy, own, mixed, listing, foreign, empty]) == {
-        str(stored),
-        str(listing),
+        str(stored): RENDERER_VERSION,
+        str(listing): RENDERER_VERSION,
     }
-    assert rendered_folders([]) == frozenset()
+    assert rendered_folders([]) == {}
+    # the renderer by the folder's stamp; a list of frames of two folders drawn by two, both
+    older = tmp_path / "older"
+    shutil.copytree(stored, older)
+    (older / "renderer.txt").write_text(f"{RENDERER_VERSION + 1}\n")
+    both = tmp_path / "both.txt"
+    both.write_text(
+        f"{stored / 'images' / 'val_000000.jpg'}\n{older / 'images' / 'val_000001.jpg'}\n"
+    )
+    assert list(rendered_folders([older, both]).values()) == [
+        RENDERER_VERSION + 1,
+        [RENDERER_VERSION, RENDERER_VERSION + 1],
+    ]
 
 
 def test_a_folder_set_without_a_labelled_pad_is_one_set_with_the_other() -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import subprocess
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -109,13 +109,13 @@ def frame_counts(
     n_real: int,
     folders: Sequence[Path | str] = (),
     *,
-    rendered: Collection[str],
+    rendered: Mapping[str, int | list[int]],
 ) -> dict[str, Any]:
     """Frame counts for a model card from (folder, pad-free) per frame of the folders given
     (`--train`, `--val`, the rendered series): those of the folders named in `rendered`
     (`synth.rendered_folders`) as `synthetic`, the others as `own` (your own frames), each
-    with its pad-free ones; by folder (its frames, pad-free ones, whether rendered); the real
-    images; with `folders`, their names too."""
+    with its pad-free ones; by folder (its frames, pad-free ones, whether rendered, and by
+    which renderer); the real images; with `folders`, their names too."""
     by_folder: dict[str, list[int]] = {}
     for folder, pad_free in frames:
         n = by_folder.setdefault(folder, [0, 0])
@@ -131,7 +131,12 @@ def frame_counts(
         "own": total(False, 0),
         "own_pad_free": total(False, 1),
         "by_folder": {
-            k: {"frames": a, "pad_free": b, "rendered": k in rendered}
+            k: {
+                "frames": a,
+                "pad_free": b,
+                "rendered": k in rendered,
+                **({"renderer": rendered[k]} if k in rendered else {}),
+            }
             for k, (a, b) in by_folder.items()
         },
         "real": n_real,

@@ -97,17 +97,27 @@ def stored_split(image: Path) -> Split | None:
     return cast("Split", found.group("split"))
 
 
-def rendered_folders(roots: Sequence[Path | str]) -> frozenset[str]:
+def rendered_folders(roots: Sequence[Path | str]) -> dict[str, int | list[int]]:
     """The names (`data.dataset_names`) of those of `roots` (YOLO folders or list files) whose
-    every image is a frame `render_split` stored (`stored_split`): the synthetic ones. The
-    others hold frames of your own (a folder mixing both counts as your own), and the model
-    card says so: it called every folder given synthetic, your photos included."""
-    rendered = set()
+    every image is a frame `render_split` stored (`stored_split`): the synthetic ones, each
+    with the renderer that drew it (`RENDERER_VERSION`, as its folder's stamp says; a list
+    file of frames from folders drawn by several: their versions, sorted). The others hold
+    frames of your own (a folder mixing both counts as your own), and the model card says so:
+    it called every folder given synthetic, your photos included."""
+    rendered: dict[str, int | list[int]] = {}
     for root, name in zip(roots, dataset_names(roots), strict=True):
         images = [image for image, _ in dataset_pairs(root)]
         if images and all(stored_split(image) is not None for image in images):
-            rendered.add(name)
-    return frozenset(rendered)
+            versions = sorted({_stamped_version(image.parent.parent) for image in images})
+            rendered[name] = versions[0] if len(versions) == 1 else versions
+    return rendered
+
+
+def _stamped_version(root: Path) -> int:
+    """The renderer a stamped folder's `STAMP_NAME` names (-1 where it names none: a stamp
+    not written by `render_split`)."""
+    text = (root / STAMP_NAME).read_text().strip()
+    return int(text) if text.isdigit() else -1
 
 
 def _check_stamp(root: Path) -> None:

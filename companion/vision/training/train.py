@@ -21,7 +21,7 @@ import math
 import platform
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -393,7 +393,7 @@ def predict_sets(
 def _val_sets(
     folder_samples: Sequence[Sample],
     real: Sequence[Sample],
-    rendered: frozenset[str],
+    rendered: Mapping[str, int | list[int]],
     size: tuple[int, int],
 ) -> list[EvalSet]:
     """The validation sets that have frames: the rendered validation folders' frames
@@ -976,7 +976,7 @@ def _counts(
     real: Sequence[Sample],
     folders: Sequence[str] = (),
     *,
-    rendered: frozenset[str],
+    rendered: Mapping[str, int | list[int]],
 ) -> dict[str, Any]:
     return frame_counts(
         ((s.source, len(s.boxes) == 0) for s in folder_samples),
