@@ -62,6 +62,15 @@ positive_int = whole(1)
 non_negative_int = whole(0)  # a random seed
 
 
+def size_wxh(text: str) -> tuple[int, int]:
+    """A type: an input size, `WIDTHxHEIGHT` (or one number for a square)."""
+    try:
+        w, _, h = text.lower().partition("x")
+        return int(w), int(h or w)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from exc
+
+
 def training_device(text: str) -> str:
     """A type: where a training run's steps run ("cpu", "cuda" or "cuda:N"; whether this
     machine has it is asked of torch when the run starts, before any frame is rendered)."""

@@ -41,6 +41,7 @@ from companion.commands.argtypes import (
     non_negative_int,
     positive_float,
     positive_int,
+    size_wxh,
     training_device,
 )
 from companion.commands.errors import report
@@ -56,16 +57,8 @@ log = logging.getLogger(__name__)
 RUN_FILES = ("model.onnx", "model.json", "summary.json", "best.pt", "last.pt", "history.jsonl")
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, _, h = text.lower().partition("x")
-        return int(w), int(h or w)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {text!r}") from exc
-
-
 def _search_size(text: str) -> tuple[int, int] | Literal["off"]:
-    return "off" if text.lower() == "off" else _size(text)
+    return "off" if text.lower() == "off" else size_wxh(text)
 
 
 def _confidence(text: str) -> float | None:
@@ -129,7 +122,7 @@ def register(sub: Any, common: argparse.ArgumentParser) -> None:
         "MODEL.onnx, the cfg its card gives)",
     )
     parser.add_argument(
-        "--size", type=_size, default=None, help="input WIDTHxHEIGHT (default 320x320)"
+        "--size", type=size_wxh, default=None, help="input WIDTHxHEIGHT (default 320x320)"
     )
     parser.add_argument(
         "--epochs", type=int, default=40, help="most epochs (early stop: --patience)"

@@ -3,8 +3,6 @@ detections: the figures at the threshold, at any score, and the mAP's ceiling.""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -12,23 +10,13 @@ import numpy as np
 import pytest
 
 from companion.messages import Detection
+from tests.unit.benchmark_helpers import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _benchmark(name: str = "detector") -> ModuleType:
-    """benchmarks/NAME.py, which is no package, as a module (run as a script, it finds the
-    scripts' shared `report` beside it)."""
-    if str(ROOT / "benchmarks") not in sys.path:
-        sys.path.append(str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location(
-        f"{name}_benchmark", ROOT / "benchmarks" / f"{name}.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark(name)
 
 
 PAD = np.array([[0.0, 0.0, 10.0, 10.0]])

@@ -1,0 +1,140 @@
+"""The training benchmark (`benchmarks/training.py`): the shipped pipeline's stages, run as
+the command line runs them, on a handful of frames (`--smoke`), timed and resumable."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.vision.detector import HelipadDetector, shipped_model_path
+from tests.unit.benchmark_helpers import load_benchmark
+
+pytest.importorskip("torch", reason="training needs the [train] extra")
+pytest.importorskip("onnxslim", reason="export needs the [train] extra")
+
+training = load_benchmark("training")
+
+STAGES = ["network", "resize", "search", "member_1", "member_2", "merge"]
+
+
+def test_a_flag_of_the_recipe_is_replaced_in_place_and_new_ones_follow() -> None:
+    recipe = ["--epochs", "40", "--batch", "16"]
+    assert training._with(recipe, ["--batch", "2", "--synthetic", "6"]) == [
+        *("--epochs", "40", "--batch", "2", "--synthetic", "6")
+    ]
+    assert training._with(recipe, []) == recipe
+
+
+def test_the_network_stage_trains_what_the_shipped_card_says_was_trained() -> None:
+    """The benchmark times the shipped recipe, not one of its own: the flags it gives are the
+    shipped network's settings as its card records them."""
+    card = json.loads(shipped_model_path().with_suffix(".json").read_text())
+    config = card["training"]["config"]
+    given = dict(zip(training.NETWORK[::2], training.NETWORK[1::2], strict=True))
+    assert given["--cfg"] == config["cfg"]
+    for flag, key in (("--epochs", "epochs"), ("--batch", "batch"), ("--patience", "patience")):
+        assert int(given[flag]) == config[key]
+    assert int(given["--seed"]) == config["seed"]
+    assert float(given["--lr"]) == config["lr"]
+    assert float(given["--iou-ratio"]) == config["loss"]["iou_ratio"]
+    defaults = _defaults()
+    assert defaults["train_size"] == (config["width"], config["height"])
+    assert defaults["time_limit_min"] * 60 == config["time_limit_s"]
+    assert defaults["run_size"] == (card["input"]["width"], card["input"]["height"])
+    assert defaults["search_size"] == (card["search"]["width"], card["search"]["height"])
+    assert card["search"]["score_scale"] == 0.8  # as the search stage gives it
+
+
+def _defaults() -> dict[str, object]:
+    """The benchmark's settings when given none (its parser's defaults, seen where `main`
+    hands them to `run`)."""
+    seen: dict[str, object] = {}
+
+    def capture(args: object, previous: object = None) -> dict[str, object]:
+        seen.update(vars(args))
+        raise SystemExit(0)
+
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setattr(training, "run", capture)
+    try:
+        with pytest.raises(SystemExit):
+            training.main(["--work", "/nonexistent/bench"])
+    finally:
+        monkeypatch.undo()
+    return seen
+
+
+def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    work, out = tmp_path / "work", tmp_path / "training.json"
+    args = ["--smoke", "--no-real", "--workers", "1", "--work", str(work), "--out", str(out)]
+    assert training.main(args) == 0
+    report = json.loads(out.read_text())
+    assert report == json.loads(capsys.readouterr().out)
+    assert report["complete"] and report["smoke"] and "failed" not in report
+    assert [s["name"] for s in report["stages"]] == STAGES
+    assert all(s["seconds"] > 0 for s in report["stages"])
+    assert report["total_seconds"] == pytest.approx(sum(s["seconds"] for s in report["stages"]))
+    assert report["within_limit"] is None  # a smoke run's time says nothing of the recipe's
+    assert report["stages"][0]["frames_rendered"] > 0 and report["frames_stored_before"] == 0
+    assert report["stages"][0]["epochs"] == 1 and report["stages"][0]["training_seconds"] > 0
+    assert all(s["training_seconds"] > 0 for s in report["stages"] if "member" in s["name"])
+    # the result is the pipeline the package ships: the network, its search pass, and the
+    # two members' ensemble verifying its boxes, both thresholds chosen
+    model = work / "model" / "helipad.onnx"
+    det = HelipadDetector(model)
+    assert det.verifies and det.score_threshold == report["result"]["operating_threshold"]
+    assert det.input_size_px == (288, 224)
+    card = json.loads(model.with_suffix(".json").read_text())
+    assert (card["search"]["width"], card["search"]["height"]) == (512, 384)
+    assert card["search"]["trigger_threshold"] == card["operating_threshold"]  # tied
+    refiner = json.loads((work / "model" / "helipad-box.json").read_text())
+    detectors = [m["verifier"]["detector"] for m in refiner["ensemble"]["members"]]
+    assert detectors == [
+        str(work / "member_1" / "helipad.onnx"),
+        str(work / "member_2" / "helipad.onnx"),
+    ]
+    det.detect(np.full((480, 640, 3), 128, np.uint8))
+    # a run cut short before its merge goes on from its report, running the merge only
+    short = {**report, "complete": False, "stages": report["stages"][:-1]}
+    del short["result"]
+    out.write_text(json.dumps(short))
+    model.unlink()
+    assert training.main([*args, "--resume"]) == 0
+    resumed = json.loads(out.read_text())
+    assert resumed["complete"] and [s["name"] for s in resumed["stages"]] == STAGES
+    assert resumed["stages"][:-1] == report["stages"][:-1]
+    assert resumed["resumed"][0]["after"] == sorted(STAGES[:-1])
+    assert HelipadDetector(model).verifies
+    capsys.readouterr()
+    # a complete run has nothing to resume; other settings than its stages ran are refused
+    with pytest.raises(SystemExit):
+        training.main([*args, "--resume"])
+    assert "that run is complete" in capsys.readouterr().err
+    out.write_text(json.dumps(short))
+    with pytest.raises(SystemExit):
+        training.main([*args, "--resume", "--threads", "1"])
+    assert "its network stage ran other settings" in capsys.readouterr().err
+    # without --resume, the runs of an earlier benchmark are not overwritten unasked
+    with pytest.raises(SystemExit):
+        training.main(args)
+    assert "holds runs of an earlier benchmark: --overwrite" in capsys.readouterr().err
+
+
+def test_a_failed_stage_ends_the_run_with_its_status(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A stage the command refuses (no real data where the run needs it) stops the run, and
+    the report says which, with what was measured before it."""
+    work, out = tmp_path / "work", tmp_path / "training.json"
+    args = ["--smoke", "--data-root", str(tmp_path / "none"), "--work", str(work)]
+    assert training.main([*args, "--out", str(out)]) == 1
+    report = json.loads(out.read_text())
+    assert report["failed"] == {"stage": "network", "exit_status": 2}
+    assert [s["name"] for s in report["stages"]] == ["network"] and not report["complete"]
+    assert report["within_limit"] is None
+    assert f"--data-root {tmp_path / 'none'}: no such folder" in capfd.readouterr().err
