@@ -25,8 +25,8 @@ already (then their rendering is not timed: `frames_rendered` says how many each
 drew). The JSON is written again after every stage, so that a run cut short keeps what it
 measured, and `--resume` goes on from it (the same settings: its finished stages' commands
 must be those these settings give); `total_seconds` is the sum of the stages,
-`within_limit` compares it with the issue's 90 minutes. The held-out figures of the result are the detector benchmark's:
-`benchmarks/detector.py --model WORK/model/helipad.onnx`.
+`within_limit` compares it with the issue's 90 minutes. The held-out figures of the result
+are the detector benchmark's: `benchmarks/detector.py --model WORK/model/helipad.onnx`.
 
 `--smoke` runs every stage on a handful of frames for a few epochs' worth of seconds, to check
 the chain end to end (the tests do): its figures mean nothing.
@@ -220,8 +220,13 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
         report["stages"].pop()  # the stage that failed runs again
     done_names = {s["name"] for s in report["stages"]}
     if previous is not None:
+        # a run resumed elsewhere times its stages on two machines: each is named
         report.setdefault("resumed", []).append(
-            {"code_commit": _git("rev-parse", "--short", "HEAD"), "after": sorted(done_names)}
+            {
+                "code_commit": _git("rev-parse", "--short", "HEAD"),
+                "machine": {**machine(), "device": args.device, "precision": args.precision},
+                "after": sorted(done_names),
+            }
         )
     final = args.work / "model"
     for stage in stages(args):

@@ -109,6 +109,7 @@ def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
     assert resumed["complete"] and [s["name"] for s in resumed["stages"]] == STAGES
     assert resumed["stages"][:-1] == report["stages"][:-1]
     assert resumed["resumed"][0]["after"] == sorted(STAGES[:-1])
+    assert resumed["resumed"][0]["machine"]["cpus_usable"] >= 1
     assert HelipadDetector(model).verifies
     capsys.readouterr()
     # a complete run has nothing to resume; other settings than its stages ran are refused
