@@ -166,6 +166,17 @@ def stages(args: argparse.Namespace) -> list[Stage]:
     ]
 
 
+#: the folders each stage writes, cleared before it runs (a stage cut short runs again)
+OUTPUTS = {
+    "network": ("network",),
+    "resize": ("member_1",),
+    "search": ("member_2",),
+    "member_1": ("refiner_1",),
+    "member_2": ("refiner_2",),
+    "merge": ("merge", "model"),
+}
+
+
 def _frames(synth_dir: Path) -> int:
     """The rendered frames stored under `synth_dir`."""
     return sum(1 for _ in synth_dir.glob("*/images/*.jpg")) if synth_dir.is_dir() else 0
@@ -232,10 +243,11 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
     for stage in stages(args):
         if stage.name in done_names:
             continue
+        for folder in OUTPUTS[stage.name]:
+            if (args.work / folder).exists():
+                shutil.rmtree(args.work / folder)
         if stage.name == "merge":
             # the merge links the ensemble to a copy of the network with its search pass
-            if final.exists():
-                shutil.rmtree(final)
             final.mkdir(parents=True)
             for suffix in (".onnx", ".json"):
                 src = (args.work / "member_2" / "helipad").with_suffix(suffix)
@@ -375,13 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.synth_dir = args.work / "synth"
     args.cwd = Path.cwd()
     previous = _previous(parser, args) if args.resume else None
-    runs = [args.work / d for d in ("network", "refiner_1", "refiner_2", "merge")]
-    if previous is None:
-        if any(r.exists() for r in runs) and not args.overwrite:
-            parser.error(f"--work {args.work} holds runs of an earlier benchmark: --overwrite")
-        for r in runs:
-            if r.exists():
-                shutil.rmtree(r)
+    earlier = [args.work / d for names in OUTPUTS.values() for d in names]
+    if previous is None and any(d.exists() for d in earlier) and not args.overwrite:
+        parser.error(f"--work {args.work} holds runs of an earlier benchmark: --overwrite")
     report = run(args, previous)
     emit(report, args.out)
     return 0 if report["complete"] else 1

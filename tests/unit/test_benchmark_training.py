@@ -99,16 +99,18 @@ def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
         str(work / "member_2" / "helipad.onnx"),
     ]
     det.detect(np.full((480, 640, 3), 128, np.uint8))
-    # a run cut short before its merge goes on from its report, running the merge only
-    short = {**report, "complete": False, "stages": report["stages"][:-1]}
+    # a run cut short after its network goes on from its report, the network kept: the
+    # later stages run again over what they had written (as one cut short in them would)
+    short = {**report, "complete": False, "stages": report["stages"][:1]}
     del short["result"]
     out.write_text(json.dumps(short))
-    model.unlink()
+    network = (work / "network" / "model.onnx").read_bytes()
     assert training.main([*args, "--resume"]) == 0
     resumed = json.loads(out.read_text())
     assert resumed["complete"] and [s["name"] for s in resumed["stages"]] == STAGES
-    assert resumed["stages"][:-1] == report["stages"][:-1]
-    assert resumed["resumed"][0]["after"] == sorted(STAGES[:-1])
+    assert resumed["stages"][0] == report["stages"][0]
+    assert (work / "network" / "model.onnx").read_bytes() == network
+    assert resumed["resumed"][0]["after"] == ["network"]
     assert resumed["resumed"][0]["machine"]["cpus_usable"] >= 1
     assert HelipadDetector(model).verifies
     capsys.readouterr()
