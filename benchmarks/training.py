@@ -35,9 +35,11 @@ the chain end to end (the tests do): its figures mean nothing.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -253,9 +255,8 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
                 src = (args.work / "member_2" / "helipad").with_suffix(suffix)
                 shutil.copyfile(src, (final / "helipad").with_suffix(suffix))
         before = _frames(args.synth_dir)
-        command = [sys.executable, "-m", "companion", *stage.argv]
         started = time.perf_counter()
-        done = subprocess.run(command, cwd=args.cwd, check=False)
+        status = _run_stage([sys.executable, "-m", "companion", *stage.argv], args.cwd)
         seconds = time.perf_counter() - started
         entry: dict[str, Any] = {
             "name": stage.name,
@@ -264,8 +265,8 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
             "command": ["companion", *stage.argv],
         }
         report["stages"].append(entry)
-        if done.returncode != 0:
-            report["failed"] = {"stage": stage.name, "exit_status": done.returncode}
+        if status != 0:
+            report["failed"] = {"stage": stage.name, "exit_status": status}
             break
         entry.update(_inner_seconds(stage.name, args.work))
         _tally(report)
@@ -275,6 +276,30 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
         report["result"] = _result(args.work)
     _tally(report)
     return report
+
+
+def _run_stage(command: list[str], cwd: Path) -> int:
+    """Runs one stage's command and returns its exit status. It runs in a process group of
+    its own, which is ended whole (the command, its batch loader's and its renderers'
+    processes) when this process is interrupted or terminated (`timeout`, as on a device
+    machine): a stage left running would go on writing into the folders that `--resume`
+    runs it again in."""
+    with subprocess.Popen(command, cwd=cwd, start_new_session=True) as child:
+        try:
+            return child.wait()
+        except BaseException:
+            with contextlib.suppress(ProcessLookupError):  # the group may have ended
+                os.killpg(child.pid, signal.SIGTERM)
+                try:
+                    child.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(child.pid, signal.SIGKILL)
+            raise
+
+
+def _terminated(signum: int, frame: object) -> None:
+    """SIGTERM as an exception, so that the stage running is ended with this process."""
+    raise SystemExit(128 + signum)
 
 
 def _tally(report: dict[str, Any]) -> None:
@@ -390,7 +415,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     earlier = [args.work / d for names in OUTPUTS.values() for d in names]
     if previous is None and any(d.exists() for d in earlier) and not args.overwrite:
         parser.error(f"--work {args.work} holds runs of an earlier benchmark: --overwrite")
-    report = run(args, previous)
+    handler = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        report = run(args, previous)
+    finally:
+        signal.signal(signal.SIGTERM, handler)
     emit(report, args.out)
     return 0 if report["complete"] else 1
 

@@ -141,3 +141,42 @@ def test_a_failed_stage_ends_the_run_with_its_status(
     assert [s["name"] for s in report["stages"]] == ["network"] and not report["complete"]
     assert report["within_limit"] is None
     assert f"--data-root {tmp_path / 'none'}: no such folder" in capfd.readouterr().err
+
+
+def _processes_naming(text: str) -> list[int]:
+    """The live processes whose command line holds `text`."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and text in (proc / "cmdline").read_bytes().decode(
+                errors="replace"
+            ):
+                found.append(int(proc.name))
+        except OSError:  # ended while read
+            continue
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the processes from /proc")
+def test_a_terminated_run_ends_the_stage_it_was_running(tmp_path: Path) -> None:
+    """`timeout` (SIGTERM) ends the benchmark and its stage's whole process group: a stage
+    left running would go on writing where `--resume` runs it again."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    work = tmp_path / "work"
+    script = Path(training.__file__)
+    args = ["--smoke", "--no-real", "--workers", "1", "--work", str(work)]
+    bench = subprocess.Popen([sys.executable, str(script), *args], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not [p for p in _processes_naming(str(work)) if p != bench.pid]:
+        assert bench.poll() is None and time.monotonic() < deadline, "no stage started"
+        time.sleep(0.05)
+    bench.send_signal(signal.SIGTERM)
+    assert bench.wait(timeout=60) == 128 + signal.SIGTERM
+    deadline = time.monotonic() + 10
+    while _processes_naming(str(work)):  # the group's processes are reaped by now
+        assert time.monotonic() < deadline, _processes_naming(str(work))
+        time.sleep(0.1)
