@@ -8,10 +8,12 @@ shipped model is more than its network, so every stage that made it is run, each
 command line runs it (`python -m companion ...`, in its own process), in the order of the
 README's "The shipped model" and "Training the box refiner":
 
+0. `render`: every synthetic frame the later stages read (`synth.render_series`, the counts
+   their own parsers give), so that they render none;
 1. `network`: `companion train`, the shipped recipe at 384x288 (its `--time-limit-min`, 86 by
-   default, ends it where the machine is too slow for its 40 epochs), rendering its frames;
+   default, ends it where the machine is too slow for its 40 epochs);
 2. `resize`: the network written at 288x224 (`train --resize`), its threshold chosen on the
-   10,000 pad-free validation frames, rendered here;
+   10,000 pad-free validation frames;
 3. `search`: a copy given the search pass at 512x384 (`train --rethreshold --search`), its
    trigger tied to the threshold;
 4. `member_1`, `member_2`: `companion train-refiner` with `--pad-free-train 9600` on the
@@ -22,11 +24,12 @@ README's "The shipped model" and "Training the box refiner":
 
 Frames are rendered into `WORK/synth` unless `--synth-dir` names a folder that holds them
 already (then their rendering is not timed: `frames_rendered` says how many each stage
-drew). The JSON is written again after every stage, so that a run cut short keeps what it
-measured, and `--resume` goes on from it (the same settings: its finished stages' commands
-must be those these settings give); `total_seconds` is the sum of the stages,
-`within_limit` compares it with the issue's 90 minutes. The held-out figures of the result
-are the detector benchmark's: `benchmarks/detector.py --model WORK/model/helipad.onnx`.
+drew, all of them in `render`). The JSON is written again after every stage, so that a run
+cut short keeps what it measured, and `--resume` goes on from it (the same settings: its
+finished stages' commands must be those these settings give); `total_seconds` is the sum
+of the stages, `within_limit` compares it with the issue's 90 minutes. The held-out figures
+of the result are the detector benchmark's: `benchmarks/detector.py --model
+WORK/model/helipad.onnx`.
 
 `--smoke` runs every stage on a handful of frames for a few epochs' worth of seconds, to check
 the chain end to end (the tests do): its figures mean nothing.
@@ -88,12 +91,54 @@ SMOKE = {
 }
 
 
+#: the render stage's program: `synth.render_series` of the frames every later stage reads
+RENDER = (
+    "import json, sys; from companion.vision.training.synth import render_series; "
+    "render_series(sys.argv[1], json.loads(sys.argv[2]), workers=int(sys.argv[3]))"
+)
+
+#: each rendered series (`synth.SERIES`) by the option of `train` and `train-refiner` that
+#: asks for its frames
+SERIES_OPTIONS = {
+    "train": "synthetic",
+    "train_free": "pad_free_train",
+    "train_hard": "hard_negatives",
+    "train_close": "close_pads",
+    "val": "synthetic_val",
+    "val_free": "pad_free_val",
+}
+
+
 @dataclass(frozen=True)
 class Stage:
-    """One command of the pipeline: its name in the JSON and its `companion` arguments."""
+    """One command of the pipeline: its name in the JSON and its command line, `companion`
+    or `python` first (this interpreter runs either)."""
 
     name: str
-    argv: list[str]
+    command: list[str]
+
+    def executable(self) -> list[str]:
+        """The command as run: `companion` as `python -m companion`."""
+        program, *rest = self.command
+        return [sys.executable, *(["-m", "companion"] if program == "companion" else []), *rest]
+
+
+def render_counts(commands: Sequence[Sequence[str]]) -> dict[str, int]:
+    """The frames of each series that the `companion` commands `commands` render: for each,
+    the most any of them asks for, by their own parser (defaults where not given). A command
+    that trains nothing (`train --resize` or `--rethreshold`, `train-refiner --merge`)
+    renders only the validation series, as the commands themselves decide."""
+    from companion.cli import build_parser
+
+    parser = build_parser()
+    counts = dict.fromkeys(SERIES_OPTIONS, 0)
+    for argv in commands:
+        given = parser.parse_args(argv[1:])
+        trains = not any(getattr(given, k, None) for k in ("resize", "rethreshold", "merge"))
+        for series, option in SERIES_OPTIONS.items():
+            if trains or series.startswith("val"):
+                counts[series] = max(counts[series], int(getattr(given, option, 0) or 0))
+    return {series: n for series, n in counts.items() if n > 0}
 
 
 def _with(recipe: Sequence[str], override: Sequence[str]) -> list[str]:
@@ -125,40 +170,50 @@ def stages(args: argparse.Namespace) -> list[Stage]:
     run_size = "x".join(map(str, args.run_size))
     search = "x".join(map(str, args.search_size))
     m1, m2, final = (work / d / "helipad.onnx" for d in ("member_1", "member_2", "model"))
-    return [
-        Stage("network", ["train", *network, *common, *steps, "--out", str(work / "network")]),
+    later = [
+        Stage(
+            "network",
+            ["companion", "train", *network, *common, *steps, "--out", str(work / "network")],
+        ),
         Stage(
             "resize",
             [
-                *("train", "--resize", str(work / "network" / "model.onnx"), "--size", run_size),
+                *(
+                    "companion",
+                    "train",
+                    "--resize",
+                    str(work / "network" / "model.onnx"),
+                    "--size",
+                    run_size,
+                ),
                 *("--export", str(m1), *threshold, *common),
             ],
         ),
         Stage(
             "search",
             [
-                *("train", "--rethreshold", str(m1), "--export", str(m2)),
+                *("companion", "train", "--rethreshold", str(m1), "--export", str(m2)),
                 *("--search", search, "--search-score-scale", "0.8", *threshold, *common),
             ],
         ),
         Stage(
             "member_1",
             [
-                *("train-refiner", "--detector", str(m1), *member, *common, *steps),
+                *("companion", "train-refiner", "--detector", str(m1), *member, *common, *steps),
                 *("--out", str(work / "refiner_1")),
             ],
         ),
         Stage(
             "member_2",
             [
-                *("train-refiner", "--detector", str(m2), *member, *common, *steps),
+                *("companion", "train-refiner", "--detector", str(m2), *member, *common, *steps),
                 *("--out", str(work / "refiner_2")),
             ],
         ),
         Stage(
             "merge",
             [
-                "train-refiner",
+                *("companion", "train-refiner"),
                 *("--merge", str(work / "refiner_1" / "box-refiner.onnx")),
                 *("--merge", str(work / "refiner_2" / "box-refiner.onnx")),
                 *("--max-passes", "1", *threshold, *common, "--out", str(work / "merge")),
@@ -166,10 +221,16 @@ def stages(args: argparse.Namespace) -> list[Stage]:
             ],
         ),
     ]
+    # every frame first, in a stage of its own: the others then render none (on a device
+    # machine, whose commands run 10 minutes at most, the network's stage is then the steps)
+    counts = json.dumps(render_counts([stage.command for stage in later]), sort_keys=True)
+    render = ["python", "-c", RENDER, str(args.synth_dir), counts, str(args.workers)]
+    return [Stage("render", render), *later]
 
 
 #: the folders each stage writes, cleared before it runs (a stage cut short runs again)
 OUTPUTS = {
+    "render": (),  # the frames are a cache, kept
     "network": ("network",),
     "resize": ("member_1",),
     "search": ("member_2",),
@@ -256,13 +317,13 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
                 shutil.copyfile(src, (final / "helipad").with_suffix(suffix))
         before = _frames(args.synth_dir)
         started = time.perf_counter()
-        status = _run_stage([sys.executable, "-m", "companion", *stage.argv], args.cwd)
+        status = _run_stage(stage.executable(), args.cwd)
         seconds = time.perf_counter() - started
         entry: dict[str, Any] = {
             "name": stage.name,
             "seconds": round(seconds, 1),
             "frames_rendered": _frames(args.synth_dir) - before,
-            "command": ["companion", *stage.argv],
+            "command": stage.command,
         }
         report["stages"].append(entry)
         if status != 0:
@@ -351,7 +412,7 @@ def _previous(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict
             f"--out {args.out} is a run in {previous.get('work')} (smoke: "
             f"{previous.get('smoke')}): give its --work (and --smoke) to resume it"
         )
-    commands = {s.name: ["companion", *s.argv] for s in stages(args)}
+    commands = {s.name: s.command for s in stages(args)}
     finished = previous["stages"][:-1] if "failed" in previous else previous["stages"]
     for done in finished:  # the failed stage may be given other settings: it runs again
         if done.get("command") != commands.get(done.get("name")):

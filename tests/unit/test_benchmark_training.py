@@ -17,7 +17,7 @@ pytest.importorskip("onnxslim", reason="export needs the [train] extra")
 
 training = load_benchmark("training")
 
-STAGES = ["network", "resize", "search", "member_1", "member_2", "merge"]
+STAGES = ["render", "network", "resize", "search", "member_1", "member_2", "merge"]
 
 
 def test_a_flag_of_the_recipe_is_replaced_in_place_and_new_ones_follow() -> None:
@@ -80,8 +80,12 @@ def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
     assert all(s["seconds"] > 0 for s in report["stages"])
     assert report["total_seconds"] == pytest.approx(sum(s["seconds"] for s in report["stages"]))
     assert report["within_limit"] is None  # a smoke run's time says nothing of the recipe's
-    assert report["stages"][0]["frames_rendered"] > 0 and report["frames_stored_before"] == 0
-    assert report["stages"][0]["epochs"] == 1 and report["stages"][0]["training_seconds"] > 0
+    # every frame in the render stage, what the stages read, and none after it
+    render, network = report["stages"][:2]
+    assert report["frames_stored_before"] == 0
+    assert render["frames_rendered"] == 6 + 2 + 1 + 3 + 3  # --smoke's train, free, hard, val
+    assert all(s["frames_rendered"] == 0 for s in report["stages"][1:])
+    assert network["epochs"] == 1 and network["training_seconds"] > 0
     assert all(s["training_seconds"] > 0 for s in report["stages"] if "member" in s["name"])
     # the result is the pipeline the package ships: the network, its search pass, and the
     # two members' ensemble verifying its boxes, both thresholds chosen
@@ -101,16 +105,16 @@ def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
     det.detect(np.full((480, 640, 3), 128, np.uint8))
     # a run cut short after its network goes on from its report, the network kept: the
     # later stages run again over what they had written (as one cut short in them would)
-    short = {**report, "complete": False, "stages": report["stages"][:1]}
+    short = {**report, "complete": False, "stages": report["stages"][:2]}
     del short["result"]
     out.write_text(json.dumps(short))
     network = (work / "network" / "model.onnx").read_bytes()
     assert training.main([*args, "--resume"]) == 0
     resumed = json.loads(out.read_text())
     assert resumed["complete"] and [s["name"] for s in resumed["stages"]] == STAGES
-    assert resumed["stages"][0] == report["stages"][0]
+    assert resumed["stages"][:2] == report["stages"][:2]
     assert (work / "network" / "model.onnx").read_bytes() == network
-    assert resumed["resumed"][0]["after"] == ["network"]
+    assert resumed["resumed"][0]["after"] == ["network", "render"]
     assert resumed["resumed"][0]["machine"]["cpus_usable"] >= 1
     assert HelipadDetector(model).verifies
     capsys.readouterr()
@@ -138,7 +142,8 @@ def test_a_failed_stage_ends_the_run_with_its_status(
     assert training.main([*args, "--out", str(out)]) == 1
     report = json.loads(out.read_text())
     assert report["failed"] == {"stage": "network", "exit_status": 2}
-    assert [s["name"] for s in report["stages"]] == ["network"] and not report["complete"]
+    assert [s["name"] for s in report["stages"]] == ["render", "network"]
+    assert not report["complete"]
     assert report["within_limit"] is None
     assert f"--data-root {tmp_path / 'none'}: no such folder" in capfd.readouterr().err
 
