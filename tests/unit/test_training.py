@@ -684,6 +684,28 @@ def test_a_time_limit_keeps_the_warm_up_and_refuses_a_run_it_left_no_step(
     assert not (tmp_path / "run2" / "model.onnx").exists()
 
 
+def test_a_time_limit_passed_between_epochs_validates_no_epoch_that_trained_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The limit passed after an epoch's validation: the next epoch stopped at its first step,
+    and its network, the last one's, was validated again (a shipped-recipe run spent 18 s so)
+    and counted as an epoch in the card."""
+    import json
+
+    from companion.vision.training import train as train_module
+
+    data, cfg_file = _six_frames_and_tiny_cfg(tmp_path)
+    # the run's start; epoch 1 at 1 s, its two steps at 1 and 2 s, its validation from 3 to
+    # 4 s; epoch 2 at 5 s, its first step after the limit
+    _fake_clock(monkeypatch, 0.0, 1.0, 1.0, 2.0, 3.0, 4.0, 5.0, *np.arange(100.0, 200.0))
+    config = _tiny_train_config(cfg_file, data, epochs=3, batch=3, time_limit_s=10.0)
+    summary = train_module.train(config, tmp_path / "run", progress=False)
+    history = (tmp_path / "run" / "history.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in history] == [1]
+    assert summary["training"]["epochs"] == 1 and summary["training"]["stopped"] == "time limit"
+    assert summary["training"]["best_epoch"] == 1
+
+
 def test_boxes_of_too_few_sizes_keep_the_cfg_anchors(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -684,7 +684,7 @@ def train(
     best_fit, best_epoch, stale, step = -1.0, -1, 0, 0
     stopped = "epochs"
     t_steps: float | None = None  # when the first step began
-    epoch = 0
+    epochs_run = 0  # those with a training step
     for epoch in range(config.epochs):
         model.train()
         if frozen_bn:
@@ -694,6 +694,7 @@ def train(
             TrainBatches(samples, config, epoch), config.loader_workers, pin=device.type == "cuda"
         )
         running = np.zeros(3)
+        epoch_steps = 0
         bar = tqdm(
             range(steps_per_epoch),
             desc=f"epoch {epoch + 1}/{config.epochs}",
@@ -737,6 +738,7 @@ def train(
             opt.step()
             ema.update(model)
             step += 1
+            epoch_steps += 1
             part_values = parts.cpu().numpy()
             running = 0.9 * running + 0.1 * part_values if it else part_values
             bar.set_postfix(
@@ -754,6 +756,12 @@ def train(
                 f"the time limit ({config.time_limit_s:g} s) passed before the first "
                 "training step (loading the data took it): nothing trained, nothing exported"
             )
+        if epoch_steps == 0:
+            # the limit passed between epochs: the last one's network is the one validated
+            # (validating it again cost an epoch's validation, and the card counted an epoch
+            # that trained nothing)
+            break
+        epochs_run = epoch + 1
         t_val = time.monotonic()
         metrics = evaluate(ema.model, epoch_sets, config.threads)
         fit = fitness(metrics)
@@ -815,7 +823,7 @@ def train(
         ),
     }
     training_out: dict[str, Any] = {
-        "epochs": epoch + 1,
+        "epochs": epochs_run,
         "best_epoch": best_epoch,
         "stopped": stopped,
         "seconds": round(seconds, 1),
