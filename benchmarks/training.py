@@ -163,8 +163,7 @@ def stages(args: argparse.Namespace) -> list[Stage]:
     size = "x".join(map(str, args.train_size))
     network = _with(NETWORK, SMOKE["network"] if smoke else [])
     network += ["--size", size, "--loader-workers", str(args.loader_workers), "--no-progress"]
-    if args.time_limit_min is not None:
-        network += ["--time-limit-min", f"{args.time_limit_min:g}"]
+    network += ["--time-limit-min", f"{args.time_limit_min:g}"]
     threshold = _with(PAD_FREE_VAL, SMOKE["threshold"] if smoke else [])
     member = _with(MEMBER, SMOKE["member"] if smoke else [])
     run_size = "x".join(map(str, args.run_size))
