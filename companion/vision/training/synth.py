@@ -108,7 +108,9 @@ def rendered_folders(roots: Sequence[Path | str]) -> dict[str, int | list[int]]:
     for root, name in zip(roots, dataset_names(roots), strict=True):
         images = [image for image, _ in dataset_pairs(root)]
         if images and all(stored_split(image) is not None for image in images):
-            versions = sorted({_stamped_version(image.parent.parent) for image in images})
+            # each folder's stamp read once, not once a frame
+            folders = {image.parent.parent for image in images}
+            versions = sorted({_stamped_version(folder) for folder in folders})
             rendered[name] = versions[0] if len(versions) == 1 else versions
     return rendered
 
