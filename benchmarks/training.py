@@ -31,6 +31,14 @@ of the stages, `within_limit` compares it with the issue's 90 minutes. The held-
 of the result are the detector benchmark's: `benchmarks/detector.py --model
 WORK/model/helipad.onnx`.
 
+`--recipe fast` times a smaller pipeline sized to the 90 minutes instead (`FAST`): the
+network trained at the size it runs at (288x224) for 50 minutes on 3000 synthetic, 1500
+pad-free and 1000 hard-negative frames, its threshold chosen in training on 3000 pad-free
+validation frames; `search` as above, on the network itself; then one `member`, trained on
+the same frames' candidates of the network with its search pass and linked to it (one
+pass). Its stages are `render`, `network`, `search` and `member`; its result is in
+`WORK/model` as the shipped recipe's.
+
 `--smoke` runs every stage on a handful of frames for a few epochs' worth of seconds, to check
 the chain end to end (the tests do): its figures mean nothing.
 """
@@ -75,6 +83,23 @@ MEMBER = ["--pad-free-train", "9600"]
 #: the threshold's pad-free validation frames of the shipped pipeline
 PAD_FREE_VAL = ["--pad-free-val", "10000"]
 
+#: `--recipe fast`: a pipeline sized to the issue's 90 minutes on the 2-core machine, every
+#: stage's frames fewer (and the network's, the refiner's and the thresholds' the same
+#: series), the network trained at the size it runs at, one refiner member and no merge
+FAST = {
+    "network": [
+        *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
+        *("--pad-free-val", "3000", "--epoch-pad-free-val", "1000"),
+    ],
+    "threshold": ["--pad-free-val", "3000"],
+    "member": [
+        *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
+        *("--pad-free-val", "3000", "--max-passes", "1"),
+    ],
+}
+#: each recipe's network time limit, minutes, where the settings give none
+TIME_LIMIT_MIN = {"shipped": 86.0, "fast": 50.0}
+
 #: counts and sizes of a seconds-long run of every stage (`--smoke`), which replace the
 #: recipe's where both give a flag
 SMOKE = {
@@ -112,10 +137,14 @@ SERIES_OPTIONS = {
 @dataclass(frozen=True)
 class Stage:
     """One command of the pipeline: its name in the JSON and its command line, `companion`
-    or `python` first (this interpreter runs either)."""
+    or `python` first (this interpreter runs either); the folders of WORK it writes (cleared
+    before it runs, so that a stage cut short runs again over nothing); and the folder whose
+    detector it links its refiner to, copied into `WORK/model` before it runs."""
 
     name: str
     command: list[str]
+    writes: tuple[str, ...] = ()
+    links: str | None = None
 
     def executable(self) -> list[str]:
         """The command as run: `companion` as `python -m companion`."""
@@ -156,87 +185,102 @@ def stages(args: argparse.Namespace) -> list[Stage]:
     """The pipeline's commands for the settings `args` (see the module docstring)."""
     work: Path = args.work
     smoke = args.smoke
+    fast = args.recipe == "fast"
     common = ["--synth-dir", str(args.synth_dir), "--workers", str(args.workers)]
     common += ["--threads", str(args.threads)]
     common += ["--no-real"] if args.no_real else ["--data-root", str(args.data_root)]
     steps = ["--precision", args.precision, "--device", args.device]
+
+    def sized(recipe: Sequence[str], part: str) -> list[str]:
+        recipe = _with(recipe, FAST[part]) if fast else list(recipe)
+        return _with(recipe, SMOKE[part]) if smoke else recipe
+
     size = "x".join(map(str, args.train_size))
-    network = _with(NETWORK, SMOKE["network"] if smoke else [])
+    network = sized(NETWORK, "network")
     network += ["--size", size, "--loader-workers", str(args.loader_workers), "--no-progress"]
     network += ["--time-limit-min", f"{args.time_limit_min:g}"]
-    threshold = _with(PAD_FREE_VAL, SMOKE["threshold"] if smoke else [])
-    member = _with(MEMBER, SMOKE["member"] if smoke else [])
+    threshold = sized(PAD_FREE_VAL, "threshold")
+    member = sized(MEMBER, "member")
     run_size = "x".join(map(str, args.run_size))
-    search = "x".join(map(str, args.search_size))
-    m1, m2, final = (work / d / "helipad.onnx" for d in ("member_1", "member_2", "model"))
-    later = [
-        Stage(
-            "network",
-            ["companion", "train", *network, *common, *steps, "--out", str(work / "network")],
-        ),
-        Stage(
-            "resize",
-            [
-                *(
-                    "companion",
-                    "train",
-                    "--resize",
-                    str(work / "network" / "model.onnx"),
-                    "--size",
-                    run_size,
-                ),
-                *("--export", str(m1), *threshold, *common),
-            ],
-        ),
-        Stage(
-            "search",
-            [
-                *("companion", "train", "--rethreshold", str(m1), "--export", str(m2)),
-                *("--search", search, "--search-score-scale", "0.8", *threshold, *common),
-            ],
-        ),
-        Stage(
-            "member_1",
-            [
-                *("companion", "train-refiner", "--detector", str(m1), *member, *common, *steps),
-                *("--out", str(work / "refiner_1")),
-            ],
-        ),
-        Stage(
-            "member_2",
-            [
-                *("companion", "train-refiner", "--detector", str(m2), *member, *common, *steps),
-                *("--out", str(work / "refiner_2")),
-            ],
-        ),
-        Stage(
-            "merge",
-            [
-                *("companion", "train-refiner"),
-                *("--merge", str(work / "refiner_1" / "box-refiner.onnx")),
-                *("--merge", str(work / "refiner_2" / "box-refiner.onnx")),
-                *("--max-passes", "1", *threshold, *common, "--out", str(work / "merge")),
-                *("--export", str(final.with_name("helipad-box.onnx")), "--link", str(final)),
-            ],
-        ),
-    ]
+    search = ["--search", "x".join(map(str, args.search_size)), "--search-score-scale", "0.8"]
+    final = work / "model" / "helipad.onnx"
+    train_network = Stage(
+        "network",
+        ["companion", "train", *network, *common, *steps, "--out", str(work / "network")],
+        writes=("network",),
+    )
+    if fast:
+        # trained at the size it runs at, its threshold chosen in training; one member, on
+        # the candidates of both passes, linked as it is exported
+        searched = work / "search" / "helipad.onnx"
+        later = [
+            train_network,
+            Stage(
+                "search",
+                [
+                    *("companion", "train", "--rethreshold", str(work / "network" / "model.onnx")),
+                    *("--export", str(searched), *search, *threshold, *common),
+                ],
+                writes=("search",),
+            ),
+            Stage(
+                "member",
+                [
+                    *("companion", "train-refiner", "--link", str(final), *member, *common),
+                    *(*steps, "--out", str(work / "refiner")),
+                    *("--export", str(final.with_name("helipad-box.onnx"))),
+                ],
+                writes=("refiner", "model"),
+                links="search",
+            ),
+        ]
+    else:
+        m1, m2 = (work / d / "helipad.onnx" for d in ("member_1", "member_2"))
+        resize = ["companion", "train", "--resize", str(work / "network" / "model.onnx")]
+        later = [
+            train_network,
+            Stage(
+                "resize",
+                [*resize, "--size", run_size, "--export", str(m1), *threshold, *common],
+                writes=("member_1",),
+            ),
+            Stage(
+                "search",
+                [
+                    *("companion", "train", "--rethreshold", str(m1), "--export", str(m2)),
+                    *(*search, *threshold, *common),
+                ],
+                writes=("member_2",),
+            ),
+            *(
+                Stage(
+                    f"member_{n}",
+                    [
+                        *("companion", "train-refiner", "--detector", str(detector), *member),
+                        *(*common, *steps, "--out", str(work / f"refiner_{n}")),
+                    ],
+                    writes=(f"refiner_{n}",),
+                )
+                for n, detector in ((1, m1), (2, m2))
+            ),
+            Stage(
+                "merge",
+                [
+                    *("companion", "train-refiner"),
+                    *("--merge", str(work / "refiner_1" / "box-refiner.onnx")),
+                    *("--merge", str(work / "refiner_2" / "box-refiner.onnx")),
+                    *("--max-passes", "1", *threshold, *common, "--out", str(work / "merge")),
+                    *("--export", str(final.with_name("helipad-box.onnx")), "--link", str(final)),
+                ],
+                writes=("merge", "model"),
+                links="member_2",  # the ensemble verifies the network with its search pass
+            ),
+        ]
     # every frame first, in a stage of its own: the others then render none (on a device
     # machine, whose commands run 10 minutes at most, the network's stage is then the steps)
     counts = json.dumps(render_counts([stage.command for stage in later]), sort_keys=True)
     render = ["python", "-c", RENDER, str(args.synth_dir), counts, str(args.workers)]
-    return [Stage("render", render), *later]
-
-
-#: the folders each stage writes, cleared before it runs (a stage cut short runs again)
-OUTPUTS = {
-    "render": (),  # the frames are a cache, kept
-    "network": ("network",),
-    "resize": ("member_1",),
-    "search": ("member_2",),
-    "member_1": ("refiner_1",),
-    "member_2": ("refiner_2",),
-    "merge": ("merge", "model"),
-}
+    return [Stage("render", render), *later]  # the frames are a cache, kept
 
 
 def _frames(synth_dir: Path) -> int:
@@ -255,8 +299,8 @@ def _inner_seconds(name: str, work: Path) -> dict[str, Any]:
     if name == "network":
         training = _card(work / "network" / "model.json").get("training", {})
         return {"training_seconds": training.get("seconds"), "epochs": training.get("epochs")}
-    if name.startswith("member_"):
-        card = _card(work / f"refiner_{name[-1]}" / "box-refiner.json")
+    if name.startswith("member"):
+        card = _card(work / name.replace("member", "refiner") / "box-refiner.json")
         return {"training_seconds": card.get("training", {}).get("train_seconds")}
     return {}
 
@@ -282,6 +326,7 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
         "code_commit": _git("rev-parse", "--short", "HEAD"),
         "code_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "smoke": args.smoke,
+        "recipe": args.recipe,
         "work": shown_path(args.work),
         "synth_dir": shown_path(args.synth_dir),
         "frames_stored_before": _frames(args.synth_dir),
@@ -305,14 +350,14 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
     for stage in stages(args):
         if stage.name in done_names:
             continue
-        for folder in OUTPUTS[stage.name]:
+        for folder in stage.writes:
             if (args.work / folder).exists():
                 shutil.rmtree(args.work / folder)
-        if stage.name == "merge":
-            # the merge links the ensemble to a copy of the network with its search pass
+        if stage.links is not None:
+            # the refiner is linked to a copy of the detector, which keeps the one it mined
             final.mkdir(parents=True)
             for suffix in (".onnx", ".json"):
-                src = (args.work / "member_2" / "helipad").with_suffix(suffix)
+                src = (args.work / stage.links / "helipad").with_suffix(suffix)
                 shutil.copyfile(src, (final / "helipad").with_suffix(suffix))
         before = _frames(args.synth_dir)
         started = time.perf_counter()
@@ -406,6 +451,11 @@ def _previous(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict
         parser.error(f"--out {args.out}: not a report of this benchmark")
     if previous.get("complete"):
         parser.error(f"--out {args.out}: that run is complete; nothing to resume")
+    if previous.get("recipe", "shipped") != args.recipe:  # reports before --recipe: shipped
+        parser.error(
+            f"--out {args.out} is a run of the {previous.get('recipe', 'shipped')} recipe: "
+            "give its --recipe to resume it"
+        )
     if previous.get("work") != shown_path(args.work) or previous.get("smoke") != args.smoke:
         parser.error(
             f"--out {args.out} is a run in {previous.get('work')} (smoke: "
@@ -447,12 +497,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     parser.add_argument("--device", type=training_device, default="cpu", help="cpu, cuda, cuda:N")
     parser.add_argument(
+        "--recipe",
+        choices=tuple(TIME_LIMIT_MIN),
+        default="shipped",
+        help="shipped: the pipeline the package ships; fast: one sized to the issue's 90 "
+        "minutes (`FAST`)",
+    )
+    parser.add_argument(
         "--time-limit-min",
         type=positive_float,
-        default=86.0,
-        help="the network's own limit, as the shipped run's",
+        default=None,
+        help="the network's own limit (default: the shipped run's 86, or 50 for fast)",
     )
-    parser.add_argument("--train-size", type=size_wxh, default=(384, 288))
+    parser.add_argument(
+        "--train-size",
+        type=size_wxh,
+        default=None,
+        help="the network's training size (default: 384x288, or the run size for fast)",
+    )
     parser.add_argument("--run-size", type=size_wxh, default=(288, 224))
     parser.add_argument("--search-size", type=size_wxh, default=(512, 384))
     parser.add_argument("--smoke", action="store_true", help="a handful of frames: the chain only")
@@ -470,9 +532,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     check_out(parser, args.out)
     if args.synth_dir is None:
         args.synth_dir = args.work / "synth"
+    if args.time_limit_min is None:
+        args.time_limit_min = TIME_LIMIT_MIN[args.recipe]
+    if args.train_size is None:  # the shipped network was trained larger than it runs
+        args.train_size = args.run_size if args.recipe == "fast" else (384, 288)
     args.cwd = Path.cwd()
     previous = _previous(parser, args) if args.resume else None
-    earlier = [args.work / d for names in OUTPUTS.values() for d in names]
+    earlier = [args.work / d for stage in stages(args) for d in stage.writes]
     if previous is None and any(d.exists() for d in earlier) and not args.overwrite:
         parser.error(f"--work {args.work} holds runs of an earlier benchmark: --overwrite")
     handler = signal.signal(signal.SIGTERM, _terminated)

@@ -48,9 +48,9 @@ def test_the_network_stage_trains_what_the_shipped_card_says_was_trained() -> No
     assert card["search"]["score_scale"] == 0.8  # as the search stage gives it
 
 
-def _defaults() -> dict[str, object]:
-    """The benchmark's settings when given none (its parser's defaults, seen where `main`
-    hands them to `run`)."""
+def _defaults(*argv: str) -> dict[str, object]:
+    """The benchmark's settings when given only `argv` (its parser's defaults, seen where
+    `main` hands them to `run`)."""
     seen: dict[str, object] = {}
 
     def capture(args: object, previous: object = None) -> dict[str, object]:
@@ -61,10 +61,34 @@ def _defaults() -> dict[str, object]:
     monkeypatch.setattr(training, "run", capture)
     try:
         with pytest.raises(SystemExit):
-            training.main(["--work", "/nonexistent/bench"])
+            training.main(["--work", "/nonexistent/bench", *argv])
     finally:
         monkeypatch.undo()
     return seen
+
+
+def test_the_fast_recipe_trains_at_the_run_size_for_50_minutes_on_one_series_of_frames() -> None:
+    """`--recipe fast` is sized to the 90 minutes: the network trained where it runs, and
+    every stage reading the frames the network's own stage reads (none rendered for the
+    threshold or the refiner alone)."""
+    import argparse
+
+    defaults = _defaults("--recipe", "fast")
+    assert defaults["time_limit_min"] == 50.0
+    assert defaults["train_size"] == defaults["run_size"] == (288, 224)
+    assert _defaults("--recipe", "fast", "--time-limit-min", "40")["time_limit_min"] == 40.0
+    args = argparse.Namespace(**defaults)
+    args.synth_dir, args.cwd = Path("/nonexistent/synth"), Path.cwd()
+    fast = training.stages(args)
+    assert [s.name for s in fast] == ["render", "network", "search", "member"]
+    counts = {"train": 3000, "train_free": 1500, "train_hard": 1000, "val": 400}
+    assert training.render_counts([s.command for s in fast[1:]]) == {**counts, "val_free": 3000}
+    network = fast[1].command
+    assert network[network.index("--size") + 1] == "288x224"
+    assert network[network.index("--time-limit-min") + 1] == "50"
+    # what the network, its threshold and the member read, each by its own parser
+    for stage, series in zip(fast[1:], (counts, {"val": 400}, counts), strict=True):
+        assert training.render_counts([stage.command]) == {**series, "val_free": 3000}
 
 
 def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
@@ -185,3 +209,38 @@ def test_a_terminated_run_ends_the_stage_it_was_running(tmp_path: Path) -> None:
     while _processes_naming(str(work)):  # the group's processes are reaped by now
         assert time.monotonic() < deadline, _processes_naming(str(work))
         time.sleep(0.1)
+
+
+def test_the_fast_recipe_runs_into_one_member_linked_to_the_network_with_its_search_pass(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    work, out = tmp_path / "work", tmp_path / "training.json"
+    args = ["--recipe", "fast", "--smoke", "--no-real", "--workers", "1"]
+    assert training.main([*args, "--work", str(work), "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["complete"] and report["recipe"] == "fast"
+    assert [s["name"] for s in report["stages"]] == ["render", "network", "search", "member"]
+    assert all(s["frames_rendered"] == 0 for s in report["stages"][1:])
+    assert report["stages"][3]["training_seconds"] > 0
+    model = work / "model" / "helipad.onnx"
+    det = HelipadDetector(model)
+    assert det.verifies and det.score_threshold == report["result"]["operating_threshold"]
+    assert det.input_size_px == (288, 224)
+    network = json.loads((work / "network" / "model.json").read_text())
+    assert (network["input"]["width"], network["input"]["height"]) == (288, 224)
+    card = json.loads(model.with_suffix(".json").read_text())
+    assert (card["search"]["width"], card["search"]["height"]) == (512, 384)
+    # one member, mined on the candidates of both passes of the detector it verifies
+    refiner = json.loads((work / "model" / "helipad-box.json").read_text())
+    assert "ensemble" not in refiner
+    assert refiner["verifier"]["detector"] == str(model)
+    assert refiner["verifier"]["search_size_px"] == [512, 384]
+    assert refiner["passes"] == 1
+    det.detect(np.full((480, 640, 3), 128, np.uint8))
+    capsys.readouterr()
+    # a fast run is not resumed as a shipped one (nor the other way round)
+    short = {**report, "complete": False, "stages": report["stages"][:2]}
+    out.write_text(json.dumps(short))
+    with pytest.raises(SystemExit):  # the same settings but the recipe
+        training.main([*args[2:], "--work", str(work), "--out", str(out), "--resume"])
+    assert "is a run of the fast recipe: give its --recipe" in capsys.readouterr().err
