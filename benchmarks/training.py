@@ -86,16 +86,15 @@ PAD_FREE_VAL = ["--pad-free-val", "10000"]
 #: `--recipe fast`: a pipeline sized to the issue's 90 minutes on the 2-core machine, every
 #: stage's frames fewer (and the network's, the refiner's and the thresholds' the same
 #: series), the network trained at the size it runs at, one refiner member and no merge
+FAST_PAD_FREE_VAL = ["--pad-free-val", "3000"]
+FAST_FRAMES = [
+    *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
+    *FAST_PAD_FREE_VAL,
+]
 FAST = {
-    "network": [
-        *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
-        *("--pad-free-val", "3000", "--epoch-pad-free-val", "1000"),
-    ],
-    "threshold": ["--pad-free-val", "3000"],
-    "member": [
-        *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
-        *("--pad-free-val", "3000", "--max-passes", "1"),
-    ],
+    "network": [*FAST_FRAMES, "--epoch-pad-free-val", "1000"],
+    "threshold": FAST_PAD_FREE_VAL,
+    "member": [*FAST_FRAMES, "--max-passes", "1"],
 }
 #: each recipe's network time limit, minutes, where the settings give none
 TIME_LIMIT_MIN = {"shipped": 86.0, "fast": 50.0}
@@ -293,14 +292,14 @@ def _card(path: Path) -> dict[str, Any]:
     return loaded if isinstance(loaded, dict) else {}
 
 
-def _inner_seconds(name: str, work: Path) -> dict[str, Any]:
-    """What a stage's own card says it spent training (the rest of the stage is rendering,
-    loading, validation, export and thresholds)."""
-    if name == "network":
-        training = _card(work / "network" / "model.json").get("training", {})
+def _inner_seconds(stage: Stage, work: Path) -> dict[str, Any]:
+    """What a stage's own card, in the first folder it writes, says it spent training (the
+    rest of the stage is rendering, loading, validation, export and thresholds)."""
+    if stage.name == "network":
+        training = _card(work / stage.writes[0] / "model.json").get("training", {})
         return {"training_seconds": training.get("seconds"), "epochs": training.get("epochs")}
-    if name.startswith("member"):
-        card = _card(work / name.replace("member", "refiner") / "box-refiner.json")
+    if stage.name.startswith("member"):
+        card = _card(work / stage.writes[0] / "box-refiner.json")
         return {"training_seconds": card.get("training", {}).get("train_seconds")}
     return {}
 
@@ -373,7 +372,7 @@ def run(args: argparse.Namespace, previous: dict[str, Any] | None = None) -> dic
         if status != 0:
             report["failed"] = {"stage": stage.name, "exit_status": status}
             break
-        entry.update(_inner_seconds(stage.name, args.work))
+        entry.update(_inner_seconds(stage, args.work))
         _tally(report)
         emit_quietly(report, args.out)
     else:
