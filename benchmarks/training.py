@@ -36,8 +36,9 @@ network trained at the size it runs at (288x224) for 50 minutes on 3000 syntheti
 pad-free and 1000 hard-negative frames, its threshold chosen in training on 3000 pad-free
 validation frames; `search` as above, on the network itself; then one `member`, trained on
 the same frames' candidates of the network with its search pass and linked to it (one
-pass). Its stages are `render`, `network`, `search` and `member`; its result is in
-`WORK/model` as the shipped recipe's.
+pass), which chooses both thresholds on the shipped pipeline's 10,000 pad-free validation
+frames (the others read the first 3000 of them). Its stages are `render`, `network`,
+`search` and `member`; its result is in `WORK/model` as the shipped recipe's.
 
 `--smoke` runs every stage on a handful of frames for a few epochs' worth of seconds, to check
 the chain end to end (the tests do): its figures mean nothing.
@@ -83,18 +84,18 @@ MEMBER = ["--pad-free-train", "9600"]
 #: the threshold's pad-free validation frames of the shipped pipeline
 PAD_FREE_VAL = ["--pad-free-val", "10000"]
 
-#: `--recipe fast`: a pipeline sized to the issue's 90 minutes on the 2-core machine, every
-#: stage's frames fewer (and the network's, the refiner's and the thresholds' the same
-#: series), the network trained at the size it runs at, one refiner member and no merge
+#: `--recipe fast`: a pipeline sized to the issue's 90 minutes on the 2-core machine: fewer
+#: training frames (the network's and the refiner's the same series), the network trained
+#: at the size it runs at, one refiner member and no merge
 FAST_PAD_FREE_VAL = ["--pad-free-val", "3000"]
-FAST_FRAMES = [
-    *("--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"),
-    *FAST_PAD_FREE_VAL,
-]
+FAST_TRAIN = ["--synthetic", "3000", "--pad-free-train", "1500", "--hard-negatives", "1000"]
 FAST = {
-    "network": [*FAST_FRAMES, "--epoch-pad-free-val", "1000"],
+    "network": [*FAST_TRAIN, *FAST_PAD_FREE_VAL, "--epoch-pad-free-val", "1000"],
     "threshold": FAST_PAD_FREE_VAL,
-    "member": [*FAST_FRAMES, "--max-passes", "1"],
+    # the thresholds that ship are chosen where the member is linked: on the shipped
+    # pipeline's pad-free frames, since on 3000 the 95 % bound let none through (recall
+    # 0.546 at 0.951, against 0.774 at 0.808 on 10,000: session 45)
+    "member": [*FAST_TRAIN, *PAD_FREE_VAL, "--max-passes", "1"],
 }
 #: each recipe's network time limit, minutes, where the settings give none
 TIME_LIMIT_MIN = {"shipped": 86.0, "fast": 50.0}

@@ -70,7 +70,8 @@ def _defaults(*argv: str) -> dict[str, object]:
 def test_the_fast_recipe_trains_at_the_run_size_for_50_minutes_on_one_series_of_frames() -> None:
     """`--recipe fast` is sized to the 90 minutes: the network trained where it runs, and
     every stage reading the frames the network's own stage reads (none rendered for the
-    threshold or the refiner alone)."""
+    threshold or the refiner alone), but the member, whose thresholds ship, choosing them
+    on the shipped pipeline's 10,000 pad-free frames."""
     import argparse
 
     defaults = _defaults("--recipe", "fast")
@@ -82,13 +83,16 @@ def test_the_fast_recipe_trains_at_the_run_size_for_50_minutes_on_one_series_of_
     fast = training.stages(args)
     assert [s.name for s in fast] == ["render", "network", "search", "member"]
     counts = {"train": 3000, "train_free": 1500, "train_hard": 1000, "val": 400}
-    assert training.render_counts([s.command for s in fast[1:]]) == {**counts, "val_free": 3000}
+    # the thresholds that ship, the member's, on the shipped pipeline's pad-free frames
+    assert training.render_counts([s.command for s in fast[1:]]) == {**counts, "val_free": 10000}
     network = fast[1].command
     assert network[network.index("--size") + 1] == "288x224"
     assert network[network.index("--time-limit-min") + 1] == "50"
     # what the network, its threshold and the member read, each by its own parser
-    for stage, series in zip(fast[1:], (counts, {"val": 400}, counts), strict=True):
-        assert training.render_counts([stage.command]) == {**series, "val_free": 3000}
+    for stage, series, free in zip(
+        fast[1:], (counts, {"val": 400}, counts), (3000, 3000, 10000), strict=True
+    ):
+        assert training.render_counts([stage.command]) == {**series, "val_free": free}
 
 
 def test_the_pipeline_runs_every_stage_into_a_linked_ensemble_and_resumes(
