@@ -790,13 +790,19 @@ def test_the_verifier_loss_weighs_pads_and_non_pads_alike() -> None:
 
 def test_validation_sets_the_limit_where_refining_stops_paying(tmp_path: Path) -> None:
     """A refiner that moves every box by 0.3 of its side, right and down, is worse at every
-    size: the limit is 0, and the card says so."""
+    size: the limit is 0, and the card says so; on bins of fewer boxes than the rule asks,
+    no limit is set."""
     pytest.importorskip("torch", reason="validation lives in the [train] extra")
     from companion.vision.training.box_refiner import labelled_sources, validate_refiner
 
     data = _tiny_folder(tmp_path / "data", n=4)
     path = write_constant_refiner(tmp_path, (0.3, 0.3, 0.3, 0.3))
-    card = validate_refiner(path, labelled_sources([str(data)], None, "val"))
+    val = labelled_sources([str(data)], None, "val")
+    few = validate_refiner(path, val)  # 4 boxes: under the 10 a bin needs to decide
+    assert few["max_box_side_px"] is None
+    assert "at least 10 boxes" in few["validation"]["rule"]
+    card = validate_refiner(path, val, min_bin_boxes=1)
+    assert "at least 1 boxes" in card["validation"]["rule"]
     assert card["max_box_side_px"] == 0.0
     assert card["validation"]["by_source"]["data"]["boxes"] >= 1
     stats = card["validation"]["by_source"]["data"]
@@ -832,10 +838,34 @@ def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:
     pytest.importorskip("torch", reason="the training module needs the [train] extra")
     from companion.vision.training.box_refiner import box_side_limit
 
-    assert box_side_limit([(0, 0.8, 0.85), (64, 0.9, 0.92), (128, 0.93, 0.92)]) == 128
-    assert box_side_limit([(16, 0.8, 0.75), (64, 0.9, 0.95)]) == 0.0
-    assert box_side_limit([(0, 0.8, 0.85), (256, 0.9, 0.9)]) is None  # level is not worse
+    assert box_side_limit([(0, 0.8, 0.85, 50), (64, 0.9, 0.92, 50), (128, 0.93, 0.92, 50)]) == 128
+    assert box_side_limit([(16, 0.8, 0.75, 50), (64, 0.9, 0.95, 50)]) == 0.0
+    assert box_side_limit([(0, 0.8, 0.85, 50), (256, 0.9, 0.9, 50)]) is None  # not worse
     assert box_side_limit([]) is None
+
+
+def test_a_size_bin_of_a_handful_of_boxes_sets_no_limit() -> None:
+    """The bins of a fast recipe's refiner (session 46): one 0-16 px box refined 0.05 worse
+    made it refine nothing, where 393 boxes above it were refined better."""
+    pytest.importorskip("torch", reason="the training module needs the [train] extra")
+    from companion.vision.training.box_refiner import MIN_BIN_BOXES, box_side_limit
+
+    bins = [
+        (0, 0.5877, 0.5374, 1),
+        (16, 0.7718, 0.8933, 68),
+        (32, 0.8541, 0.9157, 82),
+        (64, 0.8824, 0.9178, 96),
+        (128, 0.9109, 0.9346, 87),
+        (256, 0.9117, 0.9048, 60),
+        (512, 0.9398, 0.9373, 2),
+    ]
+    assert box_side_limit(bins) == 256
+    assert box_side_limit(bins, min_boxes=1) == 0.0  # the rule before: one box decided
+    # a sparse bin after the limit changes nothing; a full worse one first still refines none
+    assert box_side_limit([(16, 0.8, 0.75, MIN_BIN_BOXES), *bins[1:]]) == 0.0
+    assert box_side_limit([(0, 0.5, 0.4, MIN_BIN_BOXES - 1), *bins[1:5]]) is None
+    # and none measured better before a full worse bin: it helps nowhere it was measured
+    assert box_side_limit([(0, 0.5, 0.9, 3), (16, 0.8, 0.75, 40)]) == 0.0
 
 
 def test_train_refiner_links_a_verifier_and_chooses_both_thresholds(

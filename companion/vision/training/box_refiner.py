@@ -22,9 +22,9 @@ Validation runs a detector (by default the shipped one) on the validation frames
 its best box where it overlaps the label (IoU >= 0.3), and sets the card's
 `max_box_side_px`: boxes longer than the lower edge of the first size bin (`SIZE_BINS_PX`,
 the detector's box's longer side over the frame's `frame_scale`, as the runtime's limit
-reads it: pixels of a frame of at most 640 px a side) where the refined boxes' median IoU
-falls below the detector's are left as the detector gave them; 0 (refine none) where that is
-the first bin with boxes.
+reads it: pixels of a frame of at most 640 px a side) of at least `MIN_BIN_BOXES` boxes where
+the refined boxes' median IoU falls below the detector's are left as the detector gave
+them; 0 (refine none) where that is the first such bin.
 Then it sets the card's `passes` (`choose_passes`): from 1 up to `MAX_PASSES`, each further
 pass from the last one's box as the runtime makes them, one more only where it raises the
 refined boxes' median IoU by at least `MIN_PASS_GAIN`.
@@ -685,13 +685,27 @@ def _figures(n: int, medians: tuple[float, float]) -> dict[str, float | int]:
     }
 
 
-def box_side_limit(bins: Sequence[tuple[float, float, float]]) -> float | None:
+#: the fewest validation boxes a size bin needs to set `max_box_side_px`: a fast recipe's
+#: refiner validated 1 box in its 0-16 px bin, 0.004 worse refined, and so refined no box
+#: at all (session 46), where every bin of 60 boxes or more but one was 0.02 to 0.13 better
+MIN_BIN_BOXES = 10
+
+
+def box_side_limit(
+    bins: Sequence[tuple[float, float, float, int]], min_boxes: int = MIN_BIN_BOXES
+) -> float | None:
     """`max_box_side_px` from (lower edge, median IoU of the detector's boxes, of the refined
-    ones) per size bin, smallest first: the lower edge of the first bin where refining is
-    worse; 0 where that is the first bin (it helps nowhere); None where it is never worse."""
-    for i, (lower, detector, refined) in enumerate(bins):
+    ones, boxes) per size bin, smallest first: the lower edge of the first bin of at least
+    `min_boxes` boxes where refining is worse; 0 where no bin before it had that many (it
+    helps nowhere it was measured); None where it is never worse. Bins of fewer boxes decide
+    nothing: a median of a handful is noise."""
+    measured = False
+    for lower, detector, refined, boxes in bins:
+        if boxes < min_boxes:
+            continue
         if refined < detector:
-            return lower if i > 0 else 0.0
+            return lower if measured else 0.0
+        measured = True
     return None
 
 
@@ -831,10 +845,12 @@ def validate_refiner(
     detector: str | None = None,
     max_passes: int = MAX_PASSES,
     workers: int = 1,
+    min_bin_boxes: int = MIN_BIN_BOXES,
 ) -> dict[str, Any]:
     """Scores the refiner at `model` on the detector's best boxes of `val` (see
-    `labelled_sources`), sets `max_box_side_px` and `passes` (at most `max_passes`) in its
-    card from them (see the module docstring), writes the card and returns it. A verifying
+    `labelled_sources`), sets `max_box_side_px` (size bins of at least `min_bin_boxes`
+    boxes deciding) and `passes` (at most `max_passes`) in its card from them (see the
+    module docstring), writes the card and returns it. A verifying
     refiner is also scored on the detector's candidates of every frame of `val` (`verifier`
     in the card's validation). The frames are shared out to `workers` processes
     (`parallel`): the same figures either way."""
@@ -870,8 +886,8 @@ def validate_refiner(
         if sel:
             medians = _medians(sel)
             by_bin[key] = _figures(len(sel), medians)
-            edges.append((lo, *medians))
-    limit = box_side_limit(edges)
+            edges.append((lo, *medians, len(sel)))
+    limit = box_side_limit(edges, min_bin_boxes)
     by_source = {}
     for name in sorted({r[0] for r in rows}):
         sel = [r for r in rows if r[0] == name]
@@ -885,9 +901,10 @@ def validate_refiner(
         "detector": detector or "the shipped model",
         "rule": (
             "the detector's best box where it overlaps a label (IoU >= 0.3); boxes longer "
-            "than the lower edge of the first size bin where the refined median IoU falls "
-            "below the detector's are left as they are; sides over the frame's longer side "
-            "/ 640 where that is over 1, as the runtime scales the limit"
+            f"than the lower edge of the first size bin of at least {min_bin_boxes} boxes "
+            "where the refined median IoU falls below the detector's are left as they are; "
+            "sides over the frame's longer side / 640 where that is over 1, as the runtime "
+            "scales the limit"
         ),
         "by_size_px": by_bin,
         "by_source": by_source,
