@@ -880,7 +880,7 @@ def validate_refiner(
             rows.append((name, *refined[1]))
     card = dict(refiner.card.raw)
     by_bin: dict[str, dict[str, float | int]] = {}
-    edges: list[tuple[float, float, float]] = []
+    edges: list[tuple[float, float, float, int]] = []
     for key, lo, hi in _size_bins():
         sel = [r for r in rows if lo <= r[1] < hi]
         if sel:
