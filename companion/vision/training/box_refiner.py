@@ -685,9 +685,10 @@ def _figures(n: int, medians: tuple[float, float]) -> dict[str, float | int]:
     }
 
 
-#: the fewest validation boxes a size bin needs to set `max_box_side_px`: a fast recipe's
-#: refiner validated 1 box in its 0-16 px bin, 0.004 worse refined, and so refined no box
-#: at all (session 46), where every bin of 60 boxes or more but one was 0.02 to 0.13 better
+#: the fewest validation boxes a size bin needs to set `max_box_side_px`: two refiners of a
+#: fast recipe validated 1 box in their 0-16 px bin, 0.05 and 0.005 worse refined, and so
+#: refined no box at all (session 46), where their four bins of 68 to 96 boxes above it
+#: were 0.02 to 0.12 better
 MIN_BIN_BOXES = 10
 
 
