@@ -846,7 +846,8 @@ def test_the_limit_is_the_first_size_where_refining_is_worse() -> None:
 
 def test_a_size_bin_of_a_handful_of_boxes_sets_no_limit() -> None:
     """The bins of a fast recipe's refiner (session 46): one 0-16 px box refined 0.05 worse
-    made it refine nothing, where 393 boxes above it were refined better."""
+    made it refine nothing, where the 333 boxes of the four bins above it were refined
+    better."""
     pytest.importorskip("torch", reason="the training module needs the [train] extra")
     from companion.vision.training.box_refiner import MIN_BIN_BOXES, box_side_limit
 
@@ -861,7 +862,7 @@ def test_a_size_bin_of_a_handful_of_boxes_sets_no_limit() -> None:
     ]
     assert box_side_limit(bins) == 256
     assert box_side_limit(bins, min_boxes=1) == 0.0  # the rule before: one box decided
-    # a sparse bin after the limit changes nothing; a full worse one first still refines none
+    # a full bin at the bottom, refined worse, still refines none; a sparse one decides nothing
     assert box_side_limit([(16, 0.8, 0.75, MIN_BIN_BOXES), *bins[1:]]) == 0.0
     assert box_side_limit([(0, 0.5, 0.4, MIN_BIN_BOXES - 1), *bins[1:5]]) is None
     # and none measured better before a full worse bin: it helps nowhere it was measured
